@@ -1,0 +1,1 @@
+//! ONNX export of the MonoScene network, verified against onnxruntime.

@@ -1,0 +1,1 @@
+//! MonoScene training objectives (weighted CE, Scene-Class Affinity, frustum proportion KL, relation BCE) and SSC metrics.

@@ -1,0 +1,2 @@
+//! The MonoScene network in candle.
+pub mod ops;

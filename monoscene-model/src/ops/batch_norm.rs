@@ -1,0 +1,134 @@
+//! Batch normalization over dimension 1 of tensors of any rank >= 2 (BatchNorm1d/2d/3d), with
+//! PyTorch's train-mode semantics: batch statistics in the output, running statistics updated
+//! in place with `momentum` and the unbiased batch variance.
+
+use candle_core::{bail, DType, Result, Tensor, Var};
+use candle_nn::{ModuleT, VarBuilder};
+
+/// A batch-norm layer with the state-dict keys `weight`, `bias`, `running_mean`, `running_var`.
+#[derive(Clone, Debug)]
+pub struct BatchNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+    eps: f64,
+    momentum: f64,
+}
+
+impl BatchNorm {
+    /// Loads the layer's parameters and running statistics from `vb` (PyTorch's defaults are
+    /// `eps = 1e-5`, `momentum = 0.1`; EfficientNet uses `eps = 1e-3`).
+    pub fn new(num_features: usize, eps: f64, momentum: f64, vb: VarBuilder) -> Result<Self> {
+        use candle_nn::Init;
+        let weight = vb.get_with_hints(num_features, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(num_features, "bias", Init::Const(0.0))?;
+        let rm = vb.get_with_hints(num_features, "running_mean", Init::Const(0.0))?;
+        let rv = vb.get_with_hints(num_features, "running_var", Init::Const(1.0))?;
+        Ok(Self {
+            weight,
+            bias,
+            // A variable of a VarMap stays shared with it (so checkpoints see the updates);
+            // constants loaded from a file become fresh variables.
+            running_mean: Var::from_tensor(&rm)?,
+            running_var: Var::from_tensor(&rv)?,
+            eps,
+            momentum,
+        })
+    }
+
+    /// The running mean (updated by each training-mode forward).
+    pub fn running_mean(&self) -> &Tensor {
+        self.running_mean.as_tensor()
+    }
+
+    /// The running (unbiased) variance.
+    pub fn running_var(&self) -> &Tensor {
+        self.running_var.as_tensor()
+    }
+
+    /// The learned scale.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// The learned shift.
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+
+    /// The epsilon added to the variance.
+    pub fn eps(&self) -> f64 {
+        self.eps
+    }
+
+    /// Per-channel `(scale, shift)` of the eval-mode transform `y = x * scale + shift`.
+    pub fn folded(&self) -> Result<(Tensor, Tensor)> {
+        let scale = (&self.weight / (self.running_var.as_tensor() + self.eps)?.sqrt()?)?;
+        let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
+        Ok((scale, shift))
+    }
+
+    fn channel_shape(&self, x: &Tensor) -> Result<Vec<usize>> {
+        let c = self.weight.dim(0)?;
+        if x.rank() < 2 || x.dim(1)? != c {
+            bail!(
+                "batch_norm: input {:?} does not have {c} channels in dimension 1",
+                x.dims()
+            )
+        }
+        let mut shape = vec![1; x.rank()];
+        shape[1] = c;
+        Ok(shape)
+    }
+}
+
+impl ModuleT for BatchNorm {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let shape = self.channel_shape(x)?;
+        let dtype = x.dtype();
+        let xf = x.to_dtype(DType::F32)?;
+        if !train {
+            let (scale, shift) = self.folded()?;
+            let y = xf
+                .broadcast_mul(&scale.to_dtype(DType::F32)?.reshape(shape.as_slice())?)?
+                .broadcast_add(&shift.to_dtype(DType::F32)?.reshape(shape.as_slice())?)?;
+            return y.to_dtype(dtype);
+        }
+        let c = shape[1];
+        let count = x.elem_count() / c;
+        if count < 2 {
+            bail!(
+                "batch_norm: training needs more than one value per channel, got input {:?}",
+                x.dims()
+            )
+        }
+        // Reduce over every dimension but 1.
+        let dims: Vec<usize> = (0..x.rank()).filter(|d| *d != 1).collect();
+        let mean = xf.mean_keepdim(dims.as_slice())?;
+        let centered = xf.broadcast_sub(&mean)?;
+        let var = centered.sqr()?.mean_keepdim(dims.as_slice())?;
+        let m = self.momentum;
+        let (mean_d, var_d) = (mean.detach().flatten_all()?, var.detach().flatten_all()?);
+        let rm =
+            ((self.running_mean.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (mean_d * m)?)?;
+        let unbiased = (var_d * (count as f64 / (count as f64 - 1.0)))?;
+        let rv =
+            ((self.running_var.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (unbiased * m)?)?;
+        self.running_mean
+            .set(&rm.to_dtype(self.running_mean.dtype())?)?;
+        self.running_var
+            .set(&rv.to_dtype(self.running_var.dtype())?)?;
+        let inv = (var + self.eps)?.sqrt()?.recip()?;
+        let w = self
+            .weight
+            .to_dtype(DType::F32)?
+            .reshape(shape.as_slice())?;
+        let b = self.bias.to_dtype(DType::F32)?.reshape(shape.as_slice())?;
+        let y = centered
+            .broadcast_mul(&inv)?
+            .broadcast_mul(&w)?
+            .broadcast_add(&b)?;
+        y.to_dtype(dtype)
+    }
+}

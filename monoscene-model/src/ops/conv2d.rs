@@ -1,0 +1,110 @@
+//! 2-D convolutions (symmetric padding as PyTorch, and TensorFlow "same" padding), run by the
+//! 3-D kernels with a depth of one; depthwise ones go to the direct depthwise kernel.
+
+use super::conv::conv3d_padded;
+use candle_core::{bail, Result, Tensor};
+
+/// Configuration of [`conv2d`]; fields follow `torch.nn.functional.conv2d`, per axis (H, W).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dConfig {
+    /// Stride per axis.
+    pub stride: [usize; 2],
+    /// Zero padding on both sides, per axis.
+    pub padding: [usize; 2],
+    /// Dilation per axis.
+    pub dilation: [usize; 2],
+    /// Number of groups.
+    pub groups: usize,
+}
+
+impl Default for Conv2dConfig {
+    fn default() -> Self {
+        Self {
+            stride: [1; 2],
+            padding: [0; 2],
+            dilation: [1; 2],
+            groups: 1,
+        }
+    }
+}
+
+/// TensorFlow "same" padding along one axis: `(before, after)` with
+/// `total = max((ceil(i / s) - 1) * s + (k - 1) * d + 1 - i, 0)` and the odd pixel after.
+pub fn same_padding(input: usize, kernel: usize, stride: usize, dilation: usize) -> (usize, usize) {
+    let s = stride.max(1);
+    let need = (input.div_ceil(s).max(1) - 1) * s + (kernel.max(1) - 1) * dilation + 1;
+    let total = need.saturating_sub(input);
+    (total / 2, total - total / 2)
+}
+
+fn conv2d_raw(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: [usize; 2],
+    dilation: [usize; 2],
+    lo: [usize; 2],
+    hi: [usize; 2],
+    groups: usize,
+) -> Result<Tensor> {
+    if x.rank() != 4 || w.rank() != 4 {
+        bail!(
+            "conv2d: expected 4-D input and weight, got {:?} and {:?}",
+            x.dims(),
+            w.dims()
+        )
+    }
+    let y = conv3d_padded(
+        &x.unsqueeze(2)?,
+        &w.unsqueeze(2)?,
+        bias,
+        [1, stride[0], stride[1]],
+        [1, dilation[0], dilation[1]],
+        [0, lo[0], lo[1]],
+        [0, hi[0], hi[1]],
+        groups,
+    )?;
+    y.squeeze(2)
+}
+
+/// 2-D convolution of `x` (N, Cin, H, W) with `w` (Cout, Cin / groups, kH, kW), as
+/// `torch.nn.functional.conv2d`. Differentiable in all arguments.
+pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv2dConfig) -> Result<Tensor> {
+    conv2d_raw(
+        x,
+        w,
+        bias,
+        cfg.stride,
+        cfg.dilation,
+        cfg.padding,
+        cfg.padding,
+        cfg.groups,
+    )
+}
+
+/// 2-D convolution with TensorFlow "same" padding (geffnet's `Conv2dSame`): the input is padded
+/// by [`same_padding`] on each axis, so the output is `ceil(i / stride)`. A depthwise
+/// convolution (`groups` == in channels == out channels) runs as one direct kernel call.
+pub fn conv2d_same(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    dilation: usize,
+    groups: usize,
+) -> Result<Tensor> {
+    let (_, _, h, wd) = x.dims4()?;
+    let (_, _, kh, kw) = w.dims4()?;
+    let ph = same_padding(h, kh, stride, dilation);
+    let pw = same_padding(wd, kw, stride, dilation);
+    conv2d_raw(
+        x,
+        w,
+        bias,
+        [stride; 2],
+        [dilation; 2],
+        [ph.0, pw.0],
+        [ph.1, pw.1],
+        groups,
+    )
+}

@@ -1,0 +1,149 @@
+//! Direct CPU kernels for depthwise convolutions (groups == in channels == out channels):
+//! one call for all channels, parallel over (batch, channel) planes, no im2col.
+
+use super::kernel::Geometry;
+use rayon::prelude::*;
+
+/// For output index range along the last axis: (first valid, end valid, first input index).
+#[inline]
+fn span(kc: usize, g: &Geometry) -> Option<(usize, usize, usize)> {
+    let (s, d, p, i, o) = (g.s[2], g.d[2], g.p[2], g.i[2], g.o[2]);
+    let off = kc * d;
+    let lo = if off >= p { 0 } else { (p - off).div_ceil(s) };
+    let hi = if i + p > off {
+        (i + p - off).div_ceil(s)
+    } else {
+        0
+    };
+    let (lo, hi) = (lo.min(o), hi.min(o));
+    (lo < hi).then(|| (lo, hi, lo * s + off - p))
+}
+
+#[inline]
+fn src(o: usize, k: usize, s: usize, d: usize, p: usize, i: usize) -> Option<usize> {
+    let v = (o * s + k * d).checked_sub(p)?;
+    (v < i).then_some(v)
+}
+
+/// Visits every (output line, kernel tap) pair of one plane whose input line exists:
+/// `f(out_line_offset, in_line_offset, tap_index, lo, hi, first_input)`.
+fn for_each_tap(g: &Geometry, mut f: impl FnMut(usize, usize, usize, usize, usize, usize)) {
+    let [kd, kh, kw] = g.k;
+    for od in 0..g.o[0] {
+        for oh in 0..g.o[1] {
+            let out_off = (od * g.o[1] + oh) * g.o[2];
+            for a in 0..kd {
+                let Some(id) = src(od, a, g.s[0], g.d[0], g.p[0], g.i[0]) else {
+                    continue;
+                };
+                for b in 0..kh {
+                    let Some(ih) = src(oh, b, g.s[1], g.d[1], g.p[1], g.i[1]) else {
+                        continue;
+                    };
+                    let in_off = (id * g.i[1] + ih) * g.i[2];
+                    for c in 0..kw {
+                        if let Some((lo, hi, first)) = span(c, g) {
+                            f(out_off, in_off, (a * kh + b) * kw + c, lo, hi, first);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn sizes(g: &Geometry) -> (usize, usize, usize) {
+    (
+        g.i.iter().product(),
+        g.o.iter().product(),
+        g.k.iter().product(),
+    )
+}
+
+/// Depthwise forward: `x` (n, c, i...), `w` (c, 1, k...) -> `y` (n, c, o...).
+pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let (isz, osz, ks) = sizes(g);
+    let s = g.s[2];
+    let mut y = vec![0f32; g.n * g.cout * osz];
+    y.par_chunks_mut(osz).enumerate().for_each(|(plane, yp)| {
+        let c = plane % g.cout;
+        let xp = &x[plane * isz..(plane + 1) * isz];
+        let wc = &w[c * ks..(c + 1) * ks];
+        for_each_tap(g, |oo, io, t, lo, hi, first| {
+            let wv = wc[t];
+            let out = &mut yp[oo + lo..oo + hi];
+            let inp = &xp[io + first..];
+            if s == 1 {
+                for (o, v) in out.iter_mut().zip(inp) {
+                    *o += wv * *v;
+                }
+            } else {
+                for (j, o) in out.iter_mut().enumerate() {
+                    *o += wv * inp[j * s];
+                }
+            }
+        });
+    });
+    y
+}
+
+/// Depthwise input gradient: `gy` (n, c, o...) -> `gx` (n, c, i...).
+pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let (isz, osz, ks) = sizes(g);
+    let s = g.s[2];
+    let mut gx = vec![0f32; g.n * g.cin * isz];
+    gx.par_chunks_mut(isz).enumerate().for_each(|(plane, gxp)| {
+        let c = plane % g.cin;
+        let gyp = &gy[plane * osz..(plane + 1) * osz];
+        let wc = &w[c * ks..(c + 1) * ks];
+        for_each_tap(g, |oo, io, t, lo, hi, first| {
+            let wv = wc[t];
+            let src = &gyp[oo + lo..oo + hi];
+            let dst = &mut gxp[io + first..];
+            if s == 1 {
+                for (d, v) in dst.iter_mut().zip(src) {
+                    *d += wv * *v;
+                }
+            } else {
+                for (j, v) in src.iter().enumerate() {
+                    dst[j * s] += wv * *v;
+                }
+            }
+        });
+    });
+    gx
+}
+
+/// Depthwise weight gradient: `x` (n, c, i...), `gy` (n, c, o...) -> `gw` (c, 1, k...).
+pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+    let (isz, osz, ks) = sizes(g);
+    let s = g.s[2];
+    let mut gw = vec![0f32; g.cout * ks];
+    gw.par_chunks_mut(ks).enumerate().for_each(|(c, gwc)| {
+        let mut acc = vec![0f64; ks];
+        for b in 0..g.n {
+            let plane = b * g.cout + c;
+            let xp = &x[plane * isz..(plane + 1) * isz];
+            let gyp = &gy[plane * osz..(plane + 1) * osz];
+            for_each_tap(g, |oo, io, t, lo, hi, first| {
+                let src = &gyp[oo + lo..oo + hi];
+                let inp = &xp[io + first..];
+                let mut sum = 0f32;
+                if s == 1 {
+                    for (a, b) in src.iter().zip(inp) {
+                        sum += *a * *b;
+                    }
+                } else {
+                    for (j, a) in src.iter().enumerate() {
+                        sum += *a * inp[j * s];
+                    }
+                }
+                acc[t] += sum as f64;
+            });
+        }
+        for (d, a) in gwc.iter_mut().zip(acc) {
+            *d = a as f32;
+        }
+    });
+    gw
+}
