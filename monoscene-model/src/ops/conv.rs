@@ -127,8 +127,8 @@ impl ConvOp {
             Kind::BackwardWeight => a[0] == b[0],
             _ => true,
         };
-        if geo.cin % g != 0
-            || geo.cout % g != 0
+        if !geo.cin.is_multiple_of(g)
+            || !geo.cout.is_multiple_of(g)
             || wshape[1] * g != geo.cin
             || wshape[0] != geo.cout
             || !batch_ok
@@ -253,17 +253,30 @@ fn add_bias(y: Tensor, bias: Option<&Tensor>, dtype: DType) -> Result<Tensor> {
     }
 }
 
-/// Runs the forward map with explicit per-axis padding before (`lo`) and after (`hi`).
+/// A forward convolution with explicit per-axis padding before (`lo`) and after (`hi`).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Padded {
+    pub stride: [usize; 3],
+    pub dilation: [usize; 3],
+    pub lo: [usize; 3],
+    pub hi: [usize; 3],
+    pub groups: usize,
+}
+
+/// Runs the forward map of `spec`.
 pub(crate) fn conv3d_padded(
     x: &Tensor,
     w: &Tensor,
     bias: Option<&Tensor>,
-    stride: [usize; 3],
-    dilation: [usize; 3],
-    lo: [usize; 3],
-    hi: [usize; 3],
-    groups: usize,
+    spec: Padded,
 ) -> Result<Tensor> {
+    let Padded {
+        stride,
+        dilation,
+        lo,
+        hi,
+        groups,
+    } = spec;
     let (xd, wd) = (dims5(x.dims(), "input")?, dims5(w.dims(), "weight")?);
     if groups == 0 || stride.contains(&0) || dilation.contains(&0) || wd[2..].contains(&0) {
         bail!("conv3d: stride, dilation, groups and kernel size must be positive")
@@ -292,16 +305,14 @@ pub(crate) fn conv3d_padded(
 /// 3-D convolution of `x` (N, Cin, D, H, W) with `w` (Cout, Cin / groups, kD, kH, kW), as
 /// `torch.nn.functional.conv3d`. Differentiable in `x`, `w` and `bias`.
 pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dConfig) -> Result<Tensor> {
-    conv3d_padded(
-        x,
-        w,
-        bias,
-        cfg.stride,
-        cfg.dilation,
-        cfg.padding,
-        cfg.padding,
-        cfg.groups,
-    )
+    let spec = Padded {
+        stride: cfg.stride,
+        dilation: cfg.dilation,
+        lo: cfg.padding,
+        hi: cfg.padding,
+        groups: cfg.groups,
+    };
+    conv3d_padded(x, w, bias, spec)
 }
 
 /// Transposed 3-D convolution of `x` (N, Cin, D, H, W) with `w` (Cin, Cout / groups, kD, kH, kW),

@@ -1,7 +1,7 @@
 //! 2-D convolutions (symmetric padding as PyTorch, and TensorFlow "same" padding), run by the
 //! 3-D kernels with a depth of one; depthwise ones go to the direct depthwise kernel.
 
-use super::conv::conv3d_padded;
+use super::conv::{conv3d_padded, Padded};
 use candle_core::{bail, Result, Tensor};
 
 /// Configuration of [`conv2d`]; fields follow `torch.nn.functional.conv2d`, per axis (H, W).
@@ -37,16 +37,17 @@ pub fn same_padding(input: usize, kernel: usize, stride: usize, dilation: usize)
     (total / 2, total - total / 2)
 }
 
+/// Per-axis (H, W) padding before and after.
+type Pads = ([usize; 2], [usize; 2]);
+
 fn conv2d_raw(
     x: &Tensor,
     w: &Tensor,
     bias: Option<&Tensor>,
-    stride: [usize; 2],
-    dilation: [usize; 2],
-    lo: [usize; 2],
-    hi: [usize; 2],
-    groups: usize,
+    cfg: Conv2dConfig,
+    (lo, hi): Pads,
 ) -> Result<Tensor> {
+    let (stride, dilation) = (cfg.stride, cfg.dilation);
     if x.rank() != 4 || w.rank() != 4 {
         bail!(
             "conv2d: expected 4-D input and weight, got {:?} and {:?}",
@@ -58,11 +59,13 @@ fn conv2d_raw(
         &x.unsqueeze(2)?,
         &w.unsqueeze(2)?,
         bias,
-        [1, stride[0], stride[1]],
-        [1, dilation[0], dilation[1]],
-        [0, lo[0], lo[1]],
-        [0, hi[0], hi[1]],
-        groups,
+        Padded {
+            stride: [1, stride[0], stride[1]],
+            dilation: [1, dilation[0], dilation[1]],
+            lo: [0, lo[0], lo[1]],
+            hi: [0, hi[0], hi[1]],
+            groups: cfg.groups,
+        },
     )?;
     y.squeeze(2)
 }
@@ -70,16 +73,7 @@ fn conv2d_raw(
 /// 2-D convolution of `x` (N, Cin, H, W) with `w` (Cout, Cin / groups, kH, kW), as
 /// `torch.nn.functional.conv2d`. Differentiable in all arguments.
 pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv2dConfig) -> Result<Tensor> {
-    conv2d_raw(
-        x,
-        w,
-        bias,
-        cfg.stride,
-        cfg.dilation,
-        cfg.padding,
-        cfg.padding,
-        cfg.groups,
-    )
+    conv2d_raw(x, w, bias, cfg, (cfg.padding, cfg.padding))
 }
 
 /// 2-D convolution with TensorFlow "same" padding (geffnet's `Conv2dSame`): the input is padded
@@ -97,14 +91,11 @@ pub fn conv2d_same(
     let (_, _, kh, kw) = w.dims4()?;
     let ph = same_padding(h, kh, stride, dilation);
     let pw = same_padding(wd, kw, stride, dilation);
-    conv2d_raw(
-        x,
-        w,
-        bias,
-        [stride; 2],
-        [dilation; 2],
-        [ph.0, pw.0],
-        [ph.1, pw.1],
+    let cfg = Conv2dConfig {
+        stride: [stride; 2],
+        padding: [0; 2],
+        dilation: [dilation; 2],
         groups,
-    )
+    };
+    conv2d_raw(x, w, bias, cfg, ([ph.0, pw.0], [ph.1, pw.1]))
 }

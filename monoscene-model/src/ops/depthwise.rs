@@ -29,6 +29,7 @@ fn src(o: usize, k: usize, s: usize, d: usize, p: usize, i: usize) -> Option<usi
 /// `f(out_line_offset, in_line_offset, tap_index, lo, hi, first_input)`.
 fn for_each_tap(g: &Geometry, mut f: impl FnMut(usize, usize, usize, usize, usize, usize)) {
     let [kd, kh, kw] = g.k;
+    let spans: Vec<_> = (0..kw).map(|c| span(c, g)).collect();
     for od in 0..g.o[0] {
         for oh in 0..g.o[1] {
             let out_off = (od * g.o[1] + oh) * g.o[2];
@@ -41,8 +42,8 @@ fn for_each_tap(g: &Geometry, mut f: impl FnMut(usize, usize, usize, usize, usiz
                         continue;
                     };
                     let in_off = (id * g.i[1] + ih) * g.i[2];
-                    for c in 0..kw {
-                        if let Some((lo, hi, first)) = span(c, g) {
+                    for (c, sp) in spans.iter().enumerate() {
+                        if let Some((lo, hi, first)) = *sp {
                             f(out_off, in_off, (a * kh + b) * kw + c, lo, hi, first);
                         }
                     }
@@ -50,6 +51,28 @@ fn for_each_tap(g: &Geometry, mut f: impl FnMut(usize, usize, usize, usize, usiz
             }
         }
     }
+}
+
+/// Dot product with independent partial sums, so that it vectorizes.
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0f32; 16];
+    let mut ca = a.chunks_exact(16);
+    let mut cb = b.chunks_exact(16);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for j in 0..16 {
+            acc[j] += x[j] * y[j];
+        }
+    }
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    acc.iter().sum::<f32>() + tail
 }
 
 fn sizes(g: &Geometry) -> (usize, usize, usize) {
@@ -121,6 +144,7 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let mut gw = vec![0f32; g.cout * ks];
     gw.par_chunks_mut(ks).enumerate().for_each(|(c, gwc)| {
         let mut acc = vec![0f64; ks];
+        let mut gather = Vec::with_capacity(g.o[2]);
         for b in 0..g.n {
             let plane = b * g.cout + c;
             let xp = &x[plane * isz..(plane + 1) * isz];
@@ -128,16 +152,13 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
             for_each_tap(g, |oo, io, t, lo, hi, first| {
                 let src = &gyp[oo + lo..oo + hi];
                 let inp = &xp[io + first..];
-                let mut sum = 0f32;
-                if s == 1 {
-                    for (a, b) in src.iter().zip(inp) {
-                        sum += *a * *b;
-                    }
+                let sum = if s == 1 {
+                    dot(src, inp)
                 } else {
-                    for (j, a) in src.iter().enumerate() {
-                        sum += *a * inp[j * s];
-                    }
-                }
+                    gather.clear();
+                    gather.extend(inp.iter().step_by(s).take(src.len()));
+                    dot(src, &gather)
+                };
                 acc[t] += sum as f64;
             });
         }

@@ -9,8 +9,8 @@
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
-/// Upper bound on the number of f32 in one im2col tile (32 MiB).
-pub const TILE_FLOATS: usize = 8 << 20;
+/// Upper bound on the number of f32 in one im2col tile (16 MiB).
+pub const TILE_FLOATS: usize = 4 << 20;
 
 /// The geometry of one convolution, input side `i` and output side `o` per spatial axis.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -65,10 +65,6 @@ impl Geometry {
         let per_line = (rows * self.o[2]).max(1);
         (TILE_FLOATS / per_line).clamp(1, self.o[0] * self.o[1])
     }
-    /// Number of multiply-accumulates of the forward map.
-    pub fn macs(&self) -> usize {
-        self.n * self.cout * self.osize() * self.rows_per_group()
-    }
 }
 
 fn parallelism() -> Parallelism {
@@ -101,6 +97,11 @@ fn valid_range(k: usize, g: &Geometry) -> (usize, usize) {
     (lo.min(o), hi.min(o).max(lo.min(o)))
 }
 
+/// The (d, h) output coordinates of the output lines `l0..l0 + lines`.
+fn line_coords(g: &Geometry, l0: usize, lines: usize) -> Vec<(usize, usize)> {
+    (l0..l0 + lines).map(|l| (l / g.o[1], l % g.o[1])).collect()
+}
+
 /// Fills `col` (rows = cin * K, columns = lines * o[2]) for the output lines `l0..l0 + lines`
 /// of one image `x` (cin, i...).
 fn im2col(x: &[f32], g: &Geometry, l0: usize, lines: usize, col: &mut [f32]) {
@@ -108,27 +109,26 @@ fn im2col(x: &[f32], g: &Geometry, l0: usize, lines: usize, col: &mut [f32]) {
     let cols = lines * g.o[2];
     let (ih, iw) = (g.i[1], g.i[2]);
     let isz = g.isize();
+    let coords = line_coords(g, l0, lines);
     col.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
         let (ci, kk) = (r / ks, r % ks);
         let (ka, kb, kc) = (kk / (g.k[1] * g.k[2]), (kk / g.k[2]) % g.k[1], kk % g.k[2]);
         let xc = &x[ci * isz..(ci + 1) * isz];
         let (lo, hi) = valid_range(kc, g);
-        for (li, out) in row.chunks_mut(g.o[2]).enumerate() {
-            let line = l0 + li;
-            let (od, oh) = (line / g.o[1], line % g.o[1]);
+        let start = (lo * g.s[2] + kc * g.d[2]).wrapping_sub(g.p[2]);
+        for (out, &(od, oh)) in row.chunks_exact_mut(g.o[2]).zip(&coords) {
             let id = src_index(od, ka, g.s[0], g.d[0], g.p[0], g.i[0]);
             let jh = src_index(oh, kb, g.s[1], g.d[1], g.p[1], g.i[1]);
             match (id, jh) {
-                (Some(id), Some(jh)) => {
-                    let base = (id * ih + jh) * iw;
+                (Some(id), Some(jh)) if lo < hi => {
+                    let src = &xc[(id * ih + jh) * iw + start..];
                     out[..lo].fill(0.0);
                     out[hi..].fill(0.0);
-                    let start = lo * g.s[2] + kc * g.d[2] - g.p[2];
                     if g.s[2] == 1 {
-                        out[lo..hi].copy_from_slice(&xc[base + start..base + start + hi - lo]);
+                        out[lo..hi].copy_from_slice(&src[..hi - lo]);
                     } else {
-                        for (j, v) in out[lo..hi].iter_mut().enumerate() {
-                            *v = xc[base + start + j * g.s[2]];
+                        for (v, s) in out[lo..hi].iter_mut().zip(src.iter().step_by(g.s[2])) {
+                            *v = *s;
                         }
                     }
                 }
@@ -144,6 +144,7 @@ fn col2im(col: &[f32], g: &Geometry, l0: usize, lines: usize, gx: &mut [f32]) {
     let cols = lines * g.o[2];
     let (ih, iw) = (g.i[1], g.i[2]);
     let isz = g.isize();
+    let coords = line_coords(g, l0, lines);
     gx.par_chunks_mut(isz).enumerate().for_each(|(ci, gxc)| {
         for kk in 0..ks {
             let row = &col[(ci * ks + kk) * cols..(ci * ks + kk + 1) * cols];
@@ -152,9 +153,7 @@ fn col2im(col: &[f32], g: &Geometry, l0: usize, lines: usize, gx: &mut [f32]) {
             if lo >= hi {
                 continue;
             }
-            for (li, src) in row.chunks(g.o[2]).enumerate() {
-                let line = l0 + li;
-                let (od, oh) = (line / g.o[1], line % g.o[1]);
+            for (src, &(od, oh)) in row.chunks_exact(g.o[2]).zip(&coords) {
                 let id = src_index(od, ka, g.s[0], g.d[0], g.p[0], g.i[0]);
                 let jh = src_index(oh, kb, g.s[1], g.d[1], g.p[1], g.i[1]);
                 if let (Some(id), Some(jh)) = (id, jh) {
@@ -174,7 +173,7 @@ fn col2im(col: &[f32], g: &Geometry, l0: usize, lines: usize, gx: &mut [f32]) {
     });
 }
 
-/// `dst (m x n) = alpha * dst + a (m x k) * b (k x n)` with explicit row/column strides.
+/// `dst (m x n) = [dst +] a (m x k) * b (k x n)` with explicit row/column strides.
 #[allow(clippy::too_many_arguments)]
 fn matmul(
     m: usize,
@@ -182,6 +181,7 @@ fn matmul(
     k: usize,
     dst: &mut [f32],
     dst_rs: usize,
+    dst_cs: usize,
     accumulate: bool,
     a: &[f32],
     a_rs: usize,
@@ -196,12 +196,14 @@ fn matmul(
     if k == 0 {
         if !accumulate {
             for r in 0..m {
-                dst[r * dst_rs..r * dst_rs + n].fill(0.0);
+                for c in 0..n {
+                    dst[r * dst_rs + c * dst_cs] = 0.0;
+                }
             }
         }
         return;
     }
-    debug_assert!(dst.len() >= (m - 1) * dst_rs + n);
+    debug_assert!(dst.len() > (m - 1) * dst_rs + (n - 1) * dst_cs);
     debug_assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
     debug_assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
     // SAFETY: the slices cover every element addressed through the given strides (checked
@@ -212,7 +214,7 @@ fn matmul(
             n,
             k,
             dst.as_mut_ptr(),
-            1,
+            dst_cs as isize,
             dst_rs as isize,
             accumulate,
             a.as_ptr(),
@@ -262,6 +264,7 @@ pub fn conv_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
                     rpg,
                     &mut yb[gi * cpg * osz + p0..],
                     osz,
+                    1,
                     false,
                     &w[gi * cpg * rpg..],
                     rpg,
@@ -305,6 +308,7 @@ pub fn conv_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
                     cpg,
                     &mut col[gi * rpg * cols..],
                     cols,
+                    1,
                     false,
                     &w[gi * cpg * rpg..],
                     1,
@@ -344,6 +348,7 @@ pub fn conv_backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
                     cols,
                     &mut gw[gi * cpg * rpg..],
                     rpg,
+                    1,
                     !first,
                     &gyb[gi * cpg * osz + p0..],
                     osz,

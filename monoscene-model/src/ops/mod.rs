@@ -21,7 +21,7 @@ mod batch_norm;
 mod conv;
 mod conv2d;
 mod depthwise;
-pub mod kernel;
+mod kernel;
 mod pool;
 mod resize;
 

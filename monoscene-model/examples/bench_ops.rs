@@ -1,0 +1,214 @@
+//! Benchmark of the foundation ops: `cargo run --release -p monoscene-model --example bench_ops`
+//! prints one JSON line per case and pass:
+//! `{"op", "shape", "pass": "forward"|"backward", "median_ms", "gflops", "peak_rss_mb"}`.
+//!
+//! Each case runs in a child process of its own (`--case NAME`) so that its peak RSS is its own.
+//! `--list` prints the case names; `--runs N` sets the number of timed runs (default 5).
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use monoscene_model::ops::*;
+use std::time::Instant;
+
+struct Case {
+    op: &'static str,
+    shape: &'static str,
+    x: Vec<usize>,
+    w: Vec<usize>,
+    /// Multiply-accumulates of the forward pass.
+    macs: f64,
+    run: fn(&Tensor, &Tensor) -> Result<Tensor>,
+}
+
+fn conv_c64_d1(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let cfg = Conv3dConfig {
+        padding: [1; 3],
+        ..Default::default()
+    };
+    conv3d(x, w, None, cfg)
+}
+fn conv_c64_d3(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let cfg = Conv3dConfig {
+        padding: [3; 3],
+        dilation: [3; 3],
+        ..Default::default()
+    };
+    conv3d(x, w, None, cfg)
+}
+fn conv_t_s2(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let cfg = ConvTranspose3dConfig {
+        stride: [2; 3],
+        padding: [1; 3],
+        output_padding: [1; 3],
+        ..Default::default()
+    };
+    conv_transpose3d(x, w, None, cfg)
+}
+fn dw_s1(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    conv2d_same(x, w, None, 1, 1, x.dim(1)?)
+}
+fn dw_s2(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    conv2d_same(x, w, None, 2, 1, x.dim(1)?)
+}
+fn conv2d_dec(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    conv2d(
+        x,
+        w,
+        None,
+        Conv2dConfig {
+            padding: [1; 2],
+            ..Default::default()
+        },
+    )
+}
+
+fn cases() -> Vec<Case> {
+    let m = |a: &[usize]| a.iter().product::<usize>() as f64;
+    vec![
+        Case {
+            op: "conv3d_c64_d1",
+            shape: "1x64x128x128x16 k3 64->64 p1 d1",
+            x: vec![1, 64, 128, 128, 16],
+            w: vec![64, 64, 3, 3, 3],
+            macs: m(&[64, 64, 27, 128, 128, 16]),
+            run: conv_c64_d1,
+        },
+        Case {
+            op: "conv3d_c64_d3",
+            shape: "1x64x128x128x16 k3 64->64 p3 d3",
+            x: vec![1, 64, 128, 128, 16],
+            w: vec![64, 64, 3, 3, 3],
+            macs: m(&[64, 64, 27, 128, 128, 16]),
+            run: conv_c64_d3,
+        },
+        Case {
+            op: "conv3d_c32_full",
+            shape: "1x32x256x256x32 k3 32->32 p1",
+            x: vec![1, 32, 256, 256, 32],
+            w: vec![32, 32, 3, 3, 3],
+            macs: m(&[32, 32, 27, 256, 256, 32]),
+            run: conv_c64_d1,
+        },
+        Case {
+            op: "conv_transpose3d_s2",
+            shape: "1x64x128x128x16 -> 1x32x256x256x32 k3 s2 p1 op1",
+            x: vec![1, 64, 128, 128, 16],
+            w: vec![64, 32, 3, 3, 3],
+            macs: m(&[64, 32, 27, 128, 128, 16]),
+            run: conv_t_s2,
+        },
+        Case {
+            op: "dw_k5_s1",
+            shape: "1x384x120x160 depthwise k5 s1 same",
+            x: vec![1, 384, 120, 160],
+            w: vec![384, 1, 5, 5],
+            macs: m(&[384, 25, 120, 160]),
+            run: dw_s1,
+        },
+        Case {
+            op: "dw_k3_s2",
+            shape: "1x192x240x320 depthwise k3 s2 same",
+            x: vec![1, 192, 240, 320],
+            w: vec![192, 1, 3, 3],
+            macs: m(&[192, 9, 120, 160]),
+            run: dw_s2,
+        },
+        Case {
+            op: "conv2d_decoder",
+            shape: "1x2784x30x40 k3 2784->1280 p1",
+            x: vec![1, 2784, 30, 40],
+            w: vec![1280, 2784, 3, 3],
+            macs: m(&[1280, 2784, 9, 30, 40]),
+            run: conv2d_dec,
+        },
+    ]
+}
+
+fn peak_rss_mb() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn run_case(c: &Case, runs: usize) -> Result<()> {
+    let dev = Device::Cpu;
+    let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, c.x.as_slice(), &dev)?)?;
+    let fan_in = c.w[1..].iter().product::<usize>() as f32;
+    let w = Var::from_tensor(
+        &(Tensor::randn(0f32, 1.0, c.w.as_slice(), &dev)? / fan_in.sqrt() as f64)?,
+    )?;
+    let mut fwd = Vec::new();
+    let mut bwd = Vec::new();
+    for i in 0..runs + 1 {
+        let t = Instant::now();
+        let y = (c.run)(x.as_tensor(), w.as_tensor())?;
+        let tf = t.elapsed().as_secs_f64() * 1e3;
+        let g = y.ones_like()?;
+        let loss = (&y * &g)?.sum_all()?;
+        let t = Instant::now();
+        let grads = loss.backward()?;
+        let tb = t.elapsed().as_secs_f64() * 1e3;
+        assert!(grads.get(&w).is_some() && grads.get(&x).is_some());
+        if i > 0 {
+            fwd.push(tf);
+            bwd.push(tb);
+        }
+    }
+    let rss = peak_rss_mb();
+    for (pass, times, flops) in [
+        ("forward", fwd, 2.0 * c.macs),
+        ("backward", bwd, 4.0 * c.macs),
+    ] {
+        let ms = median(times);
+        println!(
+            "{{\"op\": \"{}\", \"shape\": \"{}\", \"pass\": \"{pass}\", \"median_ms\": {ms:.2}, \"gflops\": {:.1}, \"peak_rss_mb\": {rss:.0}}}",
+            c.op,
+            c.shape,
+            flops / ms / 1e6
+        );
+    }
+    let _ = DType::F32;
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let flag = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+    };
+    let runs = flag("--runs").and_then(|v| v.parse().ok()).unwrap_or(5);
+    let all = cases();
+    if args.iter().any(|a| a == "--list") {
+        for c in &all {
+            println!("{}", c.op);
+        }
+        return Ok(());
+    }
+    if let Some(name) = flag("--case") {
+        let c = all
+            .iter()
+            .find(|c| c.op == name.as_str())
+            .ok_or_else(|| candle_core::Error::Msg(format!("unknown case {name}; see --list")))?;
+        return run_case(c, runs);
+    }
+    let exe = std::env::current_exe()?;
+    for c in &all {
+        let out = std::process::Command::new(&exe)
+            .args(["--case", c.op, "--runs", &runs.to_string()])
+            .output()?;
+        print!("{}", String::from_utf8_lossy(&out.stdout));
+        if !out.status.success() {
+            eprintln!("{}: {}", c.op, String::from_utf8_lossy(&out.stderr));
+        }
+    }
+    Ok(())
+}
