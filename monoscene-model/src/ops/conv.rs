@@ -3,7 +3,7 @@
 
 use super::kernel::Geometry;
 use super::{depthwise, kernel};
-use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
 
 /// Configuration of [`conv3d`]; fields follow `torch.nn.functional.conv3d`, per axis (D, H, W).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -232,13 +232,18 @@ impl CustomOp2 for ConvOp {
     }
 }
 
-/// Casts to f32 contiguous for the kernels.
+/// Casts to f32, contiguous, on the CPU for the kernels (tensors of other devices make a
+/// differentiable round trip: the kernels are CPU kernels).
 fn f32c(t: &Tensor) -> Result<Tensor> {
-    t.to_dtype(DType::F32)?.contiguous()
+    t.to_dtype(DType::F32)?
+        .to_device(&Device::Cpu)?
+        .contiguous()
 }
 
-fn add_bias(y: Tensor, bias: Option<&Tensor>, dtype: DType) -> Result<Tensor> {
-    let y = y.to_dtype(dtype)?;
+/// Back to the input's dtype and device, plus the bias.
+fn add_bias(y: Tensor, bias: Option<&Tensor>, like: &Tensor) -> Result<Tensor> {
+    let dtype = like.dtype();
+    let y = y.to_device(like.device())?.to_dtype(dtype)?;
     match bias {
         None => Ok(y),
         Some(b) => {
@@ -299,7 +304,7 @@ pub(crate) fn conv3d_padded(
         groups,
     };
     let y = f32c(x)?.apply_op2(&f32c(w)?, op)?;
-    add_bias(y, bias, x.dtype())
+    add_bias(y, bias, x)
 }
 
 /// 3-D convolution of `x` (N, Cin, D, H, W) with `w` (Cout, Cin / groups, kD, kH, kW), as
@@ -358,5 +363,5 @@ pub fn conv_transpose3d(
         groups: g,
     };
     let y = f32c(x)?.apply_op2(&f32c(w)?, op)?;
-    add_bias(y, bias, x.dtype())
+    add_bias(y, bias, x)
 }
