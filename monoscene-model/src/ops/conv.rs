@@ -77,10 +77,13 @@ struct ConvOp {
     groups: usize,
 }
 
+/// The dims of a 5-D tensor, or of a 4-D one as a 5-D one of depth 1 (2-D convolutions run
+/// through the same kernels without reshape nodes in the autograd graph).
 fn dims5(t: &[usize], what: &str) -> Result<[usize; 5]> {
     match *t {
         [a, b, c, d, e] => Ok([a, b, c, d, e]),
-        _ => bail!("conv: {what} must be 5-D (N, C, D, H, W), got shape {t:?}"),
+        [a, b, d, e] => Ok([a, b, 1, d, e]),
+        _ => bail!("conv: {what} must be 5-D (N, C, D, H, W) or 4-D, got shape {t:?}"),
     }
 }
 
@@ -163,6 +166,14 @@ impl CustomOp2 for ConvOp {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.geometry(l1.dims(), l2.dims())?;
+        if l1.dims().len() != l2.dims().len() {
+            bail!(
+                "conv: arguments {:?} and {:?} differ in rank",
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        let flat = l1.dims().len() == 4;
         let (a, b) = (slice(s1, l1)?, slice(s2, l2)?);
         let dw = Self::depthwise(&g);
         let (out, shape) = match self.kind {
@@ -192,6 +203,10 @@ impl CustomOp2 for ConvOp {
                 (gw, vec![g.cout, cpg, g.k[0], g.k[1], g.k[2]])
             }
         };
+        let mut shape = shape;
+        if flat {
+            shape.remove(2);
+        }
         Ok((CpuStorage::F32(out), Shape::from(shape)))
     }
 
@@ -310,6 +325,13 @@ pub(crate) fn conv3d_padded(
 /// 3-D convolution of `x` (N, Cin, D, H, W) with `w` (Cout, Cin / groups, kD, kH, kW), as
 /// `torch.nn.functional.conv3d`. Differentiable in `x`, `w` and `bias`.
 pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dConfig) -> Result<Tensor> {
+    if x.rank() != 5 || w.rank() != 5 {
+        bail!(
+            "conv3d: expected 5-D input and weight, got {:?} and {:?}",
+            x.dims(),
+            w.dims()
+        )
+    }
     let spec = Padded {
         stride: cfg.stride,
         dilation: cfg.dilation,
@@ -329,6 +351,13 @@ pub fn conv_transpose3d(
     bias: Option<&Tensor>,
     cfg: ConvTranspose3dConfig,
 ) -> Result<Tensor> {
+    if x.rank() != 5 || w.rank() != 5 {
+        bail!(
+            "conv_transpose3d: expected 5-D input and weight, got {:?} and {:?}",
+            x.dims(),
+            w.dims()
+        )
+    }
     let (xd, wd) = (dims5(x.dims(), "input")?, dims5(w.dims(), "weight")?);
     let g = cfg.groups;
     if g == 0 || cfg.stride.contains(&0) || cfg.dilation.contains(&0) || wd[2..].contains(&0) {

@@ -55,9 +55,10 @@ fn conv2d_raw(
             w.dims()
         )
     }
-    let y = conv3d_padded(
-        &x.unsqueeze(2)?,
-        &w.unsqueeze(2)?,
+    // 4-D tensors go to the 3-D kernels as depth-1 volumes.
+    conv3d_padded(
+        x,
+        w,
         bias,
         Padded {
             stride: [1, stride[0], stride[1]],
@@ -66,8 +67,7 @@ fn conv2d_raw(
             hi: [0, hi[0], hi[1]],
             groups: cfg.groups,
         },
-    )?;
-    y.squeeze(2)
+    )
 }
 
 /// 2-D convolution of `x` (N, Cin, H, W) with `w` (Cout, Cin / groups, kH, kW), as
