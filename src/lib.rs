@@ -1,5 +1,15 @@
-//! MonoScene in Rust: facade crate re-exporting the workspace crates.
+//! MonoScene in Rust: facade crate re-exporting the workspace crates, plus the pieces that
+//! join them (the optimizer of the training loop).
+//!
+//! ```
+//! use monoscene::optim::MultiStepLr;
+//! let sched = MultiStepLr { base_lr: 1e-4, milestones: vec![20, 25], gamma: 0.1 };
+//! assert!((sched.lr_at(21) - 1e-5).abs() < 1e-15);
+//! ```
+
 pub use monoscene_data as data;
 pub use monoscene_export as export;
 pub use monoscene_losses as losses;
 pub use monoscene_model as model;
+
+pub mod optim;

@@ -1,0 +1,311 @@
+//! AdamW exactly as PyTorch's `torch.optim.AdamW` (decoupled weight decay, bias-corrected
+//! moments) and `MultiStepLR`, with state that saves and restores so that a resumed run
+//! continues step for step.
+
+use candle_core::{DType, Device, Tensor, Var};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Errors of the optimizer state files.
+#[derive(Debug, thiserror::Error)]
+pub enum OptimError {
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// Reading or writing a state file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The state file does not fit the parameters.
+    #[error("{path}: {msg}")]
+    State {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        msg: String,
+    },
+}
+
+/// Hyper-parameters of [`AdamW`] (PyTorch's defaults but the learning rate and decay of MonoScene).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamWConfig {
+    /// Learning rate.
+    pub lr: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator epsilon.
+    pub eps: f64,
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+}
+
+impl Default for AdamWConfig {
+    fn default() -> Self {
+        Self {
+            lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 1e-4,
+        }
+    }
+}
+
+struct Slot {
+    name: String,
+    var: Var,
+    exp_avg: Tensor,
+    exp_avg_sq: Tensor,
+}
+
+/// AdamW over named variables (e.g. a `VarMap`'s). Variables without a gradient in a step are
+/// left untouched (as PyTorch skips parameters whose `.grad` is `None`), which keeps the
+/// BatchNorm running statistics, stored beside the parameters, out of the update.
+pub struct AdamW {
+    cfg: AdamWConfig,
+    slots: Vec<Slot>,
+    /// Per-variable step counts (PyTorch keeps one per parameter).
+    steps: Vec<u64>,
+}
+
+impl AdamW {
+    /// An optimizer over `vars` (sorted by name for a deterministic state layout).
+    pub fn new(vars: Vec<(String, Var)>, cfg: AdamWConfig) -> candle_core::Result<Self> {
+        let mut vars = vars;
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let slots = vars
+            .into_iter()
+            .map(|(name, var)| {
+                let z = var.as_tensor().zeros_like()?;
+                Ok(Slot {
+                    name,
+                    var,
+                    exp_avg: z.clone(),
+                    exp_avg_sq: z,
+                })
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let steps = vec![0; slots.len()];
+        Ok(Self { cfg, slots, steps })
+    }
+
+    /// The current learning rate.
+    pub fn lr(&self) -> f64 {
+        self.cfg.lr
+    }
+
+    /// Sets the learning rate (for schedules).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.cfg.lr = lr;
+    }
+
+    /// One update from the gradients of a backward pass.
+    pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> candle_core::Result<()> {
+        let c = self.cfg;
+        for (slot, t) in self.slots.iter_mut().zip(self.steps.iter_mut()) {
+            let Some(g) = grads.get(slot.var.as_tensor()) else {
+                continue;
+            };
+            *t += 1;
+            let g = g.to_dtype(DType::F32)?;
+            let theta = slot.var.as_tensor().detach();
+            let decayed = (&theta * (1.0 - c.lr * c.weight_decay))?;
+            slot.exp_avg = ((&slot.exp_avg * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
+            slot.exp_avg_sq = ((&slot.exp_avg_sq * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            let bc1 = 1.0 - c.beta1.powi(*t as i32);
+            let bc2 = 1.0 - c.beta2.powi(*t as i32);
+            let denom = ((slot.exp_avg_sq.sqrt()? / bc2.sqrt())? + c.eps)?;
+            let update = ((&slot.exp_avg / denom)? * (c.lr / bc1))?;
+            slot.var.set(&(decayed - update)?)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the moments and step counts to a safetensors file (atomically).
+    pub fn save(&self, path: &Path) -> Result<(), OptimError> {
+        let mut map = HashMap::new();
+        for (slot, t) in self.slots.iter().zip(&self.steps) {
+            map.insert(format!("{}.exp_avg", slot.name), slot.exp_avg.clone());
+            map.insert(format!("{}.exp_avg_sq", slot.name), slot.exp_avg_sq.clone());
+            map.insert(
+                format!("{}.step", slot.name),
+                Tensor::new(&[*t as i64], &Device::Cpu)?,
+            );
+        }
+        map.insert("lr".into(), Tensor::new(&[self.cfg.lr], &Device::Cpu)?);
+        let p = path.display().to_string();
+        let tmp = path.with_extension("safetensors.tmp");
+        candle_core::safetensors::save(&map, &tmp)?;
+        std::fs::rename(&tmp, path).map_err(|source| OptimError::Io { path: p, source })
+    }
+
+    /// Restores the state written by [`AdamW::save`]; every parameter must be present with its shape.
+    pub fn load(&mut self, path: &Path) -> Result<(), OptimError> {
+        let p = path.display().to_string();
+        let dev = self
+            .slots
+            .first()
+            .map(|s| s.var.device().clone())
+            .unwrap_or(Device::Cpu);
+        let map =
+            candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| OptimError::State {
+                path: p.clone(),
+                msg: format!("not a readable safetensors file: {e}"),
+            })?;
+        let get = |k: &str| {
+            map.get(k).ok_or_else(|| OptimError::State {
+                path: p.clone(),
+                msg: format!("missing tensor {k}"),
+            })
+        };
+        for (slot, t) in self.slots.iter_mut().zip(self.steps.iter_mut()) {
+            let m = get(&format!("{}.exp_avg", slot.name))?;
+            let v = get(&format!("{}.exp_avg_sq", slot.name))?;
+            if m.dims() != slot.var.dims() || v.dims() != slot.var.dims() {
+                return Err(OptimError::State {
+                    path: p.clone(),
+                    msg: format!(
+                        "{}: state shape {:?}, parameter {:?}",
+                        slot.name,
+                        m.dims(),
+                        slot.var.dims()
+                    ),
+                });
+            }
+            slot.exp_avg = m.to_device(&dev)?;
+            slot.exp_avg_sq = v.to_device(&dev)?;
+            *t = get(&format!("{}.step", slot.name))?.to_vec1::<i64>()?[0].max(0) as u64;
+        }
+        self.cfg.lr = get("lr")?.to_vec1::<f64>()?[0];
+        Ok(())
+    }
+}
+
+/// `torch.optim.lr_scheduler.MultiStepLR`: the learning rate is multiplied by `gamma` at each
+/// epoch in `milestones`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MultiStepLr {
+    /// Initial learning rate.
+    pub base_lr: f64,
+    /// Epochs at which the rate drops.
+    pub milestones: Vec<usize>,
+    /// Factor per milestone.
+    pub gamma: f64,
+}
+
+impl MultiStepLr {
+    /// The learning rate during `epoch` (0-based).
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        let drops = self.milestones.iter().filter(|m| **m <= epoch).count();
+        self.base_lr * self.gamma.powi(drops as i32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn adamw_matches_the_pytorch_update() {
+        // Two steps of torch.optim.AdamW(lr=0.1, weight_decay=0.01) on p = [1, -2] with
+        // grads [0.5, 0.25] then [-1, 2]: computed by hand from the PyTorch formulas.
+        let dev = Device::Cpu;
+        let p = Var::new(&[1f32, -2.0], &dev).unwrap();
+        let cfg = AdamWConfig {
+            lr: 0.1,
+            weight_decay: 0.01,
+            ..Default::default()
+        };
+        let mut opt = AdamW::new(vec![("p".into(), p.clone())], cfg).unwrap();
+        let mut expect = [1f64, -2.0];
+        let (mut m, mut v) = ([0f64; 2], [0f64; 2]);
+        for (t, g) in [[0.5f64, 0.25], [-1.0, 2.0]].iter().enumerate() {
+            let gt = Tensor::new(&[g[0] as f32, g[1] as f32], &dev).unwrap();
+            let loss = (p.as_tensor() * &gt).unwrap().sum_all().unwrap();
+            opt.step(&loss.backward().unwrap()).unwrap();
+            let t = t as i32 + 1;
+            for i in 0..2 {
+                expect[i] *= 1.0 - 0.1 * 0.01;
+                m[i] = 0.9 * m[i] + 0.1 * g[i];
+                v[i] = 0.999 * v[i] + 0.001 * g[i] * g[i];
+                let denom = (v[i].sqrt() / (1.0 - 0.999f64.powi(t)).sqrt()) + 1e-8;
+                expect[i] -= 0.1 / (1.0 - 0.9f64.powi(t)) * m[i] / denom;
+            }
+        }
+        let got: Vec<f32> = p.as_tensor().to_vec1().unwrap();
+        for i in 0..2 {
+            assert!(
+                (got[i] as f64 - expect[i]).abs() < 1e-6,
+                "{got:?} vs {expect:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn state_round_trips_and_resumes_identically() {
+        let dev = Device::Cpu;
+        let run = |split: bool| -> Vec<f32> {
+            let p = Var::new(&[0.3f32, -0.7, 1.1], &dev).unwrap();
+            let mut opt =
+                AdamW::new(vec![("w".into(), p.clone())], AdamWConfig::default()).unwrap();
+            let dir = std::env::temp_dir()
+                .join(format!("monoscene-optim-{}-{split}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            for step in 0..4 {
+                if split && step == 2 {
+                    opt.save(&dir.join("opt.safetensors")).unwrap();
+                    let mut fresh =
+                        AdamW::new(vec![("w".into(), p.clone())], AdamWConfig::default()).unwrap();
+                    fresh.load(&dir.join("opt.safetensors")).unwrap();
+                    opt = fresh;
+                }
+                let loss = p.as_tensor().sqr().unwrap().sum_all().unwrap();
+                opt.step(&loss.backward().unwrap()).unwrap();
+            }
+            std::fs::remove_dir_all(&dir).unwrap();
+            p.as_tensor().to_vec1().unwrap()
+        };
+        assert_eq!(run(false), run(true));
+    }
+
+    #[test]
+    fn load_rejects_foreign_state() {
+        let dev = Device::Cpu;
+        let dir = std::env::temp_dir().join(format!("monoscene-optim-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let a = AdamW::new(
+            vec![("a".into(), Var::new(&[1f32], &dev).unwrap())],
+            AdamWConfig::default(),
+        )
+        .unwrap();
+        a.save(&dir.join("s.safetensors")).unwrap();
+        let mut b = AdamW::new(
+            vec![("b".into(), Var::new(&[1f32], &dev).unwrap())],
+            AdamWConfig::default(),
+        )
+        .unwrap();
+        let err = b.load(&dir.join("s.safetensors")).unwrap_err().to_string();
+        assert!(err.contains("missing tensor b.exp_avg"), "{err}");
+        std::fs::write(dir.join("junk.safetensors"), b"not a file").unwrap();
+        assert!(b.load(&dir.join("junk.safetensors")).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn multistep_schedule() {
+        let s = MultiStepLr {
+            base_lr: 1e-4,
+            milestones: vec![20, 25],
+            gamma: 0.1,
+        };
+        assert_eq!(s.lr_at(0), 1e-4);
+        assert!((s.lr_at(20) - 1e-5).abs() < 1e-18);
+        assert!((s.lr_at(30) - 1e-6).abs() < 1e-18);
+    }
+}
