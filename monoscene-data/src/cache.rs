@@ -1,0 +1,277 @@
+//! The preprocess cache: downsampled labels stored as safetensors (written atomically) so that
+//! training does not decode the NYUv2 run-length files or remap SemanticKITTI labels every
+//! epoch; plus a reader for the reference's own `.npy` label files.
+
+use crate::error::{write_atomic_with, DataError, Result};
+use crate::grid::Grid;
+use crate::kitti::KittiTargets;
+use crate::nyu::{NyuScan, NyuTargets};
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// The cache file of NYUv2 scan `name` in `dir`.
+pub fn nyu_cache_path(dir: &Path, name: &str) -> PathBuf {
+    dir.join(format!("{name}.safetensors"))
+}
+
+/// The cache file of SemanticKITTI frame `sequence/frame_id` in `dir`.
+pub fn kitti_cache_path(dir: &Path, sequence: &str, frame_id: &str) -> PathBuf {
+    dir.join(sequence).join(format!("{frame_id}.safetensors"))
+}
+
+fn grid_tensor(g: &Grid<u8>) -> Result<Tensor> {
+    let d = g.dims();
+    Ok(Tensor::from_vec(
+        g.as_slice().to_vec(),
+        (d[0], d[1], d[2]),
+        &Device::Cpu,
+    )?)
+}
+
+fn save(path: &Path, tensors: HashMap<String, Tensor>) -> Result<()> {
+    write_atomic_with(path, |tmp| {
+        candle_core::safetensors::save(&tensors, tmp)
+            .map_err(|e| DataError::format(tmp, e.to_string()))
+    })
+}
+
+fn load(path: &Path) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| DataError::format(path, format!("cannot read cache file: {e}")))
+}
+
+fn take<'a>(m: &'a HashMap<String, Tensor>, key: &str, path: &Path) -> Result<&'a Tensor> {
+    m.get(key)
+        .ok_or_else(|| DataError::format(path, format!("cache file has no tensor {key:?}")))
+}
+
+fn grid_from(
+    m: &HashMap<String, Tensor>,
+    key: &str,
+    dims: [usize; 3],
+    path: &Path,
+) -> Result<Grid<u8>> {
+    let t = take(m, key, path)?;
+    if t.dtype() != DType::U8 || t.dims() != dims {
+        return Err(DataError::format(
+            path,
+            format!(
+                "tensor {key:?} is {:?} {:?}, expected u8 {dims:?}",
+                t.dtype(),
+                t.dims()
+            ),
+        ));
+    }
+    let v = t
+        .flatten_all()
+        .and_then(|t| t.to_vec1::<u8>())
+        .map_err(|e| DataError::format(path, e.to_string()))?;
+    Grid::from_vec(dims, v)
+}
+
+fn f32s(m: &HashMap<String, Tensor>, key: &str, n: usize, path: &Path) -> Result<Vec<f32>> {
+    let t = take(m, key, path)?;
+    if t.dtype() != DType::F32 || t.elem_count() != n {
+        return Err(DataError::format(
+            path,
+            format!(
+                "tensor {key:?} is {:?} {:?}, expected {n} f32",
+                t.dtype(),
+                t.dims()
+            ),
+        ));
+    }
+    t.flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(|e| DataError::format(path, e.to_string()))
+}
+
+/// Writes NYUv2 targets to `path` (atomically).
+pub fn write_nyu_targets(path: &Path, t: &NyuTargets) -> Result<()> {
+    let mut m = HashMap::new();
+    m.insert(
+        "voxel_origin".to_string(),
+        Tensor::from_vec(t.voxel_origin.to_vec(), 3, &Device::Cpu)?,
+    );
+    let pose: Vec<f32> = t.cam_pose.iter().flatten().copied().collect();
+    m.insert(
+        "cam_pose".to_string(),
+        Tensor::from_vec(pose, (4, 4), &Device::Cpu)?,
+    );
+    m.insert("target_1_4".to_string(), grid_tensor(&t.target_1_4)?);
+    m.insert("target_1_16".to_string(), grid_tensor(&t.target_1_16)?);
+    save(path, m)
+}
+
+/// Reads NYUv2 targets written by [`write_nyu_targets`].
+pub fn read_nyu_targets(path: &Path) -> Result<NyuTargets> {
+    let m = load(path)?;
+    let o = f32s(&m, "voxel_origin", 3, path)?;
+    let p = f32s(&m, "cam_pose", 16, path)?;
+    let mut cam_pose = [[0f32; 4]; 4];
+    for (i, v) in p.iter().enumerate() {
+        cam_pose[i / 4][i % 4] = *v;
+    }
+    Ok(NyuTargets {
+        voxel_origin: [o[0], o[1], o[2]],
+        cam_pose,
+        target_1_4: grid_from(&m, "target_1_4", [60, 36, 60], path)?,
+        target_1_16: grid_from(&m, "target_1_16", [15, 9, 15], path)?,
+    })
+}
+
+/// The targets of a NYUv2 scan through the cache in `dir`: read when cached, else decoded
+/// from `bin` and written.
+pub fn nyu_targets_cached(dir: &Path, name: &str, bin: &Path) -> Result<NyuTargets> {
+    let path = nyu_cache_path(dir, name);
+    if path.exists() {
+        return read_nyu_targets(&path);
+    }
+    let t = NyuScan::read(bin)?.targets();
+    write_nyu_targets(&path, &t)?;
+    Ok(t)
+}
+
+/// Writes SemanticKITTI targets to `path` (atomically).
+pub fn write_kitti_targets(path: &Path, t: &KittiTargets) -> Result<()> {
+    let mut m = HashMap::new();
+    m.insert("target_1_1".to_string(), grid_tensor(&t.target_1_1)?);
+    m.insert("target_1_8".to_string(), grid_tensor(&t.target_1_8)?);
+    save(path, m)
+}
+
+/// Reads SemanticKITTI targets written by [`write_kitti_targets`].
+pub fn read_kitti_targets(path: &Path) -> Result<KittiTargets> {
+    let m = load(path)?;
+    Ok(KittiTargets {
+        target_1_1: grid_from(&m, "target_1_1", crate::kitti::DIMS, path)?,
+        target_1_8: grid_from(&m, "target_1_8", [32, 32, 4], path)?,
+    })
+}
+
+/// The targets of a SemanticKITTI frame through the cache in `dir`.
+pub fn kitti_targets_cached(
+    dir: &Path,
+    sequence: &str,
+    frame_id: &str,
+    label: &Path,
+    invalid: &Path,
+) -> Result<KittiTargets> {
+    let path = kitti_cache_path(dir, sequence, frame_id);
+    if path.exists() {
+        return read_kitti_targets(&path);
+    }
+    let t = KittiTargets::read(label, invalid)?;
+    write_kitti_targets(&path, &t)?;
+    Ok(t)
+}
+
+/// Reads a label grid from a `.npy` file (the reference's preprocessed SemanticKITTI labels:
+/// `float32` for 1:1, `uint8` for 1:8). Values must be whole numbers in `0..=255`.
+pub fn read_npy_labels(path: &Path) -> Result<Grid<u8>> {
+    let bytes = crate::error::read_file(path)?;
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        return Err(DataError::format(path, "not a .npy file (bad magic)"));
+    }
+    let (hlen, start) = match bytes[6] {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 if bytes.len() >= 12 => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
+        v => {
+            return Err(DataError::format(
+                path,
+                format!("unsupported .npy version {v}"),
+            ))
+        }
+    };
+    let header = bytes
+        .get(start..start + hlen)
+        .and_then(|h| std::str::from_utf8(h).ok())
+        .ok_or_else(|| DataError::format(path, "truncated .npy header"))?;
+    let field = |key: &str| -> Option<&str> {
+        let i = header.find(&format!("'{key}'"))?;
+        let rest = header[i + key.len() + 2..].trim_start().strip_prefix(':')?;
+        Some(rest.trim_start())
+    };
+    let descr = field("descr")
+        .and_then(|r| r.strip_prefix('\''))
+        .and_then(|r| r.split('\'').next())
+        .ok_or_else(|| DataError::format(path, "no dtype in .npy header"))?;
+    if field("fortran_order").is_some_and(|r| r.starts_with("True")) {
+        return Err(DataError::format(
+            path,
+            "Fortran-ordered .npy is not supported",
+        ));
+    }
+    let shape_txt = field("shape")
+        .and_then(|r| r.strip_prefix('('))
+        .and_then(|r| r.split(')').next())
+        .ok_or_else(|| DataError::format(path, "no shape in .npy header"))?;
+    let shape: Vec<usize> = shape_txt
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse::<usize>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| DataError::format(path, format!("bad shape ({shape_txt}) in .npy header")))?;
+    if shape.len() != 3 {
+        return Err(DataError::format(
+            path,
+            format!("expected a 3D label grid, the .npy has shape {shape:?}"),
+        ));
+    }
+    let n: usize = shape.iter().product();
+    let data = &bytes[start + hlen..];
+    let to_u8 = |v: f64, i: usize| -> Result<u8> {
+        if v.fract() == 0.0 && (0.0..=255.0).contains(&v) {
+            Ok(v as u8)
+        } else {
+            Err(DataError::format(
+                path,
+                format!("value {v} at {i} is not a label"),
+            ))
+        }
+    };
+    let size = match descr {
+        "|u1" | "<u1" => 1,
+        "<f4" => 4,
+        "<f8" => 8,
+        other => {
+            return Err(DataError::format(
+                path,
+                format!("unsupported .npy dtype {other:?} for labels"),
+            ))
+        }
+    };
+    if data.len() != n * size {
+        return Err(DataError::format(
+            path,
+            format!(
+                "{} data bytes, shape {shape:?} of {descr} needs {}",
+                data.len(),
+                n * size
+            ),
+        ));
+    }
+    let values: Vec<u8> = match size {
+        1 => data.to_vec(),
+        4 => data
+            .chunks_exact(4)
+            .enumerate()
+            .map(|(i, c)| to_u8(f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64, i))
+            .collect::<Result<_>>()?,
+        _ => data
+            .chunks_exact(8)
+            .enumerate()
+            .map(|(i, c)| {
+                let mut b = [0u8; 8];
+                b.copy_from_slice(c);
+                to_u8(f64::from_le_bytes(b), i)
+            })
+            .collect::<Result<_>>()?,
+    };
+    Grid::from_vec([shape[0], shape[1], shape[2]], values)
+}

@@ -1,0 +1,318 @@
+//! Images: decoding (PNG / JPEG), size checks, crop, horizontal flip, colour jitter and the
+//! ImageNet normalization the backbone expects.
+
+use crate::error::{DataError, Result};
+use crate::rng::Rng;
+use image::ImageEncoder;
+use std::path::Path;
+
+/// ImageNet channel means (RGB) used by the reference's `transforms.Normalize`.
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// ImageNet channel standard deviations (RGB).
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// An 8-bit RGB image, rows top to bottom, pixels interleaved `R, G, B`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RgbImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// `height * width * 3` bytes.
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    /// Wraps interleaved RGB bytes; fails when the length is not `width * height * 3`.
+    pub fn from_raw(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
+        if data.len() != width * height * 3 {
+            return Err(DataError::Invalid(format!(
+                "RGB image {width}x{height} needs {} bytes, got {}",
+                width * height * 3,
+                data.len()
+            )));
+        }
+        Ok(RgbImage {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// Decodes a PNG or JPEG file to 8-bit RGB (like PIL's `convert("RGB")`).
+    pub fn open(path: &Path) -> Result<Self> {
+        let bytes = match std::fs::read(path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err(DataError::MissingImage {
+                    path: path.to_path_buf(),
+                })
+            }
+            Err(e) => return Err(DataError::io(path, e)),
+        };
+        Self::decode(&bytes, path)
+    }
+
+    /// Decodes PNG or JPEG bytes; `path` only names the source in errors.
+    pub fn decode(bytes: &[u8], path: &Path) -> Result<Self> {
+        let img = image::load_from_memory(bytes).map_err(|e| DataError::ImageDecode {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let rgb = img.to_rgb8();
+        let (w, h) = rgb.dimensions();
+        Ok(RgbImage {
+            width: w as usize,
+            height: h as usize,
+            data: rgb.into_raw(),
+        })
+    }
+
+    /// Decodes `path` and checks that it is exactly `width x height`.
+    pub fn open_exact(path: &Path, width: usize, height: usize) -> Result<Self> {
+        let img = Self::open(path)?;
+        if img.width != width || img.height != height {
+            return Err(DataError::ImageSize {
+                path: path.to_path_buf(),
+                width: img.width as u32,
+                height: img.height as u32,
+                expected: format!("{width}x{height}"),
+            });
+        }
+        Ok(img)
+    }
+
+    /// Decodes `path` and crops its top-left `width x height` (SemanticKITTI's 1220x370 crop);
+    /// fails when the image is smaller.
+    pub fn open_cropped(path: &Path, width: usize, height: usize) -> Result<Self> {
+        let img = Self::open(path)?;
+        if img.width < width || img.height < height {
+            return Err(DataError::ImageSize {
+                path: path.to_path_buf(),
+                width: img.width as u32,
+                height: img.height as u32,
+                expected: format!("at least {width}x{height}"),
+            });
+        }
+        img.crop(width, height)
+    }
+
+    /// The top-left `width x height` region (numpy `img[:height, :width]`).
+    pub fn crop(&self, width: usize, height: usize) -> Result<Self> {
+        if width > self.width || height > self.height {
+            return Err(DataError::Invalid(format!(
+                "cannot crop {width}x{height} from a {}x{} image",
+                self.width, self.height
+            )));
+        }
+        let mut data = Vec::with_capacity(width * height * 3);
+        for y in 0..height {
+            let row = y * self.width * 3;
+            data.extend_from_slice(&self.data[row..row + width * 3]);
+        }
+        Ok(RgbImage {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// Writes the image as a PNG file (atomically).
+    pub fn to_png(&self, path: &Path) -> Result<()> {
+        let mut bytes = Vec::new();
+        image::codecs::png::PngEncoder::new(&mut bytes)
+            .write_image(
+                &self.data,
+                self.width as u32,
+                self.height as u32,
+                image::ExtendedColorType::Rgb8,
+            )
+            .map_err(|e| DataError::Invalid(format!("PNG encoding failed: {e}")))?;
+        crate::error::write_atomic(path, &bytes)
+    }
+
+    /// Mirrors the image left-right in place.
+    pub fn flip_horizontal(&mut self) {
+        let w = self.width;
+        for row in self.data.chunks_mut(w * 3) {
+            for x in 0..w / 2 {
+                for c in 0..3 {
+                    row.swap(x * 3 + c, (w - 1 - x) * 3 + c);
+                }
+            }
+        }
+    }
+
+    /// PIL's `convert("L")`: `(19595 R + 38470 G + 7471 B + 0x8000) >> 16` per pixel.
+    pub fn luma(&self) -> Vec<u8> {
+        self.data
+            .chunks_exact(3)
+            .map(|p| {
+                ((p[0] as u32 * 19595 + p[1] as u32 * 38470 + p[2] as u32 * 7471 + 0x8000) >> 16)
+                    as u8
+            })
+            .collect()
+    }
+
+    /// The normalized `(3, H, W)` float image the network takes: `(v / 255 - mean) / std` per
+    /// channel, in `f32` as the reference computes it.
+    pub fn normalized(&self) -> Vec<f32> {
+        let n = self.width * self.height;
+        let mut out = vec![0f32; 3 * n];
+        for (i, p) in self.data.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                let v = p[c] as f32 / 255.0f32;
+                out[c * n + i] = (v - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+            }
+        }
+        out
+    }
+}
+
+/// PIL's `Image.blend(degenerate, image, factor)` on one byte: `d + f * (v - d)` in `f32`,
+/// truncated; clipped to `0..=255` when extrapolating (`f` outside `[0, 1]`).
+#[inline]
+fn blend(degenerate: u8, value: u8, factor: f32) -> u8 {
+    let t = degenerate as i32 as f32 + factor * (value as i32 - degenerate as i32) as f32;
+    if (0.0..=1.0).contains(&factor) {
+        t as u8
+    } else if t <= 0.0 {
+        0
+    } else if t >= 255.0 {
+        255
+    } else {
+        t as u8
+    }
+}
+
+/// Brightness (PIL `ImageEnhance.Brightness`): blend with black.
+pub fn adjust_brightness(img: &mut RgbImage, factor: f32) {
+    for v in &mut img.data {
+        *v = blend(0, *v, factor);
+    }
+}
+
+/// Contrast (PIL `ImageEnhance.Contrast`): blend with the mean grey level, rounded.
+pub fn adjust_contrast(img: &mut RgbImage, factor: f32) {
+    let luma = img.luma();
+    let sum: u64 = luma.iter().map(|&l| l as u64).sum();
+    let mean = if luma.is_empty() {
+        0.0
+    } else {
+        sum as f64 / luma.len() as f64
+    };
+    let degenerate = (mean + 0.5) as i64 as u8;
+    for v in &mut img.data {
+        *v = blend(degenerate, *v, factor);
+    }
+}
+
+/// Saturation (PIL `ImageEnhance.Color`): blend each pixel with its own grey level.
+pub fn adjust_saturation(img: &mut RgbImage, factor: f32) {
+    let luma = img.luma();
+    for (p, &l) in img.data.chunks_exact_mut(3).zip(&luma) {
+        for v in p {
+            *v = blend(l, *v, factor);
+        }
+    }
+}
+
+/// torchvision's `ColorJitter(brightness, contrast, saturation)` (hue 0) on PIL images, the
+/// reference's training augmentation (`(0.4, 0.4, 0.4)`): each factor is drawn uniformly from
+/// `[max(0, 1 - s), 1 + s]` and the three adjustments run in a random order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ColorJitter {
+    /// Brightness strength.
+    pub brightness: f64,
+    /// Contrast strength.
+    pub contrast: f64,
+    /// Saturation strength.
+    pub saturation: f64,
+}
+
+impl ColorJitter {
+    /// The reference's training setting `(0.4, 0.4, 0.4)`.
+    pub const REFERENCE: ColorJitter = ColorJitter {
+        brightness: 0.4,
+        contrast: 0.4,
+        saturation: 0.4,
+    };
+
+    /// Applies a random jitter drawn from `rng`.
+    pub fn apply(&self, img: &mut RgbImage, rng: &mut Rng) {
+        let mut order = [0usize, 1, 2];
+        rng.shuffle(&mut order);
+        let draw = |rng: &mut Rng, s: f64| -> Option<f32> {
+            if s > 0.0 {
+                Some(rng.uniform((1.0 - s).max(0.0), 1.0 + s) as f32)
+            } else {
+                None
+            }
+        };
+        let b = draw(rng, self.brightness);
+        let c = draw(rng, self.contrast);
+        let s = draw(rng, self.saturation);
+        for op in order {
+            match (op, b, c, s) {
+                (0, Some(f), _, _) => adjust_brightness(img, f),
+                (1, _, Some(f), _) => adjust_contrast(img, f),
+                (2, _, _, Some(f)) => adjust_saturation(img, f),
+                _ => {}
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pil_blend_truncates_and_clips() {
+        assert_eq!(blend(0, 200, 0.5), 100);
+        assert_eq!(blend(0, 201, 0.5), 100);
+        assert_eq!(blend(100, 200, 1.4), 240);
+        assert_eq!(blend(100, 250, 1.4), 255);
+        assert_eq!(blend(200, 10, 1.4), 0);
+        assert_eq!(blend(50, 10, 0.6), 26);
+    }
+
+    #[test]
+    fn luma_matches_pil() {
+        let img = RgbImage::from_raw(3, 1, vec![255, 0, 0, 0, 255, 0, 0, 0, 255]).unwrap();
+        assert_eq!(img.luma(), vec![76, 150, 29]);
+    }
+
+    #[test]
+    fn crop_flip_normalize() {
+        let data: Vec<u8> = (0..2 * 3 * 3).map(|v| v as u8).collect();
+        let img = RgbImage::from_raw(3, 2, data).unwrap();
+        let c = img.crop(2, 1).unwrap();
+        assert_eq!(c.data, vec![0, 1, 2, 3, 4, 5]);
+        assert!(img.crop(4, 1).is_err());
+        let mut f = img.clone();
+        f.flip_horizontal();
+        assert_eq!(&f.data[..9], &[6, 7, 8, 3, 4, 5, 0, 1, 2]);
+        let n = img.normalized();
+        assert_eq!(n.len(), 18);
+        let want = (3.0f32 / 255.0 - IMAGENET_MEAN[0]) / IMAGENET_STD[0];
+        assert_eq!(n[1], want);
+    }
+
+    #[test]
+    fn jitter_is_seeded_and_bounded() {
+        let data: Vec<u8> = (0..64 * 3).map(|v| (v * 7 % 256) as u8).collect();
+        let img = RgbImage::from_raw(8, 8, data).unwrap();
+        let (mut a, mut b) = (img.clone(), img.clone());
+        ColorJitter::REFERENCE.apply(&mut a, &mut Rng::new(3));
+        ColorJitter::REFERENCE.apply(&mut b, &mut Rng::new(3));
+        assert_eq!(a, b);
+        assert_ne!(a, img);
+        let mut grey = img.clone();
+        adjust_saturation(&mut grey, 0.0);
+        let l = img.luma();
+        for (p, &g) in grey.data.chunks_exact(3).zip(&l) {
+            assert_eq!(p, [g, g, g]);
+        }
+    }
+}

@@ -1,0 +1,545 @@
+//! SemanticKITTI in its release layout: `dataset/sequences/NN/{calib.txt, image_2/*.png,
+//! voxels/*.label|.invalid|.bin|.occluded}`.
+
+use crate::camera::{vox2pix, Extrinsics, Intrinsics, VoxelVolume};
+use crate::error::{read_file, DataError, Result};
+use crate::grid::Grid;
+use crate::image::{ColorJitter, RgbImage};
+use crate::labels::{downsample_labels, kitti_remap_lut, unpackbits, UNKNOWN};
+use crate::rng::Rng;
+use crate::sample::{Sample, ScaledProjection};
+use crate::supervision::{local_frustums, RelationMatrix};
+use std::path::{Path, PathBuf};
+
+/// Width of the image crop the network sees.
+pub const IMG_W: usize = 1220;
+/// Height of the image crop.
+pub const IMG_H: usize = 370;
+/// Voxel edge of the full-resolution grid, metres.
+pub const VOXEL_SIZE: f64 = 0.2;
+/// Scene extent (x forward, y left, z up), metres.
+pub const SCENE_SIZE: [f64; 3] = [51.2, 51.2, 6.4];
+/// Lidar-frame coordinates of the grid's minimum corner.
+pub const VOX_ORIGIN: [f64; 3] = [0.0, -25.6, -2.0];
+/// Full-resolution grid shape.
+pub const DIMS: [usize; 3] = [256, 256, 32];
+/// Number of classes.
+pub const N_CLASSES: usize = 20;
+/// Voxels in a full-resolution grid.
+pub const N_VOXELS: usize = DIMS[0] * DIMS[1] * DIMS[2];
+
+/// Official sequences of the training split.
+pub const TRAIN_SEQUENCES: [&str; 10] =
+    ["00", "01", "02", "03", "04", "05", "06", "07", "09", "10"];
+/// Official sequence of the validation split.
+pub const VAL_SEQUENCES: [&str; 1] = ["08"];
+/// Official sequences of the test split (no labels released: inference only).
+pub const TEST_SEQUENCES: [&str; 11] = [
+    "11", "12", "13", "14", "15", "16", "17", "18", "19", "20", "21",
+];
+
+/// The sequences of an official split: `"train"`, `"val"` or `"test"`.
+pub fn split_sequences(split: &str) -> Result<&'static [&'static str]> {
+    match split {
+        "train" => Ok(&TRAIN_SEQUENCES),
+        "val" => Ok(&VAL_SEQUENCES),
+        "test" => Ok(&TEST_SEQUENCES),
+        other => Err(DataError::Invalid(format!(
+            "unknown SemanticKITTI split {other:?} (train, val or test)"
+        ))),
+    }
+}
+
+/// The full-resolution volume, or a coarser one (`scale` 2 for the FLoSP projection).
+pub fn volume(scale: usize) -> VoxelVolume {
+    VoxelVolume {
+        origin: VOX_ORIGIN,
+        voxel_size: VOXEL_SIZE * scale as f64,
+        scene_size: SCENE_SIZE,
+    }
+}
+
+/// The calibration of a sequence: the left colour camera's projection `P2` and the
+/// lidar-to-camera transform `Tr`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KittiCalib {
+    /// 3x4 projection matrix of camera 2.
+    pub p2: [[f64; 4]; 3],
+    /// 4x4 lidar (velodyne) to camera-0 transform.
+    pub tr: [[f64; 4]; 4],
+}
+
+impl KittiCalib {
+    /// Reads a `calib.txt`.
+    pub fn read(path: &Path) -> Result<Self> {
+        let bytes = read_file(path)?;
+        Self::parse(&bytes, path)
+    }
+
+    /// Parses the text of a `calib.txt` (`KEY: v1 v2 ...` lines, up to the first empty line,
+    /// as the reference reads it); `P2` and `Tr` (12 numbers each) are required.
+    pub fn parse(bytes: &[u8], path: &Path) -> Result<Self> {
+        let text = std::str::from_utf8(bytes)
+            .map_err(|_| DataError::format(path, "calibration file is not UTF-8 text"))?;
+        let mut p2 = None;
+        let mut tr = None;
+        for (lineno, raw) in text.split_inclusive('\n').enumerate() {
+            if raw == "\n" || raw == "\r\n" {
+                break;
+            }
+            let line = raw.trim_end_matches(['\n', '\r']);
+            if line.trim().is_empty() {
+                continue;
+            }
+            let (key, values) = line.split_once(':').ok_or_else(|| {
+                DataError::format(
+                    path,
+                    format!("line {}: expected `KEY: values`, got {line:?}", lineno + 1),
+                )
+            })?;
+            let key = key.trim();
+            if key != "P2" && key != "Tr" {
+                continue;
+            }
+            let nums: Vec<f64> = values
+                .split_whitespace()
+                .map(|v| {
+                    v.parse::<f64>().map_err(|_| {
+                        DataError::format(
+                            path,
+                            format!("line {} ({key}): {v:?} is not a number", lineno + 1),
+                        )
+                    })
+                })
+                .collect::<Result<_>>()?;
+            if nums.len() != 12 {
+                return Err(DataError::format(
+                    path,
+                    format!(
+                        "line {} ({key}): expected 12 numbers (a 3x4 matrix), got {}",
+                        lineno + 1,
+                        nums.len()
+                    ),
+                ));
+            }
+            if nums.iter().any(|v| !v.is_finite()) {
+                return Err(DataError::format(
+                    path,
+                    format!("line {} ({key}): non-finite value", lineno + 1),
+                ));
+            }
+            let mut m = [[0f64; 4]; 3];
+            for (i, v) in nums.iter().enumerate() {
+                m[i / 4][i % 4] = *v;
+            }
+            if key == "P2" {
+                p2 = Some(m);
+            } else {
+                tr = Some(m);
+            }
+        }
+        let p2 = p2.ok_or_else(|| {
+            DataError::format(
+                path,
+                "no P2 entry (projection matrix of the left colour camera)",
+            )
+        })?;
+        let tr3 =
+            tr.ok_or_else(|| DataError::format(path, "no Tr entry (lidar-to-camera transform)"))?;
+        let mut tr = [[0f64; 4]; 4];
+        tr[..3].copy_from_slice(&tr3);
+        tr[3] = [0.0, 0.0, 0.0, 1.0];
+        Ok(KittiCalib { p2, tr })
+    }
+
+    /// Intrinsics: the 3x3 part of `P2` (the reference ignores P2's last column).
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics::from_matrix(&self.cam_k())
+    }
+
+    /// The 3x3 part of `P2`.
+    pub fn cam_k(&self) -> [[f64; 3]; 3] {
+        let p = &self.p2;
+        [
+            [p[0][0], p[0][1], p[0][2]],
+            [p[1][0], p[1][1], p[1][2]],
+            [p[2][0], p[2][1], p[2][2]],
+        ]
+    }
+
+    /// Extrinsics: `Tr` (lidar -> camera), in `f64`.
+    pub fn extrinsics(&self) -> Extrinsics {
+        Extrinsics::F64(self.tr)
+    }
+}
+
+/// Reads a voxel `.label` file: one little-endian `u16` raw SemanticKITTI id per voxel of the
+/// 256x256x32 grid.
+pub fn read_label(path: &Path) -> Result<Vec<u16>> {
+    let bytes = read_file(path)?;
+    if bytes.len() != N_VOXELS * 2 {
+        return Err(DataError::format(
+            path,
+            format!(
+                "a voxel .label file holds {} bytes ({} u16 labels of the 256x256x32 grid), \
+                 this one {}",
+                N_VOXELS * 2,
+                N_VOXELS,
+                bytes.len()
+            ),
+        ));
+    }
+    Ok(bytes
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
+        .collect())
+}
+
+/// Reads a bit-packed voxel mask (`.invalid`, `.occluded`, `.bin` occupancy): one bit per
+/// voxel, most significant bit first.
+pub fn read_bits(path: &Path) -> Result<Vec<bool>> {
+    let bytes = read_file(path)?;
+    if bytes.len() != N_VOXELS / 8 {
+        return Err(DataError::format(
+            path,
+            format!(
+                "a bit-packed voxel mask holds {} bytes (one bit per voxel of the 256x256x32 \
+                 grid), this one {}",
+                N_VOXELS / 8,
+                bytes.len()
+            ),
+        ));
+    }
+    Ok(unpackbits(&bytes))
+}
+
+/// The 1:1 completion labels of a frame: raw ids through the completion remap table
+/// ([`kitti_remap_lut`]), then invalid voxels set to 255 (the reference's preprocessing).
+/// `label_path` names the `.label` file in errors.
+pub fn remap_labels(raw: &[u16], invalid: &[bool], label_path: &Path) -> Result<Grid<u8>> {
+    if raw.len() != N_VOXELS || invalid.len() != N_VOXELS {
+        return Err(DataError::Invalid(format!(
+            "SemanticKITTI grids need {N_VOXELS} voxels, got {} labels and {} invalid flags",
+            raw.len(),
+            invalid.len()
+        )));
+    }
+    let lut = kitti_remap_lut();
+    let mut out = Vec::with_capacity(N_VOXELS);
+    for (i, (&r, &inv)) in raw.iter().zip(invalid).enumerate() {
+        let class = *lut.get(r as usize).ok_or_else(|| {
+            DataError::format(
+                label_path,
+                format!(
+                    "raw label id {r} at voxel {i} is beyond the SemanticKITTI label ids \
+                     (0..{})",
+                    lut.len()
+                ),
+            )
+        })?;
+        out.push(if inv { UNKNOWN } else { class });
+    }
+    Grid::from_vec(DIMS, out)
+}
+
+/// The labels of one frame at 1:1 (256x256x32) and 1:8 (32x32x4).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KittiTargets {
+    /// Full-resolution labels (the network's output resolution).
+    pub target_1_1: Grid<u8>,
+    /// 1:8 labels (the CRP relation supervision).
+    pub target_1_8: Grid<u8>,
+}
+
+impl KittiTargets {
+    /// Reads `voxels/FRAME.label` and `voxels/FRAME.invalid` and derives both resolutions.
+    pub fn read(label_path: &Path, invalid_path: &Path) -> Result<Self> {
+        let raw = read_label(label_path)?;
+        let invalid = read_bits(invalid_path)?;
+        let target_1_1 = remap_labels(&raw, &invalid, label_path)?;
+        Ok(Self::from_1_1(target_1_1))
+    }
+
+    /// Derives the 1:8 labels from the 1:1 labels.
+    pub fn from_1_1(target_1_1: Grid<u8>) -> Self {
+        let target_1_8 = downsample_labels(&target_1_1, 8);
+        KittiTargets {
+            target_1_1,
+            target_1_8,
+        }
+    }
+}
+
+/// Options of a SemanticKITTI sample (the reference's dataset arguments).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KittiOptions {
+    /// The FLoSP projection scale (2 in the reference); the output scale is 1.
+    pub project_scale: usize,
+    /// Local frustums per image side (8 in the reference's training).
+    pub frustum_size: usize,
+    /// CRP relations (the reference uses 4 for SemanticKITTI).
+    pub n_relations: usize,
+    /// Probability of a horizontal flip.
+    pub fliplr: f64,
+    /// Colour jitter.
+    pub color_jitter: Option<ColorJitter>,
+}
+
+impl KittiOptions {
+    /// Evaluation: no augmentation.
+    pub fn eval() -> Self {
+        KittiOptions {
+            project_scale: 2,
+            frustum_size: 8,
+            n_relations: 4,
+            fliplr: 0.0,
+            color_jitter: None,
+        }
+    }
+
+    /// Training as the reference: flip with probability 0.5, colour jitter (0.4, 0.4, 0.4).
+    pub fn train() -> Self {
+        KittiOptions {
+            fliplr: 0.5,
+            color_jitter: Some(ColorJitter::REFERENCE),
+            ..Self::eval()
+        }
+    }
+}
+
+/// Builds a sample as the reference's `KittiDataset.__getitem__`: projections at scale 1 and
+/// `project_scale`, and, with targets, relation matrices from the 1:8 labels and local
+/// frustums of the 1:1 labels. `image` is the uncropped camera-2 image.
+pub fn build_sample(
+    name: &str,
+    calib: &KittiCalib,
+    targets: Option<&KittiTargets>,
+    image: RgbImage,
+    image_path: &Path,
+    options: &KittiOptions,
+    rng: &mut Rng,
+) -> Result<Sample> {
+    if image.width < IMG_W || image.height < IMG_H {
+        return Err(DataError::ImageSize {
+            path: image_path.to_path_buf(),
+            width: image.width as u32,
+            height: image.height as u32,
+            expected: format!("at least {IMG_W}x{IMG_H}"),
+        });
+    }
+    if options.project_scale == 0 {
+        return Err(DataError::Invalid(
+            "project scale must be at least 1".into(),
+        ));
+    }
+    let k = calib.intrinsics();
+    let e = calib.extrinsics();
+    let mut scales = vec![1usize];
+    if options.project_scale != 1 {
+        scales.push(options.project_scale);
+    }
+    let mut projections: Vec<ScaledProjection> = scales
+        .iter()
+        .map(|&scale| ScaledProjection {
+            scale,
+            projection: vox2pix(&e, &k, &volume(scale), IMG_W, IMG_H),
+        })
+        .collect();
+    let (target, relations, frustums) = match targets {
+        Some(t) => {
+            let relations = RelationMatrix::compute(&t.target_1_8, options.n_relations)?;
+            let frustums = local_frustums(
+                &projections[0].projection,
+                &t.target_1_1,
+                [0, 1, 2],
+                N_CLASSES,
+                options.frustum_size,
+            )?;
+            (Some(t.target_1_1.clone()), Some(relations), Some(frustums))
+        }
+        None => (None, None, None),
+    };
+    let mut image = image;
+    if let Some(j) = options.color_jitter {
+        j.apply(&mut image, rng);
+    }
+    let mut image = image.crop(IMG_W, IMG_H)?;
+    let flipped = options.fliplr > 0.0 && rng.chance(options.fliplr);
+    if flipped {
+        image.flip_horizontal();
+        for p in &mut projections {
+            p.projection.flip_horizontal();
+        }
+    }
+    Ok(Sample {
+        name: name.to_string(),
+        img_w: image.width,
+        img_h: image.height,
+        image: image.normalized(),
+        projections,
+        target_axes: [0, 1, 2],
+        target,
+        relations,
+        frustums,
+        intrinsics: k,
+        extrinsics: e.matrix_f64(),
+        flipped,
+    })
+}
+
+/// One frame of a sequence on disk.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KittiFrame {
+    /// Sequence, e.g. `"08"`.
+    pub sequence: String,
+    /// Frame id, e.g. `"000000"`.
+    pub frame_id: String,
+    /// `image_2/FRAME.png`.
+    pub image: PathBuf,
+    /// `voxels/FRAME.label`, when the sequence has labels.
+    pub label: Option<PathBuf>,
+    /// `voxels/FRAME.invalid`, when the sequence has labels.
+    pub invalid: Option<PathBuf>,
+}
+
+/// A SemanticKITTI split on disk (`ROOT/dataset/sequences/NN/...`).
+#[derive(Debug, Clone)]
+pub struct KittiDataset {
+    /// Frames, sorted by sequence and frame id.
+    pub frames: Vec<KittiFrame>,
+    /// Calibration per sequence, in the order of `frames`' sequences.
+    pub calibs: Vec<(String, KittiCalib)>,
+    /// Folder of cached targets, if any.
+    pub cache_dir: Option<PathBuf>,
+    /// Sample options.
+    pub options: KittiOptions,
+}
+
+impl KittiDataset {
+    /// Lists the frames of `sequences` under `root` (the folder holding `dataset/`). Frames are
+    /// the voxel `.bin` files of a sequence, as the reference lists them; a sequence without
+    /// voxels (the test split) lists its images for inference.
+    pub fn open(root: &Path, sequences: &[&str], options: KittiOptions) -> Result<Self> {
+        let mut frames = Vec::new();
+        let mut calibs = Vec::new();
+        for &seq in sequences {
+            let dir = root.join("dataset").join("sequences").join(seq);
+            let calib = KittiCalib::read(&dir.join("calib.txt"))?;
+            calibs.push((seq.to_string(), calib));
+            let voxels = dir.join("voxels");
+            let mut ids = list_stems(&voxels, "bin")?;
+            let labelled = !ids.is_empty();
+            if !labelled {
+                ids = list_stems(&dir.join("image_2"), "png")?;
+            }
+            for id in ids {
+                frames.push(KittiFrame {
+                    sequence: seq.to_string(),
+                    image: dir.join("image_2").join(format!("{id}.png")),
+                    label: labelled.then(|| voxels.join(format!("{id}.label"))),
+                    invalid: labelled.then(|| voxels.join(format!("{id}.invalid"))),
+                    frame_id: id,
+                });
+            }
+        }
+        Ok(KittiDataset {
+            frames,
+            calibs,
+            cache_dir: None,
+            options,
+        })
+    }
+
+    /// An official split (`"train"`, `"val"`, `"test"`).
+    pub fn open_split(root: &Path, split: &str, options: KittiOptions) -> Result<Self> {
+        Self::open(root, split_sequences(split)?, options)
+    }
+
+    /// Uses `dir` as the preprocess cache.
+    pub fn with_cache(mut self, dir: &Path) -> Self {
+        self.cache_dir = Some(dir.to_path_buf());
+        self
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// True without frames.
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    fn frame(&self, index: usize) -> Result<&KittiFrame> {
+        self.frames.get(index).ok_or_else(|| {
+            DataError::Invalid(format!(
+                "frame index {index} out of range ({} frames)",
+                self.frames.len()
+            ))
+        })
+    }
+
+    /// The calibration of a sequence.
+    pub fn calib(&self, sequence: &str) -> Result<&KittiCalib> {
+        self.calibs
+            .iter()
+            .find(|(s, _)| s == sequence)
+            .map(|(_, c)| c)
+            .ok_or_else(|| DataError::Invalid(format!("no calibration for sequence {sequence}")))
+    }
+
+    /// The targets of frame `index` (`None` for unlabelled frames), from the cache when
+    /// configured.
+    pub fn targets(&self, index: usize) -> Result<Option<KittiTargets>> {
+        let f = self.frame(index)?;
+        let (Some(label), Some(invalid)) = (&f.label, &f.invalid) else {
+            return Ok(None);
+        };
+        match &self.cache_dir {
+            Some(dir) => {
+                crate::cache::kitti_targets_cached(dir, &f.sequence, &f.frame_id, label, invalid)
+                    .map(Some)
+            }
+            None => KittiTargets::read(label, invalid).map(Some),
+        }
+    }
+
+    /// The sample of frame `index`, augmented with `rng`.
+    pub fn sample(&self, index: usize, rng: &mut Rng) -> Result<Sample> {
+        let f = self.frame(index)?;
+        let calib = self.calib(&f.sequence)?;
+        let targets = self.targets(index)?;
+        let image = RgbImage::open(&f.image)?;
+        build_sample(
+            &format!("{}/{}", f.sequence, f.frame_id),
+            calib,
+            targets.as_ref(),
+            image,
+            &f.image,
+            &self.options,
+            rng,
+        )
+    }
+}
+
+/// File stems with extension `ext` in `dir`, sorted (empty when `dir` does not exist).
+pub(crate) fn list_stems(dir: &Path, ext: &str) -> Result<Vec<String>> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(DataError::io(dir, e)),
+    };
+    let mut out = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| DataError::io(dir, e))?;
+        let p = entry.path();
+        if p.extension().and_then(|e| e.to_str()) == Some(ext) {
+            if let Some(s) = p.file_stem().and_then(|s| s.to_str()) {
+                out.push(s.to_string());
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}

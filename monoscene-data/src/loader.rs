@@ -1,0 +1,241 @@
+//! Batching loader: samples are prepared in parallel (rayon) on a background thread and handed
+//! over through a bounded queue, so at most a fixed number of batches wait in memory.
+
+use crate::error::{DataError, Result};
+use crate::rng::Rng;
+use crate::sample::{Batch, Sample};
+use candle_core::Device;
+use rayon::prelude::*;
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+/// Anything that produces samples by index. `rng` is the sample's own random stream (for
+/// augmentation), derived from the loader seed, the epoch and the index.
+pub trait Dataset: Send + Sync {
+    /// Number of samples.
+    fn len(&self) -> usize;
+
+    /// True without samples.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Prepares sample `index`.
+    fn sample(&self, index: usize, rng: &mut Rng) -> Result<Sample>;
+}
+
+impl Dataset for crate::nyu::NyuDataset {
+    fn len(&self) -> usize {
+        self.scans.len()
+    }
+    fn sample(&self, index: usize, rng: &mut Rng) -> Result<Sample> {
+        crate::nyu::NyuDataset::sample(self, index, rng)
+    }
+}
+
+impl Dataset for crate::kitti::KittiDataset {
+    fn len(&self) -> usize {
+        self.frames.len()
+    }
+    fn sample(&self, index: usize, rng: &mut Rng) -> Result<Sample> {
+        crate::kitti::KittiDataset::sample(self, index, rng)
+    }
+}
+
+impl Dataset for crate::kitti360::Kitti360Dataset {
+    fn len(&self) -> usize {
+        self.images.len()
+    }
+    fn sample(&self, index: usize, _rng: &mut Rng) -> Result<Sample> {
+        crate::kitti360::Kitti360Dataset::sample(self, index)
+    }
+}
+
+/// Loader settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoaderConfig {
+    /// Samples per batch.
+    pub batch_size: usize,
+    /// Shuffle the order every epoch (training).
+    pub shuffle: bool,
+    /// Drop the last incomplete batch (training).
+    pub drop_last: bool,
+    /// Seed of the order and of the augmentation streams.
+    pub seed: u64,
+    /// Batches prepared ahead of the consumer (at least 1).
+    pub prefetch: usize,
+}
+
+impl LoaderConfig {
+    /// Training: shuffled, incomplete last batch dropped, 2 batches of prefetch.
+    pub fn train(batch_size: usize, seed: u64) -> Self {
+        LoaderConfig {
+            batch_size,
+            shuffle: true,
+            drop_last: true,
+            seed,
+            prefetch: 2,
+        }
+    }
+
+    /// Evaluation: in order, every sample.
+    pub fn eval(batch_size: usize) -> Self {
+        LoaderConfig {
+            batch_size,
+            shuffle: false,
+            drop_last: false,
+            seed: 0,
+            prefetch: 2,
+        }
+    }
+}
+
+/// Produces the batches of a dataset epoch by epoch.
+pub struct Loader<D: Dataset + 'static> {
+    dataset: Arc<D>,
+    config: LoaderConfig,
+    device: Device,
+}
+
+impl<D: Dataset + 'static> Loader<D> {
+    /// A loader over `dataset` whose batches live on `device`.
+    pub fn new(dataset: D, config: LoaderConfig, device: Device) -> Result<Self> {
+        Self::from_arc(Arc::new(dataset), config, device)
+    }
+
+    /// A loader over a shared dataset.
+    pub fn from_arc(dataset: Arc<D>, config: LoaderConfig, device: Device) -> Result<Self> {
+        if config.batch_size == 0 {
+            return Err(DataError::Invalid("batch size must be at least 1".into()));
+        }
+        Ok(Loader {
+            dataset,
+            config,
+            device,
+        })
+    }
+
+    /// The dataset.
+    pub fn dataset(&self) -> &D {
+        &self.dataset
+    }
+
+    /// The sample order of `epoch`, cut into batches.
+    pub fn batches(&self, epoch: u64) -> Vec<Vec<usize>> {
+        let n = self.dataset.len();
+        let mut order: Vec<usize> = (0..n).collect();
+        if self.config.shuffle {
+            Rng::derive(self.config.seed, epoch).shuffle(&mut order);
+        }
+        let bs = self.config.batch_size;
+        let mut out: Vec<Vec<usize>> = order.chunks(bs).map(|c| c.to_vec()).collect();
+        if self.config.drop_last && out.last().is_some_and(|b| b.len() < bs) {
+            out.pop();
+        }
+        out
+    }
+
+    /// Number of batches per epoch.
+    pub fn len(&self) -> usize {
+        self.batches(0).len()
+    }
+
+    /// True when an epoch has no batch.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Starts epoch `epoch`: a background thread prepares the batches in order.
+    pub fn epoch(&self, epoch: u64) -> Epoch {
+        let batches = self.batches(epoch);
+        let n_batches = batches.len();
+        let prefetch = self.config.prefetch.max(1);
+        let (tx, rx) = sync_channel::<Result<Batch>>(prefetch);
+        let dataset = Arc::clone(&self.dataset);
+        let device = self.device.clone();
+        let seed = self.config.seed;
+        let n = self.dataset.len() as u64;
+        let handle = std::thread::spawn(move || {
+            // `prefetch` batches are prepared together (in parallel), then queued in order.
+            for window in batches.chunks(prefetch) {
+                let jobs: Vec<(usize, usize)> = window
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(b, idx)| idx.iter().map(move |&i| (b, i)))
+                    .collect();
+                let samples: Vec<Result<Sample>> = jobs
+                    .par_iter()
+                    .map(|&(_, i)| {
+                        let mut rng =
+                            Rng::derive(seed, epoch.wrapping_mul(n).wrapping_add(i as u64));
+                        dataset.sample(i, &mut rng)
+                    })
+                    .collect();
+                let mut it = samples.into_iter();
+                for idx in window {
+                    let chunk: Result<Vec<Sample>> = it.by_ref().take(idx.len()).collect();
+                    let batch = chunk.and_then(|s| Batch::collate(&s, &device));
+                    let failed = batch.is_err();
+                    if tx.send(batch).is_err() || failed {
+                        return;
+                    }
+                }
+            }
+        });
+        Epoch {
+            rx: Some(rx),
+            handle: Some(handle),
+            remaining: n_batches,
+        }
+    }
+}
+
+/// The batches of one epoch, in order. Dropping it stops the background preparation.
+pub struct Epoch {
+    rx: Option<Receiver<Result<Batch>>>,
+    handle: Option<JoinHandle<()>>,
+    remaining: usize,
+}
+
+impl Iterator for Epoch {
+    type Item = Result<Batch>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        let rx = self.rx.as_ref()?;
+        match rx.recv() {
+            Ok(b) => {
+                self.remaining = self.remaining.saturating_sub(1);
+                if b.is_err() {
+                    self.remaining = 0;
+                }
+                Some(b)
+            }
+            Err(_) => {
+                // The producer finished (or stopped); report a panic once.
+                self.remaining = 0;
+                self.rx = None;
+                match self.handle.take().map(|h| h.join()) {
+                    Some(Err(_)) => {
+                        Some(Err(DataError::Invalid("the loader thread panicked".into())))
+                    }
+                    _ => None,
+                }
+            }
+        }
+    }
+
+    fn size_hint(&self) -> (usize, Option<usize>) {
+        (0, Some(self.remaining))
+    }
+}
+
+impl Drop for Epoch {
+    fn drop(&mut self) {
+        // Closing the queue makes the producer's next send fail, so it stops.
+        self.rx.take();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}

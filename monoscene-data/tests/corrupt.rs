@@ -1,0 +1,248 @@
+//! Corrupt inputs get errors that name the file and the problem, never a panic.
+
+use monoscene_data::error::DataError;
+use monoscene_data::image::RgbImage;
+use monoscene_data::kitti::{self, KittiCalib, KittiTargets};
+use monoscene_data::nyu::{self, NyuScan};
+use monoscene_data::rng::Rng;
+use std::path::{Path, PathBuf};
+
+const TOTAL: usize = 240 * 144 * 240;
+
+fn header() -> Vec<u8> {
+    let mut b = Vec::new();
+    for v in [0.5f32, -1.0, 0.0] {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    let pose = [
+        1.0f32, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+    ];
+    for v in pose {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    b
+}
+
+fn runs(b: &mut Vec<u8>, runs: &[(u32, u32)]) {
+    for &(v, c) in runs {
+        b.extend_from_slice(&v.to_le_bytes());
+        b.extend_from_slice(&c.to_le_bytes());
+    }
+}
+
+fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+/// The error message names the file and contains `what`.
+fn check(err: DataError, path: &Path, what: &str) {
+    let msg = err.to_string();
+    assert!(
+        msg.contains(&path.display().to_string()),
+        "message {msg:?} does not name {}",
+        path.display()
+    );
+    assert!(msg.contains(what), "message {msg:?} does not say {what:?}");
+}
+
+#[test]
+fn a_valid_bin_decodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut b = header();
+    runs(&mut b, &[(255, 1000), (5, 10), (0, TOTAL as u32 - 1010)]);
+    let p = write(dir.path(), "ok.bin", &b);
+    let s = NyuScan::read(&p).unwrap();
+    assert_eq!(s.voxel_origin, [0.5, -1.0, 0.0]);
+    assert_eq!(s.labels.as_slice()[999], 255);
+    // 37-class id 5 is "objs" (11) among the 12 classes.
+    assert_eq!(s.labels.as_slice()[1000], 11);
+    assert_eq!(s.labels.as_slice()[1010], 0);
+}
+
+#[test]
+fn truncated_bin() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "short.bin", &header()[..40]);
+    check(NyuScan::read(&p).unwrap_err(), &p, "truncated");
+    let mut b = header();
+    runs(&mut b, &[(0, TOTAL as u32)]);
+    b.truncate(b.len() - 3);
+    let p = write(dir.path(), "cut.bin", &b);
+    check(NyuScan::read(&p).unwrap_err(), &p, "truncated");
+}
+
+#[test]
+fn rle_overrun_and_underfill() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut b = header();
+    runs(&mut b, &[(0, TOTAL as u32 - 5), (3, 6)]);
+    let p = write(dir.path(), "over.bin", &b);
+    check(NyuScan::read(&p).unwrap_err(), &p, "overruns");
+    let mut b = header();
+    runs(&mut b, &[(0, u32::MAX), (0, u32::MAX)]);
+    let p = write(dir.path(), "huge.bin", &b);
+    check(NyuScan::read(&p).unwrap_err(), &p, "overruns");
+    let mut b = header();
+    runs(&mut b, &[(0, TOTAL as u32 - 5)]);
+    let p = write(dir.path(), "under.bin", &b);
+    check(NyuScan::read(&p).unwrap_err(), &p, "underfills");
+}
+
+#[test]
+fn unknown_class_id() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut b = header();
+    runs(&mut b, &[(0, 10), (37, 1), (0, TOTAL as u32 - 11)]);
+    let p = write(dir.path(), "class.bin", &b);
+    check(NyuScan::read(&p).unwrap_err(), &p, "unknown class id 37");
+}
+
+#[test]
+fn non_finite_pose() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut b = header();
+    b[12..16].copy_from_slice(&f32::NAN.to_le_bytes());
+    runs(&mut b, &[(0, TOTAL as u32)]);
+    let p = write(dir.path(), "nan.bin", &b);
+    check(NyuScan::read(&p).unwrap_err(), &p, "not finite");
+}
+
+#[test]
+fn missing_bin() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("absent.bin");
+    check(NyuScan::read(&p).unwrap_err(), &p, "No such file");
+}
+
+#[test]
+fn label_file_of_the_wrong_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "000000.label", &[0u8; 1000]);
+    check(kitti::read_label(&p).unwrap_err(), &p, "1000");
+    let inv = write(dir.path(), "000000.invalid", &[0u8; 17]);
+    check(kitti::read_bits(&inv).unwrap_err(), &inv, "17");
+}
+
+#[test]
+fn label_id_beyond_the_learning_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut raw = vec![0u8; 256 * 256 * 32 * 2];
+    raw[20..22].copy_from_slice(&5000u16.to_le_bytes());
+    let label = write(dir.path(), "000000.label", &raw);
+    let inv = write(dir.path(), "000000.invalid", &vec![0u8; 256 * 256 * 4]);
+    check(
+        KittiTargets::read(&label, &inv).unwrap_err(),
+        &label,
+        "raw label id 5000",
+    );
+}
+
+#[test]
+fn calib_without_p2() {
+    let dir = tempfile::tempdir().unwrap();
+    let twelve = "1 0 0 0 0 1 0 0 0 0 1 0";
+    let p = write(
+        dir.path(),
+        "calib.txt",
+        format!("P0: {twelve}\nP1: {twelve}\nTr: {twelve}\n").as_bytes(),
+    );
+    check(KittiCalib::read(&p).unwrap_err(), &p, "no P2");
+    let p = write(dir.path(), "c2.txt", format!("P2: {twelve}\n").as_bytes());
+    check(KittiCalib::read(&p).unwrap_err(), &p, "no Tr");
+    let p = write(dir.path(), "c3.txt", b"P2: 1 2 3\nTr: 1 2\n");
+    check(KittiCalib::read(&p).unwrap_err(), &p, "expected 12 numbers");
+    let p = write(
+        dir.path(),
+        "c4.txt",
+        format!("P2: {twelve}\nTr 1 2\n").as_bytes(),
+    );
+    check(KittiCalib::read(&p).unwrap_err(), &p, "line 2");
+    let p = write(
+        dir.path(),
+        "c5.txt",
+        format!("P2: 1 x {twelve}\n").as_bytes(),
+    );
+    check(KittiCalib::read(&p).unwrap_err(), &p, "not a number");
+    // Lines after the first empty line are ignored, as in the reference.
+    let p = write(
+        dir.path(),
+        "c6.txt",
+        format!("P2: {twelve}\nTr: {twelve}\n\ngarbage\n").as_bytes(),
+    );
+    assert!(KittiCalib::read(&p).is_ok());
+}
+
+fn write_png(path: &Path, w: u32, h: u32) {
+    image::RgbImage::from_pixel(w, h, image::Rgb([10, 20, 30]))
+        .save(path)
+        .unwrap();
+}
+
+#[test]
+fn image_of_an_unexpected_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("small.png");
+    write_png(&p, 320, 240);
+    let e = RgbImage::open_exact(&p, 640, 480).unwrap_err();
+    assert!(matches!(e, DataError::ImageSize { .. }));
+    check(e, &p, "320x240, expected 640x480");
+    // KITTI needs at least the 1220x370 crop.
+    let e = RgbImage::open_cropped(&p, 1220, 370).unwrap_err();
+    check(e, &p, "expected at least 1220x370");
+    // And the NYU dataset refuses it when building a sample.
+    let nyu_dir = dir.path().join("NYUtest");
+    std::fs::create_dir_all(&nyu_dir).unwrap();
+    let mut b = header();
+    runs(&mut b, &[(0, TOTAL as u32)]);
+    write(&nyu_dir, "A.bin", &b);
+    let jpg = nyu_dir.join("A_color.jpg");
+    image::RgbImage::from_pixel(100, 80, image::Rgb([1, 2, 3]))
+        .save(&jpg)
+        .unwrap();
+    let ds = nyu::NyuDataset::open(dir.path(), "test", nyu::NyuOptions::eval()).unwrap();
+    check(ds.sample(0, &mut Rng::new(0)).unwrap_err(), &jpg, "100x80");
+}
+
+#[test]
+fn missing_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let nyu_dir = dir.path().join("NYUtrain");
+    std::fs::create_dir_all(&nyu_dir).unwrap();
+    let mut b = header();
+    runs(&mut b, &[(0, TOTAL as u32)]);
+    write(&nyu_dir, "B.bin", &b);
+    let ds = nyu::NyuDataset::open(dir.path(), "train", nyu::NyuOptions::eval()).unwrap();
+    let e = ds.sample(0, &mut Rng::new(0)).unwrap_err();
+    assert!(matches!(e, DataError::MissingImage { .. }));
+    check(e, &nyu_dir.join("B_color.jpg"), "not found");
+}
+
+#[test]
+fn undecodable_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "bad.png", b"\x89PNG\r\n\x1a\nnot really");
+    check(RgbImage::open(&p).unwrap_err(), &p, "cannot decode");
+}
+
+#[test]
+fn corrupt_cache_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "X.safetensors", b"garbage");
+    check(
+        monoscene_data::cache::read_nyu_targets(&p).unwrap_err(),
+        &p,
+        "cache",
+    );
+    let p = write(
+        dir.path(),
+        "x.npy",
+        b"\x93NUMPY\x01\x00\x10\x00{'descr': '<i2'}",
+    );
+    check(
+        monoscene_data::cache::read_npy_labels(&p).unwrap_err(),
+        &p,
+        "npy",
+    );
+}

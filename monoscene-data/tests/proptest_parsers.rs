@@ -1,0 +1,93 @@
+//! Property tests of the `.bin` and `calib.txt` parsers: arbitrary input never panics, and
+//! well-formed input decodes to what was encoded.
+
+use monoscene_data::kitti::KittiCalib;
+use monoscene_data::labels::NYU_37_TO_12;
+use monoscene_data::nyu::{encode_bin, NyuScan};
+use proptest::prelude::*;
+use std::path::Path;
+
+const TOTAL: usize = 240 * 144 * 240;
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    #[test]
+    fn bin_parser_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..400)) {
+        let _ = NyuScan::parse(&bytes, Path::new("fuzz.bin"));
+    }
+
+    #[test]
+    fn bin_parser_never_panics_on_a_valid_header(
+        words in proptest::collection::vec(any::<u32>(), 0..64),
+        tail in 0usize..8,
+    ) {
+        let mut b = vec![0u8; 76];
+        for w in &words {
+            b.extend_from_slice(&w.to_le_bytes());
+        }
+        b.extend(std::iter::repeat_n(7u8, tail));
+        if let Err(e) = NyuScan::parse(&b, Path::new("fuzz.bin")) {
+            prop_assert!(e.to_string().starts_with("fuzz.bin: "));
+        }
+    }
+
+    #[test]
+    fn bin_round_trips(
+        runs in proptest::collection::vec((0u8..38, 1usize..400_000), 1..40),
+        origin in proptest::array::uniform3(-10f32..10.0),
+    ) {
+        // Build a grid from runs (id 37 stands for 255), cut / padded to the grid size.
+        let mut labels = Vec::with_capacity(TOTAL);
+        for (v, c) in runs {
+            let v = if v == 37 { 255 } else { v };
+            labels.extend(std::iter::repeat_n(v, c));
+        }
+        labels.resize(TOTAL, 0);
+        let pose = [[1.0, 0.0, 0.0, 0.1], [0.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 1.4], [0.0, 0.0, 0.0, 1.0]];
+        let bytes = encode_bin(origin, &pose, &labels).unwrap();
+        let scan = NyuScan::parse(&bytes, Path::new("rt.bin")).unwrap();
+        prop_assert_eq!(scan.voxel_origin, origin);
+        prop_assert_eq!(scan.cam_pose, pose);
+        for (a, &b) in scan.labels.as_slice().iter().zip(&labels).step_by(997) {
+            let want = if b == 255 { 255 } else { NYU_37_TO_12[b as usize] };
+            prop_assert_eq!(*a, want);
+        }
+    }
+
+    #[test]
+    fn calib_parser_never_panics(text in "\\PC{0,300}") {
+        let _ = KittiCalib::parse(text.as_bytes(), Path::new("calib.txt"));
+    }
+
+    #[test]
+    fn calib_parser_never_panics_on_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..300)) {
+        let _ = KittiCalib::parse(&bytes, Path::new("calib.txt"));
+    }
+
+    #[test]
+    fn calib_parser_never_panics_on_near_valid_lines(
+        keys in proptest::collection::vec(prop::sample::select(vec!["P0", "P2", "Tr", "R0_rect", ""]), 0..6),
+        counts in proptest::collection::vec(0usize..14, 6),
+        sep in prop::sample::select(vec![": ", ":", " ", ":\t"]),
+    ) {
+        let mut text = String::new();
+        for (k, n) in keys.iter().zip(&counts) {
+            let nums: Vec<String> = (0..*n).map(|i| format!("{}e-1", i)).collect();
+            text.push_str(&format!("{k}{sep}{}\n", nums.join(" ")));
+        }
+        let _ = KittiCalib::parse(text.as_bytes(), Path::new("calib.txt"));
+    }
+
+    #[test]
+    fn calib_round_trips(p2 in proptest::array::uniform12(-1e3f64..1e3), tr in proptest::array::uniform12(-10f64..10.0)) {
+        let fmt = |v: &[f64; 12]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
+        let text = format!("P0: {}\nP2: {}\nTr: {}\n", fmt(&p2), fmt(&p2), fmt(&tr));
+        let c = KittiCalib::parse(text.as_bytes(), Path::new("calib.txt")).unwrap();
+        for i in 0..12 {
+            prop_assert_eq!(c.p2[i / 4][i % 4], p2[i]);
+            prop_assert_eq!(c.tr[i / 4][i % 4], tr[i]);
+        }
+        prop_assert_eq!(c.tr[3], [0.0, 0.0, 0.0, 1.0]);
+    }
+}
