@@ -1,0 +1,40 @@
+//! Differentiable, accurate reductions of class-major voxel tensors into bins.
+
+use candle_core::{DType, Tensor};
+
+use crate::error::Result;
+use crate::prep::BLOCK;
+
+/// Sums the columns of `src` (`(C, N)`) into `k` bins: column `j` is added to bin
+/// `ids[j] % k` of block `ids[j] / k` (the ids come from the host with the block already
+/// folded in, see [`crate::prep::Labels::class_bins`]); the per-block partial sums (at most
+/// [`BLOCK`] `f32` terms each) are then added in `f64`. Returns `(C, k)` in `f64`.
+///
+/// Differentiable with respect to `src` (candle's `index_add` backward is an `index_select`).
+pub(crate) fn binned_sum(src: &Tensor, ids: &Tensor, k: usize) -> Result<Tensor> {
+    let (c, n) = src.dims2()?;
+    let n_blocks = n.div_ceil(BLOCK).max(1);
+    let zeros = Tensor::zeros((c, n_blocks * k), src.dtype(), src.device())?;
+    let partial = zeros.index_add(ids, src, 1)?;
+    Ok(partial
+        .reshape((c, n_blocks, k))?
+        .to_dtype(DType::F64)?
+        .sum(1)?)
+}
+
+/// Sum of all elements with `f64` accumulation across rows: the tensor is viewed as rows of
+/// its last dim, each row summed in its own dtype, the row sums added in `f64`. Returns a
+/// scalar `f64` tensor.
+pub(crate) fn accurate_sum_all(t: &Tensor) -> Result<Tensor> {
+    let dims = t.dims();
+    let last = dims.last().copied().unwrap_or(1);
+    let rows = t.elem_count() / last.max(1);
+    if last <= BLOCK || rows == 1 {
+        // Short rows, or a single row: sum every element in f64.
+        return Ok(t.to_dtype(DType::F64)?.sum_all()?);
+    }
+    Ok(t.reshape((rows, last))?
+        .sum(1)?
+        .to_dtype(DType::F64)?
+        .sum_all()?)
+}
