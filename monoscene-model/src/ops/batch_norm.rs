@@ -105,9 +105,19 @@ impl ModuleT for BatchNorm {
         }
         // Reduce over every dimension but 1.
         let dims: Vec<usize> = (0..x.rank()).filter(|d| *d != 1).collect();
-        let mean = xf.mean_keepdim(dims.as_slice())?;
+        // The batch statistics as PyTorch's CPU kernel computes them (accumulated in f64):
+        // f32 reductions plus a detached f64 correction, so gradients flow as before.
+        let exact = |t: &Tensor, approx: &Tensor| -> Result<Tensor> {
+            let t64 = t
+                .detach()
+                .to_dtype(DType::F64)?
+                .mean_keepdim(dims.as_slice())?;
+            approx + (t64 - approx.detach().to_dtype(DType::F64)?)?.to_dtype(DType::F32)?
+        };
+        let mean = exact(&xf, &xf.mean_keepdim(dims.as_slice())?)?;
         let centered = xf.broadcast_sub(&mean)?;
-        let var = centered.sqr()?.mean_keepdim(dims.as_slice())?;
+        let sq = centered.sqr()?;
+        let var = exact(&sq, &sq.mean_keepdim(dims.as_slice())?)?;
         let m = self.momentum;
         let (mean_d, var_d) = (mean.detach().flatten_all()?, var.detach().flatten_all()?);
         let rm =

@@ -9,8 +9,12 @@
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
-/// Upper bound on the number of f32 in one im2col tile (16 MiB).
-pub const TILE_FLOATS: usize = 4 << 20;
+/// Target number of f32 in one im2col tile (4 MiB: it stays in the last-level cache between
+/// im2col writing it and the GEMM packing it).
+pub const TILE_FLOATS: usize = 1 << 20;
+
+/// Fewest output columns per tile, so that the GEMM stays efficient for very deep inputs.
+const MIN_TILE_COLS: usize = 256;
 
 /// The geometry of one convolution, input side `i` and output side `o` per spatial axis.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -63,7 +67,10 @@ impl Geometry {
     fn lines_per_tile(&self) -> usize {
         let rows = self.cin * self.ksize();
         let per_line = (rows * self.o[2]).max(1);
-        (TILE_FLOATS / per_line).clamp(1, self.o[0] * self.o[1])
+        let min_lines = MIN_TILE_COLS.div_ceil(self.o[2].max(1));
+        (TILE_FLOATS / per_line)
+            .max(min_lines)
+            .clamp(1, self.o[0] * self.o[1])
     }
 }
 

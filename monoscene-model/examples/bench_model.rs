@@ -1,0 +1,143 @@
+//! Benchmark of the whole networks in eval mode, batch 1, with the reference's synthetic
+//! weights: NYUv2 (480x640 image, 60x36x60 output) and SemanticKITTI (370x1220 image,
+//! 256x256x32 output).
+//!
+//! `cargo run --release -p monoscene-model --example bench_model [-- --runs N] [--model nyu|kitti]`
+//!
+//! Each model runs in a child process of its own, so its peak RSS is its own. One JSON line per
+//! model: `{"model", "input", "output", "threads", "runs", "median_s", "min_s", "times_s",
+//! "median_2d_s", "median_3d_s", "build_s", "peak_rss_mb"}`. The thread count is rayon's
+//! (`RAYON_NUM_THREADS`).
+
+use candle_core::{DType, Device, Result, Tensor};
+use monoscene_model::{weights, Config, MonoScene};
+use std::time::Instant;
+
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map(|kb| kb / 1024.0)
+        .unwrap_or(f64::NAN)
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let n = s.len();
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        0.5 * (s[n / 2 - 1] + s[n / 2])
+    }
+}
+
+/// A deterministic projection: every voxel's pixel spread over the image (a pseudo-random
+/// permutation-like pattern), about 70 % of them in view.
+fn projection(n: usize, h: usize, w: usize, dev: &Device) -> Result<(Tensor, Tensor)> {
+    let mut pix = Vec::with_capacity(2 * n);
+    let mut fov = Vec::with_capacity(n);
+    for i in 0..n as u64 {
+        let z = i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let z = (z ^ (z >> 29)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        let z = z ^ (z >> 32);
+        pix.push((z % w as u64) as i64);
+        pix.push(((z >> 20) % h as u64) as i64);
+        fov.push(u8::from((z >> 40) % 10 < 7));
+    }
+    Ok((
+        Tensor::from_vec(pix, (1, n, 2), dev)?,
+        Tensor::from_vec(fov, (1, n), dev)?,
+    ))
+}
+
+fn run_model(name: &str, runs: usize) -> Result<()> {
+    let (cfg, (h, w)) = match name {
+        "nyu" => (Config::nyu(), (480, 640)),
+        "kitti" => (Config::kitti(), (370, 1220)),
+        other => candle_core::bail!("unknown model {other} (nyu or kitti)"),
+    };
+    let dev = Device::Cpu;
+    let t0 = Instant::now();
+    let model = MonoScene::new(&cfg, weights::synthetic_var_builder(DType::F32, &dev))?;
+    let build_s = t0.elapsed().as_secs_f64();
+    let img = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?;
+    let (pix, fov) = projection(cfg.n_voxels(), h, w, &dev)?;
+    let (mut total, mut t2d, mut t3d) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..runs {
+        let t0 = Instant::now();
+        let x_rgb = model.forward_2d_t(&img, false)?;
+        let t1 = Instant::now();
+        let out = model.forward_3d_t(&x_rgb, &pix, &fov, false)?;
+        drop(x_rgb);
+        // Make sure the result is materialised.
+        let _ = out.ssc_logit.dims();
+        let t2 = Instant::now();
+        total.push((t2 - t0).as_secs_f64());
+        t2d.push((t1 - t0).as_secs_f64());
+        t3d.push((t2 - t1).as_secs_f64());
+    }
+    let fmt = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.3}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let g = cfg.full_scene_size;
+    println!(
+        "{{\"model\": \"{name}\", \"input\": [{h}, {w}], \"output\": [{}, {}, {}, {}], \
+         \"threads\": {}, \"runs\": {runs}, \"median_s\": {:.3}, \"min_s\": {:.3}, \
+         \"times_s\": [{}], \"median_2d_s\": {:.3}, \"median_3d_s\": {:.3}, \
+         \"build_s\": {build_s:.3}, \"peak_rss_mb\": {:.0}}}",
+        cfg.n_classes,
+        g[0],
+        g[1],
+        g[2],
+        rayon::current_num_threads(),
+        median(&total),
+        total.iter().cloned().fold(f64::INFINITY, f64::min),
+        fmt(&total),
+        median(&t2d),
+        median(&t3d),
+        peak_rss_mb()
+    );
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let arg = |flag: &str| {
+        args.iter()
+            .position(|a| a == flag)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
+    let runs: usize = match arg("--runs") {
+        Some(r) => r
+            .parse()
+            .map_err(|_| candle_core::Error::Msg(format!("--runs {r}: not a number")))?,
+        None => 3,
+    };
+    if let Some(model) = arg("--model") {
+        return run_model(&model, runs.max(1));
+    }
+    let exe = std::env::current_exe()?;
+    for model in ["nyu", "kitti"] {
+        let out = std::process::Command::new(&exe)
+            .args(["--model", model, "--runs", &runs.to_string()])
+            .output()?;
+        print!("{}", String::from_utf8_lossy(&out.stdout));
+        if !out.status.success() {
+            eprint!("{}", String::from_utf8_lossy(&out.stderr));
+            candle_core::bail!("benchmark of {model} failed ({})", out.status)
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,130 @@
+//! The 3D Context Relation Prior (`CPMegaVoxels`): an ASPP aggregation, "supervoxel" context
+//! features from a stride-2 convolution, `n` relation maps (voxel x supervoxel logits, one
+//! 1x1x1 convolution each) whose sigmoids weight the supervoxel features gathered for every
+//! voxel, and a 1x1x1 convolution plus `Process` back to `feature` channels. The relation
+//! logits are returned for the relation loss.
+
+use crate::aspp::Aspp;
+use crate::ddr::Process;
+use crate::error::input_err;
+use crate::layers::{sigmoid, Conv3d};
+use crate::ops::Conv3dConfig;
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{ModuleT, VarBuilder};
+
+/// `CPMegaVoxels(feature, size, n_relations, bn_momentum)`.
+#[derive(Clone, Debug)]
+pub struct CpMegaVoxels {
+    size: [usize; 3],
+    feature: usize,
+    aspp: Aspp,
+    mega_context: Conv3d,
+    context_prior_logits: Vec<Conv3d>,
+    resize_conv: Conv3d,
+    resize_process: Process,
+}
+
+/// The CRP outputs.
+#[derive(Clone, Debug)]
+pub struct CrpOutput {
+    /// The context-enriched features (N, feature, X, Y, Z).
+    pub x: Tensor,
+    /// The relation logits (N, n_relations, supervoxels, voxels).
+    pub p_logits: Tensor,
+}
+
+impl CpMegaVoxels {
+    /// Builds the block for inputs of spatial size `size` (X, Y, Z) with `feature` channels.
+    /// The reference's default momentum of the `Process` BatchNorms is 0.0003; its UNets
+    /// pass 0.1.
+    pub fn new(
+        feature: usize,
+        size: [usize; 3],
+        n_relations: usize,
+        bn_momentum: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if n_relations == 0 {
+            candle_core::bail!("crp: needs at least one relation")
+        }
+        if size.iter().any(|&s| s < 2) {
+            candle_core::bail!("crp: every spatial size must be at least 2, got {size:?}")
+        }
+        let context_feature = 2 * feature;
+        let flatten_context: usize = size.iter().map(|s| s / 2).product();
+        let padding = size.map(|s| (s + 1) % 2);
+        let mega_context = Conv3d::new(
+            feature,
+            context_feature,
+            [3; 3],
+            Conv3dConfig {
+                stride: [2; 3],
+                padding,
+                ..Default::default()
+            },
+            true,
+            vb.pp("mega_context.0"),
+        )?;
+        let context_prior_logits = (0..n_relations)
+            .map(|r| {
+                Conv3d::pointwise(
+                    feature,
+                    flatten_context,
+                    true,
+                    vb.pp(format!("context_prior_logits.{r}.0")),
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            size,
+            feature,
+            aspp: Aspp::new(feature, &[1, 2, 3], vb.pp("aspp"))?,
+            mega_context,
+            context_prior_logits,
+            resize_conv: Conv3d::pointwise(
+                context_feature * n_relations + feature,
+                feature,
+                false,
+                vb.pp("resize.0"),
+            )?,
+            resize_process: Process::new(feature, &[1], bn_momentum, vb.pp("resize.1"))?,
+        })
+    }
+
+    /// Runs the block on `x` (N, feature, X, Y, Z) with X, Y, Z the configured size.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<CrpOutput> {
+        let (bs, c, sx, sy, sz) = x.dims5()?;
+        if c != self.feature || [sx, sy, sz] != self.size {
+            return Err(input_err(format!(
+                "crp: built for (N, {}, {:?}) inputs, got {:?}",
+                self.feature,
+                self.size,
+                x.dims()
+            )));
+        }
+        let n_vox = sx * sy * sz;
+        let x_agg = self.aspp.forward_t(x, train)?;
+        // (bs, 2f, M): the supervoxel features.
+        let mega = self.mega_context.forward(&x_agg)?;
+        let m = mega.dims()[2..].iter().product::<usize>();
+        let mega = mega.reshape((bs, 2 * self.feature, m))?;
+        let mut logits = Vec::with_capacity(self.context_prior_logits.len());
+        let mut contexts = Vec::with_capacity(self.context_prior_logits.len() + 1);
+        contexts.push(x.clone());
+        for conv in &self.context_prior_logits {
+            // (bs, M, N) relation logits of supervoxel m to voxel n.
+            let logit = conv.forward(&x_agg)?.reshape((bs, m, n_vox))?;
+            // The reference's bmm(sigmoid(logit)^T, mega^T)^T, computed without transposes.
+            let rel = mega.matmul(&sigmoid(&logit)?)?;
+            contexts.push(rel.reshape((bs, 2 * self.feature, sx, sy, sz))?);
+            logits.push(logit);
+        }
+        let h = Tensor::cat(&contexts, 1)?;
+        let h = self.resize_conv.forward(&h)?;
+        let h = self.resize_process.forward_t(&h, train)?;
+        Ok(CrpOutput {
+            x: h,
+            p_logits: Tensor::stack(&logits, 1)?,
+        })
+    }
+}

@@ -1,0 +1,282 @@
+//! The DDR (dimensional decomposition residual) blocks of the 3D UNets: `Bottleneck3D`, which
+//! factorises a 3x3x3 convolution into 1x1x3, 1x3x1 and 3x1x1 ones with cross-links, and the
+//! `Process`, `Downsample` and `Upsample` stages built from it.
+
+use crate::layers::{Conv3d, ConvTranspose3d, Norm};
+use crate::ops::{avg_pool3d, Conv3dConfig, ConvTranspose3dConfig};
+use candle_core::{Result, Tensor};
+use candle_nn::{ModuleT, VarBuilder};
+
+/// BatchNorm3d with PyTorch's eps and the given momentum.
+fn bn3d(c: usize, momentum: f64, vb: VarBuilder) -> Result<Norm> {
+    Norm::new(c, 1e-5, momentum, vb)
+}
+
+/// A `Sequential(AvgPool3d(kernel, kernel), Conv3d(1x1, no bias), BatchNorm3d)` branch
+/// (keys `1.weight`, `2.*`).
+#[derive(Clone, Debug)]
+struct PoolConvBn {
+    kernel: [usize; 3],
+    conv: Conv3d,
+    bn: Norm,
+}
+
+impl PoolConvBn {
+    fn new(
+        cin: usize,
+        cout: usize,
+        kernel: [usize; 3],
+        momentum: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        Ok(Self {
+            kernel,
+            conv: Conv3d::pointwise(cin, cout, false, vb.pp("1"))?,
+            bn: bn3d(cout, momentum, vb.pp("2"))?,
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let x = if self.kernel == [1; 3] {
+            x.clone()
+        } else {
+            avg_pool3d(x, self.kernel, self.kernel)?
+        };
+        self.bn.after(&self.conv, &x, train)
+    }
+}
+
+/// DDR's `Bottleneck3D`.
+#[derive(Clone, Debug)]
+pub struct Bottleneck3d {
+    conv1: Conv3d,
+    bn1: Norm,
+    conv2: Conv3d,
+    bn2: Norm,
+    conv3: Conv3d,
+    bn3: Norm,
+    conv4: Conv3d,
+    bn4: Norm,
+    conv5: Conv3d,
+    bn5: Norm,
+    downsample: Option<PoolConvBn>,
+    // Built (and in the state dict) for every stride, used only when stride != 1.
+    downsample2: PoolConvBn,
+    downsample3: PoolConvBn,
+    downsample4: PoolConvBn,
+    stride: usize,
+}
+
+/// Construction parameters of a [`Bottleneck3d`].
+#[derive(Clone, Copy, Debug)]
+pub struct Bottleneck3dConfig {
+    /// Input channels.
+    pub inplanes: usize,
+    /// Inner channels (`inplanes / 4` in MonoScene).
+    pub planes: usize,
+    /// Stride of the three factorised convolutions (1 or 2).
+    pub stride: usize,
+    /// Dilation of the (W, H, D) factorised convolutions.
+    pub dilation: [usize; 3],
+    /// Output channels = `planes * expansion`.
+    pub expansion: usize,
+    /// Whether the residual goes through `downsample` = (AvgPool3d(2), 1x1 conv to
+    /// `planes * expansion`, BN), as in [`Downsample`].
+    pub downsample: bool,
+    /// BatchNorm momentum.
+    pub bn_momentum: f64,
+}
+
+impl Bottleneck3d {
+    /// Builds the block from `vb` (keys `conv1..5`, `bn1..5`, `downsample2..4`, and
+    /// `downsample` when configured).
+    pub fn new(cfg: Bottleneck3dConfig, vb: VarBuilder) -> Result<Self> {
+        let (p, s, d, m) = (cfg.planes, cfg.stride, cfg.dilation, cfg.bn_momentum);
+        let out = p * cfg.expansion;
+        let conv = |kernel: [usize; 3], stride: [usize; 3], dil: [usize; 3], name: &str| {
+            let padding = [
+                if kernel[0] == 3 { dil[0] } else { 0 },
+                if kernel[1] == 3 { dil[1] } else { 0 },
+                if kernel[2] == 3 { dil[2] } else { 0 },
+            ];
+            let c = Conv3dConfig {
+                stride,
+                padding,
+                dilation: dil,
+                groups: 1,
+            };
+            Conv3d::new(p, p, kernel, c, false, vb.pp(name))
+        };
+        let downsample = if cfg.downsample {
+            Some(PoolConvBn::new(
+                cfg.inplanes,
+                out,
+                [2, 2, 2],
+                m,
+                vb.pp("downsample"),
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            conv1: Conv3d::pointwise(cfg.inplanes, p, false, vb.pp("conv1"))?,
+            bn1: bn3d(p, m, vb.pp("bn1"))?,
+            conv2: conv([1, 1, 3], [1, 1, s], [1, 1, d[0]], "conv2")?,
+            bn2: bn3d(p, m, vb.pp("bn2"))?,
+            conv3: conv([1, 3, 1], [1, s, 1], [1, d[1], 1], "conv3")?,
+            bn3: bn3d(p, m, vb.pp("bn3"))?,
+            conv4: conv([3, 1, 1], [s, 1, 1], [d[2], 1, 1], "conv4")?,
+            bn4: bn3d(p, m, vb.pp("bn4"))?,
+            conv5: Conv3d::pointwise(p, out, false, vb.pp("conv5"))?,
+            bn5: bn3d(out, m, vb.pp("bn5"))?,
+            downsample,
+            downsample2: PoolConvBn::new(p, p, [1, s, 1], m, vb.pp("downsample2"))?,
+            downsample3: PoolConvBn::new(p, p, [s, 1, 1], m, vb.pp("downsample3"))?,
+            downsample4: PoolConvBn::new(p, p, [s, 1, 1], m, vb.pp("downsample4"))?,
+            stride: s,
+        })
+    }
+}
+
+impl ModuleT for Bottleneck3d {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let out1 = self.bn1.after(&self.conv1, x, train)?.relu()?;
+        let mut out2 = self.bn2.after(&self.conv2, &out1, train)?;
+        let out2_relu = out2.relu()?;
+        let mut out3 = self.bn3.after(&self.conv3, &out2_relu, train)?;
+        if self.stride != 1 {
+            out2 = self.downsample2.forward_t(&out2, train)?;
+        }
+        out3 = (out3 + &out2)?;
+        let out3_relu = out3.relu()?;
+        let out4 = self.bn4.after(&self.conv4, &out3_relu, train)?;
+        if self.stride != 1 {
+            out2 = self.downsample3.forward_t(&out2, train)?;
+            out3 = self.downsample4.forward_t(&out3, train)?;
+        }
+        let out4 = ((out4 + out2)? + out3)?;
+        let out5 = self.bn5.after(&self.conv5, &out4.relu()?, train)?;
+        let residual = match &self.downsample {
+            Some(d) => d.forward_t(x, train)?,
+            None => x.clone(),
+        };
+        (out5 + residual)?.relu()
+    }
+}
+
+/// `Process`: a sequence of stride-1 bottlenecks (`main.i`), one per dilation, each
+/// `feature -> feature / 4 -> feature`.
+#[derive(Clone, Debug)]
+pub struct Process {
+    main: Vec<Bottleneck3d>,
+}
+
+impl Process {
+    /// Builds `Process(feature, dilations)` with BatchNorm momentum `bn_momentum`.
+    pub fn new(
+        feature: usize,
+        dilations: &[usize],
+        bn_momentum: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let main = dilations
+            .iter()
+            .enumerate()
+            .map(|(i, &d)| {
+                Bottleneck3d::new(
+                    Bottleneck3dConfig {
+                        inplanes: feature,
+                        planes: feature / 4,
+                        stride: 1,
+                        dilation: [d; 3],
+                        expansion: 4,
+                        downsample: false,
+                        bn_momentum,
+                    },
+                    vb.pp(format!("main.{i}")),
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { main })
+    }
+}
+
+impl ModuleT for Process {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut h = x.clone();
+        for b in &self.main {
+            h = b.forward_t(&h, train)?;
+        }
+        Ok(h)
+    }
+}
+
+/// `Downsample`: a stride-2 bottleneck (`main`) `feature -> 2 * feature` channels, halving
+/// each spatial size (sizes must be even).
+#[derive(Clone, Debug)]
+pub struct Downsample {
+    main: Bottleneck3d,
+}
+
+impl Downsample {
+    /// Builds `Downsample(feature)` (expansion 8).
+    pub fn new(feature: usize, bn_momentum: f64, vb: VarBuilder) -> Result<Self> {
+        let main = Bottleneck3d::new(
+            Bottleneck3dConfig {
+                inplanes: feature,
+                planes: feature / 4,
+                stride: 2,
+                dilation: [1; 3],
+                expansion: 8,
+                downsample: true,
+                bn_momentum,
+            },
+            vb.pp("main"),
+        )?;
+        Ok(Self { main })
+    }
+}
+
+impl ModuleT for Downsample {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let (_, _, d, h, w) = x.dims5()?;
+        if d % 2 != 0 || h % 2 != 0 || w % 2 != 0 {
+            return Err(crate::error::input_err(format!(
+                "downsample: spatial sizes must be even, got {:?}",
+                x.dims()
+            )));
+        }
+        self.main.forward_t(x, train)
+    }
+}
+
+/// `Upsample`: `ConvTranspose3d(k3, s2, p1, output_padding 1)` (`main.0`), BN (`main.1`),
+/// ReLU, doubling each spatial size.
+#[derive(Clone, Debug)]
+pub struct Upsample {
+    deconv: ConvTranspose3d,
+    bn: Norm,
+}
+
+impl Upsample {
+    /// Builds `Upsample(in_channels, out_channels)`.
+    pub fn new(cin: usize, cout: usize, bn_momentum: f64, vb: VarBuilder) -> Result<Self> {
+        let cfg = ConvTranspose3dConfig {
+            stride: [2; 3],
+            padding: [1; 3],
+            output_padding: [1; 3],
+            dilation: [1; 3],
+            groups: 1,
+        };
+        Ok(Self {
+            deconv: ConvTranspose3d::new(cin, cout, [3; 3], cfg, true, vb.pp("main.0"))?,
+            bn: bn3d(cout, bn_momentum, vb.pp("main.1"))?,
+        })
+    }
+}
+
+impl ModuleT for Upsample {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.bn.after(&self.deconv, x, train)?.relu()
+    }
+}

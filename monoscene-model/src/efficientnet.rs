@@ -1,0 +1,529 @@
+//! EfficientNet backbones `tf_efficientnet_b0_ns` .. `tf_efficientnet_b7_ns` as geffnet
+//! (rwightman/gen-efficientnet-pytorch) defines them: the seven-stage B0 architecture scaled by
+//! a width multiplier (channels rounded to multiples of 8) and a depth multiplier (repeats
+//! rounded up), TensorFlow "same" padding, BatchNorm with eps 1e-3, SiLU, squeeze-excitation
+//! and residuals with optional drop-connect. State-dict keys are geffnet's (`conv_stem`, `bn1`,
+//! `blocks.S.I.conv_dw`, ..., `conv_head`, `bn2`); the classifier is not built (MonoScene
+//! replaces it with an identity).
+
+use crate::layers::{sigmoid, Conv2d, Conv2dSpec, Norm, Padding2d};
+use candle_core::{DType, Module, Result, Tensor};
+use candle_nn::{ModuleT, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+/// The NoisyStudent EfficientNets MonoScene can use as its 2D encoder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Backbone {
+    /// `tf_efficientnet_b0_ns` (width 1.0, depth 1.0).
+    B0,
+    /// `tf_efficientnet_b1_ns` (1.0, 1.1).
+    B1,
+    /// `tf_efficientnet_b2_ns` (1.1, 1.2).
+    B2,
+    /// `tf_efficientnet_b3_ns` (1.2, 1.4).
+    B3,
+    /// `tf_efficientnet_b4_ns` (1.4, 1.8).
+    B4,
+    /// `tf_efficientnet_b5_ns` (1.6, 2.2).
+    B5,
+    /// `tf_efficientnet_b6_ns` (1.8, 2.6).
+    B6,
+    /// `tf_efficientnet_b7_ns` (2.0, 3.1), MonoScene's backbone.
+    B7,
+}
+
+impl Backbone {
+    /// All variants, smallest first.
+    pub const ALL: [Backbone; 8] = [
+        Backbone::B0,
+        Backbone::B1,
+        Backbone::B2,
+        Backbone::B3,
+        Backbone::B4,
+        Backbone::B5,
+        Backbone::B6,
+        Backbone::B7,
+    ];
+
+    /// (channel multiplier, depth multiplier) as geffnet's `tf_efficientnet_bN_ns`.
+    pub fn multipliers(self) -> (f64, f64) {
+        match self {
+            Backbone::B0 => (1.0, 1.0),
+            Backbone::B1 => (1.0, 1.1),
+            Backbone::B2 => (1.1, 1.2),
+            Backbone::B3 => (1.2, 1.4),
+            Backbone::B4 => (1.4, 1.8),
+            Backbone::B5 => (1.6, 2.2),
+            Backbone::B6 => (1.8, 2.6),
+            Backbone::B7 => (2.0, 3.1),
+        }
+    }
+
+    /// geffnet's model name, e.g. `tf_efficientnet_b7_ns`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backbone::B0 => "tf_efficientnet_b0_ns",
+            Backbone::B1 => "tf_efficientnet_b1_ns",
+            Backbone::B2 => "tf_efficientnet_b2_ns",
+            Backbone::B3 => "tf_efficientnet_b3_ns",
+            Backbone::B4 => "tf_efficientnet_b4_ns",
+            Backbone::B5 => "tf_efficientnet_b5_ns",
+            Backbone::B6 => "tf_efficientnet_b6_ns",
+            Backbone::B7 => "tf_efficientnet_b7_ns",
+        }
+    }
+}
+
+impl std::fmt::Display for Backbone {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Backbone {
+    type Err = crate::Error;
+    /// Accepts `b7`, `B7`, `efficientnet_b7`, `tf_efficientnet_b7_ns`.
+    fn from_str(s: &str) -> crate::Result<Self> {
+        let t = s.to_ascii_lowercase();
+        let t = t.strip_prefix("tf_").unwrap_or(&t);
+        let t = t.strip_prefix("efficientnet_").unwrap_or(t);
+        let t = t.strip_suffix("_ns").unwrap_or(t);
+        Backbone::ALL
+            .into_iter()
+            .find(|b| format!("b{}", *b as usize) == t)
+            .ok_or_else(|| {
+                crate::Error::Config(format!(
+                    "unknown backbone {s:?} (expected b0..b7 or tf_efficientnet_b0_ns..b7_ns)"
+                ))
+            })
+    }
+}
+
+/// Configuration of an [`EfficientNet`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Config {
+    /// Width multiplier.
+    pub channel_multiplier: f64,
+    /// Depth multiplier.
+    pub depth_multiplier: f64,
+    /// BatchNorm epsilon (1e-3 for the TensorFlow ports).
+    pub bn_eps: f64,
+    /// BatchNorm momentum (PyTorch's default 0.1: geffnet's `_ns` models keep it).
+    pub bn_momentum: f64,
+    /// Drop-connect rate of the last block (block `i` of `n` uses `rate * i / n`), training
+    /// only. MonoScene builds its backbone with geffnet's default 0.
+    pub drop_connect_rate: f64,
+    /// Input channels.
+    pub in_chans: usize,
+}
+
+impl Config {
+    /// The configuration of `backbone`.
+    pub fn from_backbone(backbone: Backbone) -> Self {
+        let (channel_multiplier, depth_multiplier) = backbone.multipliers();
+        Self {
+            channel_multiplier,
+            depth_multiplier,
+            bn_eps: 1e-3,
+            bn_momentum: 0.1,
+            drop_connect_rate: 0.0,
+            in_chans: 3,
+        }
+    }
+
+    /// `round_channels` of geffnet: `chs * multiplier` to a multiple of 8, at most 10 % down.
+    pub fn round_channels(&self, chs: usize) -> usize {
+        make_divisible(chs as f64 * self.channel_multiplier, 8)
+    }
+
+    /// The stages: for each, `(block kind, repeats, kernel, stride, expansion, out channels)`
+    /// after width and depth scaling.
+    pub fn stages(&self) -> Vec<StageSpec> {
+        ARCH.iter()
+            .map(|&(kind, r, k, s, e, c)| StageSpec {
+                kind,
+                repeats: (r as f64 * self.depth_multiplier).ceil() as usize,
+                kernel: k,
+                stride: s,
+                expansion: e,
+                out_chs: self.round_channels(c),
+            })
+            .collect()
+    }
+
+    /// Channels of the stem (`conv_stem`).
+    pub fn stem_chs(&self) -> usize {
+        self.round_channels(32)
+    }
+
+    /// Channels of `conv_head` (the last feature map): `round_channels(1280)`.
+    pub fn num_features(&self) -> usize {
+        self.round_channels(1280)
+    }
+}
+
+/// geffnet's `make_divisible(v, divisor)` (with `min_value = divisor`).
+fn make_divisible(v: f64, divisor: usize) -> usize {
+    let d = divisor as f64;
+    let mut new_v = (((v + d / 2.0) as usize) / divisor * divisor).max(divisor);
+    if (new_v as f64) < 0.9 * v {
+        new_v += divisor;
+    }
+    new_v
+}
+
+/// The block type of a stage.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BlockKind {
+    /// Depthwise-separable (`ds`): depthwise conv, SE, pointwise conv.
+    DepthwiseSeparable,
+    /// Inverted residual (`ir`): pointwise expansion, depthwise conv, SE, pointwise projection.
+    InvertedResidual,
+}
+
+/// One stage of the architecture after scaling.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StageSpec {
+    /// Block type.
+    pub kind: BlockKind,
+    /// Number of blocks.
+    pub repeats: usize,
+    /// Depthwise kernel size.
+    pub kernel: usize,
+    /// Stride of the first block.
+    pub stride: usize,
+    /// Expansion ratio.
+    pub expansion: usize,
+    /// Output channels.
+    pub out_chs: usize,
+}
+
+/// EfficientNet-B0: `ds_r1_k3_s1_e1_c16_se0.25`, `ir_r2_k3_s2_e6_c24_se0.25`,
+/// `ir_r2_k5_s2_e6_c40`, `ir_r3_k3_s2_e6_c80`, `ir_r3_k5_s1_e6_c112`, `ir_r4_k5_s2_e6_c192`,
+/// `ir_r1_k3_s1_e6_c320` (all with SE ratio 0.25).
+const ARCH: [(BlockKind, usize, usize, usize, usize, usize); 7] = [
+    (BlockKind::DepthwiseSeparable, 1, 3, 1, 1, 16),
+    (BlockKind::InvertedResidual, 2, 3, 2, 6, 24),
+    (BlockKind::InvertedResidual, 2, 5, 2, 6, 40),
+    (BlockKind::InvertedResidual, 3, 3, 2, 6, 80),
+    (BlockKind::InvertedResidual, 3, 5, 1, 6, 112),
+    (BlockKind::InvertedResidual, 4, 5, 2, 6, 192),
+    (BlockKind::InvertedResidual, 1, 3, 1, 6, 320),
+];
+
+const SE_RATIO: f64 = 0.25;
+
+/// Squeeze-excitation: global mean, 1x1 reduce (+bias), SiLU, 1x1 expand (+bias), sigmoid gate.
+#[derive(Clone, Debug)]
+struct SqueezeExcite {
+    reduce_w: Tensor,
+    reduce_b: Tensor,
+    expand_w: Tensor,
+    expand_b: Tensor,
+}
+
+impl SqueezeExcite {
+    fn new(chs: usize, reduced: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            reduce_w: vb.get((reduced, chs, 1, 1), "conv_reduce.weight")?,
+            reduce_b: vb.get(reduced, "conv_reduce.bias")?,
+            expand_w: vb.get((chs, reduced, 1, 1), "conv_expand.weight")?,
+            expand_b: vb.get(chs, "conv_expand.bias")?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // The 1x1 convolutions of a (N, C, 1, 1) map are matrix products.
+        let (n, c, _, _) = x.dims4()?;
+        let s = x.mean_keepdim((2, 3))?.reshape((n, c))?;
+        let (r, _, _, _) = self.reduce_w.dims4()?;
+        let s = s
+            .matmul(&self.reduce_w.reshape((r, c))?.t()?)?
+            .broadcast_add(&self.reduce_b)?
+            .silu()?;
+        let s = s
+            .matmul(&self.expand_w.reshape((c, r))?.t()?)?
+            .broadcast_add(&self.expand_b)?;
+        let gate = sigmoid(&s)?.reshape((n, c, 1, 1))?;
+        x.broadcast_mul(&gate)
+    }
+}
+
+/// geffnet's `drop_connect`: in training, zero whole samples with probability `rate` and
+/// scale the others by `1 / (1 - rate)`.
+fn drop_connect(x: &Tensor, rate: f64, train: bool) -> Result<Tensor> {
+    if !train || rate <= 0.0 {
+        return Ok(x.clone());
+    }
+    let keep = 1.0 - rate;
+    let n = x.dim(0)?;
+    let mut shape = vec![1; x.rank()];
+    shape[0] = n;
+    let mask = (Tensor::rand(0f32, 1f32, n, x.device())? + keep)?
+        .floor()?
+        .to_dtype(x.dtype())?
+        .reshape(shape)?;
+    (x / keep)?.broadcast_mul(&mask)
+}
+
+/// One block of a stage (`blocks.S.I`).
+#[derive(Clone, Debug)]
+struct Block {
+    conv_pw: Option<(Conv2d, Norm)>,
+    conv_dw: Conv2d,
+    bn_dw: Norm,
+    se: SqueezeExcite,
+    conv_out: Conv2d,
+    bn_out: Norm,
+    residual: bool,
+    drop_connect_rate: f64,
+}
+
+impl Block {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        cfg: &Config,
+        kind: BlockKind,
+        in_chs: usize,
+        out_chs: usize,
+        kernel: usize,
+        stride: usize,
+        expansion: usize,
+        drop_connect_rate: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let bn = |c, name: &str| Norm::new(c, cfg.bn_eps, cfg.bn_momentum, vb.pp(name));
+        let pointwise = Conv2dSpec {
+            kernel: 1,
+            stride: 1,
+            dilation: 1,
+            groups: 1,
+            padding: Padding2d::Symmetric([0, 0]),
+            bias: false,
+        };
+        let reduced = make_divisible(in_chs as f64 * SE_RATIO, 1);
+        let (mid, conv_pw, dw_bn, out_conv, out_bn) = match kind {
+            BlockKind::DepthwiseSeparable => (in_chs, None, "bn1", "conv_pw", "bn2"),
+            BlockKind::InvertedResidual => {
+                let mid = make_divisible(in_chs as f64 * expansion as f64, 8);
+                let pw = Conv2d::new(in_chs, mid, pointwise, vb.pp("conv_pw"))?;
+                (mid, Some((pw, bn(mid, "bn1")?)), "bn2", "conv_pwl", "bn3")
+            }
+        };
+        let dw = Conv2dSpec {
+            kernel,
+            stride,
+            dilation: 1,
+            groups: mid,
+            padding: Padding2d::Same,
+            bias: false,
+        };
+        Ok(Self {
+            conv_pw,
+            conv_dw: Conv2d::new(mid, mid, dw, vb.pp("conv_dw"))?,
+            bn_dw: bn(mid, dw_bn)?,
+            se: SqueezeExcite::new(mid, reduced, vb.pp("se"))?,
+            conv_out: Conv2d::new(mid, out_chs, pointwise, vb.pp(out_conv))?,
+            bn_out: bn(out_chs, out_bn)?,
+            residual: stride == 1 && in_chs == out_chs,
+            drop_connect_rate,
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut h = x.clone();
+        if let Some((conv, bn)) = &self.conv_pw {
+            h = bn.after(conv, &h, train)?.silu()?;
+        }
+        h = self.bn_dw.after(&self.conv_dw, &h, train)?.silu()?;
+        h = self.se.forward(&h)?;
+        h = self.bn_out.after(&self.conv_out, &h, train)?;
+        if self.residual {
+            h = (drop_connect(&h, self.drop_connect_rate, train)? + x)?;
+        }
+        Ok(h)
+    }
+}
+
+/// The EfficientNet trunk: `conv_stem`, `bn1`, SiLU, seven stages of blocks, `conv_head`,
+/// `bn2`, SiLU.
+#[derive(Clone, Debug)]
+pub struct EfficientNet {
+    conv_stem: Conv2d,
+    bn1: Norm,
+    stages: Vec<Vec<Block>>,
+    conv_head: Conv2d,
+    bn2: Norm,
+    stage_chs: Vec<usize>,
+    num_features: usize,
+}
+
+impl EfficientNet {
+    /// Builds the network with its weights from `vb` (geffnet's key names).
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let stem = cfg.stem_chs();
+        let conv_stem = Conv2d::new(
+            cfg.in_chans,
+            stem,
+            Conv2dSpec {
+                kernel: 3,
+                stride: 2,
+                dilation: 1,
+                groups: 1,
+                padding: Padding2d::Same,
+                bias: false,
+            },
+            vb.pp("conv_stem"),
+        )?;
+        let bn1 = Norm::new(stem, cfg.bn_eps, cfg.bn_momentum, vb.pp("bn1"))?;
+        let specs = cfg.stages();
+        let block_count: usize = specs.iter().map(|s| s.repeats).sum();
+        let mut in_chs = stem;
+        let mut block_idx = 0;
+        let mut stages = Vec::with_capacity(specs.len());
+        let mut stage_chs = Vec::with_capacity(specs.len());
+        for (si, spec) in specs.iter().enumerate() {
+            let mut blocks = Vec::with_capacity(spec.repeats);
+            for bi in 0..spec.repeats {
+                let rate = cfg.drop_connect_rate * block_idx as f64 / block_count as f64;
+                blocks.push(Block::new(
+                    cfg,
+                    spec.kind,
+                    in_chs,
+                    spec.out_chs,
+                    spec.kernel,
+                    if bi == 0 { spec.stride } else { 1 },
+                    spec.expansion,
+                    rate,
+                    vb.pp(format!("blocks.{si}.{bi}")),
+                )?);
+                in_chs = spec.out_chs;
+                block_idx += 1;
+            }
+            stages.push(blocks);
+            stage_chs.push(spec.out_chs);
+        }
+        let num_features = cfg.num_features();
+        let conv_head = Conv2d::new(
+            in_chs,
+            num_features,
+            Conv2dSpec::torch(1, 0, false),
+            vb.pp("conv_head"),
+        )?;
+        let bn2 = Norm::new(num_features, cfg.bn_eps, cfg.bn_momentum, vb.pp("bn2"))?;
+        Ok(Self {
+            conv_stem,
+            bn1,
+            stages,
+            conv_head,
+            bn2,
+            stage_chs,
+            num_features,
+        })
+    }
+
+    /// Output channels of each of the seven stages.
+    pub fn stage_channels(&self) -> &[usize] {
+        &self.stage_chs
+    }
+
+    /// Channels of `conv_head`'s output.
+    pub fn num_features(&self) -> usize {
+        self.num_features
+    }
+
+    /// The reference encoder's feature list (MonoScene's `Encoder.forward`): entry 0 is the
+    /// input, then `conv_stem`, `bn1`, `act1`, the seven stage outputs (4..=10), `conv_head`
+    /// (11), `bn2` (12), `act2` (13). As in the reference, whose activations work in place,
+    /// entries 2 and 3 (and 12 and 13) are the same activated tensor.
+    pub fn features_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
+        if x.rank() != 4 || x.dim(1)? != self.conv_stem.weight().dim(1)? {
+            return Err(crate::error::input_err(format!(
+                "efficientnet: expected an (N, {}, H, W) image, got {:?}",
+                self.conv_stem.weight().dim(1)?,
+                x.dims()
+            )));
+        }
+        let x = x.to_dtype(DType::F32)?;
+        let mut feats = Vec::with_capacity(14);
+        feats.push(x.clone());
+        let stem = self.conv_stem.forward(&x)?;
+        feats.push(stem.clone());
+        let act = self.bn1.forward_t(&stem, train)?.silu()?;
+        feats.push(act.clone());
+        feats.push(act.clone());
+        let mut h = act;
+        for stage in &self.stages {
+            for block in stage {
+                h = block.forward_t(&h, train)?;
+            }
+            feats.push(h.clone());
+        }
+        let head = self.conv_head.forward(&h)?;
+        feats.push(head.clone());
+        let act2 = self.bn2.forward_t(&head, train)?.silu()?;
+        feats.push(act2.clone());
+        feats.push(act2);
+        Ok(feats)
+    }
+}
+
+impl ModuleT for EfficientNet {
+    /// The activated last feature map (`act2`).
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut f = self.features_t(x, train)?;
+        f.pop()
+            .ok_or_else(|| candle_core::Error::Msg("efficientnet: no features".into()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn b7_and_b0_shapes_follow_geffnet() {
+        let b7 = Config::from_backbone(Backbone::B7);
+        let s: Vec<(usize, usize)> = b7.stages().iter().map(|s| (s.repeats, s.out_chs)).collect();
+        assert_eq!(
+            s,
+            vec![
+                (4, 32),
+                (7, 48),
+                (7, 80),
+                (10, 160),
+                (10, 224),
+                (13, 384),
+                (4, 640)
+            ]
+        );
+        assert_eq!((b7.stem_chs(), b7.num_features()), (64, 2560));
+        let b0 = Config::from_backbone(Backbone::B0);
+        let s: Vec<(usize, usize)> = b0.stages().iter().map(|s| (s.repeats, s.out_chs)).collect();
+        assert_eq!(
+            s,
+            vec![
+                (1, 16),
+                (2, 24),
+                (2, 40),
+                (3, 80),
+                (3, 112),
+                (4, 192),
+                (1, 320)
+            ]
+        );
+        assert_eq!((b0.stem_chs(), b0.num_features()), (32, 1280));
+        // B2's width 1.1 rounds 1280 * 1.1 = 1408 and 32 * 1.1 = 35.2 -> 32.
+        let b2 = Config::from_backbone(Backbone::B2);
+        assert_eq!((b2.stem_chs(), b2.num_features()), (32, 1408));
+    }
+
+    #[test]
+    fn backbone_names_parse() {
+        for b in Backbone::ALL {
+            assert_eq!(b.name().parse::<Backbone>().unwrap(), b);
+        }
+        assert_eq!("B3".parse::<Backbone>().unwrap(), Backbone::B3);
+        assert!("b9".parse::<Backbone>().is_err());
+    }
+}

@@ -1,0 +1,106 @@
+//! The crate's error type.
+
+use std::path::PathBuf;
+
+/// A shape as a list of dimensions.
+pub type Dims = Vec<usize>;
+
+/// Errors of model construction, weight loading and input validation.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A file is not in the expected format.
+    #[error("{path}: {msg}")]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        msg: String,
+    },
+    /// The weights of a file do not fit the model: every missing, unexpected and mis-shaped
+    /// key at once.
+    #[error("{path}: the weights do not fit the model: {}", describe_mismatch(.missing, .unexpected, .mismatched))]
+    KeyMismatch {
+        /// The weight file (or a description of the weight source).
+        path: PathBuf,
+        /// Keys the model needs that the file lacks, with the shapes the model expects.
+        missing: Vec<(String, Dims)>,
+        /// Keys of the file the model does not use.
+        unexpected: Vec<String>,
+        /// Keys present in both with different shapes: (key, expected, found).
+        mismatched: Vec<(String, Dims, Dims)>,
+    },
+    /// An invalid model configuration.
+    #[error("invalid model configuration: {0}")]
+    Config(String),
+    /// An input tensor of the wrong shape, type or content.
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// The crate's result type.
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// A [`Error::Format`] for `path`.
+    pub(crate) fn format(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        Error::Format {
+            path: path.into(),
+            msg: msg.into(),
+        }
+    }
+
+    /// An [`Error::Io`] for `path`.
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}
+
+/// Wraps an input error as a candle error (for the `Module`-style forward functions).
+pub(crate) fn input_err(msg: impl Into<String>) -> candle_core::Error {
+    candle_core::Error::wrap(Error::Input(msg.into()))
+}
+
+fn describe_mismatch(
+    missing: &[(String, Dims)],
+    unexpected: &[String],
+    mismatched: &[(String, Dims, Dims)],
+) -> String {
+    let mut parts = Vec::new();
+    if !missing.is_empty() {
+        let list: Vec<String> = missing.iter().map(|(k, s)| format!("{k} {s:?}")).collect();
+        parts.push(format!("{} missing: {}", missing.len(), list.join(", ")));
+    }
+    if !unexpected.is_empty() {
+        parts.push(format!(
+            "{} unexpected: {}",
+            unexpected.len(),
+            unexpected.join(", ")
+        ));
+    }
+    if !mismatched.is_empty() {
+        let list: Vec<String> = mismatched
+            .iter()
+            .map(|(k, e, f)| format!("{k} (model {e:?}, file {f:?})"))
+            .collect();
+        parts.push(format!(
+            "{} mis-shaped: {}",
+            mismatched.len(),
+            list.join(", ")
+        ));
+    }
+    parts.join("; ")
+}

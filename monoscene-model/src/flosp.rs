@@ -1,0 +1,212 @@
+//! FLoSP, Features Line of Sight Projection: every voxel centroid of the 3D grid, projected
+//! into the image, takes the 2D feature at its pixel (zero outside the field of view); the
+//! network sums these over several 2D scales.
+
+use crate::error::input_err;
+use candle_core::{CpuStorage, CustomOp1, DType, Layout as MemLayout, Result, Shape, Tensor};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// The order in which the dataset flattens the projected voxel grid.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Layout {
+    /// NYUv2: the projection's grid is (X, Z, Y) (60 x 60 x 36) and the output is permuted
+    /// to the label layout (X, Y, Z) (60 x 36 x 60).
+    Nyu,
+    /// SemanticKITTI: projection grid and output are both (X, Y, Z) (e.g. 256 x 256 x 32).
+    Kitti,
+}
+
+/// FLoSP for one scene size, projection scale and layout.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FLoSP {
+    /// The full scene size (X, Y, Z) in voxels of the output scale.
+    pub scene_size: [usize; 3],
+    /// The 3D scale the projection is made at (the grid is `scene_size / project_scale`).
+    pub project_scale: usize,
+    /// The flattening order of the projected voxels.
+    pub layout: Layout,
+}
+
+impl FLoSP {
+    /// FLoSP for `scene_size` (X, Y, Z), `project_scale` and `layout`.
+    pub fn new(scene_size: [usize; 3], project_scale: usize, layout: Layout) -> Self {
+        Self {
+            scene_size,
+            project_scale,
+            layout,
+        }
+    }
+
+    /// The output grid (X, Y, Z) = `scene_size / project_scale`.
+    pub fn grid(&self) -> [usize; 3] {
+        let s = self.project_scale.max(1);
+        self.scene_size.map(|d| d / s)
+    }
+
+    /// Projects `x2d` (C, H, W) at the voxels' pixels `projected_pix` (N, 2) = (x, y) per voxel,
+    /// in the dataset's voxel order, keeping only voxels where `fov_mask` (N) is non-zero;
+    /// returns (C, X, Y, Z). This is the reference's `FLoSP.forward` (the pixels are already
+    /// at the resolution of `x2d`).
+    pub fn forward(
+        &self,
+        x2d: &Tensor,
+        projected_pix: &Tensor,
+        fov_mask: &Tensor,
+    ) -> Result<Tensor> {
+        self.forward_at_scale(x2d, projected_pix, fov_mask, 1)
+    }
+
+    /// As [`FLoSP::forward`] with full-resolution pixels divided (floor) by `pixel_scale`,
+    /// as MonoScene does for its 2D scales 1, 2, 4 and 8.
+    pub fn forward_at_scale(
+        &self,
+        x2d: &Tensor,
+        projected_pix: &Tensor,
+        fov_mask: &Tensor,
+        pixel_scale: usize,
+    ) -> Result<Tensor> {
+        let (c, h, w) = x2d.dims3().map_err(|_| {
+            input_err(format!(
+                "flosp: x2d must be (C, H, W), got {:?}",
+                x2d.dims()
+            ))
+        })?;
+        let idx = self.gather_indices(projected_pix, fov_mask, pixel_scale, h, w)?;
+        let [gx, gy, gz] = self.grid();
+        let dtype = x2d.dtype();
+        let src = x2d.to_dtype(DType::F32)?.contiguous()?;
+        let gathered = src.apply_op1(Gather {
+            idx: Arc::new(idx),
+            hw: h * w,
+        })?;
+        gathered.reshape((c, gx, gy, gz))?.to_dtype(dtype)
+    }
+
+    /// For each output voxel in (X, Y, Z) order, the flat pixel index into the feature map,
+    /// or H * W (the reference's zero column) for voxels outside the view.
+    fn gather_indices(
+        &self,
+        projected_pix: &Tensor,
+        fov_mask: &Tensor,
+        pixel_scale: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<Vec<u32>> {
+        let [gx, gy, gz] = self.grid();
+        let n = gx * gy * gz;
+        if projected_pix.dims() != [n, 2] {
+            return Err(input_err(format!(
+                "flosp: projected_pix must be ({n}, 2) for the {gx}x{gy}x{gz} grid, got {:?}",
+                projected_pix.dims()
+            )));
+        }
+        if fov_mask.elem_count() != n || fov_mask.rank() != 1 {
+            return Err(input_err(format!(
+                "flosp: fov_mask must be ({n},) for the {gx}x{gy}x{gz} grid, got {:?}",
+                fov_mask.dims()
+            )));
+        }
+        if pixel_scale == 0 {
+            return Err(input_err("flosp: pixel scale must be positive"));
+        }
+        let pix: Vec<i64> = projected_pix
+            .to_dtype(DType::I64)?
+            .flatten_all()?
+            .to_vec1()?;
+        let mask: Vec<f32> = fov_mask.to_dtype(DType::F32)?.to_vec1()?;
+        let hw = (h * w) as i64;
+        let s = pixel_scale as i64;
+        // Source position (in the projection's voxel order) of output voxel (x, y, z).
+        let src_pos = |x: usize, y: usize, z: usize| match self.layout {
+            Layout::Kitti => (x * gy + y) * gz + z,
+            Layout::Nyu => (x * gz + z) * gy + y,
+        };
+        let mut idx = Vec::with_capacity(n);
+        for x in 0..gx {
+            for y in 0..gy {
+                for z in 0..gz {
+                    let p = src_pos(x, y, z);
+                    if mask[p] == 0.0 {
+                        idx.push(hw as u32);
+                        continue;
+                    }
+                    let (px, py) = (pix[2 * p].div_euclid(s), pix[2 * p + 1].div_euclid(s));
+                    let i = py * w as i64 + px;
+                    if !(0..=hw).contains(&i) {
+                        return Err(input_err(format!(
+                            "flosp: voxel {p} is in the field of view but its pixel ({px}, {py}) \
+                             (scale 1:{pixel_scale}) is outside the {w}x{h} feature map"
+                        )));
+                    }
+                    idx.push(i as u32);
+                }
+            }
+        }
+        Ok(idx)
+    }
+}
+
+/// `out[c, n] = src[c, idx[n]]` for a contiguous f32 `src` (C, H, W), zero where
+/// `idx[n] == H * W`; the backward scatters the gradient back (summing repeated pixels).
+/// One pass, parallel over channels: the reference's concatenated zero column and `gather`
+/// without the copy.
+struct Gather {
+    idx: Arc<Vec<u32>>,
+    hw: usize,
+}
+
+impl CustomOp1 for Gather {
+    fn name(&self) -> &'static str {
+        "flosp-gather"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &MemLayout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(data) = storage else {
+            candle_core::bail!("flosp: gather expects f32 features")
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("flosp: gather expects contiguous features")
+        };
+        let src = &data[start..end];
+        let c = layout.shape().dims()[0];
+        let (n, hw) = (self.idx.len(), self.hw);
+        if src.len() != c * hw {
+            candle_core::bail!(
+                "flosp: features {:?} do not hold {hw} pixels",
+                layout.shape()
+            )
+        }
+        let mut out = vec![0f32; c * n];
+        if n > 0 {
+            out.par_chunks_mut(n).enumerate().for_each(|(ch, o)| {
+                let row = &src[ch * hw..(ch + 1) * hw];
+                for (v, &i) in o.iter_mut().zip(self.idx.iter()) {
+                    if let Some(x) = row.get(i as usize) {
+                        *v = *x;
+                    }
+                }
+            });
+        }
+        Ok((CpuStorage::F32(out), Shape::from((c, n))))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (n, hw) = (self.idx.len(), self.hw);
+        let c = arg.dim(0)?;
+        let g: Vec<f32> = grad.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let mut out = vec![0f32; c * hw];
+        if n > 0 {
+            out.par_chunks_mut(hw).enumerate().for_each(|(ch, o)| {
+                let gr = &g[ch * n..(ch + 1) * n];
+                for (gv, &i) in gr.iter().zip(self.idx.iter()) {
+                    if let Some(x) = o.get_mut(i as usize) {
+                        *x += *gv;
+                    }
+                }
+            });
+        }
+        Ok(Some(Tensor::from_vec(out, arg.dims(), arg.device())?))
+    }
+}

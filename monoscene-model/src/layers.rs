@@ -1,0 +1,369 @@
+//! The parameterised layers the network is assembled from (PyTorch's `nn.Conv2d`, `nn.Conv3d`,
+//! `nn.ConvTranspose3d` with their state-dict keys `weight` / `bias`), over [`crate::ops`], and
+//! the activations.
+
+use crate::ops::{
+    conv2d, conv2d_same, conv3d, conv_transpose3d, BatchNorm, Conv2dConfig, Conv3dConfig,
+    ConvTranspose3dConfig,
+};
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{ModuleT, VarBuilder};
+
+/// How a [`Conv2d`] pads its input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Padding2d {
+    /// PyTorch's symmetric zero padding (`nn.Conv2d(padding=...)`).
+    Symmetric([usize; 2]),
+    /// TensorFlow's "same" padding, computed from the input size (geffnet's `Conv2dSame`).
+    Same,
+}
+
+/// `nn.Conv2d` (keys `weight` (Cout, Cin / groups, kH, kW) and, when present, `bias`).
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    stride: usize,
+    dilation: usize,
+    groups: usize,
+    padding: Padding2d,
+}
+
+/// The construction parameters of a [`Conv2d`] besides the channel counts.
+#[derive(Clone, Copy, Debug)]
+pub struct Conv2dSpec {
+    /// Square kernel size.
+    pub kernel: usize,
+    /// Stride (both axes).
+    pub stride: usize,
+    /// Dilation (both axes).
+    pub dilation: usize,
+    /// Groups (`groups == in == out` is a depthwise convolution).
+    pub groups: usize,
+    /// Padding mode.
+    pub padding: Padding2d,
+    /// Whether the layer has a bias.
+    pub bias: bool,
+}
+
+impl Conv2dSpec {
+    /// A stride-1, ungrouped convolution with PyTorch padding `padding`.
+    pub fn torch(kernel: usize, padding: usize, bias: bool) -> Self {
+        Self {
+            kernel,
+            stride: 1,
+            dilation: 1,
+            groups: 1,
+            padding: Padding2d::Symmetric([padding; 2]),
+            bias,
+        }
+    }
+}
+
+impl Conv2d {
+    /// Loads the layer from `vb`.
+    pub fn new(cin: usize, cout: usize, spec: Conv2dSpec, vb: VarBuilder) -> Result<Self> {
+        let groups = spec.groups.max(1);
+        if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
+            candle_core::bail!("conv2d: {cin} -> {cout} channels do not split into {groups} groups")
+        }
+        let weight = vb.get((cout, cin / groups, spec.kernel, spec.kernel), "weight")?;
+        let bias = if spec.bias {
+            Some(vb.get(cout, "bias")?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            stride: spec.stride,
+            dilation: spec.dilation,
+            groups,
+            padding: spec.padding,
+        })
+    }
+
+    /// The weight tensor.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self.padding {
+            Padding2d::Same => conv2d_same(
+                x,
+                &self.weight,
+                self.bias.as_ref(),
+                self.stride,
+                self.dilation,
+                self.groups,
+            ),
+            Padding2d::Symmetric(padding) => conv2d(
+                x,
+                &self.weight,
+                self.bias.as_ref(),
+                Conv2dConfig {
+                    stride: [self.stride; 2],
+                    padding,
+                    dilation: [self.dilation; 2],
+                    groups: self.groups,
+                },
+            ),
+        }
+    }
+}
+
+/// `nn.Conv3d` (keys `weight` (Cout, Cin / groups, kD, kH, kW) and, when present, `bias`).
+#[derive(Clone, Debug)]
+pub struct Conv3d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    cfg: Conv3dConfig,
+}
+
+impl Conv3d {
+    /// Loads the layer from `vb`.
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        kernel: [usize; 3],
+        cfg: Conv3dConfig,
+        bias: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let groups = cfg.groups.max(1);
+        if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
+            candle_core::bail!("conv3d: {cin} -> {cout} channels do not split into {groups} groups")
+        }
+        let weight = vb.get(
+            (cout, cin / groups, kernel[0], kernel[1], kernel[2]),
+            "weight",
+        )?;
+        let bias = if bias {
+            Some(vb.get(cout, "bias")?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias, cfg })
+    }
+
+    /// A 1x1x1 convolution.
+    pub fn pointwise(cin: usize, cout: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        Self::new(cin, cout, [1; 3], Conv3dConfig::default(), bias, vb)
+    }
+
+    /// A 3x3x3 convolution with padding and dilation `dilation`, stride 1.
+    pub fn k3(
+        cin: usize,
+        cout: usize,
+        dilation: usize,
+        bias: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let cfg = Conv3dConfig {
+            padding: [dilation; 3],
+            dilation: [dilation; 3],
+            ..Default::default()
+        };
+        Self::new(cin, cout, [3; 3], cfg, bias, vb)
+    }
+}
+
+impl Module for Conv3d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        conv3d(x, &self.weight, self.bias.as_ref(), self.cfg)
+    }
+}
+
+/// `nn.ConvTranspose3d` (keys `weight` (Cin, Cout / groups, kD, kH, kW) and `bias`).
+#[derive(Clone, Debug)]
+pub struct ConvTranspose3d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    cfg: ConvTranspose3dConfig,
+}
+
+impl ConvTranspose3d {
+    /// Loads the layer from `vb`.
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        kernel: [usize; 3],
+        cfg: ConvTranspose3dConfig,
+        bias: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let groups = cfg.groups.max(1);
+        if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
+            candle_core::bail!(
+                "conv_transpose3d: {cin} -> {cout} channels do not split into {groups} groups"
+            )
+        }
+        let weight = vb.get(
+            (cin, cout / groups, kernel[0], kernel[1], kernel[2]),
+            "weight",
+        )?;
+        let bias = if bias {
+            Some(vb.get(cout, "bias")?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias, cfg })
+    }
+}
+
+impl Module for ConvTranspose3d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        conv_transpose3d(x, &self.weight, self.bias.as_ref(), self.cfg)
+    }
+}
+
+/// A convolution whose output channels can absorb a per-channel affine map (an eval-mode
+/// BatchNorm folded into its weights and bias).
+pub trait FoldAffine: Module {
+    /// The layer with `y * scale + shift` (per output channel) folded in: weights scaled,
+    /// bias `bias * scale + shift`. Weights are used detached (eval mode).
+    fn forward_folded(&self, x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor>;
+    /// Number of weight elements (folding costs one pass over them).
+    fn weight_elems(&self) -> usize;
+}
+
+/// `weight` scaled along `out_dim` and the folded bias.
+fn fold(
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    out_dim: usize,
+    scale: &Tensor,
+    shift: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let mut shape = vec![1; weight.rank()];
+    shape[out_dim] = scale.dim(0)?;
+    let w = weight.detach().broadcast_mul(&scale.reshape(shape)?)?;
+    let b = match bias {
+        Some(b) => ((b.detach() * scale)? + shift)?,
+        None => shift.clone(),
+    };
+    Ok((w, b))
+}
+
+impl FoldAffine for Conv2d {
+    fn forward_folded(&self, x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+        let (w, b) = fold(&self.weight, self.bias.as_ref(), 0, scale, shift)?;
+        Conv2d {
+            weight: w,
+            bias: Some(b),
+            ..self.clone()
+        }
+        .forward(x)
+    }
+    fn weight_elems(&self) -> usize {
+        self.weight.elem_count()
+    }
+}
+
+impl FoldAffine for Conv3d {
+    fn forward_folded(&self, x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+        let (w, b) = fold(&self.weight, self.bias.as_ref(), 0, scale, shift)?;
+        conv3d(x, &w, Some(&b), self.cfg)
+    }
+    fn weight_elems(&self) -> usize {
+        self.weight.elem_count()
+    }
+}
+
+impl FoldAffine for ConvTranspose3d {
+    fn forward_folded(&self, x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+        if self.cfg.groups > 1 {
+            // Grouped transposed weights interleave output channels; do not fold.
+            let y = self.forward(x)?;
+            let mut shape = vec![1; y.rank()];
+            shape[1] = scale.dim(0)?;
+            return y
+                .broadcast_mul(&scale.reshape(shape.as_slice())?)?
+                .broadcast_add(&shift.reshape(shape.as_slice())?);
+        }
+        let (w, b) = fold(&self.weight, self.bias.as_ref(), 1, scale, shift)?;
+        conv_transpose3d(x, &w, Some(&b), self.cfg)
+    }
+    fn weight_elems(&self) -> usize {
+        self.weight.elem_count()
+    }
+}
+
+/// `nn.LeakyReLU()` (negative slope 0.01).
+pub fn leaky_relu(x: &Tensor) -> Result<Tensor> {
+    x.maximum(&(x * 0.01)?)
+}
+
+/// `torch.sigmoid`, differentiable.
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    candle_nn::ops::sigmoid(x)
+}
+
+/// A BatchNorm layer ([`crate::ops::BatchNorm`]) whose eval mode records no autograd graph:
+/// its input, parameters and running statistics (variables, which training updates in place)
+/// are used detached. Eval forwards thus behave as under `torch.no_grad()`: the activations
+/// of a network are freed as it runs even when its weights are training variables (without
+/// this an eval pass of the NYUv2 network keeps ~19 GB alive), and no gradient flows through
+/// an eval-mode BatchNorm.
+#[derive(Clone, Debug)]
+pub struct Norm(BatchNorm);
+
+impl Norm {
+    /// Loads the layer (keys `weight`, `bias`, `running_mean`, `running_var`).
+    pub fn new(num_features: usize, eps: f64, momentum: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self(BatchNorm::new(num_features, eps, momentum, vb)?))
+    }
+
+    /// The underlying layer.
+    pub fn inner(&self) -> &BatchNorm {
+        &self.0
+    }
+
+    /// The eval-mode affine map `y = x * scale + shift`, per channel.
+    pub fn eval_affine(&self) -> Result<(Tensor, Tensor)> {
+        let bn = &self.0;
+        let var = bn.running_var().detach();
+        let mean = bn.running_mean().detach();
+        let scale = (bn.weight().detach() / (var + bn.eps())?.sqrt()?)?;
+        let shift = (bn.bias().detach() - (mean * &scale)?)?;
+        Ok((scale, shift))
+    }
+}
+
+impl Norm {
+    /// `self(conv(x))`. In eval mode the normalisation is folded into the convolution when
+    /// its weights are smaller than the input (one pass over the weights instead of two over
+    /// the activations); training mode runs them one after the other.
+    pub fn after<C: FoldAffine>(&self, conv: &C, x: &Tensor, train: bool) -> Result<Tensor> {
+        if train || conv.weight_elems() > x.elem_count() {
+            return self.forward_t(&conv.forward(x)?, train);
+        }
+        let (scale, shift) = self.eval_affine()?;
+        conv.forward_folded(&x.detach(), &scale, &shift)
+    }
+}
+
+impl ModuleT for Norm {
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        if train {
+            return self.0.forward_t(x, true);
+        }
+        let (scale, shift) = self.eval_affine()?;
+        let c = scale.dim(0)?;
+        if x.rank() < 2 || x.dim(1)? != c {
+            candle_core::bail!(
+                "batch_norm: input {:?} does not have {c} channels in dimension 1",
+                x.dims()
+            )
+        }
+        let mut shape = vec![1; x.rank()];
+        shape[1] = c;
+        let dtype = x.dtype();
+        let scale = scale.to_dtype(dtype)?.reshape(shape.as_slice())?;
+        let shift = shift.to_dtype(dtype)?.reshape(shape.as_slice())?;
+        x.detach().broadcast_mul(&scale)?.broadcast_add(&shift)
+    }
+}

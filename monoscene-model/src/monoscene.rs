@@ -1,0 +1,611 @@
+//! MonoScene: the 2D UNet on the image, FLoSP lifting its features at several scales to the
+//! 3D grid (summed), and the dataset's 3D UNet with the context relation prior.
+
+use crate::efficientnet::{Backbone, Config as EfficientNetConfig};
+use crate::error::{input_err, Error, Result};
+use crate::flosp::{FLoSP, Layout};
+use crate::unet2d::{Features2d, UNet2d};
+use crate::unet3d::{UNet3d, UNet3dKitti, UNet3dNyu};
+use crate::weights::{HyperParameters, ShapeMap, WeightFile};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The dataset a MonoScene network is built for (it picks the 3D UNet and the voxel layout).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Dataset {
+    /// NYUv2 (indoor, 60x36x60 output at 1:4).
+    #[serde(rename = "NYU")]
+    Nyu,
+    /// SemanticKITTI (outdoor, 256x256x32 output at 1:1).
+    #[serde(rename = "kitti")]
+    Kitti,
+}
+
+impl Dataset {
+    /// The reference's name (`"NYU"`, `"kitti"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Dataset::Nyu => "NYU",
+            Dataset::Kitti => "kitti",
+        }
+    }
+
+    /// FLoSP's voxel layout for this dataset.
+    pub fn layout(self) -> Layout {
+        match self {
+            Dataset::Nyu => Layout::Nyu,
+            Dataset::Kitti => Layout::Kitti,
+        }
+    }
+}
+
+impl std::str::FromStr for Dataset {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "nyu" | "nyuv2" => Ok(Dataset::Nyu),
+            "kitti" | "semantic_kitti" | "semantickitti" | "kitti360" | "kitti-360" => {
+                Ok(Dataset::Kitti)
+            }
+            _ => Err(Error::Config(format!(
+                "unknown dataset {s:?} (NYU or kitti)"
+            ))),
+        }
+    }
+}
+
+/// MonoScene's configuration; start from [`Config::nyu`] or [`Config::kitti`] and override
+/// any field.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    /// Dataset (3D UNet and voxel layout).
+    pub dataset: Dataset,
+    /// The EfficientNet of the 2D UNet (the reference uses B7).
+    pub backbone: Backbone,
+    /// Channels of the 2D outputs and of the 3D features at the projection scale.
+    pub feature: usize,
+    /// 3D scale of the projection (1 for NYUv2's 1:4 grid, 2 for SemanticKITTI's 1:2).
+    pub project_scale: usize,
+    /// Output scene size (X, Y, Z).
+    pub full_scene_size: [usize; 3],
+    /// Number of semantic classes (empty included).
+    pub n_classes: usize,
+    /// 2D scales whose features FLoSP projects and sums (subset of 1, 2, 4, 8).
+    pub project_res: Vec<usize>,
+    /// Number of CRP relation maps.
+    pub n_relations: usize,
+    /// Whether the 3D context relation prior is used.
+    pub context_prior: bool,
+    /// Drop-connect rate of the backbone (training only; the reference uses 0).
+    #[serde(default)]
+    pub drop_connect_rate: f64,
+}
+
+impl Config {
+    /// The official NYUv2 model: B7, feature 200, projection scale 1, 60x36x60, 12 classes,
+    /// scales 1, 2, 4, 8, 4 relations, CRP on.
+    pub fn nyu() -> Self {
+        Self {
+            dataset: Dataset::Nyu,
+            backbone: Backbone::B7,
+            feature: 200,
+            project_scale: 1,
+            full_scene_size: [60, 36, 60],
+            n_classes: 12,
+            project_res: vec![1, 2, 4, 8],
+            n_relations: 4,
+            context_prior: true,
+            drop_connect_rate: 0.0,
+        }
+    }
+
+    /// The official SemanticKITTI model: B7, feature 64, projection scale 2, 256x256x32,
+    /// 20 classes, scales 1, 2, 4, 8, 4 relations, CRP on.
+    pub fn kitti() -> Self {
+        Self {
+            dataset: Dataset::Kitti,
+            backbone: Backbone::B7,
+            feature: 64,
+            project_scale: 2,
+            full_scene_size: [256, 256, 32],
+            n_classes: 20,
+            project_res: vec![1, 2, 4, 8],
+            n_relations: 4,
+            context_prior: true,
+            drop_connect_rate: 0.0,
+        }
+    }
+
+    /// The preset of `dataset`.
+    pub fn preset(dataset: Dataset) -> Self {
+        match dataset {
+            Dataset::Nyu => Self::nyu(),
+            Dataset::Kitti => Self::kitti(),
+        }
+    }
+
+    /// The size (X, Y, Z) of the projected grid the 3D UNet takes.
+    pub fn projected_grid(&self) -> [usize; 3] {
+        self.full_scene_size.map(|s| s / self.project_scale.max(1))
+    }
+
+    /// The number of projected voxels (length of `projected_pix` and `fov_mask`).
+    pub fn n_voxels(&self) -> usize {
+        self.projected_grid().iter().product()
+    }
+
+    /// Checks that the network can be built and run with this configuration.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        if self.project_res.is_empty() {
+            return bad("project_res is empty".into());
+        }
+        if let Some(s) = self.project_res.iter().find(|s| ![1, 2, 4, 8].contains(*s)) {
+            return bad(format!(
+                "project_res holds {s}; the 2D scales are 1, 2, 4 and 8"
+            ));
+        }
+        if self.n_classes == 0 {
+            return bad("n_classes is 0".into());
+        }
+        if self.context_prior && self.n_relations == 0 {
+            return bad("the context prior needs n_relations >= 1".into());
+        }
+        if self.project_scale == 0 {
+            return bad("project_scale is 0".into());
+        }
+        // The DDR bottlenecks squeeze to feature / 4 channels and expand back.
+        if self.feature < 4 || !self.feature.is_multiple_of(4) {
+            return bad(format!(
+                "feature {} must be a positive multiple of 4 (the 3D bottlenecks use feature / 4)",
+                self.feature
+            ));
+        }
+        let grid = self.projected_grid();
+        if grid.iter().any(|&g| g == 0 || g % 4 != 0) {
+            return bad(format!(
+                "the projected grid {grid:?} (scene {:?} / {}) must be divisible by 4 on every axis",
+                self.full_scene_size, self.project_scale
+            ));
+        }
+        if self.dataset == Dataset::Kitti
+            && self
+                .full_scene_size
+                .iter()
+                .any(|&s| s % self.project_scale != 0)
+        {
+            return bad(format!(
+                "the scene {:?} is not divisible by project_scale {}",
+                self.full_scene_size, self.project_scale
+            ));
+        }
+        if self.context_prior && grid.iter().any(|&g| g / 4 < 2) {
+            return bad(format!(
+                "the CRP needs a 1:16 grid of at least 2 per axis, got {grid:?}"
+            ));
+        }
+        if !(0.0..1.0).contains(&self.drop_connect_rate) {
+            return bad(format!(
+                "drop_connect_rate {} is not in [0, 1)",
+                self.drop_connect_rate
+            ));
+        }
+        Ok(())
+    }
+
+    /// The configuration a checkpoint's hyper-parameters describe: the dataset's preset with
+    /// every field the hyper-parameters set. The backbone is not among them (the reference
+    /// always uses B7); pass the state dict's `shapes` to detect it.
+    pub fn from_hyper_parameters(hp: &HyperParameters, shapes: Option<&ShapeMap>) -> Result<Self> {
+        let dataset: Dataset = match &hp.dataset {
+            Some(d) => d.parse()?,
+            None => match shapes.and_then(|s| Self::infer_dataset(s, "net_3d_decoder.")) {
+                Some(d) => d,
+                None => return Err(Error::Config("hyper-parameters name no dataset".into())),
+            },
+        };
+        let mut cfg = Self::preset(dataset);
+        if let Some(v) = hp.n_classes {
+            cfg.n_classes = v;
+        }
+        if let Some(v) = hp.feature {
+            cfg.feature = v;
+        }
+        if let Some(v) = hp.project_scale {
+            cfg.project_scale = v;
+        }
+        if let Some(v) = hp.full_scene_size {
+            cfg.full_scene_size = v;
+        }
+        if let Some(v) = &hp.project_res {
+            cfg.project_res = v.clone();
+        }
+        if let Some(v) = hp.n_relations {
+            cfg.n_relations = v;
+        }
+        if let Some(v) = hp.context_prior {
+            cfg.context_prior = v;
+        }
+        if let Some(b) = shapes.and_then(|s| infer_backbone(s, "net_rgb.encoder.original_model.")) {
+            cfg.backbone = b;
+        }
+        Ok(cfg)
+    }
+
+    fn infer_dataset(shapes: &ShapeMap, prefix: &str) -> Option<Dataset> {
+        if shapes.contains_key(&format!("{prefix}ssc_head_1_4.conv_classes.weight")) {
+            Some(Dataset::Nyu)
+        } else if shapes.contains_key(&format!("{prefix}ssc_head.conv_classes.weight")) {
+            Some(Dataset::Kitti)
+        } else {
+            None
+        }
+    }
+
+    /// The configuration a MonoScene state dict (official key names) implies: dataset,
+    /// backbone, feature, classes, CRP and relations from the shapes; scene size, projection
+    /// scale and 2D scales from the dataset's preset.
+    pub fn infer_from_shapes(shapes: &ShapeMap) -> Result<Self> {
+        let p = "net_3d_decoder.";
+        let dataset = Self::infer_dataset(shapes, p).ok_or_else(|| {
+            Error::Config(
+                "the weights hold no MonoScene 3D decoder (no net_3d_decoder.ssc_head*.conv_classes.weight)"
+                    .into(),
+            )
+        })?;
+        let mut cfg = Self::preset(dataset);
+        let (head, first) = match dataset {
+            Dataset::Nyu => ("ssc_head_1_4", "process_1_4"),
+            Dataset::Kitti => ("ssc_head", "process_l1"),
+        };
+        if let Some(s) = shapes.get(&format!("{p}{head}.conv_classes.weight")) {
+            cfg.n_classes = s[0];
+        }
+        if let Some(s) = shapes.get(&format!("{p}{first}.0.main.0.conv1.weight")) {
+            cfg.feature = s[1];
+        }
+        let rel = |r: usize| format!("{p}CP_mega_voxels.context_prior_logits.{r}.0.weight");
+        cfg.context_prior = shapes.contains_key(&rel(0));
+        if cfg.context_prior {
+            cfg.n_relations = (0..).take_while(|&r| shapes.contains_key(&rel(r))).count();
+        }
+        if let Some(b) = infer_backbone(shapes, "net_rgb.encoder.original_model.") {
+            cfg.backbone = b;
+        }
+        Ok(cfg)
+    }
+}
+
+/// The EfficientNet variant whose stem width and stage depths match the keys under `prefix`.
+pub fn infer_backbone(shapes: &ShapeMap, prefix: &str) -> Option<Backbone> {
+    let stem = shapes.get(&format!("{prefix}conv_stem.weight"))?;
+    Backbone::ALL.into_iter().find(|&b| {
+        let cfg = EfficientNetConfig::from_backbone(b);
+        let dw = |s: usize, i: usize| format!("{prefix}blocks.{s}.{i}.conv_dw.weight");
+        stem[0] == cfg.stem_chs()
+            && cfg.stages().iter().enumerate().all(|(s, st)| {
+                shapes.contains_key(&dw(s, st.repeats - 1))
+                    && !shapes.contains_key(&dw(s, st.repeats))
+            })
+    })
+}
+
+/// The network's outputs.
+#[derive(Clone, Debug)]
+pub struct Output {
+    /// Semantic scene completion logits (N, classes, X, Y, Z).
+    pub ssc_logit: Tensor,
+    /// CRP relation logits (N, relations, supervoxels, voxels), when the CRP is on.
+    pub p_logits: Option<Tensor>,
+}
+
+impl Output {
+    /// The predicted class of each voxel (N, X, Y, Z), as u32.
+    pub fn labels(&self) -> candle_core::Result<Tensor> {
+        self.ssc_logit.argmax(1)
+    }
+}
+
+/// The MonoScene network (`net_rgb` and `net_3d_decoder`, the reference's key prefixes).
+#[derive(Clone, Debug)]
+pub struct MonoScene {
+    config: Config,
+    net_rgb: UNet2d,
+    net_3d_decoder: UNet3d,
+    flosp: FLoSP,
+}
+
+impl MonoScene {
+    /// Builds the network with the weights of `vb` (keys `net_rgb....`, `net_3d_decoder....`).
+    pub fn new(cfg: &Config, vb: VarBuilder) -> candle_core::Result<Self> {
+        cfg.validate().map_err(candle_core::Error::wrap)?;
+        let mut enc = EfficientNetConfig::from_backbone(cfg.backbone);
+        enc.drop_connect_rate = cfg.drop_connect_rate;
+        let net_rgb = UNet2d::new(&enc, cfg.feature, vb.pp("net_rgb"))?;
+        let vb3 = vb.pp("net_3d_decoder");
+        let net_3d_decoder = match cfg.dataset {
+            Dataset::Nyu => UNet3d::Nyu(UNet3dNyu::new(
+                cfg.n_classes,
+                cfg.feature,
+                cfg.full_scene_size,
+                cfg.n_relations,
+                cfg.context_prior,
+                vb3,
+            )?),
+            Dataset::Kitti => UNet3d::Kitti(UNet3dKitti::new(
+                cfg.n_classes,
+                cfg.feature,
+                cfg.full_scene_size,
+                cfg.project_scale,
+                cfg.n_relations,
+                cfg.context_prior,
+                vb3,
+            )?),
+        };
+        Ok(Self {
+            config: cfg.clone(),
+            net_rgb,
+            net_3d_decoder,
+            flosp: FLoSP::new(cfg.full_scene_size, cfg.project_scale, cfg.dataset.layout()),
+        })
+    }
+
+    /// Loads a `.safetensors` file or a Lightning `.ckpt` (official key names) onto `device`.
+    /// The configuration comes from the file's metadata (converted files), its
+    /// hyper-parameters (checkpoints) or, failing both, its key shapes and the dataset's
+    /// preset. Every key and shape is checked first; all differences are reported at once.
+    pub fn load(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
+        let file = WeightFile::open(path)?;
+        let cfg = Self::config_of(&file)?;
+        Self::load_with_config(file, &cfg, device)
+    }
+
+    /// The configuration [`MonoScene::load`] would use for `file`.
+    pub fn config_of(file: &WeightFile) -> Result<Config> {
+        if let Some(cfg) = file.stored_config()? {
+            return Ok(cfg);
+        }
+        let shapes = file.shapes();
+        match file.hyper_parameters()? {
+            Some(hp) => Config::from_hyper_parameters(&hp, Some(&shapes)),
+            None => Config::infer_from_shapes(&shapes),
+        }
+    }
+
+    /// Loads `file` with an explicit configuration.
+    pub fn load_with_config(file: WeightFile, cfg: &Config, device: &Device) -> Result<Self> {
+        cfg.validate()?;
+        file.load_checked(DType::F32, device, |vb| MonoScene::new(cfg, vb))
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The 2D UNet.
+    pub fn net_rgb(&self) -> &UNet2d {
+        &self.net_rgb
+    }
+
+    /// The 3D UNet.
+    pub fn net_3d_decoder(&self) -> &UNet3d {
+        &self.net_3d_decoder
+    }
+
+    /// Runs the network: `img` (N, 3, H, W) normalised, `projected_pix` (N, V, 2) the pixel
+    /// (x, y) of each voxel of the projection grid at `project_scale` in the dataset's voxel
+    /// order (any integer or float dtype), `fov_mask` (N, V) non-zero for voxels in view.
+    /// (For N = 1 the batch axis of `projected_pix` and `fov_mask` may be omitted.) `train`
+    /// selects training mode (BatchNorm batch statistics and running-stat updates); eval mode
+    /// is also "no grad": no gradient flows through its BatchNorms (see
+    /// [`crate::layers::Norm`]), so its activations are freed as it goes even with variable
+    /// weights.
+    pub fn forward_t(
+        &self,
+        img: &Tensor,
+        projected_pix: &Tensor,
+        fov_mask: &Tensor,
+        train: bool,
+    ) -> candle_core::Result<Output> {
+        let x_rgb = self.forward_2d_t(img, train)?;
+        self.forward_3d_t(&x_rgb, projected_pix, fov_mask, train)
+    }
+
+    /// The 2D half: the 2D UNet's features at 1:1 .. 1:16 for `img` (N, 3, H, W).
+    pub fn forward_2d_t(&self, img: &Tensor, train: bool) -> candle_core::Result<Features2d> {
+        let (_, c, _, _) = img
+            .dims4()
+            .map_err(|_| input_err(format!("img must be (N, 3, H, W), got {:?}", img.dims())))?;
+        if c != 3 {
+            return Err(input_err(format!(
+                "img must have 3 channels, got {:?}",
+                img.dims()
+            )));
+        }
+        self.net_rgb.forward_t(img, train)
+    }
+
+    /// The 3D half: FLoSP of the 2D features `x_rgb` (summed over `project_res`) and the 3D
+    /// UNet. Arguments as [`MonoScene::forward_t`].
+    pub fn forward_3d_t(
+        &self,
+        x_rgb: &Features2d,
+        projected_pix: &Tensor,
+        fov_mask: &Tensor,
+        train: bool,
+    ) -> candle_core::Result<Output> {
+        let bs = x_rgb.x_1_1.dim(0)?;
+        let v = self.config.n_voxels();
+        let pix = match projected_pix.rank() {
+            2 if bs == 1 => projected_pix.unsqueeze(0)?,
+            _ => projected_pix.clone(),
+        };
+        let mask = match fov_mask.rank() {
+            1 if bs == 1 => fov_mask.unsqueeze(0)?,
+            _ => fov_mask.clone(),
+        };
+        if pix.dims() != [bs, v, 2] {
+            return Err(input_err(format!(
+                "projected_pix must be ({bs}, {v}, 2) for the {:?} grid, got {:?}",
+                self.config.projected_grid(),
+                projected_pix.dims()
+            )));
+        }
+        if mask.dims() != [bs, v] {
+            return Err(input_err(format!(
+                "fov_mask must be ({bs}, {v}), got {:?}",
+                fov_mask.dims()
+            )));
+        }
+        let mut x3ds = Vec::with_capacity(bs);
+        for i in 0..bs {
+            let (pix_i, mask_i) = (pix.get(i)?, mask.get(i)?);
+            let mut x3d: Option<Tensor> = None;
+            for &s in &self.config.project_res {
+                let feat = x_rgb
+                    .scale(s)
+                    .ok_or_else(|| input_err(format!("no 2D output at scale 1:{s}")))?
+                    .get(i)?;
+                let p = self.flosp.forward_at_scale(&feat, &pix_i, &mask_i, s)?;
+                x3d = Some(match x3d {
+                    None => p,
+                    Some(acc) => (acc + p)?,
+                });
+            }
+            x3ds.push(x3d.ok_or_else(|| input_err("project_res is empty"))?);
+        }
+        let x3d = Tensor::stack(&x3ds, 0)?;
+        self.net_3d_decoder.forward_t(&x3d, train)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_describe_the_official_models() {
+        let nyu = Config::nyu();
+        nyu.validate().unwrap();
+        assert_eq!(nyu.projected_grid(), [60, 36, 60]);
+        assert_eq!(nyu.n_voxels(), 129_600);
+        let kitti = Config::kitti();
+        kitti.validate().unwrap();
+        assert_eq!(kitti.projected_grid(), [128, 128, 16]);
+        assert_eq!(kitti.n_voxels(), 262_144);
+    }
+
+    #[test]
+    fn invalid_configs_are_rejected_with_a_reason() {
+        let bad = |c: Config, what: &str| {
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(what), "{e}");
+        };
+        bad(
+            Config {
+                project_res: vec![],
+                ..Config::nyu()
+            },
+            "project_res",
+        );
+        bad(
+            Config {
+                project_res: vec![1, 3],
+                ..Config::nyu()
+            },
+            "3",
+        );
+        bad(
+            Config {
+                feature: 6,
+                ..Config::nyu()
+            },
+            "feature",
+        );
+        bad(
+            Config {
+                feature: 10,
+                ..Config::kitti()
+            },
+            "feature",
+        );
+        Config {
+            feature: 12,
+            ..Config::kitti()
+        }
+        .validate()
+        .unwrap();
+        bad(
+            Config {
+                full_scene_size: [60, 34, 60],
+                ..Config::nyu()
+            },
+            "divisible",
+        );
+        bad(
+            Config {
+                project_scale: 0,
+                ..Config::kitti()
+            },
+            "project_scale",
+        );
+        bad(
+            Config {
+                n_relations: 0,
+                ..Config::nyu()
+            },
+            "n_relations",
+        );
+        bad(
+            Config {
+                full_scene_size: [4, 4, 4],
+                ..Config::nyu()
+            },
+            "CRP",
+        );
+        // Without the CRP the 1:16 grid may be a single voxel.
+        Config {
+            full_scene_size: [4, 4, 4],
+            context_prior: false,
+            ..Config::nyu()
+        }
+        .validate()
+        .unwrap();
+    }
+
+    #[test]
+    fn config_round_trips_through_json_with_reference_names() {
+        let j = serde_json::to_string(&Config::kitti()).unwrap();
+        assert!(j.contains("\"kitti\"") && j.contains("\"B7\""), "{j}");
+        let back: Config = serde_json::from_str(&j).unwrap();
+        assert_eq!(back, Config::kitti());
+        assert_eq!("NYU".parse::<Dataset>().unwrap(), Dataset::Nyu);
+        assert_eq!("semantic_kitti".parse::<Dataset>().unwrap(), Dataset::Kitti);
+        assert!("scannet".parse::<Dataset>().is_err());
+    }
+
+    #[test]
+    fn hyper_parameters_override_the_preset() {
+        let hp = HyperParameters {
+            dataset: Some("kitti".into()),
+            feature: Some(32),
+            project_res: Some(vec![1, 2]),
+            context_prior: Some(false),
+            ..Default::default()
+        };
+        let cfg = Config::from_hyper_parameters(&hp, None).unwrap();
+        assert_eq!(
+            cfg,
+            Config {
+                feature: 32,
+                project_res: vec![1, 2],
+                context_prior: false,
+                ..Config::kitti()
+            }
+        );
+        assert!(Config::from_hyper_parameters(&HyperParameters::default(), None).is_err());
+    }
+}

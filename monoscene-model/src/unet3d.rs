@@ -1,0 +1,204 @@
+//! The 3D UNets that turn the projected features into semantic scene completion logits:
+//! NYUv2's (1:4 in, down to 1:16, CRP, back up to 1:4 = 60x36x60) and SemanticKITTI's (1:2 in,
+//! down to 1:8, CRP, up to 1:2, then one more upsample to 1:1 = 256x256x32).
+
+use crate::aspp::SegmentationHead;
+use crate::crp::CpMegaVoxels;
+use crate::ddr::{Downsample, Process, Upsample};
+use crate::monoscene::Output;
+use candle_core::{Result, Tensor};
+use candle_nn::{ModuleT, VarBuilder};
+
+/// BatchNorm momentum of the 3D UNets (the reference's `bn_momentum=0.1`).
+const BN_MOMENTUM: f64 = 0.1;
+
+/// `Sequential(Process(f, [1, 2, 3]), Downsample(f))` (keys `0.main...`, `1.main...`).
+#[derive(Clone, Debug)]
+struct ProcessDown {
+    process: Process,
+    down: Downsample,
+}
+
+impl ProcessDown {
+    fn new(feature: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            process: Process::new(feature, &[1, 2, 3], BN_MOMENTUM, vb.pp("0"))?,
+            down: Downsample::new(feature, BN_MOMENTUM, vb.pp("1"))?,
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.down
+            .forward_t(&self.process.forward_t(x, train)?, train)
+    }
+}
+
+fn crp_forward(
+    crp: &Option<CpMegaVoxels>,
+    x: Tensor,
+    train: bool,
+) -> Result<(Tensor, Option<Tensor>)> {
+    match crp {
+        Some(crp) => {
+            let out = crp.forward_t(&x, train)?;
+            Ok((out.x, Some(out.p_logits)))
+        }
+        None => Ok((x, None)),
+    }
+}
+
+/// The NYUv2 3D UNet (`unet3d_nyu.UNet3D`).
+#[derive(Clone, Debug)]
+pub struct UNet3dNyu {
+    process_1_4: ProcessDown,
+    process_1_8: ProcessDown,
+    up_1_16_1_8: Upsample,
+    up_1_8_1_4: Upsample,
+    ssc_head_1_4: SegmentationHead,
+    cp_mega_voxels: Option<CpMegaVoxels>,
+}
+
+impl UNet3dNyu {
+    /// Builds the UNet for inputs (N, `feature`, `full_scene_size`) (the 1:4 grid) with
+    /// `n_relations` CRP relations (CRP off when `context_prior` is false).
+    pub fn new(
+        n_classes: usize,
+        feature: usize,
+        full_scene_size: [usize; 3],
+        n_relations: usize,
+        context_prior: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let (f4, f8, f16) = (feature, 2 * feature, 4 * feature);
+        let cp_mega_voxels = if context_prior {
+            let size_1_16 = full_scene_size.map(|s| s.div_ceil(4));
+            Some(CpMegaVoxels::new(
+                f16,
+                size_1_16,
+                n_relations,
+                BN_MOMENTUM,
+                vb.pp("CP_mega_voxels"),
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            process_1_4: ProcessDown::new(f4, vb.pp("process_1_4"))?,
+            process_1_8: ProcessDown::new(f8, vb.pp("process_1_8"))?,
+            up_1_16_1_8: Upsample::new(f16, f8, BN_MOMENTUM, vb.pp("up_1_16_1_8"))?,
+            up_1_8_1_4: Upsample::new(f8, f4, BN_MOMENTUM, vb.pp("up_1_8_1_4"))?,
+            ssc_head_1_4: SegmentationHead::new(
+                f4,
+                f4,
+                n_classes,
+                &[1, 2, 3],
+                vb.pp("ssc_head_1_4"),
+            )?,
+            cp_mega_voxels,
+        })
+    }
+
+    /// Runs the UNet on the projected features `x3d` (N, feature, X, Y, Z).
+    pub fn forward_t(&self, x3d: &Tensor, train: bool) -> Result<Output> {
+        let x3d_1_8 = self.process_1_4.forward_t(x3d, train)?;
+        let x3d_1_16 = self.process_1_8.forward_t(&x3d_1_8, train)?;
+        let (x3d_1_16, p_logits) = crp_forward(&self.cp_mega_voxels, x3d_1_16, train)?;
+        let up_1_8 = (self.up_1_16_1_8.forward_t(&x3d_1_16, train)? + x3d_1_8)?;
+        let up_1_4 = (self.up_1_8_1_4.forward_t(&up_1_8, train)? + x3d)?;
+        Ok(Output {
+            ssc_logit: self.ssc_head_1_4.forward_t(&up_1_4, train)?,
+            p_logits,
+        })
+    }
+}
+
+/// The SemanticKITTI 3D UNet (`unet3d_kitti.UNet3D`).
+#[derive(Clone, Debug)]
+pub struct UNet3dKitti {
+    process_l1: ProcessDown,
+    process_l2: ProcessDown,
+    up_13_l2: Upsample,
+    up_12_l1: Upsample,
+    up_l1_lfull: Upsample,
+    ssc_head: SegmentationHead,
+    cp_mega_voxels: Option<CpMegaVoxels>,
+}
+
+impl UNet3dKitti {
+    /// Builds the UNet for inputs (N, `feature`, `full_scene_size / project_scale`). The
+    /// reference always uses 4 relations here; `n_relations` allows others.
+    pub fn new(
+        n_classes: usize,
+        feature: usize,
+        full_scene_size: [usize; 3],
+        project_scale: usize,
+        n_relations: usize,
+        context_prior: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if project_scale == 0 {
+            candle_core::bail!("unet3d: project scale must be positive")
+        }
+        let size_l1 = full_scene_size.map(|s| s / project_scale);
+        let size_l3 = size_l1.map(|s| s / 2 / 2);
+        let cp_mega_voxels = if context_prior {
+            Some(CpMegaVoxels::new(
+                4 * feature,
+                size_l3,
+                n_relations,
+                BN_MOMENTUM,
+                vb.pp("CP_mega_voxels"),
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            process_l1: ProcessDown::new(feature, vb.pp("process_l1"))?,
+            process_l2: ProcessDown::new(2 * feature, vb.pp("process_l2"))?,
+            up_13_l2: Upsample::new(4 * feature, 2 * feature, BN_MOMENTUM, vb.pp("up_13_l2"))?,
+            up_12_l1: Upsample::new(2 * feature, feature, BN_MOMENTUM, vb.pp("up_12_l1"))?,
+            up_l1_lfull: Upsample::new(feature, feature / 2, BN_MOMENTUM, vb.pp("up_l1_lfull"))?,
+            ssc_head: SegmentationHead::new(
+                feature / 2,
+                feature / 2,
+                n_classes,
+                &[1, 2, 3],
+                vb.pp("ssc_head"),
+            )?,
+            cp_mega_voxels,
+        })
+    }
+
+    /// Runs the UNet on the projected features `x3d` (N, feature, X, Y, Z).
+    pub fn forward_t(&self, x3d: &Tensor, train: bool) -> Result<Output> {
+        let x3d_l2 = self.process_l1.forward_t(x3d, train)?;
+        let x3d_l3 = self.process_l2.forward_t(&x3d_l2, train)?;
+        let (x3d_l3, p_logits) = crp_forward(&self.cp_mega_voxels, x3d_l3, train)?;
+        let up_l2 = (self.up_13_l2.forward_t(&x3d_l3, train)? + x3d_l2)?;
+        let up_l1 = (self.up_12_l1.forward_t(&up_l2, train)? + x3d)?;
+        let up_full = self.up_l1_lfull.forward_t(&up_l1, train)?;
+        Ok(Output {
+            ssc_logit: self.ssc_head.forward_t(&up_full, train)?,
+            p_logits,
+        })
+    }
+}
+
+/// Either 3D UNet.
+#[derive(Clone, Debug)]
+pub enum UNet3d {
+    /// NYUv2's.
+    Nyu(UNet3dNyu),
+    /// SemanticKITTI's.
+    Kitti(UNet3dKitti),
+}
+
+impl UNet3d {
+    /// Runs the UNet on `x3d` (N, feature, X, Y, Z).
+    pub fn forward_t(&self, x3d: &Tensor, train: bool) -> Result<Output> {
+        match self {
+            UNet3d::Nyu(u) => u.forward_t(x3d, train),
+            UNet3d::Kitti(u) => u.forward_t(x3d, train),
+        }
+    }
+}

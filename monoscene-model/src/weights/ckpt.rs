@@ -1,0 +1,322 @@
+//! PyTorch (Lightning) checkpoints: torch's zip format (`<name>/data.pkl` plus one stored
+//! entry per storage, `<name>/data/<key>`), memory-mapped. The pickle is read with
+//! [`super::pickle`]; the `state_dict` (either the top-level object or its `state_dict`
+//! entry) gives the tensors, `hyper_parameters` (Lightning's `AttributeDict`) the model
+//! settings.
+
+use super::pickle::{unpickle, TensorRef, Value};
+use super::ShapeMap;
+use crate::error::{Error, Result};
+use candle_core::{DType, Device, Shape, Tensor};
+use memmap2::Mmap;
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+/// A memory-mapped torch zip checkpoint.
+pub struct Checkpoint {
+    path: PathBuf,
+    mmap: Mmap,
+    /// Storage key -> (byte offset in the file, byte length).
+    storages: HashMap<String, (usize, usize)>,
+    tensors: Vec<(String, TensorRef)>,
+    index: HashMap<String, usize>,
+    root: Value,
+}
+
+impl std::fmt::Debug for Checkpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Checkpoint")
+            .field("path", &self.path)
+            .field("tensors", &self.tensors.len())
+            .finish()
+    }
+}
+
+/// Whether the file starts like a zip archive (torch >= 1.6 checkpoints do).
+pub fn is_zip(path: &Path) -> Result<bool> {
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut magic = [0u8; 4];
+    match f.read_exact(&mut magic) {
+        Ok(()) => Ok(&magic == b"PK\x03\x04"),
+        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => Ok(false),
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
+impl Checkpoint {
+    /// Opens `path` and reads its pickle (tensor data stays in the memory map).
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref().to_path_buf();
+        let file = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
+        // SAFETY: the map is read-only; like every memory-mapped reader we rely on the file
+        // not being truncated while it is open.
+        let mmap = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(&path, e))?;
+        if !mmap.starts_with(b"PK\x03\x04") {
+            return Err(Error::format(
+                &path,
+                "not a torch zip checkpoint (no zip header; checkpoints of torch < 1.6 must be \
+                 re-saved with a newer torch)",
+            ));
+        }
+        let fmt = |m: String| Error::format(&path, m);
+        let mut archive = zip::ZipArchive::new(std::io::Cursor::new(&mmap[..]))
+            .map_err(|e| fmt(format!("bad zip archive: {e}")))?;
+        let mut pkl_name: Option<String> = None;
+        let mut entries: HashMap<String, (usize, usize)> = HashMap::new();
+        for i in 0..archive.len() {
+            let entry = archive
+                .by_index(i)
+                .map_err(|e| fmt(format!("bad zip entry {i}: {e}")))?;
+            let name = entry
+                .name()
+                .map_err(|e| fmt(format!("bad zip entry name: {e}")))?;
+            let name = name.into_owned();
+            if name.ends_with("data.pkl") && !name.contains("/data/") {
+                pkl_name = Some(name.clone());
+            }
+            if entry.compression() != zip::CompressionMethod::Stored {
+                // torch stores every entry uncompressed; compressed ones cannot be mapped.
+                if name.contains("/data/") {
+                    return Err(fmt(format!(
+                        "entry {name} is compressed (torch writes them stored)"
+                    )));
+                }
+                continue;
+            }
+            let start = entry
+                .data_start()
+                .ok_or_else(|| fmt(format!("entry {name} has no data offset")))?;
+            entries.insert(name, (start as usize, entry.size() as usize));
+        }
+        drop(archive);
+        let pkl_name = pkl_name.ok_or_else(|| fmt("no data.pkl in the archive".into()))?;
+        let prefix = pkl_name.trim_end_matches("data.pkl").to_string();
+        let &(pkl_start, pkl_len) = entries
+            .get(&pkl_name)
+            .ok_or_else(|| fmt(format!("{pkl_name} is compressed")))?;
+        let pkl = mmap
+            .get(pkl_start..pkl_start + pkl_len)
+            .ok_or_else(|| fmt(format!("{pkl_name} lies outside the file")))?;
+        let root = unpickle(pkl).map_err(|e| fmt(format!("{pkl_name}: {e}")))?;
+        let storages: HashMap<String, (usize, usize)> = entries
+            .iter()
+            .filter_map(|(name, &loc)| {
+                name.strip_prefix(&prefix)
+                    .and_then(|n| n.strip_prefix("data/"))
+                    .map(|k| (k.to_string(), loc))
+            })
+            .collect();
+        let state_dict = match root.get("state_dict") {
+            Some(sd) => sd,
+            None => &root,
+        };
+        let items = state_dict
+            .items()
+            .ok_or_else(|| fmt("the checkpoint holds no state dict".into()))?;
+        let mut tensors = Vec::new();
+        for (k, v) in items {
+            if let (Value::Str(k), Value::Tensor(t)) = (k, v) {
+                tensors.push((k.clone(), t.clone()));
+            }
+        }
+        if tensors.is_empty() {
+            return Err(fmt("the state dict holds no tensors".into()));
+        }
+        let index = tensors
+            .iter()
+            .enumerate()
+            .map(|(i, (k, _))| (k.clone(), i))
+            .collect();
+        let ckpt = Self {
+            path,
+            mmap,
+            storages,
+            tensors,
+            index,
+            root,
+        };
+        // Check every tensor's extent now, so later reads cannot fail on the layout.
+        for (k, t) in &ckpt.tensors {
+            ckpt.byte_range(k, t)?;
+        }
+        Ok(ckpt)
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The whole unpickled object (tensors as [`Value::Tensor`]).
+    pub fn root(&self) -> &Value {
+        &self.root
+    }
+
+    /// Lightning's `hyper_parameters`, if present.
+    pub fn hyper_parameters(&self) -> Option<&Value> {
+        self.root.get("hyper_parameters")
+    }
+
+    /// The state dict's keys and shapes.
+    pub fn shapes(&self) -> ShapeMap {
+        self.tensors
+            .iter()
+            .map(|(k, t)| (k.clone(), t.shape.clone()))
+            .collect()
+    }
+
+    /// The state dict's keys, in file order.
+    pub fn keys(&self) -> impl Iterator<Item = &str> {
+        self.tensors.iter().map(|(k, _)| k.as_str())
+    }
+
+    /// (first byte, byte length of the span covering every element) of tensor `key`.
+    fn byte_range(&self, key: &str, t: &TensorRef) -> Result<(usize, usize)> {
+        let &(start, len) = self.storages.get(&t.storage).ok_or_else(|| {
+            Error::format(
+                &self.path,
+                format!(
+                    "tensor {key}: storage data/{} missing from the archive",
+                    t.storage
+                ),
+            )
+        })?;
+        if t.stride.len() != t.shape.len() {
+            return Err(Error::format(
+                &self.path,
+                format!(
+                    "tensor {key}: shape {:?} and stride {:?} differ in rank",
+                    t.shape, t.stride
+                ),
+            ));
+        }
+        let es = t.dtype.size_in_bytes();
+        let numel: usize = t.shape.iter().product();
+        let span = if numel == 0 {
+            0
+        } else {
+            1 + t
+                .shape
+                .iter()
+                .zip(&t.stride)
+                .map(|(d, s)| (d - 1) * s)
+                .sum::<usize>()
+        };
+        if (t.offset + span) * es > len {
+            return Err(Error::format(
+                &self.path,
+                format!(
+                    "tensor {key}: {} elements at offset {} exceed its storage of {} bytes",
+                    span, t.offset, len
+                ),
+            ));
+        }
+        Ok((start + t.offset * es, span * es))
+    }
+
+    /// The raw bytes of tensor `key` (row-major, copied only when the tensor is strided),
+    /// its dtype and shape.
+    pub fn tensor_bytes(
+        &self,
+        key: &str,
+    ) -> Result<(std::borrow::Cow<'_, [u8]>, DType, Vec<usize>)> {
+        let t = self.tensor_ref(key)?;
+        let (start, span) = self.byte_range(key, t)?;
+        let bytes = &self.mmap[start..start + span];
+        let es = t.dtype.size_in_bytes();
+        let contiguous = {
+            let mut expect = 1;
+            let mut ok = true;
+            for (d, s) in t.shape.iter().zip(&t.stride).rev() {
+                if *d != 1 && *s != expect {
+                    ok = false;
+                }
+                expect *= d;
+            }
+            ok
+        };
+        if contiguous {
+            let numel: usize = t.shape.iter().product();
+            return Ok((bytes[..numel * es].into(), t.dtype, t.shape.clone()));
+        }
+        // Gather a strided tensor element by element.
+        let numel: usize = t.shape.iter().product();
+        let mut out = Vec::with_capacity(numel * es);
+        let mut idx = vec![0usize; t.shape.len()];
+        for _ in 0..numel {
+            let off: usize = idx.iter().zip(&t.stride).map(|(i, s)| i * s).sum();
+            out.extend_from_slice(&bytes[off * es..(off + 1) * es]);
+            for d in (0..idx.len()).rev() {
+                idx[d] += 1;
+                if idx[d] < t.shape[d] {
+                    break;
+                }
+                idx[d] = 0;
+            }
+        }
+        Ok((out.into(), t.dtype, t.shape.clone()))
+    }
+
+    fn tensor_ref(&self, key: &str) -> Result<&TensorRef> {
+        self.index
+            .get(key)
+            .map(|&i| &self.tensors[i].1)
+            .ok_or_else(|| Error::format(&self.path, format!("no tensor {key} in the state dict")))
+    }
+
+    /// Loads tensor `key` onto `device` (one copy out of the memory map).
+    pub fn tensor(&self, key: &str, device: &Device) -> Result<Tensor> {
+        let (bytes, dtype, shape) = self.tensor_bytes(key)?;
+        Ok(Tensor::from_raw_buffer(&bytes, dtype, &shape, device)?)
+    }
+
+    /// Loads a tensor that is not part of the state dict (e.g. `class_weights` of the
+    /// hyper-parameters).
+    pub fn load_ref(&self, t: &TensorRef, device: &Device) -> Result<Tensor> {
+        let (start, span) = self.byte_range("(hyper-parameter)", t)?;
+        let numel: usize = t.shape.iter().product();
+        let es = t.dtype.size_in_bytes();
+        if span != numel * es {
+            return Err(Error::format(&self.path, "strided hyper-parameter tensor"));
+        }
+        Ok(Tensor::from_raw_buffer(
+            &self.mmap[start..start + span],
+            t.dtype,
+            &t.shape,
+            device,
+        )?)
+    }
+}
+
+impl candle_nn::var_builder::SimpleBackend for Checkpoint {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let t = self.tensor(name, dev).map_err(candle_core::Error::wrap)?;
+        if t.shape() != &s {
+            candle_core::bail!(
+                "{}: tensor {name} has shape {:?}, the model expects {:?}",
+                self.path.display(),
+                t.dims(),
+                s.dims()
+            )
+        }
+        t.to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.tensor(name, dev)
+            .map_err(candle_core::Error::wrap)?
+            .to_dtype(dtype)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.index.contains_key(name)
+    }
+}

@@ -1,0 +1,617 @@
+//! Weights: memory-mapped safetensors files and Lightning `.ckpt` checkpoints with the
+//! reference's state-dict key names, one-error key/shape checks against the model, conversion
+//! of checkpoints to safetensors, and the fixtures' synthetic weights.
+//!
+//! Loading copies each tensor once, out of the memory map.
+
+pub mod ckpt;
+pub mod pickle;
+mod synthetic;
+
+pub use ckpt::Checkpoint;
+pub use synthetic::{
+    fnv1a64, synthetic_tensor, synthetic_values, synthetic_var_builder, synthetic_varmap,
+    SyntheticBackend,
+};
+
+use crate::error::{Error, Result};
+use candle_core::{DType, Device, Shape, Tensor, Var};
+use candle_nn::{var_builder::SimpleBackend, VarBuilder, VarMap};
+use memmap2::Mmap;
+use pickle::Value;
+use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// State-dict keys and shapes.
+pub type ShapeMap = BTreeMap<String, Vec<usize>>;
+
+/// Records the key and shape of every tensor a constructor requests (handing it zero-strided
+/// zeros, so nothing is allocated or read).
+struct Recorder(std::sync::Arc<Mutex<ShapeMap>>);
+
+impl SimpleBackend for Recorder {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        if let Ok(mut m) = self.0.lock() {
+            m.insert(name.to_string(), s.dims().to_vec());
+        }
+        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
+    }
+
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("shape recording needs a shape for {name}")
+    }
+
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}
+
+/// The state-dict keys and shapes the model built by `build` reads (BatchNorm's
+/// `num_batches_tracked` is not read).
+pub fn expected_shapes<T>(
+    build: impl FnOnce(VarBuilder<'static>) -> candle_core::Result<T>,
+) -> Result<ShapeMap> {
+    let map = std::sync::Arc::new(Mutex::new(ShapeMap::new()));
+    let vb = VarBuilder::from_backend(Box::new(Recorder(map.clone())), DType::F32, Device::Cpu);
+    build(vb)?;
+    let shapes = map
+        .lock()
+        .map_err(|_| Error::Config("shape recorder poisoned".into()))?
+        .clone();
+    Ok(shapes)
+}
+
+/// Compares the model's `expected` keys and shapes with those `found` in `source`; lists
+/// every missing, unexpected and mis-shaped key in one [`Error::KeyMismatch`]. Keys ending in
+/// `num_batches_tracked` are ignored on both sides.
+pub fn check_shapes(source: &Path, expected: &ShapeMap, found: &ShapeMap) -> Result<()> {
+    let skip = |k: &str| k.ends_with("num_batches_tracked");
+    let mut missing = Vec::new();
+    let mut mismatched = Vec::new();
+    for (k, e) in expected.iter().filter(|(k, _)| !skip(k)) {
+        match found.get(k) {
+            None => missing.push((k.clone(), e.clone())),
+            Some(f) if f != e => mismatched.push((k.clone(), e.clone(), f.clone())),
+            Some(_) => {}
+        }
+    }
+    let unexpected: Vec<String> = found
+        .keys()
+        .filter(|k| !skip(k) && !expected.contains_key(*k))
+        .cloned()
+        .collect();
+    if missing.is_empty() && unexpected.is_empty() && mismatched.is_empty() {
+        Ok(())
+    } else {
+        Err(Error::KeyMismatch {
+            path: source.to_path_buf(),
+            missing,
+            unexpected,
+            mismatched,
+        })
+    }
+}
+
+/// The variables of `varmap` an optimiser should update: all but BatchNorm running
+/// statistics (which training-mode forwards update themselves).
+pub fn trainable_vars(varmap: &VarMap) -> Vec<Var> {
+    let Ok(data) = varmap.data().lock() else {
+        return Vec::new();
+    };
+    let mut named: Vec<(&String, &Var)> = data
+        .iter()
+        .filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var"))
+        .collect();
+    named.sort_by(|a, b| a.0.cmp(b.0));
+    named.into_iter().map(|(_, v)| v.clone()).collect()
+}
+
+fn st_dtype(d: safetensors::Dtype) -> Option<DType> {
+    use safetensors::Dtype as S;
+    Some(match d {
+        S::F32 => DType::F32,
+        S::F64 => DType::F64,
+        S::F16 => DType::F16,
+        S::BF16 => DType::BF16,
+        S::I64 => DType::I64,
+        S::I32 => DType::I32,
+        S::I16 => DType::I16,
+        S::U32 => DType::U32,
+        S::U8 | S::BOOL => DType::U8,
+        _ => return None,
+    })
+}
+
+fn to_st_dtype(d: DType) -> Option<safetensors::Dtype> {
+    use safetensors::Dtype as S;
+    Some(match d {
+        DType::F32 => S::F32,
+        DType::F64 => S::F64,
+        DType::F16 => S::F16,
+        DType::BF16 => S::BF16,
+        DType::I64 => S::I64,
+        DType::I32 => S::I32,
+        DType::I16 => S::I16,
+        DType::U32 => S::U32,
+        DType::U8 => S::U8,
+        _ => return None,
+    })
+}
+
+/// A memory-mapped safetensors file.
+pub struct SafetensorsFile {
+    path: PathBuf,
+    mmap: Mmap,
+    data_start: usize,
+    tensors: HashMap<String, (DType, Vec<usize>, usize, usize)>,
+    metadata: HashMap<String, String>,
+}
+
+impl std::fmt::Debug for SafetensorsFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SafetensorsFile")
+            .field("path", &self.path)
+            .field("tensors", &self.tensors.len())
+            .finish()
+    }
+}
+
+impl SafetensorsFile {
+    /// Maps `path` and reads its header.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref().to_path_buf();
+        let file = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
+        // SAFETY: read-only map; the file must not be truncated while it is open.
+        let mmap = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(&path, e))?;
+        let (n, meta) = safetensors::SafeTensors::read_metadata(&mmap)
+            .map_err(|e| Error::format(&path, format!("not a safetensors file: {e}")))?;
+        let data_start = 8 + n;
+        let mut tensors = HashMap::new();
+        for (name, info) in meta.tensors() {
+            let dtype = st_dtype(info.dtype).ok_or_else(|| {
+                Error::format(
+                    &path,
+                    format!("tensor {name}: unsupported dtype {:?}", info.dtype),
+                )
+            })?;
+            let (a, b) = info.data_offsets;
+            if data_start + b > mmap.len() {
+                return Err(Error::format(
+                    &path,
+                    format!("tensor {name} lies outside the file"),
+                ));
+            }
+            tensors.insert(name, (dtype, info.shape.clone(), a, b));
+        }
+        let metadata = meta.metadata().clone().unwrap_or_default();
+        Ok(Self {
+            path,
+            mmap,
+            data_start,
+            tensors,
+            metadata,
+        })
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The header's `__metadata__`.
+    pub fn metadata(&self) -> &HashMap<String, String> {
+        &self.metadata
+    }
+
+    /// Keys and shapes.
+    pub fn shapes(&self) -> ShapeMap {
+        self.tensors
+            .iter()
+            .map(|(k, (_, s, _, _))| (k.clone(), s.clone()))
+            .collect()
+    }
+
+    /// The bytes, dtype and shape of tensor `key`.
+    pub fn tensor_bytes(&self, key: &str) -> Result<(&[u8], DType, &[usize])> {
+        let (dtype, shape, a, b) = self
+            .tensors
+            .get(key)
+            .ok_or_else(|| Error::format(&self.path, format!("no tensor {key}")))?;
+        Ok((
+            &self.mmap[self.data_start + a..self.data_start + b],
+            *dtype,
+            shape.as_slice(),
+        ))
+    }
+
+    /// Loads tensor `key` (one copy out of the map).
+    pub fn tensor(&self, key: &str, device: &Device) -> Result<Tensor> {
+        let (bytes, dtype, shape) = self.tensor_bytes(key)?;
+        Ok(Tensor::from_raw_buffer(bytes, dtype, shape, device)?)
+    }
+}
+
+impl SimpleBackend for SafetensorsFile {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let t = self.tensor(name, dev).map_err(candle_core::Error::wrap)?;
+        if t.shape() != &s {
+            candle_core::bail!(
+                "{}: tensor {name} has shape {:?}, the model expects {:?}",
+                self.path.display(),
+                t.dims(),
+                s.dims()
+            )
+        }
+        t.to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.tensor(name, dev)
+            .map_err(candle_core::Error::wrap)?
+            .to_dtype(dtype)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+}
+
+/// The `hyper_parameters` of a MonoScene Lightning checkpoint (every field optional).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct HyperParameters {
+    /// Number of classes.
+    pub n_classes: Option<usize>,
+    /// Class names.
+    pub class_names: Option<Vec<String>>,
+    /// 3D feature channels.
+    pub feature: Option<usize>,
+    /// Training class weights.
+    pub class_weights: Option<Vec<f32>>,
+    /// 3D scale of the projection.
+    pub project_scale: Option<usize>,
+    /// Output scene size.
+    pub full_scene_size: Option<[usize; 3]>,
+    /// `"NYU"` or `"kitti"`.
+    pub dataset: Option<String>,
+    /// CRP relations.
+    pub n_relations: Option<usize>,
+    /// CRP on.
+    pub context_prior: Option<bool>,
+    /// Frustum proportion loss on.
+    pub fp_loss: Option<bool>,
+    /// 2D scales projected by FLoSP.
+    pub project_res: Option<Vec<usize>>,
+    /// Frustums per image side for the frustum loss.
+    pub frustum_size: Option<usize>,
+    /// Relation loss on.
+    pub relation_loss: Option<bool>,
+    /// Cross-entropy loss on.
+    #[serde(rename = "CE_ssc_loss")]
+    pub ce_ssc_loss: Option<bool>,
+    /// Geometric scene-class affinity loss on.
+    pub geo_scal_loss: Option<bool>,
+    /// Semantic scene-class affinity loss on.
+    pub sem_scal_loss: Option<bool>,
+    /// Learning rate.
+    pub lr: Option<f64>,
+    /// Weight decay.
+    pub weight_decay: Option<f64>,
+}
+
+impl HyperParameters {
+    /// Reads the fields from an unpickled `hyper_parameters` value; `ckpt` resolves tensor
+    /// values (the class weights).
+    pub fn from_value(v: &Value, ckpt: Option<&Checkpoint>) -> Result<Self> {
+        let path = ckpt.map(|c| c.path().to_path_buf()).unwrap_or_default();
+        let bad = |k: &str, v: &Value| {
+            Error::format(
+                &path,
+                format!("hyper_parameters.{k} has an unexpected value {v:?}"),
+            )
+        };
+        let uint = |k: &str| -> Result<Option<usize>> {
+            match v.get(k) {
+                None | Some(Value::None) => Ok(None),
+                Some(x) => match x.as_i64() {
+                    Some(i) if i >= 0 => Ok(Some(i as usize)),
+                    _ => Err(bad(k, x)),
+                },
+            }
+        };
+        let boolean = |k: &str| -> Result<Option<bool>> {
+            match v.get(k) {
+                None | Some(Value::None) => Ok(None),
+                Some(x) => x.as_bool().map(Some).ok_or_else(|| bad(k, x)),
+            }
+        };
+        let float = |k: &str| -> Result<Option<f64>> {
+            match v.get(k) {
+                None | Some(Value::None) => Ok(None),
+                Some(x) => x.as_f64().map(Some).ok_or_else(|| bad(k, x)),
+            }
+        };
+        let uints = |k: &str| -> Result<Option<Vec<usize>>> {
+            match v.get(k) {
+                None | Some(Value::None) => Ok(None),
+                Some(x) => {
+                    let seq = x.as_seq().ok_or_else(|| bad(k, x))?;
+                    seq.iter()
+                        .map(|e| match e {
+                            Value::Str(s) => s.trim().parse::<usize>().map_err(|_| bad(k, x)),
+                            e => match e.as_i64() {
+                                Some(i) if i >= 0 => Ok(i as usize),
+                                _ => Err(bad(k, x)),
+                            },
+                        })
+                        .collect::<Result<Vec<_>>>()
+                        .map(Some)
+                }
+            }
+        };
+        let full_scene_size = match uints("full_scene_size")? {
+            None => None,
+            Some(s) if s.len() == 3 => Some([s[0], s[1], s[2]]),
+            Some(_) => {
+                return Err(bad(
+                    "full_scene_size",
+                    v.get("full_scene_size").unwrap_or(&Value::None),
+                ))
+            }
+        };
+        let class_names = match v.get("class_names") {
+            None | Some(Value::None) => None,
+            Some(x) => Some(
+                x.as_seq()
+                    .ok_or_else(|| bad("class_names", x))?
+                    .iter()
+                    .map(|e| {
+                        e.as_str()
+                            .map(str::to_string)
+                            .ok_or_else(|| bad("class_names", x))
+                    })
+                    .collect::<Result<Vec<_>>>()?,
+            ),
+        };
+        let class_weights = match v.get("class_weights") {
+            None | Some(Value::None) => None,
+            Some(Value::Tensor(t)) => match ckpt {
+                Some(c) => Some(
+                    c.load_ref(t, &Device::Cpu)?
+                        .to_dtype(DType::F32)?
+                        .flatten_all()?
+                        .to_vec1::<f32>()?,
+                ),
+                None => None,
+            },
+            Some(x) => Some(
+                x.as_seq()
+                    .ok_or_else(|| bad("class_weights", x))?
+                    .iter()
+                    .map(|e| {
+                        e.as_f64()
+                            .map(|f| f as f32)
+                            .ok_or_else(|| bad("class_weights", x))
+                    })
+                    .collect::<Result<Vec<_>>>()?,
+            ),
+        };
+        let dataset = match v.get("dataset") {
+            None | Some(Value::None) => None,
+            Some(x) => Some(x.as_str().ok_or_else(|| bad("dataset", x))?.to_string()),
+        };
+        Ok(Self {
+            n_classes: uint("n_classes")?,
+            class_names,
+            feature: uint("feature")?,
+            class_weights,
+            project_scale: uint("project_scale")?,
+            full_scene_size,
+            dataset,
+            n_relations: uint("n_relations")?,
+            context_prior: boolean("context_prior")?,
+            fp_loss: boolean("fp_loss")?,
+            project_res: uints("project_res")?,
+            frustum_size: uint("frustum_size")?,
+            relation_loss: boolean("relation_loss")?,
+            ce_ssc_loss: boolean("CE_ssc_loss")?,
+            geo_scal_loss: boolean("geo_scal_loss")?,
+            sem_scal_loss: boolean("sem_scal_loss")?,
+            lr: float("lr")?,
+            weight_decay: float("weight_decay")?,
+        })
+    }
+}
+
+/// The `__metadata__` key under which converted files store the model [`crate::Config`].
+pub const CONFIG_METADATA_KEY: &str = "monoscene_config";
+/// The `__metadata__` key under which converted files store the [`HyperParameters`].
+pub const HPARAMS_METADATA_KEY: &str = "monoscene_hyper_parameters";
+
+/// A weight file of either format.
+#[derive(Debug)]
+pub enum WeightFile {
+    /// A `.safetensors` file.
+    Safetensors(SafetensorsFile),
+    /// A torch zip checkpoint (`.ckpt`, `.pth`, `.pt`).
+    Checkpoint(Checkpoint),
+}
+
+impl WeightFile {
+    /// Opens `path`, telling the formats apart by content (zip or safetensors header).
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        if ckpt::is_zip(path)? {
+            Ok(WeightFile::Checkpoint(Checkpoint::open(path)?))
+        } else {
+            Ok(WeightFile::Safetensors(SafetensorsFile::open(path)?))
+        }
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        match self {
+            WeightFile::Safetensors(s) => s.path(),
+            WeightFile::Checkpoint(c) => c.path(),
+        }
+    }
+
+    /// Keys and shapes of the state dict.
+    pub fn shapes(&self) -> ShapeMap {
+        match self {
+            WeightFile::Safetensors(s) => s.shapes(),
+            WeightFile::Checkpoint(c) => c.shapes(),
+        }
+    }
+
+    /// The hyper-parameters: a checkpoint's `hyper_parameters`, or those a conversion stored
+    /// in a safetensors file's metadata.
+    pub fn hyper_parameters(&self) -> Result<Option<HyperParameters>> {
+        match self {
+            WeightFile::Checkpoint(c) => c
+                .hyper_parameters()
+                .map(|v| HyperParameters::from_value(v, Some(c)))
+                .transpose(),
+            WeightFile::Safetensors(s) => match s.metadata().get(HPARAMS_METADATA_KEY) {
+                None => Ok(None),
+                Some(j) => serde_json::from_str(j).map(Some).map_err(|e| {
+                    Error::format(
+                        s.path(),
+                        format!("bad {HPARAMS_METADATA_KEY} metadata: {e}"),
+                    )
+                }),
+            },
+        }
+    }
+
+    /// The model configuration stored by a conversion, if any.
+    pub fn stored_config(&self) -> Result<Option<crate::Config>> {
+        match self {
+            WeightFile::Checkpoint(_) => Ok(None),
+            WeightFile::Safetensors(s) => match s.metadata().get(CONFIG_METADATA_KEY) {
+                None => Ok(None),
+                Some(j) => serde_json::from_str(j).map(Some).map_err(|e| {
+                    Error::format(s.path(), format!("bad {CONFIG_METADATA_KEY} metadata: {e}"))
+                }),
+            },
+        }
+    }
+
+    /// Checks the file against the model `build` makes (every key and shape, one error
+    /// listing all differences), then builds it with the file's weights as `dtype` on
+    /// `device`.
+    pub fn load_checked<T>(
+        self,
+        dtype: DType,
+        device: &Device,
+        build: impl Fn(VarBuilder<'static>) -> candle_core::Result<T>,
+    ) -> Result<T> {
+        let expected = expected_shapes(&build)?;
+        check_shapes(self.path(), &expected, &self.shapes())?;
+        let backend: Box<dyn SimpleBackend> = match self {
+            WeightFile::Safetensors(s) => Box::new(s),
+            WeightFile::Checkpoint(c) => Box::new(c),
+        };
+        Ok(build(VarBuilder::from_backend(
+            backend,
+            dtype,
+            device.clone(),
+        ))?)
+    }
+
+    /// Writes the state dict (every tensor, `num_batches_tracked` included) to a safetensors
+    /// file at `out`, atomically (a temporary file renamed into place), with `config` and
+    /// the hyper-parameters in its metadata.
+    pub fn save_safetensors(&self, out: &Path, config: Option<&crate::Config>) -> Result<()> {
+        struct Raw<'a> {
+            dtype: safetensors::Dtype,
+            shape: Vec<usize>,
+            data: Cow<'a, [u8]>,
+        }
+        impl safetensors::View for Raw<'_> {
+            fn dtype(&self) -> safetensors::Dtype {
+                self.dtype
+            }
+            fn shape(&self) -> &[usize] {
+                &self.shape
+            }
+            fn data(&self) -> Cow<'_, [u8]> {
+                Cow::Borrowed(&self.data)
+            }
+            fn data_len(&self) -> usize {
+                self.data.len()
+            }
+        }
+        let unsupported = |k: &str, d: DType| {
+            Error::format(
+                self.path(),
+                format!("tensor {k}: dtype {d:?} cannot be saved"),
+            )
+        };
+        let mut views: Vec<(String, Raw)> = Vec::new();
+        for key in self.shapes().keys() {
+            let (data, dtype, shape): (Cow<[u8]>, DType, Vec<usize>) = match self {
+                WeightFile::Checkpoint(c) => c.tensor_bytes(key)?,
+                WeightFile::Safetensors(s) => {
+                    let (b, d, sh) = s.tensor_bytes(key)?;
+                    (Cow::Borrowed(b), d, sh.to_vec())
+                }
+            };
+            let st = to_st_dtype(dtype).ok_or_else(|| unsupported(key, dtype))?;
+            views.push((
+                key.clone(),
+                Raw {
+                    dtype: st,
+                    shape,
+                    data,
+                },
+            ));
+        }
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), "pt".to_string());
+        if let Some(cfg) = config {
+            let j = serde_json::to_string(cfg)
+                .map_err(|e| Error::Config(format!("cannot serialise the config: {e}")))?;
+            meta.insert(CONFIG_METADATA_KEY.to_string(), j);
+        }
+        if let Some(hp) = self.hyper_parameters()? {
+            let j = serde_json::to_string(&hp)
+                .map_err(|e| Error::Config(format!("cannot serialise hyper-parameters: {e}")))?;
+            meta.insert(HPARAMS_METADATA_KEY.to_string(), j);
+        }
+        let tmp = temp_path(out);
+        safetensors::serialize_to_file(views, Some(meta), &tmp).map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            Error::format(out, format!("cannot write safetensors: {e}"))
+        })?;
+        std::fs::rename(&tmp, out).map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            Error::io(out, e)
+        })
+    }
+}
+
+/// A temporary sibling of `path` (same directory, so the final rename is atomic).
+fn temp_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "weights".into());
+    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+}
