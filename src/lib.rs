@@ -12,4 +12,10 @@ pub use monoscene_export as export;
 pub use monoscene_losses as losses;
 pub use monoscene_model as model;
 
+pub mod classes;
+pub mod dataset;
+pub mod fit;
+pub mod infer;
 pub mod optim;
+pub mod scene;
+pub mod train;

@@ -1,5 +1,63 @@
-//! The `monoscene` command line: train, eval, predict, convert, preprocess, export, demo.
+//! The `monoscene` command line: train, eval, predict, convert, preprocess, demo.
+//! Thin: it parses, reports progress and calls the libraries.
 
-fn main() -> anyhow::Result<()> {
-    anyhow::bail!("monoscene: no subcommands yet")
+mod common;
+mod convert;
+mod curves;
+mod demo;
+mod eval;
+mod output;
+mod predict;
+mod preprocess;
+mod render;
+mod train;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// MonoScene: monocular 3D semantic scene completion.
+#[derive(Parser)]
+#[command(name = "monoscene", version, about, propagate_version = true)]
+struct Cli {
+    /// No progress bars or informational output.
+    #[arg(long, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Predict the voxel grid of one image (labels .npy, rendering .png, point cloud .ply).
+    Predict(predict::Args),
+    /// Evaluate a checkpoint on a dataset split (SC / SSC metrics).
+    Eval(eval::Args),
+    /// Train on a dataset (validates every epoch, resumable).
+    Train(Box<train::Args>),
+    /// Convert an official Lightning checkpoint to safetensors (config in the metadata).
+    Convert(convert::Args),
+    /// Cache the downsampled labels of a dataset.
+    Preprocess(preprocess::Args),
+    /// Train a small model on generated rooms for a few minutes and compare it with baselines.
+    Demo(demo::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let ui = common::Ui { quiet: cli.quiet };
+    let result = match cli.command {
+        Command::Predict(a) => predict::run(a, &ui),
+        Command::Eval(a) => eval::run(a, &ui),
+        Command::Train(a) => train::run(*a, &ui),
+        Command::Convert(a) => convert::run(a, &ui),
+        Command::Preprocess(a) => preprocess::run(a, &ui),
+        Command::Demo(a) => demo::run(a, &ui),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            ExitCode::from(2)
+        }
+    }
 }

@@ -1,0 +1,95 @@
+//! What the subcommands share: presets, devices, progress bars, model loading.
+
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use monoscene::model::{Dataset, MonoScene};
+use std::path::Path;
+
+/// Output settings.
+pub struct Ui {
+    /// No progress or informational output.
+    pub quiet: bool,
+}
+
+impl Ui {
+    /// A progress bar over `n` items (hidden when quiet).
+    pub fn bar(&self, n: usize, what: &str) -> ProgressBar {
+        if self.quiet {
+            return ProgressBar::hidden();
+        }
+        let pb = ProgressBar::new(n as u64);
+        pb.set_style(
+            ProgressStyle::with_template(
+                "{msg:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {per_sec}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        pb.set_message(what.to_string());
+        pb
+    }
+
+    /// Prints a line unless quiet.
+    pub fn info(&self, msg: impl AsRef<str>) {
+        if !self.quiet {
+            eprintln!("{}", msg.as_ref());
+        }
+    }
+}
+
+/// The dataset preset of the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// NYUv2 (indoor, 60x36x60, 12 classes).
+    Nyu,
+    /// SemanticKITTI (outdoor, 256x256x32, 20 classes).
+    Kitti,
+}
+
+impl From<Preset> for Dataset {
+    fn from(p: Preset) -> Self {
+        match p {
+            Preset::Nyu => Dataset::Nyu,
+            Preset::Kitti => Dataset::Kitti,
+        }
+    }
+}
+
+/// The compute device: the first CUDA GPU when built with `cuda` and one is present, else CPU.
+pub fn device() -> Result<Device> {
+    Ok(Device::cuda_if_available(0)?)
+}
+
+/// Loads a checkpoint (`.ckpt` or `.safetensors`), checking it against `--preset` if given.
+pub fn load_model(path: &Path, preset: Option<Preset>, device: &Device) -> Result<MonoScene> {
+    if !path.exists() {
+        bail!("{}: no such checkpoint", path.display());
+    }
+    let model =
+        MonoScene::load(path, device).with_context(|| format!("loading {}", path.display()))?;
+    if let Some(p) = preset {
+        let want: Dataset = p.into();
+        if model.config().dataset != want {
+            bail!(
+                "{}: a {} checkpoint, but --preset {:?} was given",
+                path.display(),
+                model.config().dataset.name(),
+                p
+            );
+        }
+    }
+    Ok(model)
+}
+
+/// Creates the output folder.
+pub fn out_dir(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))
+}
+
+/// The file stem of `path` as a string.
+pub fn stem(path: &Path) -> String {
+    path.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "scene".into())
+}

@@ -1,0 +1,127 @@
+//! `monoscene eval`: SC / SSC metrics of a checkpoint on a dataset split.
+
+use crate::common::{self, Preset, Ui};
+use crate::output::write_json;
+use anyhow::{bail, Context, Result};
+use monoscene::classes::classes;
+use monoscene::data::rng::Rng;
+use monoscene::dataset::{SampleOptions, SceneDataset};
+use monoscene::infer::{predict, score};
+use monoscene::losses::{Scope, SscMetrics, SscStats};
+use monoscene::model::MonoScene;
+use serde_json::{json, Value};
+use std::path::PathBuf;
+
+/// Arguments of `monoscene eval`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Checkpoint (`.ckpt` or `.safetensors`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Dataset; must match the checkpoint's (read from it when omitted).
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
+    /// Dataset root (NYUv2: the folder with `NYUtrain/`, `NYUtest/`; SemanticKITTI: the folder
+    /// with `dataset/sequences`).
+    #[arg(long)]
+    data_root: PathBuf,
+    /// Preprocess cache folder (`monoscene preprocess`); used when given, filled on first use.
+    #[arg(long)]
+    preprocess_root: Option<PathBuf>,
+    /// Split: train, val or test.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Write the metrics as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Evaluate at most this many scenes.
+    #[arg(long)]
+    max_scenes: Option<usize>,
+}
+
+/// The metrics of one scope as JSON fractions.
+pub fn stats_json(s: &SscStats, names: &[String]) -> Value {
+    let per: serde_json::Map<String, Value> = names
+        .iter()
+        .zip(&s.iou_per_class)
+        .skip(1)
+        .map(|(n, v)| (n.clone(), json!(v)))
+        .collect();
+    json!({"precision": s.precision, "recall": s.recall, "iou": s.iou, "miou": s.miou, "iou_per_class": per})
+}
+
+/// The whole JSON report of `m` over `scenes` scenes.
+pub fn metrics_json(m: &SscMetrics, scenes: usize) -> Value {
+    let names = m.class_names().to_vec();
+    let mut v = match m.stats(Scope::Whole) {
+        Some(s) => stats_json(&s, &names),
+        None => json!({}),
+    };
+    for (key, scope) in [("in_fov", Scope::InFov), ("out_fov", Scope::OutFov)] {
+        if let Some(s) = m.stats(scope) {
+            v[key] = stats_json(&s, &names);
+        }
+    }
+    v["scenes"] = json!(scenes);
+    v
+}
+
+/// Evaluates `model` on `data` (at most `max` scenes), with a progress bar.
+pub fn evaluate(
+    model: &MonoScene,
+    data: &SceneDataset,
+    max: usize,
+    ui: &Ui,
+) -> Result<(SscMetrics, usize)> {
+    let device = common::device()?;
+    let info = classes(model.config().dataset);
+    let mut metrics = SscMetrics::with_class_names(info.names.clone());
+    let n = data.len().min(max);
+    let pb = ui.bar(n, "eval");
+    let mut rng = Rng::new(0);
+    for i in 0..n {
+        let name = data.name(i);
+        let sample = data
+            .sample(i, &mut rng)
+            .with_context(|| format!("scene {name}"))?;
+        if sample.target.is_none() {
+            bail!("scene {name} has no labels (an inference-only split?)");
+        }
+        let pred = predict(model, &sample, &device).with_context(|| format!("scene {name}"))?;
+        score(&mut metrics, &pred, &sample)?;
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    Ok((metrics, n))
+}
+
+/// Runs the command.
+pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    let device = common::device()?;
+    let model = common::load_model(&a.checkpoint, a.preset, &device)?;
+    let cfg = model.config().clone();
+    let opts = SampleOptions {
+        train: false,
+        frustum_size: 8,
+        n_relations: cfg.n_relations.max(2),
+        downscale: 1,
+    };
+    let data = SceneDataset::open(
+        cfg.dataset,
+        &a.data_root,
+        &a.split,
+        a.preprocess_root.as_deref(),
+        opts,
+    )
+    .with_context(|| format!("opening {} split {}", a.data_root.display(), a.split))?;
+    if data.is_empty() {
+        bail!("{}: split {} has no scenes", a.data_root.display(), a.split);
+    }
+    let (metrics, n) = evaluate(&model, &data, a.max_scenes.unwrap_or(usize::MAX), ui)?;
+    println!("{metrics}");
+    if let Some(p) = &a.json {
+        write_json(p, &metrics_json(&metrics, n))?;
+        ui.info(format!("wrote {}", p.display()));
+    }
+    Ok(())
+}

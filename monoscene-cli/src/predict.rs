@@ -1,0 +1,264 @@
+//! `monoscene predict`: one image to a voxel grid, its rendering and its point cloud.
+
+use crate::common::{self, Preset, Ui};
+use crate::output::{write_npy_f32, write_npy_u8};
+use crate::render::{save_png, Frustum, VoxelScene};
+use anyhow::{bail, Context, Result};
+use monoscene::classes::classes;
+use monoscene::data::camera::Intrinsics;
+use monoscene::data::image::RgbImage;
+use monoscene::data::kitti::{self, KittiCalib, KittiOptions};
+use monoscene::data::nyu::{self, NyuOptions, NyuScan};
+use monoscene::data::rng::Rng;
+use monoscene::data::Sample;
+use monoscene::infer::{output_fov, predict, Prediction};
+use monoscene::model::Dataset;
+use monoscene::scene::{custom_sample, default_pose, GridPlacement};
+use std::path::{Path, PathBuf};
+
+/// Arguments of `monoscene predict`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Checkpoint (`.ckpt` or `.safetensors`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Dataset geometry; must match the checkpoint's (read from it when omitted).
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
+    /// RGB image (PNG or JPEG).
+    #[arg(long)]
+    image: PathBuf,
+    /// NYUv2 `.bin` scan giving the camera pose and volume origin.
+    #[arg(long, conflicts_with_all = ["calib", "intrinsics"])]
+    scan: Option<PathBuf>,
+    /// SemanticKITTI `calib.txt` (P2 and Tr).
+    #[arg(long, conflicts_with = "intrinsics")]
+    calib: Option<PathBuf>,
+    /// A custom pinhole camera `fx,fy,cx,cy`; the scene volume is placed in front of it.
+    #[arg(long, value_delimiter = ',')]
+    intrinsics: Option<Vec<f64>>,
+    /// Camera-to-scene pose for `--intrinsics`: a text file of 16 numbers (row-major 4x4).
+    #[arg(long, requires = "intrinsics")]
+    pose: Option<PathBuf>,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the logits (`STEM.logits.npy`, f32, C x grid).
+    #[arg(long)]
+    save_logits: bool,
+}
+
+fn read_pose(path: &Path) -> Result<[[f64; 4]; 4]> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let v: Vec<f64> = text
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{}: not a list of numbers", path.display()))?;
+    if v.len() != 16 || v.iter().any(|x| !x.is_finite()) {
+        bail!(
+            "{}: expected 16 finite numbers (a 4x4 pose), found {}",
+            path.display(),
+            v.len()
+        );
+    }
+    let mut m = [[0.0; 4]; 4];
+    for (i, x) in v.into_iter().enumerate() {
+        m[i / 4][i % 4] = x;
+    }
+    Ok(m)
+}
+
+/// The prepared sample, the grid's scene-frame origin.
+fn prepare(a: &Args, dataset: Dataset) -> Result<(Sample, [f64; 3])> {
+    if !a.image.exists() {
+        bail!("{}: no such image", a.image.display());
+    }
+    let image =
+        RgbImage::open(&a.image).with_context(|| format!("reading {}", a.image.display()))?;
+    let name = common::stem(&a.image);
+    let mut rng = Rng::new(0);
+    if let Some(k) = &a.intrinsics {
+        if k.len() != 4 || k.iter().any(|v| !v.is_finite()) || k[0] <= 0.0 || k[1] <= 0.0 {
+            bail!("--intrinsics: fx, fy must be positive and all values finite, got {k:?}");
+        }
+        let pose = match &a.pose {
+            Some(p) => read_pose(p)?,
+            None => default_pose(dataset),
+        };
+        let intr = Intrinsics {
+            fx: k[0],
+            fy: k[1],
+            cx: k[2],
+            cy: k[3],
+        };
+        let (s, vol) = custom_sample(dataset, &name, &image, intr, pose)
+            .context("--pose: the camera pose is not invertible")?;
+        return Ok((s, vol.origin));
+    }
+    match dataset {
+        Dataset::Nyu => {
+            let scan = a
+                .scan
+                .as_ref()
+                .context("NYUv2 needs --scan NYU.bin (or --intrinsics)")?;
+            let targets = NyuScan::read(scan)
+                .with_context(|| format!("reading {}", scan.display()))?
+                .targets();
+            let o = targets.voxel_origin;
+            let s = nyu::build_sample(
+                &name,
+                &targets,
+                image,
+                &a.image,
+                &NyuOptions::eval(),
+                &mut rng,
+            )
+            .with_context(|| format!("preparing {}", a.image.display()))?;
+            Ok((s, [o[0] as f64, o[1] as f64, o[2] as f64]))
+        }
+        Dataset::Kitti => {
+            let calib = a
+                .calib
+                .as_ref()
+                .context("SemanticKITTI needs --calib calib.txt (or --intrinsics)")?;
+            let c =
+                KittiCalib::read(calib).with_context(|| format!("reading {}", calib.display()))?;
+            let s = kitti::build_sample(
+                &name,
+                &c,
+                None,
+                image,
+                &a.image,
+                &KittiOptions::eval(),
+                &mut rng,
+            )
+            .with_context(|| format!("preparing {}", a.image.display()))?;
+            Ok((s, kitti::VOX_ORIGIN))
+        }
+    }
+}
+
+/// Renders `labels` (the output grid of `sample`) with the dataset's colours and the camera.
+pub fn render_grid(
+    dataset: Dataset,
+    sample: &Sample,
+    origin: [f64; 3],
+    labels: &[u8],
+    dims: [usize; 3],
+) -> Result<image::RgbImage> {
+    let place =
+        GridPlacement::of(dataset, sample, origin).context("the camera pose is not invertible")?;
+    let info = classes(dataset);
+    let fov: Option<Vec<bool>> =
+        output_fov(sample, dims)?.map(|f| f.into_iter().map(|v| v != 0).collect());
+    let k = &sample.intrinsics;
+    let far = match dataset {
+        Dataset::Nyu => 4.0,
+        Dataset::Kitti => 35.0,
+    };
+    let frustum = Frustum::pinhole(
+        [k.fx, k.fy, k.cx, k.cy],
+        (sample.img_w as u32, sample.img_h as u32),
+        &place.cam_pose,
+        far,
+    );
+    let scene = VoxelScene {
+        labels,
+        dims,
+        axes: place.axes,
+        origin: place.origin,
+        voxel_size: place.voxel_size,
+        up: place.up,
+        colors: &info.colors,
+        fov: fov.as_deref(),
+        frustum: Some(frustum),
+    };
+    scene.render(960, 720)
+}
+
+/// Writes the labels, rendering, point cloud (and logits) of a prediction; returns the paths.
+pub fn write_outputs(
+    dataset: Dataset,
+    sample: &Sample,
+    origin: [f64; 3],
+    pred: &Prediction,
+    out: &Path,
+    stem: &str,
+    logits: bool,
+) -> Result<Vec<PathBuf>> {
+    common::out_dir(out)?;
+    let d = pred.dims;
+    let labels_path = out.join(format!("{stem}.labels.npy"));
+    write_npy_u8(&labels_path, &d, &pred.labels)?;
+    let png = out.join(format!("{stem}.png"));
+    save_png(
+        &render_grid(dataset, sample, origin, &pred.labels, d)?,
+        &png,
+    )?;
+    let place =
+        GridPlacement::of(dataset, sample, origin).context("the camera pose is not invertible")?;
+    let info = classes(dataset);
+    let ply = out.join(format!("{stem}.ply"));
+    VoxelScene {
+        labels: &pred.labels,
+        dims: d,
+        axes: place.axes,
+        origin: place.origin,
+        voxel_size: place.voxel_size,
+        up: place.up,
+        colors: &info.colors,
+        fov: None,
+        frustum: None,
+    }
+    .write_ply(&ply)?;
+    let mut files = vec![labels_path, png, ply];
+    if logits {
+        let p = out.join(format!("{stem}.logits.npy"));
+        let v: Vec<f32> = pred.logits.flatten_all()?.to_vec1()?;
+        write_npy_f32(&p, pred.logits.dims(), &v)?;
+        files.push(p);
+    }
+    Ok(files)
+}
+
+/// Runs the command.
+pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    let device = common::device()?;
+    let model = common::load_model(&a.checkpoint, a.preset, &device)?;
+    let dataset = model.config().dataset;
+    let (sample, origin) = prepare(&a, dataset)?;
+    let t = std::time::Instant::now();
+    let pred = predict(&model, &sample, &device).context("running the network")?;
+    ui.info(format!("forward: {:.2} s", t.elapsed().as_secs_f64()));
+    let files = write_outputs(
+        dataset,
+        &sample,
+        origin,
+        &pred,
+        &a.out,
+        &common::stem(&a.image),
+        a.save_logits,
+    )?;
+    let info = classes(dataset);
+    let mut counts = vec![0usize; info.names.len()];
+    for &l in &pred.labels {
+        if let Some(c) = counts.get_mut(l as usize) {
+            *c += 1;
+        }
+    }
+    let occupied: Vec<String> = counts
+        .iter()
+        .enumerate()
+        .skip(1)
+        .filter(|(_, c)| **c > 0)
+        .map(|(i, c)| format!("{} {c}", info.names[i]))
+        .collect();
+    ui.info(format!("predicted voxels: {}", occupied.join(", ")));
+    for f in files {
+        println!("{}", f.display());
+    }
+    Ok(())
+}

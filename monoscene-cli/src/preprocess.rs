@@ -1,0 +1,85 @@
+//! `monoscene preprocess`: caches the downsampled labels of every scene of a dataset.
+
+use crate::common::{self, Preset, Ui};
+use anyhow::{Context, Result};
+use monoscene::data::cache::{
+    kitti_cache_path, nyu_cache_path, write_kitti_targets, write_nyu_targets,
+};
+use monoscene::data::kitti::{KittiDataset, KittiOptions, KittiTargets};
+use monoscene::data::nyu::{NyuDataset, NyuOptions, NyuScan};
+use std::path::PathBuf;
+
+/// Arguments of `monoscene preprocess`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Dataset.
+    #[arg(long, value_enum)]
+    preset: Preset,
+    /// Dataset root.
+    #[arg(long)]
+    data_root: PathBuf,
+    /// Cache folder to write.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Runs the command.
+pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    common::out_dir(&a.out)?;
+    let mut written = 0usize;
+    match a.preset {
+        Preset::Nyu => {
+            for split in ["train", "test"] {
+                let d = match NyuDataset::open(&a.data_root, split, NyuOptions::eval()) {
+                    Ok(d) => d,
+                    Err(e) if split == "train" => {
+                        ui.info(format!("skipping NYUtrain: {e}"));
+                        continue;
+                    }
+                    Err(e) => return Err(e).context(format!("opening {}", a.data_root.display())),
+                };
+                let pb = ui.bar(d.len(), split);
+                for (name, bin, _) in &d.scans {
+                    let t = NyuScan::read(bin)
+                        .with_context(|| format!("reading {}", bin.display()))?
+                        .targets();
+                    write_nyu_targets(&nyu_cache_path(&a.out, name), &t)?;
+                    written += 1;
+                    pb.inc(1);
+                }
+                pb.finish_and_clear();
+            }
+        }
+        Preset::Kitti => {
+            let mut seqs: Vec<&str> = Vec::new();
+            for split in ["train", "val"] {
+                seqs.extend(
+                    monoscene::data::kitti::split_sequences(split)?
+                        .iter()
+                        .copied(),
+                );
+            }
+            let d = KittiDataset::open(&a.data_root, &seqs, KittiOptions::eval())
+                .with_context(|| format!("opening {}", a.data_root.display()))?;
+            let pb = ui.bar(d.len(), "kitti");
+            for f in &d.frames {
+                if let (Some(l), Some(inv)) = (&f.label, &f.invalid) {
+                    let t = KittiTargets::read(l, inv)?;
+                    let p = kitti_cache_path(&a.out, &f.sequence, &f.frame_id);
+                    if let Some(dir) = p.parent() {
+                        common::out_dir(dir)?;
+                    }
+                    write_kitti_targets(&p, &t)?;
+                    written += 1;
+                }
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+        }
+    }
+    ui.info(format!(
+        "cached the labels of {written} scenes in {}",
+        a.out.display()
+    ));
+    Ok(())
+}

@@ -1,0 +1,397 @@
+//! The `monoscene` binary driven as a user would: predict, eval, convert on the NYUv2 sample
+//! with a small checkpoint; bad input gives a one-line error and exit code 2.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use monoscene::data::nyu::{self, NyuOptions, NyuScan};
+use monoscene::data::rng::Rng;
+use monoscene::infer::{predict, score};
+use monoscene::model::{Backbone, Config, MonoScene};
+use monoscene::train::{init_weights, save_weights};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_monoscene"))
+}
+
+fn nyu_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../monoscene-data/tests/fixtures")
+}
+
+/// A small NYUv2-geometry model (B0, feature 8) with seeded random weights, saved with its config.
+fn small_checkpoint(dir: &Path) -> PathBuf {
+    let cfg = Config {
+        backbone: Backbone::B0,
+        feature: 8,
+        ..Config::nyu()
+    };
+    let vm = VarMap::new();
+    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    init_weights(&vm, 7).unwrap();
+    let p = dir.join("small.safetensors");
+    save_weights(&vm, &cfg, &p).unwrap();
+    p
+}
+
+fn read_npy_u8(p: &Path) -> Vec<u8> {
+    let b = std::fs::read(p).unwrap();
+    let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
+    b[10 + hl..].to_vec()
+}
+
+fn assert_one_line_error(out: &std::process::Output, needle: &str) {
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "exit code; stderr: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {err}");
+    assert!(lines[0].contains(needle), "{needle:?} in {err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn predict_eval_and_errors_on_the_nyu_sample() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let img = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
+    let scan = nyu_dir().join("NYUtest/NYU0001_0000.bin");
+    let out = tmp.path().join("pred");
+    let st = bin()
+        .args(["--quiet", "predict", "--preset", "nyu", "--save-logits"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--scan")
+        .arg(&scan)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    for f in [
+        "NYU0001_0000_color.labels.npy",
+        "NYU0001_0000_color.png",
+        "NYU0001_0000_color.ply",
+        "NYU0001_0000_color.logits.npy",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    // The labels equal the library's forward on the same inputs.
+    let dev = Device::Cpu;
+    let model = MonoScene::load(&ck, &dev).unwrap();
+    let targets = NyuScan::read(&scan).unwrap().targets();
+    let image = monoscene::data::image::RgbImage::open(&img).unwrap();
+    let sample = nyu::build_sample(
+        "s",
+        &targets,
+        image,
+        &img,
+        &NyuOptions::eval(),
+        &mut Rng::new(0),
+    )
+    .unwrap();
+    let pred = predict(&model, &sample, &dev).unwrap();
+    let cli_labels = read_npy_u8(&out.join("NYU0001_0000_color.labels.npy"));
+    assert_eq!(cli_labels, pred.labels);
+
+    // eval reproduces SscMetrics on the same prediction.
+    let json = tmp.path().join("m.json");
+    let st = bin()
+        .args(["--quiet", "eval", "--preset", "nyu", "--split", "test"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--data-root")
+        .arg(nyu_dir())
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let mut m = monoscene::losses::SscMetrics::nyu();
+    score(&mut m, &pred, &sample).unwrap();
+    let s = m.stats(monoscene::losses::Scope::Whole).unwrap();
+    assert_eq!(v["scenes"], 1);
+    for (k, x) in [
+        ("precision", s.precision),
+        ("recall", s.recall),
+        ("iou", s.iou),
+        ("miou", s.miou),
+    ] {
+        assert!(
+            (v[k].as_f64().unwrap() - x).abs() < 1e-12,
+            "{k}: {} vs {x}",
+            v[k]
+        );
+    }
+    assert!(v["in_fov"]["iou"].is_number() && v["out_fov"]["miou"].is_number());
+    assert_eq!(v["iou_per_class"].as_object().unwrap().len(), 11);
+
+    // convert round-trips a safetensors checkpoint: same tensors, same config.
+    let conv = tmp.path().join("conv.safetensors");
+    let st = bin()
+        .args(["--quiet", "convert"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--out")
+        .arg(&conv)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let a = candle_core::safetensors::load(&ck, &dev).unwrap();
+    let b = candle_core::safetensors::load(&conv, &dev).unwrap();
+    assert_eq!(a.len(), b.len());
+    for (k, t) in &a {
+        let d: f32 = (t - &b[k])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert_eq!(d, 0.0, "{k}");
+    }
+    assert_eq!(
+        MonoScene::load(&conv, &dev).unwrap().config(),
+        model.config()
+    );
+
+    // Bad input: one line naming the file, exit 2, nothing written in --out.
+    let bad_out = tmp.path().join("bad");
+    let missing = bin()
+        .args(["predict", "--preset", "nyu"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(tmp.path().join("nope.jpg"))
+        .arg("--scan")
+        .arg(&scan)
+        .arg("--out")
+        .arg(&bad_out)
+        .output()
+        .unwrap();
+    assert_one_line_error(&missing, "nope.jpg");
+    let junk = tmp.path().join("junk.safetensors");
+    std::fs::write(&junk, b"this is not a checkpoint").unwrap();
+    let corrupt = bin()
+        .args(["predict", "--preset", "nyu"])
+        .arg("--checkpoint")
+        .arg(&junk)
+        .arg("--image")
+        .arg(&img)
+        .arg("--scan")
+        .arg(&scan)
+        .arg("--out")
+        .arg(&bad_out)
+        .output()
+        .unwrap();
+    assert_one_line_error(&corrupt, "junk.safetensors");
+    let small_img = tmp.path().join("small.png");
+    image::RgbImage::new(64, 48).save(&small_img).unwrap();
+    let wrong_size = bin()
+        .args(["predict", "--preset", "nyu"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&small_img)
+        .arg("--scan")
+        .arg(&scan)
+        .arg("--out")
+        .arg(&bad_out)
+        .output()
+        .unwrap();
+    assert_one_line_error(&wrong_size, "small.png");
+    let not_scan = bin()
+        .args(["predict", "--preset", "nyu"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--scan")
+        .arg(&img)
+        .arg("--out")
+        .arg(&bad_out)
+        .output()
+        .unwrap();
+    assert_one_line_error(&not_scan, "NYU0001_0000_color.jpg");
+    let preset_mismatch = bin()
+        .args(["predict", "--preset", "kitti"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--scan")
+        .arg(&scan)
+        .arg("--out")
+        .arg(&bad_out)
+        .output()
+        .unwrap();
+    assert_one_line_error(&preset_mismatch, "small.safetensors");
+    assert!(
+        !bad_out.exists() || std::fs::read_dir(&bad_out).unwrap().next().is_none(),
+        "nothing half-written"
+    );
+    let _ = Tensor::zeros(1, DType::F32, &dev);
+}
+
+#[test]
+fn predict_with_a_custom_camera() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let img = tmp.path().join("room.png");
+    image::RgbImage::from_fn(320, 240, |x, y| {
+        image::Rgb([(x % 256) as u8, (y % 256) as u8, 90])
+    })
+    .save(&img)
+    .unwrap();
+    let out = tmp.path().join("o");
+    let st = bin()
+        .args(["--quiet", "predict", "--intrinsics", "260,260,160,120"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let labels = read_npy_u8(&out.join("room.labels.npy"));
+    assert_eq!(labels.len(), 60 * 36 * 60);
+}
+
+fn step_losses(run: &Path) -> Vec<(u64, f64)> {
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    text.lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v.get("kind").is_none())
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "train", 2, 5).unwrap();
+    monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
+    let args = |run: &Path, steps: &str| {
+        let mut c = bin();
+        c.args([
+            "--quiet",
+            "train",
+            "--preset",
+            "nyu",
+            "--backbone",
+            "b0",
+            "--feature",
+            "16",
+            "--lr",
+            "2e-3",
+        ])
+        .args([
+            "--downscale",
+            "4",
+            "--checkpoint-every",
+            "1",
+            "--max-val-scenes",
+            "1",
+            "--epochs",
+            "50",
+        ])
+        .args(["--max-steps", steps])
+        .arg("--data-root")
+        .arg(&data)
+        .arg("--out")
+        .arg(run);
+        c
+    };
+    // Uninterrupted.
+    let a = tmp.path().join("a");
+    let st = args(&a, "6").output().unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let text = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    for k in [
+        "step", "epoch", "lr", "loss", "ce", "sem_scal", "geo_scal", "frustum", "relation",
+    ] {
+        assert!(first[k].is_number(), "{k} in {first}");
+    }
+    assert!(text
+        .lines()
+        .any(|l| l.contains("\"validation\"") && l.contains("miou")));
+    for f in [
+        "last.safetensors",
+        "best.safetensors",
+        "optimizer.safetensors",
+        "curves.png",
+        "state.json",
+    ] {
+        assert!(a.join(f).exists(), "{f}");
+    }
+    let la = step_losses(&a);
+    assert_eq!(la.len(), 6);
+    // The same two scenes alternate: compare each scene's loss with its value an epoch later.
+    assert!(
+        la[4].1 < la[0].1 && la[5].1 < la[1].1,
+        "loss goes down: {la:?}"
+    );
+
+    // Killed after a few steps, then resumed.
+    let b = tmp.path().join("b");
+    let mut child = args(&b, "6").spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    loop {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let n = std::fs::read_to_string(b.join("metrics.jsonl"))
+            .map(|t| t.lines().count())
+            .unwrap_or(0);
+        if n >= 3 || t0.elapsed().as_secs() > 600 {
+            break;
+        }
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let st = bin()
+        .args(["--quiet", "train"])
+        .arg("--resume")
+        .arg(&b)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let lb = step_losses(&b);
+    assert_eq!(la, lb, "resumed run equals the uninterrupted one");
+}

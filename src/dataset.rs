@@ -1,0 +1,182 @@
+//! The datasets behind one interface, so that training, evaluation and preprocessing do not
+//! care which one they read.
+
+use monoscene_data::kitti::{KittiDataset, KittiOptions};
+use monoscene_data::nyu::{NyuDataset, NyuOptions};
+use monoscene_data::rng::Rng;
+use monoscene_data::{DataError, Sample};
+use monoscene_model::Dataset;
+use std::path::Path;
+
+/// A split of NYUv2 or SemanticKITTI on disk.
+#[derive(Debug, Clone)]
+pub struct SceneDataset {
+    inner: Inner,
+    downscale: usize,
+}
+
+#[derive(Debug, Clone)]
+enum Inner {
+    Nyu(NyuDataset),
+    Kitti(KittiDataset),
+}
+
+/// How samples are made.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleOptions {
+    /// Augment (flip, colour jitter) as the reference's training set does.
+    pub train: bool,
+    /// Local frustums per image side.
+    pub frustum_size: usize,
+    /// CRP relations (2 or 4).
+    pub n_relations: usize,
+    /// Image downscaling factor (1 = the dataset's resolution); see [`downscale`].
+    pub downscale: usize,
+}
+
+/// A sample seen by a camera with `factor` times fewer pixels per side: the normalized image
+/// averaged over `factor` x `factor` blocks, the intrinsics and the projected pixels divided
+/// by `factor` (floor, as FLoSP's `pixel // scale`). For fast CPU training of small models.
+pub fn downscale(sample: &mut Sample, factor: usize) {
+    if factor <= 1 {
+        return;
+    }
+    let (w, h) = (sample.img_w / factor, sample.img_h / factor);
+    let (sw, sh) = (sample.img_w, sample.img_h);
+    let mut img = vec![0f32; 3 * w * h];
+    let norm = 1.0 / (factor * factor) as f32;
+    for c in 0..3 {
+        for y in 0..h {
+            for x in 0..w {
+                let mut acc = 0f32;
+                for dy in 0..factor {
+                    let row = (c * sh + y * factor + dy) * sw + x * factor;
+                    acc += sample.image[row..row + factor].iter().sum::<f32>();
+                }
+                img[(c * h + y) * w + x] = acc * norm;
+            }
+        }
+    }
+    sample.image = img;
+    sample.img_w = w;
+    sample.img_h = h;
+    let f = factor as f64;
+    let k = &mut sample.intrinsics;
+    k.fx /= f;
+    k.fy /= f;
+    k.cx /= f;
+    k.cy /= f;
+    for p in &mut sample.projections {
+        let pr = &mut p.projection;
+        for (px, fov) in pr.pix.iter_mut().zip(pr.fov_mask.iter_mut()) {
+            px[0] = px[0].div_euclid(factor as i64);
+            px[1] = px[1].div_euclid(factor as i64);
+            *fov = *fov && px[0] < w as i64 && px[1] < h as i64;
+        }
+        pr.img_w = w;
+        pr.img_h = h;
+    }
+}
+
+impl SceneDataset {
+    /// Opens `split` ("train", "val", "test") of `dataset` under `root`, with the preprocess
+    /// cache `cache` when given (it is written on first use).
+    pub fn open(
+        dataset: Dataset,
+        root: &Path,
+        split: &str,
+        cache: Option<&Path>,
+        opts: SampleOptions,
+    ) -> Result<Self, DataError> {
+        let inner = match dataset {
+            Dataset::Nyu => {
+                let mut o = if opts.train {
+                    NyuOptions::train()
+                } else {
+                    NyuOptions::eval()
+                };
+                o.frustum_size = opts.frustum_size;
+                o.n_relations = opts.n_relations;
+                // NYUv2 has no validation split: the reference validates on the test split.
+                let split = if split == "val" { "test" } else { split };
+                let d = NyuDataset::open(root, split, o)?;
+                Inner::Nyu(match cache {
+                    Some(c) => d.with_cache(c),
+                    None => d,
+                })
+            }
+            Dataset::Kitti => {
+                let mut o = if opts.train {
+                    KittiOptions::train()
+                } else {
+                    KittiOptions::eval()
+                };
+                o.frustum_size = opts.frustum_size;
+                o.n_relations = opts.n_relations;
+                let d = KittiDataset::open_split(root, split, o)?;
+                Inner::Kitti(match cache {
+                    Some(c) => d.with_cache(c),
+                    None => d,
+                })
+            }
+        };
+        Ok(Self {
+            inner,
+            downscale: opts.downscale.max(1),
+        })
+    }
+
+    /// The NYUv2 split, if this is one.
+    pub fn nyu(&self) -> Option<&NyuDataset> {
+        match &self.inner {
+            Inner::Nyu(d) => Some(d),
+            Inner::Kitti(_) => None,
+        }
+    }
+
+    /// Number of scenes.
+    pub fn len(&self) -> usize {
+        match &self.inner {
+            Inner::Nyu(d) => d.len(),
+            Inner::Kitti(d) => d.len(),
+        }
+    }
+
+    /// Whether the split is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The name of scene `i` (NYUv2 scan name, SemanticKITTI `SEQ_FRAME`).
+    pub fn name(&self, i: usize) -> String {
+        match &self.inner {
+            Inner::Nyu(d) => d.scans.get(i).map(|s| s.0.clone()).unwrap_or_default(),
+            Inner::Kitti(d) => d
+                .frames
+                .get(i)
+                .map(|f| format!("{}_{}", f.sequence, f.frame_id))
+                .unwrap_or_default(),
+        }
+    }
+
+    /// The sample of scene `i` (augmentation drawn from `rng`).
+    pub fn sample(&self, i: usize, rng: &mut Rng) -> Result<Sample, DataError> {
+        let mut s = match &self.inner {
+            Inner::Nyu(d) => d.sample(i, rng)?,
+            Inner::Kitti(d) => d.sample(i, rng)?,
+        };
+        downscale(&mut s, self.downscale);
+        Ok(s)
+    }
+
+    /// The scene-frame corner of the output grid of scene `i`.
+    pub fn grid_origin(&self, i: usize) -> Result<[f64; 3], DataError> {
+        match &self.inner {
+            Inner::Nyu(d) => {
+                let o = d.targets(i)?.voxel_origin;
+                Ok([o[0] as f64, o[1] as f64, o[2] as f64])
+            }
+            Inner::Kitti(_) => Ok(monoscene_data::kitti::VOX_ORIGIN),
+        }
+    }
+}

@@ -1,0 +1,315 @@
+//! The training loop: epochs of batches from the loader, a validation after each epoch,
+//! checkpoints (`last`, `best` by validation mIoU, the optimizer, the loop state) written
+//! atomically into a run folder, `metrics.jsonl`, and resumption exactly where a killed run
+//! stopped.
+
+use crate::dataset::SceneDataset;
+use crate::infer::{predict, score};
+use crate::train::{Result, StepLosses, TrainError, Trainer};
+use monoscene_data::loader::{Dataset as LoaderDataset, Loader, LoaderConfig};
+use monoscene_data::rng::Rng;
+use monoscene_data::Sample;
+use monoscene_losses::{Scope, SscMetrics};
+use serde_json::{json, Value};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+impl LoaderDataset for SceneDataset {
+    fn len(&self) -> usize {
+        SceneDataset::len(self)
+    }
+    fn sample(&self, index: usize, rng: &mut Rng) -> monoscene_data::Result<Sample> {
+        SceneDataset::sample(self, index, rng)
+    }
+}
+
+/// How long and how to train.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FitOptions {
+    /// Epochs.
+    pub epochs: usize,
+    /// Stop after this many optimisation steps in all (smoke runs, time-boxed demos).
+    pub max_steps: Option<usize>,
+    /// Stop (at a step boundary) once training has taken this many seconds.
+    pub max_seconds: Option<f64>,
+    /// Samples per batch.
+    pub batch_size: usize,
+    /// Seed of the data order and augmentation.
+    pub seed: u64,
+    /// Checkpoint every this many steps (and at every epoch end).
+    pub checkpoint_every: usize,
+    /// Validate on at most this many scenes after each epoch.
+    pub max_val_scenes: usize,
+}
+
+/// Where a run is; saved as `state.json` with every checkpoint.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunState {
+    /// Optimisation steps done.
+    pub step: usize,
+    /// Current epoch.
+    pub epoch: usize,
+    /// Batches of the current epoch done.
+    pub batch_in_epoch: usize,
+    /// Best validation mIoU so far (-1 before the first validation).
+    pub best_miou: f64,
+    /// Seconds spent training (steps only).
+    pub train_seconds: f64,
+}
+
+impl Default for RunState {
+    fn default() -> Self {
+        Self {
+            step: 0,
+            epoch: 0,
+            batch_in_epoch: 0,
+            best_miou: -1.0,
+            train_seconds: 0.0,
+        }
+    }
+}
+
+impl RunState {
+    fn to_json(&self) -> Value {
+        json!({"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+               "best_miou": self.best_miou, "train_seconds": self.train_seconds})
+    }
+    fn from_json(v: &Value) -> Option<Self> {
+        Some(Self {
+            step: v["step"].as_u64()? as usize,
+            epoch: v["epoch"].as_u64()? as usize,
+            batch_in_epoch: v["batch_in_epoch"].as_u64()? as usize,
+            best_miou: v["best_miou"].as_f64()?,
+            train_seconds: v["train_seconds"].as_f64()?,
+        })
+    }
+}
+
+/// What the loop reports as it goes (progress bars, plots).
+pub trait Observer {
+    /// After each step.
+    fn step(&mut self, _state: &RunState, _lr: f64, _losses: &StepLosses) {}
+    /// After each validation, with the validated model's run folder.
+    fn validated(&mut self, _state: &RunState, _metrics: &SscMetrics, _trainer: &Trainer) {}
+}
+
+/// An observer that does nothing.
+pub struct Silent;
+impl Observer for Silent {}
+
+/// The files of a run folder.
+#[derive(Clone, Debug)]
+pub struct RunDir {
+    /// The folder.
+    pub dir: PathBuf,
+}
+
+impl RunDir {
+    /// The run folder `dir` (created).
+    pub fn create(dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(|source| TrainError::Io {
+            path: dir.display().to_string(),
+            source,
+        })?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+        })
+    }
+    /// `last.safetensors`.
+    pub fn last(&self) -> PathBuf {
+        self.dir.join("last.safetensors")
+    }
+    /// `best.safetensors`.
+    pub fn best(&self) -> PathBuf {
+        self.dir.join("best.safetensors")
+    }
+    /// `optimizer.safetensors`.
+    pub fn optimizer(&self) -> PathBuf {
+        self.dir.join("optimizer.safetensors")
+    }
+    /// `state.json`.
+    pub fn state(&self) -> PathBuf {
+        self.dir.join("state.json")
+    }
+    /// `metrics.jsonl`.
+    pub fn metrics(&self) -> PathBuf {
+        self.dir.join("metrics.jsonl")
+    }
+
+    fn io(&self, path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+        let p = path.display().to_string();
+        move |source| TrainError::Io { path: p, source }
+    }
+
+    fn append(&self, record: &Value) -> Result<()> {
+        let p = self.metrics();
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&p)
+            .map_err(self.io(&p))?;
+        writeln!(f, "{record}").map_err(self.io(&p))
+    }
+
+    /// Saves weights, optimizer and then the state (the state names a complete checkpoint).
+    pub fn checkpoint(&self, trainer: &Trainer, state: &RunState) -> Result<()> {
+        trainer.save(&self.last(), &self.optimizer())?;
+        let p = self.state();
+        let tmp = p.with_extension("json.tmp");
+        std::fs::write(&tmp, state.to_json().to_string()).map_err(self.io(&p))?;
+        std::fs::rename(&tmp, &p).map_err(self.io(&p))
+    }
+
+    /// Restores a killed run: weights, optimizer, loop state; `metrics.jsonl` is cut back to
+    /// the records of the steps the checkpoint includes.
+    pub fn resume(&self, trainer: &mut Trainer) -> Result<RunState> {
+        let p = self.state();
+        let text = std::fs::read_to_string(&p).map_err(self.io(&p))?;
+        let state = serde_json::from_str::<Value>(&text)
+            .ok()
+            .and_then(|v| RunState::from_json(&v))
+            .ok_or_else(|| TrainError::Invalid(format!("{}: not a run state", p.display())))?;
+        trainer.restore(&self.last(), &self.optimizer())?;
+        let m = self.metrics();
+        if let Ok(text) = std::fs::read_to_string(&m) {
+            let kept: Vec<&str> = text
+                .lines()
+                .filter(|l| {
+                    let Ok(v) = serde_json::from_str::<Value>(l) else {
+                        return false;
+                    };
+                    let step = v["step"].as_u64().map_or(usize::MAX, |s| s as usize);
+                    if v["kind"] == "validation" {
+                        // Validations after the checkpoint will run again.
+                        step < state.step
+                            || (step == state.step
+                                && state.batch_in_epoch == 0
+                                && v["epoch"].as_u64() == Some(state.epoch as u64))
+                    } else {
+                        step <= state.step
+                    }
+                })
+                .collect();
+            let mut body = kept.join("\n");
+            if !body.is_empty() {
+                body.push('\n');
+            }
+            let tmp = m.with_extension("jsonl.tmp");
+            std::fs::write(&tmp, body).map_err(self.io(&m))?;
+            std::fs::rename(&tmp, &m).map_err(self.io(&m))?;
+        }
+        Ok(state)
+    }
+}
+
+/// Scores `trainer`'s model on at most `max` scenes of `data`.
+pub fn validate(
+    trainer: &Trainer,
+    data: &SceneDataset,
+    max: usize,
+    names: &[String],
+) -> Result<SscMetrics> {
+    let mut metrics = SscMetrics::with_class_names(names.to_vec());
+    let mut rng = Rng::new(0);
+    for i in 0..data.len().min(max) {
+        let sample = data
+            .sample(i, &mut rng)
+            .map_err(|e| TrainError::Invalid(e.to_string()))?;
+        let pred = predict(trainer.model(), &sample, trainer.device())
+            .map_err(|e| TrainError::Invalid(e.to_string()))?;
+        score(&mut metrics, &pred, &sample).map_err(|e| TrainError::Invalid(e.to_string()))?;
+    }
+    Ok(metrics)
+}
+
+fn step_record(state: &RunState, lr: f64, l: &StepLosses) -> Value {
+    let mut v = json!({"step": state.step, "epoch": state.epoch, "lr": lr, "loss": l.total});
+    for name in ["ce", "sem_scal", "geo_scal", "frustum", "relation"] {
+        v[name] = l.terms.get(name).map_or(Value::Null, |x| json!(x));
+    }
+    v
+}
+
+/// Trains from `state` on: epochs of `train`, validation on `val` after each epoch, the
+/// run's files in `run`. Returns the final state.
+#[allow(clippy::too_many_arguments)]
+pub fn fit(
+    trainer: &mut Trainer,
+    train: Arc<SceneDataset>,
+    val: Option<&SceneDataset>,
+    class_names: &[String],
+    opts: &FitOptions,
+    run: &RunDir,
+    mut state: RunState,
+    observer: &mut dyn Observer,
+) -> Result<RunState> {
+    let loader = Loader::from_arc(
+        train,
+        LoaderConfig::train(opts.batch_size, opts.seed),
+        trainer.device().clone(),
+    )
+    .map_err(|e| TrainError::Invalid(e.to_string()))?;
+    if loader.is_empty() {
+        return Err(TrainError::Invalid(format!(
+            "the training split has fewer scenes than one batch of {}",
+            opts.batch_size
+        )));
+    }
+    let out_of_budget = |s: &RunState| {
+        opts.max_steps.is_some_and(|m| s.step >= m)
+            || opts.max_seconds.is_some_and(|m| s.train_seconds >= m)
+    };
+    while state.epoch < opts.epochs && !out_of_budget(&state) {
+        trainer.start_epoch(state.epoch);
+        let mut batches = loader.epoch(state.epoch as u64);
+        // A resumed epoch skips the batches it already trained on (same order, same augmentation).
+        for _ in 0..state.batch_in_epoch {
+            batches.next();
+        }
+        let mut stopped = false;
+        for batch in batches {
+            let batch = batch.map_err(|e| TrainError::Invalid(e.to_string()))?;
+            let lr = trainer.lr();
+            let t = Instant::now();
+            let losses = trainer.step(&batch)?;
+            state.train_seconds += t.elapsed().as_secs_f64();
+            state.step += 1;
+            state.batch_in_epoch += 1;
+            run.append(&step_record(&state, lr, &losses))?;
+            observer.step(&state, lr, &losses);
+            if state.step.is_multiple_of(opts.checkpoint_every.max(1)) {
+                run.checkpoint(trainer, &state)?;
+            }
+            if out_of_budget(&state) {
+                stopped = true;
+                break;
+            }
+        }
+        if !stopped {
+            state.epoch += 1;
+            state.batch_in_epoch = 0;
+        }
+        if let Some(val) = val {
+            let m = validate(trainer, val, opts.max_val_scenes, class_names)?;
+            if let Some(s) = m.stats(Scope::Whole) {
+                let mut rec = json!({"step": state.step, "epoch": state.epoch, "kind": "validation",
+                                     "iou": s.iou, "miou": s.miou, "precision": s.precision, "recall": s.recall});
+                for (key, scope) in [("in_fov", Scope::InFov), ("out_fov", Scope::OutFov)] {
+                    if let Some(x) = m.stats(scope) {
+                        rec[key] = json!({"iou": x.iou, "miou": x.miou});
+                    }
+                }
+                run.append(&rec)?;
+                if s.miou > state.best_miou {
+                    state.best_miou = s.miou;
+                    crate::train::save_weights_of(trainer, &run.best())?;
+                }
+            }
+            observer.validated(&state, &m, trainer);
+        }
+        run.checkpoint(trainer, &state)?;
+    }
+    Ok(state)
+}

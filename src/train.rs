@@ -1,0 +1,353 @@
+//! One training step of MonoScene (forward in training mode, the switchable losses, backward,
+//! AdamW), PyTorch-style weight initialisation, and checkpoints that resume exactly.
+
+use crate::optim::{AdamW, AdamWConfig, MultiStepLr, OptimError};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use monoscene_data::rng::Rng;
+use monoscene_data::Batch;
+use monoscene_losses::{LossInputs, Losses};
+use monoscene_model::weights::{WeightFile, CONFIG_METADATA_KEY};
+use monoscene_model::{Config, MonoScene};
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+/// Errors of the training pipeline.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// Building or loading the model failed.
+    #[error(transparent)]
+    Model(#[from] monoscene_model::Error),
+    /// A loss failed.
+    #[error(transparent)]
+    Loss(#[from] monoscene_losses::Error),
+    /// The optimizer state failed.
+    #[error(transparent)]
+    Optim(#[from] OptimError),
+    /// A batch lacks what the enabled losses need, or a file does not fit.
+    #[error("{0}")]
+    Invalid(String),
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
+
+/// Result of this module.
+pub type Result<T> = std::result::Result<T, TrainError>;
+
+/// How to train.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainOptions {
+    /// Optimizer hyper-parameters (`lr` is the base rate of the schedule).
+    pub adamw: AdamWConfig,
+    /// Epochs at which the learning rate is multiplied by `gamma` (MultiStepLR).
+    pub milestones: Vec<usize>,
+    /// Learning-rate factor per milestone.
+    pub gamma: f64,
+    /// Which loss terms to optimise.
+    pub losses: Losses,
+    /// Class weights of the cross-entropy.
+    pub class_weights: Vec<f32>,
+    /// Seed of the weight initialisation.
+    pub seed: u64,
+}
+
+/// The loss terms of one step, as plain numbers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepLosses {
+    /// Each enabled term by name (`ce`, `sem_scal`, `geo_scal`, `frustum`, `relation`).
+    pub terms: BTreeMap<String, f64>,
+    /// Their sum.
+    pub total: f64,
+}
+
+/// Initialises every variable as PyTorch initialises a fresh module, deterministically from
+/// `seed`: convolution / linear weights and biases uniform in ±1/sqrt(fan_in) (kaiming-uniform
+/// with a = sqrt(5)), BatchNorm weights 1 and biases 0, running means 0 and variances 1.
+pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?;
+    let names: Vec<&String> = {
+        let mut n: Vec<&String> = data.keys().collect();
+        n.sort();
+        n
+    };
+    let is_bn = |prefix: &str| data.contains_key(&format!("{prefix}.running_mean"));
+    // Fan-in of each module prefix, from its weight.
+    let fan_in = |prefix: &str| -> Option<usize> {
+        let w = data.get(&format!("{prefix}.weight"))?;
+        (w.rank() >= 2).then(|| w.dims()[1..].iter().product())
+    };
+    for (i, name) in names.iter().enumerate() {
+        let var = &data[*name];
+        let (prefix, leaf) = name.rsplit_once('.').unwrap_or(("", name.as_str()));
+        let shape = var.dims().to_vec();
+        let n: usize = shape.iter().product();
+        let value = if leaf == "running_mean" {
+            Tensor::zeros(shape.as_slice(), DType::F32, var.device())?
+        } else if leaf == "running_var" {
+            Tensor::ones(shape.as_slice(), DType::F32, var.device())?
+        } else if is_bn(prefix) {
+            let v = if leaf == "weight" { 1.0 } else { 0.0 };
+            Tensor::full(v as f32, shape.as_slice(), var.device())?
+        } else {
+            let fan = if shape.len() >= 2 {
+                shape[1..].iter().product::<usize>()
+            } else {
+                fan_in(prefix).unwrap_or(n)
+            };
+            let bound = 1.0 / (fan.max(1) as f64).sqrt();
+            let mut rng = Rng::derive(seed, i as u64);
+            let v: Vec<f32> = (0..n).map(|_| rng.uniform(-bound, bound) as f32).collect();
+            Tensor::from_vec(v, shape.as_slice(), var.device())?
+        };
+        var.set(&value.to_dtype(var.dtype())?)?;
+    }
+    Ok(())
+}
+
+/// Copies the weights of `file` (same state-dict keys) into `varmap`; every variable must be
+/// present with its shape (extra keys such as `num_batches_tracked` are ignored).
+pub fn load_into(varmap: &VarMap, file: &WeightFile) -> Result<()> {
+    let shapes = file.shapes();
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?;
+    let mut problems = Vec::new();
+    for (name, var) in data.iter() {
+        match shapes.get(name) {
+            None => problems.push(format!("missing {name}")),
+            Some(s) if s.as_slice() != var.dims() => {
+                problems.push(format!("{name}: file {s:?}, model {:?}", var.dims()))
+            }
+            _ => {}
+        }
+    }
+    if !problems.is_empty() {
+        problems.sort();
+        return Err(TrainError::Invalid(format!(
+            "{}: does not fit the model: {}",
+            file.path().display(),
+            problems.join(", ")
+        )));
+    }
+    for (name, var) in data.iter() {
+        let t = match file {
+            WeightFile::Safetensors(s) => s.tensor(name, var.device())?,
+            WeightFile::Checkpoint(c) => c.tensor(name, var.device())?,
+        };
+        var.set(&t.to_dtype(var.dtype())?)?;
+    }
+    Ok(())
+}
+
+/// Writes the variables of `varmap` to a safetensors file with `config` in its metadata,
+/// atomically (temporary file, then rename).
+pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?;
+    let tensors: Vec<(String, Tensor)> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    drop(data);
+    let mut meta = HashMap::new();
+    meta.insert(
+        CONFIG_METADATA_KEY.to_string(),
+        serde_json::to_string(config).map_err(|e| TrainError::Invalid(e.to_string()))?,
+    );
+    meta.insert("format".into(), "pt".into());
+    let tmp = path.with_extension("safetensors.tmp");
+    let io = |source| TrainError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    safetensors::serialize_to_file(tensors, Some(meta), &tmp)
+        .map_err(|e| TrainError::Invalid(format!("{}: cannot write: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// A model being trained: its variables, optimizer and schedule.
+pub struct Trainer {
+    model: MonoScene,
+    varmap: VarMap,
+    optimizer: AdamW,
+    schedule: MultiStepLr,
+    options: TrainOptions,
+    class_weights: Tensor,
+    device: Device,
+}
+
+impl Trainer {
+    /// A freshly initialised model (or the weights of `init`) ready to train on `device`.
+    pub fn new(
+        cfg: &Config,
+        options: TrainOptions,
+        init: Option<&Path>,
+        device: &Device,
+    ) -> Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let model = MonoScene::new(cfg, vb)?;
+        init_weights(&varmap, options.seed)?;
+        if let Some(path) = init {
+            load_into(&varmap, &WeightFile::open(path)?)?;
+        }
+        let vars: Vec<(String, Var)> = varmap
+            .data()
+            .lock()
+            .map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?
+            .iter()
+            .filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var"))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        let optimizer = AdamW::new(vars, options.adamw)?;
+        if options.class_weights.len() != cfg.n_classes {
+            return Err(TrainError::Invalid(format!(
+                "{} class weights for {} classes",
+                options.class_weights.len(),
+                cfg.n_classes
+            )));
+        }
+        let class_weights = Tensor::new(options.class_weights.as_slice(), device)?;
+        let schedule = MultiStepLr {
+            base_lr: options.adamw.lr,
+            milestones: options.milestones.clone(),
+            gamma: options.gamma,
+        };
+        Ok(Self {
+            model,
+            varmap,
+            optimizer,
+            schedule,
+            options,
+            class_weights,
+            device: device.clone(),
+        })
+    }
+
+    /// The model (its weights are the trainer's variables).
+    pub fn model(&self) -> &MonoScene {
+        &self.model
+    }
+
+    /// The learning rate of the next step.
+    pub fn lr(&self) -> f64 {
+        self.optimizer.lr()
+    }
+
+    /// Applies the schedule for `epoch`.
+    pub fn start_epoch(&mut self, epoch: usize) {
+        self.optimizer.set_lr(self.schedule.lr_at(epoch));
+    }
+
+    /// The enabled loss terms of the model's training-mode forward on `batch`.
+    pub fn losses(&self, batch: &Batch) -> Result<(monoscene_losses::LossTerms, StepLosses)> {
+        let cfg = self.model.config();
+        let scale = cfg.project_scale;
+        let missing =
+            |what: &str| TrainError::Invalid(format!("batch has no {what} at scale {scale}"));
+        let pix = batch
+            .projected_pix(scale)
+            .ok_or_else(|| missing("projected pixels"))?;
+        let fov = batch.fov_mask(scale).ok_or_else(|| missing("FOV mask"))?;
+        let out = self.model.forward_t(&batch.img, pix, fov, true)?;
+        let target = batch
+            .target
+            .as_ref()
+            .ok_or_else(|| TrainError::Invalid("training batch without labels".into()))?;
+        let l = self.options.losses;
+        let masks = match l.frustum {
+            true => Some(
+                batch
+                    .frustum_masks()
+                    .map_err(|e| TrainError::Invalid(e.to_string()))?
+                    .ok_or_else(|| TrainError::Invalid("batch has no frustums".into()))?,
+            ),
+            false => None,
+        };
+        let p_logits = if l.relation {
+            out.p_logits.as_ref()
+        } else {
+            None
+        };
+        if l.relation && (p_logits.is_none() || batch.cp_matrices.is_none()) {
+            return Err(TrainError::Invalid(
+                "the relation loss needs the CRP and the batch's relation matrices".into(),
+            ));
+        }
+        let terms = l.total(&LossInputs {
+            logits: &out.ssc_logit,
+            target,
+            class_weights: Some(&self.class_weights),
+            frustum_masks: masks.as_ref(),
+            frustum_class_counts: batch.frustums_class_dists.as_ref(),
+            p_logits,
+            cp_matrices: batch.cp_matrices.as_ref(),
+        })?;
+        let scalar =
+            |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
+        let mut named = BTreeMap::new();
+        for (name, t) in terms.named() {
+            named.insert(name.to_string(), scalar(t)?);
+        }
+        let total = scalar(&terms.total)?;
+        if !total.is_finite() {
+            return Err(TrainError::Invalid(format!(
+                "the loss is not finite ({total}): {named:?}"
+            )));
+        }
+        Ok((
+            terms,
+            StepLosses {
+                terms: named,
+                total,
+            },
+        ))
+    }
+
+    /// One optimisation step on `batch`; returns the losses before the update.
+    pub fn step(&mut self, batch: &Batch) -> Result<StepLosses> {
+        let (terms, losses) = self.losses(batch)?;
+        let grads = terms.total.backward()?;
+        self.optimizer.step(&grads)?;
+        Ok(losses)
+    }
+
+    /// Writes the weights (with the config) to `weights` and the optimizer state to `optimizer`.
+    pub fn save(&self, weights: &Path, optimizer: &Path) -> Result<()> {
+        save_weights(&self.varmap, self.model.config(), weights)?;
+        self.optimizer.save(optimizer)?;
+        Ok(())
+    }
+
+    /// Restores the weights and optimizer state written by [`Trainer::save`].
+    pub fn restore(&mut self, weights: &Path, optimizer: &Path) -> Result<()> {
+        load_into(&self.varmap, &WeightFile::open(weights)?)?;
+        self.optimizer.load(optimizer)?;
+        Ok(())
+    }
+
+    /// The device the trainer runs on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+}
+
+/// Writes the current weights of `trainer` (with its config) to `path`, atomically.
+pub fn save_weights_of(trainer: &Trainer, path: &Path) -> Result<()> {
+    save_weights(&trainer.varmap, trainer.model.config(), path)
+}

@@ -1,0 +1,136 @@
+//! The training step across crates: a small MonoScene (B0 backbone, NYU layout) trained on a
+//! fixed batch lowers its loss, and a run saved and restored mid-way continues step for step.
+
+use candle_core::{DType, Device, Tensor};
+use monoscene::data::Batch;
+use monoscene::losses::Losses;
+use monoscene::model::{Backbone, Config};
+use monoscene::optim::AdamWConfig;
+use monoscene::train::{TrainOptions, Trainer};
+
+fn small_config() -> Config {
+    Config {
+        backbone: Backbone::B0,
+        feature: 16,
+        full_scene_size: [16, 8, 16],
+        context_prior: true,
+        n_relations: 4,
+        ..Config::nyu()
+    }
+}
+
+fn batch(cfg: &Config, dev: &Device) -> Batch {
+    let (h, w) = (48usize, 64usize);
+    let [x, y, z] = cfg.full_scene_size;
+    let n = x * y * z;
+    let img = Tensor::randn(0f32, 1.0, (1, 3, h, w), dev).unwrap();
+    // Voxel (i, j, k) of the projection grid sees pixel (u, v) spread over the image.
+    let pix: Vec<i64> = (0..n)
+        .flat_map(|i| [((i * 7) % w) as i64, ((i / 3) % h) as i64])
+        .collect();
+    let pix = Tensor::from_vec(pix, (1, n, 2), dev).unwrap();
+    let fov = Tensor::from_vec(
+        (0..n).map(|i| (i % 5 != 0) as u8).collect::<Vec<_>>(),
+        (1, n),
+        dev,
+    )
+    .unwrap();
+    // Labels: a floor, a wall and objects, some unknown.
+    let t: Vec<u8> = (0..n)
+        .map(|i| {
+            let (a, b, c) = (i / (y * z), (i / z) % y, i % z);
+            match (a, b, c) {
+                (_, 0, _) => 2,
+                (0, _, _) => 3,
+                _ if (a + c) % 7 == 0 => 5,
+                _ if i % 13 == 0 => 255,
+                _ => 0,
+            }
+        })
+        .collect();
+    let target = Tensor::from_vec(t, (1, x, y, z), dev).unwrap();
+    Batch {
+        names: vec!["fixed".into()],
+        img,
+        projected_pix: vec![(1, pix)],
+        fov_mask: vec![(1, fov)],
+        pix_z: vec![],
+        target: Some(target),
+        frustum_ids: None,
+        n_frustums: 0,
+        frustums_class_dists: None,
+        cp_matrices: None,
+        cam_k: Tensor::zeros((1, 3, 3), DType::F64, dev).unwrap(),
+        extrinsics: Tensor::zeros((1, 4, 4), DType::F64, dev).unwrap(),
+    }
+}
+
+fn options() -> TrainOptions {
+    TrainOptions {
+        adamw: AdamWConfig {
+            lr: 1e-3,
+            ..Default::default()
+        },
+        milestones: vec![],
+        gamma: 0.1,
+        losses: Losses {
+            frustum: false,
+            relation: false,
+            ..Losses::ALL
+        },
+        class_weights: vec![0.05, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+        seed: 3,
+    }
+}
+
+#[test]
+fn training_lowers_the_loss_and_resumes_exactly() {
+    let dev = Device::Cpu;
+    let cfg = small_config();
+    let b = batch(&cfg, &dev);
+    let mut t = Trainer::new(&cfg, options(), None, &dev).unwrap();
+    let first = t.step(&b).unwrap();
+    assert!(
+        first.terms.contains_key("ce")
+            && first.terms.contains_key("sem_scal")
+            && first.terms.contains_key("geo_scal")
+    );
+    let mut last = first.total;
+    for _ in 0..5 {
+        last = t.step(&b).unwrap().total;
+    }
+    assert!(last < first.total * 0.9, "loss {} -> {last}", first.total);
+
+    // Save after 2 steps, restore into a fresh trainer, continue: equal to an uninterrupted run.
+    let dir = std::env::temp_dir().join(format!("monoscene-train-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (w, o) = (
+        dir.join("last.safetensors"),
+        dir.join("optimizer.safetensors"),
+    );
+    let mut a = Trainer::new(&cfg, options(), None, &dev).unwrap();
+    let mut straight = Vec::new();
+    for i in 0..4 {
+        if i == 2 {
+            a.save(&w, &o).unwrap();
+        }
+        straight.push(a.step(&b).unwrap().total);
+    }
+    let mut r = Trainer::new(
+        &cfg,
+        TrainOptions {
+            seed: 99,
+            ..options()
+        },
+        None,
+        &dev,
+    )
+    .unwrap();
+    r.restore(&w, &o).unwrap();
+    let resumed: Vec<f64> = (0..2).map(|_| r.step(&b).unwrap().total).collect();
+    assert_eq!(&straight[2..], resumed.as_slice());
+    // The saved file loads as a model on its own (config in its metadata).
+    let m = monoscene::model::MonoScene::load(&w, &dev).unwrap();
+    assert_eq!(m.config(), &cfg);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
