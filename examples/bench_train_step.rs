@@ -60,6 +60,16 @@ fn main() -> anyhow::Result<()> {
     );
     for _ in 0..3 {
         let t = Instant::now();
+        let pix = batch.projected_pix(1).expect("scale 1");
+        let fov = batch.fov_mask(1).expect("scale 1");
+        let out = trainer.model().forward_t(&batch.img, pix, fov, true)?;
+        let tm = t.elapsed().as_secs_f64();
+        drop(out);
+        println!(
+            "{{\"phase\": \"model forward (train mode)\", \"ms\": {:.0}}}",
+            tm * 1e3
+        );
+        let t = Instant::now();
         let (terms, _) = trainer.losses(&batch)?;
         let tf = t.elapsed().as_secs_f64();
         let t = Instant::now();

@@ -1,1 +1,502 @@
 //! ONNX export of the MonoScene network, verified against onnxruntime.
+//!
+//! [`export_onnx`] writes the whole network (2D UNet, FLoSP, 3D UNet with the context
+//! relation prior) as one ONNX model whose graph inputs are exactly what the network's
+//! forward takes, so the camera can change without re-exporting:
+//!
+//! * `img` float32 `[1, 3, H, W]`: the image, normalised as in training (see the sidecar);
+//! * `projected_pix` int64 `[N, 2]`: pixel (x, y) at full image resolution of every voxel
+//!   centroid of the projection grid, in the dataset's voxel order;
+//! * `fov_mask` bool `[N]`: whether each voxel projects inside the image;
+//!
+//! and whose outputs are `ssc_logit` float32 `[1, classes, X, Y, Z]` and, with
+//! [`ExportOptions::with_relations`], the CRP's `p_logits` `[1, relations, supervoxels, N]`.
+//!
+//! The graph is built from the model [`Config`] and the weights alone (any [`Weights`]
+//! source: a checkpoint, a safetensors file, a candle `VarBuilder`), mirroring the reference
+//! architecture block by block: every BatchNorm is folded into the convolution before it,
+//! TensorFlow "same" padding becomes Conv pads (the image size is fixed at export), 3D
+//! convolutions and transposed convolutions are native `Conv` / `ConvTranspose`, FLoSP is
+//! `Div` / `Mod` (pixel // scale), `Mul` / `Add` (flat index), `Where` (the out-of-view
+//! sentinel), `Gather` and `Add`. Initializers are named after the state-dict keys of the
+//! convolutions they come from (`net_rgb.encoder.original_model.conv_stem.weight`, ...).
+//! Models past protobuf's 2 GB limit store their weights as ONNX external data. A sidecar
+//! `<name>.json` next to `<name>.onnx` names the preset, the classes, the input layout and
+//! the image normalization ([`ModelJson`]); the same JSON is in the model's metadata under
+//! [`METADATA_KEY`]. [`ExportOptions::fp16`] stores weights and activations as float16
+//! (inputs and outputs stay float32).
+//!
+//! ```
+//! use candle_core::{DType, Device};
+//! use monoscene_export::{export_onnx, ExportOptions};
+//! use monoscene_model::{weights, Backbone, Config};
+//!
+//! // A small NYUv2-layout network with the reference's synthetic weights.
+//! let cfg = Config {
+//!     backbone: Backbone::B0,
+//!     feature: 8,
+//!     full_scene_size: [8, 8, 8],
+//!     project_res: vec![1, 2],
+//!     ..Config::nyu()
+//! };
+//! let vb = weights::synthetic_var_builder(DType::F32, &Device::Cpu);
+//! let opts = ExportOptions { image_size: [32, 48], ..ExportOptions::for_dataset(cfg.dataset) };
+//! let dir = std::env::temp_dir().join(format!("monoscene-export-doc-{}", std::process::id()));
+//! std::fs::create_dir_all(&dir)?;
+//! let report = export_onnx(&cfg, &vb, &opts, dir.join("model.onnx"))?;
+//! assert_eq!(report.outputs[0].name, "ssc_logit");
+//! assert_eq!(report.outputs[0].shape, vec![1, 12, 8, 8, 8]);
+//! assert!(dir.join("model.json").exists());
+//! # std::fs::remove_dir_all(&dir)?;
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+#![warn(missing_docs)]
+
+pub mod error;
+mod graph;
+mod net;
+pub mod sidecar;
+pub mod weights;
+mod write;
+
+pub use candle_onnx::onnx;
+pub use error::{ExportError, Result};
+pub use sidecar::{ModelJson, TensorSpec};
+pub use weights::Weights;
+pub use write::{external_data_path, PROTOBUF_LIMIT};
+
+use candle_onnx::onnx::{
+    tensor_proto::DataType, GraphProto, ModelProto, OperatorSetIdProto, StringStringEntryProto,
+};
+use graph::{value_info, GraphBuilder, Precision};
+use monoscene_model::weights::{check_shapes, expected_shapes, WeightFile};
+use monoscene_model::{Config, Dataset, MonoScene};
+use prost::Message;
+use std::path::{Path, PathBuf};
+
+/// The key of the sidecar JSON in the model's `metadata_props`.
+pub const METADATA_KEY: &str = "monoscene.model_json";
+
+/// The opsets the exporter writes (the operators it uses are stable across them).
+pub const SUPPORTED_OPSETS: std::ops::RangeInclusive<i64> = 13..=21;
+
+/// The default opset.
+pub const DEFAULT_OPSET: i64 = 17;
+
+/// When the weights go to an external-data file.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ExternalData {
+    /// Only when the model would pass protobuf's 2 GB limit.
+    #[default]
+    Auto,
+    /// Always (initializers of 1 KiB and more).
+    Always,
+    /// Never (models past the limit fail to export).
+    Never,
+}
+
+/// Export options.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExportOptions {
+    /// The image size (H, W) the model is exported for (fixed: it sets every padding and
+    /// resize of the 2D UNet).
+    pub image_size: [usize; 2],
+    /// ONNX opset (one of [`SUPPORTED_OPSETS`]).
+    pub opset: i64,
+    /// Store weights and compute activations in float16 (inputs and outputs stay float32).
+    pub fp16: bool,
+    /// Also output the CRP's relation logits `p_logits` (needs the context prior).
+    pub with_relations: bool,
+    /// External-data policy.
+    pub external_data: ExternalData,
+    /// Class names for the sidecar (default: the dataset's names when the class count
+    /// matches, else `class_0 ..`).
+    pub class_names: Option<Vec<String>>,
+    /// Write the `<name>.json` sidecar.
+    pub sidecar: bool,
+}
+
+impl ExportOptions {
+    /// The defaults for `dataset`: its image size (NYUv2 480x640, SemanticKITTI's crop
+    /// 370x1220), opset 17, float32, no relations, automatic external data, sidecar on.
+    pub fn for_dataset(dataset: Dataset) -> Self {
+        let image_size = match dataset {
+            Dataset::Nyu => [480, 640],
+            Dataset::Kitti => [370, 1220],
+        };
+        Self {
+            image_size,
+            opset: DEFAULT_OPSET,
+            fp16: false,
+            with_relations: false,
+            external_data: ExternalData::Auto,
+            class_names: None,
+            sidecar: true,
+        }
+    }
+
+    fn validate(&self, cfg: &Config) -> Result<()> {
+        let bad = |m: String| Err(ExportError::Options(m));
+        if !SUPPORTED_OPSETS.contains(&self.opset) {
+            return bad(format!(
+                "opset {} is not supported (use {} to {})",
+                self.opset,
+                SUPPORTED_OPSETS.start(),
+                SUPPORTED_OPSETS.end()
+            ));
+        }
+        if self.image_size.contains(&0) {
+            return bad(format!("image size {:?} has a zero side", self.image_size));
+        }
+        if self.with_relations && !cfg.context_prior {
+            return bad("with_relations needs a model with the context prior (CRP)".into());
+        }
+        if let Some(names) = &self.class_names {
+            if names.len() != cfg.n_classes {
+                return bad(format!(
+                    "{} class names for a model with {} classes",
+                    names.len(),
+                    cfg.n_classes
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The ONNX IR version for `opset` (the lowest that carries it, for the widest runtime
+/// support).
+pub fn ir_version_for(opset: i64) -> i64 {
+    match opset {
+        ..=14 => 7,
+        15..=18 => 8,
+        19..=20 => 9,
+        _ => 10,
+    }
+}
+
+/// A model built in memory by [`build_model`].
+#[derive(Clone, Debug)]
+pub struct BuiltModel {
+    /// The ONNX model (all initializers inline).
+    pub model: ModelProto,
+    /// The sidecar (its `model` / `external_data` file names empty until written).
+    pub sidecar: ModelJson,
+    /// State-dict entries of the network that the inference graph does not use: `bn2` of
+    /// the encoder (the decoder taps `conv_head` before it), the reference's unused
+    /// `downsample2..4` branches of stride-1 bottlenecks, `resize_output_1_16` and decoder
+    /// levels finer than the finest projected scale. (Folded BatchNorms count as used.)
+    pub unused_keys: Vec<String>,
+    /// Elements of all initializers.
+    pub parameter_count: usize,
+    /// Bytes of all initializers.
+    pub weight_bytes: usize,
+}
+
+/// What [`export_onnx`] wrote.
+#[derive(Clone, Debug)]
+pub struct ExportReport {
+    /// The model file.
+    pub model_path: PathBuf,
+    /// Its size in bytes.
+    pub model_bytes: u64,
+    /// The external-data file and its size, when the weights are stored outside.
+    pub external_data: Option<(PathBuf, u64)>,
+    /// The sidecar, when written.
+    pub sidecar_path: Option<PathBuf>,
+    /// ONNX opset.
+    pub opset: i64,
+    /// ONNX IR version.
+    pub ir_version: i64,
+    /// Whether weights and activations are float16.
+    pub fp16: bool,
+    /// Graph inputs.
+    pub inputs: Vec<TensorSpec>,
+    /// Graph outputs.
+    pub outputs: Vec<TensorSpec>,
+    /// Graph nodes.
+    pub node_count: usize,
+    /// Initializers.
+    pub initializer_count: usize,
+    /// Elements of all initializers.
+    pub parameter_count: usize,
+    /// See [`BuiltModel::unused_keys`].
+    pub unused_keys: Vec<String>,
+}
+
+fn spec(name: &str, dtype: &str, shape: &[usize], description: String) -> TensorSpec {
+    TensorSpec {
+        name: name.into(),
+        dtype: dtype.into(),
+        shape: shape.to_vec(),
+        description,
+    }
+}
+
+/// Builds the ONNX model of the network `cfg` with the parameters of `weights` in memory.
+pub fn build_model(
+    cfg: &Config,
+    weights: &dyn Weights,
+    opts: &ExportOptions,
+) -> Result<BuiltModel> {
+    cfg.validate()?;
+    opts.validate(cfg)?;
+    let shapes = expected_shapes(|vb| MonoScene::new(cfg, vb))?;
+    let precision = if opts.fp16 {
+        Precision::F16
+    } else {
+        Precision::F32
+    };
+    let mut g = GraphBuilder::new(weights, &shapes, precision);
+    let [h, w] = opts.image_size;
+    let n = cfg.n_voxels();
+    let img = g.input("img", &[1, 3, h, w]);
+    let pix = g.input("projected_pix", &[n, 2]);
+    let fov = g.input("fov_mask", &[n]);
+    let outs = net::monoscene(&mut g, &img, &pix, &fov, cfg)?;
+    let finish = |g: &mut GraphBuilder, v: &graph::Value, name: &str| match precision {
+        Precision::F32 => g.rename(v, name),
+        Precision::F16 => {
+            let c = g.cast(v, DataType::Float, name);
+            g.rename(&c, name)
+        }
+    };
+    let ssc = finish(&mut g, &outs.ssc_logit, "ssc_logit")?;
+    if ssc.shape.len() != 5 || ssc.shape[..2] != [1, cfg.n_classes] {
+        return Err(ExportError::graph(format!(
+            "ssc_logit has shape {:?}",
+            ssc.shape
+        )));
+    }
+    let out_grid = [ssc.shape[2], ssc.shape[3], ssc.shape[4]];
+    let mut outputs = vec![spec(
+        "ssc_logit",
+        "float32",
+        &ssc.shape,
+        "semantic scene completion logits (1, classes, X, Y, Z); argmax over axis 1 gives the labels".into(),
+    )];
+    if opts.with_relations {
+        let p = outs
+            .p_logits
+            .as_ref()
+            .ok_or_else(|| ExportError::graph("the network has no relation logits"))?;
+        let p = finish(&mut g, p, "p_logits")?;
+        outputs.push(spec(
+            "p_logits",
+            "float32",
+            &p.shape,
+            "CRP relation logits (1, relations, supervoxels, voxels of the 1:16 / 1:8 grid)".into(),
+        ));
+    }
+    let voxels = sidecar::voxel_layout(cfg, out_grid);
+    let order = format!(
+        "row-major over the ({}) grid {:?}",
+        voxels.input_order_axes.join(", "),
+        voxels.input_order_shape
+    );
+    let inputs = vec![
+        spec(
+            "img",
+            "float32",
+            &img.shape,
+            "RGB image (1, 3, H, W), normalised: (pixel / 255 - mean) / std".into(),
+        ),
+        spec(
+            "projected_pix",
+            "int64",
+            &pix.shape,
+            format!("pixel (x, y) at full image resolution of every voxel centroid of the projection grid, {order}"),
+        ),
+        spec(
+            "fov_mask",
+            "bool",
+            &fov.shape,
+            format!("true where the voxel projects inside the image, {order}"),
+        ),
+    ];
+    let classes = opts
+        .class_names
+        .clone()
+        .unwrap_or_else(|| sidecar::default_class_names(cfg.dataset, cfg.n_classes));
+    let ir_version = ir_version_for(opts.opset);
+    let json = ModelJson {
+        format: sidecar::FORMAT.into(),
+        format_version: sidecar::FORMAT_VERSION,
+        model: String::new(),
+        external_data: None,
+        preset: cfg.dataset.name().into(),
+        config: cfg.clone(),
+        classes,
+        precision: if opts.fp16 { "float16" } else { "float32" }.into(),
+        opset: opts.opset,
+        ir_version,
+        inputs: inputs.clone(),
+        outputs: outputs.clone(),
+        voxels,
+        image_normalization: sidecar::image_normalization(opts.image_size),
+    };
+    let used: std::collections::BTreeSet<&String> = g.used_keys().iter().collect();
+    let unused_keys: Vec<String> = shapes
+        .keys()
+        .filter(|k| !used.contains(k))
+        .cloned()
+        .collect();
+    let parameter_count = g
+        .initializers
+        .iter()
+        .map(|t| t.dims.iter().product::<i64>() as usize)
+        .sum();
+    let weight_bytes = g.initializers.iter().map(|t| t.raw_data.len()).sum();
+    let dt = |d: &str| match d {
+        "int64" => DataType::Int64,
+        "bool" => DataType::Bool,
+        _ => DataType::Float,
+    };
+    let graph = GraphProto {
+        name: format!("monoscene_{}", cfg.dataset.name().to_ascii_lowercase()),
+        doc_string: format!(
+            "MonoScene ({}, {}, feature {}, scene {:?}), exported by monoscene-export",
+            cfg.dataset.name(),
+            cfg.backbone.name(),
+            cfg.feature,
+            cfg.full_scene_size
+        ),
+        input: inputs
+            .iter()
+            .map(|s| value_info(&s.name, dt(&s.dtype), &s.shape))
+            .collect(),
+        output: outputs
+            .iter()
+            .map(|s| value_info(&s.name, dt(&s.dtype), &s.shape))
+            .collect(),
+        node: std::mem::take(&mut g.nodes),
+        initializer: std::mem::take(&mut g.initializers),
+        ..Default::default()
+    };
+    let model = ModelProto {
+        ir_version,
+        opset_import: vec![OperatorSetIdProto {
+            domain: String::new(),
+            version: opts.opset,
+        }],
+        producer_name: "monoscene-export".into(),
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        doc_string:
+            "MonoScene: monocular 3D semantic scene completion (Cao & de Charette, CVPR 2022)"
+                .into(),
+        graph: Some(graph),
+        ..Default::default()
+    };
+    Ok(BuiltModel {
+        model,
+        sidecar: json,
+        unused_keys,
+        parameter_count,
+        weight_bytes,
+    })
+}
+
+/// Exports the network `cfg` with the parameters of `weights` to the ONNX file `path` (and,
+/// with [`ExportOptions::sidecar`], `path` with the extension `json`). Every file is
+/// written atomically.
+pub fn export_onnx(
+    cfg: &Config,
+    weights: &dyn Weights,
+    opts: &ExportOptions,
+    path: impl AsRef<Path>,
+) -> Result<ExportReport> {
+    let path = path.as_ref();
+    let sidecar_path = path.with_extension("json");
+    if opts.sidecar && sidecar_path == path {
+        return Err(ExportError::Options(format!(
+            "{}: the model file cannot have the extension json (the sidecar's)",
+            path.display()
+        )));
+    }
+    let built = build_model(cfg, weights, opts)?;
+    let BuiltModel {
+        mut model,
+        sidecar: mut json,
+        unused_keys,
+        parameter_count,
+        ..
+    } = built;
+    let external = match opts.external_data {
+        ExternalData::Always => true,
+        ExternalData::Never => false,
+        ExternalData::Auto => model.encoded_len() as u64 > PROTOBUF_LIMIT,
+    };
+    let file_name = |p: &Path| {
+        p.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    json.model = file_name(path);
+    json.external_data = external.then(|| file_name(&external_data_path(path)));
+    let text = serde_json::to_string_pretty(&json).map_err(|e| ExportError::Serialize {
+        path: sidecar_path.clone(),
+        msg: e.to_string(),
+    })?;
+    model.metadata_props.push(StringStringEntryProto {
+        key: METADATA_KEY.into(),
+        value: text.clone(),
+    });
+    let (node_count, initializer_count) = model
+        .graph
+        .as_ref()
+        .map(|g| (g.node.len(), g.initializer.len()))
+        .unwrap_or_default();
+    let written = write::write_model(model, path, external)?;
+    let sidecar_written = if opts.sidecar {
+        write::write_atomic(&sidecar_path, text.as_bytes())?;
+        Some(sidecar_path)
+    } else {
+        None
+    };
+    Ok(ExportReport {
+        model_path: path.to_path_buf(),
+        model_bytes: written.model_bytes,
+        external_data: written.external,
+        sidecar_path: sidecar_written,
+        opset: json.opset,
+        ir_version: json.ir_version,
+        fp16: opts.fp16,
+        inputs: json.inputs,
+        outputs: json.outputs,
+        node_count,
+        initializer_count,
+        parameter_count,
+        unused_keys,
+    })
+}
+
+/// Exports a weight file (a Lightning `.ckpt` with the official key names, or a
+/// safetensors file) to `out`. The configuration is `config` or, when `None`, the one
+/// [`MonoScene::load`] would use; every key and shape of the file is checked against the
+/// network first (all differences in one error). The class names default to the
+/// checkpoint's `hyper_parameters.class_names`.
+pub fn export_weight_file(
+    weights: impl AsRef<Path>,
+    config: Option<&Config>,
+    opts: &ExportOptions,
+    out: impl AsRef<Path>,
+) -> Result<ExportReport> {
+    let file = WeightFile::open(weights.as_ref())?;
+    let cfg = match config {
+        Some(c) => c.clone(),
+        None => MonoScene::config_of(&file)?,
+    };
+    cfg.validate()?;
+    let expected = expected_shapes(|vb| MonoScene::new(&cfg, vb))?;
+    check_shapes(file.path(), &expected, &file.shapes())?;
+    let mut opts = opts.clone();
+    if opts.class_names.is_none() {
+        if let Some(names) = file.hyper_parameters()?.and_then(|hp| hp.class_names) {
+            if names.len() == cfg.n_classes {
+                opts.class_names = Some(names);
+            }
+        }
+    }
+    export_onnx(&cfg, &file, &opts, out)
+}

@@ -40,8 +40,8 @@ pub struct Args {
     /// Synthetic held-out rooms.
     #[arg(long, default_value_t = 8)]
     test_scenes: usize,
-    /// Image downscaling for speed (2: 320x240 instead of 640x480).
-    #[arg(long, default_value_t = 2)]
+    /// Image downscaling for speed (4: 160x120 instead of 640x480).
+    #[arg(long, default_value_t = 4)]
     downscale: usize,
     /// Seed of the rooms, the initialisation and the data order.
     #[arg(long, default_value_t = 0)]

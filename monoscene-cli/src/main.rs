@@ -6,6 +6,7 @@ mod convert;
 mod curves;
 mod demo;
 mod eval;
+mod export;
 mod output;
 mod predict;
 mod preprocess;
@@ -36,6 +37,8 @@ enum Command {
     Train(Box<train::Args>),
     /// Convert an official Lightning checkpoint to safetensors (config in the metadata).
     Convert(convert::Args),
+    /// Export the network to ONNX (verified against onnxruntime in the tests).
+    Export(export::Args),
     /// Cache the downsampled labels of a dataset.
     Preprocess(preprocess::Args),
     /// Train a small model on generated rooms for a few minutes and compare it with baselines.
@@ -50,6 +53,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => eval::run(a, &ui),
         Command::Train(a) => train::run(*a, &ui),
         Command::Convert(a) => convert::run(a, &ui),
+        Command::Export(a) => export::run(a, &ui),
         Command::Preprocess(a) => preprocess::run(a, &ui),
         Command::Demo(a) => demo::run(a, &ui),
     };

@@ -141,6 +141,15 @@ fn prepare(a: &Args, dataset: Dataset) -> Result<(Sample, [f64; 3])> {
     }
 }
 
+/// Classes the renderings leave out: NYUv2's ceiling (it would cover the room, as in the
+/// paper's figures).
+fn hidden_classes(dataset: Dataset) -> &'static [u8] {
+    match dataset {
+        Dataset::Nyu => &[1],
+        Dataset::Kitti => &[],
+    }
+}
+
 /// Renders `labels` (the output grid of `sample`) with the dataset's colours and the camera.
 pub fn render_grid(
     dataset: Dataset,
@@ -175,6 +184,7 @@ pub fn render_grid(
         colors: &info.colors,
         fov: fov.as_deref(),
         frustum: Some(frustum),
+        hidden: hidden_classes(dataset),
     };
     scene.render(960, 720)
 }
@@ -212,6 +222,7 @@ pub fn write_outputs(
         colors: &info.colors,
         fov: None,
         frustum: None,
+        hidden: &[],
     }
     .write_ply(&ply)?;
     let mut files = vec![labels_path, png, ply];

@@ -26,6 +26,8 @@ pub struct VoxelScene<'a> {
     pub fov: Option<&'a [bool]>,
     /// Optional camera to draw: centre and the four image corners at the far plane (world).
     pub frustum: Option<Frustum>,
+    /// Classes left out of the picture (e.g. NYUv2's ceiling, which would hide the room).
+    pub hidden: &'a [u8],
 }
 
 /// A camera frustum in world coordinates.
@@ -205,7 +207,7 @@ impl VoxelScene<'_> {
 
     fn occupied(&self, i: usize) -> bool {
         let l = self.labels[i];
-        l != 0 && l != 255 && (l as usize) < self.colors.len()
+        l != 0 && l != 255 && (l as usize) < self.colors.len() && !self.hidden.contains(&l)
     }
 
     fn check(&self) -> Result<()> {
@@ -492,6 +494,7 @@ mod tests {
             colors,
             fov: None,
             frustum,
+            hidden: &[],
         }
     }
 

@@ -395,3 +395,55 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
     let lb = step_losses(&b);
     assert_eq!(la, lb, "resumed run equals the uninterrupted one");
 }
+
+#[test]
+fn export_writes_an_onnx_model_and_its_sidecar() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = Config {
+        backbone: Backbone::B0,
+        feature: 16,
+        full_scene_size: [16, 8, 16],
+        ..Config::nyu()
+    };
+    let vm = VarMap::new();
+    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    init_weights(&vm, 1).unwrap();
+    let ck = tmp.path().join("tiny.safetensors");
+    save_weights(&vm, &cfg, &ck).unwrap();
+    let out = tmp.path().join("m/model.onnx");
+    let st = bin()
+        .args([
+            "--quiet",
+            "export",
+            "--preset",
+            "nyu",
+            "--image-size",
+            "64,96",
+        ])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    assert!(std::fs::metadata(&out).unwrap().len() > 100_000);
+    let sidecar = std::fs::read_dir(out.parent().unwrap())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .any(|e| e.path().extension().is_some_and(|x| x == "json"));
+    assert!(sidecar, "sidecar json written");
+    let bad = bin()
+        .args(["export", "--preset", "kitti"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--out")
+        .arg(tmp.path().join("x.onnx"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&bad, "tiny.safetensors");
+}

@@ -103,21 +103,20 @@ impl ModuleT for BatchNorm {
                 x.dims()
             )
         }
-        // Reduce over every dimension but 1.
-        let dims: Vec<usize> = (0..x.rank()).filter(|d| *d != 1).collect();
+        // Channels first, everything else flattened: (C, count). Free for a batch of one;
+        // the reductions then run over contiguous rows.
+        let dims = x.dims().to_vec();
+        let xc = xf.transpose(0, 1)?.contiguous()?.reshape((c, count))?;
         // The batch statistics as PyTorch's CPU kernel computes them (accumulated in f64):
         // f32 reductions plus a detached f64 correction, so gradients flow as before.
         let exact = |t: &Tensor, approx: &Tensor| -> Result<Tensor> {
-            let t64 = t
-                .detach()
-                .to_dtype(DType::F64)?
-                .mean_keepdim(dims.as_slice())?;
+            let t64 = t.detach().to_dtype(DType::F64)?.mean_keepdim(1)?;
             approx + (t64 - approx.detach().to_dtype(DType::F64)?)?.to_dtype(DType::F32)?
         };
-        let mean = exact(&xf, &xf.mean_keepdim(dims.as_slice())?)?;
-        let centered = xf.broadcast_sub(&mean)?;
+        let mean = exact(&xc, &xc.mean_keepdim(1)?)?;
+        let centered = xc.broadcast_sub(&mean)?;
         let sq = centered.sqr()?;
-        let var = exact(&sq, &sq.mean_keepdim(dims.as_slice())?)?;
+        let var = exact(&sq, &sq.mean_keepdim(1)?)?;
         let m = self.momentum;
         let (mean_d, var_d) = (mean.detach().flatten_all()?, var.detach().flatten_all()?);
         let rm =
@@ -129,16 +128,21 @@ impl ModuleT for BatchNorm {
             .set(&rm.to_dtype(self.running_mean.dtype())?)?;
         self.running_var
             .set(&rv.to_dtype(self.running_var.dtype())?)?;
-        let inv = (var + self.eps)?.sqrt()?.recip()?;
-        let w = self
-            .weight
-            .to_dtype(DType::F32)?
-            .reshape(shape.as_slice())?;
-        let b = self.bias.to_dtype(DType::F32)?.reshape(shape.as_slice())?;
-        let y = centered
-            .broadcast_mul(&inv)?
-            .broadcast_mul(&w)?
-            .broadcast_add(&b)?;
+        // One per-channel scale and shift: y = centered * (w / sqrt(var + eps)) + b.
+        let scale = (var + self.eps)?
+            .sqrt()?
+            .recip()?
+            .broadcast_mul(&self.weight.to_dtype(DType::F32)?.reshape((c, 1))?)?;
+        let b = self.bias.to_dtype(DType::F32)?.reshape((c, 1))?;
+        let y = centered.broadcast_mul(&scale)?.broadcast_add(&b)?;
+        let mut tdims = dims.clone();
+        tdims.swap(0, 1);
+        let y = y.reshape(tdims)?.transpose(0, 1)?;
+        let y = if dims[0] == 1 {
+            y.reshape(dims)?
+        } else {
+            y.contiguous()?
+        };
         y.to_dtype(dtype)
     }
 }

@@ -1,0 +1,88 @@
+//! `monoscene export`: the network as an ONNX model (with a `.json` sidecar) for onnxruntime,
+//! TensorRT or OpenVINO.
+
+use crate::common::{self, Preset, Ui};
+use anyhow::{bail, Context, Result};
+use monoscene::export::{export_weight_file, ExportOptions};
+use monoscene::model::weights::WeightFile;
+use monoscene::model::{Dataset, MonoScene};
+use std::path::PathBuf;
+
+/// Arguments of `monoscene export`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Checkpoint (`.ckpt` or `.safetensors`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Dataset; must match the checkpoint's (read from it when omitted).
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
+    /// The `.onnx` file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// ONNX opset.
+    #[arg(long, default_value_t = 17)]
+    opset: i64,
+    /// Float16 weights and activations (inputs and outputs stay float32).
+    #[arg(long)]
+    fp16: bool,
+    /// Also output the CRP relation logits `p_logits`.
+    #[arg(long)]
+    with_relations: bool,
+    /// Image size `H,W` the model takes (default: the preset's, 480,640 or 370,1220).
+    #[arg(long, value_delimiter = ',')]
+    image_size: Option<Vec<usize>>,
+}
+
+/// Runs the command.
+pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    if !a.checkpoint.exists() {
+        bail!("{}: no such checkpoint", a.checkpoint.display());
+    }
+    let file = WeightFile::open(&a.checkpoint)
+        .with_context(|| format!("reading {}", a.checkpoint.display()))?;
+    let cfg = MonoScene::config_of(&file)
+        .with_context(|| format!("configuring from {}", a.checkpoint.display()))?;
+    if let Some(p) = a.preset {
+        let want: Dataset = p.into();
+        if cfg.dataset != want {
+            bail!(
+                "{}: a {} checkpoint, but --preset {p:?} was given",
+                a.checkpoint.display(),
+                cfg.dataset.name()
+            );
+        }
+    }
+    let mut opts = ExportOptions::for_dataset(cfg.dataset);
+    opts.opset = a.opset;
+    opts.fp16 = a.fp16;
+    opts.with_relations = a.with_relations;
+    if let Some(s) = &a.image_size {
+        if s.len() != 2 {
+            bail!("--image-size takes H,W, got {s:?}");
+        }
+        opts.image_size = [s[0], s[1]];
+    }
+    if let Some(dir) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        common::out_dir(dir)?;
+    }
+    let report = export_weight_file(&a.checkpoint, Some(&cfg), &opts, &a.out)
+        .with_context(|| format!("exporting {}", a.checkpoint.display()))?;
+    ui.info(format!(
+        "wrote {} ({} nodes, {} parameters, opset {}, IR {}{})",
+        report.model_path.display(),
+        report.node_count,
+        report.parameter_count,
+        report.opset,
+        report.ir_version,
+        if report.fp16 { ", fp16" } else { "" }
+    ));
+    println!("{}", report.model_path.display());
+    if let Some((p, _)) = &report.external_data {
+        println!("{}", p.display());
+    }
+    if let Some(p) = &report.sidecar_path {
+        println!("{}", p.display());
+    }
+    Ok(())
+}
