@@ -447,3 +447,89 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
         .unwrap();
     assert_one_line_error(&bad, "tiny.safetensors");
 }
+
+/// The reference fixture folder (`$MONOSCENE_FIXTURES`, default `../shared/reference` beside the
+/// workspace), when present.
+fn fixtures() -> Option<PathBuf> {
+    let dir = std::env::var_os("MONOSCENE_FIXTURES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference"));
+    dir.is_dir().then_some(dir)
+}
+
+#[test]
+fn predict_on_the_semantic_kitti_sample() {
+    let Some(fx) = fixtures() else {
+        eprintln!("SKIPPED: predict_on_the_semantic_kitti_sample: fixture dir not found, set MONOSCENE_FIXTURES");
+        return;
+    };
+    let seq = fx.join("samples/semantic_kitti/dataset/sequences/08");
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = Config {
+        backbone: Backbone::B0,
+        feature: 8,
+        ..Config::kitti()
+    };
+    let vm = VarMap::new();
+    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    init_weights(&vm, 2).unwrap();
+    let ck = tmp.path().join("kitti_small.safetensors");
+    save_weights(&vm, &cfg, &ck).unwrap();
+    let out = tmp.path().join("k");
+    let img = seq.join("image_2/000000.png");
+    let st = bin()
+        .args(["--quiet", "predict", "--preset", "kitti"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--calib")
+        .arg(seq.join("calib.txt"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let labels = read_npy_u8(&out.join("000000.labels.npy"));
+    // The library's forward on the same inputs.
+    let dev = Device::Cpu;
+    let model = MonoScene::load(&ck, &dev).unwrap();
+    let calib = monoscene::data::kitti::KittiCalib::read(&seq.join("calib.txt")).unwrap();
+    let image = monoscene::data::image::RgbImage::open(&img).unwrap();
+    let sample = monoscene::data::kitti::build_sample(
+        "s",
+        &calib,
+        None,
+        image,
+        &img,
+        &monoscene::data::kitti::KittiOptions::eval(),
+        &mut Rng::new(0),
+    )
+    .unwrap();
+    assert_eq!(labels, predict(&model, &sample, &dev).unwrap().labels);
+    assert!(out.join("000000.png").exists() && out.join("000000.ply").exists());
+    // calib.txt without P2: a one-line error naming it.
+    let bad = tmp.path().join("calib.txt");
+    std::fs::write(
+        &bad,
+        "P0: 1 0 0 0 0 1 0 0 0 0 1 0\nTr: 1 0 0 0 0 1 0 0 0 0 1 0\n",
+    )
+    .unwrap();
+    let e = bin()
+        .args(["predict", "--preset", "kitti"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--calib")
+        .arg(&bad)
+        .arg("--out")
+        .arg(tmp.path().join("bad"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&e, "calib.txt");
+}
