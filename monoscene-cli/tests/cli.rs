@@ -533,3 +533,100 @@ fn predict_on_the_semantic_kitti_sample() {
         .unwrap();
     assert_one_line_error(&e, "calib.txt");
 }
+
+#[test]
+fn preprocess_caches_labels_that_eval_then_uses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = tmp.path().join("cache");
+    let st = bin()
+        .args(["--quiet", "preprocess", "--preset", "nyu"])
+        .arg("--data-root")
+        .arg(nyu_dir())
+        .arg("--out")
+        .arg(&cache)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let cached = cache.join("NYU0001_0000.safetensors");
+    assert!(cached.exists());
+    let t = candle_core::safetensors::load(&cached, &Device::Cpu).unwrap();
+    assert!(
+        t.values().any(|v| v.dims() == [60, 36, 60]),
+        "1:4 labels cached"
+    );
+    let ck = small_checkpoint(tmp.path());
+    let (a, b) = (tmp.path().join("a.json"), tmp.path().join("b.json"));
+    for (json, cache_arg) in [(&a, None), (&b, Some(&cache))] {
+        let mut c = bin();
+        c.args(["--quiet", "eval", "--preset", "nyu"])
+            .arg("--checkpoint")
+            .arg(&ck)
+            .arg("--data-root")
+            .arg(nyu_dir())
+            .arg("--json")
+            .arg(json);
+        if let Some(p) = cache_arg {
+            c.arg("--preprocess-root").arg(p);
+        }
+        let st = c.output().unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+    }
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        "same metrics with the cache"
+    );
+}
+
+#[test]
+fn demo_writes_its_summary() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let st = bin()
+        .args([
+            "--quiet",
+            "demo",
+            "--minutes",
+            "0.05",
+            "--train-scenes",
+            "2",
+            "--test-scenes",
+            "1",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    for k in ["model", "baseline_empty", "baseline_majority"] {
+        assert!(
+            v[k]["iou"].is_number() && v[k]["miou"].is_number(),
+            "{k}: {v}"
+        );
+    }
+    assert!(v["steps"].as_u64().unwrap() >= 1 && v["train_seconds"].is_number());
+    let files = v["files"].as_array().unwrap();
+    assert!(
+        files
+            .iter()
+            .all(|f| Path::new(f.as_str().unwrap()).exists()),
+        "{files:?}"
+    );
+    assert!(files
+        .iter()
+        .any(|f| f.as_str().unwrap().ends_with("prediction_vs_truth.png")));
+}
