@@ -1,6 +1,6 @@
-//! Class names, colours (the paper's NYUv2 palette, the reference's SemanticKITTI map) and
-//! training class weights of the two datasets, from the reference's `classes.json`
-//! (embedded).
+//! Class names (the data crate's lists), colours (the paper's NYUv2 palette, the reference's
+//! SemanticKITTI map) and training class weights of the two datasets, the latter two from the
+//! reference's `classes.json` (embedded).
 
 use monoscene_model::Dataset;
 use serde_json::Value;

@@ -2,7 +2,7 @@
 //! metrics over a dataset.
 
 use candle_core::{DType, Device, Tensor};
-use monoscene_data::Sample;
+use monoscene_data::{Grid, Sample};
 use monoscene_losses::SscMetrics;
 use monoscene_model::MonoScene;
 
@@ -96,30 +96,6 @@ pub fn output_fov(sample: &Sample, dims: [usize; 3]) -> Result<Option<Vec<u8>>, 
     let Some(proj) = sample.projection(1) else {
         return Ok(None);
     };
-    let fov = proj.fov_u8();
-    let n: usize = dims.iter().product();
-    if fov.len() != n {
-        return Ok(None);
-    }
-    // Label axis a runs along projected-volume axis target_axes[a].
-    let ax = sample.target_axes;
-    let mut pdims = [0usize; 3];
-    for a in 0..3 {
-        pdims[ax[a]] = dims[a];
-    }
-    let mut out = vec![0u8; n];
-    for x in 0..dims[0] {
-        for y in 0..dims[1] {
-            for z in 0..dims[2] {
-                let l = [x, y, z];
-                let mut p = [0usize; 3];
-                for a in 0..3 {
-                    p[ax[a]] = l[a];
-                }
-                let pi = (p[0] * pdims[1] + p[1]) * pdims[2] + p[2];
-                out[(x * dims[1] + y) * dims[2] + z] = fov[pi];
-            }
-        }
-    }
-    Ok(Some(out))
+    let fov = Grid::from_vec(proj.dims, proj.fov_u8())?.permuted(sample.target_axes)?;
+    Ok((fov.dims() == dims).then(|| fov.into_vec()))
 }

@@ -143,10 +143,7 @@ pub fn load_into(varmap: &VarMap, file: &WeightFile) -> Result<()> {
         )));
     }
     for (name, var) in data.iter() {
-        let t = match file {
-            WeightFile::Safetensors(s) => s.tensor(name, var.device())?,
-            WeightFile::Checkpoint(c) => c.tensor(name, var.device())?,
-        };
+        let t = file.tensor(name, var.device())?;
         var.set(&t.to_dtype(var.dtype())?)?;
     }
     Ok(())

@@ -7,35 +7,8 @@ use candle_core::{DType, Tensor};
 use crate::error::{Error, Result};
 use crate::prep::{for_each_int, UNKNOWN};
 
-/// The 12 NYUv2 classes of MonoScene (class 0 = empty).
-pub const NYU_CLASS_NAMES: [&str; 12] = [
-    "empty", "ceiling", "floor", "wall", "window", "chair", "bed", "sofa", "table", "tvs", "furn",
-    "objs",
-];
-
-/// The 20 SemanticKITTI classes of MonoScene (class 0 = empty).
-pub const KITTI_CLASS_NAMES: [&str; 20] = [
-    "empty",
-    "car",
-    "bicycle",
-    "motorcycle",
-    "truck",
-    "other-vehicle",
-    "person",
-    "bicyclist",
-    "motorcyclist",
-    "road",
-    "parking",
-    "sidewalk",
-    "other-ground",
-    "building",
-    "fence",
-    "vegetation",
-    "trunk",
-    "terrain",
-    "pole",
-    "traffic-sign",
-];
+/// The class names, in class-id order (class 0 = empty): the data crate's lists.
+pub use monoscene_data::labels::{KITTI_CLASS_NAMES, NYU_CLASS_NAMES};
 
 /// The part of the scene a set of counts covers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

@@ -299,15 +299,7 @@ impl candle_nn::var_builder::SimpleBackend for Checkpoint {
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
         let t = self.tensor(name, dev).map_err(candle_core::Error::wrap)?;
-        if t.shape() != &s {
-            candle_core::bail!(
-                "{}: tensor {name} has shape {:?}, the model expects {:?}",
-                self.path.display(),
-                t.dims(),
-                s.dims()
-            )
-        }
-        t.to_dtype(dtype)
+        super::shape_checked(&self.path, name, t, &s, dtype)
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {

@@ -241,6 +241,25 @@ impl SafetensorsFile {
     }
 }
 
+/// `t` as `dtype` if it has the shape `s` the model expects (a [`SimpleBackend::get`] of a file).
+pub(crate) fn shape_checked(
+    path: &Path,
+    name: &str,
+    t: Tensor,
+    s: &Shape,
+    dtype: DType,
+) -> candle_core::Result<Tensor> {
+    if t.shape() != s {
+        candle_core::bail!(
+            "{}: tensor {name} has shape {:?}, the model expects {:?}",
+            path.display(),
+            t.dims(),
+            s.dims()
+        )
+    }
+    t.to_dtype(dtype)
+}
+
 impl SimpleBackend for SafetensorsFile {
     fn get(
         &self,
@@ -251,15 +270,7 @@ impl SimpleBackend for SafetensorsFile {
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
         let t = self.tensor(name, dev).map_err(candle_core::Error::wrap)?;
-        if t.shape() != &s {
-            candle_core::bail!(
-                "{}: tensor {name} has shape {:?}, the model expects {:?}",
-                self.path.display(),
-                t.dims(),
-                s.dims()
-            )
-        }
-        t.to_dtype(dtype)
+        shape_checked(&self.path, name, t, &s, dtype)
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
@@ -477,6 +488,14 @@ impl WeightFile {
         match self {
             WeightFile::Safetensors(s) => s.shapes(),
             WeightFile::Checkpoint(c) => c.shapes(),
+        }
+    }
+
+    /// The tensor `key` on `device`, in its stored dtype.
+    pub fn tensor(&self, key: &str, device: &Device) -> Result<Tensor> {
+        match self {
+            WeightFile::Safetensors(s) => s.tensor(key, device),
+            WeightFile::Checkpoint(c) => c.tensor(key, device),
         }
     }
 
