@@ -6,6 +6,7 @@
 //! gradient (`(x, gy) -> gw`). The im2col matrix is never built whole: output positions are
 //! processed in tiles of whole output rows so that scratch memory stays near [`TILE_FLOATS`].
 
+use super::direct;
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
@@ -251,6 +252,32 @@ fn tiles(g: &Geometry) -> impl Iterator<Item = (usize, usize)> {
 
 /// Forward convolution: `x` (n, cin, i...), `w` (cout, cin/groups, k...) -> `y` (n, cout, o...).
 pub fn conv_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    if direct::applicable(g) {
+        direct::forward(x, w, g)
+    } else {
+        im2col_forward(x, w, g)
+    }
+}
+
+/// Adjoint of the forward convolution in its input: `gy` (n, cout, o...) -> `gx` (n, cin, i...).
+pub fn conv_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    match direct::adjoint(g) {
+        Some(t) => direct::backward_data(gy, w, g, &t),
+        None => im2col_backward_data(gy, w, g),
+    }
+}
+
+/// Weight gradient: `x` (n, cin, i...), `gy` (n, cout, o...) -> `gw` (cout, cin/groups, k...).
+pub fn conv_backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+    if direct::applicable(g) {
+        direct::backward_weight(x, gy, g)
+    } else {
+        im2col_backward_weight(x, gy, g)
+    }
+}
+
+/// [`conv_forward`] through the tiled im2col.
+pub(crate) fn im2col_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let (osz, isz) = (g.osize(), g.isize());
     let mut y = vec![0f32; g.n * g.cout * osz];
     let rpg = g.rows_per_group();
@@ -286,8 +313,8 @@ pub fn conv_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     y
 }
 
-/// Adjoint of the forward convolution in its input: `gy` (n, cout, o...) -> `gx` (n, cin, i...).
-pub fn conv_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+/// [`conv_backward_data`] through the tiled im2col / col2im.
+pub(crate) fn im2col_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let (osz, isz) = (g.osize(), g.isize());
     let mut gx = vec![0f32; g.n * g.cin * isz];
     let rpg = g.rows_per_group();
@@ -331,8 +358,8 @@ pub fn conv_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     gx
 }
 
-/// Weight gradient: `x` (n, cin, i...), `gy` (n, cout, o...) -> `gw` (cout, cin/groups, k...).
-pub fn conv_backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+/// [`conv_backward_weight`] through the tiled im2col.
+pub(crate) fn im2col_backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let (osz, isz) = (g.osize(), g.isize());
     let rpg = g.rows_per_group();
     let cpg = g.cout / g.groups;

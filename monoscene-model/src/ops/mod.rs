@@ -21,6 +21,7 @@ mod batch_norm;
 mod conv;
 mod conv2d;
 mod depthwise;
+mod direct;
 mod kernel;
 mod pool;
 mod resize;

@@ -1,0 +1,652 @@
+//! Direct (implicit-GEMM) AVX-512 kernels for stride-1 convolutions, the bulk of MonoScene's
+//! work (every 3-D convolution of the decoder and the completion head, the 2-D decoder, the
+//! pointwise convolutions of the backbone).
+//!
+//! For a stride-1 convolution every kernel tap reads the input shifted by a constant. Once the
+//! input is padded into a buffer whose rows are `o + d (k - 1)` wide, that shift is one offset for
+//! all output positions of a plane, provided positions are numbered along the padded rows
+//! ("wide" positions; the last `d (k - 1)` of each row are not outputs and are dropped). The
+//! convolution is then a GEMM whose right-hand rows are plain shifted slices of the padded input:
+//! no im2col and no packing of the large operand.
+//! - forward: an 8 (output channels) x 48 (positions) register tile;
+//! - adjoint in the input: the stride-1 convolution of the output gradient with the flipped,
+//!   transposed kernel, through the same forward kernel;
+//! - weight gradient: dot products along the wide positions, a 4 (output channels) x 6 (taps)
+//!   tile of vector accumulators.
+
+use super::kernel::Geometry;
+use rayon::prelude::*;
+
+/// Output channels per register tile of the forward kernel.
+const MR: usize = 8;
+/// 16-float vectors per register tile row of the forward kernel.
+const NV: usize = 3;
+/// Positions per register tile of the forward kernel.
+const NR: usize = NV * 16;
+/// Output channels per tile of the weight-gradient kernel.
+const WM: usize = 4;
+/// Taps per tile of the weight-gradient kernel.
+const WT: usize = 6;
+/// Input channels per task of the weight gradient.
+const WCI: usize = 8;
+/// Wide positions per block of the weight gradient.
+const WQ: usize = 1024;
+/// Floats after the padded input, so that full vectors may read past the last one.
+const SLACK: usize = 64;
+/// Fewest output channels and GEMM rows for the direct kernels: below, a convolution is bound
+/// by memory traffic and the padded copy is not worth it.
+const MIN_COUT: usize = 16;
+const MIN_ROWS: usize = 32;
+/// Target size (floats) of the output tile and of the weight panel of the forward kernel.
+const PANEL: usize = 1 << 16;
+/// Most rows of the implicit GEMM per pass of the forward kernel (its slice of the padded input
+/// then stays in L1 across the channel blocks).
+const KC: usize = 256;
+
+/// Whether the direct kernels run this geometry on this CPU: stride 1, one group, no negative
+/// padding after, and AVX-512.
+pub fn applicable(g: &Geometry) -> bool {
+    let pd = padded(g);
+    let rows = g.cin * g.k[0] * g.k[1] * g.k[2];
+    g.s == [1; 3]
+        && g.groups == 1
+        && g.cout >= MIN_COUT
+        && rows >= MIN_ROWS
+        && (0..3).all(|a| pd[a] >= g.i[a] + g.p[a])
+        && avx512()
+}
+
+/// The geometry of the adjoint in the input of `g` as a stride-1 forward convolution (of the
+/// output gradient with the flipped, transposed kernel), when it is one.
+pub fn adjoint(g: &Geometry) -> Option<Geometry> {
+    let mut p = [0; 3];
+    for (a, pa) in p.iter_mut().enumerate() {
+        *pa = (g.d[a] * (g.k[a] - 1)).checked_sub(g.p[a])?;
+    }
+    let t = Geometry {
+        cin: g.cout,
+        cout: g.cin,
+        i: g.o,
+        o: g.i,
+        p,
+        ..*g
+    };
+    applicable(&t).then_some(t)
+}
+
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Padded input extent per axis: `o + d (k - 1)`.
+fn padded(g: &Geometry) -> [usize; 3] {
+    std::array::from_fn(|a| g.o[a] + g.d[a] * (g.k[a] - 1))
+}
+
+/// Strides of the padded input and the number of wide positions per output plane.
+#[derive(Clone, Copy)]
+struct Wide {
+    row: usize,
+    plane: usize,
+    chan: usize,
+    /// Wide positions of one output plane: `(o1 - 1) * row + o2`.
+    q: usize,
+}
+
+impl Wide {
+    fn new(g: &Geometry) -> Self {
+        let pd = padded(g);
+        let row = pd[2];
+        let plane = pd[1] * row;
+        Self {
+            row,
+            plane,
+            chan: pd[0] * plane,
+            q: (g.o[1] - 1) * row + g.o[2],
+        }
+    }
+}
+
+/// A raw pointer that tasks writing disjoint parts of one buffer share.
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+// SAFETY: every task writes a disjoint set of elements (documented at each use).
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    /// The pointer (a method, so that closures capture the whole `Shared`).
+    fn get(&self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// One image `x` (cin, i...) zero-padded to (cin, padded...), plus [`SLACK`] zeros.
+fn pad_input(x: &[f32], g: &Geometry, w: &Wide) -> Vec<f32> {
+    let mut xp = vec![0f32; g.cin * w.chan + SLACK];
+    let isz = g.i[0] * g.i[1] * g.i[2];
+    let [i0, i1, i2] = g.i;
+    xp[..g.cin * w.chan]
+        .par_chunks_mut(w.chan)
+        .zip(x.par_chunks(isz))
+        .for_each(|(dst, src)| {
+            for a in 0..i0 {
+                for b in 0..i1 {
+                    let d = (a + g.p[0]) * w.plane + (b + g.p[1]) * w.row + g.p[2];
+                    let s = (a * i1 + b) * i2;
+                    dst[d..d + i2].copy_from_slice(&src[s..s + i2]);
+                }
+            }
+        });
+    xp
+}
+
+/// Offset in the padded input of every row of the implicit GEMM (input channel, tap).
+fn offsets(g: &Geometry, w: &Wide) -> Vec<usize> {
+    let ks = g.k[0] * g.k[1] * g.k[2];
+    (0..g.cin * ks)
+        .map(|r| {
+            let (ci, kk) = (r / ks, r % ks);
+            let (a, b, c) = (kk / (g.k[1] * g.k[2]), (kk / g.k[2]) % g.k[1], kk % g.k[2]);
+            ci * w.chan + a * g.d[0] * w.plane + b * g.d[1] * w.row + c * g.d[2]
+        })
+        .collect()
+}
+
+/// Copies output row segments of one plane between a wide buffer (positions `q0..q0 + len`)
+/// and a compact plane (o1, o2): `f(wide index, compact index, count)`.
+fn for_each_segment(
+    g: &Geometry,
+    w: &Wide,
+    q0: usize,
+    len: usize,
+    mut f: impl FnMut(usize, usize, usize),
+) {
+    let end = q0 + len;
+    for oh in q0 / w.row..g.o[1] {
+        let rs = oh * w.row;
+        if rs >= end {
+            break;
+        }
+        let lo = q0.saturating_sub(rs);
+        let hi = g.o[2].min(end - rs);
+        if lo < hi {
+            f(rs + lo - q0, oh * g.o[2] + lo, hi - lo);
+        }
+    }
+}
+
+/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...).
+/// Requires [`applicable`].
+pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let wd = Wide::new(g);
+    let kdim = g.cin * g.k[0] * g.k[1] * g.k[2];
+    let isz = g.i[0] * g.i[1] * g.i[2];
+    let psz = g.o[1] * g.o[2];
+    let osz = g.o[0] * psz;
+    let cpad = g.cout.div_ceil(MR) * MR;
+    // Weights packed as [channel block][row][MR], zero rows past cout.
+    let mut a = vec![0f32; cpad * kdim];
+    for co in 0..g.cout {
+        let (cb, m) = (co / MR, co % MR);
+        for (r, v) in w[co * kdim..(co + 1) * kdim].iter().enumerate() {
+            a[(cb * kdim + r) * MR + m] = *v;
+        }
+    }
+    let offs = offsets(g, &wd);
+    let nc = ((PANEL / cpad) / NR).clamp(1, wd.q.div_ceil(NR)) * NR;
+    let kc = (PANEL / cpad).clamp(64, KC).min(kdim);
+    let chunks = wd.q.div_ceil(nc);
+    let mut y = vec![0f32; g.n * g.cout * osz];
+    for b in 0..g.n {
+        let xp = pad_input(&x[b * g.cin * isz..(b + 1) * g.cin * isz], g, &wd);
+        let out = Shared(y[b * g.cout * osz..].as_mut_ptr());
+        (0..g.o[0] * chunks).into_par_iter().for_each_init(
+            || vec![0f32; cpad * nc],
+            |ct, item| {
+                let (od, c) = (item / chunks, item % chunks);
+                let q0 = c * nc;
+                let qn = nc.min(wd.q - q0);
+                let base = od * wd.plane + q0;
+                for k0 in (0..kdim).step_by(kc) {
+                    let kn = kc.min(kdim - k0);
+                    for jb in 0..qn.div_ceil(NR) {
+                        for cb in 0..cpad / MR {
+                            // SAFETY: the packed weights hold kdim * MR floats per block; every
+                            // offset plus a wide position below q + NR stays inside the padded
+                            // input and its slack (see `pad_input`); the tile has MR rows of nc.
+                            unsafe {
+                                gemm_tile(
+                                    kn,
+                                    a.as_ptr().add((cb * kdim + k0) * MR),
+                                    offs.as_ptr().add(k0),
+                                    xp.as_ptr().add(base + jb * NR),
+                                    ct.as_mut_ptr().add(cb * MR * nc + jb * NR),
+                                    nc,
+                                    k0 == 0,
+                                )
+                            }
+                        }
+                    }
+                }
+                for co in 0..g.cout {
+                    let src = &ct[co * nc..co * nc + qn];
+                    for_each_segment(g, &wd, q0, qn, |s, d, n| {
+                        // SAFETY: items own distinct (plane, position range) parts of the output.
+                        unsafe {
+                            let dst = out.get().add(co * osz + od * psz + d);
+                            std::ptr::copy_nonoverlapping(src.as_ptr().add(s), dst, n);
+                        }
+                    });
+                }
+            },
+        );
+    }
+    y
+}
+
+/// `c[m][0..NR] (+)= sum_k a[k][m] * b[offs[k]..][0..NR]` for the MR x NR tile at `c` (row
+/// stride `ldc`); overwrites when `first`.
+///
+/// # Safety
+/// `a` holds `kn * MR` floats, `offs` `kn` offsets, `b + offs[k] + NR` is readable for every k,
+/// and `c` has MR rows of NR writable floats at stride `ldc`.
+#[inline(always)]
+unsafe fn gemm_tile(
+    kn: usize,
+    a: *const f32,
+    offs: *const usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the caller's contract; `applicable` checked AVX-512 support.
+    unsafe {
+        gemm_tile_avx512(kn, a, offs, b, c, ldc, first)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (kn, a, offs, b, c, ldc, first);
+        unreachable!("direct kernels require x86-64 with AVX-512 (checked by `applicable`)")
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gemm_tile_avx512(
+    kn: usize,
+    a: *const f32,
+    offs: *const usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+    for k in 0..kn {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let p = b.add(*offs.add(k));
+            let b0 = _mm512_loadu_ps(p);
+            let b1 = _mm512_loadu_ps(p.add(16));
+            let b2 = _mm512_loadu_ps(p.add(32));
+            let ak = a.add(k * MR);
+            for (m, row) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*ak.add(m));
+                row[0] = _mm512_fmadd_ps(av, b0, row[0]);
+                row[1] = _mm512_fmadd_ps(av, b1, row[1]);
+                row[2] = _mm512_fmadd_ps(av, b2, row[2]);
+            }
+        }
+    }
+    for (m, row) in acc.iter().enumerate() {
+        for (j, v) in row.iter().enumerate() {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let cp = c.add(m * ldc + 16 * j);
+                let v = if first {
+                    *v
+                } else {
+                    _mm512_add_ps(_mm512_loadu_ps(cp), *v)
+                };
+                _mm512_storeu_ps(cp, v);
+            }
+        }
+    }
+}
+
+/// Adjoint in the input of the convolution `g`: `gy` (n, cout, o...) -> (n, cin, i...).
+/// Requires `adjoint(g)` to be `Some(t)`, passed as `t`.
+pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f32> {
+    let ks = g.k[0] * g.k[1] * g.k[2];
+    // wt[ci][co][ks - 1 - kk] = w[co][ci][kk]: flipping all three axes reverses the flat tap.
+    let mut wt = vec![0f32; g.cin * g.cout * ks];
+    for co in 0..g.cout {
+        for ci in 0..g.cin {
+            let src = &w[(co * g.cin + ci) * ks..(co * g.cin + ci + 1) * ks];
+            let dst = &mut wt[(ci * g.cout + co) * ks..(ci * g.cout + co + 1) * ks];
+            for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
+                *d = *s;
+            }
+        }
+    }
+    forward(gy, &wt, t)
+}
+
+/// Weight gradient of the convolution `g`: `x` (n, cin, i...), `gy` (n, cout, o...) ->
+/// (cout, cin, k...). Requires [`applicable`].
+pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+    let wd = Wide::new(g);
+    let ks = g.k[0] * g.k[1] * g.k[2];
+    let kdim = g.cin * ks;
+    let isz = g.i[0] * g.i[1] * g.i[2];
+    let psz = g.o[1] * g.o[2];
+    let osz = g.o[0] * psz;
+    let qpad = wd.q.div_ceil(16) * 16;
+    let cpad = g.cout.div_ceil(WM) * WM;
+    let offs = offsets(g, &wd);
+    let mut gw = vec![0f32; g.cout * kdim];
+    // Tasks: (input channel block, output channel group), each owning its part of gw.
+    let ci_blocks = g.cin.div_ceil(WCI);
+    let co_tiles = cpad / WM;
+    let want = 4 * rayon::current_num_threads();
+    let co_groups = want.div_ceil(ci_blocks).clamp(1, co_tiles);
+    let tiles_per_group = co_tiles.div_ceil(co_groups);
+    let co_groups = co_tiles.div_ceil(tiles_per_group);
+    let out = Shared(gw.as_mut_ptr());
+    for b in 0..g.n {
+        let xp = pad_input(&x[b * g.cin * isz..(b + 1) * g.cin * isz], g, &wd);
+        // The output gradient on wide positions, zero where no output is, rows past cout zero.
+        let mut gyw = vec![0f32; cpad * g.o[0] * qpad];
+        gyw.par_chunks_mut(g.o[0] * qpad)
+            .zip(gy[b * g.cout * osz..(b + 1) * g.cout * osz].par_chunks(osz))
+            .for_each(|(dst, src)| {
+                for od in 0..g.o[0] {
+                    let (dp, sp) = (&mut dst[od * qpad..], &src[od * psz..]);
+                    for_each_segment(g, &wd, 0, wd.q, |s, d, n| {
+                        dp[s..s + n].copy_from_slice(&sp[d..d + n])
+                    });
+                }
+            });
+        let ldg = g.o[0] * qpad;
+        (0..ci_blocks * co_groups).into_par_iter().for_each(|task| {
+            let (cib, cog) = (task / co_groups, task % co_groups);
+            let r0 = cib * WCI * ks;
+            let r1 = ((cib + 1) * WCI).min(g.cin) * ks;
+            let t0 = cog * tiles_per_group;
+            let t1 = ((cog + 1) * tiles_per_group).min(co_tiles);
+            for od in 0..g.o[0] {
+                for q0 in (0..qpad).step_by(WQ) {
+                    let nvec = WQ.min(qpad - q0) / 16;
+                    for ct in t0..t1 {
+                        let co0 = ct * WM;
+                        for rt in (r0..r1).step_by(WT) {
+                            // Past the block's last row, repeat it (computed, not stored).
+                            let rows: [usize; WT] = std::array::from_fn(|j| (rt + j).min(r1 - 1));
+                            let xo: [usize; WT] =
+                                std::array::from_fn(|j| offs[rows[j]] + od * wd.plane + q0);
+                            // SAFETY: gyw has cpad rows of ldg floats and od * qpad + q0 +
+                            // 16 * nvec <= ldg; every offset plus a wide position below qpad
+                            // stays inside the padded input and its slack.
+                            let sums = unsafe {
+                                dot_tile(
+                                    nvec,
+                                    gyw.as_ptr().add(co0 * ldg + od * qpad + q0),
+                                    ldg,
+                                    xp.as_ptr(),
+                                    &xo,
+                                )
+                            };
+                            for (m, srow) in sums.iter().enumerate() {
+                                let co = co0 + m;
+                                if co >= g.cout {
+                                    break;
+                                }
+                                for (j, s) in srow.iter().enumerate() {
+                                    if rt + j < r1 {
+                                        // SAFETY: tasks own disjoint (co, row) entries of gw.
+                                        unsafe { *out.get().add(co * kdim + rt + j) += *s };
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    }
+    gw
+}
+
+/// `s[m][j] = sum_v <gy[m * ldg + 16 v..][..16], xp[xo[j] + 16 v..][..16]>` for `nvec` vectors.
+///
+/// # Safety
+/// `gy` has WM rows of `16 * nvec` readable floats at stride `ldg`; `xp + xo[j]` has
+/// `16 * nvec` readable floats for every j.
+#[inline(always)]
+unsafe fn dot_tile(
+    nvec: usize,
+    gy: *const f32,
+    ldg: usize,
+    xp: *const f32,
+    xo: &[usize; WT],
+) -> [[f32; WT]; WM] {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the caller's contract; `applicable` checked AVX-512 support.
+    unsafe {
+        dot_tile_avx512(nvec, gy, ldg, xp, xo)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (nvec, gy, ldg, xp, xo);
+        unreachable!("direct kernels require x86-64 with AVX-512 (checked by `applicable`)")
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn dot_tile_avx512(
+    nvec: usize,
+    gy: *const f32,
+    ldg: usize,
+    xp: *const f32,
+    xo: &[usize; WT],
+) -> [[f32; WT]; WM] {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); WT]; WM];
+    // SAFETY: the caller's contract.
+    unsafe {
+        let xs: [*const f32; WT] = [
+            xp.add(xo[0]),
+            xp.add(xo[1]),
+            xp.add(xo[2]),
+            xp.add(xo[3]),
+            xp.add(xo[4]),
+            xp.add(xo[5]),
+        ];
+        for v in 0..nvec {
+            let mut xv = [_mm512_setzero_ps(); WT];
+            for (j, p) in xs.iter().enumerate() {
+                xv[j] = _mm512_loadu_ps(p.add(16 * v));
+            }
+            for (m, row) in acc.iter_mut().enumerate() {
+                let gv = _mm512_loadu_ps(gy.add(m * ldg + 16 * v));
+                for (j, a) in row.iter_mut().enumerate() {
+                    *a = _mm512_fmadd_ps(gv, xv[j], *a);
+                }
+            }
+        }
+    }
+    let mut s = [[0f32; WT]; WM];
+    for (m, row) in acc.iter().enumerate() {
+        for (j, a) in row.iter().enumerate() {
+            s[m][j] = _mm512_reduce_add_ps(*a);
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::kernel;
+
+    fn rand(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
+        let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(
+            err <= 1e-5 * scale,
+            "{what}: max error {err} (scale {scale})"
+        );
+    }
+
+    /// The direct kernels against the tiled im2col ones on stride-1 geometries with odd
+    /// channel counts, asymmetric padding, dilation, anisotropic kernels and batches.
+    #[test]
+    fn direct_matches_im2col() {
+        if !avx512() {
+            eprintln!("SKIPPED direct_matches_im2col: this CPU has no AVX-512");
+            return;
+        }
+        let cases = [
+            // n, cin, cout, i, k, d, lo, hi
+            (
+                1,
+                5,
+                17,
+                [4, 6, 7],
+                [3, 3, 3],
+                [1, 1, 1],
+                [1, 1, 1],
+                [1, 1, 1],
+            ),
+            (
+                2,
+                9,
+                16,
+                [5, 7, 9],
+                [3, 3, 3],
+                [2, 1, 3],
+                [2, 1, 3],
+                [2, 1, 3],
+            ),
+            (
+                1,
+                16,
+                17,
+                [3, 5, 20],
+                [1, 1, 3],
+                [1, 1, 2],
+                [0, 0, 2],
+                [0, 0, 2],
+            ),
+            (
+                1,
+                11,
+                24,
+                [6, 4, 5],
+                [3, 1, 1],
+                [1, 1, 1],
+                [1, 0, 0],
+                [1, 0, 0],
+            ),
+            (
+                1,
+                40,
+                20,
+                [3, 9, 50],
+                [1, 1, 1],
+                [1, 1, 1],
+                [0, 0, 0],
+                [0, 0, 0],
+            ),
+            (
+                1,
+                4,
+                19,
+                [1, 9, 10],
+                [1, 3, 3],
+                [1, 1, 1],
+                [0, 0, 1],
+                [0, 2, 0],
+            ),
+            (
+                1,
+                5,
+                33,
+                [4, 5, 6],
+                [2, 2, 2],
+                [1, 1, 1],
+                [0, 0, 0],
+                [0, 0, 0],
+            ),
+        ];
+        for (case, &(n, cin, cout, i, k, d, lo, hi)) in cases.iter().enumerate() {
+            let o: [usize; 3] = std::array::from_fn(|a| {
+                Geometry::out_size(i[a], k[a], 1, d[a], lo[a], hi[a]).unwrap()
+            });
+            let g = Geometry {
+                n,
+                cin,
+                cout,
+                groups: 1,
+                i,
+                o,
+                k,
+                s: [1; 3],
+                d,
+                p: lo,
+            };
+            assert!(applicable(&g), "case {case}");
+            let isz: usize = i.iter().product();
+            let osz: usize = o.iter().product();
+            let ks: usize = k.iter().product();
+            let x = rand(n * cin * isz, 1 + case as u64);
+            let w = rand(cout * cin * ks, 100 + case as u64);
+            let gy = rand(n * cout * osz, 200 + case as u64);
+            let what = format!("case {case} {g:?}");
+            close(
+                &forward(&x, &w, &g),
+                &kernel::im2col_forward(&x, &w, &g),
+                &format!("forward {what}"),
+            );
+            close(
+                &backward_weight(&x, &gy, &g),
+                &kernel::im2col_backward_weight(&x, &gy, &g),
+                &format!("weight {what}"),
+            );
+            if let Some(t) = adjoint(&g) {
+                close(
+                    &backward_data(&gy, &w, &g, &t),
+                    &kernel::im2col_backward_data(&gy, &w, &g),
+                    &format!("data {what}"),
+                );
+            }
+        }
+    }
+}
