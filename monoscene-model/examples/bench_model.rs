@@ -2,14 +2,17 @@
 //! weights: NYUv2 (480x640 image, 60x36x60 output) and SemanticKITTI (370x1220 image,
 //! 256x256x32 output).
 //!
-//! `cargo run --release -p monoscene-model --example bench_model [-- --runs N] [--model nyu|kitti]`
+//! `cargo run --release -p monoscene-model --example bench_model [-- --runs N] [--model nyu|kitti] [--bf16]`
+//!
+//! `--bf16` runs the convolutions with bf16 products (`ops::Precision::Bf16`).
 //!
 //! Each model runs in a child process of its own, so its peak RSS is its own. One JSON line per
-//! model: `{"model", "input", "output", "threads", "runs", "median_s", "min_s", "times_s",
+//! model: `{"model", "precision", "input", "output", "threads", "runs", "median_s", "min_s", "times_s",
 //! "median_2d_s", "median_3d_s", "build_s", "peak_rss_mb"}`. The thread count is rayon's
 //! (`RAYON_NUM_THREADS`).
 
 use candle_core::{DType, Device, Result, Tensor};
+use monoscene_model::ops::{with_precision, Precision};
 use monoscene_model::{weights, Config, MonoScene};
 use std::time::Instant;
 
@@ -58,7 +61,7 @@ fn projection(n: usize, h: usize, w: usize, dev: &Device) -> Result<(Tensor, Ten
     ))
 }
 
-fn run_model(name: &str, runs: usize) -> Result<()> {
+fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
     let (cfg, (h, w)) = match name {
         "nyu" => (Config::nyu(), (480, 640)),
         "kitti" => (Config::kitti(), (370, 1220)),
@@ -73,9 +76,9 @@ fn run_model(name: &str, runs: usize) -> Result<()> {
     let (mut total, mut t2d, mut t3d) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..runs {
         let t0 = Instant::now();
-        let x_rgb = model.forward_2d_t(&img, false)?;
+        let x_rgb = with_precision(precision, || model.forward_2d_t(&img, false))?;
         let t1 = Instant::now();
-        let out = model.forward_3d_t(&x_rgb, &pix, &fov, false)?;
+        let out = with_precision(precision, || model.forward_3d_t(&x_rgb, &pix, &fov, false))?;
         drop(x_rgb);
         // Make sure the result is materialised.
         let _ = out.ssc_logit.dims();
@@ -92,7 +95,7 @@ fn run_model(name: &str, runs: usize) -> Result<()> {
     };
     let g = cfg.full_scene_size;
     println!(
-        "{{\"model\": \"{name}\", \"input\": [{h}, {w}], \"output\": [{}, {}, {}, {}], \
+        "{{\"model\": \"{name}\", \"precision\": \"{precision:?}\", \"input\": [{h}, {w}], \"output\": [{}, {}, {}, {}], \
          \"threads\": {}, \"runs\": {runs}, \"median_s\": {:.3}, \"min_s\": {:.3}, \
          \"times_s\": [{}], \"median_2d_s\": {:.3}, \"median_3d_s\": {:.3}, \
          \"build_s\": {build_s:.3}, \"peak_rss_mb\": {:.0}}}",
@@ -125,13 +128,20 @@ fn main() -> Result<()> {
             .map_err(|_| candle_core::Error::Msg(format!("--runs {r}: not a number")))?,
         None => 3,
     };
+    let bf16 = args.iter().any(|a| a == "--bf16");
+    let precision = if bf16 {
+        Precision::Bf16
+    } else {
+        Precision::F32
+    };
     if let Some(model) = arg("--model") {
-        return run_model(&model, runs.max(1));
+        return run_model(&model, runs.max(1), precision);
     }
     let exe = std::env::current_exe()?;
     for model in ["nyu", "kitti"] {
         let out = std::process::Command::new(&exe)
             .args(["--model", model, "--runs", &runs.to_string()])
+            .args(bf16.then_some("--bf16"))
             .output()?;
         print!("{}", String::from_utf8_lossy(&out.stdout));
         if !out.status.success() {

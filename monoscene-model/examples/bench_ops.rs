@@ -3,7 +3,9 @@
 //! `{"op", "shape", "pass": "forward"|"backward", "median_ms", "gflops", "peak_rss_mb"}`.
 //!
 //! Each case runs in a child process of its own (`--case NAME`) so that its peak RSS is its own.
-//! `--list` prints the case names; `--runs N` sets the number of timed runs (default 5).
+//! `--list` prints the case names; `--runs N` sets the number of timed runs (default 5);
+//! `--bf16` runs the forward passes with bf16 products (`ops::Precision::Bf16`; the backward
+//! stays f32), adding `"precision": "Bf16"` to each line.
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use monoscene_model::ops::*;
@@ -30,6 +32,14 @@ fn conv_c64_d3(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let cfg = Conv3dConfig {
         padding: [3; 3],
         dilation: [3; 3],
+        ..Default::default()
+    };
+    conv3d(x, w, None, cfg)
+}
+fn conv_d2(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let cfg = Conv3dConfig {
+        padding: [2; 3],
+        dilation: [2; 3],
         ..Default::default()
     };
     conv3d(x, w, None, cfg)
@@ -89,6 +99,22 @@ fn cases() -> Vec<Case> {
             run: conv_c64_d1,
         },
         Case {
+            op: "conv3d_head_c200_d3",
+            shape: "1x200x60x36x60 k3 200->200 p3 d3 (NYUv2 completion head)",
+            x: vec![1, 200, 60, 36, 60],
+            w: vec![200, 200, 3, 3, 3],
+            macs: m(&[200, 200, 27, 60, 36, 60]),
+            run: conv_c64_d3,
+        },
+        Case {
+            op: "conv3d_crp_c800_d2",
+            shape: "1x800x15x9x15 k3 800->800 p2 d2 (NYUv2 CRP ASPP)",
+            x: vec![1, 800, 15, 9, 15],
+            w: vec![800, 800, 3, 3, 3],
+            macs: m(&[800, 800, 27, 15, 9, 15]),
+            run: conv_d2,
+        },
+        Case {
             op: "conv_transpose3d_s2",
             shape: "1x64x128x128x16 -> 1x32x256x256x32 k3 s2 p1 op1",
             x: vec![1, 64, 128, 128, 16],
@@ -137,7 +163,7 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn run_case(c: &Case, runs: usize) -> Result<()> {
+fn run_case(c: &Case, runs: usize, precision: Precision) -> Result<()> {
     let dev = Device::Cpu;
     let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, c.x.as_slice(), &dev)?)?;
     let fan_in = c.w[1..].iter().product::<usize>() as f32;
@@ -148,7 +174,7 @@ fn run_case(c: &Case, runs: usize) -> Result<()> {
     let mut bwd = Vec::new();
     for i in 0..runs + 1 {
         let t = Instant::now();
-        let y = (c.run)(x.as_tensor(), w.as_tensor())?;
+        let y = with_precision(precision, || (c.run)(x.as_tensor(), w.as_tensor()))?;
         let tf = t.elapsed().as_secs_f64() * 1e3;
         let g = y.ones_like()?;
         let loss = (&y * &g)?.sum_all()?;
@@ -162,15 +188,21 @@ fn run_case(c: &Case, runs: usize) -> Result<()> {
         }
     }
     let rss = peak_rss_mb();
+    let bf16_fwd = precision == Precision::Bf16;
     for (pass, times, flops) in [
         ("forward", fwd, 2.0 * c.macs),
         ("backward", bwd, 4.0 * c.macs),
     ] {
         let ms = median(times);
         println!(
-            "{{\"op\": \"{}\", \"shape\": \"{}\", \"pass\": \"{pass}\", \"median_ms\": {ms:.2}, \"gflops\": {:.1}, \"peak_rss_mb\": {rss:.0}}}",
+            "{{\"op\": \"{}\", \"shape\": \"{}\", \"pass\": \"{pass}\",{} \"median_ms\": {ms:.2}, \"gflops\": {:.1}, \"peak_rss_mb\": {rss:.0}}}",
             c.op,
             c.shape,
+            if bf16_fwd && pass == "forward" {
+                " \"precision\": \"Bf16\","
+            } else {
+                ""
+            },
             flops / ms / 1e6
         );
     }
@@ -186,6 +218,12 @@ fn main() -> Result<()> {
             .and_then(|i| args.get(i + 1))
     };
     let runs = flag("--runs").and_then(|v| v.parse().ok()).unwrap_or(5);
+    let bf16 = args.iter().any(|a| a == "--bf16");
+    let precision = if bf16 {
+        Precision::Bf16
+    } else {
+        Precision::F32
+    };
     let all = cases();
     if args.iter().any(|a| a == "--list") {
         for c in &all {
@@ -198,12 +236,13 @@ fn main() -> Result<()> {
             .iter()
             .find(|c| c.op == name.as_str())
             .ok_or_else(|| candle_core::Error::Msg(format!("unknown case {name}; see --list")))?;
-        return run_case(c, runs);
+        return run_case(c, runs, precision);
     }
     let exe = std::env::current_exe()?;
     for c in &all {
         let out = std::process::Command::new(&exe)
             .args(["--case", c.op, "--runs", &runs.to_string()])
+            .args(bf16.then_some("--bf16"))
             .output()?;
         print!("{}", String::from_utf8_lossy(&out.stdout));
         if !out.status.success() {

@@ -89,3 +89,41 @@ fn whole_nyu_network_matches_reference() {
     assert!(agree >= 0.999, "argmax agreement {agree}");
     let _: &Tensor = &out.ssc_logit;
 }
+
+/// The whole NYUv2 network with bf16 convolutions (`Precision::Bf16`) against the f32
+/// reference: the labels barely change (PyTorch's own bf16 autocast keeps 99.6 % of them on
+/// these weights).
+#[test]
+#[ignore = "whole NYUv2 forward in bf16 (~15-30 s on 2 cores): run with --ignored"]
+fn whole_nyu_network_in_bf16_keeps_the_labels() {
+    use monoscene_model::ops::{with_precision, Precision};
+    let (Some(net_path), Some(data_path)) = (
+        shared("monoscene_nyu_full.safetensors"),
+        shared("data_nyu.safetensors"),
+    ) else {
+        return;
+    };
+    let f = Fixture::open(net_path);
+    let data = Fixture::open(data_path);
+    let dev = Device::Cpu;
+    let model = MonoScene::new(&Config::nyu(), synthetic_var_builder(DType::F32, &dev)).unwrap();
+    let (img, pix, fov) = (
+        f.get("img"),
+        data.get("projected_pix_1"),
+        data.get("fov_mask_1"),
+    );
+    let t0 = std::time::Instant::now();
+    let out = with_precision(Precision::Bf16, || {
+        let x_rgb = model.forward_2d_t(&img, false)?;
+        model.forward_3d_t(&x_rgb, &pix, &fov, false)
+    })
+    .unwrap();
+    eprintln!("bf16 forward in {:.1} s", t0.elapsed().as_secs_f64());
+    let ssc_ref = f.get("eval.ssc_logit");
+    let (d, scale) = diff(&out.ssc_logit, &ssc_ref);
+    eprintln!("bf16 ssc_logit: max|a-b| = {d:.3e} of max|b| = {scale:.3e}");
+    assert!(d <= 5e-2 * scale, "bf16 logits drift: {d} of {scale}");
+    let agree = argmax_agreement(&out.ssc_logit, &ssc_ref);
+    eprintln!("bf16 argmax agreement {:.3} %", agree * 100.0);
+    assert!(agree >= 0.99, "bf16 argmax agreement {agree}");
+}

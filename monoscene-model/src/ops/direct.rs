@@ -39,6 +39,8 @@ const MIN_COUT: usize = 16;
 const MIN_ROWS: usize = 32;
 /// Target size (floats) of the output tile and of the weight panel of the forward kernel.
 const PANEL: usize = 1 << 16;
+/// Most register tiles (of NR positions) per work item of the forward kernel.
+const NC_BLOCKS: usize = 21;
 /// Most rows of the implicit GEMM per pass of the forward kernel (its slice of the padded input
 /// then stays in L1 across the channel blocks).
 const KC: usize = 256;
@@ -72,6 +74,17 @@ pub fn adjoint(g: &Geometry) -> Option<Geometry> {
         ..*g
     };
     applicable(&t).then_some(t)
+}
+
+fn avx512_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 fn avx512() -> bool {
@@ -183,63 +196,95 @@ fn for_each_segment(
     }
 }
 
-/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...).
+/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...), in f32,
+/// or with bf16 products (f32 accumulation) when `bf16` and the CPU has AVX512-BF16.
 /// Requires [`applicable`].
-pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
-    let wd = Wide::new(g);
-    let kdim = g.cin * g.k[0] * g.k[1] * g.k[2];
-    let isz = g.i[0] * g.i[1] * g.i[2];
-    let psz = g.o[1] * g.o[2];
-    let osz = g.o[0] * psz;
-    let cpad = g.cout.div_ceil(MR) * MR;
-    // Weights packed as [channel block][row][MR], zero rows past cout.
-    let mut a = vec![0f32; cpad * kdim];
-    for co in 0..g.cout {
-        let (cb, m) = (co / MR, co % MR);
-        for (r, v) in w[co * kdim..(co + 1) * kdim].iter().enumerate() {
-            a[(cb * kdim + r) * MR + m] = *v;
+pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
+    if bf16 && avx512_bf16() {
+        forward_bf16(x, w, g)
+    } else {
+        forward_f32(x, w, g)
+    }
+}
+
+/// The shape of the forward kernel's work for one geometry.
+struct Plan {
+    wd: Wide,
+    /// Output channels rounded up to MR.
+    cpad: usize,
+    /// Wide positions per work item (a multiple of NR).
+    nc: usize,
+    /// Output channels per work item (a multiple of MR).
+    gsize: usize,
+    groups: usize,
+    chunks: usize,
+}
+
+impl Plan {
+    fn new(g: &Geometry) -> Self {
+        let wd = Wide::new(g);
+        let cpad = g.cout.div_ceil(MR) * MR;
+        // Work items: (channel group, output plane, chunk of wide positions). The output tile
+        // of an item (gsize x nc floats) stays near PANEL; chunks are long so that each weight
+        // panel is reused across many positions.
+        let nc = wd.q.div_ceil(NR).min(NC_BLOCKS) * NR;
+        let per_group = ((PANEL / nc) / MR).max(1);
+        let groups = (cpad / MR).div_ceil(per_group);
+        let gsize = (cpad / MR).div_ceil(groups) * MR;
+        Self {
+            wd,
+            cpad,
+            nc,
+            gsize,
+            groups: cpad.div_ceil(gsize),
+            chunks: wd.q.div_ceil(nc),
         }
     }
-    let offs = offsets(g, &wd);
-    let nc = ((PANEL / cpad) / NR).clamp(1, wd.q.div_ceil(NR)) * NR;
-    let kc = (PANEL / cpad).clamp(64, KC).min(kdim);
-    let chunks = wd.q.div_ceil(nc);
-    let mut y = vec![0f32; g.n * g.cout * osz];
-    for b in 0..g.n {
-        let xp = pad_input(&x[b * g.cin * isz..(b + 1) * g.cin * isz], g, &wd);
-        let out = Shared(y[b * g.cout * osz..].as_mut_ptr());
-        (0..g.o[0] * chunks).into_par_iter().for_each_init(
-            || vec![0f32; cpad * nc],
+
+    /// Runs every work item of one image: `tile(nv, k0, kn, cb, pos, c)` accumulates the
+    /// register tile of channel block `cb` (global), GEMM rows `k0..k0 + kn` and `16 nv` wide
+    /// positions from `pos` (relative to the image's padded input) into the tile at `c` (row
+    /// stride nc; overwrite when k0 == 0); then the tiles are copied into `y` (cout, o...).
+    fn run(
+        &self,
+        g: &Geometry,
+        rows: usize,
+        kc: usize,
+        y: &mut [f32],
+        tile: impl Fn(usize, usize, usize, usize, usize, *mut f32) + Sync,
+    ) {
+        let (wd, nc, gsize) = (self.wd, self.nc, self.gsize);
+        let psz = g.o[1] * g.o[2];
+        let osz = g.o[0] * psz;
+        let out = Shared(y.as_mut_ptr());
+        let per_group = g.o[0] * self.chunks;
+        (0..self.groups * per_group).into_par_iter().for_each_init(
+            || vec![0f32; gsize * nc],
             |ct, item| {
-                let (od, c) = (item / chunks, item % chunks);
+                let (grp, od, c) = (
+                    item / per_group,
+                    (item / self.chunks) % g.o[0],
+                    item % self.chunks,
+                );
+                let c0 = grp * gsize;
+                let cn = gsize.min(self.cpad - c0);
                 let q0 = c * nc;
                 let qn = nc.min(wd.q - q0);
-                let base = od * wd.plane + q0;
-                for k0 in (0..kdim).step_by(kc) {
-                    let kn = kc.min(kdim - k0);
+                for k0 in (0..rows).step_by(kc) {
+                    let kn = kc.min(rows - k0);
                     for jb in 0..qn.div_ceil(NR) {
-                        for cb in 0..cpad / MR {
-                            // SAFETY: the packed weights hold kdim * MR floats per block; every
-                            // offset plus a wide position below q + NR stays inside the padded
-                            // input and its slack (see `pad_input`); the tile has MR rows of nc.
-                            unsafe {
-                                gemm_tile(
-                                    kn,
-                                    a.as_ptr().add((cb * kdim + k0) * MR),
-                                    offs.as_ptr().add(k0),
-                                    xp.as_ptr().add(base + jb * NR),
-                                    ct.as_mut_ptr().add(cb * MR * nc + jb * NR),
-                                    nc,
-                                    k0 == 0,
-                                )
-                            }
+                        let nv = (qn - jb * NR).div_ceil(16).min(NV);
+                        for cb in 0..cn / MR {
+                            let c = ct[cb * MR * nc + jb * NR..].as_mut_ptr();
+                            tile(nv, k0, kn, c0 / MR + cb, od * wd.plane + q0 + jb * NR, c);
                         }
                     }
                 }
-                for co in 0..g.cout {
-                    let src = &ct[co * nc..co * nc + qn];
+                for co in c0..(c0 + cn).min(g.cout) {
+                    let src = &ct[(co - c0) * nc..(co - c0) * nc + qn];
                     for_each_segment(g, &wd, q0, qn, |s, d, n| {
-                        // SAFETY: items own distinct (plane, position range) parts of the output.
+                        // SAFETY: items own distinct (channel, plane, position range) parts of
+                        // the output, which has cout * osz floats.
                         unsafe {
                             let dst = out.get().add(co * osz + od * psz + d);
                             std::ptr::copy_nonoverlapping(src.as_ptr().add(s), dst, n);
@@ -249,7 +294,174 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             },
         );
     }
+}
+
+fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let plan = Plan::new(g);
+    let kdim = g.cin * g.k[0] * g.k[1] * g.k[2];
+    let isz = g.i[0] * g.i[1] * g.i[2];
+    let osz = g.o[0] * g.o[1] * g.o[2];
+    // Weights packed as [channel block][row][MR], zero rows past cout.
+    let mut a = vec![0f32; plan.cpad * kdim];
+    for co in 0..g.cout {
+        let (cb, m) = (co / MR, co % MR);
+        for (r, v) in w[co * kdim..(co + 1) * kdim].iter().enumerate() {
+            a[(cb * kdim + r) * MR + m] = *v;
+        }
+    }
+    let offs = offsets(g, &plan.wd);
+    let mut y = vec![0f32; g.n * g.cout * osz];
+    for (xb, yb) in x
+        .chunks_exact(g.cin * isz)
+        .zip(y.chunks_exact_mut(g.cout * osz))
+    {
+        let xp = pad_input(xb, g, &plan.wd);
+        plan.run(g, kdim, KC.min(kdim), yb, |nv, k0, kn, cb, pos, c| {
+            // SAFETY: the packed weights hold kdim * MR floats per block; every offset plus a
+            // wide position below q + NR stays inside the padded input and its slack (see
+            // `pad_input`); the tile has MR rows of nc >= 16 nv floats from `c`.
+            unsafe {
+                gemm_tile(
+                    nv,
+                    kn,
+                    a.as_ptr().add((cb * kdim + k0) * MR),
+                    offs.as_ptr().add(k0),
+                    xp.as_ptr().add(pos),
+                    c,
+                    plan.nc,
+                    k0 == 0,
+                )
+            }
+        });
+    }
     y
+}
+
+/// bf16 bits of `v`, rounded to nearest even (NaN stays NaN).
+fn to_bf16(v: f32) -> u16 {
+    let b = v.to_bits();
+    if v.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let plan = Plan::new(g);
+    let wd = plan.wd;
+    let ks = g.k[0] * g.k[1] * g.k[2];
+    let pairs = g.cin.div_ceil(2);
+    let rows = pairs * ks;
+    let isz = g.i[0] * g.i[1] * g.i[2];
+    let osz = g.o[0] * g.o[1] * g.o[2];
+    // GEMM rows are (channel pair, tap); weights packed as [channel block][row][MR] pairs.
+    let mut a = vec![0u32; plan.cpad * rows];
+    let wv = |co: usize, ci: usize, kk: usize| {
+        if ci < g.cin {
+            to_bf16(w[(co * g.cin + ci) * ks + kk]) as u32
+        } else {
+            0
+        }
+    };
+    for co in 0..g.cout {
+        let (cb, m) = (co / MR, co % MR);
+        for cp in 0..pairs {
+            for kk in 0..ks {
+                let v = wv(co, 2 * cp, kk) | (wv(co, 2 * cp + 1, kk) << 16);
+                a[(cb * rows + cp * ks + kk) * MR + m] = v;
+            }
+        }
+    }
+    // Offsets in u16 of each row into the pair-interleaved padded input.
+    let taps = offsets(&Geometry { cin: 1, ..*g }, &wd);
+    let offs: Vec<usize> = (0..rows)
+        .map(|r| 2 * ((r / ks) * wd.chan + taps[r % ks]))
+        .collect();
+    let mut y = vec![0f32; g.n * g.cout * osz];
+    for (xb, yb) in x
+        .chunks_exact(g.cin * isz)
+        .zip(y.chunks_exact_mut(g.cout * osz))
+    {
+        // The padded input as (pair, padded position, 2) bf16, plus slack.
+        let mut x2 = vec![0u16; 2 * (pairs * wd.chan + SLACK)];
+        let [i0, i1, i2] = g.i;
+        x2[..2 * pairs * wd.chan]
+            .par_chunks_mut(2 * wd.chan)
+            .enumerate()
+            .for_each(|(cp, dst)| {
+                let c0 = &xb[2 * cp * isz..(2 * cp + 1) * isz];
+                let c1 = (2 * cp + 1 < g.cin).then(|| &xb[(2 * cp + 1) * isz..][..isz]);
+                for a in 0..i0 {
+                    for b in 0..i1 {
+                        let d = (a + g.p[0]) * wd.plane + (b + g.p[1]) * wd.row + g.p[2];
+                        let s = (a * i1 + b) * i2;
+                        interleave_bf16(
+                            &c0[s..s + i2],
+                            c1.map(|c| &c[s..s + i2]),
+                            &mut dst[2 * d..2 * (d + i2)],
+                        );
+                    }
+                }
+            });
+        plan.run(g, rows, (KC / 2).min(rows), yb, |nv, k0, kn, cb, pos, c| {
+            // SAFETY: as in `forward_f32`, in pairs: the packed weights hold rows * MR pairs per
+            // block; offsets plus 2 * (a wide position below q + NR) stay inside x2's slack.
+            unsafe {
+                gemm_tile_bf16(
+                    nv,
+                    kn,
+                    a.as_ptr().add((cb * rows + k0) * MR),
+                    offs.as_ptr().add(k0),
+                    x2.as_ptr().add(2 * pos),
+                    c,
+                    plan.nc,
+                    k0 == 0,
+                )
+            }
+        });
+    }
+    y
+}
+
+/// `dst[2 i] = bf16(r0[i])`, `dst[2 i + 1] = bf16(r1[i])` (0 without `r1`).
+fn interleave_bf16(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]) {
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if avx512_bf16() {
+        // SAFETY: AVX512-BF16 is present; the function reads and writes within the slices.
+        done = unsafe { interleave_bf16_avx512(r0, r1, dst) };
+    }
+    for i in done..r0.len() {
+        dst[2 * i] = to_bf16(r0[i]);
+        dst[2 * i + 1] = r1.map_or(0, |r| to_bf16(r[i]));
+    }
+}
+
+/// The vector part of [`interleave_bf16`]: whole groups of 16; returns how many it did.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn interleave_bf16_avx512(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]) -> usize {
+    use std::arch::x86_64::*;
+    let n = r0.len() / 16 * 16;
+    assert!(dst.len() >= 2 * n && r1.is_none_or(|r| r.len() >= n));
+    // Lane 2i takes element i of the first half, lane 2i + 1 element i of the second half.
+    let idx: [u16; 32] = std::array::from_fn(|l| ((l % 2) * 16 + l / 2) as u16);
+    // SAFETY: the index array is 64 bytes; the loop stays within n (checked above).
+    unsafe {
+        let idx = _mm512_loadu_si512(idx.as_ptr().cast());
+        for i in (0..n).step_by(16) {
+            let a = _mm512_loadu_ps(r0.as_ptr().add(i));
+            let b = match r1 {
+                Some(r) => _mm512_loadu_ps(r.as_ptr().add(i)),
+                None => _mm512_setzero_ps(),
+            };
+            // cvtne2ps: the second operand fills the low 16 lanes, the first the high 16.
+            let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(b, a));
+            let v = _mm512_permutexvar_epi16(idx, both);
+            _mm512_storeu_si512(dst.as_mut_ptr().add(2 * i).cast(), v);
+        }
+    }
+    n
 }
 
 /// `c[m][0..NR] (+)= sum_k a[k][m] * b[offs[k]..][0..NR]` for the MR x NR tile at `c` (row
@@ -259,7 +471,9 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
 /// `a` holds `kn * MR` floats, `offs` `kn` offsets, `b + offs[k] + NR` is readable for every k,
 /// and `c` has MR rows of NR writable floats at stride `ldc`.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn gemm_tile(
+    nv: usize,
     kn: usize,
     a: *const f32,
     offs: *const usize,
@@ -271,18 +485,22 @@ unsafe fn gemm_tile(
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract; `applicable` checked AVX-512 support.
     unsafe {
-        gemm_tile_avx512(kn, a, offs, b, c, ldc, first)
+        match nv {
+            1 => gemm_tile_avx512::<1>(kn, a, offs, b, c, ldc, first),
+            2 => gemm_tile_avx512::<2>(kn, a, offs, b, c, ldc, first),
+            _ => gemm_tile_avx512::<NV>(kn, a, offs, b, c, ldc, first),
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (kn, a, offs, b, c, ldc, first);
+        let _ = (nv, kn, a, offs, b, c, ldc, first);
         unreachable!("direct kernels require x86-64 with AVX-512 (checked by `applicable`)")
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn gemm_tile_avx512(
+unsafe fn gemm_tile_avx512<const V: usize>(
     kn: usize,
     a: *const f32,
     offs: *const usize,
@@ -292,20 +510,100 @@ unsafe fn gemm_tile_avx512(
     first: bool,
 ) {
     use std::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+    let mut acc = [[_mm512_setzero_ps(); V]; MR];
     for k in 0..kn {
         // SAFETY: the caller's contract.
         unsafe {
             let p = b.add(*offs.add(k));
-            let b0 = _mm512_loadu_ps(p);
-            let b1 = _mm512_loadu_ps(p.add(16));
-            let b2 = _mm512_loadu_ps(p.add(32));
+            let mut bv = [_mm512_setzero_ps(); V];
+            for (j, v) in bv.iter_mut().enumerate() {
+                *v = _mm512_loadu_ps(p.add(16 * j));
+            }
             let ak = a.add(k * MR);
             for (m, row) in acc.iter_mut().enumerate() {
                 let av = _mm512_set1_ps(*ak.add(m));
-                row[0] = _mm512_fmadd_ps(av, b0, row[0]);
-                row[1] = _mm512_fmadd_ps(av, b1, row[1]);
-                row[2] = _mm512_fmadd_ps(av, b2, row[2]);
+                for (r, v) in row.iter_mut().zip(&bv) {
+                    *r = _mm512_fmadd_ps(av, *v, *r);
+                }
+            }
+        }
+    }
+    for (m, row) in acc.iter().enumerate() {
+        for (j, v) in row.iter().enumerate() {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let cp = c.add(m * ldc + 16 * j);
+                let v = if first {
+                    *v
+                } else {
+                    _mm512_add_ps(_mm512_loadu_ps(cp), *v)
+                };
+                _mm512_storeu_ps(cp, v);
+            }
+        }
+    }
+}
+
+/// [`gemm_tile`] on bf16 pairs: `a` holds `kn * MR` pairs, `b + offs[k]` (u16 units) holds
+/// `16 * nv` positions of (channel, next channel) pairs.
+///
+/// # Safety
+/// As [`gemm_tile`], in pairs; the CPU has AVX512-BF16.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_tile_bf16(
+    nv: usize,
+    kn: usize,
+    a: *const u32,
+    offs: *const usize,
+    b: *const u16,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the caller's contract; `forward` checked AVX512-BF16 support.
+    unsafe {
+        match nv {
+            1 => gemm_tile_bf16_avx512::<1>(kn, a, offs, b, c, ldc, first),
+            2 => gemm_tile_bf16_avx512::<2>(kn, a, offs, b, c, ldc, first),
+            _ => gemm_tile_bf16_avx512::<NV>(kn, a, offs, b, c, ldc, first),
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (nv, kn, a, offs, b, c, ldc, first);
+        unreachable!("bf16 kernels require x86-64 with AVX512-BF16 (checked by `forward`)")
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn gemm_tile_bf16_avx512<const V: usize>(
+    kn: usize,
+    a: *const u32,
+    offs: *const usize,
+    b: *const u16,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); V]; MR];
+    for k in 0..kn {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let p = b.add(*offs.add(k));
+            let mut bv = [_mm512_setzero_si512(); V];
+            for (j, v) in bv.iter_mut().enumerate() {
+                *v = _mm512_loadu_si512(p.add(32 * j).cast());
+            }
+            let ak = a.add(k * MR);
+            for (m, row) in acc.iter_mut().enumerate() {
+                let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ak.add(m) as i32));
+                for (r, v) in row.iter_mut().zip(&bv) {
+                    *r = _mm512_dpbf16_ps(*r, av, std::mem::transmute::<__m512i, __m512bh>(*v));
+                }
             }
         }
     }
@@ -340,7 +638,7 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f
             }
         }
     }
-    forward(gy, &wt, t)
+    forward(gy, &wt, t, false)
 }
 
 /// Weight gradient of the convolution `g`: `x` (n, cin, i...), `gy` (n, cout, o...) ->
@@ -525,6 +823,33 @@ mod tests {
         );
     }
 
+    /// The vector bf16 conversion equals the scalar one (round to nearest even), with and
+    /// without a second channel, on lengths that leave a scalar tail.
+    #[test]
+    fn interleave_matches_scalar() {
+        let mut r0 = rand(53, 7);
+        let r1 = rand(53, 8);
+        // Ties and specials: exactly halfway between two bf16 values, both parities.
+        r0[0] = f32::from_bits(0x3f80_8000);
+        r0[1] = f32::from_bits(0x3f81_8000);
+        r0[2] = f32::INFINITY;
+        r0[3] = -0.0;
+        for second in [Some(&r1[..]), None] {
+            let mut v = vec![0u16; 2 * r0.len()];
+            interleave_bf16(&r0, second, &mut v);
+            for i in 0..r0.len() {
+                assert_eq!(v[2 * i], to_bf16(r0[i]), "element {i}");
+                assert_eq!(
+                    v[2 * i + 1],
+                    second.map_or(0, |r| to_bf16(r[i])),
+                    "element {i}"
+                );
+            }
+        }
+        assert_eq!(to_bf16(f32::from_bits(0x3f80_8000)), 0x3f80);
+        assert_eq!(to_bf16(f32::from_bits(0x3f81_8000)), 0x3f82);
+    }
+
     /// The direct kernels against the tiled im2col ones on stride-1 geometries with odd
     /// channel counts, asymmetric padding, dilation, anisotropic kernels and batches.
     #[test]
@@ -631,7 +956,7 @@ mod tests {
             let gy = rand(n * cout * osz, 200 + case as u64);
             let what = format!("case {case} {g:?}");
             close(
-                &forward(&x, &w, &g),
+                &forward(&x, &w, &g, false),
                 &kernel::im2col_forward(&x, &w, &g),
                 &format!("forward {what}"),
             );
@@ -640,6 +965,20 @@ mod tests {
                 &kernel::im2col_backward_weight(&x, &gy, &g),
                 &format!("weight {what}"),
             );
+            if avx512_bf16() {
+                let y = forward_f32(&x, &w, &g);
+                let yb = forward(&x, &w, &g, true);
+                let scale = y.iter().fold(0f32, |m, v| m.max(v.abs()));
+                let err = yb
+                    .iter()
+                    .zip(&y)
+                    .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    err <= 2e-2 * scale,
+                    "bf16 {what}: max error {err} of {scale}"
+                );
+                assert!(err > 0.0, "bf16 {what}: identical to f32, not run in bf16?");
+            }
             if let Some(t) = adjoint(&g) {
                 close(
                     &backward_data(&gy, &w, &g, &t),

@@ -253,7 +253,7 @@ fn tiles(g: &Geometry) -> impl Iterator<Item = (usize, usize)> {
 /// Forward convolution: `x` (n, cin, i...), `w` (cout, cin/groups, k...) -> `y` (n, cout, o...).
 pub fn conv_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     if direct::applicable(g) {
-        direct::forward(x, w, g)
+        direct::forward(x, w, g, super::precision::bf16())
     } else {
         im2col_forward(x, w, g)
     }

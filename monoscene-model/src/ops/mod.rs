@@ -24,10 +24,12 @@ mod depthwise;
 mod direct;
 mod kernel;
 mod pool;
+mod precision;
 mod resize;
 
 pub use batch_norm::BatchNorm;
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};
 pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
 pub use pool::avg_pool3d;
+pub use precision::{precision, with_precision, Precision};
 pub use resize::resize_bilinear;
