@@ -56,6 +56,16 @@ impl From<Preset> for Dataset {
     }
 }
 
+/// The convolution precision of a `--bf16` flag.
+pub fn precision(bf16: bool) -> monoscene::model::ops::Precision {
+    use monoscene::model::ops::Precision;
+    if bf16 {
+        Precision::Bf16
+    } else {
+        Precision::F32
+    }
+}
+
 /// The compute device: the first CUDA GPU when built with `cuda` and one is present, else CPU.
 pub fn device() -> Result<Device> {
     Ok(Device::cuda_if_available(0)?)

@@ -8,6 +8,7 @@ use monoscene::data::rng::Rng;
 use monoscene::dataset::{SampleOptions, SceneDataset};
 use monoscene::infer::{predict, score};
 use monoscene::losses::{Scope, SscMetrics, SscStats};
+use monoscene::model::ops::{with_precision, Precision};
 use monoscene::model::MonoScene;
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -37,6 +38,9 @@ pub struct Args {
     /// Evaluate at most this many scenes.
     #[arg(long)]
     max_scenes: Option<usize>,
+    /// Run the convolutions with bf16 products and f32 sums (see `predict --bf16`).
+    #[arg(long)]
+    bf16: bool,
 }
 
 /// The metrics of one scope as JSON fractions.
@@ -66,11 +70,13 @@ pub fn metrics_json(m: &SscMetrics, scenes: usize) -> Value {
     v
 }
 
-/// Evaluates `model` on `data` (at most `max` scenes), with a progress bar.
+/// Evaluates `model` on `data` (at most `max` scenes) at convolution precision `precision`,
+/// with a progress bar.
 pub fn evaluate(
     model: &MonoScene,
     data: &SceneDataset,
     max: usize,
+    precision: Precision,
     ui: &Ui,
 ) -> Result<(SscMetrics, usize)> {
     let device = common::device()?;
@@ -87,7 +93,8 @@ pub fn evaluate(
         if sample.target.is_none() {
             bail!("scene {name} has no labels (an inference-only split?)");
         }
-        let pred = predict(model, &sample, &device).with_context(|| format!("scene {name}"))?;
+        let pred = with_precision(precision, || predict(model, &sample, &device))
+            .with_context(|| format!("scene {name}"))?;
         score(&mut metrics, &pred, &sample)?;
         pb.inc(1);
     }
@@ -117,7 +124,13 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     if data.is_empty() {
         bail!("{}: split {} has no scenes", a.data_root.display(), a.split);
     }
-    let (metrics, n) = evaluate(&model, &data, a.max_scenes.unwrap_or(usize::MAX), ui)?;
+    let (metrics, n) = evaluate(
+        &model,
+        &data,
+        a.max_scenes.unwrap_or(usize::MAX),
+        common::precision(a.bf16),
+        ui,
+    )?;
     println!("{metrics}");
     if let Some(p) = &a.json {
         write_json(p, &metrics_json(&metrics, n))?;

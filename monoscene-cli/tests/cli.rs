@@ -104,6 +104,61 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
     let cli_labels = read_npy_u8(&out.join("NYU0001_0000_color.labels.npy"));
     assert_eq!(cli_labels, pred.labels);
 
+    // --bf16: the logits move by bf16 rounding only, the labels barely.
+    let out16 = tmp.path().join("pred16");
+    let st = bin()
+        .args(["--quiet", "predict", "--bf16", "--save-logits"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--scan")
+        .arg(&scan)
+        .arg("--out")
+        .arg(&out16)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let f32s = |p: &Path| -> Vec<f32> {
+        read_npy_u8(p)
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect()
+    };
+    let (l32, l16) = (
+        f32s(&out.join("NYU0001_0000_color.logits.npy")),
+        f32s(&out16.join("NYU0001_0000_color.logits.npy")),
+    );
+    assert_eq!(l32.len(), l16.len());
+    let scale = l32.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let err = l32
+        .iter()
+        .zip(&l16)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(
+        err <= 0.05 * scale,
+        "bf16 logits: max error {err} of {scale}"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512bf16") {
+        assert!(err > 0.0, "--bf16 gave bit-identical logits");
+    }
+    let labels16 = read_npy_u8(&out16.join("NYU0001_0000_color.labels.npy"));
+    let same = labels16
+        .iter()
+        .zip(&cli_labels)
+        .filter(|(a, b)| a == b)
+        .count();
+    assert!(
+        same as f64 >= 0.98 * cli_labels.len() as f64,
+        "{same} of {}",
+        cli_labels.len()
+    );
+
     // eval reproduces SscMetrics on the same prediction.
     let json = tmp.path().join("m.json");
     let st = bin()
