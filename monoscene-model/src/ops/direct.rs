@@ -11,8 +11,9 @@
 //! - forward: an 8 (output channels) x 48 (positions) register tile;
 //! - adjoint in the input: the stride-1 convolution of the output gradient with the flipped,
 //!   transposed kernel, through the same forward kernel;
-//! - weight gradient: dot products along the wide positions, a 4 (output channels) x 6 (taps)
-//!   tile of vector accumulators.
+//! - weight gradient: the output gradient transposed to (position, channel) as the vectors and
+//!   the shifted input as the broadcasts, an 8 (taps) x 48 (output channels) register tile
+//!   summed along the wide positions.
 
 use super::kernel::Geometry;
 use rayon::prelude::*;
@@ -23,14 +24,11 @@ const MR: usize = 8;
 const NV: usize = 3;
 /// Positions per register tile of the forward kernel.
 const NR: usize = NV * 16;
-/// Output channels per tile of the weight-gradient kernel.
-const WM: usize = 4;
-/// Taps per tile of the weight-gradient kernel.
-const WT: usize = 6;
-/// Input channels per task of the weight gradient.
-const WCI: usize = 8;
-/// Wide positions per block of the weight gradient.
-const WQ: usize = 1024;
+/// Taps per tile of the weight-gradient kernel (its output channels are NR, as NV vectors).
+const WT: usize = 8;
+/// Wide positions per block of the weight gradient (its transposed output gradient, WQ x 48
+/// floats, stays in L1 across the taps).
+const WQ: usize = 128;
 /// Floats after the padded input, so that full vectors may read past the last one.
 const SLACK: usize = 64;
 /// Fewest output channels and GEMM rows for the direct kernels: below, a convolution is bound
@@ -643,155 +641,165 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f
 
 /// Weight gradient of the convolution `g`: `x` (n, cin, i...), `gy` (n, cout, o...) ->
 /// (cout, cin, k...). Requires [`applicable`].
+///
+/// It runs as the forward kernel does with the roles turned: the output gradient, transposed to
+/// (wide position, channel), gives the vectors (48 output channels), the shifted padded input the
+/// broadcast scalars (8 taps), and the sum runs along the wide positions. Tasks own disjoint
+/// tap ranges of one (tap, channel) accumulator.
 pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let wd = Wide::new(g);
-    let ks = g.k[0] * g.k[1] * g.k[2];
-    let kdim = g.cin * ks;
+    let kdim = g.cin * g.k[0] * g.k[1] * g.k[2];
     let isz = g.i[0] * g.i[1] * g.i[2];
     let psz = g.o[1] * g.o[2];
     let osz = g.o[0] * psz;
-    let qpad = wd.q.div_ceil(16) * 16;
-    let cpad = g.cout.div_ceil(WM) * WM;
+    // Channels padded to whole vectors, taps to whole tiles (the extra taps repeat the last one
+    // and land in rows that are dropped).
+    let cv = g.cout.div_ceil(16) * 16;
+    let ktiles = kdim.div_ceil(WT);
     let offs = offsets(g, &wd);
-    let mut gw = vec![0f32; g.cout * kdim];
-    // Tasks: (input channel block, output channel group), each owning its part of gw.
-    let ci_blocks = g.cin.div_ceil(WCI);
-    let co_tiles = cpad / WM;
-    let want = 4 * rayon::current_num_threads();
-    let co_groups = want.div_ceil(ci_blocks).clamp(1, co_tiles);
-    let tiles_per_group = co_tiles.div_ceil(co_groups);
-    let co_groups = co_tiles.div_ceil(tiles_per_group);
-    let out = Shared(gw.as_mut_ptr());
+    let tap_off = |r: usize| offs[r.min(kdim - 1)];
+    let cblocks = cv.div_ceil(NR);
+    let tranges = (4 * rayon::current_num_threads()).clamp(1, ktiles);
+    let per_range = ktiles.div_ceil(tranges);
+    let tranges = ktiles.div_ceil(per_range);
+    let mut acc = vec![0f32; ktiles * WT * cv];
+    let out = Shared(acc.as_mut_ptr());
     for b in 0..g.n {
         let xp = pad_input(&x[b * g.cin * isz..(b + 1) * g.cin * isz], g, &wd);
-        // The output gradient on wide positions, zero where no output is, rows past cout zero.
-        let mut gyw = vec![0f32; cpad * g.o[0] * qpad];
-        gyw.par_chunks_mut(g.o[0] * qpad)
-            .zip(gy[b * g.cout * osz..(b + 1) * g.cout * osz].par_chunks(osz))
-            .for_each(|(dst, src)| {
-                for od in 0..g.o[0] {
-                    let (dp, sp) = (&mut dst[od * qpad..], &src[od * psz..]);
+        let gyb = &gy[b * g.cout * osz..(b + 1) * g.cout * osz];
+        // The output gradient on wide positions, transposed: (plane, position, channel), zero
+        // where no output is and past cout.
+        let mut gt = vec![0f32; g.o[0] * wd.q * cv];
+        gt.par_chunks_mut(wd.q * cv)
+            .enumerate()
+            .for_each(|(od, dst)| {
+                for co in 0..g.cout {
+                    let src = &gyb[co * osz + od * psz..co * osz + (od + 1) * psz];
                     for_each_segment(g, &wd, 0, wd.q, |s, d, n| {
-                        dp[s..s + n].copy_from_slice(&sp[d..d + n])
+                        for j in 0..n {
+                            dst[(s + j) * cv + co] = src[d + j];
+                        }
                     });
                 }
             });
-        let ldg = g.o[0] * qpad;
-        (0..ci_blocks * co_groups).into_par_iter().for_each(|task| {
-            let (cib, cog) = (task / co_groups, task % co_groups);
-            let r0 = cib * WCI * ks;
-            let r1 = ((cib + 1) * WCI).min(g.cin) * ks;
-            let t0 = cog * tiles_per_group;
-            let t1 = ((cog + 1) * tiles_per_group).min(co_tiles);
+        // Tasks own ranges of tap tiles (all channels); the taps' input (8 short rows) stays in
+        // L1 across the channel blocks, the transposed gradient block in L2 across the tiles.
+        (0..tranges).into_par_iter().for_each(|tr| {
+            let tiles = tr * per_range..((tr + 1) * per_range).min(ktiles);
             for od in 0..g.o[0] {
-                for q0 in (0..qpad).step_by(WQ) {
-                    let nvec = WQ.min(qpad - q0) / 16;
-                    for ct in t0..t1 {
-                        let co0 = ct * WM;
-                        for rt in (r0..r1).step_by(WT) {
-                            // Past the block's last row, repeat it (computed, not stored).
-                            let rows: [usize; WT] = std::array::from_fn(|j| (rt + j).min(r1 - 1));
-                            let xo: [usize; WT] =
-                                std::array::from_fn(|j| offs[rows[j]] + od * wd.plane + q0);
-                            // SAFETY: gyw has cpad rows of ldg floats and od * qpad + q0 +
-                            // 16 * nvec <= ldg; every offset plus a wide position below qpad
-                            // stays inside the padded input and its slack.
-                            let sums = unsafe {
-                                dot_tile(
-                                    nvec,
-                                    gyw.as_ptr().add(co0 * ldg + od * qpad + q0),
-                                    ldg,
-                                    xp.as_ptr(),
-                                    &xo,
-                                )
-                            };
-                            for (m, srow) in sums.iter().enumerate() {
-                                let co = co0 + m;
-                                if co >= g.cout {
-                                    break;
-                                }
-                                for (j, s) in srow.iter().enumerate() {
-                                    if rt + j < r1 {
-                                        // SAFETY: tasks own disjoint (co, row) entries of gw.
-                                        unsafe { *out.get().add(co * kdim + rt + j) += *s };
-                                    }
-                                }
-                            }
+                let base = od * wd.plane;
+                for q0 in (0..wd.q).step_by(WQ) {
+                    let nq = WQ.min(wd.q - q0);
+                    for (t, cb) in tiles
+                        .clone()
+                        .flat_map(|t| (0..cblocks).map(move |c| (t, c)))
+                    {
+                        let c0 = cb * NR;
+                        let nv = ((cv - c0) / 16).min(NV);
+                        let xs: [usize; WT] =
+                            std::array::from_fn(|j| base + q0 + tap_off(t * WT + j));
+                        // SAFETY: gt holds nq rows of cv floats from (od, q0), c0 + 16 nv <= cv;
+                        // every offset plus a wide position below q stays inside the padded
+                        // input; tasks own disjoint (tile, channel block) parts of acc, which
+                        // has WT rows of cv floats per tile.
+                        unsafe {
+                            wgrad_tile(
+                                nv,
+                                nq,
+                                gt.as_ptr().add((od * wd.q + q0) * cv + c0),
+                                cv,
+                                xp.as_ptr(),
+                                &xs,
+                                out.get().add(t * WT * cv + c0),
+                            )
                         }
                     }
                 }
             }
         });
     }
+    // (tap, channel) -> (channel, tap).
+    let mut gw = vec![0f32; g.cout * kdim];
+    gw.par_chunks_exact_mut(kdim)
+        .enumerate()
+        .for_each(|(co, row)| {
+            for (r, v) in row.iter_mut().enumerate() {
+                *v = acc[r * cv + co];
+            }
+        });
     gw
 }
 
-/// `s[m][j] = sum_v <gy[m * ldg + 16 v..][..16], xp[xo[j] + 16 v..][..16]>` for `nvec` vectors.
+/// `acc[t][c..c + 16 nv] += sum_q xp[xs[t] + q] * gt[q * ld..][c..c + 16 nv]` for `nq`
+/// positions, WT taps.
 ///
 /// # Safety
-/// `gy` has WM rows of `16 * nvec` readable floats at stride `ldg`; `xp + xo[j]` has
-/// `16 * nvec` readable floats for every j.
+/// `gt` has `nq` rows of `16 * nv` readable floats at stride `ld`; `xp + xs[t]` has `nq`
+/// readable floats; `acc` has WT rows of `16 * nv` floats at stride `ld`.
 #[inline(always)]
-unsafe fn dot_tile(
-    nvec: usize,
-    gy: *const f32,
-    ldg: usize,
+unsafe fn wgrad_tile(
+    nv: usize,
+    nq: usize,
+    gt: *const f32,
+    ld: usize,
     xp: *const f32,
-    xo: &[usize; WT],
-) -> [[f32; WT]; WM] {
+    xs: &[usize; WT],
+    acc: *mut f32,
+) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract; `applicable` checked AVX-512 support.
     unsafe {
-        dot_tile_avx512(nvec, gy, ldg, xp, xo)
+        match nv {
+            1 => wgrad_tile_avx512::<1>(nq, gt, ld, xp, xs, acc),
+            2 => wgrad_tile_avx512::<2>(nq, gt, ld, xp, xs, acc),
+            _ => wgrad_tile_avx512::<NV>(nq, gt, ld, xp, xs, acc),
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (nvec, gy, ldg, xp, xo);
+        let _ = (nv, nq, gt, ld, xp, xs, acc);
         unreachable!("direct kernels require x86-64 with AVX-512 (checked by `applicable`)")
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn dot_tile_avx512(
-    nvec: usize,
-    gy: *const f32,
-    ldg: usize,
+unsafe fn wgrad_tile_avx512<const V: usize>(
+    nq: usize,
+    gt: *const f32,
+    ld: usize,
     xp: *const f32,
-    xo: &[usize; WT],
-) -> [[f32; WT]; WM] {
+    xs: &[usize; WT],
+    acc: *mut f32,
+) {
     use std::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); WT]; WM];
     // SAFETY: the caller's contract.
     unsafe {
-        let xs: [*const f32; WT] = [
-            xp.add(xo[0]),
-            xp.add(xo[1]),
-            xp.add(xo[2]),
-            xp.add(xo[3]),
-            xp.add(xo[4]),
-            xp.add(xo[5]),
-        ];
-        for v in 0..nvec {
-            let mut xv = [_mm512_setzero_ps(); WT];
-            for (j, p) in xs.iter().enumerate() {
-                xv[j] = _mm512_loadu_ps(p.add(16 * v));
+        let mut r = [[_mm512_setzero_ps(); V]; WT];
+        for (t, row) in r.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = _mm512_loadu_ps(acc.add(t * ld + 16 * j));
             }
-            for (m, row) in acc.iter_mut().enumerate() {
-                let gv = _mm512_loadu_ps(gy.add(m * ldg + 16 * v));
-                for (j, a) in row.iter_mut().enumerate() {
-                    *a = _mm512_fmadd_ps(gv, xv[j], *a);
+        }
+        let p: [*const f32; WT] = std::array::from_fn(|t| xp.add(xs[t]));
+        for q in 0..nq {
+            let mut gv = [_mm512_setzero_ps(); V];
+            for (j, v) in gv.iter_mut().enumerate() {
+                *v = _mm512_loadu_ps(gt.add(q * ld + 16 * j));
+            }
+            for (t, row) in r.iter_mut().enumerate() {
+                let xb = _mm512_set1_ps(*p[t].add(q));
+                for (a, v) in row.iter_mut().zip(&gv) {
+                    *a = _mm512_fmadd_ps(xb, *v, *a);
                 }
             }
         }
-    }
-    let mut s = [[0f32; WT]; WM];
-    for (m, row) in acc.iter().enumerate() {
-        for (j, a) in row.iter().enumerate() {
-            s[m][j] = _mm512_reduce_add_ps(*a);
+        for (t, row) in r.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                _mm512_storeu_ps(acc.add(t * ld + 16 * j), *v);
+            }
         }
     }
-    s
 }
 
 #[cfg(test)]
