@@ -1,5 +1,11 @@
-//! One training step of the demo model (B0, feature 16, NYUv2 geometry, all losses) on a
-//! synthetic room, timed by phase: `cargo run --release --example bench_train_step`.
+//! One training step of the demo model (B0, feature 16, NYUv2 geometry, all losses, the demo's
+//! 160x120 images) on a synthetic room, timed by phase:
+//! `cargo run --release --example bench_train_step [-- --dump batch.safetensors]`.
+//!
+//! `DOWNSCALE` (default 4, the demo's) sets the image downscaling, `LOSSES=ce` keeps only the
+//! cross-entropy. `--dump F` also writes the batch (image, projection, masks, targets, frustum
+//! data, relation matrices, class weights) so that `benches/torch_train_step.py` times the
+//! PyTorch reference on the very same inputs.
 
 use candle_core::Device;
 use monoscene::classes::classes;
@@ -18,7 +24,7 @@ fn main() -> anyhow::Result<()> {
     let ds: usize = std::env::var("DOWNSCALE")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(2);
+        .unwrap_or(4);
     let opts = SampleOptions {
         train: true,
         frustum_size: 8,
@@ -54,6 +60,46 @@ fn main() -> anyhow::Result<()> {
     let t = Instant::now();
     let sample = data.sample(0, &mut Rng::new(0))?;
     let batch = sample.to_batch(&dev)?;
+    let args: Vec<String> = std::env::args().collect();
+    if let Some(path) = args
+        .iter()
+        .position(|a| a == "--dump")
+        .and_then(|i| args.get(i + 1))
+    {
+        let need = |t: &Option<candle_core::Tensor>, what: &str| {
+            t.clone()
+                .ok_or_else(|| anyhow::anyhow!("the training sample has no {what}"))
+        };
+        let mut m = std::collections::HashMap::new();
+        m.insert("img".to_string(), batch.img.clone());
+        m.insert(
+            "projected_pix_1".into(),
+            batch.projected_pix(1).expect("scale 1").clone(),
+        );
+        m.insert(
+            "fov_mask_1".into(),
+            batch.fov_mask(1).expect("scale 1").clone(),
+        );
+        m.insert("target".into(), need(&batch.target, "target")?);
+        m.insert("frustum_ids".into(), need(&batch.frustum_ids, "frustums")?);
+        m.insert(
+            "frustums_class_dists".into(),
+            need(&batch.frustums_class_dists, "frustum classes")?,
+        );
+        m.insert(
+            "CP_mega_matrix".into(),
+            need(&batch.cp_matrices, "relations")?,
+        );
+        m.insert(
+            "class_weights".into(),
+            candle_core::Tensor::new(classes(Dataset::Nyu).weights.as_slice(), &dev)?,
+        );
+        candle_core::safetensors::save(&m, path)?;
+        println!(
+            "{{\"dump\": \"{path}\", \"frustums\": {}}}",
+            batch.n_frustums
+        );
+    }
     println!(
         "{{\"phase\": \"data\", \"ms\": {:.1}}}",
         t.elapsed().as_secs_f64() * 1e3

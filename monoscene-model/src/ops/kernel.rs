@@ -6,7 +6,7 @@
 //! gradient (`(x, gy) -> gw`). The im2col matrix is never built whole: output positions are
 //! processed in tiles of whole output rows so that scratch memory stays near [`TILE_FLOATS`].
 
-use super::direct;
+use super::{direct, subpixel};
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
@@ -261,9 +261,12 @@ pub fn conv_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
 
 /// Adjoint of the forward convolution in its input: `gy` (n, cout, o...) -> `gx` (n, cin, i...).
 pub fn conv_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
-    match direct::adjoint(g) {
-        Some(t) => direct::backward_data(gy, w, g, &t),
-        None => im2col_backward_data(gy, w, g),
+    if let Some(t) = direct::adjoint(g) {
+        direct::backward_data(gy, w, g, &t)
+    } else if let Some(classes) = subpixel::plan(g) {
+        subpixel::backward_data(gy, w, g, &classes)
+    } else {
+        im2col_backward_data(gy, w, g)
     }
 }
 

@@ -26,6 +26,7 @@ mod kernel;
 mod pool;
 mod precision;
 mod resize;
+mod subpixel;
 
 pub use batch_norm::BatchNorm;
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};

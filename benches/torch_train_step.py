@@ -1,0 +1,217 @@
+"""Time one training step of the PyTorch reference MonoScene on the Rust bench's batch.
+
+This is the PyTorch side of `examples/bench_train_step.rs`: the same demo model (NYUv2,
+12 classes, feature 16, project_scale 1, scene 60x36x60, project_res 1/2/4/8, 4 relations,
+context prior, frustum size 8, every loss on) with `tf_efficientnet_b0_ns` instead of the
+reference's hard-coded B7, on the very batch the Rust example dumps, on the CPU. The network
+modules and loss functions are the reference's own (imported from `--reference`, never copied
+here); only `MonoScene.forward` / `MonoScene.step` are re-wired below, on the CPU, because
+the reference is a `pytorch_lightning.LightningModule` (not installed here) and its forward
+calls `.cuda()`. The losses themselves call no `.cuda()`, so no monkeypatching is needed.
+Weights use PyTorch's default init (timing only); BatchNorm runs in train mode; the optimizer
+is the reference's AdamW(lr=1e-4, weight_decay=1e-4).
+
+It prints one JSON line per phase per timed step (after one warm-up step), then a summary
+line with the medians, the parameter count and the loss terms of the first (warm-up) step.
+
+Usage (from the repository root):
+
+    mkdir -p /tmp/monoscene-ref
+    git --git-dir=/work/.mirror/astra-vision+MonoScene/repo archive HEAD monoscene \\
+        | tar -x -C /tmp/monoscene-ref     # or a clone of astra-vision/MonoScene
+    cargo build --release --example bench_train_step
+    target/release/examples/bench_train_step --dump /tmp/demo_batch.safetensors
+    python benches/torch_train_step.py --reference /tmp/monoscene-ref \\
+        --batch /tmp/demo_batch.safetensors [--runs 3] [--threads 2]
+
+Needs torch, geffnet, numpy and safetensors (not pytorch_lightning).
+"""
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from safetensors.numpy import load_file
+
+# The demo model: Config { backbone: B0, feature: 16, ..Config::nyu() }.
+N_CLASSES, FEATURE, PROJECT_SCALE = 12, 16, 1
+FULL_SCENE_SIZE = (60, 36, 60)
+PROJECT_RES = ["1", "2", "4", "8"]
+N_RELATIONS = 4
+
+
+def build_model():
+    """net_rgb (UNet2D on B0), projects (FLoSP per 2D scale) and net_3d_decoder (UNet3D NYU)."""
+    import geffnet
+    from monoscene.models.unet2d import UNet2D, UpSampleBN
+    from monoscene.models.flosp import FLoSP
+    from monoscene.models.unet3d_nyu import UNet3D
+
+    # As UNet2D.build, but on B0: drop global_pool and classifier, num_features = conv_head's
+    # channels (1280 for B0, 2560 for B7).
+    backend = geffnet.create_model("tf_efficientnet_b0_ns", pretrained=False)
+    backend.global_pool = nn.Identity()
+    backend.classifier = nn.Identity()
+    num_features = backend.conv_head.out_channels
+    net_rgb = UNet2D(backend, num_features=num_features, out_feature=FEATURE, use_decoder=True)
+
+    # DecoderBN hard-codes B7's skip channels (224, 80, 48, 32 for encoder features 8, 6, 5,
+    # 4). Rebuild those four UpSampleBN with the B0 encoder's channels, read from a dry run,
+    # as the Rust decoder does (up1's skip is the image: 3 channels for both).
+    with torch.no_grad():
+        feats = net_rgb.encoder(torch.zeros(1, 3, 64, 64))
+    ch = {i: feats[i].shape[1] for i in (4, 5, 6, 8, 11)}  # B0: 16, 24, 40, 112, 1280
+    dec = net_rgb.decoder
+    dec.up16 = UpSampleBN(num_features + ch[8], dec.feature_1_16)
+    dec.up8 = UpSampleBN(dec.feature_1_16 + ch[6], dec.feature_1_8)
+    dec.up4 = UpSampleBN(dec.feature_1_8 + ch[5], dec.feature_1_4)
+    dec.up2 = UpSampleBN(dec.feature_1_4 + ch[4], dec.feature_1_2)
+
+    model = nn.Module()
+    model.net_rgb = net_rgb
+    model.projects = nn.ModuleDict(
+        {s: FLoSP(FULL_SCENE_SIZE, project_scale=PROJECT_SCALE, dataset="NYU") for s in ["1", "2", "4", "8"]}
+    )
+    model.net_3d_decoder = UNet3D(
+        N_CLASSES, nn.BatchNorm3d, n_relations=N_RELATIONS, feature=FEATURE,
+        full_scene_size=FULL_SCENE_SIZE, context_prior=True,
+    )
+    return model, ch
+
+
+def load_batch(path):
+    """The Rust dump as the reference's NYU collate would give it (per-sample lists)."""
+    d = {k: torch.from_numpy(v) for k, v in load_file(path).items()}
+    bs = d["img"].shape[0]
+    n_frustums = d["frustums_class_dists"].shape[1]
+    ids = d["frustum_ids"].long()  # (bs, 60, 36, 60), 255 = in no frustum
+    masks = ids.unsqueeze(1) == torch.arange(n_frustums).view(1, -1, 1, 1, 1)
+    return {
+        "img": d["img"],
+        "projected_pix_1": list(d["projected_pix_1"]),
+        "fov_mask_1": list(d["fov_mask_1"].bool()),
+        "target": d["target"],  # uint8, as the reference's dataset gives it
+        "frustums_masks": list(masks),  # each (n_frustums, 60, 36, 60) bool
+        "frustums_class_dists": list(d["frustums_class_dists"]),
+        "CP_mega_matrices": list(d["CP_mega_matrix"]),
+    }, d["class_weights"]
+
+
+def forward(model, batch):
+    """MonoScene.forward, without the .cuda() calls."""
+    img = batch["img"]
+    x_rgb = model.net_rgb(img)
+    x3ds = []
+    for i in range(len(img)):
+        x3d = None
+        projected_pix = batch["projected_pix_{}".format(PROJECT_SCALE)][i]
+        fov_mask = batch["fov_mask_{}".format(PROJECT_SCALE)][i]
+        for scale_2d in PROJECT_RES:
+            scale_2d = int(scale_2d)
+            y = model.projects[str(scale_2d)](
+                x_rgb["1_" + str(scale_2d)][i], projected_pix // scale_2d, fov_mask
+            )
+            x3d = y if x3d is None else x3d + y
+        x3ds.append(x3d)
+    return model.net_3d_decoder({"x3d": torch.stack(x3ds)})
+
+
+def losses(out_dict, batch, class_weights):
+    """MonoScene.step's loss wiring (training: every term), without logging and metrics."""
+    from monoscene.loss.ssc_loss import sem_scal_loss, CE_ssc_loss, KL_sep, geo_scal_loss
+    from monoscene.loss.CRP_loss import compute_super_CP_multilabel_loss
+
+    bs = len(batch["img"])
+    ssc_pred, target = out_dict["ssc_logit"], batch["target"]
+    terms = {}
+    terms["relation_ce_super"] = compute_super_CP_multilabel_loss(
+        out_dict["P_logits"], batch["CP_mega_matrices"]
+    )
+    terms["ssc"] = CE_ssc_loss(ssc_pred, target, class_weights.type_as(batch["img"]))
+    terms["sem_scal"] = sem_scal_loss(ssc_pred, target)
+    terms["geo_scal"] = geo_scal_loss(ssc_pred, target)
+
+    frustums_masks = torch.stack(batch["frustums_masks"])
+    frustums_class_dists = torch.stack(batch["frustums_class_dists"]).float()
+    n_frustums = frustums_class_dists.shape[1]
+    pred_prob = F.softmax(ssc_pred, dim=1)
+    batch_cnt = frustums_class_dists.sum(0)  # (n_frustums, n_classes)
+    frustum_loss, frustum_nonempty = 0, 0
+    for frus in range(n_frustums):
+        frustum_mask = frustums_masks[:, frus, :, :, :].unsqueeze(1).float()
+        prob = frustum_mask * pred_prob  # bs, n_classes, H, W, D
+        prob = prob.reshape(bs, N_CLASSES, -1).permute(1, 0, 2).reshape(N_CLASSES, -1)
+        cum_prob = prob.sum(dim=1)
+        total_cnt = torch.sum(batch_cnt[frus])
+        total_prob = prob.sum()
+        if total_prob > 0 and total_cnt > 0:
+            frustum_target_proportion = batch_cnt[frus] / total_cnt
+            cum_prob = cum_prob / total_prob
+            frustum_loss += KL_sep(cum_prob, frustum_target_proportion)
+            frustum_nonempty += 1
+    terms["frustums"] = frustum_loss / frustum_nonempty
+    return sum(terms.values()), terms
+
+
+def emit(obj):
+    print(json.dumps(obj), flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--reference", required=True, help="extracted astra-vision/MonoScene tree")
+    ap.add_argument("--batch", required=True, help="bench_train_step --dump output")
+    ap.add_argument("--runs", type=int, default=3, help="timed steps after 1 warm-up")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    sys.path.insert(0, args.reference)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+
+    model, ch = build_model()
+    model.train()
+    params = sum(p.numel() for p in model.parameters())
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+    batch, class_weights = load_batch(args.batch)
+    emit({"model": "tf_efficientnet_b0_ns, feature %d" % FEATURE, "encoder_taps": ch,
+          "params": params, "threads": torch.get_num_threads(), "torch": torch.__version__})
+
+    rows, first_terms = [], None
+    for run in range(args.runs + 1):
+        t0 = time.perf_counter()
+        opt.zero_grad()
+        t1 = time.perf_counter()
+        out = forward(model, batch)
+        t2 = time.perf_counter()
+        loss, terms = losses(out, batch, class_weights)
+        t3 = time.perf_counter()
+        loss.backward()
+        t4 = time.perf_counter()
+        opt.step()
+        t5 = time.perf_counter()
+        if first_terms is None:
+            first_terms = {k: float(v) for k, v in terms.items()}
+            first_terms["total"] = float(loss)
+            emit({"loss_terms": first_terms})
+        if run == 0:
+            continue  # warm-up
+        row = {"model forward": t2 - t1, "forward+losses": t3 - t1, "backward": t4 - t3,
+               "optimizer": t5 - t4, "full step": t5 - t0}
+        rows.append(row)
+        for phase, s in row.items():
+            emit({"phase": phase, "ms": round(s * 1e3, 1)})
+
+    med = lambda k: round(statistics.median(r[k] for r in rows) * 1e3, 1)
+    emit({"summary": {"median_full_step_ms": med("full step"),
+                      "median_forward_losses_ms": med("forward+losses"),
+                      "median_backward_ms": med("backward"),
+                      "median_model_forward_ms": med("model forward"),
+                      "params": params, "loss_terms": first_terms}})
+
+
+if __name__ == "__main__":
+    main()
