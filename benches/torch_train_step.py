@@ -19,6 +19,7 @@ Usage (from the repository root):
     mkdir -p /tmp/monoscene-ref
     git --git-dir=/work/.mirror/astra-vision+MonoScene/repo archive HEAD monoscene \\
         | tar -x -C /tmp/monoscene-ref     # or a clone of astra-vision/MonoScene
+    # (git may report the mirror's missing teaser/*.gif objects: harmless, not archived)
     cargo build --release --example bench_train_step
     target/release/examples/bench_train_step --dump /tmp/demo_batch.safetensors
     python benches/torch_train_step.py --reference /tmp/monoscene-ref \\
@@ -194,8 +195,8 @@ def main():
         opt.step()
         t5 = time.perf_counter()
         if first_terms is None:
-            first_terms = {k: float(v) for k, v in terms.items()}
-            first_terms["total"] = float(loss)
+            first_terms = {k: v.item() for k, v in terms.items()}
+            first_terms["total"] = loss.item()
             emit({"loss_terms": first_terms})
         if run == 0:
             continue  # warm-up

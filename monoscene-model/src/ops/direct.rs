@@ -239,10 +239,10 @@ impl Plan {
         }
     }
 
-    /// Runs every work item of one image: `tile(nv, k0, kn, cb, pos, c)` accumulates the
-    /// register tile of channel block `cb` (global), GEMM rows `k0..k0 + kn` and `16 nv` wide
-    /// positions from `pos` (relative to the image's padded input) into the tile at `c` (row
-    /// stride nc; overwrite when k0 == 0); then the tiles are copied into `y` (cout, o...).
+    /// Runs every work item of one image: `tile(len, k0, kn, cb, pos, c)` accumulates the
+    /// register tile of channel block `cb` (global), GEMM rows `k0..k0 + kn` and `len <= NR`
+    /// wide positions from `pos` (relative to the image's padded input) into the tile at `c`
+    /// (row stride nc; overwrite when k0 == 0); then the tiles are copied into `y` (cout, o...).
     fn run(
         &self,
         g: &Geometry,
@@ -271,10 +271,10 @@ impl Plan {
                 for k0 in (0..rows).step_by(kc) {
                     let kn = kc.min(rows - k0);
                     for jb in 0..qn.div_ceil(NR) {
-                        let nv = (qn - jb * NR).div_ceil(16).min(NV);
+                        let len = (qn - jb * NR).min(NR);
                         for cb in 0..cn / MR {
                             let c = ct[cb * MR * nc + jb * NR..].as_mut_ptr();
-                            tile(nv, k0, kn, c0 / MR + cb, od * wd.plane + q0 + jb * NR, c);
+                            tile(len, k0, kn, c0 / MR + cb, od * wd.plane + q0 + jb * NR, c);
                         }
                     }
                 }
@@ -401,22 +401,29 @@ fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
                     }
                 }
             });
-        plan.run(g, rows, (KC / 2).min(rows), yb, |nv, k0, kn, cb, pos, c| {
-            // SAFETY: as in `forward_f32`, in pairs: the packed weights hold rows * MR pairs per
-            // block; offsets plus 2 * (a wide position below q + NR) stay inside x2's slack.
-            unsafe {
-                gemm_tile_bf16(
-                    nv,
-                    kn,
-                    a.as_ptr().add((cb * rows + k0) * MR),
-                    offs.as_ptr().add(k0),
-                    x2.as_ptr().add(2 * pos),
-                    c,
-                    plan.nc,
-                    k0 == 0,
-                )
-            }
-        });
+        plan.run(
+            g,
+            rows,
+            (KC / 2).min(rows),
+            yb,
+            |len, k0, kn, cb, pos, c| {
+                let nv = len.div_ceil(16);
+                // SAFETY: as in `forward_f32`, in pairs: the packed weights hold rows * MR pairs per
+                // block; offsets plus 2 * (a wide position below q + NR) stay inside x2's slack.
+                unsafe {
+                    gemm_tile_bf16(
+                        nv,
+                        kn,
+                        a.as_ptr().add((cb * rows + k0) * MR),
+                        offs.as_ptr().add(k0),
+                        x2.as_ptr().add(2 * pos),
+                        c,
+                        plan.nc,
+                        k0 == 0,
+                    )
+                }
+            },
+        );
     }
     y
 }
@@ -462,16 +469,17 @@ unsafe fn interleave_bf16_avx512(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]
     n
 }
 
-/// `c[m][0..NR] (+)= sum_k a[k][m] * b[offs[k]..][0..NR]` for the MR x NR tile at `c` (row
-/// stride `ldc`); overwrites when `first`.
+/// `c[m][0..len] (+)= sum_k a[k][m] * b[offs[k]..][0..len]` for the MR x len tile at `c` (row
+/// stride `ldc`, `len <= NR`); overwrites when `first`. Reads no further than `len` positions;
+/// the tile's columns up to the next multiple of 16 get written (zeros past `len`).
 ///
 /// # Safety
-/// `a` holds `kn * MR` floats, `offs` `kn` offsets, `b + offs[k] + NR` is readable for every k,
-/// and `c` has MR rows of NR writable floats at stride `ldc`.
+/// `a` holds `kn * MR` floats, `offs` `kn` offsets, `b + offs[k] + len` is readable for every
+/// k, and `c` has MR rows of `len` rounded up to 16 writable floats at stride `ldc`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn gemm_tile(
-    nv: usize,
+    len: usize,
     kn: usize,
     a: *const f32,
     offs: *const usize,
@@ -483,21 +491,24 @@ unsafe fn gemm_tile(
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract; `applicable` checked AVX-512 support.
     unsafe {
+        let nv = len.div_ceil(16);
+        let mask = u16::MAX >> (16 * nv - len);
         match nv {
-            1 => gemm_tile_avx512::<1>(kn, a, offs, b, c, ldc, first),
-            2 => gemm_tile_avx512::<2>(kn, a, offs, b, c, ldc, first),
-            _ => gemm_tile_avx512::<NV>(kn, a, offs, b, c, ldc, first),
+            1 => gemm_tile_avx512::<1>(kn, a, offs, b, c, ldc, first, mask),
+            2 => gemm_tile_avx512::<2>(kn, a, offs, b, c, ldc, first, mask),
+            _ => gemm_tile_avx512::<NV>(kn, a, offs, b, c, ldc, first, mask),
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (nv, kn, a, offs, b, c, ldc, first);
+        let _ = (len, kn, a, offs, b, c, ldc, first);
         unreachable!("direct kernels require x86-64 with AVX-512 (checked by `applicable`)")
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn gemm_tile_avx512<const V: usize>(
     kn: usize,
     a: *const f32,
@@ -506,16 +517,21 @@ unsafe fn gemm_tile_avx512<const V: usize>(
     c: *mut f32,
     ldc: usize,
     first: bool,
+    mask: u16,
 ) {
     use std::arch::x86_64::*;
     let mut acc = [[_mm512_setzero_ps(); V]; MR];
     for k in 0..kn {
-        // SAFETY: the caller's contract.
+        // SAFETY: the caller's contract; the last vector's load is masked to `len`.
         unsafe {
             let p = b.add(*offs.add(k));
             let mut bv = [_mm512_setzero_ps(); V];
             for (j, v) in bv.iter_mut().enumerate() {
-                *v = _mm512_loadu_ps(p.add(16 * j));
+                *v = if j + 1 == V {
+                    _mm512_maskz_loadu_ps(mask, p.add(16 * j))
+                } else {
+                    _mm512_loadu_ps(p.add(16 * j))
+                };
             }
             let ak = a.add(k * MR);
             for (m, row) in acc.iter_mut().enumerate() {

@@ -2,9 +2,17 @@
 //! transposed 3-D convolution, 3-D average pooling, batch norm on any rank, 2-D convolution with
 //! TensorFlow "same" padding (and a one-call depthwise path), and bilinear resizing.
 //!
-//! The convolutions are candle custom ops on the CPU: a tiled im2col (bounded scratch memory)
-//! feeding one GEMM per tile and group, or a direct kernel for depthwise ones, each with a
-//! hand-written backward. Everything else is a composition of differentiable candle ops.
+//! The convolutions are candle custom ops on the CPU with hand-written backward passes:
+//! - stride-1 convolutions (nearly all of MonoScene's work) run through direct implicit-GEMM
+//!   AVX-512 kernels on a padded copy of the input, no im2col (`direct.rs`); the adjoint of a
+//!   strided one (a strided transposed convolution) as stride-1 sub-pixel classes
+//!   (`subpixel.rs`);
+//! - the rest (other strides, groups, CPUs without AVX-512) through a tiled im2col with bounded
+//!   scratch memory feeding one GEMM per tile and group (`kernel.rs`);
+//! - depthwise convolutions through a direct kernel, one call for all channels.
+//!
+//! [`with_precision`] runs a scope's forward convolutions with bf16 products and f32 sums.
+//! Everything else is a composition of differentiable candle ops.
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
