@@ -16,13 +16,10 @@ line with the medians, the parameter count and the loss terms of the first (warm
 
 Usage (from the repository root):
 
-    mkdir -p /tmp/monoscene-ref
-    git --git-dir=/work/.mirror/astra-vision+MonoScene/repo archive HEAD monoscene \\
-        | tar -x -C /tmp/monoscene-ref     # or a clone of astra-vision/MonoScene
-    # (git may report the mirror's missing teaser/*.gif objects: harmless, not archived)
+    # REF: a checkout of the reference, astra-vision/MonoScene (only its monoscene/ is used)
     cargo build --release --example bench_train_step
     target/release/examples/bench_train_step --dump /tmp/demo_batch.safetensors
-    python benches/torch_train_step.py --reference /tmp/monoscene-ref \\
+    python benches/torch_train_step.py --reference REF \\
         --batch /tmp/demo_batch.safetensors [--runs 3] [--threads 2]
 
 Needs torch, geffnet, numpy and safetensors (not pytorch_lightning).

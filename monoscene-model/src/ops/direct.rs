@@ -309,18 +309,27 @@ fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     }
     let offs = offsets(g, &plan.wd);
     let mut y = vec![0f32; g.n * g.cout * osz];
+    // A pointwise convolution reads its input as it is: no padding, the wide positions are the
+    // positions, and the kernel masks its loads at the end of each block.
+    let pointwise = g.k == [1; 3] && g.p == [0; 3];
     for (xb, yb) in x
         .chunks_exact(g.cin * isz)
         .zip(y.chunks_exact_mut(g.cout * osz))
     {
-        let xp = pad_input(xb, g, &plan.wd);
-        plan.run(g, kdim, KC.min(kdim), yb, |nv, k0, kn, cb, pos, c| {
+        let padded;
+        let xp: &[f32] = if pointwise {
+            xb
+        } else {
+            padded = pad_input(xb, g, &plan.wd);
+            &padded
+        };
+        plan.run(g, kdim, KC.min(kdim), yb, |len, k0, kn, cb, pos, c| {
             // SAFETY: the packed weights hold kdim * MR floats per block; every offset plus a
-            // wide position below q + NR stays inside the padded input and its slack (see
-            // `pad_input`); the tile has MR rows of nc >= 16 nv floats from `c`.
+            // wide position below q stays inside the (padded) input, and the kernel reads no
+            // further than `len` positions; the tile has MR rows of nc >= len floats from `c`.
             unsafe {
                 gemm_tile(
-                    nv,
+                    len,
                     kn,
                     a.as_ptr().add((cb * kdim + k0) * MR),
                     offs.as_ptr().add(k0),
