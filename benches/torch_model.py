@@ -27,11 +27,8 @@ the reference's own prints go to stderr.
 
 Usage (from the repository root):
 
-    mkdir -p /tmp/monoscene-ref
-    git --git-dir=/work/.mirror/astra-vision+MonoScene/repo archive HEAD monoscene \\
-        | tar -x -C /tmp/monoscene-ref     # or a clone of astra-vision/MonoScene
-    # (git may report the mirror's missing teaser/*.gif objects: harmless, not archived)
-    /work/venv-ref/bin/python benches/torch_model.py --reference /tmp/monoscene-ref \\
+    # REF: a checkout of the reference, astra-vision/MonoScene (only its monoscene/ is used)
+    python benches/torch_model.py --reference REF \\
         [--model nyu|kitti|both] [--runs 3] [--threads 2] [--bf16]
 
 Needs torch and geffnet (and numpy), not pytorch_lightning.

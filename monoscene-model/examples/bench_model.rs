@@ -4,7 +4,9 @@
 //!
 //! `cargo run --release -p monoscene-model --example bench_model [-- --runs N] [--model nyu|kitti] [--bf16]`
 //!
-//! `--bf16` runs the convolutions with bf16 products (`ops::Precision::Bf16`).
+//! `--bf16` runs the convolutions with bf16 products (`ops::Precision::Bf16`). Each model runs
+//! one untimed warm-up forward, then N timed ones (default 3). `benches/torch_model.py` times
+//! the PyTorch reference the same way.
 //!
 //! Each model runs in a child process of its own, so its peak RSS is its own. One JSON line per
 //! model: `{"model", "precision", "input", "output", "threads", "runs", "median_s", "min_s", "times_s",
@@ -75,7 +77,9 @@ fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
     let img = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?;
     let (pix, fov) = projection(cfg.n_voxels(), h, w, &dev)?;
     let (mut total, mut t2d, mut t3d) = (Vec::new(), Vec::new(), Vec::new());
-    for _ in 0..runs {
+    // One untimed warm-up forward first (as benches/torch_model.py does): the first one also
+    // pays for the allocator's first page faults.
+    for run in 0..=runs {
         let t0 = Instant::now();
         let x_rgb = with_precision(precision, || model.forward_2d_t(&img, false))?;
         let t1 = Instant::now();
@@ -84,6 +88,9 @@ fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
         // Make sure the result is materialised.
         let _ = out.ssc_logit.dims();
         let t2 = Instant::now();
+        if run == 0 {
+            continue;
+        }
         total.push((t2 - t0).as_secs_f64());
         t2d.push((t1 - t0).as_secs_f64());
         t3d.push((t2 - t1).as_secs_f64());
