@@ -111,55 +111,118 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
 }
 
 /// Depthwise input gradient: `gy` (n, c, o...) -> `gx` (n, c, i...).
+///
+/// With a stride along the last axis the sums go into that axis's residue classes, each
+/// contiguous (`Split`), so that the inner loops stay unit-stride; one interleave at the end.
 pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let (isz, osz, ks) = sizes(g);
-    let s = g.s[2];
+    let split = Split::new(g);
     let mut gx = vec![0f32; g.n * g.cin * isz];
     gx.par_chunks_mut(isz).enumerate().for_each(|(plane, gxp)| {
         let c = plane % g.cin;
         let gyp = &gy[plane * osz..(plane + 1) * osz];
         let wc = &w[c * ks..(c + 1) * ks];
+        let mut tmp = vec![0f32; split.len()];
+        let acc: &mut [f32] = if split.s == 1 { gxp } else { &mut tmp };
         for_each_tap(g, |oo, io, t, lo, hi, first| {
             let wv = wc[t];
             let src = &gyp[oo + lo..oo + hi];
-            let dst = &mut gxp[io + first..];
-            if s == 1 {
-                for (d, v) in dst.iter_mut().zip(src) {
-                    *d += wv * *v;
-                }
-            } else {
-                for (j, v) in src.iter().enumerate() {
-                    dst[j * s] += wv * *v;
-                }
+            let dst = &mut acc[split.at(io, first)..];
+            for (d, v) in dst.iter_mut().zip(src) {
+                *d += wv * *v;
             }
         });
+        if split.s > 1 {
+            split.merge(&tmp, gxp);
+        }
     });
     gx
+}
+
+/// The input of one plane with its last axis split into its `s` residue classes:
+/// `[r][line][m]` holds input `(line, m s + r)`.
+struct Split {
+    s: usize,
+    /// Input length of the last axis.
+    w: usize,
+    /// Entries per class line: ceil(w / s).
+    mw: usize,
+    lines: usize,
+}
+
+impl Split {
+    fn new(g: &Geometry) -> Self {
+        let s = g.s[2];
+        Self {
+            s,
+            w: g.i[2],
+            mw: g.i[2].div_ceil(s),
+            lines: g.i[0] * g.i[1],
+        }
+    }
+
+    fn len(&self) -> usize {
+        if self.s == 1 {
+            0
+        } else {
+            self.s * self.lines * self.mw
+        }
+    }
+
+    /// Where input `first` of the line starting at `io` lies (successive outputs then read
+    /// successive entries: input `first + j s`).
+    fn at(&self, io: usize, first: usize) -> usize {
+        if self.s == 1 {
+            io + first
+        } else {
+            let line = io / self.w;
+            ((first % self.s) * self.lines + line) * self.mw + first / self.s
+        }
+    }
+
+    /// Plane -> split layout.
+    fn split(&self, plane: &[f32], out: &mut [f32]) {
+        for line in 0..self.lines {
+            for (x, v) in plane[line * self.w..(line + 1) * self.w].iter().enumerate() {
+                out[((x % self.s) * self.lines + line) * self.mw + x / self.s] = *v;
+            }
+        }
+    }
+
+    /// Split layout -> plane.
+    fn merge(&self, split: &[f32], plane: &mut [f32]) {
+        for line in 0..self.lines {
+            for (x, v) in plane[line * self.w..(line + 1) * self.w]
+                .iter_mut()
+                .enumerate()
+            {
+                *v = split[((x % self.s) * self.lines + line) * self.mw + x / self.s];
+            }
+        }
+    }
 }
 
 /// Depthwise weight gradient: `x` (n, c, i...), `gy` (n, c, o...) -> `gw` (c, 1, k...).
 pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let (isz, osz, ks) = sizes(g);
-    let s = g.s[2];
+    let split = Split::new(g);
     let mut gw = vec![0f32; g.cout * ks];
     gw.par_chunks_mut(ks).enumerate().for_each(|(c, gwc)| {
         let mut acc = vec![0f64; ks];
-        let mut gather = Vec::with_capacity(g.o[2]);
+        let mut tmp = vec![0f32; split.len()];
         for b in 0..g.n {
             let plane = b * g.cout + c;
             let xp = &x[plane * isz..(plane + 1) * isz];
             let gyp = &gy[plane * osz..(plane + 1) * osz];
+            let inp: &[f32] = if split.s == 1 {
+                xp
+            } else {
+                split.split(xp, &mut tmp);
+                &tmp
+            };
             for_each_tap(g, |oo, io, t, lo, hi, first| {
                 let src = &gyp[oo + lo..oo + hi];
-                let inp = &xp[io + first..];
-                let sum = if s == 1 {
-                    dot(src, inp)
-                } else {
-                    gather.clear();
-                    gather.extend(inp.iter().step_by(s).take(src.len()));
-                    dot(src, &gather)
-                };
-                acc[t] += sum as f64;
+                acc[t] += dot(src, &inp[split.at(io, first)..]) as f64;
             });
         }
         for (d, a) in gwc.iter_mut().zip(acc) {
