@@ -1,7 +1,8 @@
 //! `monoscene demo`: the embedded default. Generates synthetic rooms in the NYUv2 format,
-//! trains a small MonoScene from scratch on the CPU for a few minutes, evaluates it on
-//! held-out rooms against two trivial baselines, predicts one held-out room and renders it
-//! beside its ground truth.
+//! trains a small MonoScene from scratch on the CPU for a few minutes (validating on rooms of
+//! its own after every epoch), evaluates the best validation checkpoint on held-out rooms
+//! against two trivial baselines, predicts one held-out room and renders it beside its ground
+//! truth.
 
 use crate::common::{self, Ui};
 use crate::curves::Curves;
@@ -17,7 +18,7 @@ use monoscene::dataset::{SampleOptions, SceneDataset};
 use monoscene::fit::{fit, FitOptions, RunDir, RunState};
 use monoscene::infer::{predict, score, Prediction};
 use monoscene::losses::{Losses, Scope, SscMetrics};
-use monoscene::model::{Backbone, Config, Dataset};
+use monoscene::model::{Backbone, Config, Dataset, MonoScene};
 use monoscene::optim::AdamWConfig;
 use monoscene::train::{TrainOptions, Trainer};
 use serde_json::json;
@@ -47,6 +48,9 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
+
+/// Synthetic validation rooms (checkpoint selection).
+const VAL_SCENES: usize = 2;
 
 /// The small model the demo trains: B0 backbone, 16 features, NYUv2 geometry, CRP on.
 pub fn demo_config() -> Config {
@@ -79,8 +83,18 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         a.seed.wrapping_add(1_000_003),
     )
     .with_context(|| format!("writing synthetic rooms into {}", data_root.display()))?;
+    // Validation rooms of their own: they pick the checkpoint that is evaluated, so they are
+    // neither trained on nor part of the held-out score.
+    let val_root = a.out.join("data-val");
+    synthetic::write_split(
+        &val_root,
+        "test",
+        VAL_SCENES,
+        a.seed.wrapping_add(2_000_003),
+    )
+    .with_context(|| format!("writing synthetic rooms into {}", val_root.display()))?;
     ui.info(format!(
-        "generated {} training and {} held-out rooms in {} ({:.1} s)",
+        "generated {} training, {VAL_SCENES} validation and {} held-out rooms in {} ({:.1} s)",
         a.train_scenes,
         a.test_scenes,
         data_root.display(),
@@ -113,6 +127,16 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             ..opts
         },
     )?;
+    let val = SceneDataset::open(
+        Dataset::Nyu,
+        &val_root,
+        "test",
+        Some(&a.out.join("cache-val")),
+        SampleOptions {
+            train: false,
+            ..opts
+        },
+    )?;
     let options = TrainOptions {
         adamw: AdamWConfig {
             lr: 2e-3,
@@ -133,7 +157,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         batch_size: 1,
         seed: a.seed,
         checkpoint_every: 50,
-        max_val_scenes: 2,
+        max_val_scenes: VAL_SCENES,
     };
     ui.info(format!(
         "training a {:?} / feature {} MonoScene for {:.1} min on the CPU...",
@@ -143,7 +167,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let state = fit(
         &mut trainer,
         train.clone(),
-        Some(&test),
+        Some(&val),
         &info.names,
         &fit_opts,
         &run,
@@ -152,7 +176,21 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     )?;
     curves.finish();
 
-    // Held-out evaluation against the baselines.
+    // Held-out evaluation against the baselines, of the checkpoint with the best validation
+    // mIoU (the last weights when no validation ran).
+    let best;
+    let model = if run.best().exists() {
+        best = MonoScene::load(run.best(), &device)
+            .with_context(|| format!("loading {}", run.best().display()))?;
+        ui.info(format!(
+            "evaluating {} (validation mIoU {:.3})",
+            run.best().display(),
+            state.best_miou
+        ));
+        &best
+    } else {
+        trainer.model()
+    };
     let pb = ui.bar(test.len(), "eval");
     let mut model_m = SscMetrics::with_class_names(info.names.clone());
     let mut empty_m = SscMetrics::with_class_names(info.names.clone());
@@ -162,7 +200,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let mut first: Option<(monoscene::data::Sample, Prediction)> = None;
     for i in 0..test.len() {
         let sample = test.sample(i, &mut rng)?;
-        let pred = predict(trainer.model(), &sample, &device)?;
+        let pred = predict(model, &sample, &device)?;
         score(&mut model_m, &pred, &sample)?;
         let n = pred.labels.len();
         let empty = Prediction {
