@@ -142,7 +142,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             lr: 2e-3,
             ..Default::default()
         },
-        milestones: vec![],
+        // A high rate for the first epoch, then a tenth of it (a constant 2e-3 degrades after
+        // the first epoch on these rooms).
+        milestones: vec![1],
         gamma: 0.1,
         losses: Losses::ALL,
         class_weights: info.weights.clone(),
