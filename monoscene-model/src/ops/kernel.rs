@@ -1,10 +1,13 @@
-//! CPU kernels of the convolutions: tiled im2col / col2im around one GEMM per tile and group.
+//! CPU kernels of the convolutions, and the choice between them.
 //!
-//! Every convolution here (3-D, 2-D as a 3-D one with depth 1, transposed) is one of three
-//! linear maps of the same geometry: the forward map `x -> y`, its adjoint in the input
-//! (`gy -> gx`, which is also the transposed convolution's forward) and the map to the weight
-//! gradient (`(x, gy) -> gw`). The im2col matrix is never built whole: output positions are
-//! processed in tiles of whole output rows so that scratch memory stays near [`TILE_FLOATS`].
+//! Every convolution (3-D, 2-D as a 3-D one with depth 1, transposed) is one of three linear
+//! maps of the same geometry: the forward map `x -> y`, its adjoint in the input (`gy -> gx`,
+//! which is also the transposed convolution's forward) and the map to the weight gradient
+//! (`(x, gy) -> gw`). [`conv_forward`], [`conv_backward_data`] and [`conv_backward_weight`]
+//! run each through the direct kernels where they apply (`direct.rs`, `subpixel.rs`), else
+//! through the tiled im2col / col2im here, around one GEMM per tile and group. The im2col
+//! matrix is never built whole: output positions are processed in tiles of whole output rows
+//! so that scratch memory stays near [`TILE_FLOATS`].
 
 use super::{direct, subpixel};
 use gemm::{gemm, Parallelism};
