@@ -76,11 +76,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 fn sizes(g: &Geometry) -> (usize, usize, usize) {
-    (
-        g.i.iter().product(),
-        g.o.iter().product(),
-        g.k.iter().product(),
-    )
+    (g.isize(), g.osize(), g.ksize())
 }
 
 /// Depthwise forward: `x` (n, c, i...), `w` (c, 1, k...) -> `y` (n, c, o...).

@@ -47,7 +47,7 @@ const KC: usize = 256;
 /// padding after, and AVX-512.
 pub fn applicable(g: &Geometry) -> bool {
     let pd = padded(g);
-    let rows = g.cin * g.k[0] * g.k[1] * g.k[2];
+    let rows = g.cin * g.ksize();
     g.s == [1; 3]
         && g.groups == 1
         && g.cout >= MIN_COUT
@@ -142,7 +142,7 @@ impl Shared {
 /// One image `x` (cin, i...) zero-padded to (cin, padded...), plus [`SLACK`] zeros.
 fn pad_input(x: &[f32], g: &Geometry, w: &Wide) -> Vec<f32> {
     let mut xp = vec![0f32; g.cin * w.chan + SLACK];
-    let isz = g.i[0] * g.i[1] * g.i[2];
+    let isz = g.isize();
     let [i0, i1, i2] = g.i;
     xp[..g.cin * w.chan]
         .par_chunks_mut(w.chan)
@@ -161,7 +161,7 @@ fn pad_input(x: &[f32], g: &Geometry, w: &Wide) -> Vec<f32> {
 
 /// Offset in the padded input of every row of the implicit GEMM (input channel, tap).
 fn offsets(g: &Geometry, w: &Wide) -> Vec<usize> {
-    let ks = g.k[0] * g.k[1] * g.k[2];
+    let ks = g.ksize();
     (0..g.cin * ks)
         .map(|r| {
             let (ci, kk) = (r / ks, r % ks);
@@ -296,9 +296,9 @@ impl Plan {
 
 fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let plan = Plan::new(g);
-    let kdim = g.cin * g.k[0] * g.k[1] * g.k[2];
-    let isz = g.i[0] * g.i[1] * g.i[2];
-    let osz = g.o[0] * g.o[1] * g.o[2];
+    let kdim = g.cin * g.ksize();
+    let isz = g.isize();
+    let osz = g.osize();
     // Weights packed as [channel block][row][MR], zero rows past cout.
     let mut a = vec![0f32; plan.cpad * kdim];
     for co in 0..g.cout {
@@ -356,11 +356,11 @@ fn to_bf16(v: f32) -> u16 {
 fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let plan = Plan::new(g);
     let wd = plan.wd;
-    let ks = g.k[0] * g.k[1] * g.k[2];
+    let ks = g.ksize();
     let pairs = g.cin.div_ceil(2);
     let rows = pairs * ks;
-    let isz = g.i[0] * g.i[1] * g.i[2];
-    let osz = g.o[0] * g.o[1] * g.o[2];
+    let isz = g.isize();
+    let osz = g.osize();
     // GEMM rows are (channel pair, tap); weights packed as [channel block][row][MR] pairs.
     let mut a = vec![0u32; plan.cpad * rows];
     let wv = |co: usize, ci: usize, kk: usize| {
@@ -649,7 +649,7 @@ unsafe fn gemm_tile_bf16_avx512<const V: usize>(
 /// Adjoint in the input of the convolution `g`: `gy` (n, cout, o...) -> (n, cin, i...).
 /// Requires `adjoint(g)` to be `Some(t)`, passed as `t`.
 pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f32> {
-    let ks = g.k[0] * g.k[1] * g.k[2];
+    let ks = g.ksize();
     // wt[ci][co][ks - 1 - kk] = w[co][ci][kk]: flipping all three axes reverses the flat tap.
     let mut wt = vec![0f32; g.cin * g.cout * ks];
     for co in 0..g.cout {
@@ -673,8 +673,8 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f
 /// tap ranges of one (tap, channel) accumulator.
 pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let wd = Wide::new(g);
-    let kdim = g.cin * g.k[0] * g.k[1] * g.k[2];
-    let isz = g.i[0] * g.i[1] * g.i[2];
+    let kdim = g.cin * g.ksize();
+    let isz = g.isize();
     let psz = g.o[1] * g.o[2];
     let osz = g.o[0] * psz;
     // Channels padded to whole vectors, taps to whole tiles (the extra taps repeat the last one
@@ -831,30 +831,7 @@ unsafe fn wgrad_tile_avx512<const V: usize>(
 mod tests {
     use super::*;
     use crate::ops::kernel;
-
-    fn rand(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
-
-    fn close(a: &[f32], b: &[f32], what: &str) {
-        assert_eq!(a.len(), b.len(), "{what}: lengths");
-        let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
-        let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-        assert!(
-            err <= 1e-5 * scale,
-            "{what}: max error {err} (scale {scale})"
-        );
-    }
+    use crate::ops::testutil::{close, geometry, rand};
 
     /// The vector bf16 conversion equals the scalar one (round to nearest even), with and
     /// without a second channel, on lengths that leave a scalar tail.
@@ -891,29 +868,11 @@ mod tests {
             eprintln!("SKIPPED direct_matches_im2col: this CPU has no AVX-512");
             return;
         }
+        let g = |n, cin, cout, i, k, d, lo, hi| geometry(n, cin, cout, i, k, [1; 3], d, lo, hi);
         let cases = [
-            // n, cin, cout, i, k, d, lo, hi
-            (
-                1,
-                5,
-                17,
-                [4, 6, 7],
-                [3, 3, 3],
-                [1, 1, 1],
-                [1, 1, 1],
-                [1, 1, 1],
-            ),
-            (
-                2,
-                9,
-                16,
-                [5, 7, 9],
-                [3, 3, 3],
-                [2, 1, 3],
-                [2, 1, 3],
-                [2, 1, 3],
-            ),
-            (
+            g(1, 5, 17, [4, 6, 7], [3; 3], [1; 3], [1; 3], [1; 3]),
+            g(2, 9, 16, [5, 7, 9], [3; 3], [2, 1, 3], [2, 1, 3], [2, 1, 3]),
+            g(
                 1,
                 16,
                 17,
@@ -923,70 +882,36 @@ mod tests {
                 [0, 0, 2],
                 [0, 0, 2],
             ),
-            (
+            g(
                 1,
                 11,
                 24,
                 [6, 4, 5],
                 [3, 1, 1],
-                [1, 1, 1],
+                [1; 3],
                 [1, 0, 0],
                 [1, 0, 0],
             ),
-            (
-                1,
-                40,
-                20,
-                [3, 9, 50],
-                [1, 1, 1],
-                [1, 1, 1],
-                [0, 0, 0],
-                [0, 0, 0],
-            ),
-            (
+            g(1, 40, 20, [3, 9, 50], [1; 3], [1; 3], [0; 3], [0; 3]),
+            g(
                 1,
                 4,
                 19,
                 [1, 9, 10],
                 [1, 3, 3],
-                [1, 1, 1],
+                [1; 3],
                 [0, 0, 1],
                 [0, 2, 0],
             ),
-            (
-                1,
-                5,
-                33,
-                [4, 5, 6],
-                [2, 2, 2],
-                [1, 1, 1],
-                [0, 0, 0],
-                [0, 0, 0],
-            ),
+            g(1, 5, 33, [4, 5, 6], [2; 3], [1; 3], [0; 3], [0; 3]),
         ];
-        for (case, &(n, cin, cout, i, k, d, lo, hi)) in cases.iter().enumerate() {
-            let o: [usize; 3] = std::array::from_fn(|a| {
-                Geometry::out_size(i[a], k[a], 1, d[a], lo[a], hi[a]).unwrap()
-            });
-            let g = Geometry {
-                n,
-                cin,
-                cout,
-                groups: 1,
-                i,
-                o,
-                k,
-                s: [1; 3],
-                d,
-                p: lo,
-            };
+        for (case, g) in cases.iter().enumerate() {
+            let g = *g;
             assert!(applicable(&g), "case {case}");
-            let isz: usize = i.iter().product();
-            let osz: usize = o.iter().product();
-            let ks: usize = k.iter().product();
-            let x = rand(n * cin * isz, 1 + case as u64);
-            let w = rand(cout * cin * ks, 100 + case as u64);
-            let gy = rand(n * cout * osz, 200 + case as u64);
+            let (isz, osz, ks) = (g.isize(), g.osize(), g.ksize());
+            let x = rand(g.n * g.cin * isz, 1 + case as u64);
+            let w = rand(g.cout * g.cin * ks, 100 + case as u64);
+            let gy = rand(g.n * g.cout * osz, 200 + case as u64);
             let what = format!("case {case} {g:?}");
             close(
                 &forward(&x, &w, &g, false),

@@ -54,13 +54,16 @@ impl Geometry {
         (padded >= span && s > 0).then(|| (padded - span) / s + 1)
     }
 
-    fn ksize(&self) -> usize {
+    /// Taps of the kernel.
+    pub(crate) fn ksize(&self) -> usize {
         self.k[0] * self.k[1] * self.k[2]
     }
-    fn isize(&self) -> usize {
+    /// Input positions per channel.
+    pub(crate) fn isize(&self) -> usize {
         self.i[0] * self.i[1] * self.i[2]
     }
-    fn osize(&self) -> usize {
+    /// Output positions per channel.
+    pub(crate) fn osize(&self) -> usize {
         self.o[0] * self.o[1] * self.o[2]
     }
     /// Rows of the im2col matrix per group.

@@ -35,6 +35,8 @@ mod pool;
 mod precision;
 mod resize;
 mod subpixel;
+#[cfg(test)]
+mod testutil;
 
 pub use batch_norm::BatchNorm;
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};

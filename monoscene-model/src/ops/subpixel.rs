@@ -84,12 +84,12 @@ pub fn plan(g: &Geometry) -> Option<Vec<Class>> {
 /// Adjoint in the input of the strided convolution `g`: `gy` (n, cout, o...) with `w` (cout,
 /// cin, k...) -> (n, cin, i...), through the classes of [`plan`].
 pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, classes: &[Class]) -> Vec<f32> {
-    let isz = g.i[0] * g.i[1] * g.i[2];
+    let isz = g.isize();
     let mut gx = vec![0f32; g.n * g.cin * isz];
     for c in classes {
         let Some(t) = &c.geo else { continue };
         // Sub-kernel (cin, cout, taps...): v[ci][co][j] = w[co][ci][taps[j]].
-        let kt: usize = t.k.iter().product();
+        let kt = t.ksize();
         let mut v = vec![0f32; g.cin * g.cout * kt];
         for co in 0..g.cout {
             for ci in 0..g.cin {
@@ -99,7 +99,7 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, classes: &[Class]) -> 
                     for &k1 in &c.taps[1] {
                         for &k2 in &c.taps[2] {
                             let kk = (k0 * g.k[1] + k1) * g.k[2] + k2;
-                            dst[j] = w[(co * g.cin + ci) * g.k.iter().product::<usize>() + kk];
+                            dst[j] = w[(co * g.cin + ci) * g.ksize() + kk];
                             j += 1;
                         }
                     }
@@ -130,20 +130,12 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, classes: &[Class]) -> 
 mod tests {
     use super::*;
     use crate::ops::kernel;
+    use crate::ops::testutil::{close, geometry, rand};
 
     /// Against the im2col / col2im adjoint: the decoder's k3 s2 p1 (even and odd outputs),
     /// anisotropic strides, a k2 s2 kernel and a stride larger than the kernel.
     #[test]
     fn matches_im2col_adjoint() {
-        let mut seed = 1u64;
-        let mut rand = |n: usize| -> Vec<f32> {
-            (0..n)
-                .map(|_| {
-                    seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
-                    ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
-                })
-                .collect()
-        };
         // cin (gx channels), cout (gy channels), i (gx size), k, s, p
         let cases = [
             (16, 40, [8, 10, 6], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
@@ -154,21 +146,7 @@ mod tests {
         ];
         let mut ran = 0;
         for (case, &(cin, cout, i, k, s, p)) in cases.iter().enumerate() {
-            let o: [usize; 3] = std::array::from_fn(|a| {
-                Geometry::out_size(i[a], k[a], s[a], 1, p[a], p[a]).unwrap()
-            });
-            let g = Geometry {
-                n: 2,
-                cin,
-                cout,
-                groups: 1,
-                i,
-                o,
-                k,
-                s,
-                d: [1; 3],
-                p,
-            };
+            let g = geometry(2, cin, cout, i, k, s, [1; 3], p, p);
             let Some(classes) = plan(&g) else {
                 assert!(
                     !std::arch::is_x86_feature_detected!("avx512f"),
@@ -176,16 +154,14 @@ mod tests {
                 );
                 continue;
             };
-            let gy = rand(2 * cout * o.iter().product::<usize>());
-            let w = rand(cout * cin * k.iter().product::<usize>());
-            let a = backward_data(&gy, &w, &g, &classes);
-            let b = kernel::im2col_backward_data(&gy, &w, &g);
-            let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
-            let err = a
-                .iter()
-                .zip(&b)
-                .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-            assert!(err <= 1e-5 * scale, "case {case} {g:?}: error {err}");
+            let (osz, ks) = (g.osize(), g.ksize());
+            let gy = rand(2 * cout * osz, 1 + case as u64);
+            let w = rand(cout * cin * ks, 100 + case as u64);
+            close(
+                &backward_data(&gy, &w, &g, &classes),
+                &kernel::im2col_backward_data(&gy, &w, &g),
+                &format!("case {case} {g:?}"),
+            );
             ran += 1;
         }
         if ran == 0 {
