@@ -16,6 +16,7 @@
 //!   summed along the wide positions.
 
 use super::kernel::Geometry;
+use super::winograd;
 use rayon::prelude::*;
 
 /// Output channels per register tile of the forward kernel.
@@ -195,11 +196,14 @@ fn for_each_segment(
 }
 
 /// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...), in f32,
-/// or with bf16 products (f32 accumulation) when `bf16` and the CPU has AVX512-BF16.
-/// Requires [`applicable`].
+/// or with bf16 products (f32 accumulation) when `bf16` and the CPU has AVX512-BF16. In f32,
+/// kernels 3 wide along the last axis go through Winograd where it saves work
+/// (`winograd.rs`, which runs this kernel on its components). Requires [`applicable`].
 pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
     if bf16 && avx512_bf16() {
         forward_bf16(x, w, g)
+    } else if winograd::applicable(g) {
+        winograd::forward(x, w, g)
     } else {
         forward_f32(x, w, g)
     }
@@ -294,7 +298,8 @@ impl Plan {
     }
 }
 
-fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+/// [`forward`] in f32 with this kernel. Requires [`applicable`].
+pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let plan = Plan::new(g);
     let kdim = g.cin * g.ksize();
     let isz = g.isize();
@@ -309,15 +314,16 @@ fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     }
     let offs = offsets(g, &plan.wd);
     let mut y = vec![0f32; g.n * g.cout * osz];
-    // A pointwise convolution reads its input as it is: no padding, the wide positions are the
-    // positions, and the kernel masks its loads at the end of each block.
-    let pointwise = g.k == [1; 3] && g.p == [0; 3];
+    // An input that needs no padding (a pointwise convolution, a Winograd component) is read as
+    // it is: the last wide position plus the last offset is its last float, and the kernel masks
+    // its loads at the end of each block.
+    let in_place = g.p == [0; 3] && padded(g) == g.i;
     for (xb, yb) in x
         .chunks_exact(g.cin * isz)
         .zip(y.chunks_exact_mut(g.cout * osz))
     {
         let padded;
-        let xp: &[f32] = if pointwise {
+        let xp: &[f32] = if in_place {
             xb
         } else {
             padded = pad_input(xb, g, &plan.wd);

@@ -4,7 +4,9 @@
 //!
 //! The convolutions are candle custom ops on the CPU with hand-written backward passes:
 //! - stride-1 convolutions (nearly all of MonoScene's work) run through direct implicit-GEMM
-//!   AVX-512 kernels on a padded copy of the input, no im2col (`direct.rs`); the adjoint of a
+//!   AVX-512 kernels on a padded copy of the input, no im2col (`direct.rs`), those 3 wide along
+//!   the last axis with Winograd F(4, 3) along it around the same kernel (`winograd.rs`, half
+//!   the multiply-adds); the adjoint of a
 //!   strided one (a strided transposed convolution) as stride-1 sub-pixel classes
 //!   (`subpixel.rs`);
 //! - the rest (other strides, groups, CPUs without AVX-512) through a tiled im2col with bounded
@@ -37,6 +39,7 @@ mod resize;
 mod subpixel;
 #[cfg(test)]
 mod testutil;
+mod winograd;
 
 pub use batch_norm::BatchNorm;
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};

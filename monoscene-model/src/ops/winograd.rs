@@ -1,0 +1,321 @@
+//! Winograd F(4, 3) along the last axis for the stride-1 convolutions whose kernel is 3 wide
+//! there: the 3x3x3 convolutions of the 3-D UNet, the CRP and the completion head, and DDR's
+//! 1x1x3.
+//!
+//! Along that axis, 4 outputs of a 3-tap correlation are `A^T [(G w) ⊙ (B^T x)]` of 6 inputs
+//! (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks", 2016): 6 products in
+//! place of 12. The rows are cut into tiles of 4 outputs on the dilated grid (one residue class
+//! of the dilation at a time), whose 6 inputs are transformed into 6 components. Component ξ
+//! of the convolution is then a stride-1 convolution with kernel (k0, k1, 1) of the ξ-th
+//! transformed input (tiles as its last axis) with the ξ-th transformed weights, which the
+//! direct kernel runs; each output is an `A^T` combination of the 6 component outputs.
+//! That is half the multiply-adds of the direct kernel, and no padding columns are computed.
+//!
+//! Three components are transformed per pass over the input, so the scratch memory is three
+//! quarters of the (padded) input plus one and a half outputs (the component outputs).
+
+use super::direct;
+use super::kernel::Geometry;
+use rayon::prelude::*;
+
+/// Outputs per tile.
+const M: usize = 4;
+/// Inputs (and components) per tile.
+const ALPHA: usize = M + 2;
+
+/// Input transform `B^T` (interpolation points 0, 1, -1, 2, -2 and infinity).
+const BT: [[f32; ALPHA]; ALPHA] = [
+    [4.0, 0.0, -5.0, 0.0, 1.0, 0.0],
+    [0.0, -4.0, -4.0, 1.0, 1.0, 0.0],
+    [0.0, 4.0, -4.0, -1.0, 1.0, 0.0],
+    [0.0, -2.0, -1.0, 2.0, 1.0, 0.0],
+    [0.0, 2.0, -1.0, -2.0, 1.0, 0.0],
+    [0.0, 4.0, 0.0, -5.0, 0.0, 1.0],
+];
+/// Kernel transform `G`.
+const G: [[f32; 3]; ALPHA] = [
+    [1.0 / 4.0, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+/// Output transform `A^T`.
+const AT: [[f32; ALPHA]; M] = [
+    [1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+    [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+    [0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
+    [0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
+];
+
+/// The tiles of one output row: residue class `r` of the dilation holds the outputs
+/// `r, r + d, r + 2 d, ...`, cut into tiles of [`M`].
+struct Tiles {
+    /// Per residue class: its first tile and its number of outputs.
+    classes: Vec<(usize, usize)>,
+    /// Tiles per row.
+    total: usize,
+}
+
+impl Tiles {
+    fn new(g: &Geometry) -> Self {
+        let d = g.d[2];
+        let mut classes = Vec::with_capacity(d);
+        let mut total = 0;
+        for r in 0..d.min(g.o[2]) {
+            let n = (g.o[2] - r).div_ceil(d);
+            classes.push((total, n));
+            total += n.div_ceil(M);
+        }
+        Self { classes, total }
+    }
+}
+
+/// The geometry of one component: the transformed input (already padded along D and H, tiles
+/// along the last axis) convolved with a (k0, k1, 1) kernel.
+fn inner(g: &Geometry, tiles: usize) -> Geometry {
+    let padded = |a: usize| g.o[a] + g.d[a] * (g.k[a] - 1);
+    Geometry {
+        n: 1,
+        i: [padded(0), padded(1), tiles],
+        o: [g.o[0], g.o[1], tiles],
+        k: [g.k[0], g.k[1], 1],
+        d: [g.d[0], g.d[1], 1],
+        p: [0; 3],
+        ..*g
+    }
+}
+
+/// Whether this geometry runs through Winograd: a stride-1 convolution the direct kernels
+/// apply to, 3 taps along the last axis, and fewer products than the direct kernel's wide
+/// positions (which count `2 d` padding columns per row) by at least a quarter.
+pub fn applicable(g: &Geometry) -> bool {
+    if g.k[2] != 3 || !direct::applicable(g) {
+        return false;
+    }
+    let tiles = Tiles::new(g).total;
+    let direct_cost = 3 * (g.o[2] + 2 * g.d[2]);
+    // The transformed weights (1.5 weights) must not outweigh the activations, and a plane of
+    // a component must fill the direct kernel's register tiles (48 positions).
+    let weights = g.cout * g.cin * g.ksize();
+    let activations = g.cin * g.isize() + g.cout * g.osize();
+    direct::applicable(&inner(g, tiles))
+        && 4 * ALPHA * tiles <= 3 * direct_cost
+        && weights <= activations
+        && g.o[1] * tiles >= 48
+}
+
+/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k0, k1, 3) -> (n, cout, o...).
+/// Requires [`applicable`].
+pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let tiles = Tiles::new(g);
+    let ig = inner(g, tiles.total);
+    let (isz, osz) = (g.isize(), g.osize());
+    // V[ξ] (cout, cin, k0, k1) = G w along the last axis.
+    let v: Vec<Vec<f32>> = (0..ALPHA)
+        .map(|xi| {
+            w.chunks_exact(3)
+                .map(|c| G[xi][0] * c[0] + G[xi][1] * c[1] + G[xi][2] * c[2])
+                .collect()
+        })
+        .collect();
+    let mut y = vec![0f32; g.n * g.cout * osz];
+    for (xb, yb) in x
+        .chunks_exact(g.cin * isz)
+        .zip(y.chunks_exact_mut(g.cout * osz))
+    {
+        // Three components per pass over the input: one pass would hold all six transformed
+        // inputs (1.5 inputs), six passes would read the input six times.
+        let mut m: Vec<Vec<f32>> = Vec::with_capacity(ALPHA);
+        for (k, u) in transform_input::<0>(xb, g, &tiles, &ig)
+            .into_iter()
+            .chain(transform_input::<3>(xb, g, &tiles, &ig))
+            .enumerate()
+        {
+            m.push(direct::forward_f32(&u, &v[k], &ig));
+        }
+        transform_output(&m, g, &tiles, yb);
+    }
+    y
+}
+
+/// Components `X0..X0 + 3` of the transformed input of one image, each (cin, padded D,
+/// padded H, tiles).
+fn transform_input<const X0: usize>(
+    x: &[f32],
+    g: &Geometry,
+    tiles: &Tiles,
+    ig: &Geometry,
+) -> [Vec<f32>; 3] {
+    let [pd, ph, t] = ig.i;
+    let [i0, i1, i2] = g.i;
+    let d = g.d[2];
+    // One padded input row, long enough for every tile's 6 inputs (zeros past the input).
+    let line_len = d * (M * tiles.total + ALPHA) + d;
+    let mut u: [Vec<f32>; 3] = std::array::from_fn(|_| vec![0f32; g.cin * pd * ph * t]);
+    let [u0, u1, u2] = &mut u;
+    u0.par_chunks_mut(ph * t)
+        .zip(u1.par_chunks_mut(ph * t))
+        .zip(u2.par_chunks_mut(ph * t))
+        .enumerate()
+        .for_each_init(
+            || vec![0f32; line_len],
+            |line, (cd, ((d0, d1), d2))| {
+                let (ci, a) = (cd / pd, cd % pd);
+                let Some(a) = a.checked_sub(g.p[0]).filter(|&a| a < i0) else {
+                    return;
+                };
+                for b in 0..ph {
+                    let Some(bi) = b.checked_sub(g.p[1]).filter(|&b| b < i1) else {
+                        continue;
+                    };
+                    let src = &x[((ci * i0 + a) * i1 + bi) * i2..][..i2];
+                    line[g.p[2]..g.p[2] + i2].copy_from_slice(src);
+                    for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
+                        for j in 0..n.div_ceil(M) {
+                            let base = r + d * M * j;
+                            let e: [f32; ALPHA] = std::array::from_fn(|e| line[base + d * e]);
+                            for (k, dst) in [&mut *d0, &mut *d1, &mut *d2].into_iter().enumerate() {
+                                let bt = &BT[X0 + k];
+                                dst[b * t + t0 + j] = (0..ALPHA).map(|i| bt[i] * e[i]).sum();
+                            }
+                        }
+                    }
+                }
+            },
+        );
+    u
+}
+
+/// `y` (cout, o...) of one image from the component outputs `m[ξ]` (cout, o0, o1, tiles).
+fn transform_output(m: &[Vec<f32>], g: &Geometry, tiles: &Tiles, y: &mut [f32]) {
+    let [_, o1, o2] = g.o;
+    let (t, d) = (tiles.total, g.d[2]);
+    y.par_chunks_mut(o1 * o2)
+        .enumerate()
+        .for_each(|(cd, plane)| {
+            for (oh, row) in plane.chunks_exact_mut(o2).enumerate() {
+                let base = (cd * o1 + oh) * t;
+                for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
+                    for j in 0..n.div_ceil(M) {
+                        let c: [f32; ALPHA] = std::array::from_fn(|xi| m[xi][base + t0 + j]);
+                        for (jj, at) in AT.iter().enumerate().take(n - M * j) {
+                            row[r + d * (M * j + jj)] = (0..ALPHA).map(|xi| at[xi] * c[xi]).sum();
+                        }
+                    }
+                }
+            }
+        });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::kernel;
+    use crate::ops::testutil::{close, geometry, rand};
+
+    /// Winograd against the tiled im2col kernel: 3x3x3 and 1x1x3 kernels, dilation 1-3 along
+    /// the last axis (residue classes with different lengths), row lengths that leave partial
+    /// tiles, asymmetric padding, batches.
+    #[test]
+    fn winograd_matches_im2col() {
+        if !direct::applicable(&geometry(
+            1, 16, 16, [4; 3], [3; 3], [1; 3], [1; 3], [1; 3], [1; 3],
+        )) {
+            eprintln!("SKIPPED winograd_matches_im2col: this CPU has no AVX-512");
+            return;
+        }
+        let g = |n, cin, cout, i, k, d, lo, hi| geometry(n, cin, cout, i, k, [1; 3], d, lo, hi);
+        let cases = [
+            g(1, 16, 16, [4, 12, 16], [3; 3], [1; 3], [1; 3], [1; 3]),
+            g(
+                2,
+                7,
+                20,
+                [3, 16, 15],
+                [3; 3],
+                [2, 1, 3],
+                [2, 1, 3],
+                [2, 1, 3],
+            ),
+            g(
+                1,
+                40,
+                24,
+                [3, 8, 29],
+                [1, 1, 3],
+                [1, 1, 2],
+                [0, 0, 2],
+                [0, 0, 2],
+            ),
+            g(
+                1,
+                12,
+                17,
+                [5, 12, 13],
+                [3, 1, 3],
+                [1; 3],
+                [1, 0, 2],
+                [1, 0, 0],
+            ),
+            g(
+                1,
+                9,
+                32,
+                [2, 4, 60],
+                [3; 3],
+                [1, 1, 3],
+                [1, 1, 3],
+                [1, 1, 3],
+            ),
+        ];
+        // Weights larger than the activations (the CRP's small planes), and planes too short
+        // for the register tile, stay on the direct kernel.
+        assert!(!applicable(&g(
+            1,
+            64,
+            64,
+            [3, 5, 16],
+            [3; 3],
+            [1; 3],
+            [1; 3],
+            [1; 3]
+        )));
+        assert!(!applicable(&g(
+            1,
+            16,
+            16,
+            [4, 5, 16],
+            [3; 3],
+            [1; 3],
+            [1; 3],
+            [1; 3]
+        )));
+        for (case, g) in cases.iter().enumerate() {
+            let g = *g;
+            assert!(applicable(&g), "case {case} {g:?}");
+            let x = rand(g.n * g.cin * g.isize(), 1 + case as u64);
+            let w = rand(g.cout * g.cin * g.ksize(), 100 + case as u64);
+            close(
+                &forward(&x, &w, &g),
+                &kernel::im2col_forward(&x, &w, &g),
+                &format!("case {case} {g:?}"),
+            );
+        }
+    }
+
+    /// The transforms compute a 3-tap correlation exactly (up to rounding) on one tile.
+    #[test]
+    fn transforms_are_a_correlation() {
+        let x = [0.3f32, -1.2, 2.5, 0.7, -0.4, 1.9];
+        let w = [0.5f32, -0.25, 1.5];
+        let u: [f32; ALPHA] = std::array::from_fn(|a| (0..ALPHA).map(|e| BT[a][e] * x[e]).sum());
+        let v: [f32; ALPHA] = std::array::from_fn(|a| (0..3).map(|c| G[a][c] * w[c]).sum());
+        for (j, at) in AT.iter().enumerate() {
+            let y: f32 = (0..ALPHA).map(|a| at[a] * u[a] * v[a]).sum();
+            let want: f32 = (0..3).map(|c| w[c] * x[j + c]).sum();
+            assert!((y - want).abs() < 1e-5, "output {j}: {y} vs {want}");
+        }
+    }
+}
