@@ -13,6 +13,8 @@
 //! "median_2d_s", "median_3d_s", "build_s", "peak_rss_mb"}`. The thread count is rayon's
 //! (`RAYON_NUM_THREADS`).
 
+#[path = "support/alloc.rs"]
+mod alloc;
 use candle_core::{DType, Device, Result, Tensor};
 
 use monoscene_model::ops::{with_precision, Precision};
@@ -122,21 +124,8 @@ fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
     Ok(())
 }
 
-/// The global allocator: mimalloc, which keeps freed memory for reuse (see `keep_freed_memory`).
-#[global_allocator]
-static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
-/// Tells mimalloc never to return freed memory to the kernel (`mi_option_purge_delay`, 15 in
-/// mimalloc.h v2, set to -1): the forward allocates and frees the same large buffers layer after
-/// layer, and fresh pages cost a page fault each.
-fn keep_freed_memory() {
-    const MI_OPTION_PURGE_DELAY: i32 = 15;
-    // SAFETY: sets an integer option of the allocator; valid at any time.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
-}
-
 fn main() -> Result<()> {
-    keep_freed_memory();
+    alloc::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
     let arg = |flag: &str| {
         args.iter()

@@ -7,6 +7,8 @@
 //! `--bf16` runs the forward passes with bf16 products (`ops::Precision::Bf16`; the backward
 //! stays f32), adding `"precision": "Bf16"` to each line.
 
+#[path = "support/alloc.rs"]
+mod alloc;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use monoscene_model::ops::*;
 use std::time::Instant;
@@ -211,6 +213,7 @@ fn run_case(c: &Case, runs: usize, precision: Precision) -> Result<()> {
 }
 
 fn main() -> Result<()> {
+    alloc::keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
     let flag = |name: &str| {
         args.iter()

@@ -671,13 +671,22 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f
 }
 
 /// Weight gradient of the convolution `g`: `x` (n, cin, i...), `gy` (n, cout, o...) ->
-/// (cout, cin, k...). Requires [`applicable`].
+/// (cout, cin, k...), through Winograd where [`forward`] would take it. Requires [`applicable`].
+pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+    if winograd::applicable(g) {
+        winograd::backward_weight(x, gy, g)
+    } else {
+        backward_weight_f32(x, gy, g)
+    }
+}
+
+/// [`backward_weight`] with this kernel. Requires [`applicable`].
 ///
 /// It runs as the forward kernel does with the roles turned: the output gradient, transposed to
 /// (wide position, channel), gives the vectors (48 output channels), the shifted padded input the
 /// broadcast scalars (8 taps), and the sum runs along the wide positions. Tasks own disjoint
 /// tap ranges of one (tap, channel) accumulator.
-pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let wd = Wide::new(g);
     let kdim = g.cin * g.ksize();
     let isz = g.isize();
@@ -920,12 +929,12 @@ mod tests {
             let gy = rand(g.n * g.cout * osz, 200 + case as u64);
             let what = format!("case {case} {g:?}");
             close(
-                &forward(&x, &w, &g, false),
+                &forward_f32(&x, &w, &g),
                 &kernel::im2col_forward(&x, &w, &g),
                 &format!("forward {what}"),
             );
             close(
-                &backward_weight(&x, &gy, &g),
+                &backward_weight_f32(&x, &gy, &g),
                 &kernel::im2col_backward_weight(&x, &gy, &g),
                 &format!("weight {what}"),
             );

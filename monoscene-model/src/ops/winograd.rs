@@ -140,6 +140,85 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     y
 }
 
+/// Weight gradient of the convolution `g`: `x` (n, cin, i...), `gy` (n, cout, o...) ->
+/// (cout, cin, k0, k1, 3). Requires [`applicable`].
+///
+/// As `y = A^T [(G w) ⊙ (B^T x)]` per tile, `dL/dw = G^T sum over tiles [(A gy) ⊙ (B^T x)]`:
+/// component ξ is the weight gradient of a (k0, k1, 1) convolution of the transformed input
+/// with the transformed output gradient, which the direct kernel runs.
+pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+    let tiles = Tiles::new(g);
+    let ig = inner(g, tiles.total);
+    let (isz, osz) = (g.isize(), g.osize());
+    let per_tap = g.cout * g.cin * g.k[0] * g.k[1];
+    let mut gv = vec![vec![0f32; per_tap]; ALPHA];
+    for (xb, gyb) in x
+        .chunks_exact(g.cin * isz)
+        .zip(gy.chunks_exact(g.cout * osz))
+    {
+        for x0 in [0, 3] {
+            let (u, gt) = if x0 == 0 {
+                (
+                    transform_input::<0>(xb, g, &tiles, &ig),
+                    transform_grad::<0>(gyb, g, &tiles),
+                )
+            } else {
+                (
+                    transform_input::<3>(xb, g, &tiles, &ig),
+                    transform_grad::<3>(gyb, g, &tiles),
+                )
+            };
+            for (k, (u, gk)) in u.iter().zip(&gt).enumerate() {
+                let part = direct::backward_weight_f32(u, gk, &ig);
+                for (acc, p) in gv[x0 + k].iter_mut().zip(&part) {
+                    *acc += p;
+                }
+            }
+        }
+    }
+    // gw[.., c] = sum_ξ G[ξ][c] V_ξ[..]
+    let mut gw = vec![0f32; per_tap * 3];
+    gw.par_chunks_exact_mut(3).enumerate().for_each(|(j, out)| {
+        for (c, o) in out.iter_mut().enumerate() {
+            *o = (0..ALPHA).map(|xi| G[xi][c] * gv[xi][j]).sum();
+        }
+    });
+    gw
+}
+
+/// Components `X0..X0 + 3` of the transformed output gradient of one image, `A gy` per tile,
+/// each (cout, o0, o1, tiles); a tile that runs past its class reads zeros there.
+fn transform_grad<const X0: usize>(gy: &[f32], g: &Geometry, tiles: &Tiles) -> [Vec<f32>; 3] {
+    let [_, o1, o2] = g.o;
+    let (t, d) = (tiles.total, g.d[2]);
+    let line_len = d * M * tiles.total + d;
+    let mut out: [Vec<f32>; 3] = std::array::from_fn(|_| vec![0f32; g.cout * g.o[0] * o1 * t]);
+    let [u0, u1, u2] = &mut out;
+    u0.par_chunks_mut(o1 * t)
+        .zip(u1.par_chunks_mut(o1 * t))
+        .zip(u2.par_chunks_mut(o1 * t))
+        .zip(gy.par_chunks(o1 * o2))
+        .for_each_init(
+            || vec![0f32; line_len],
+            |line, (((d0, d1), d2), plane)| {
+                for (oh, src) in plane.chunks_exact(o2).enumerate() {
+                    line[..o2].copy_from_slice(src);
+                    for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
+                        for j in 0..n.div_ceil(M) {
+                            let base = r + d * M * j;
+                            let e: [f32; M] = std::array::from_fn(|e| line[base + d * e]);
+                            for (k, dst) in [&mut *d0, &mut *d1, &mut *d2].into_iter().enumerate() {
+                                let v = (0..M).map(|i| AT[i][X0 + k] * e[i]).sum();
+                                dst[oh * t + t0 + j] = v;
+                            }
+                        }
+                    }
+                }
+            },
+        );
+    out
+}
+
 /// Components `X0..X0 + 3` of the transformed input of one image, each (cin, padded D,
 /// padded H, tiles).
 fn transform_input<const X0: usize>(
@@ -297,10 +376,16 @@ mod tests {
             assert!(applicable(&g), "case {case} {g:?}");
             let x = rand(g.n * g.cin * g.isize(), 1 + case as u64);
             let w = rand(g.cout * g.cin * g.ksize(), 100 + case as u64);
+            let gy = rand(g.n * g.cout * g.osize(), 200 + case as u64);
             close(
                 &forward(&x, &w, &g),
                 &kernel::im2col_forward(&x, &w, &g),
-                &format!("case {case} {g:?}"),
+                &format!("forward case {case} {g:?}"),
+            );
+            close(
+                &backward_weight(&x, &gy, &g),
+                &kernel::im2col_backward_weight(&x, &gy, &g),
+                &format!("weight case {case} {g:?}"),
             );
         }
     }
