@@ -1,19 +1,24 @@
-//! Direct (implicit-GEMM) AVX-512 kernels for stride-1 convolutions, the bulk of MonoScene's
-//! work (every 3-D convolution of the decoder and the completion head, the 2-D decoder, the
-//! pointwise convolutions of the backbone).
+//! Direct (implicit-GEMM) AVX-512 convolution kernels, the bulk of MonoScene's work (every 3-D
+//! convolution of the decoder and the completion head, the 2-D decoder, the pointwise
+//! convolutions of the backbone, the strided convolutions of DDR's downsampling and of the
+//! transposed convolutions' backward).
 //!
 //! For a stride-1 convolution every kernel tap reads the input shifted by a constant. Once the
 //! input is padded into a buffer whose rows are `o + d (k - 1)` wide, that shift is one offset for
 //! all output positions of a plane, provided positions are numbered along the padded rows
 //! ("wide" positions; the last `d (k - 1)` of each row are not outputs and are dropped). The
 //! convolution is then a GEMM whose right-hand rows are plain shifted slices of the padded input:
-//! no im2col and no packing of the large operand.
+//! no im2col and no packing of the large operand. A strided convolution becomes one too once its
+//! input is split into the residue classes of the stride ([`Wide`]).
 //! - forward: an 8 (output channels) x 48 (positions) register tile;
-//! - adjoint in the input: the stride-1 convolution of the output gradient with the flipped,
-//!   transposed kernel, through the same forward kernel;
+//! - adjoint in the input (stride 1): the stride-1 convolution of the output gradient with the
+//!   flipped, transposed kernel, through the same forward kernel;
 //! - weight gradient: the output gradient transposed to (position, channel) as the vectors and
 //!   the shifted input as the broadcasts, an 8 (taps) x 48 (output channels) register tile
 //!   summed along the wide positions.
+//!
+//! Kernels 3 wide along the last axis go through `winograd.rs` (f32, stride 1), which runs
+//! these kernels on its components.
 
 use super::kernel::Geometry;
 use super::winograd;
@@ -44,22 +49,35 @@ const NC_BLOCKS: usize = 21;
 /// then stays in L1 across the channel blocks).
 const KC: usize = 256;
 
-/// Whether the direct kernels run this geometry on this CPU: stride 1, one group, no negative
-/// padding after, and AVX-512.
+/// Whether the direct kernels run this geometry on this CPU: one group, at least [`MIN_COUT`]
+/// output channels and [`MIN_ROWS`] GEMM rows, and AVX-512. Any stride: a strided convolution
+/// reads its input split into residue classes (see [`Wide`]); but one whose weights outweigh
+/// its activations (the CRP's context convolution: 800 -> 1600 channels onto 7x4x7) re-reads
+/// its weights for every few output positions here, and runs faster through im2col + GEMM.
 pub fn applicable(g: &Geometry) -> bool {
-    let pd = padded(g);
-    let rows = g.cin * g.ksize();
-    g.s == [1; 3]
-        && g.groups == 1
+    let weights = g.cout * g.cin * g.ksize();
+    let activations = g.n * (g.cin * g.isize() + g.cout * g.osize());
+    g.groups == 1
         && g.cout >= MIN_COUT
-        && rows >= MIN_ROWS
-        && (0..3).all(|a| pd[a] >= g.i[a] + g.p[a])
+        && g.cin * g.ksize() >= MIN_ROWS
+        && g.s.iter().all(|&s| s > 0)
+        && (g.s == [1; 3] || weights <= activations)
         && avx512()
 }
 
+/// Whether `g` has stride 1 and no negative padding after: its padded input holds the whole
+/// input at offset `p` (the layout of the bf16 and Winograd kernels).
+pub(super) fn plain(g: &Geometry) -> bool {
+    g.s == [1; 3] && (0..3).all(|a| g.o[a] + g.d[a] * (g.k[a] - 1) >= g.i[a] + g.p[a])
+}
+
 /// The geometry of the adjoint in the input of `g` as a stride-1 forward convolution (of the
-/// output gradient with the flipped, transposed kernel), when it is one.
+/// output gradient with the flipped, transposed kernel), when `g` has stride 1 and the adjoint
+/// is [`applicable`].
 pub fn adjoint(g: &Geometry) -> Option<Geometry> {
+    if g.s != [1; 3] {
+        return None;
+    }
     let mut p = [0; 3];
     for (a, pa) in p.iter_mut().enumerate() {
         *pa = (g.d[a] * (g.k[a] - 1)).checked_sub(g.p[a])?;
@@ -97,16 +115,26 @@ fn avx512() -> bool {
     }
 }
 
-/// Padded input extent per axis: `o + d (k - 1)`.
-fn padded(g: &Geometry) -> [usize; 3] {
-    std::array::from_fn(|a| g.o[a] + g.d[a] * (g.k[a] - 1))
-}
-
-/// Strides of the padded input and the number of wide positions per output plane.
+/// The layout of the padded input and the wide positions.
+///
+/// Along each axis, the input index of output `o` and tap `k` is `s o + k d - p`, which is
+/// `s (o + q) + r` with residue `r = (k d - p) mod s` and shift `q = floor((k d - p) / s)`. The
+/// input is stored per channel as `s0 s1 s2` residue classes, each a zero-padded sub-grid of
+/// extent `o + q_max - q_min` per axis whose index `u` holds input `s (u + q_min) + r`. A tap is
+/// then one offset (its class and its shifts) for all output positions, at any stride. With
+/// stride 1 there is one class: the input padded by `p` before and to `o + d (k - 1)`.
 #[derive(Clone, Copy)]
 struct Wide {
+    /// Stride per axis.
+    s: [usize; 3],
+    /// Lowest shift of the taps per axis (that of tap 0, `floor(-p / s)`).
+    qmin: [isize; 3],
+    /// Sub-grid extents.
+    ext: [usize; 3],
     row: usize,
     plane: usize,
+    /// Floats per residue class of one channel.
+    class: usize,
     chan: usize,
     /// Wide positions of one output plane: `(o1 - 1) * row + o2`.
     q: usize,
@@ -114,15 +142,55 @@ struct Wide {
 
 impl Wide {
     fn new(g: &Geometry) -> Self {
-        let pd = padded(g);
-        let row = pd[2];
-        let plane = pd[1] * row;
+        let shift = |a: usize, k: usize| {
+            (k as isize * g.d[a] as isize - g.p[a] as isize).div_euclid(g.s[a] as isize)
+        };
+        let qmin = std::array::from_fn(|a| shift(a, 0));
+        let ext: [usize; 3] =
+            std::array::from_fn(|a| g.o[a] + (shift(a, g.k[a] - 1) - qmin[a]) as usize);
+        let row = ext[2];
+        let plane = ext[1] * row;
+        let class = ext[0] * plane;
         Self {
+            s: g.s,
+            qmin,
+            ext,
             row,
             plane,
-            chan: pd[0] * plane,
+            class,
+            chan: class * g.s.iter().product::<usize>(),
             q: (g.o[1] - 1) * row + g.o[2],
         }
+    }
+
+    /// Residue class and sub-grid index offset of tap `k` along axis `a`.
+    fn tap(&self, g: &Geometry, a: usize, k: usize) -> (usize, usize) {
+        let t = k as isize * g.d[a] as isize - g.p[a] as isize;
+        let s = g.s[a] as isize;
+        (
+            t.rem_euclid(s) as usize,
+            (t.div_euclid(s) - self.qmin[a]) as usize,
+        )
+    }
+
+    /// The input index that sub-grid index `u` of residue class `r` holds along axis `a`
+    /// (for `u` in [`Wide::filled`]).
+    fn source(&self, a: usize, u: usize, r: usize) -> usize {
+        (self.s[a] as isize * (u as isize + self.qmin[a]) + r as isize) as usize
+    }
+
+    /// The sub-grid indices of residue class `r` along axis `a` that hold input (the rest is
+    /// padding).
+    fn filled(&self, g: &Geometry, a: usize, r: usize) -> std::ops::Range<usize> {
+        let ext = self.ext[a];
+        // qmin <= 0: index u holds input s (u + qmin) + r, which is >= 0 from u = -qmin on and
+        // below i while u + qmin < ceil((i - r) / s).
+        let lo = ((-self.qmin[a]) as usize).min(ext);
+        let hi = match g.i[a].checked_sub(r) {
+            Some(n) => (n.div_ceil(g.s[a]) as isize - self.qmin[a]).clamp(0, ext as isize) as usize,
+            None => 0,
+        };
+        lo..hi.max(lo)
     }
 }
 
@@ -140,20 +208,36 @@ impl Shared {
     }
 }
 
-/// One image `x` (cin, i...) zero-padded to (cin, padded...), plus [`SLACK`] zeros.
+/// One image `x` (cin, i...) as the padded residue classes of [`Wide`], plus [`SLACK`] zeros.
 fn pad_input(x: &[f32], g: &Geometry, w: &Wide) -> Vec<f32> {
     let mut xp = vec![0f32; g.cin * w.chan + SLACK];
-    let isz = g.isize();
-    let [i0, i1, i2] = g.i;
+    let [_, i1, i2] = g.i;
     xp[..g.cin * w.chan]
         .par_chunks_mut(w.chan)
-        .zip(x.par_chunks(isz))
+        .zip(x.par_chunks(g.isize()))
         .for_each(|(dst, src)| {
-            for a in 0..i0 {
-                for b in 0..i1 {
-                    let d = (a + g.p[0]) * w.plane + (b + g.p[1]) * w.row + g.p[2];
-                    let s = (a * i1 + b) * i2;
-                    dst[d..d + i2].copy_from_slice(&src[s..s + i2]);
+            for (cls, dc) in dst.chunks_exact_mut(w.class).enumerate() {
+                let r = [
+                    cls / (g.s[1] * g.s[2]),
+                    (cls / g.s[2]) % g.s[1],
+                    cls % g.s[2],
+                ];
+                let cols = w.filled(g, 2, r[2]);
+                for u0 in w.filled(g, 0, r[0]) {
+                    let a = w.source(0, u0, r[0]);
+                    for u1 in w.filled(g, 1, r[1]) {
+                        let b = w.source(1, u1, r[1]);
+                        let srow = &src[(a * i1 + b) * i2..][..i2];
+                        let drow = &mut dc[u0 * w.plane + u1 * w.row..][..w.row];
+                        if g.s[2] == 1 {
+                            let c0 = w.source(2, cols.start, r[2]);
+                            drow[cols.clone()].copy_from_slice(&srow[c0..c0 + cols.len()]);
+                        } else {
+                            for u2 in cols.clone() {
+                                drow[u2] = srow[w.source(2, u2, r[2])];
+                            }
+                        }
+                    }
                 }
             }
         });
@@ -167,7 +251,11 @@ fn offsets(g: &Geometry, w: &Wide) -> Vec<usize> {
         .map(|r| {
             let (ci, kk) = (r / ks, r % ks);
             let (a, b, c) = (kk / (g.k[1] * g.k[2]), (kk / g.k[2]) % g.k[1], kk % g.k[2]);
-            ci * w.chan + a * g.d[0] * w.plane + b * g.d[1] * w.row + c * g.d[2]
+            let (r0, q0) = w.tap(g, 0, a);
+            let (r1, q1) = w.tap(g, 1, b);
+            let (r2, q2) = w.tap(g, 2, c);
+            let cls = (r0 * g.s[1] + r1) * g.s[2] + r2;
+            ci * w.chan + cls * w.class + q0 * w.plane + q1 * w.row + q2
         })
         .collect()
 }
@@ -200,7 +288,7 @@ fn for_each_segment(
 /// kernels 3 wide along the last axis go through Winograd where it saves work
 /// (`winograd.rs`, which runs this kernel on its components). Requires [`applicable`].
 pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
-    if bf16 && avx512_bf16() {
+    if bf16 && avx512_bf16() && plain(g) {
         forward_bf16(x, w, g)
     } else if winograd::applicable(g) {
         winograd::forward(x, w, g)
@@ -317,7 +405,7 @@ pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     // An input that needs no padding (a pointwise convolution, a Winograd component) is read as
     // it is: the last wide position plus the last offset is its last float, and the kernel masks
     // its loads at the end of each block.
-    let in_place = g.p == [0; 3] && padded(g) == g.i;
+    let in_place = g.s == [1; 3] && g.p == [0; 3] && plan.wd.ext == g.i;
     for (xb, yb) in x
         .chunks_exact(g.cin * isz)
         .zip(y.chunks_exact_mut(g.cout * osz))
@@ -884,6 +972,7 @@ mod tests {
             return;
         }
         let g = |n, cin, cout, i, k, d, lo, hi| geometry(n, cin, cout, i, k, [1; 3], d, lo, hi);
+        let gs = geometry;
         let cases = [
             g(1, 5, 17, [4, 6, 7], [3; 3], [1; 3], [1; 3], [1; 3]),
             g(2, 9, 16, [5, 7, 9], [3; 3], [2, 1, 3], [2, 1, 3], [2, 1, 3]),
@@ -919,6 +1008,46 @@ mod tests {
                 [0, 2, 0],
             ),
             g(1, 5, 33, [4, 5, 6], [2; 3], [1; 3], [0; 3], [0; 3]),
+            // Strides (residue classes): the decoder's k3 s2 p1, a strided pointwise, mixed
+            // strides with dilation, stride 3 with a 2-tap kernel, odd input sizes.
+            gs(1, 8, 16, [6, 8, 9], [3; 3], [2; 3], [1; 3], [1; 3], [1; 3]),
+            gs(2, 40, 16, [5, 7, 9], [1; 3], [2; 3], [1; 3], [0; 3], [0; 3]),
+            gs(
+                1,
+                6,
+                18,
+                [7, 9, 11],
+                [3; 3],
+                [2, 1, 3],
+                [1, 2, 1],
+                [1, 2, 0],
+                [2, 0, 1],
+            ),
+            gs(
+                1,
+                9,
+                16,
+                [8, 6, 10],
+                [2; 3],
+                [3; 3],
+                [1; 3],
+                [0, 1, 1],
+                [1, 0, 0],
+            ),
+            // Stride 1 with negative padding after: the last input column is never read.
+            Geometry {
+                o: [3, 5, 5],
+                ..g(
+                    1,
+                    12,
+                    16,
+                    [3, 5, 7],
+                    [1, 1, 3],
+                    [1; 3],
+                    [0, 0, 1],
+                    [0, 0, 1],
+                )
+            },
         ];
         for (case, g) in cases.iter().enumerate() {
             let g = *g;
@@ -938,7 +1067,7 @@ mod tests {
                 &kernel::im2col_backward_weight(&x, &gy, &g),
                 &format!("weight {what}"),
             );
-            if avx512_bf16() {
+            if avx512_bf16() && plain(&g) {
                 let y = forward_f32(&x, &w, &g);
                 let yb = forward(&x, &w, &g, true);
                 let scale = y.iter().fold(0f32, |m, v| m.max(v.abs()));

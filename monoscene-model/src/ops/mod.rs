@@ -3,13 +3,13 @@
 //! TensorFlow "same" padding (and a one-call depthwise path), and bilinear resizing.
 //!
 //! The convolutions are candle custom ops on the CPU with hand-written backward passes:
-//! - stride-1 convolutions (nearly all of MonoScene's work) run through direct implicit-GEMM
-//!   AVX-512 kernels on a padded copy of the input, no im2col (`direct.rs`), those 3 wide along
-//!   the last axis with Winograd F(4, 3) along it around the same kernel (`winograd.rs`, half
-//!   the multiply-adds); the adjoint of a
-//!   strided one (a strided transposed convolution) as stride-1 sub-pixel classes
-//!   (`subpixel.rs`);
-//! - the rest (other strides, groups, CPUs without AVX-512) through a tiled im2col with bounded
+//! - convolutions (nearly all of MonoScene's work) run through direct implicit-GEMM AVX-512
+//!   kernels on a padded copy of the input, no im2col (`direct.rs`; strided ones on the input
+//!   split into the stride's residue classes); those with stride 1 and 3 taps along the last
+//!   axis through Winograd F(4, 3) along it, around the same kernel (`winograd.rs`: half the
+//!   multiply-adds); the adjoint of a strided one (a strided transposed convolution) as
+//!   stride-1 sub-pixel classes (`subpixel.rs`);
+//! - the rest (groups, few channels, CPUs without AVX-512) through a tiled im2col with bounded
 //!   scratch memory feeding one GEMM per tile and group (`kernel.rs`);
 //! - depthwise convolutions through a direct kernel, one call for all channels.
 //!

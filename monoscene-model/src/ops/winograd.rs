@@ -88,10 +88,10 @@ fn inner(g: &Geometry, tiles: usize) -> Geometry {
 }
 
 /// Whether this geometry runs through Winograd: a stride-1 convolution the direct kernels
-/// apply to, 3 taps along the last axis, and fewer products than the direct kernel's wide
+/// apply to (with no negative padding after), 3 taps along the last axis, and fewer products than the direct kernel's wide
 /// positions (which count `2 d` padding columns per row) by at least a quarter.
 pub fn applicable(g: &Geometry) -> bool {
-    if g.k[2] != 3 || !direct::applicable(g) {
+    if g.k[2] != 3 || !direct::plain(g) || !direct::applicable(g) {
         return false;
     }
     let tiles = Tiles::new(g).total;
