@@ -39,7 +39,7 @@ const WQ: usize = 128;
 const SLACK: usize = 64;
 /// Fewest output channels and GEMM rows for the direct kernels: below, a convolution is bound
 /// by memory traffic and the padded copy is not worth it.
-const MIN_COUT: usize = 16;
+const MIN_COUT: usize = 8;
 const MIN_ROWS: usize = 32;
 /// Target size (floats) of the output tile and of the weight panel of the forward kernel.
 const PANEL: usize = 1 << 16;

@@ -201,17 +201,24 @@ fn transform_grad<const X0: usize>(gy: &[f32], g: &Geometry, tiles: &Tiles) -> [
         .for_each_init(
             || vec![0f32; line_len],
             |line, (((d0, d1), d2), plane)| {
+                let a: [[f32; M]; 3] =
+                    std::array::from_fn(|k| std::array::from_fn(|e| AT[e][X0 + k]));
                 for (oh, src) in plane.chunks_exact(o2).enumerate() {
                     line[..o2].copy_from_slice(src);
                     for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
-                        for j in 0..n.div_ceil(M) {
-                            let base = r + d * M * j;
-                            let e: [f32; M] = std::array::from_fn(|e| line[base + d * e]);
-                            for (k, dst) in [&mut *d0, &mut *d1, &mut *d2].into_iter().enumerate() {
-                                let v = (0..M).map(|i| AT[i][X0 + k] * e[i]).sum();
-                                dst[oh * t + t0 + j] = v;
-                            }
-                        }
+                        let nt = n.div_ceil(M);
+                        let at = oh * t + t0;
+                        combine(
+                            &line[r..],
+                            d,
+                            nt,
+                            &a,
+                            [
+                                &mut d0[at..at + nt],
+                                &mut d1[at..at + nt],
+                                &mut d2[at..at + nt],
+                            ],
+                        );
                     }
                 }
             },
@@ -252,19 +259,43 @@ fn transform_input<const X0: usize>(
                     let src = &x[((ci * i0 + a) * i1 + bi) * i2..][..i2];
                     line[g.p[2]..g.p[2] + i2].copy_from_slice(src);
                     for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
-                        for j in 0..n.div_ceil(M) {
-                            let base = r + d * M * j;
-                            let e: [f32; ALPHA] = std::array::from_fn(|e| line[base + d * e]);
-                            for (k, dst) in [&mut *d0, &mut *d1, &mut *d2].into_iter().enumerate() {
-                                let bt = &BT[X0 + k];
-                                dst[b * t + t0 + j] = (0..ALPHA).map(|i| bt[i] * e[i]).sum();
-                            }
-                        }
+                        let nt = n.div_ceil(M);
+                        let at = b * t + t0;
+                        combine(
+                            &line[r..],
+                            d,
+                            nt,
+                            &[BT[X0], BT[X0 + 1], BT[X0 + 2]],
+                            [
+                                &mut d0[at..at + nt],
+                                &mut d1[at..at + nt],
+                                &mut d2[at..at + nt],
+                            ],
+                        );
                     }
                 }
             },
         );
     u
+}
+
+/// Three linear combinations of the `E` inputs of each tile along a (dilated) line:
+/// `out[k][j] = sum_e c[k][e] * line[d (M j + e)]` for the tiles `j < n` (`n` = the length of
+/// each `out[k]`). The input and gradient transforms. (A 16-tile AVX-512 version with one
+/// gather per tile input was slower than this on Zen 4.)
+fn combine<const E: usize>(
+    line: &[f32],
+    d: usize,
+    n: usize,
+    c: &[[f32; E]; 3],
+    mut out: [&mut [f32]; 3],
+) {
+    for j in 0..n {
+        let e: [f32; E] = std::array::from_fn(|e| line[d * (M * j + e)]);
+        for (ck, o) in c.iter().zip(out.iter_mut()) {
+            o[j] = (0..E).map(|i| ck[i] * e[i]).sum();
+        }
+    }
 }
 
 /// `y` (cout, o...) of one image from the component outputs `m[ξ]` (cout, o0, o1, tiles).
