@@ -88,21 +88,25 @@ fn inner(g: &Geometry, tiles: usize) -> Geometry {
 }
 
 /// Whether this geometry runs through Winograd: a stride-1 convolution the direct kernels
-/// apply to (with no negative padding after), 3 taps along the last axis, and fewer products than the direct kernel's wide
-/// positions (which count `2 d` padding columns per row) by at least a quarter.
+/// apply to (with no negative padding after), 3 taps along the last axis, fewer products than
+/// the direct kernel's wide positions (which count `2 d` padding columns per row) by at least
+/// a quarter, and planes of at least 48 tiles (one register tile of the direct kernel). It is
+/// also faster where the weights outweigh the activations (measured on this project's
+/// machines: the 2-D decoder's 2784 -> 1280, 407 -> 341 ms).
+///
+/// The CRP's 15x9x15 planes (36 tiles at dilation 1 and 2) would gain too (446 -> 354 ms at
+/// 800 channels), but there the reference fixture `unet3d_nyu_f16`'s input gradient, in train
+/// mode, moves from 1.5e-3 to 0.38 (tolerance 3e-2) although every convolution matches im2col
+/// to 1e-5: only the forward's rounding matters (Winograd on the two backward maps leaves it
+/// unchanged), the mark of a ReLU mask flipping at a pre-activation within rounding of zero.
 pub fn applicable(g: &Geometry) -> bool {
     if g.k[2] != 3 || !direct::plain(g) || !direct::applicable(g) {
         return false;
     }
     let tiles = Tiles::new(g).total;
     let direct_cost = 3 * (g.o[2] + 2 * g.d[2]);
-    // The transformed weights (1.5 weights) must not outweigh the activations, and a plane of
-    // a component must fill the direct kernel's register tiles (48 positions).
-    let weights = g.cout * g.cin * g.ksize();
-    let activations = g.cin * g.isize() + g.cout * g.osize();
     direct::applicable(&inner(g, tiles))
         && 4 * ALPHA * tiles <= 3 * direct_cost
-        && weights <= activations
         && g.o[1] * tiles >= 48
 }
 
@@ -115,7 +119,7 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     // V[ξ] (cout, cin, k0, k1) = G w along the last axis.
     let v: Vec<Vec<f32>> = (0..ALPHA)
         .map(|xi| {
-            w.chunks_exact(3)
+            w.par_chunks_exact(3)
                 .map(|c| G[xi][0] * c[0] + G[xi][1] * c[1] + G[xi][2] * c[2])
                 .collect()
         })
@@ -417,6 +421,18 @@ mod tests {
                 &backward_weight(&x, &gy, &g),
                 &kernel::im2col_backward_weight(&x, &gy, &g),
                 &format!("weight case {case} {g:?}"),
+            );
+            // The adjoint in the input: Winograd on the flipped kernel.
+            let Some(t) = direct::adjoint(&g) else {
+                continue; // the adjoint has fewer than 8 output channels (im2col)
+            };
+            if !applicable(&t) {
+                continue; // its planes are too short
+            }
+            close(
+                &direct::backward_data(&gy, &w, &g, &t),
+                &kernel::im2col_backward_data(&gy, &w, &g),
+                &format!("data case {case} {g:?}"),
             );
         }
     }
