@@ -284,14 +284,16 @@ fn for_each_segment(
 }
 
 /// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...), in f32,
-/// or with bf16 products (f32 accumulation) when `bf16` and the CPU has AVX512-BF16. In f32,
-/// kernels 3 wide along the last axis go through Winograd where it saves work
-/// (`winograd.rs`, which runs this kernel on its components). Requires [`applicable`].
+/// or with bf16 products (f32 accumulation) when `bf16`, the CPU has AVX512-BF16 and `g` is
+/// [`plain`]. Kernels 3 wide along the last axis go through Winograd where it saves work
+/// (`winograd.rs`, which runs this kernel, in the same precision, on its components).
+/// Requires [`applicable`].
 pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
-    if bf16 && avx512_bf16() && plain(g) {
+    let bf16 = bf16 && avx512_bf16() && plain(g);
+    if winograd::applicable(g) {
+        winograd::forward(x, w, g, bf16)
+    } else if bf16 {
         forward_bf16(x, w, g)
-    } else if winograd::applicable(g) {
-        winograd::forward(x, w, g)
     } else {
         forward_f32(x, w, g)
     }
@@ -447,7 +449,9 @@ fn to_bf16(v: f32) -> u16 {
     ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
 }
 
-fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+/// [`forward`] with bf16 products with this kernel. Requires [`applicable`], [`plain`] and
+/// AVX512-BF16.
+pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let plan = Plan::new(g);
     let wd = plan.wd;
     let ks = g.ksize();

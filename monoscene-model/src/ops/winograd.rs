@@ -110,9 +110,10 @@ pub fn applicable(g: &Geometry) -> bool {
         && g.o[1] * tiles >= 48
 }
 
-/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k0, k1, 3) -> (n, cout, o...).
-/// Requires [`applicable`].
-pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k0, k1, 3) -> (n, cout, o...),
+/// with the components' products in bf16 (f32 sums and transforms) when `bf16` (which the
+/// caller has checked the CPU for). Requires [`applicable`].
+pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
     let tiles = Tiles::new(g);
     let ig = inner(g, tiles.total);
     let (isz, osz) = (g.isize(), g.osize());
@@ -137,7 +138,11 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             .chain(transform_input::<3>(xb, g, &tiles, &ig))
             .enumerate()
         {
-            m.push(direct::forward_f32(&u, &v[k], &ig));
+            m.push(if bf16 {
+                direct::forward_bf16(&u, &v[k], &ig)
+            } else {
+                direct::forward_f32(&u, &v[k], &ig)
+            });
         }
         transform_output(&m, g, &tiles, yb);
     }
@@ -412,8 +417,21 @@ mod tests {
             let x = rand(g.n * g.cin * g.isize(), 1 + case as u64);
             let w = rand(g.cout * g.cin * g.ksize(), 100 + case as u64);
             let gy = rand(g.n * g.cout * g.osize(), 200 + case as u64);
+            if std::arch::is_x86_feature_detected!("avx512bf16") {
+                // bf16 products in the components: within bf16 rounding of f32.
+                let (y, yb) = (forward(&x, &w, &g, false), forward(&x, &w, &g, true));
+                let scale = y.iter().fold(0f32, |m, v| m.max(v.abs()));
+                let err = yb
+                    .iter()
+                    .zip(&y)
+                    .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    err <= 2e-2 * scale && err > 0.0,
+                    "bf16 case {case}: {err} of {scale}"
+                );
+            }
             close(
-                &forward(&x, &w, &g),
+                &forward(&x, &w, &g, false),
                 &kernel::im2col_forward(&x, &w, &g),
                 &format!("forward case {case} {g:?}"),
             );
