@@ -73,19 +73,22 @@ impl Tiles {
 }
 
 /// The geometry of one component: the transformed input (already padded along D and H, tiles
-/// along the last axis) convolved with a (k0, k1, 1) kernel.
-fn inner(g: &Geometry, tiles: usize) -> Geometry {
-    let padded = |a: usize| g.o[a] + g.d[a] * (g.k[a] - 1);
+/// along the last axis) convolved with a (k0, k1, 1) kernel, for `planes` output planes.
+fn inner(g: &Geometry, tiles: usize, planes: usize) -> Geometry {
+    let padded = |a: usize, o: usize| o + g.d[a] * (g.k[a] - 1);
     Geometry {
         n: 1,
-        i: [padded(0), padded(1), tiles],
-        o: [g.o[0], g.o[1], tiles],
+        i: [padded(0, planes), padded(1, g.o[1]), tiles],
+        o: [planes, g.o[1], tiles],
         k: [g.k[0], g.k[1], 1],
         d: [g.d[0], g.d[1], 1],
         p: [0; 3],
         ..*g
     }
 }
+
+/// Most floats of scratch (transformed inputs and component outputs) per slab of output planes.
+const SLAB_FLOATS: usize = 1 << 25;
 
 /// Whether this geometry runs through Winograd: a stride-1 convolution the direct kernels
 /// apply to (with no negative padding after), 3 taps along the last axis, fewer products than
@@ -105,7 +108,7 @@ pub fn applicable(g: &Geometry) -> bool {
     }
     let tiles = Tiles::new(g).total;
     let direct_cost = 3 * (g.o[2] + 2 * g.d[2]);
-    direct::applicable(&inner(g, tiles))
+    direct::applicable(&inner(g, tiles, g.o[0]))
         && 4 * ALPHA * tiles <= 3 * direct_cost
         && g.o[1] * tiles >= 48
 }
@@ -114,8 +117,12 @@ pub fn applicable(g: &Geometry) -> bool {
 /// with the components' products in bf16 (f32 sums and transforms) when `bf16` (which the
 /// caller has checked the CPU for). Requires [`applicable`].
 pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
+    forward_in_slabs(x, w, g, bf16, SLAB_FLOATS)
+}
+
+/// [`forward`] with at most `budget` floats of scratch per slab of output planes.
+fn forward_in_slabs(x: &[f32], w: &[f32], g: &Geometry, bf16: bool, budget: usize) -> Vec<f32> {
     let tiles = Tiles::new(g);
-    let ig = inner(g, tiles.total);
     let (isz, osz) = (g.isize(), g.osize());
     // V[ξ] (cout, cin, k0, k1) = G w along the last axis.
     let v: Vec<Vec<f32>> = (0..ALPHA)
@@ -125,26 +132,34 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
                 .collect()
         })
         .collect();
+    // Slabs of output planes bound the scratch: per plane, three transformed inputs and six
+    // component outputs. (The input planes of a slab's halo are transformed twice.)
+    let ph = g.o[1] + g.d[1] * (g.k[1] - 1);
+    let per_plane = (3 * g.cin * ph + ALPHA * g.cout * g.o[1]) * tiles.total;
+    let slab = (budget / per_plane).clamp(1, g.o[0]);
     let mut y = vec![0f32; g.n * g.cout * osz];
     for (xb, yb) in x
         .chunks_exact(g.cin * isz)
         .zip(y.chunks_exact_mut(g.cout * osz))
     {
-        // Three components per pass over the input: one pass would hold all six transformed
-        // inputs (1.5 inputs), six passes would read the input six times.
-        let mut m: Vec<Vec<f32>> = Vec::with_capacity(ALPHA);
-        for (k, u) in transform_input::<0>(xb, g, &tiles, &ig)
-            .into_iter()
-            .chain(transform_input::<3>(xb, g, &tiles, &ig))
-            .enumerate()
-        {
-            m.push(if bf16 {
-                direct::forward_bf16(&u, &v[k], &ig)
-            } else {
-                direct::forward_f32(&u, &v[k], &ig)
-            });
+        for od0 in (0..g.o[0]).step_by(slab) {
+            let ig = inner(g, tiles.total, slab.min(g.o[0] - od0));
+            // Three components per pass over the input: one pass would hold all six
+            // transformed inputs, six passes would read the input six times.
+            let mut m: Vec<Vec<f32>> = Vec::with_capacity(ALPHA);
+            for (k, u) in transform_input::<0>(xb, g, &tiles, &ig, od0)
+                .into_iter()
+                .chain(transform_input::<3>(xb, g, &tiles, &ig, od0))
+                .enumerate()
+            {
+                m.push(if bf16 {
+                    direct::forward_bf16(&u, &v[k], &ig)
+                } else {
+                    direct::forward_f32(&u, &v[k], &ig)
+                });
+            }
+            transform_output(&m, g, &tiles, od0, ig.o[0], yb);
         }
-        transform_output(&m, g, &tiles, yb);
     }
     y
 }
@@ -157,7 +172,7 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
 /// with the transformed output gradient, which the direct kernel runs.
 pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let tiles = Tiles::new(g);
-    let ig = inner(g, tiles.total);
+    let ig = inner(g, tiles.total, g.o[0]);
     let (isz, osz) = (g.isize(), g.osize());
     let per_tap = g.cout * g.cin * g.k[0] * g.k[1];
     let mut gv = vec![vec![0f32; per_tap]; ALPHA];
@@ -168,12 +183,12 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
         for x0 in [0, 3] {
             let (u, gt) = if x0 == 0 {
                 (
-                    transform_input::<0>(xb, g, &tiles, &ig),
+                    transform_input::<0>(xb, g, &tiles, &ig, 0),
                     transform_grad::<0>(gyb, g, &tiles),
                 )
             } else {
                 (
-                    transform_input::<3>(xb, g, &tiles, &ig),
+                    transform_input::<3>(xb, g, &tiles, &ig, 0),
                     transform_grad::<3>(gyb, g, &tiles),
                 )
             };
@@ -235,13 +250,14 @@ fn transform_grad<const X0: usize>(gy: &[f32], g: &Geometry, tiles: &Tiles) -> [
     out
 }
 
-/// Components `X0..X0 + 3` of the transformed input of one image, each (cin, padded D,
-/// padded H, tiles).
+/// Components `X0..X0 + 3` of the transformed input of one image for the output planes
+/// `od0..od0 + ig.o[0]`, each (cin, padded D planes of the slab, padded H, tiles).
 fn transform_input<const X0: usize>(
     x: &[f32],
     g: &Geometry,
     tiles: &Tiles,
     ig: &Geometry,
+    od0: usize,
 ) -> [Vec<f32>; 3] {
     let [pd, ph, t] = ig.i;
     let [i0, i1, i2] = g.i;
@@ -257,7 +273,7 @@ fn transform_input<const X0: usize>(
         .for_each_init(
             || vec![0f32; line_len],
             |line, (cd, ((d0, d1), d2))| {
-                let (ci, a) = (cd / pd, cd % pd);
+                let (ci, a) = (cd / pd, od0 + cd % pd);
                 let Some(a) = a.checked_sub(g.p[0]).filter(|&a| a < i0) else {
                     return;
                 };
@@ -307,15 +323,25 @@ fn combine<const E: usize>(
     }
 }
 
-/// `y` (cout, o...) of one image from the component outputs `m[ξ]` (cout, o0, o1, tiles).
-fn transform_output(m: &[Vec<f32>], g: &Geometry, tiles: &Tiles, y: &mut [f32]) {
-    let [_, o1, o2] = g.o;
+/// The output planes `od0..od0 + planes` of `y` (cout, o...) of one image from the component
+/// outputs `m[ξ]` (cout, planes, o1, tiles).
+fn transform_output(
+    m: &[Vec<f32>],
+    g: &Geometry,
+    tiles: &Tiles,
+    od0: usize,
+    planes: usize,
+    y: &mut [f32],
+) {
+    let [o0, o1, o2] = g.o;
     let (t, d) = (tiles.total, g.d[2]);
     y.par_chunks_mut(o1 * o2)
         .enumerate()
+        .filter(|(cd, _)| (od0..od0 + planes).contains(&(cd % o0)))
         .for_each(|(cd, plane)| {
+            let slab_plane = (cd / o0) * planes + cd % o0 - od0;
             for (oh, row) in plane.chunks_exact_mut(o2).enumerate() {
-                let base = (cd * o1 + oh) * t;
+                let base = (slab_plane * o1 + oh) * t;
                 for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
                     for j in 0..n.div_ceil(M) {
                         let c: [f32; ALPHA] = std::array::from_fn(|xi| m[xi][base + t0 + j]);
@@ -435,6 +461,17 @@ mod tests {
                 &kernel::im2col_forward(&x, &w, &g),
                 &format!("forward case {case} {g:?}"),
             );
+            // Slabs of one output plane and of a few (halo planes transformed twice).
+            for budget in [
+                1,
+                2 * (3 * g.cin * (g.o[1] + 2 * g.d[1]) + 6 * g.cout * g.o[1]) * 64,
+            ] {
+                close(
+                    &forward_in_slabs(&x, &w, &g, false, budget),
+                    &kernel::im2col_forward(&x, &w, &g),
+                    &format!("forward in slabs ({budget}) case {case} {g:?}"),
+                );
+            }
             close(
                 &backward_weight(&x, &gy, &g),
                 &kernel::im2col_backward_weight(&x, &gy, &g),
