@@ -2,8 +2,9 @@
 //! PyTorch's train-mode semantics: batch statistics in the output, running statistics updated
 //! in place with `momentum` and the unbiased batch variance.
 
-use candle_core::{bail, DType, Result, Tensor, Var};
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
 use candle_nn::{ModuleT, VarBuilder};
+use rayon::prelude::*;
 
 /// A batch-norm layer with the state-dict keys `weight`, `bias`, `running_mean`, `running_var`.
 #[derive(Clone, Debug)]
@@ -90,9 +91,19 @@ impl ModuleT for BatchNorm {
         let xf = x.to_dtype(DType::F32)?;
         if !train {
             let (scale, shift) = self.folded()?;
+            let (scale, shift) = (scale.to_dtype(DType::F32)?, shift.to_dtype(DType::F32)?);
+            if x.device().is_cpu() {
+                // One pass and one output tensor (two broadcast ops would allocate two).
+                let y = xf.contiguous()?.apply_op3(
+                    &scale.contiguous()?,
+                    &shift.contiguous()?,
+                    ChannelAffine,
+                )?;
+                return y.to_dtype(dtype);
+            }
             let y = xf
-                .broadcast_mul(&scale.to_dtype(DType::F32)?.reshape(shape.as_slice())?)?
-                .broadcast_add(&shift.to_dtype(DType::F32)?.reshape(shape.as_slice())?)?;
+                .broadcast_mul(&scale.reshape(shape.as_slice())?)?
+                .broadcast_add(&shift.reshape(shape.as_slice())?)?;
             return y.to_dtype(dtype);
         }
         let c = shape[1];
@@ -144,5 +155,114 @@ impl ModuleT for BatchNorm {
             y.contiguous()?
         };
         y.to_dtype(dtype)
+    }
+}
+
+/// `y[n, c, ..] = x[n, c, ..] * scale[c] + shift[c]` on f32 CPU tensors in one pass: the eval
+/// mode of [`BatchNorm`], differentiable in all three arguments (frozen statistics, trained
+/// affine parameters).
+struct ChannelAffine;
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => bail!("batch_norm: {what} must be contiguous"),
+    }
+}
+
+impl CustomOp3 for ChannelAffine {
+    fn name(&self) -> &'static str {
+        "batch-norm-eval"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(s1, l1, "the input")?;
+        let (scale, shift) = (contiguous(s2, l2, "scale")?, contiguous(s3, l3, "shift")?);
+        let dims = l1.dims();
+        let c = dims.get(1).copied().unwrap_or(0);
+        if scale.len() != c || shift.len() != c {
+            bail!("batch_norm: {} parameters for input {dims:?}", scale.len())
+        }
+        let inner: usize = dims[2..].iter().product();
+        let mut y = vec![0f32; x.len()];
+        if inner > 0 {
+            y.par_chunks_mut(inner)
+                .zip(x.par_chunks(inner))
+                .enumerate()
+                .for_each(|(i, (yo, xi))| {
+                    let (a, b) = (scale[i % c], shift[i % c]);
+                    for (o, v) in yo.iter_mut().zip(xi) {
+                        *o = v * a + b;
+                    }
+                });
+        }
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        _shift: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, c) = (x.dim(0)?, x.dim(1)?);
+        let mut shape = vec![1; x.rank()];
+        shape[1] = c;
+        let gx = grad.broadcast_mul(&scale.reshape(shape)?)?;
+        let per_channel = |t: &Tensor| t.reshape((n, c, ()))?.sum(2)?.sum(0);
+        let gscale = per_channel(&(grad * x)?)?;
+        let gshift = per_channel(grad)?;
+        Ok((Some(gx), Some(gscale), Some(gshift)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The fused eval-mode op equals the broadcast formulation, values and the gradients of
+    /// all three arguments (ranks 5 and 2).
+    #[test]
+    fn channel_affine_matches_broadcast_ops() -> Result<()> {
+        let dev = Device::Cpu;
+        for dims in [vec![2, 3, 4, 5, 6], vec![7, 3]] {
+            let var = |d: &[usize]| Var::from_tensor(&Tensor::randn(0f32, 1.0, d, &dev)?);
+            let (x, scale, shift) = (var(&dims)?, var(&[3])?, var(&[3])?);
+            let r = Tensor::randn(0f32, 1.0, dims.as_slice(), &dev)?;
+            let mut shape = vec![1; dims.len()];
+            shape[1] = 3;
+            let fused = x.apply_op3(&scale, &shift, ChannelAffine)?;
+            let plain = x
+                .broadcast_mul(&scale.reshape(shape.as_slice())?)?
+                .broadcast_add(&shift.reshape(shape.as_slice())?)?;
+            let diff = |a: &Tensor, b: &Tensor| -> Result<f32> {
+                (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
+            };
+            assert!(diff(&fused, &plain)? < 1e-6);
+            let (gf, gp) = (
+                (&fused * &r)?.sum_all()?.backward()?,
+                (&plain * &r)?.sum_all()?.backward()?,
+            );
+            for (v, what) in [(&x, "x"), (&scale, "scale"), (&shift, "shift")] {
+                let (a, b) = (
+                    gf.get(v).expect("a gradient"),
+                    gp.get(v).expect("a gradient"),
+                );
+                assert!(diff(a, b)? < 1e-4, "{dims:?} grad {what}");
+            }
+        }
+        Ok(())
     }
 }
