@@ -113,13 +113,21 @@ impl AdamW {
                 continue;
             };
             *t += 1;
-            let g = g.to_dtype(DType::F32)?;
             let theta = slot.var.as_tensor().detach();
+            let g = g.to_dtype(theta.dtype())?;
+            let bc1 = 1.0 - c.beta1.powi(*t as i32);
+            let bc2 = 1.0 - c.beta2.powi(*t as i32);
+            if theta.dtype() == DType::F32 && theta.device().is_cpu() {
+                // One pass over the four arrays in place of a dozen tensor ops.
+                let k = Coefficients::new(&c, bc1, bc2);
+                let (th, m, v) = fused_update(&theta, &slot.exp_avg, &slot.exp_avg_sq, &g, k)?;
+                (slot.exp_avg, slot.exp_avg_sq) = (m, v);
+                slot.var.set(&th)?;
+                continue;
+            }
             let decayed = (&theta * (1.0 - c.lr * c.weight_decay))?;
             slot.exp_avg = ((&slot.exp_avg * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
             slot.exp_avg_sq = ((&slot.exp_avg_sq * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
-            let bc1 = 1.0 - c.beta1.powi(*t as i32);
-            let bc2 = 1.0 - c.beta2.powi(*t as i32);
             let denom = ((slot.exp_avg_sq.sqrt()? / bc2.sqrt())? + c.eps)?;
             let update = ((&slot.exp_avg / denom)? * (c.lr / bc1))?;
             slot.var.set(&(decayed - update)?)?;
@@ -207,6 +215,72 @@ impl MultiStepLr {
     }
 }
 
+/// The f32 constants of one AdamW step, rounded as candle's scalar ops round them (so that
+/// the fused update equals the tensor-op one).
+#[derive(Clone, Copy)]
+struct Coefficients {
+    decay: f32,
+    beta1: f32,
+    one_minus_beta1: f32,
+    beta2: f32,
+    one_minus_beta2: f32,
+    inv_sqrt_bc2: f32,
+    eps: f32,
+    step: f32,
+}
+
+impl Coefficients {
+    fn new(c: &AdamWConfig, bc1: f64, bc2: f64) -> Self {
+        Self {
+            decay: (1.0 - c.lr * c.weight_decay) as f32,
+            beta1: c.beta1 as f32,
+            one_minus_beta1: (1.0 - c.beta1) as f32,
+            beta2: c.beta2 as f32,
+            one_minus_beta2: (1.0 - c.beta2) as f32,
+            inv_sqrt_bc2: (1.0 / bc2.sqrt()) as f32,
+            eps: c.eps as f32,
+            step: (c.lr / bc1) as f32,
+        }
+    }
+}
+
+/// One AdamW step of an f32 parameter on the CPU: the new parameter and moments.
+fn fused_update(
+    theta: &Tensor,
+    exp_avg: &Tensor,
+    exp_avg_sq: &Tensor,
+    g: &Tensor,
+    k: Coefficients,
+) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+    use rayon::prelude::*;
+    let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+    let (mut th, mut m, mut v, g) = (flat(theta)?, flat(exp_avg)?, flat(exp_avg_sq)?, flat(g)?);
+    if [m.len(), v.len(), g.len()] != [th.len(); 3] {
+        candle_core::bail!(
+            "adamw: a gradient or moment of {:?} has another size",
+            theta.dims()
+        );
+    }
+    th.par_iter_mut()
+        .zip(m.par_iter_mut())
+        .zip(v.par_iter_mut())
+        .zip(g.par_iter())
+        .with_min_len(1 << 14)
+        .for_each(|(((t, m), v), &g)| {
+            let decayed = *t * k.decay;
+            *m = *m * k.beta1 + g * k.one_minus_beta1;
+            *v = *v * k.beta2 + g * g * k.one_minus_beta2;
+            let denom = v.sqrt() * k.inv_sqrt_bc2 + k.eps;
+            *t = decayed - *m / denom * k.step;
+        });
+    let (shape, dev) = (theta.shape(), theta.device());
+    Ok((
+        Tensor::from_vec(th, shape, dev)?,
+        Tensor::from_vec(m, shape, dev)?,
+        Tensor::from_vec(v, shape, dev)?,
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -245,6 +319,39 @@ mod tests {
                 "{got:?} vs {expect:?}"
             );
         }
+    }
+
+    /// The fused f32 update equals the tensor-op formulation (run on f64 parameters, which
+    /// take the tensor-op path) over a few steps.
+    #[test]
+    fn fused_update_matches_tensor_ops() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let cfg = AdamWConfig {
+            lr: 0.05,
+            weight_decay: 0.1,
+            ..Default::default()
+        };
+        let init = Tensor::randn(0f32, 1.0, (3, 7), &dev)?;
+        let p32 = Var::from_tensor(&init)?;
+        let p64 = Var::from_tensor(&init.to_dtype(DType::F64)?)?;
+        let mut a = AdamW::new(vec![("p".into(), p32.clone())], cfg)?;
+        let mut b = AdamW::new(vec![("p".into(), p64.clone())], cfg)?;
+        for step in 0..4 {
+            let g = Tensor::randn(0f32, 1.0, (3, 7), &dev)?;
+            let ga = (p32.as_tensor() * &g)?.sum_all()?.backward()?;
+            let gb = (p64.as_tensor() * &g.to_dtype(DType::F64)?)?
+                .sum_all()?
+                .backward()?;
+            a.step(&ga)?;
+            b.step(&gb)?;
+            let diff = (p32.as_tensor().to_dtype(DType::F64)? - p64.as_tensor())?
+                .abs()?
+                .flatten_all()?
+                .max(0)?
+                .to_scalar::<f64>()?;
+            assert!(diff < 1e-5, "step {step}: max difference {diff}");
+        }
+        Ok(())
     }
 
     #[test]
