@@ -84,6 +84,37 @@ impl BatchNorm {
     }
 }
 
+impl BatchNorm {
+    /// Train mode on a contiguous f32 CPU tensor: the batch statistics summed in f64 (as
+    /// PyTorch's CPU kernel), the running statistics updated, then one fused op with an
+    /// analytic backward.
+    fn train_fused(&self, x: &Tensor, count: usize) -> Result<Tensor> {
+        let (n, c) = (x.dim(0)?, x.dim(1)?);
+        let inner = count / n;
+        let (mean, var) = with_slice(x, |s| batch_stats(s, n, c, inner))?;
+        let dev = x.device();
+        let m = self.momentum;
+        let (mean_t, var_t) = (
+            Tensor::new(mean.as_slice(), dev)?,
+            Tensor::new(var.as_slice(), dev)?,
+        );
+        let rm =
+            ((self.running_mean.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (mean_t * m)?)?;
+        let unbiased = (var_t * (count as f64 / (count as f64 - 1.0)))?;
+        let rv =
+            ((self.running_var.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (unbiased * m)?)?;
+        self.running_mean
+            .set(&rm.to_dtype(self.running_mean.dtype())?)?;
+        self.running_var
+            .set(&rv.to_dtype(self.running_var.dtype())?)?;
+        let eps = self.eps as f32;
+        let invstd = var.iter().map(|v| (v + eps).sqrt().recip()).collect();
+        let w = self.weight.to_dtype(DType::F32)?.contiguous()?;
+        let b = self.bias.to_dtype(DType::F32)?.contiguous()?;
+        x.apply_op3(&w, &b, TrainNorm { mean, invstd })
+    }
+}
+
 impl ModuleT for BatchNorm {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let shape = self.channel_shape(x)?;
@@ -113,6 +144,11 @@ impl ModuleT for BatchNorm {
                 "batch_norm: training needs more than one value per channel, got input {:?}",
                 x.dims()
             )
+        }
+        if x.device().is_cpu() {
+            return self
+                .train_fused(&xf.contiguous()?, count)
+                .and_then(|y| y.to_dtype(dtype));
         }
         // Channels first, everything else flattened: (C, count). Free for a batch of one;
         // the reductions then run over contiguous rows.
@@ -224,6 +260,161 @@ impl CustomOp3 for ChannelAffine {
         let gscale = per_channel(&(grad * x)?)?;
         let gshift = per_channel(grad)?;
         Ok((Some(gx), Some(gscale), Some(gshift)))
+    }
+}
+
+/// Runs `f` on the elements of a contiguous f32 CPU tensor.
+fn with_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else {
+        bail!("batch_norm: expected a CPU tensor")
+    };
+    contiguous(cpu, layout, "the tensor").map(f)
+}
+
+/// Per-channel mean and biased variance of `x` (n, c, inner), summed in f64: the variance of
+/// the f32 deviations from the f32 mean, as PyTorch's CPU kernel.
+fn batch_stats(x: &[f32], n: usize, c: usize, inner: usize) -> (Vec<f32>, Vec<f32>) {
+    let count = (n * inner) as f64;
+    let rows = |ch: usize| (0..n).map(move |b| &x[(b * c + ch) * inner..][..inner]);
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let sum: f64 = rows(ch).flatten().map(|&v| v as f64).sum();
+            let mean = (sum / count) as f32;
+            let sq: f64 = rows(ch)
+                .flatten()
+                .map(|&v| {
+                    let d = v - mean;
+                    (d * d) as f64
+                })
+                .sum();
+            (mean, (sq / count) as f32)
+        })
+        .unzip()
+}
+
+/// Train-mode batch norm of `x` (n, c, ..) with weight and bias (c): `(x - mean) * invstd * w
+/// + b` with the batch statistics fixed at construction; its backward differentiates through
+/// them (the usual `w invstd (g - mean(g) - xhat mean(g xhat))`).
+struct TrainNorm {
+    mean: Vec<f32>,
+    invstd: Vec<f32>,
+}
+
+impl TrainNorm {
+    /// Per-channel sums of `g` and `g * xhat` over (n, inner).
+    fn grad_sums(&self, x: &[f32], g: &[f32], n: usize, inner: usize) -> (Vec<f32>, Vec<f32>) {
+        let c = self.mean.len();
+        (0..c)
+            .into_par_iter()
+            .map(|ch| {
+                let (mu, is) = (self.mean[ch], self.invstd[ch]);
+                let (mut sg, mut sgx) = (0f64, 0f64);
+                for b in 0..n {
+                    let o = (b * c + ch) * inner;
+                    // f32 sums over blocks, f64 across them.
+                    for (xs, gs) in x[o..o + inner]
+                        .chunks(4096)
+                        .zip(g[o..o + inner].chunks(4096))
+                    {
+                        let (mut a, mut bx) = (0f32, 0f32);
+                        for (xv, gv) in xs.iter().zip(gs) {
+                            a += gv;
+                            bx += gv * (xv - mu) * is;
+                        }
+                        sg += a as f64;
+                        sgx += bx as f64;
+                    }
+                }
+                (sg as f32, sgx as f32)
+            })
+            .unzip()
+    }
+}
+
+impl CustomOp3 for TrainNorm {
+    fn name(&self) -> &'static str {
+        "batch-norm-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous(s1, l1, "the input")?;
+        let (w, b) = (contiguous(s2, l2, "weight")?, contiguous(s3, l3, "bias")?);
+        let c = self.mean.len();
+        let dims = l1.dims();
+        if dims.len() < 2 || dims[1] != c || w.len() != c || b.len() != c {
+            bail!(
+                "batch_norm: {} channels of statistics for input {dims:?}",
+                c
+            )
+        }
+        let inner: usize = dims[2..].iter().product();
+        let mut y = vec![0f32; x.len()];
+        if inner > 0 {
+            y.par_chunks_mut(inner)
+                .zip(x.par_chunks(inner))
+                .enumerate()
+                .for_each(|(i, (yo, xi))| {
+                    let ch = i % c;
+                    let (mu, scale, shift) = (self.mean[ch], self.invstd[ch] * w[ch], b[ch]);
+                    for (o, v) in yo.iter_mut().zip(xi) {
+                        *o = (v - mu) * scale + shift;
+                    }
+                });
+        }
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, c) = (x.dim(0)?, x.dim(1)?);
+        let inner = x.elem_count() / (n * c).max(1);
+        let count = (n * inner) as f32;
+        let grad = grad.contiguous()?;
+        let w: Vec<f32> = w.to_vec1()?;
+        let gx = with_slice(x, |xs| {
+            with_slice(&grad, |gs| {
+                let (sg, sgx) = self.grad_sums(xs, gs, n, inner);
+                let mut gx = vec![0f32; xs.len()];
+                if inner > 0 {
+                    gx.par_chunks_mut(inner)
+                        .zip(xs.par_chunks(inner).zip(gs.par_chunks(inner)))
+                        .enumerate()
+                        .for_each(|(i, (out, (xi, gi)))| {
+                            let ch = i % c;
+                            let (mu, is) = (self.mean[ch], self.invstd[ch]);
+                            let (mg, mgx) = (sg[ch] / count, sgx[ch] / count);
+                            let k = w[ch] * is;
+                            for ((o, xv), gv) in out.iter_mut().zip(xi).zip(gi) {
+                                *o = k * (gv - mg - (xv - mu) * is * mgx);
+                            }
+                        });
+                }
+                (gx, sg, sgx)
+            })
+        })??;
+        let (gx, sg, sgx) = gx;
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, x.shape(), dev)?),
+            Some(Tensor::new(sgx.as_slice(), dev)?),
+            Some(Tensor::new(sg.as_slice(), dev)?),
+        ))
     }
 }
 
