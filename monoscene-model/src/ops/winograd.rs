@@ -11,8 +11,8 @@
 //! direct kernel runs; each output is an `A^T` combination of the 6 component outputs.
 //! That is half the multiply-adds of the direct kernel, and no padding columns are computed.
 //!
-//! Three components are transformed per pass over the input, so the scratch memory is three
-//! quarters of the (padded) input plus one and a half outputs (the component outputs).
+//! The forward runs in slabs of output planes, each with its six transformed inputs and six
+//! component outputs, at most [`SLAB_FLOATS`] floats of scratch.
 
 use super::direct;
 use super::kernel::Geometry;
@@ -132,10 +132,10 @@ fn forward_in_slabs(x: &[f32], w: &[f32], g: &Geometry, bf16: bool, budget: usiz
                 .collect()
         })
         .collect();
-    // Slabs of output planes bound the scratch: per plane, three transformed inputs and six
+    // Slabs of output planes bound the scratch: per plane, six transformed inputs and six
     // component outputs. (The input planes of a slab's halo are transformed twice.)
     let ph = g.o[1] + g.d[1] * (g.k[1] - 1);
-    let per_plane = (3 * g.cin * ph + ALPHA * g.cout * g.o[1]) * tiles.total;
+    let per_plane = ALPHA * (g.cin * ph + g.cout * g.o[1]) * tiles.total;
     let slab = (budget / per_plane).clamp(1, g.o[0]);
     let mut y = vec![0f32; g.n * g.cout * osz];
     for (xb, yb) in x
@@ -144,12 +144,10 @@ fn forward_in_slabs(x: &[f32], w: &[f32], g: &Geometry, bf16: bool, budget: usiz
     {
         for od0 in (0..g.o[0]).step_by(slab) {
             let ig = inner(g, tiles.total, slab.min(g.o[0] - od0));
-            // Three components per pass over the input: one pass would hold all six
-            // transformed inputs, six passes would read the input six times.
+            // All six components in one pass over the input (per slab).
             let mut m: Vec<Vec<f32>> = Vec::with_capacity(ALPHA);
-            for (k, u) in transform_input::<0>(xb, g, &tiles, &ig, od0)
+            for (k, u) in transform_input::<ALPHA>(xb, g, &tiles, &ig, od0, 0)
                 .into_iter()
-                .chain(transform_input::<3>(xb, g, &tiles, &ig, od0))
                 .enumerate()
             {
                 m.push(if bf16 {
@@ -183,12 +181,12 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
         for x0 in [0, 3] {
             let (u, gt) = if x0 == 0 {
                 (
-                    transform_input::<0>(xb, g, &tiles, &ig, 0),
+                    transform_input::<3>(xb, g, &tiles, &ig, 0, 0),
                     transform_grad::<0>(gyb, g, &tiles),
                 )
             } else {
                 (
-                    transform_input::<3>(xb, g, &tiles, &ig, 0),
+                    transform_input::<3>(xb, g, &tiles, &ig, 0, 3),
                     transform_grad::<3>(gyb, g, &tiles),
                 )
             };
@@ -237,11 +235,8 @@ fn transform_grad<const X0: usize>(gy: &[f32], g: &Geometry, tiles: &Tiles) -> [
                             d,
                             nt,
                             &a,
-                            [
-                                &mut d0[at..at + nt],
-                                &mut d1[at..at + nt],
-                                &mut d2[at..at + nt],
-                            ],
+                            &mut [&mut *d0, &mut *d1, &mut *d2],
+                            at,
                         );
                     }
                 }
@@ -250,75 +245,68 @@ fn transform_grad<const X0: usize>(gy: &[f32], g: &Geometry, tiles: &Tiles) -> [
     out
 }
 
-/// Components `X0..X0 + 3` of the transformed input of one image for the output planes
+/// Components `first..first + K` of the transformed input of one image for the output planes
 /// `od0..od0 + ig.o[0]`, each (cin, padded D planes of the slab, padded H, tiles).
-fn transform_input<const X0: usize>(
+fn transform_input<const K: usize>(
     x: &[f32],
     g: &Geometry,
     tiles: &Tiles,
     ig: &Geometry,
     od0: usize,
-) -> [Vec<f32>; 3] {
+    first: usize,
+) -> [Vec<f32>; K] {
     let [pd, ph, t] = ig.i;
     let [i0, i1, i2] = g.i;
     let d = g.d[2];
     // One padded input row, long enough for every tile's 6 inputs (zeros past the input).
     let line_len = d * (M * tiles.total + ALPHA) + d;
-    let mut u: [Vec<f32>; 3] = std::array::from_fn(|_| vec![0f32; g.cin * pd * ph * t]);
-    let [u0, u1, u2] = &mut u;
-    u0.par_chunks_mut(ph * t)
-        .zip(u1.par_chunks_mut(ph * t))
-        .zip(u2.par_chunks_mut(ph * t))
-        .enumerate()
-        .for_each_init(
-            || vec![0f32; line_len],
-            |line, (cd, ((d0, d1), d2))| {
-                let (ci, a) = (cd / pd, od0 + cd % pd);
-                let Some(a) = a.checked_sub(g.p[0]).filter(|&a| a < i0) else {
-                    return;
+    let coef: [[f32; ALPHA]; K] = std::array::from_fn(|k| BT[first + k]);
+    let mut u: [Vec<f32>; K] = std::array::from_fn(|_| vec![0f32; g.cin * pd * ph * t]);
+    // The (channel, padded plane) rows of every component, for one parallel loop over them.
+    let mut rows: Vec<Vec<&mut [f32]>> = (0..g.cin * pd).map(|_| Vec::with_capacity(K)).collect();
+    for comp in u.iter_mut() {
+        for (row, chunk) in rows.iter_mut().zip(comp.chunks_mut(ph * t)) {
+            row.push(chunk);
+        }
+    }
+    rows.into_par_iter().enumerate().for_each_init(
+        || vec![0f32; line_len],
+        |line, (cd, mut dst)| {
+            let (ci, a) = (cd / pd, od0 + cd % pd);
+            let Some(a) = a.checked_sub(g.p[0]).filter(|&a| a < i0) else {
+                return;
+            };
+            for b in 0..ph {
+                let Some(bi) = b.checked_sub(g.p[1]).filter(|&b| b < i1) else {
+                    continue;
                 };
-                for b in 0..ph {
-                    let Some(bi) = b.checked_sub(g.p[1]).filter(|&b| b < i1) else {
-                        continue;
-                    };
-                    let src = &x[((ci * i0 + a) * i1 + bi) * i2..][..i2];
-                    line[g.p[2]..g.p[2] + i2].copy_from_slice(src);
-                    for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
-                        let nt = n.div_ceil(M);
-                        let at = b * t + t0;
-                        combine(
-                            &line[r..],
-                            d,
-                            nt,
-                            &[BT[X0], BT[X0 + 1], BT[X0 + 2]],
-                            [
-                                &mut d0[at..at + nt],
-                                &mut d1[at..at + nt],
-                                &mut d2[at..at + nt],
-                            ],
-                        );
-                    }
+                let src = &x[((ci * i0 + a) * i1 + bi) * i2..][..i2];
+                line[g.p[2]..g.p[2] + i2].copy_from_slice(src);
+                for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
+                    combine(&line[r..], d, n.div_ceil(M), &coef, &mut dst, b * t + t0);
                 }
-            },
-        );
+            }
+        },
+    );
     u
 }
 
-/// Three linear combinations of the `E` inputs of each tile along a (dilated) line:
-/// `out[k][j] = sum_e c[k][e] * line[d (M j + e)]` for the tiles `j < n` (`n` = the length of
-/// each `out[k]`). The input and gradient transforms. (A 16-tile AVX-512 version with one
-/// gather per tile input was slower than this on Zen 4.)
+/// Linear combinations of the `E` inputs of each tile along a (dilated) line:
+/// `out[k][at + j] = sum_e c[k][e] * line[d (M j + e)]` for the tiles `j < n`. The input and
+/// gradient transforms. (A 16-tile AVX-512 version with one gather per tile input was slower
+/// than this on Zen 4.)
 fn combine<const E: usize>(
     line: &[f32],
     d: usize,
     n: usize,
-    c: &[[f32; E]; 3],
-    mut out: [&mut [f32]; 3],
+    c: &[[f32; E]],
+    out: &mut [&mut [f32]],
+    at: usize,
 ) {
     for j in 0..n {
         let e: [f32; E] = std::array::from_fn(|e| line[d * (M * j + e)]);
         for (ck, o) in c.iter().zip(out.iter_mut()) {
-            o[j] = (0..E).map(|i| ck[i] * e[i]).sum();
+            o[at + j] = (0..E).map(|i| ck[i] * e[i]).sum();
         }
     }
 }
