@@ -199,12 +199,34 @@ impl ModuleT for BatchNorm {
 /// affine parameters).
 struct ChannelAffine;
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let data = s.as_slice::<f32>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => bail!("batch_norm: {what} must be contiguous"),
+/// `y = (x - mu[c]) * scale[c] + shift[c]` over the channels (dimension 1) of a contiguous f32
+/// input, with the per-channel `(mu, scale, shift)` of `coef(c)`: the forward of both fused
+/// batch-norm ops.
+fn per_channel_affine(
+    s1: &CpuStorage,
+    l1: &Layout,
+    channels: usize,
+    coef: impl Fn(usize) -> (f32, f32, f32) + Sync,
+) -> Result<(CpuStorage, Shape)> {
+    let x = super::cpu_f32(s1, l1, "batch_norm: the input")?;
+    let dims = l1.dims();
+    if dims.len() < 2 || dims[1] != channels {
+        bail!("batch_norm: {channels} channels of parameters for input {dims:?}")
     }
+    let inner: usize = dims[2..].iter().product();
+    let mut y = vec![0f32; x.len()];
+    if inner > 0 {
+        y.par_chunks_mut(inner)
+            .zip(x.par_chunks(inner))
+            .enumerate()
+            .for_each(|(i, (yo, xi))| {
+                let (mu, scale, shift) = coef(i % channels);
+                for (o, v) in yo.iter_mut().zip(xi) {
+                    *o = (v - mu) * scale + shift;
+                }
+            });
+    }
+    Ok((CpuStorage::F32(y), l1.shape().clone()))
 }
 
 impl CustomOp3 for ChannelAffine {
@@ -221,27 +243,19 @@ impl CustomOp3 for ChannelAffine {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, "the input")?;
-        let (scale, shift) = (contiguous(s2, l2, "scale")?, contiguous(s3, l3, "shift")?);
-        let dims = l1.dims();
-        let c = dims.get(1).copied().unwrap_or(0);
-        if scale.len() != c || shift.len() != c {
-            bail!("batch_norm: {} parameters for input {dims:?}", scale.len())
+        let (scale, shift) = (
+            super::cpu_f32(s2, l2, "batch_norm: scale")?,
+            super::cpu_f32(s3, l3, "batch_norm: shift")?,
+        );
+        if scale.len() != shift.len() {
+            bail!(
+                "batch_norm: {} scales and {} shifts",
+                scale.len(),
+                shift.len()
+            )
         }
-        let inner: usize = dims[2..].iter().product();
-        let mut y = vec![0f32; x.len()];
-        if inner > 0 {
-            y.par_chunks_mut(inner)
-                .zip(x.par_chunks(inner))
-                .enumerate()
-                .for_each(|(i, (yo, xi))| {
-                    let (a, b) = (scale[i % c], shift[i % c]);
-                    for (o, v) in yo.iter_mut().zip(xi) {
-                        *o = v * a + b;
-                    }
-                });
-        }
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
+        // mu = 0: (v - 0) * a + b is v * a + b exactly.
+        per_channel_affine(s1, l1, scale.len(), |c| (0.0, scale[c], shift[c]))
     }
 
     fn bwd(
@@ -269,7 +283,7 @@ fn with_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     let candle_core::Storage::Cpu(cpu) = &*storage else {
         bail!("batch_norm: expected a CPU tensor")
     };
-    contiguous(cpu, layout, "the tensor").map(f)
+    super::cpu_f32(cpu, layout, "batch_norm: the tensor").map(f)
 }
 
 /// Per-channel mean and biased variance of `x` (n, c, inner), summed in f64: the variance of
@@ -347,31 +361,21 @@ impl CustomOp3 for TrainNorm {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous(s1, l1, "the input")?;
-        let (w, b) = (contiguous(s2, l2, "weight")?, contiguous(s3, l3, "bias")?);
+        let (w, b) = (
+            super::cpu_f32(s2, l2, "batch_norm: weight")?,
+            super::cpu_f32(s3, l3, "batch_norm: bias")?,
+        );
         let c = self.mean.len();
-        let dims = l1.dims();
-        if dims.len() < 2 || dims[1] != c || w.len() != c || b.len() != c {
+        if w.len() != c || b.len() != c {
             bail!(
-                "batch_norm: {} channels of statistics for input {dims:?}",
-                c
+                "batch_norm: {} weights, {} biases for {c} channels",
+                w.len(),
+                b.len()
             )
         }
-        let inner: usize = dims[2..].iter().product();
-        let mut y = vec![0f32; x.len()];
-        if inner > 0 {
-            y.par_chunks_mut(inner)
-                .zip(x.par_chunks(inner))
-                .enumerate()
-                .for_each(|(i, (yo, xi))| {
-                    let ch = i % c;
-                    let (mu, scale, shift) = (self.mean[ch], self.invstd[ch] * w[ch], b[ch]);
-                    for (o, v) in yo.iter_mut().zip(xi) {
-                        *o = (v - mu) * scale + shift;
-                    }
-                });
-        }
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
+        per_channel_affine(s1, l1, c, |ch| {
+            (self.mean[ch], self.invstd[ch] * w[ch], b[ch])
+        })
     }
 
     fn bwd(

@@ -87,14 +87,6 @@ fn dims5(t: &[usize], what: &str) -> Result<[usize; 5]> {
     }
 }
 
-fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let data = s.as_slice::<f32>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => bail!("conv: expected a contiguous tensor"),
-    }
-}
-
 impl ConvOp {
     fn with(self, kind: Kind, size: [usize; 3]) -> Self {
         Self { kind, size, ..self }
@@ -174,7 +166,10 @@ impl CustomOp2 for ConvOp {
             )
         }
         let flat = l1.dims().len() == 4;
-        let (a, b) = (slice(s1, l1)?, slice(s2, l2)?);
+        let (a, b) = (
+            super::cpu_f32(s1, l1, "conv: the first argument")?,
+            super::cpu_f32(s2, l2, "conv: the second argument")?,
+        );
         let dw = Self::depthwise(&g);
         let (out, shape) = match self.kind {
             Kind::Forward => {

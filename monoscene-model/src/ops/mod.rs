@@ -42,6 +42,20 @@ mod testutil;
 mod winograd;
 
 pub use batch_norm::BatchNorm;
+
+/// The elements of a contiguous f32 CPU storage (custom ops' arguments); `what` names it in the
+/// error.
+pub(crate) fn cpu_f32<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("{what} must be contiguous"),
+    }
+}
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};
 pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
 pub use pool::avg_pool3d;
