@@ -85,6 +85,21 @@ impl BatchNorm {
 }
 
 impl BatchNorm {
+    /// The running statistics after a train step with batch `mean` and biased `var` (C, f32)
+    /// over `count` values per channel: momentum, and the unbiased variance, as PyTorch.
+    fn update_running(&self, mean: &Tensor, var: &Tensor, count: usize) -> Result<()> {
+        let m = self.momentum;
+        let rm =
+            ((self.running_mean.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (mean * m)?)?;
+        let unbiased = (var * (count as f64 / (count as f64 - 1.0)))?;
+        let rv =
+            ((self.running_var.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (unbiased * m)?)?;
+        self.running_mean
+            .set(&rm.to_dtype(self.running_mean.dtype())?)?;
+        self.running_var
+            .set(&rv.to_dtype(self.running_var.dtype())?)
+    }
+
     /// Train mode on a contiguous f32 CPU tensor: the batch statistics summed in f64 (as
     /// PyTorch's CPU kernel), the running statistics updated, then one fused op with an
     /// analytic backward.
@@ -93,20 +108,11 @@ impl BatchNorm {
         let inner = count / n;
         let (mean, var) = with_slice(x, |s| batch_stats(s, n, c, inner))?;
         let dev = x.device();
-        let m = self.momentum;
-        let (mean_t, var_t) = (
-            Tensor::new(mean.as_slice(), dev)?,
-            Tensor::new(var.as_slice(), dev)?,
-        );
-        let rm =
-            ((self.running_mean.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (mean_t * m)?)?;
-        let unbiased = (var_t * (count as f64 / (count as f64 - 1.0)))?;
-        let rv =
-            ((self.running_var.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (unbiased * m)?)?;
-        self.running_mean
-            .set(&rm.to_dtype(self.running_mean.dtype())?)?;
-        self.running_var
-            .set(&rv.to_dtype(self.running_var.dtype())?)?;
+        self.update_running(
+            &Tensor::new(mean.as_slice(), dev)?,
+            &Tensor::new(var.as_slice(), dev)?,
+            count,
+        )?;
         let eps = self.eps as f32;
         let invstd = var.iter().map(|v| (v + eps).sqrt().recip()).collect();
         let w = self.weight.to_dtype(DType::F32)?.contiguous()?;
@@ -164,17 +170,11 @@ impl ModuleT for BatchNorm {
         let centered = xc.broadcast_sub(&mean)?;
         let sq = centered.sqr()?;
         let var = exact(&sq, &sq.mean_keepdim(1)?)?;
-        let m = self.momentum;
-        let (mean_d, var_d) = (mean.detach().flatten_all()?, var.detach().flatten_all()?);
-        let rm =
-            ((self.running_mean.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (mean_d * m)?)?;
-        let unbiased = (var_d * (count as f64 / (count as f64 - 1.0)))?;
-        let rv =
-            ((self.running_var.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (unbiased * m)?)?;
-        self.running_mean
-            .set(&rm.to_dtype(self.running_mean.dtype())?)?;
-        self.running_var
-            .set(&rv.to_dtype(self.running_var.dtype())?)?;
+        self.update_running(
+            &mean.detach().flatten_all()?,
+            &var.detach().flatten_all()?,
+            count,
+        )?;
         // One per-channel scale and shift: y = centered * (w / sqrt(var + eps)) + b.
         let scale = (var + self.eps)?
             .sqrt()?

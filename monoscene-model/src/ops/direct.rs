@@ -938,7 +938,7 @@ unsafe fn wgrad_tile_avx512<const V: usize>(
 mod tests {
     use super::*;
     use crate::ops::kernel;
-    use crate::ops::testutil::{close, geometry, rand};
+    use crate::ops::testutil::{bf16_close, close, geometry, rand};
 
     /// The vector bf16 conversion equals the scalar one (round to nearest even), with and
     /// without a second channel, on lengths that leave a scalar tail.
@@ -1072,18 +1072,7 @@ mod tests {
                 &format!("weight {what}"),
             );
             if avx512_bf16() && plain(&g) {
-                let y = forward_f32(&x, &w, &g);
-                let yb = forward(&x, &w, &g, true);
-                let scale = y.iter().fold(0f32, |m, v| m.max(v.abs()));
-                let err = yb
-                    .iter()
-                    .zip(&y)
-                    .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-                assert!(
-                    err <= 2e-2 * scale,
-                    "bf16 {what}: max error {err} of {scale}"
-                );
-                assert!(err > 0.0, "bf16 {what}: identical to f32, not run in bf16?");
+                bf16_close(&forward(&x, &w, &g, true), &forward_f32(&x, &w, &g), &what);
             }
             if let Some(t) = adjoint(&g) {
                 close(

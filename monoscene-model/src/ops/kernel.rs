@@ -5,10 +5,9 @@
 //! which is also the transposed convolution's forward) and the map to the weight gradient
 //! (`(x, gy) -> gw`). [`conv_forward`], [`conv_backward_data`] and [`conv_backward_weight`]
 //! run each through the direct kernels where they apply (`direct.rs` with `winograd.rs`,
-//! `subpixel.rs`), else
-//! through the tiled im2col / col2im here, around one GEMM per tile and group. The im2col
-//! matrix is never built whole: output positions are processed in tiles of whole output rows
-//! so that scratch memory stays near [`TILE_FLOATS`].
+//! `subpixel.rs`), else through the tiled im2col / col2im here, around one GEMM per tile and
+//! group. The im2col matrix is never built whole: output positions are processed in tiles of
+//! whole output rows so that scratch memory stays near [`TILE_FLOATS`].
 
 use super::{direct, subpixel};
 use gemm::{gemm, Parallelism};

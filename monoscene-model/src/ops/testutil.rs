@@ -57,3 +57,18 @@ pub fn close(a: &[f32], b: &[f32], what: &str) {
         "{what}: max error {err} (scale {scale})"
     );
 }
+
+/// Asserts that `yb` (bf16 products) is within 2e-2 * max|y| of `y` (f32) and not identical
+/// to it (so that it did run in bf16).
+pub fn bf16_close(yb: &[f32], y: &[f32], what: &str) {
+    let scale = y.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let err = yb
+        .iter()
+        .zip(y)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(
+        err <= 2e-2 * scale,
+        "bf16 {what}: max error {err} of {scale}"
+    );
+    assert!(err > 0.0, "bf16 {what}: identical to f32, not run in bf16?");
+}

@@ -178,21 +178,13 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
         .chunks_exact(g.cin * isz)
         .zip(gy.chunks_exact(g.cout * osz))
     {
-        for x0 in [0, 3] {
-            let (u, gt) = if x0 == 0 {
-                (
-                    transform_input::<3>(xb, g, &tiles, &ig, 0, 0),
-                    transform_grad::<0>(gyb, g, &tiles),
-                )
-            } else {
-                (
-                    transform_input::<3>(xb, g, &tiles, &ig, 0, 3),
-                    transform_grad::<3>(gyb, g, &tiles),
-                )
-            };
+        // Three components at a time (the six would hold 1.5 inputs and 1.5 outputs).
+        for first in [0, 3] {
+            let u = transform_input::<3>(xb, g, &tiles, &ig, 0, first);
+            let gt = transform_grad::<3>(gyb, g, &tiles, first);
             for (k, (u, gk)) in u.iter().zip(&gt).enumerate() {
                 let part = direct::backward_weight_f32(u, gk, &ig);
-                for (acc, p) in gv[x0 + k].iter_mut().zip(&part) {
+                for (acc, p) in gv[first + k].iter_mut().zip(&part) {
                     *acc += p;
                 }
             }
@@ -208,40 +200,49 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     gw
 }
 
-/// Components `X0..X0 + 3` of the transformed output gradient of one image, `A gy` per tile,
-/// each (cout, o0, o1, tiles); a tile that runs past its class reads zeros there.
-fn transform_grad<const X0: usize>(gy: &[f32], g: &Geometry, tiles: &Tiles) -> [Vec<f32>; 3] {
-    let [_, o1, o2] = g.o;
+/// Components `first..first + K` of the transformed output gradient of one image, `A gy` per
+/// tile, each (cout, o0, o1, tiles); a tile that runs past its class reads zeros there.
+fn transform_grad<const K: usize>(
+    gy: &[f32],
+    g: &Geometry,
+    tiles: &Tiles,
+    first: usize,
+) -> [Vec<f32>; K] {
+    let [o0, o1, o2] = g.o;
     let (t, d) = (tiles.total, g.d[2]);
     let line_len = d * M * tiles.total + d;
-    let mut out: [Vec<f32>; 3] = std::array::from_fn(|_| vec![0f32; g.cout * g.o[0] * o1 * t]);
-    let [u0, u1, u2] = &mut out;
-    u0.par_chunks_mut(o1 * t)
-        .zip(u1.par_chunks_mut(o1 * t))
-        .zip(u2.par_chunks_mut(o1 * t))
+    let coef: [[f32; M]; K] = std::array::from_fn(|k| std::array::from_fn(|e| AT[e][first + k]));
+    let mut out: [Vec<f32>; K] = std::array::from_fn(|_| vec![0f32; g.cout * o0 * o1 * t]);
+    let rows = component_rows(&mut out, g.cout * o0, o1 * t);
+    rows.into_par_iter()
         .zip(gy.par_chunks(o1 * o2))
         .for_each_init(
             || vec![0f32; line_len],
-            |line, (((d0, d1), d2), plane)| {
-                let a: [[f32; M]; 3] =
-                    std::array::from_fn(|k| std::array::from_fn(|e| AT[e][X0 + k]));
+            |line, (mut dst, plane)| {
                 for (oh, src) in plane.chunks_exact(o2).enumerate() {
                     line[..o2].copy_from_slice(src);
                     for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
-                        let nt = n.div_ceil(M);
-                        let at = oh * t + t0;
-                        combine(
-                            &line[r..],
-                            d,
-                            nt,
-                            &a,
-                            &mut [&mut *d0, &mut *d1, &mut *d2],
-                            at,
-                        );
+                        combine(&line[r..], d, n.div_ceil(M), &coef, &mut dst, oh * t + t0);
                     }
                 }
             },
         );
+    out
+}
+
+/// The `rows` rows of `len` floats of every component, grouped by row (for one parallel loop
+/// over the rows that writes all components).
+fn component_rows<const K: usize>(
+    comps: &mut [Vec<f32>; K],
+    rows: usize,
+    len: usize,
+) -> Vec<Vec<&mut [f32]>> {
+    let mut out: Vec<Vec<&mut [f32]>> = (0..rows).map(|_| Vec::with_capacity(K)).collect();
+    for comp in comps.iter_mut() {
+        for (row, chunk) in out.iter_mut().zip(comp.chunks_mut(len)) {
+            row.push(chunk);
+        }
+    }
     out
 }
 
@@ -262,13 +263,7 @@ fn transform_input<const K: usize>(
     let line_len = d * (M * tiles.total + ALPHA) + d;
     let coef: [[f32; ALPHA]; K] = std::array::from_fn(|k| BT[first + k]);
     let mut u: [Vec<f32>; K] = std::array::from_fn(|_| vec![0f32; g.cin * pd * ph * t]);
-    // The (channel, padded plane) rows of every component, for one parallel loop over them.
-    let mut rows: Vec<Vec<&mut [f32]>> = (0..g.cin * pd).map(|_| Vec::with_capacity(K)).collect();
-    for comp in u.iter_mut() {
-        for (row, chunk) in rows.iter_mut().zip(comp.chunks_mut(ph * t)) {
-            row.push(chunk);
-        }
-    }
+    let rows = component_rows(&mut u, g.cin * pd, ph * t);
     rows.into_par_iter().enumerate().for_each_init(
         || vec![0f32; line_len],
         |line, (cd, mut dst)| {
@@ -346,7 +341,7 @@ fn transform_output(
 mod tests {
     use super::*;
     use crate::ops::kernel;
-    use crate::ops::testutil::{close, geometry, rand};
+    use crate::ops::testutil::{bf16_close, close, geometry, rand};
 
     /// Winograd against the tiled im2col kernel: 3x3x3 and 1x1x3 kernels, dilation 1-3 along
     /// the last axis (residue classes with different lengths), row lengths that leave partial
@@ -433,15 +428,11 @@ mod tests {
             let gy = rand(g.n * g.cout * g.osize(), 200 + case as u64);
             if std::arch::is_x86_feature_detected!("avx512bf16") {
                 // bf16 products in the components: within bf16 rounding of f32.
-                let (y, yb) = (forward(&x, &w, &g, false), forward(&x, &w, &g, true));
-                let scale = y.iter().fold(0f32, |m, v| m.max(v.abs()));
-                let err = yb
-                    .iter()
-                    .zip(&y)
-                    .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-                assert!(
-                    err <= 2e-2 * scale && err > 0.0,
-                    "bf16 case {case}: {err} of {scale}"
+                let what = format!("case {case}");
+                bf16_close(
+                    &forward(&x, &w, &g, true),
+                    &forward(&x, &w, &g, false),
+                    &what,
                 );
             }
             close(
