@@ -290,8 +290,8 @@ fn for_each_segment(
 /// Requires [`applicable`].
 pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
     let bf16 = bf16 && avx512_bf16() && plain(g);
-    if winograd::applicable(g) {
-        winograd::forward(x, w, g, bf16)
+    if let Some(o) = winograd::orient(g) {
+        winograd::forward(x, w, &o, bf16)
     } else if bf16 {
         forward_bf16(x, w, g)
     } else {
@@ -765,8 +765,8 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f
 /// Weight gradient of the convolution `g`: `x` (n, cin, i...), `gy` (n, cout, o...) ->
 /// (cout, cin, k...), through Winograd where [`forward`] would take it. Requires [`applicable`].
 pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
-    if winograd::applicable(g) {
-        winograd::backward_weight(x, gy, g)
+    if let Some(o) = winograd::orient(g) {
+        winograd::backward_weight(x, gy, &o)
     } else {
         backward_weight_f32(x, gy, g)
     }

@@ -6,8 +6,8 @@
 //! - convolutions (nearly all of MonoScene's work) run through direct implicit-GEMM AVX-512
 //!   kernels on a padded copy of the input, no im2col (`direct.rs`; strided ones on the input
 //!   split into the stride's residue classes); those with stride 1 and 3 taps along the last
-//!   axis through Winograd F(4, 3) along it, around the same kernel (`winograd.rs`: half the
-//!   multiply-adds); the adjoint of a strided one (a strided transposed convolution) as
+//!   axis through Winograd F(4, 3) along it (or along H where that saves products), around the
+//!   same kernel (`winograd.rs`: half the multiply-adds); the adjoint of a strided one (a strided transposed convolution) as
 //!   stride-1 sub-pixel classes (`subpixel.rs`);
 //! - the rest (groups, few channels, CPUs without AVX-512) through a tiled im2col with bounded
 //!   scratch memory feeding one GEMM per tile and group (`kernel.rs`);

@@ -1,6 +1,7 @@
 //! Winograd F(4, 3) along the last axis for the stride-1 convolutions whose kernel is 3 wide
 //! there: the 3x3x3 convolutions of the 3-D UNet, the CRP and the completion head, and DDR's
-//! 1x1x3.
+//! 1x1x3. A 3x3 (x3) kernel runs along H instead where that needs fewer products (short rows
+//! next to their dilation), with H and W swapped in the transforms' strides ([`Oriented`]).
 //!
 //! Along that axis, 4 outputs of a 3-tap correlation are `A^T [(G w) ⊙ (B^T x)]` of 6 inputs
 //! (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks", 2016): 6 products in
@@ -90,11 +91,60 @@ fn inner(g: &Geometry, tiles: usize, planes: usize) -> Geometry {
 /// Most floats of scratch (transformed inputs and component outputs) per slab of output planes.
 const SLAB_FLOATS: usize = 1 << 25;
 
-/// Whether this geometry runs through Winograd: a stride-1 convolution the direct kernels
-/// apply to (with no negative padding after), 3 taps along the last axis, fewer products than
-/// the direct kernel's wide positions (which count `2 d` padding columns per row) by at least
-/// a quarter, and planes of at least 48 tiles (one register tile of the direct kernel). It is
-/// also faster where the weights outweigh the activations (measured on this project's
+/// A convolution seen with its Winograd axis last: W as given, or H, with H and W swapped
+/// (`swap`). The activations and gradients keep their own layout (the transforms read and write
+/// them through [`Oriented::strides`]); only the small weights are permuted.
+#[derive(Clone, Copy, Debug)]
+pub struct Oriented {
+    /// The geometry with the Winograd axis last.
+    g: Geometry,
+    /// Whether H and W are swapped.
+    swap: bool,
+}
+
+impl Oriented {
+    /// Strides (row, element), in the given layout, of a plane of `rows` rows of `len` elements
+    /// of the oriented geometry.
+    fn strides(&self, rows: usize, len: usize) -> (usize, usize) {
+        if self.swap {
+            (1, rows)
+        } else {
+            (len, 1)
+        }
+    }
+
+    /// Weights (cout, cin, k...) in the oriented layout.
+    fn weights<'a>(&self, w: &'a [f32]) -> std::borrow::Cow<'a, [f32]> {
+        if self.swap {
+            swap_last_axes(w, self.g.k[2], self.g.k[1]).into()
+        } else {
+            w.into()
+        }
+    }
+}
+
+/// `v` as (.., a, b) transposed to (.., b, a).
+fn swap_last_axes(v: &[f32], a: usize, b: usize) -> Vec<f32> {
+    let mut out = vec![0f32; v.len()];
+    for (src, dst) in v.chunks_exact(a * b).zip(out.chunks_exact_mut(a * b)) {
+        for i in 0..a {
+            for j in 0..b {
+                dst[j * a + i] = src[i * b + j];
+            }
+        }
+    }
+    out
+}
+
+/// The orientation Winograd runs `g` in, if any: a stride-1 convolution the direct kernels
+/// apply to (with no negative padding after), 3 taps along the Winograd axis, fewer products
+/// than the direct kernel's wide positions (which count the dilated kernel's padding columns
+/// of every row) by at least a quarter, and planes of at least 48 tiles (one register tile of
+/// the direct kernel). Along H only for kernels 3 wide along both H and W, where it needs fewer
+/// products than along W: rows short next to their dilation waste tile slots (a 16-wide row at
+/// dilation 3 is 6 tiles, 24 slots for 16 outputs; its 128-long columns are 33 tiles).
+///
+/// It is also faster where the weights outweigh the activations (measured on this project's
 /// machines: the 2-D decoder's 2784 -> 1280, 407 -> 341 ms).
 ///
 /// The CRP's 15x9x15 planes (36 tiles at dilation 1 and 2) would gain too (446 -> 354 ms at
@@ -102,26 +152,57 @@ const SLAB_FLOATS: usize = 1 << 25;
 /// mode, moves from 1.5e-3 to 0.38 (tolerance 3e-2) although every convolution matches im2col
 /// to 1e-5: only the forward's rounding matters (Winograd on the two backward maps leaves it
 /// unchanged), the mark of a ReLU mask flipping at a pre-activation within rounding of zero.
-pub fn applicable(g: &Geometry) -> bool {
-    if g.k[2] != 3 || !direct::plain(g) || !direct::applicable(g) {
-        return false;
+pub fn orient(g: &Geometry) -> Option<Oriented> {
+    if !direct::plain(g) || !direct::applicable(g) {
+        return None;
     }
-    let tiles = Tiles::new(g).total;
-    let direct_cost = 3 * (g.o[2] + 2 * g.d[2]);
-    direct::applicable(&inner(g, tiles, g.o[0]))
-        && 4 * ALPHA * tiles <= 3 * direct_cost
-        && g.o[1] * tiles >= 48
+    let direct_cost = g.k[2] * g.o[1] * (g.o[2] + g.d[2] * (g.k[2] - 1));
+    let swaps: &[bool] = if g.k[1] == 3 && g.k[2] == 3 {
+        &[false, true]
+    } else {
+        &[false]
+    };
+    swaps
+        .iter()
+        .filter_map(|&swap| {
+            let og = if swap { swapped(g) } else { *g };
+            let tiles = Tiles::new(&og).total;
+            let cost = ALPHA * og.o[1] * tiles;
+            (og.k[2] == 3
+                && direct::applicable(&inner(&og, tiles, og.o[0]))
+                && 4 * cost <= 3 * direct_cost
+                && og.o[1] * tiles >= 48)
+                .then_some((cost, Oriented { g: og, swap }))
+        })
+        .min_by_key(|&(cost, _)| cost)
+        .map(|(_, o)| o)
 }
 
-/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k0, k1, 3) -> (n, cout, o...),
-/// with the components' products in bf16 (f32 sums and transforms) when `bf16` (which the
-/// caller has checked the CPU for). Requires [`applicable`].
-pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
-    forward_in_slabs(x, w, g, bf16, SLAB_FLOATS)
+/// `g` with H and W swapped.
+fn swapped(g: &Geometry) -> Geometry {
+    let sw = |v: [usize; 3]| [v[0], v[2], v[1]];
+    Geometry {
+        i: sw(g.i),
+        o: sw(g.o),
+        k: sw(g.k),
+        s: sw(g.s),
+        d: sw(g.d),
+        p: sw(g.p),
+        ..*g
+    }
+}
+
+/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...) in the
+/// orientation `o` (from [`orient`]), with the components' products in bf16 (f32 sums and
+/// transforms) when `bf16` (which the caller has checked the CPU for).
+pub fn forward(x: &[f32], w: &[f32], o: &Oriented, bf16: bool) -> Vec<f32> {
+    forward_in_slabs(x, w, o, bf16, SLAB_FLOATS)
 }
 
 /// [`forward`] with at most `budget` floats of scratch per slab of output planes.
-fn forward_in_slabs(x: &[f32], w: &[f32], g: &Geometry, bf16: bool, budget: usize) -> Vec<f32> {
+fn forward_in_slabs(x: &[f32], w: &[f32], o: &Oriented, bf16: bool, budget: usize) -> Vec<f32> {
+    let g = &o.g;
+    let w = o.weights(w);
     let tiles = Tiles::new(g);
     let (isz, osz) = (g.isize(), g.osize());
     // V[ξ] (cout, cin, k0, k1) = G w along the last axis.
@@ -146,7 +227,7 @@ fn forward_in_slabs(x: &[f32], w: &[f32], g: &Geometry, bf16: bool, budget: usiz
             let ig = inner(g, tiles.total, slab.min(g.o[0] - od0));
             // All six components in one pass over the input (per slab).
             let mut m: Vec<Vec<f32>> = Vec::with_capacity(ALPHA);
-            for (k, u) in transform_input::<ALPHA>(xb, g, &tiles, &ig, od0, 0)
+            for (k, u) in transform_input::<ALPHA>(xb, o, &tiles, &ig, od0, 0)
                 .into_iter()
                 .enumerate()
             {
@@ -156,19 +237,20 @@ fn forward_in_slabs(x: &[f32], w: &[f32], g: &Geometry, bf16: bool, budget: usiz
                     direct::forward_f32(&u, &v[k], &ig)
                 });
             }
-            transform_output(&m, g, &tiles, od0, ig.o[0], yb);
+            transform_output(&m, o, &tiles, od0, ig.o[0], yb);
         }
     }
     y
 }
 
-/// Weight gradient of the convolution `g`: `x` (n, cin, i...), `gy` (n, cout, o...) ->
-/// (cout, cin, k0, k1, 3). Requires [`applicable`].
+/// Weight gradient of the convolution in the orientation `o` (from [`orient`]): `x`
+/// (n, cin, i...), `gy` (n, cout, o...) -> (cout, cin, k...).
 ///
 /// As `y = A^T [(G w) ⊙ (B^T x)]` per tile, `dL/dw = G^T sum over tiles [(A gy) ⊙ (B^T x)]`:
 /// component ξ is the weight gradient of a (k0, k1, 1) convolution of the transformed input
 /// with the transformed output gradient, which the direct kernel runs.
-pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+pub fn backward_weight(x: &[f32], gy: &[f32], o: &Oriented) -> Vec<f32> {
+    let g = &o.g;
     let tiles = Tiles::new(g);
     let ig = inner(g, tiles.total, g.o[0]);
     let (isz, osz) = (g.isize(), g.osize());
@@ -180,8 +262,8 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     {
         // Three components at a time (the six would hold 1.5 inputs and 1.5 outputs).
         for first in [0, 3] {
-            let u = transform_input::<3>(xb, g, &tiles, &ig, 0, first);
-            let gt = transform_grad::<3>(gyb, g, &tiles, first);
+            let u = transform_input::<3>(xb, o, &tiles, &ig, 0, first);
+            let gt = transform_grad::<3>(gyb, o, &tiles, first);
             for (k, (u, gk)) in u.iter().zip(&gt).enumerate() {
                 let part = direct::backward_weight_f32(u, gk, &ig);
                 for (acc, p) in gv[first + k].iter_mut().zip(&part) {
@@ -193,22 +275,28 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     // gw[.., c] = sum_ξ G[ξ][c] V_ξ[..]
     let mut gw = vec![0f32; per_tap * 3];
     gw.par_chunks_exact_mut(3).enumerate().for_each(|(j, out)| {
-        for (c, o) in out.iter_mut().enumerate() {
-            *o = (0..ALPHA).map(|xi| G[xi][c] * gv[xi][j]).sum();
+        for (c, v) in out.iter_mut().enumerate() {
+            *v = (0..ALPHA).map(|xi| G[xi][c] * gv[xi][j]).sum();
         }
     });
-    gw
+    if o.swap {
+        swap_last_axes(&gw, g.k[1], g.k[2])
+    } else {
+        gw
+    }
 }
 
 /// Components `first..first + K` of the transformed output gradient of one image, `A gy` per
 /// tile, each (cout, o0, o1, tiles); a tile that runs past its class reads zeros there.
 fn transform_grad<const K: usize>(
     gy: &[f32],
-    g: &Geometry,
+    o: &Oriented,
     tiles: &Tiles,
     first: usize,
 ) -> [Vec<f32>; K] {
+    let g = &o.g;
     let [o0, o1, o2] = g.o;
+    let (sb, se) = o.strides(o1, o2);
     let (t, d) = (tiles.total, g.d[2]);
     let line_len = d * M * tiles.total + d;
     let coef: [[f32; M]; K] = std::array::from_fn(|k| std::array::from_fn(|e| AT[e][first + k]));
@@ -219,8 +307,8 @@ fn transform_grad<const K: usize>(
         .for_each_init(
             || vec![0f32; line_len],
             |line, (mut dst, plane)| {
-                for (oh, src) in plane.chunks_exact(o2).enumerate() {
-                    line[..o2].copy_from_slice(src);
+                for oh in 0..o1 {
+                    gather(&mut line[..o2], &plane[oh * sb..], se);
                     for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
                         combine(&line[r..], d, n.div_ceil(M), &coef, &mut dst, oh * t + t0);
                     }
@@ -250,14 +338,16 @@ fn component_rows<const K: usize>(
 /// `od0..od0 + ig.o[0]`, each (cin, padded D planes of the slab, padded H, tiles).
 fn transform_input<const K: usize>(
     x: &[f32],
-    g: &Geometry,
+    o: &Oriented,
     tiles: &Tiles,
     ig: &Geometry,
     od0: usize,
     first: usize,
 ) -> [Vec<f32>; K] {
+    let g = &o.g;
     let [pd, ph, t] = ig.i;
     let [i0, i1, i2] = g.i;
+    let (sb, se) = o.strides(i1, i2);
     let d = g.d[2];
     // One padded input row, long enough for every tile's 6 inputs (zeros past the input).
     let line_len = d * (M * tiles.total + ALPHA) + d;
@@ -275,8 +365,8 @@ fn transform_input<const K: usize>(
                 let Some(bi) = b.checked_sub(g.p[1]).filter(|&b| b < i1) else {
                     continue;
                 };
-                let src = &x[((ci * i0 + a) * i1 + bi) * i2..][..i2];
-                line[g.p[2]..g.p[2] + i2].copy_from_slice(src);
+                let src = &x[(ci * i0 + a) * i1 * i2 + bi * sb..];
+                gather(&mut line[g.p[2]..g.p[2] + i2], src, se);
                 for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
                     combine(&line[r..], d, n.div_ceil(M), &coef, &mut dst, b * t + t0);
                 }
@@ -284,6 +374,17 @@ fn transform_input<const K: usize>(
         },
     );
     u
+}
+
+/// `dst[e] = src[e * stride]`.
+fn gather(dst: &mut [f32], src: &[f32], stride: usize) {
+    if stride == 1 {
+        dst.copy_from_slice(&src[..dst.len()]);
+    } else {
+        for (e, v) in dst.iter_mut().enumerate() {
+            *v = src[e * stride];
+        }
+    }
 }
 
 /// Linear combinations of the `E` inputs of each tile along a (dilated) line:
@@ -310,26 +411,29 @@ fn combine<const E: usize>(
 /// outputs `m[ξ]` (cout, planes, o1, tiles).
 fn transform_output(
     m: &[Vec<f32>],
-    g: &Geometry,
+    o: &Oriented,
     tiles: &Tiles,
     od0: usize,
     planes: usize,
     y: &mut [f32],
 ) {
+    let g = &o.g;
     let [o0, o1, o2] = g.o;
+    let (sb, se) = o.strides(o1, o2);
     let (t, d) = (tiles.total, g.d[2]);
     y.par_chunks_mut(o1 * o2)
         .enumerate()
         .filter(|(cd, _)| (od0..od0 + planes).contains(&(cd % o0)))
         .for_each(|(cd, plane)| {
             let slab_plane = (cd / o0) * planes + cd % o0 - od0;
-            for (oh, row) in plane.chunks_exact_mut(o2).enumerate() {
+            for oh in 0..o1 {
                 let base = (slab_plane * o1 + oh) * t;
                 for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
                     for j in 0..n.div_ceil(M) {
                         let c: [f32; ALPHA] = std::array::from_fn(|xi| m[xi][base + t0 + j]);
                         for (jj, at) in AT.iter().enumerate().take(n - M * j) {
-                            row[r + d * (M * j + jj)] = (0..ALPHA).map(|xi| at[xi] * c[xi]).sum();
+                            plane[oh * sb + (r + d * (M * j + jj)) * se] =
+                                (0..ALPHA).map(|xi| at[xi] * c[xi]).sum();
                         }
                     }
                 }
@@ -345,7 +449,7 @@ mod tests {
 
     /// Winograd against the tiled im2col kernel: 3x3x3 and 1x1x3 kernels, dilation 1-3 along
     /// the last axis (residue classes with different lengths), row lengths that leave partial
-    /// tiles, asymmetric padding, batches.
+    /// tiles, asymmetric padding, batches; along H where that saves products (cases 1, 5, 6).
     #[test]
     fn winograd_matches_im2col() {
         if !direct::applicable(&geometry(
@@ -397,32 +501,38 @@ mod tests {
                 [1, 1, 3],
                 [1, 1, 3],
             ),
+            g(
+                1,
+                8,
+                16,
+                [2, 40, 16],
+                [3; 3],
+                [1, 3, 3],
+                [1, 3, 3],
+                [1, 3, 3],
+            ),
+            g(
+                2,
+                9,
+                16,
+                [3, 30, 9],
+                [3; 3],
+                [1, 2, 3],
+                [1, 2, 1],
+                [1, 1, 3],
+            ),
         ];
         // Weights larger than the activations (the CRP's small planes), and planes too short
         // for the register tile, stay on the direct kernel.
-        assert!(!applicable(&g(
-            1,
-            64,
-            64,
-            [3, 5, 16],
-            [3; 3],
-            [1; 3],
-            [1; 3],
-            [1; 3]
-        )));
-        assert!(!applicable(&g(
-            1,
-            16,
-            16,
-            [4, 5, 16],
-            [3; 3],
-            [1; 3],
-            [1; 3],
-            [1; 3]
-        )));
+        assert!(orient(&g(1, 64, 64, [3, 5, 16], [3; 3], [1; 3], [1; 3], [1; 3])).is_none());
+        assert!(orient(&g(1, 16, 16, [4, 5, 16], [3; 3], [1; 3], [1; 3], [1; 3])).is_none());
+        let along_h = [false, true, false, false, false, true, true];
         for (case, g) in cases.iter().enumerate() {
             let g = *g;
-            assert!(applicable(&g), "case {case} {g:?}");
+            // Along H where W's rows are short next to their dilation.
+            let swap = orient(&g).map(|o| o.swap);
+            assert_eq!(swap, Some(along_h[case]), "case {case} {g:?}");
+            let o = orient(&g).expect("applicable");
             let x = rand(g.n * g.cin * g.isize(), 1 + case as u64);
             let w = rand(g.cout * g.cin * g.ksize(), 100 + case as u64);
             let gy = rand(g.n * g.cout * g.osize(), 200 + case as u64);
@@ -430,13 +540,13 @@ mod tests {
                 // bf16 products in the components: within bf16 rounding of f32.
                 let what = format!("case {case}");
                 bf16_close(
-                    &forward(&x, &w, &g, true),
-                    &forward(&x, &w, &g, false),
+                    &forward(&x, &w, &o, true),
+                    &forward(&x, &w, &o, false),
                     &what,
                 );
             }
             close(
-                &forward(&x, &w, &g, false),
+                &forward(&x, &w, &o, false),
                 &kernel::im2col_forward(&x, &w, &g),
                 &format!("forward case {case} {g:?}"),
             );
@@ -446,13 +556,13 @@ mod tests {
                 2 * (3 * g.cin * (g.o[1] + 2 * g.d[1]) + 6 * g.cout * g.o[1]) * 64,
             ] {
                 close(
-                    &forward_in_slabs(&x, &w, &g, false, budget),
+                    &forward_in_slabs(&x, &w, &o, false, budget),
                     &kernel::im2col_forward(&x, &w, &g),
                     &format!("forward in slabs ({budget}) case {case} {g:?}"),
                 );
             }
             close(
-                &backward_weight(&x, &gy, &g),
+                &backward_weight(&x, &gy, &o),
                 &kernel::im2col_backward_weight(&x, &gy, &g),
                 &format!("weight case {case} {g:?}"),
             );
@@ -460,7 +570,7 @@ mod tests {
             let Some(t) = direct::adjoint(&g) else {
                 continue; // the adjoint has fewer than 8 output channels (im2col)
             };
-            if !applicable(&t) {
+            if orient(&t).is_none() {
                 continue; // its planes are too short
             }
             close(
