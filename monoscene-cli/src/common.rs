@@ -3,7 +3,8 @@
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use monoscene::model::{Dataset, MonoScene};
+use monoscene::model::weights::WeightFile;
+use monoscene::model::{Config, Dataset, MonoScene};
 use std::path::Path;
 
 /// Output settings.
@@ -71,25 +72,35 @@ pub fn device() -> Result<Device> {
     Ok(Device::cuda_if_available(0)?)
 }
 
-/// Loads a checkpoint (`.ckpt` or `.safetensors`), checking it against `--preset` if given.
-pub fn load_model(path: &Path, preset: Option<Preset>, device: &Device) -> Result<MonoScene> {
+/// Opens a checkpoint (`.ckpt` or `.safetensors`) and reads its configuration, checking it
+/// against `--preset` if given, without loading the weights (so that the other arguments can
+/// be checked before the seconds that loading takes).
+pub fn open_checkpoint(path: &Path, preset: Option<Preset>) -> Result<(WeightFile, Config)> {
     if !path.exists() {
         bail!("{}: no such checkpoint", path.display());
     }
-    let model =
-        MonoScene::load(path, device).with_context(|| format!("loading {}", path.display()))?;
+    let file = WeightFile::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let cfg = MonoScene::config_of(&file)
+        .with_context(|| format!("reading the configuration of {}", path.display()))?;
     if let Some(p) = preset {
         let want: Dataset = p.into();
-        if model.config().dataset != want {
+        if cfg.dataset != want {
             bail!(
                 "{}: a {} checkpoint, but --preset {:?} was given",
                 path.display(),
-                model.config().dataset.name(),
+                cfg.dataset.name(),
                 p
             );
         }
     }
-    Ok(model)
+    Ok((file, cfg))
+}
+
+/// Loads the weights of a checkpoint opened by [`open_checkpoint`] onto `device`.
+pub fn load_weights(file: WeightFile, cfg: &Config, device: &Device) -> Result<MonoScene> {
+    let path = file.path().to_path_buf();
+    MonoScene::load_with_config(file, cfg, device)
+        .with_context(|| format!("loading {}", path.display()))
 }
 
 /// Creates the output folder.

@@ -105,8 +105,8 @@ pub fn evaluate(
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let device = common::device()?;
-    let model = common::load_model(&a.checkpoint, a.preset, &device)?;
-    let cfg = model.config().clone();
+    // The dataset is opened and checked before the weights are loaded.
+    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;
     let opts = SampleOptions {
         train: false,
         frustum_size: 8,
@@ -124,6 +124,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     if data.is_empty() {
         bail!("{}: split {} has no scenes", a.data_root.display(), a.split);
     }
+    let model = common::load_weights(file, &cfg, &device)?;
     let (metrics, n) = evaluate(
         &model,
         &data,

@@ -243,9 +243,11 @@ pub fn write_outputs(
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let device = common::device()?;
-    let model = common::load_model(&a.checkpoint, a.preset, &device)?;
-    let dataset = model.config().dataset;
+    // The image and camera are read and checked before the weights are loaded.
+    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;
+    let dataset = cfg.dataset;
     let (sample, origin) = prepare(&a, dataset)?;
+    let model = common::load_weights(file, &cfg, &device)?;
     let t = std::time::Instant::now();
     let pred = with_precision(common::precision(a.bf16), || {
         predict(&model, &sample, &device)

@@ -310,6 +310,57 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
     let _ = Tensor::zeros(1, DType::F32, &dev);
 }
 
+/// predict and eval check their other arguments before they load the weights: with a checkpoint
+/// whose configuration reads but whose weights are incomplete, the arguments' error comes
+/// first, and the checkpoint's only once they are right.
+#[test]
+fn arguments_are_checked_before_the_weights_load() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = Config {
+        backbone: Backbone::B0,
+        feature: 8,
+        ..Config::nyu()
+    };
+    let vm = VarMap::new();
+    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    init_weights(&vm, 7).unwrap();
+    let key = {
+        let mut data = vm.data().lock().unwrap();
+        let key = data.keys().max().unwrap().clone();
+        data.remove(&key);
+        key
+    };
+    let ck = tmp.path().join("partial.safetensors");
+    save_weights(&vm, &cfg, &ck).unwrap();
+    let img = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
+    let scan = nyu_dir().join("NYUtest/NYU0001_0000.bin");
+    let predict = |extra: &[&std::ffi::OsStr]| {
+        bin()
+            .args(["--quiet", "predict", "--checkpoint"])
+            .arg(&ck)
+            .arg("--image")
+            .arg(&img)
+            .args(extra)
+            .arg("--out")
+            .arg(tmp.path().join("out"))
+            .output()
+            .unwrap()
+    };
+    assert_one_line_error(&predict(&[]), "needs --scan");
+    assert_one_line_error(&predict(&["--scan".as_ref(), scan.as_os_str()]), &key);
+    let eval = |root: &Path| {
+        bin()
+            .args(["--quiet", "eval", "--split", "test", "--checkpoint"])
+            .arg(&ck)
+            .arg("--data-root")
+            .arg(root)
+            .output()
+            .unwrap()
+    };
+    assert_one_line_error(&eval(&tmp.path().join("no-data")), "no-data");
+    assert_one_line_error(&eval(&nyu_dir()), &key);
+}
+
 #[test]
 fn predict_with_a_custom_camera() {
     let tmp = tempfile::tempdir().unwrap();
