@@ -43,7 +43,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                     let t = NyuScan::read(bin)
                         .with_context(|| format!("reading {}", bin.display()))?
                         .targets();
-                    write_nyu_targets(&nyu_cache_path(&a.out, name), &t)?;
+                    write_nyu_targets(&nyu_cache_path(&a.out, split, name), &t)?;
                     written += 1;
                     pb.inc(1);
                 }

@@ -10,9 +10,27 @@ use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-/// The cache file of NYUv2 scan `name` in `dir`.
-pub fn nyu_cache_path(dir: &Path, name: &str) -> PathBuf {
-    dir.join(format!("{name}.safetensors"))
+/// The cache file of NYUv2 scan `name` of `split` in `dir`: `dir/NYU{split}/NAME.safetensors`
+/// (`dir/NAME.safetensors` for a dataset opened without a split). Each split has its own folder,
+/// as in the reference's preprocess layout: two splits may hold scans of the same name.
+pub fn nyu_cache_path(dir: &Path, split: &str, name: &str) -> PathBuf {
+    let file = format!("{name}.safetensors");
+    if split.is_empty() {
+        dir.join(file)
+    } else {
+        dir.join(format!("NYU{split}")).join(file)
+    }
+}
+
+/// Whether the cache file `cached` may stand for `source`: it exists and is not older than
+/// `source` (a source that is gone leaves the cache valid).
+fn fresh(cached: &Path, source: &Path) -> bool {
+    let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    match (modified(cached), modified(source)) {
+        (Some(c), Some(s)) => c >= s,
+        (Some(_), None) => true,
+        (None, _) => false,
+    }
 }
 
 /// The cache file of SemanticKITTI frame `sequence/frame_id` in `dir`.
@@ -121,11 +139,11 @@ pub fn read_nyu_targets(path: &Path) -> Result<NyuTargets> {
     })
 }
 
-/// The targets of a NYUv2 scan through the cache in `dir`: read when cached, else decoded
-/// from `bin` and written.
-pub fn nyu_targets_cached(dir: &Path, name: &str, bin: &Path) -> Result<NyuTargets> {
-    let path = nyu_cache_path(dir, name);
-    if path.exists() {
+/// The targets of NYUv2 scan `name` of `split` through the cache in `dir`: read when cached
+/// (and not older than `bin`), else decoded from `bin` and written.
+pub fn nyu_targets_cached(dir: &Path, split: &str, name: &str, bin: &Path) -> Result<NyuTargets> {
+    let path = nyu_cache_path(dir, split, name);
+    if fresh(&path, bin) {
         return read_nyu_targets(&path);
     }
     let t = NyuScan::read(bin)?.targets();
@@ -150,7 +168,8 @@ pub fn read_kitti_targets(path: &Path) -> Result<KittiTargets> {
     })
 }
 
-/// The targets of a SemanticKITTI frame through the cache in `dir`.
+/// The targets of a SemanticKITTI frame through the cache in `dir`: read when cached (and not
+/// older than its label files), else read from them and written.
 pub fn kitti_targets_cached(
     dir: &Path,
     sequence: &str,
@@ -159,7 +178,7 @@ pub fn kitti_targets_cached(
     invalid: &Path,
 ) -> Result<KittiTargets> {
     let path = kitti_cache_path(dir, sequence, frame_id);
-    if path.exists() {
+    if fresh(&path, label) && fresh(&path, invalid) {
         return read_kitti_targets(&path);
     }
     let t = KittiTargets::read(label, invalid)?;

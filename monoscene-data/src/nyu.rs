@@ -376,7 +376,9 @@ pub fn inference_sample(
 pub struct NyuDataset {
     /// Scans, sorted by name: (name, `.bin` path, `_color.jpg` path).
     pub scans: Vec<(String, PathBuf, PathBuf)>,
-    /// Folder of cached targets (`NAME.safetensors`), if any.
+    /// The split it was opened as (`""` for a folder of scans).
+    pub split: String,
+    /// Folder of cached targets (see [`crate::cache::nyu_cache_path`]), if any.
     pub cache_dir: Option<PathBuf>,
     /// Sample options.
     pub options: NyuOptions,
@@ -394,6 +396,7 @@ impl NyuDataset {
         let scans = list_scans(&dir)?;
         Ok(NyuDataset {
             scans,
+            split: split.to_string(),
             cache_dir: None,
             options,
         })
@@ -420,7 +423,7 @@ impl NyuDataset {
     pub fn targets(&self, index: usize) -> Result<NyuTargets> {
         let (name, bin, _) = self.scan(index)?;
         match &self.cache_dir {
-            Some(dir) => crate::cache::nyu_targets_cached(dir, name, bin),
+            Some(dir) => crate::cache::nyu_targets_cached(dir, &self.split, name, bin),
             None => Ok(NyuScan::read(bin)?.targets()),
         }
     }

@@ -119,7 +119,7 @@ fn cache_round_trips_and_is_used() {
     let direct = NyuScan::read(&ds.scans[0].1).unwrap().targets();
     let first = ds.targets(0).unwrap();
     assert_eq!(first, direct);
-    let path = cache::nyu_cache_path(&cache_dir, &ds.scans[0].0);
+    let path = cache::nyu_cache_path(&cache_dir, &ds.split, &ds.scans[0].0);
     assert!(path.exists());
     // Reading again comes from the cache: it still works without the .bin.
     std::fs::remove_file(&ds.scans[0].1).unwrap();
@@ -136,4 +136,38 @@ fn cache_round_trips_and_is_used() {
     let p = cache::kitti_cache_path(&cache_dir, "00", "000001");
     cache::write_kitti_targets(&p, &t).unwrap();
     assert_eq!(cache::read_kitti_targets(&p).unwrap(), t);
+}
+
+/// Splits that hold scans of the same name (the synthetic splits do) keep apart in one cache,
+/// and a cache file older than its scan is rebuilt from the scan.
+#[test]
+fn cache_keeps_splits_apart_and_follows_changed_scans() {
+    let dir = tempfile::tempdir().unwrap();
+    synthetic::write_split(dir.path(), "train", 1, 3).unwrap();
+    synthetic::write_split(dir.path(), "test", 1, 4).unwrap();
+    let cache = dir.path().join("cache");
+    let open = |split: &str| {
+        NyuDataset::open(dir.path(), split, NyuOptions::eval())
+            .unwrap()
+            .with_cache(&cache)
+    };
+    let direct = |ds: &NyuDataset| NyuScan::read(&ds.scans[0].1).unwrap().targets();
+    let (train, test) = (open("train"), open("test"));
+    assert_eq!(train.scans[0].0, test.scans[0].0, "same scene name");
+    assert_ne!(direct(&train), direct(&test));
+    assert_eq!(train.targets(0).unwrap(), direct(&train));
+    assert_eq!(test.targets(0).unwrap(), direct(&test));
+    assert_eq!(train.targets(0).unwrap(), direct(&train), "from the cache");
+    // The train scan is replaced by another room; its cache file predates it.
+    synthetic::write_split(dir.path(), "train", 1, 5).unwrap();
+    let path = cache::nyu_cache_path(&cache, "train", &train.scans[0].0);
+    std::fs::File::options()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_modified(std::time::UNIX_EPOCH + std::time::Duration::from_secs(1))
+        .unwrap();
+    let train = open("train");
+    assert_eq!(train.targets(0).unwrap(), direct(&train));
+    assert_ne!(direct(&train), direct(&test));
 }
