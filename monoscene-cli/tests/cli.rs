@@ -657,7 +657,7 @@ fn preprocess_caches_labels_that_eval_then_uses() {
         "{}",
         String::from_utf8_lossy(&st.stderr)
     );
-    let cached = cache.join("NYU0001_0000.safetensors");
+    let cached = cache.join("NYUtest/NYU0001_0000.safetensors");
     assert!(cached.exists());
     let t = candle_core::safetensors::load(&cached, &Device::Cpu).unwrap();
     assert!(
