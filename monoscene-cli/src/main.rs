@@ -58,7 +58,35 @@ fn keep_freed_memory() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
 }
 
+/// Keeps library backtraces out of the one-line error messages: candle captures one into its
+/// errors whenever `RUST_BACKTRACE` is set, unless `RUST_LIB_BACKTRACE` says otherwise. Panics
+/// keep theirs.
+fn no_library_backtraces() {
+    if std::env::var_os("RUST_LIB_BACKTRACE").is_none() {
+        // Set before any thread starts.
+        std::env::set_var("RUST_LIB_BACKTRACE", "0");
+    }
+}
+
+/// The error and its causes on one line, each cause once (an I/O error's message often
+/// already ends in its source's).
+fn one_line(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let msg = cause.to_string();
+        if out.contains(&msg) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&msg);
+    }
+    out.replace('\n', " ")
+}
+
 fn main() -> ExitCode {
+    no_library_backtraces();
     keep_freed_memory();
     let cli = Cli::parse();
     let ui = common::Ui { quiet: cli.quiet };
@@ -74,7 +102,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            eprintln!("error: {}", one_line(&e));
             ExitCode::from(2)
         }
     }

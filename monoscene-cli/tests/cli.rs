@@ -361,6 +361,38 @@ fn arguments_are_checked_before_the_weights_load() {
     assert_one_line_error(&eval(&nyu_dir()), &key);
 }
 
+/// Errors stay on one line with each cause once, also with `RUST_BACKTRACE=1` (candle then
+/// captures backtraces into its errors).
+#[test]
+fn errors_are_one_line_under_rust_backtrace() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&root, "train", 1, 1).unwrap();
+    monoscene::data::synthetic::write_split(&root, "test", 1, 2).unwrap();
+    let out = bin()
+        .env("RUST_BACKTRACE", "1")
+        .args(["--quiet", "train", "--preset", "nyu", "--backbone", "b0"])
+        .args(["--feature", "6", "--max-steps", "1", "--data-root"])
+        .arg(&root)
+        .arg("--out")
+        .arg(tmp.path().join("run"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&out, "multiple of 4");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("candle_core::"), "{err}");
+    let missing = bin()
+        .args(["--quiet", "train", "--preset", "nyu", "--data-root"])
+        .arg(tmp.path().join("nowhere"))
+        .arg("--out")
+        .arg(tmp.path().join("run"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&missing, "nowhere");
+    let err = String::from_utf8_lossy(&missing.stderr);
+    assert_eq!(err.matches("os error 2").count(), 1, "{err}");
+}
+
 #[test]
 fn predict_with_a_custom_camera() {
     let tmp = tempfile::tempdir().unwrap();

@@ -451,3 +451,45 @@ fn whole_monoscene_checkpoint_loads_with_its_preset_and_converts() {
     std::fs::remove_file(&path).unwrap();
     std::fs::remove_file(&st).unwrap();
 }
+
+/// A weight holding a NaN or an infinity is refused, naming the file and the tensor.
+#[test]
+fn non_finite_weights_are_refused() {
+    let ck = Checkpoint::open(local(CKPT)).unwrap();
+    let hp = HyperParameters::from_value(ck.hyper_parameters().unwrap(), Some(&ck)).unwrap();
+    let key = "ssc_head_1_4.conv_classes.weight";
+    let dev = Device::Cpu;
+    let mut tensors: std::collections::HashMap<String, Tensor> = ck
+        .keys()
+        .map(|k| (k.to_string(), ck.tensor(k, &dev).unwrap()))
+        .collect();
+    let good = tensors[key].clone();
+    let p = scratch("non_finite.safetensors");
+    for bad in [None, Some(f32::NAN), Some(f32::NEG_INFINITY)] {
+        let mut v = good.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        if let Some(b) = bad {
+            v[3] = b;
+        }
+        tensors.insert(
+            key.to_string(),
+            Tensor::from_vec(v, good.shape(), &dev).unwrap(),
+        );
+        candle_core::safetensors::save(&tensors, &p).unwrap();
+        let loaded = WeightFile::open(&p)
+            .unwrap()
+            .load_checked(DType::F32, &dev, unet(&hp));
+        match bad {
+            None => assert!(loaded.is_ok()),
+            Some(_) => {
+                let msg = loaded.err().unwrap().to_string();
+                assert!(
+                    msg.contains("non_finite.safetensors")
+                        && msg.contains(key)
+                        && msg.contains("non-finite"),
+                    "{msg}"
+                );
+            }
+        }
+    }
+    std::fs::remove_file(&p).unwrap();
+}

@@ -257,7 +257,37 @@ pub(crate) fn shape_checked(
             s.dims()
         )
     }
-    t.to_dtype(dtype)
+    let t = t.to_dtype(dtype)?;
+    if !all_finite(&t)? {
+        candle_core::bail!(
+            "{}: tensor {name} has non-finite values (NaN or infinity)",
+            path.display()
+        )
+    }
+    Ok(t)
+}
+
+/// Whether every value of the float tensor `t` is finite (integer tensors always are).
+fn all_finite(t: &Tensor) -> candle_core::Result<bool> {
+    use rayon::prelude::*;
+    if !t.dtype().is_float() {
+        return Ok(true);
+    }
+    let (storage, layout) = t.storage_and_layout();
+    if let (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)), Some((a, b))) =
+        (&*storage, layout.contiguous_offsets())
+    {
+        return Ok(v[a..b]
+            .par_chunks(1 << 16)
+            .all(|c| c.iter().all(|x| x.is_finite())));
+    }
+    drop(storage);
+    // x - x is 0 for finite x and NaN for NaN and infinities.
+    let s = (t - t)?
+        .sum_all()?
+        .to_dtype(DType::F32)?
+        .to_scalar::<f32>()?;
+    Ok(s == 0.0)
 }
 
 impl SimpleBackend for SafetensorsFile {
