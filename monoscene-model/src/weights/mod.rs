@@ -282,12 +282,12 @@ fn all_finite(t: &Tensor) -> candle_core::Result<bool> {
             .all(|c| c.iter().all(|x| x.is_finite())));
     }
     drop(storage);
-    // x - x is 0 for finite x and NaN for NaN and infinities.
-    let s = (t - t)?
-        .sum_all()?
+    let v = t
+        .to_device(&Device::Cpu)?
         .to_dtype(DType::F32)?
-        .to_scalar::<f32>()?;
-    Ok(s == 0.0)
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok(v.iter().all(|x| x.is_finite()))
 }
 
 impl SimpleBackend for SafetensorsFile {
