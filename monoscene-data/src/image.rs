@@ -22,6 +22,16 @@ pub struct RgbImage {
     pub data: Vec<u8>,
 }
 
+/// Whether the JPEG `bytes` have an end-of-image marker (FF D9) after the start of their last
+/// scan (FF DA). Neither byte pair occurs inside entropy-coded data (an FF there is followed by
+/// 00 or a restart marker), and an embedded thumbnail ends before the main image's scans.
+fn jpeg_complete(bytes: &[u8]) -> bool {
+    match bytes.windows(2).rposition(|w| w == [0xFF, 0xDA]) {
+        Some(i) => bytes[i..].windows(2).any(|w| w == [0xFF, 0xD9]),
+        None => true,
+    }
+}
+
 impl RgbImage {
     /// Wraps interleaved RGB bytes; fails when the length is not `width * height * 3`.
     pub fn from_raw(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
@@ -53,8 +63,15 @@ impl RgbImage {
         Self::decode(&bytes, path)
     }
 
-    /// Decodes PNG or JPEG bytes; `path` only names the source in errors.
+    /// Decodes PNG or JPEG bytes; `path` only names the source in errors. A JPEG must be
+    /// whole: its decoder fills the missing rows of a truncated file without an error.
     pub fn decode(bytes: &[u8], path: &Path) -> Result<Self> {
+        if bytes.starts_with(&[0xFF, 0xD8]) && !jpeg_complete(bytes) {
+            return Err(DataError::ImageDecode {
+                path: path.to_path_buf(),
+                reason: "truncated JPEG (no end-of-image marker after its last scan)".into(),
+            });
+        }
         let img = image::load_from_memory(bytes).map_err(|e| DataError::ImageDecode {
             path: path.to_path_buf(),
             reason: e.to_string(),

@@ -149,6 +149,26 @@ impl KittiCalib {
         let mut tr = [[0f64; 4]; 4];
         tr[..3].copy_from_slice(&tr3);
         tr[3] = [0.0, 0.0, 0.0, 1.0];
+        let (fx, fy) = (p2[0][0], p2[1][1]);
+        if fx <= 0.0 || fy <= 0.0 || p2[2][2] == 0.0 {
+            return Err(DataError::format(
+                path,
+                format!(
+                    "P2 is not a camera projection: fx {fx} and fy {fy} must be positive and \
+                     its third row must end in a non-zero scale"
+                ),
+            ));
+        }
+        let r = |i: usize, j: usize| tr[i][j];
+        let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1))
+            - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
+            + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
+        if det.abs() < 1e-6 {
+            return Err(DataError::format(
+                path,
+                format!("Tr is not a rigid transform: its rotation part is singular (determinant {det})"),
+            ));
+        }
         Ok(KittiCalib { p2, tr })
     }
 

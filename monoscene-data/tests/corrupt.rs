@@ -172,6 +172,39 @@ fn calib_without_p2() {
         format!("P2: {twelve}\nTr: {twelve}\n\ngarbage\n").as_bytes(),
     );
     assert!(KittiCalib::read(&p).is_ok());
+    // A projection without positive focal lengths, a singular lidar-to-camera rotation.
+    for (name, p2, tr, what) in [
+        ("c7.txt", "0 0 600 0 0 700 180 0 0 0 1 0", twelve, "fx 0"),
+        (
+            "c8.txt",
+            "-707 0 600 0 0 707 180 0 0 0 1 0",
+            twelve,
+            "must be positive",
+        ),
+        ("c9.txt", twelve, "0 0 0 0 0 0 0 0 0 0 0 0", "singular"),
+    ] {
+        let p = write(dir.path(), name, format!("P2: {p2}\nTr: {tr}\n").as_bytes());
+        check(KittiCalib::read(&p).unwrap_err(), &p, what);
+    }
+}
+
+/// A truncated JPEG decodes without an error (its missing rows filled in), so it is refused
+/// by its missing end-of-image marker; the whole file reads.
+#[test]
+fn truncated_jpeg() {
+    let dir = tempfile::tempdir().unwrap();
+    let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 4, y as u8 * 5, 7]));
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90)
+        .encode(&img, 64, 48, image::ExtendedColorType::Rgb8)
+        .unwrap();
+    let whole = write(dir.path(), "whole.jpg", &bytes);
+    let rgb = RgbImage::open(&whole).unwrap();
+    assert_eq!((rgb.width, rgb.height), (64, 48));
+    for cut in [bytes.len() / 2, bytes.len() - 2] {
+        let p = write(dir.path(), "cut.jpg", &bytes[..cut]);
+        check(RgbImage::open(&p).unwrap_err(), &p, "truncated JPEG");
+    }
 }
 
 fn write_png(path: &Path, w: u32, h: u32) {
