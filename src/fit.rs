@@ -158,8 +158,13 @@ impl RunDir {
         trainer.save(&self.last(), &self.optimizer())?;
         let p = self.state();
         let tmp = p.with_extension("json.tmp");
-        std::fs::write(&tmp, state.to_json().to_string()).map_err(self.io(&p))?;
-        std::fs::rename(&tmp, &p).map_err(self.io(&p))
+        let written = std::fs::write(&tmp, state.to_json().to_string())
+            .and_then(|()| std::fs::rename(&tmp, &p))
+            .map_err(self.io(&p));
+        if written.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        written
     }
 
     /// Restores a killed run: weights, optimizer, loop state; `metrics.jsonl` is cut back to
@@ -197,8 +202,11 @@ impl RunDir {
                 body.push('\n');
             }
             let tmp = m.with_extension("jsonl.tmp");
-            std::fs::write(&tmp, body).map_err(self.io(&m))?;
-            std::fs::rename(&tmp, &m).map_err(self.io(&m))?;
+            let written = std::fs::write(&tmp, body).and_then(|()| std::fs::rename(&tmp, &m));
+            if written.is_err() {
+                let _ = std::fs::remove_file(&tmp);
+            }
+            written.map_err(self.io(&m))?;
         }
         Ok(state)
     }

@@ -149,8 +149,15 @@ impl AdamW {
         map.insert("lr".into(), Tensor::new(&[self.cfg.lr], &Device::Cpu)?);
         let p = path.display().to_string();
         let tmp = path.with_extension("safetensors.tmp");
-        candle_core::safetensors::save(&map, &tmp)?;
-        std::fs::rename(&tmp, path).map_err(|source| OptimError::Io { path: p, source })
+        let written = candle_core::safetensors::save(&map, &tmp)
+            .map_err(OptimError::from)
+            .and_then(|()| {
+                std::fs::rename(&tmp, path).map_err(|source| OptimError::Io { path: p, source })
+            });
+        if written.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        written
     }
 
     /// Restores the state written by [`AdamW::save`]; every parameter must be present with its shape.

@@ -172,9 +172,13 @@ pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()>
         path: path.display().to_string(),
         source,
     };
-    safetensors::serialize_to_file(tensors, Some(meta), &tmp)
-        .map_err(|e| TrainError::Invalid(format!("{}: cannot write: {e}", tmp.display())))?;
-    std::fs::rename(&tmp, path).map_err(io)
+    let written = safetensors::serialize_to_file(tensors, Some(meta), &tmp)
+        .map_err(|e| TrainError::Invalid(format!("{}: cannot write: {e}", path.display())))
+        .and_then(|()| std::fs::rename(&tmp, path).map_err(io));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }
 
 /// A model being trained: its variables, optimizer and schedule.

@@ -204,17 +204,16 @@ pub fn write_outputs(
     stem: &str,
     logits: bool,
 ) -> Result<Vec<PathBuf>> {
-    common::out_dir(out)?;
     let d = pred.dims;
+    // Everything that can fail on the inputs comes before the first file is written.
+    let rendering = render_grid(dataset, sample, origin, &pred.labels, d)?;
+    let place =
+        GridPlacement::of(dataset, sample, origin).context("the camera pose is not invertible")?;
+    common::out_dir(out)?;
     let labels_path = out.join(format!("{stem}.labels.npy"));
     write_npy_u8(&labels_path, &d, &pred.labels)?;
     let png = out.join(format!("{stem}.png"));
-    save_png(
-        &render_grid(dataset, sample, origin, &pred.labels, d)?,
-        &png,
-    )?;
-    let place =
-        GridPlacement::of(dataset, sample, origin).context("the camera pose is not invertible")?;
+    save_png(&rendering, &png)?;
     let info = classes(dataset);
     let ply = out.join(format!("{stem}.ply"));
     VoxelScene {

@@ -393,6 +393,34 @@ fn errors_are_one_line_under_rust_backtrace() {
     assert_eq!(err.matches("os error 2").count(), 1, "{err}");
 }
 
+/// A failed write leaves no temporary file behind: here the point cloud's name is taken by a
+/// folder, so its final rename fails.
+#[test]
+fn a_failed_write_leaves_no_temporary_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let out = tmp.path().join("out");
+    std::fs::create_dir_all(out.join("NYU0001_0000_color.ply")).unwrap();
+    let st = bin()
+        .args(["--quiet", "predict", "--checkpoint"])
+        .arg(&ck)
+        .arg("--image")
+        .arg(nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"))
+        .arg("--scan")
+        .arg(nyu_dir().join("NYUtest/NYU0001_0000.bin"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "NYU0001_0000_color.ply");
+    let left: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.') || n.contains("tmp"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
 #[test]
 fn predict_with_a_custom_camera() {
     let tmp = tempfile::tempdir().unwrap();
