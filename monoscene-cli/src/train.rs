@@ -99,6 +99,79 @@ pub struct Args {
     no_context_prior: bool,
 }
 
+/// The options a `--config` file may set (the flags' names, `_` for `-`).
+const OPTIONS: &[&str] = &[
+    "preset",
+    "data_root",
+    "preprocess_root",
+    "out",
+    "epochs",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "milestones",
+    "max_steps",
+    "seed",
+    "init",
+    "backbone",
+    "feature",
+    "frustum_size",
+    "downscale",
+    "checkpoint_every",
+    "max_val_scenes",
+    "no_ce_loss",
+    "no_sem_scal_loss",
+    "no_geo_scal_loss",
+    "no_fp_loss",
+    "no_relation_loss",
+    "no_context_prior",
+];
+
+/// The options that `--resume` accepts besides the run folder (a new budget).
+fn check_resume_flags(a: &Args) -> Result<()> {
+    let given = [
+        ("--preset", a.preset.is_some()),
+        ("--data-root", a.data_root.is_some()),
+        ("--preprocess-root", a.preprocess_root.is_some()),
+        ("--out", a.out.is_some()),
+        ("--config", a.config.is_some()),
+        ("--batch-size", a.batch_size.is_some()),
+        ("--lr", a.lr.is_some()),
+        ("--weight-decay", a.weight_decay.is_some()),
+        ("--milestones", a.milestones.is_some()),
+        ("--seed", a.seed.is_some()),
+        ("--init", a.init.is_some()),
+        ("--backbone", a.backbone.is_some()),
+        ("--feature", a.feature.is_some()),
+        ("--frustum-size", a.frustum_size.is_some()),
+        ("--downscale", a.downscale.is_some()),
+        ("--checkpoint-every", a.checkpoint_every.is_some()),
+        ("--max-val-scenes", a.max_val_scenes.is_some()),
+        ("--no-ce-loss", a.no_ce_loss),
+        ("--no-sem-scal-loss", a.no_sem_scal_loss),
+        ("--no-geo-scal-loss", a.no_geo_scal_loss),
+        ("--no-fp-loss", a.no_fp_loss),
+        ("--no-relation-loss", a.no_relation_loss),
+        ("--no-context-prior", a.no_context_prior),
+    ];
+    let set: Vec<&str> = given.iter().filter(|g| g.1).map(|g| g.0).collect();
+    if !set.is_empty() {
+        bail!(
+            "--resume continues a run with its own settings (RUN/train.json); only --max-steps \
+             and --epochs may change, but {} given",
+            set.join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// A path made absolute (against the working directory), so that `train.json` still names
+/// the same files when the run is resumed from elsewhere.
+fn absolute(p: &std::path::Path) -> Result<PathBuf> {
+    std::path::absolute(p)
+        .with_context(|| format!("{}: cannot make the path absolute", p.display()))
+}
+
 /// The resolved settings of a run (saved as `RUN/train.json`).
 fn resolve(a: &Args) -> Result<Value> {
     let mut v = json!({});
@@ -107,8 +180,25 @@ fn resolve(a: &Args) -> Result<Value> {
             std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
         let t: toml::Table =
             toml::from_str(&text).with_context(|| format!("{}: not valid TOML", p.display()))?;
+        for (k, x) in &t {
+            if !OPTIONS.contains(&k.as_str()) {
+                bail!(
+                    "{}: unknown option {k} (the options are {})",
+                    p.display(),
+                    OPTIONS.join(", ")
+                );
+            }
+            if matches!(x, toml::Value::Float(f) if !f.is_finite()) {
+                bail!("{}: option {k} is not a finite number", p.display());
+            }
+        }
         v = serde_json::to_value(t)
             .with_context(|| format!("{}: unsupported values", p.display()))?;
+    }
+    for (flag, x) in [("--lr", a.lr), ("--weight-decay", a.weight_decay)] {
+        if matches!(x, Some(x) if !x.is_finite()) {
+            bail!("{flag} must be a finite number");
+        }
     }
     let mut set = |k: &str, x: Value| {
         if !x.is_null() {
@@ -121,6 +211,7 @@ fn resolve(a: &Args) -> Result<Value> {
     );
     set("data_root", json!(a.data_root));
     set("preprocess_root", json!(a.preprocess_root));
+    set("init", json!(a.init));
     set("epochs", json!(a.epochs));
     set("batch_size", json!(a.batch_size));
     set("lr", json!(a.lr));
@@ -128,7 +219,6 @@ fn resolve(a: &Args) -> Result<Value> {
     set("milestones", json!(a.milestones));
     set("max_steps", json!(a.max_steps));
     set("seed", json!(a.seed));
-    set("init", json!(a.init));
     set("backbone", json!(a.backbone));
     set("feature", json!(a.feature));
     set("frustum_size", json!(a.frustum_size));
@@ -145,6 +235,12 @@ fn resolve(a: &Args) -> Result<Value> {
     ] {
         if on {
             v[k] = json!(true);
+        }
+    }
+    // Paths relative to the working directory are stored absolute.
+    for k in ["data_root", "preprocess_root", "init"] {
+        if let Some(p) = get::<Option<PathBuf>>(&v, k, None)? {
+            v[k] = json!(absolute(&p)?);
         }
     }
     Ok(v)
@@ -183,6 +279,7 @@ fn backbone(name: &str) -> Result<Backbone> {
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let (settings, out, resuming) = match &a.resume {
         Some(dir) => {
+            check_resume_flags(&a)?;
             let p = dir.join("train.json");
             let text =
                 std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
@@ -205,7 +302,14 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                 .out
                 .clone()
                 .or_else(|| get::<Option<PathBuf>>(&v, "out", None).ok().flatten());
-            (v, out.context("--out RUN is required")?, false)
+            let out = out.context("--out RUN is required")?;
+            if out.join("train.json").exists() {
+                bail!(
+                    "{} already holds a run; continue it with --resume {0} or choose another --out",
+                    out.display()
+                );
+            }
+            (v, out, false)
         }
     };
     let v = &settings;
@@ -233,10 +337,17 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         frustum: !get(v, "no_fp_loss", false)?,
         relation: !get(v, "no_relation_loss", false)? && cfg.context_prior,
     };
+    let (lr, weight_decay): (f64, f64) = (get(v, "lr", 1e-4)?, get(v, "weight_decay", 1e-4)?);
+    if lr.is_nan() || lr <= 0.0 {
+        bail!("the learning rate must be positive, got {lr}");
+    }
+    if weight_decay.is_nan() || weight_decay < 0.0 {
+        bail!("the weight decay must be zero or positive, got {weight_decay}");
+    }
     let options = TrainOptions {
         adamw: AdamWConfig {
-            lr: get(v, "lr", 1e-4)?,
-            weight_decay: get(v, "weight_decay", 1e-4)?,
+            lr,
+            weight_decay,
             ..Default::default()
         },
         milestones: get(v, "milestones", vec![20, 25])?,
@@ -260,6 +371,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         n_relations: cfg.n_relations,
         downscale: get(v, "downscale", 1)?,
     };
+    if sample_opts.downscale == 0 {
+        bail!("the image downscaling factor must be 1 (full resolution) or more, got 0");
+    }
     let train = Arc::new(
         SceneDataset::open(dataset, &root, "train", cache.as_deref(), sample_opts)
             .with_context(|| format!("opening the training split of {}", root.display()))?,

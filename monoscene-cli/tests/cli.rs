@@ -421,6 +421,49 @@ fn a_failed_write_leaves_no_temporary_file() {
     assert!(left.is_empty(), "{left:?}");
 }
 
+/// `train` refuses settings it cannot honour, each with a one-line error: unknown or
+/// non-finite `--config` options, a non-finite or non-positive learning rate, downscaling 0,
+/// flags given with `--resume`, and an `--out` that already holds a run.
+#[test]
+fn train_refuses_bad_settings() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "train", 1, 5).unwrap();
+    monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
+    let train = |extra: &[&str]| {
+        bin()
+            .args(["--quiet", "train", "--preset", "nyu", "--backbone", "b0"])
+            .args(["--feature", "8", "--max-steps", "1", "--data-root"])
+            .arg(&data)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let run = tmp.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let toml = tmp.path().join("c.toml");
+    std::fs::write(&toml, "learning_rate = 5.0\n").unwrap();
+    let toml_s = toml.to_str().unwrap();
+    assert_one_line_error(
+        &train(&["--config", toml_s, "--out", run_s]),
+        "unknown option learning_rate",
+    );
+    std::fs::write(&toml, "lr = nan\n").unwrap();
+    assert_one_line_error(&train(&["--config", toml_s, "--out", run_s]), "c.toml");
+    assert_one_line_error(&train(&["--lr", "NaN", "--out", run_s]), "--lr");
+    assert_one_line_error(&train(&["--lr=-1", "--out", run_s]), "must be positive");
+    assert_one_line_error(&train(&["--downscale", "0", "--out", run_s]), "downscaling");
+    assert!(!run.join("train.json").exists(), "nothing written");
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::write(run.join("train.json"), "{}").unwrap();
+    assert_one_line_error(&train(&["--out", run_s]), "--resume");
+    let resume = bin()
+        .args(["--quiet", "train", "--resume", run_s, "--feature", "16"])
+        .output()
+        .unwrap();
+    assert_one_line_error(&resume, "--feature");
+}
+
 #[test]
 fn predict_with_a_custom_camera() {
     let tmp = tempfile::tempdir().unwrap();
@@ -491,8 +534,10 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
             "50",
         ])
         .args(["--max-steps", steps])
-        .arg("--data-root")
-        .arg(&data)
+        // A data root relative to the working directory: train.json stores it absolute, so
+        // the resume below (from another directory) finds it.
+        .current_dir(tmp.path())
+        .args(["--data-root", "data"])
         .arg("--out")
         .arg(run);
         c
