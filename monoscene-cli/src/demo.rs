@@ -9,7 +9,7 @@ use crate::curves::Curves;
 use crate::output::write_json;
 use crate::predict::{render_grid, write_outputs};
 use crate::render::{save_png, side_by_side};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
 use monoscene::data::nyu::NyuDataset;
 use monoscene::data::rng::Rng;
@@ -70,8 +70,25 @@ fn summary_of(m: &SscMetrics) -> serde_json::Value {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    if !(a.minutes.is_finite() && a.minutes > 0.0) {
+        bail!("--minutes must be a positive number, got {}", a.minutes);
+    }
+    if a.train_scenes == 0 || a.test_scenes == 0 {
+        bail!("--train-scenes and --test-scenes must be at least 1");
+    }
+    if a.downscale == 0 {
+        bail!("--downscale must be 1 (full resolution) or more, got 0");
+    }
     let device = common::device()?;
     common::out_dir(&a.out)?;
+    // The rooms and their caches are regenerated: a previous demo's (more, or other) rooms
+    // must not stay in the splits.
+    for d in ["data", "data-val", "cache", "cache-val"] {
+        let p = a.out.join(d);
+        if p.exists() {
+            std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
     let data_root = a.out.join("data");
     let t = Instant::now();
     synthetic::write_split(&data_root, "train", a.train_scenes, a.seed)

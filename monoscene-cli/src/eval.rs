@@ -104,6 +104,18 @@ pub fn evaluate(
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    if a.max_scenes == Some(0) {
+        bail!("--max-scenes must be at least 1");
+    }
+    if let Some(p) = &a.json {
+        // Checked before the evaluation, not after it.
+        if p.is_dir() {
+            bail!("--json {}: is a folder, not a file", p.display());
+        }
+        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+            common::out_dir(dir)?;
+        }
+    }
     let device = common::device()?;
     // The dataset is opened and checked before the weights are loaded.
     let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;

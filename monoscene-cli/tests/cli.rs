@@ -770,7 +770,8 @@ fn preprocess_caches_labels_that_eval_then_uses() {
         "1:4 labels cached"
     );
     let ck = small_checkpoint(tmp.path());
-    let (a, b) = (tmp.path().join("a.json"), tmp.path().join("b.json"));
+    // (b's folder does not exist yet: eval creates it.)
+    let (a, b) = (tmp.path().join("a.json"), tmp.path().join("new/dir/b.json"));
     for (json, cache_arg) in [(&a, None), (&b, Some(&cache))] {
         let mut c = bin();
         c.args(["--quiet", "eval", "--preset", "nyu"])
@@ -795,6 +796,19 @@ fn preprocess_caches_labels_that_eval_then_uses() {
         std::fs::read(&b).unwrap(),
         "same metrics with the cache"
     );
+    let eval = |extra: &[&str]| {
+        bin()
+            .args(["--quiet", "eval", "--preset", "nyu", "--checkpoint"])
+            .arg(&ck)
+            .arg("--data-root")
+            .arg(nyu_dir())
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    assert_one_line_error(&eval(&["--max-scenes", "0"]), "--max-scenes");
+    let folder = tmp.path().to_str().unwrap();
+    assert_one_line_error(&eval(&["--json", folder]), "is a folder");
 }
 
 #[test]
@@ -840,4 +854,18 @@ fn demo_writes_its_summary() {
     assert!(files
         .iter()
         .any(|f| f.as_str().unwrap().ends_with("prediction_vs_truth.png")));
+    // Budgets and sizes it cannot run.
+    for (flag, value, what) in [
+        ("--minutes", "NaN", "--minutes"),
+        ("--minutes", "0", "--minutes"),
+        ("--test-scenes", "0", "--test-scenes"),
+        ("--downscale", "0", "--downscale"),
+    ] {
+        let st = bin()
+            .args(["--quiet", "demo", flag, value, "--out"])
+            .arg(tmp.path().join("bad"))
+            .output()
+            .unwrap();
+        assert_one_line_error(&st, what);
+    }
 }
