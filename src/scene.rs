@@ -60,34 +60,85 @@ pub fn default_pose(dataset: Dataset) -> [[f64; 4]; 4] {
     }
 }
 
-/// The dataset's scene volume placed in front of a camera with camera-to-scene `pose`: NYUv2's
-/// 4.8 x 4.8 x 2.88 m room centred on the optical axis from 0.3 m ahead, its floor 1.4 m below
-/// the camera; SemanticKITTI's 51.2 x 51.2 x 6.4 m volume as in the dataset (x ahead, y
-/// centred, 2 m below the sensor).
-pub fn volume_in_front(dataset: Dataset, pose: &[[f64; 4]; 4]) -> VoxelVolume {
-    let at = |p: [f64; 3]| -> [f64; 3] {
-        let mut o = [0.0; 3];
-        for (r, v) in o.iter_mut().enumerate() {
-            *v = pose[r][0] * p[0] + pose[r][1] * p[1] + pose[r][2] * p[2] + pose[r][3];
+/// Why the camera-to-scene `pose` cannot place the volume, if it cannot: it must be a rigid
+/// transform (an orthonormal rotation of determinant 1, last row `0 0 0 1`), and the camera
+/// must not look (nearly) straight up or down, which leaves no horizontal direction to put the
+/// gravity-aligned volume in.
+pub fn check_pose(pose: &[[f64; 4]; 4]) -> Result<(), String> {
+    if pose.iter().flatten().any(|v| !v.is_finite()) {
+        return Err("the pose has non-finite values".into());
+    }
+    if pose[3] != [0.0, 0.0, 0.0, 1.0] {
+        return Err(format!("its last row is {:?}, not [0, 0, 0, 1]", pose[3]));
+    }
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f64 = (0..3).map(|r| pose[r][i] * pose[r][j]).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            if (dot - want).abs() > 1e-3 {
+                return Err(
+                    "its rotation part is not orthonormal (a rigid camera pose has no scale or shear)"
+                        .into(),
+                );
+            }
         }
-        o
+    }
+    let r = |i: usize, j: usize| pose[i][j];
+    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1))
+        - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
+        + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
+    if det < 0.0 {
+        return Err("its rotation part is a reflection (determinant -1)".into());
+    }
+    if forward(pose).is_none() {
+        return Err("the camera looks straight up or down (the scene's z is up)".into());
+    }
+    Ok(())
+}
+
+/// The horizontal unit direction (scene x, y) the camera of `pose` looks in: its optical axis
+/// with the vertical part dropped; `None` when that is (nearly) vertical.
+fn forward(pose: &[[f64; 4]; 4]) -> Option<[f64; 2]> {
+    let (x, y) = (pose[0][2], pose[1][2]);
+    let n = x.hypot(y);
+    (n > 0.1).then(|| [x / n, y / n])
+}
+
+/// The dataset's scene volume placed in front of a camera with camera-to-scene `pose`, along
+/// the camera's horizontal viewing direction (the volume stays aligned with the scene axes, z
+/// up): NYUv2's 4.8 x 4.8 x 2.88 m room centred on that direction from 0.3 m ahead, its floor
+/// 1.4 m below the camera; SemanticKITTI's 51.2 x 51.2 x 6.4 m volume as in the dataset (ahead,
+/// centred on that direction, 2 m below the sensor). With the default poses the camera looks
+/// along NYUv2's +y and SemanticKITTI's +x. A pose looking straight up or down (see
+/// [`check_pose`]) is taken as looking along the default direction.
+pub fn volume_in_front(dataset: Dataset, pose: &[[f64; 4]; 4]) -> VoxelVolume {
+    let c = [pose[0][3], pose[1][3], pose[2][3]];
+    let (size, voxel_size, ahead, below) = match dataset {
+        Dataset::Nyu => (
+            nyu::SCENE_SIZE,
+            nyu::VOXEL_SIZE,
+            0.3 + nyu::SCENE_SIZE[1] / 2.0,
+            1.4,
+        ),
+        Dataset::Kitti => (
+            kitti::SCENE_SIZE,
+            kitti::VOXEL_SIZE,
+            kitti::SCENE_SIZE[0] / 2.0,
+            -kitti::VOX_ORIGIN[2],
+        ),
     };
-    let c = at([0.0; 3]);
-    match dataset {
-        Dataset::Nyu => VoxelVolume {
-            origin: [c[0] - nyu::SCENE_SIZE[0] / 2.0, c[1] + 0.3, c[2] - 1.4],
-            voxel_size: nyu::VOXEL_SIZE,
-            scene_size: nyu::SCENE_SIZE,
-        },
-        Dataset::Kitti => VoxelVolume {
-            origin: [
-                c[0] + kitti::VOX_ORIGIN[0],
-                c[1] + kitti::VOX_ORIGIN[1],
-                c[2] + kitti::VOX_ORIGIN[2],
-            ],
-            voxel_size: kitti::VOXEL_SIZE,
-            scene_size: kitti::SCENE_SIZE,
-        },
+    let f = forward(pose).unwrap_or(match dataset {
+        Dataset::Nyu => [0.0, 1.0],
+        Dataset::Kitti => [1.0, 0.0],
+    });
+    VoxelVolume {
+        origin: [
+            c[0] + ahead * f[0] - size[0] / 2.0,
+            c[1] + ahead * f[1] - size[1] / 2.0,
+            c[2] - below,
+        ],
+        voxel_size,
+        scene_size: size,
     }
 }
 

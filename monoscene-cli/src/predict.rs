@@ -14,7 +14,7 @@ use monoscene::data::Sample;
 use monoscene::infer::{output_fov, predict, Prediction};
 use monoscene::model::ops::with_precision;
 use monoscene::model::Dataset;
-use monoscene::scene::{custom_sample, default_pose, GridPlacement};
+use monoscene::scene::{check_pose, custom_sample, default_pose, GridPlacement};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `monoscene predict`.
@@ -35,10 +35,13 @@ pub struct Args {
     /// SemanticKITTI `calib.txt` (P2 and Tr).
     #[arg(long, conflicts_with = "intrinsics")]
     calib: Option<PathBuf>,
-    /// A custom pinhole camera `fx,fy,cx,cy`; the scene volume is placed in front of it.
+    /// A custom pinhole camera `fx,fy,cx,cy`; the scene volume is placed in front of it. Images
+    /// of more than 4x the dataset's pixels are scaled down with their intrinsics.
     #[arg(long, value_delimiter = ',')]
     intrinsics: Option<Vec<f64>>,
-    /// Camera-to-scene pose for `--intrinsics`: a text file of 16 numbers (row-major 4x4).
+    /// Camera-to-scene pose for `--intrinsics`: a text file of 16 numbers (row-major 4x4, a
+    /// rigid transform; scene z is up, the camera looks along its own z, image y down). The
+    /// volume is placed along the camera's horizontal viewing direction.
     #[arg(long, requires = "intrinsics")]
     pose: Option<PathBuf>,
     /// Output folder.
@@ -62,18 +65,71 @@ fn read_pose(path: &Path) -> Result<[[f64; 4]; 4]> {
         .map(|s| s.parse::<f64>())
         .collect::<Result<_, _>>()
         .with_context(|| format!("{}: not a list of numbers", path.display()))?;
-    if v.len() != 16 || v.iter().any(|x| !x.is_finite()) {
+    if v.len() != 16 {
         bail!(
-            "{}: expected 16 finite numbers (a 4x4 pose), found {}",
+            "{}: expected 16 numbers (a 4x4 pose), found {}",
             path.display(),
             v.len()
         );
+    }
+    if v.iter().any(|x| !x.is_finite()) {
+        bail!("{}: the pose has non-finite values", path.display());
     }
     let mut m = [[0.0; 4]; 4];
     for (i, x) in v.into_iter().enumerate() {
         m[i / 4][i % 4] = x;
     }
+    check_pose(&m).map_err(|why| anyhow::anyhow!("{}: {why}", path.display()))?;
     Ok(m)
+}
+
+/// Most pixels of a custom camera's image: 4x the dataset's own image (larger ones are
+/// scaled down, with their intrinsics: the network's memory grows with the image).
+fn max_pixels(dataset: Dataset) -> usize {
+    4 * match dataset {
+        Dataset::Nyu => nyu::IMG_W * nyu::IMG_H,
+        Dataset::Kitti => kitti::IMG_W * kitti::IMG_H,
+    }
+}
+
+/// Fewest pixels per side: the network's deepest features are 1:32.
+const MIN_SIDE: usize = 32;
+
+/// A custom camera's image and intrinsics, scaled down to [`max_pixels`] when larger.
+fn fit_image(
+    image: RgbImage,
+    k: Intrinsics,
+    dataset: Dataset,
+    path: &Path,
+) -> Result<(RgbImage, Intrinsics)> {
+    let (w, h) = (image.width, image.height);
+    if w < MIN_SIDE || h < MIN_SIDE {
+        bail!(
+            "{}: {w}x{h} is too small (at least {MIN_SIDE} pixels a side)",
+            path.display()
+        );
+    }
+    let max = max_pixels(dataset);
+    if w * h <= max {
+        return Ok((image, k));
+    }
+    let f = (max as f64 / (w * h) as f64).sqrt();
+    let (nw, nh) = (
+        ((w as f64 * f).floor() as usize).max(MIN_SIDE),
+        ((h as f64 * f).floor() as usize).max(MIN_SIDE),
+    );
+    let (sx, sy) = (nw as f64 / w as f64, nh as f64 / h as f64);
+    // Pixel centres: u' + 0.5 = (u + 0.5) s.
+    let k = Intrinsics {
+        fx: k.fx * sx,
+        fy: k.fy * sy,
+        cx: (k.cx + 0.5) * sx - 0.5,
+        cy: (k.cy + 0.5) * sy - 0.5,
+    };
+    let image = image
+        .resized(nw, nh)
+        .with_context(|| format!("scaling {} down", path.display()))?;
+    Ok((image, k))
 }
 
 /// The prepared sample, the grid's scene-frame origin.
@@ -99,8 +155,19 @@ fn prepare(a: &Args, dataset: Dataset) -> Result<(Sample, [f64; 3])> {
             cx: k[2],
             cy: k[3],
         };
+        let (image, intr) = fit_image(image, intr, dataset, &a.image)?;
         let (s, vol) = custom_sample(dataset, &name, &image, intr, pose)
             .context("--pose: the camera pose is not invertible")?;
+        if !s
+            .projections
+            .iter()
+            .any(|p| p.projection.fov_mask.contains(&true))
+        {
+            bail!(
+                "no voxel of the scene volume is in view of this camera (check --intrinsics \
+                 and --pose: the camera looks along its z axis, image y down)"
+            );
+        }
         return Ok((s, vol.origin));
     }
     match dataset {

@@ -492,6 +492,55 @@ fn predict_with_a_custom_camera() {
     );
     let labels = read_npy_u8(&out.join("room.labels.npy"));
     assert_eq!(labels.len(), 60 * 36 * 60);
+    let predict = |image: &Path, extra: &[&str]| {
+        bin()
+            .args(["--quiet", "predict", "--intrinsics", "260,260,160,120"])
+            .arg("--checkpoint")
+            .arg(&ck)
+            .arg("--image")
+            .arg(image)
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    // An image of more than 4x NYUv2's pixels is scaled down (with its intrinsics).
+    let big = tmp.path().join("big.png");
+    image::RgbImage::from_pixel(1400, 1000, image::Rgb([90, 100, 110]))
+        .save(&big)
+        .unwrap();
+    let st = predict(&big, &[]);
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    assert_eq!(read_npy_u8(&out.join("big.labels.npy")).len(), 60 * 36 * 60);
+    let tiny = tmp.path().join("tiny.png");
+    image::RgbImage::from_pixel(16, 12, image::Rgb([1, 2, 3]))
+        .save(&tiny)
+        .unwrap();
+    assert_one_line_error(&predict(&tiny, &[]), "too small");
+    // Poses that are not rigid are refused, naming the file.
+    let pose = tmp.path().join("scaled_pose.txt");
+    std::fs::write(&pose, "2 0 0 0\n0 0 2 0\n0 -2 0 0\n0 0 0 1\n").unwrap();
+    let pose_s = pose.to_str().unwrap();
+    let st = predict(&img, &["--pose", pose_s]);
+    assert_one_line_error(&st, "scaled_pose.txt");
+    assert_one_line_error(&st, "orthonormal");
+    // A camera whose image sees none of the volume.
+    let st = bin()
+        .args(["--quiet", "predict", "--intrinsics", "260,260,90000,120"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "in view");
 }
 
 fn step_losses(run: &Path) -> Vec<(u64, f64)> {

@@ -85,6 +85,32 @@ impl RgbImage {
         })
     }
 
+    /// The image resampled to `width x height` (bilinear: `image`'s triangle filter).
+    pub fn resized(&self, width: usize, height: usize) -> Result<RgbImage> {
+        let img =
+            image::RgbImage::from_raw(self.width as u32, self.height as u32, self.data.clone())
+                .ok_or_else(|| {
+                    DataError::Invalid(format!(
+                        "an RGB image of {}x{} holds {} bytes, not {}",
+                        self.width,
+                        self.height,
+                        self.data.len(),
+                        self.width * self.height * 3
+                    ))
+                })?;
+        let out = image::imageops::resize(
+            &img,
+            width as u32,
+            height as u32,
+            image::imageops::FilterType::Triangle,
+        );
+        Ok(RgbImage {
+            width,
+            height,
+            data: out.into_raw(),
+        })
+    }
+
     /// Decodes `path` and checks that it is exactly `width x height`.
     pub fn open_exact(path: &Path, width: usize, height: usize) -> Result<Self> {
         let img = Self::open(path)?;
