@@ -105,6 +105,9 @@ pub fn load_weights(file: WeightFile, cfg: &Config, device: &Device) -> Result<M
 
 /// Creates the output folder.
 pub fn out_dir(dir: &Path) -> Result<()> {
+    if dir.exists() && !dir.is_dir() {
+        bail!("{}: exists and is not a folder", dir.display());
+    }
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))
 }
 

@@ -309,7 +309,10 @@ pub fn write_outputs(
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let device = common::device()?;
-    // The image and camera are read and checked before the weights are loaded.
+    // The output folder, image and camera are checked before the weights are loaded.
+    if a.out.exists() && !a.out.is_dir() {
+        bail!("--out {}: exists and is not a folder", a.out.display());
+    }
     let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;
     let dataset = cfg.dataset;
     let (sample, origin) = prepare(&a, dataset)?;

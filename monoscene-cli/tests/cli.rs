@@ -347,6 +347,20 @@ fn arguments_are_checked_before_the_weights_load() {
             .unwrap()
     };
     assert_one_line_error(&predict(&[]), "needs --scan");
+    let file = tmp.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let st = bin()
+        .args(["--quiet", "predict", "--checkpoint"])
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--scan")
+        .arg(&scan)
+        .arg("--out")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "is not a folder");
     assert_one_line_error(&predict(&["--scan".as_ref(), scan.as_os_str()]), &key);
     let eval = |root: &Path| {
         bin()

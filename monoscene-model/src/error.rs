@@ -79,28 +79,35 @@ fn describe_mismatch(
     unexpected: &[String],
     mismatched: &[(String, Dims, Dims)],
 ) -> String {
+    // The first few of each kind (a wrong architecture mismatches thousands of keys; the
+    // error's fields hold them all).
+    const SHOWN: usize = 8;
+    let list = |items: Vec<String>| {
+        let n = items.len();
+        let mut s = items.into_iter().take(SHOWN).collect::<Vec<_>>().join(", ");
+        if n > SHOWN {
+            s.push_str(&format!(" and {} more", n - SHOWN));
+        }
+        s
+    };
     let mut parts = Vec::new();
     if !missing.is_empty() {
-        let list: Vec<String> = missing.iter().map(|(k, s)| format!("{k} {s:?}")).collect();
-        parts.push(format!("{} missing: {}", missing.len(), list.join(", ")));
+        let items = missing.iter().map(|(k, s)| format!("{k} {s:?}")).collect();
+        parts.push(format!("{} missing: {}", missing.len(), list(items)));
     }
     if !unexpected.is_empty() {
         parts.push(format!(
             "{} unexpected: {}",
             unexpected.len(),
-            unexpected.join(", ")
+            list(unexpected.to_vec())
         ));
     }
     if !mismatched.is_empty() {
-        let list: Vec<String> = mismatched
+        let items = mismatched
             .iter()
             .map(|(k, e, f)| format!("{k} (model {e:?}, file {f:?})"))
             .collect();
-        parts.push(format!(
-            "{} mis-shaped: {}",
-            mismatched.len(),
-            list.join(", ")
-        ));
+        parts.push(format!("{} mis-shaped: {}", mismatched.len(), list(items)));
     }
     parts.join("; ")
 }

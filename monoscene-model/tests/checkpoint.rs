@@ -215,6 +215,9 @@ fn mismatched_keys_are_all_listed_in_one_error() {
 
     // A whole-MonoScene load of this 3D-UNet-only file reports every key in one error.
     let err = MonoScene::load(local(CKPT), &Device::Cpu).unwrap_err();
+    // Its message lists the first few keys of each kind, not thousands.
+    let msg = err.to_string();
+    assert!(msg.len() < 4000 && msg.contains(" more"), "{msg}");
     let Error::KeyMismatch {
         unexpected,
         missing,
