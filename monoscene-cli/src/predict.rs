@@ -188,7 +188,13 @@ fn prepare(a: &Args, dataset: Dataset) -> Result<(Sample, [f64; 3])> {
                 &NyuOptions::eval(),
                 &mut rng,
             )
-            .with_context(|| format!("preparing {}", a.image.display()))?;
+            .with_context(|| {
+                format!(
+                    "preparing {} with the camera of {}",
+                    a.image.display(),
+                    scan.display()
+                )
+            })?;
             Ok((s, [o[0] as f64, o[1] as f64, o[2] as f64]))
         }
         Dataset::Kitti => {

@@ -1,7 +1,7 @@
 //! `monoscene preprocess`: caches the downsampled labels of every scene of a dataset.
 
 use crate::common::{self, Preset, Ui};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use monoscene::data::cache::{
     kitti_cache_path, nyu_cache_path, write_kitti_targets, write_nyu_targets,
 };
@@ -25,6 +25,9 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    if !a.data_root.is_dir() {
+        bail!("--data-root {}: no such folder", a.data_root.display());
+    }
     common::out_dir(&a.out)?;
     let mut written = 0usize;
     match a.preset {
@@ -59,7 +62,24 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                         .copied(),
                 );
             }
-            let d = KittiDataset::open(&a.data_root, &seqs, KittiOptions::eval())
+            // The sequences present (a partial download caches what it has).
+            let root = a.data_root.join("dataset").join("sequences");
+            let (present, absent): (Vec<&str>, Vec<&str>) =
+                seqs.iter().partition(|s| root.join(s).is_dir());
+            if present.is_empty() {
+                bail!(
+                    "{}: none of the training and validation sequences {} is there",
+                    root.display(),
+                    seqs.join(", ")
+                );
+            }
+            if !absent.is_empty() {
+                ui.info(format!(
+                    "skipping the absent sequences {}",
+                    absent.join(", ")
+                ));
+            }
+            let d = KittiDataset::open(&a.data_root, &present, KittiOptions::eval())
                 .with_context(|| format!("opening {}", a.data_root.display()))?;
             let pb = ui.bar(d.len(), "kitti");
             for f in &d.frames {

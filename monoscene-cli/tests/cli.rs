@@ -739,6 +739,21 @@ fn predict_on_the_semantic_kitti_sample() {
     };
     let seq = fx.join("samples/semantic_kitti/dataset/sequences/08");
     let tmp = tempfile::tempdir().unwrap();
+    // The sample holds one frame of sequence 08 only: preprocess caches what is there.
+    let cache = tmp.path().join("kcache");
+    let st = bin()
+        .args(["--quiet", "preprocess", "--preset", "kitti", "--data-root"])
+        .arg(fx.join("samples/semantic_kitti"))
+        .arg("--out")
+        .arg(&cache)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    assert!(cache.join("08/000000.safetensors").exists());
     let cfg = Config {
         backbone: Backbone::B0,
         feature: 8,
