@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use monoscene::export::{export_weight_file, ExportOptions};
 use monoscene::model::weights::WeightFile;
 use monoscene::model::{Dataset, MonoScene};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `monoscene export`.
 #[derive(clap::Args)]
@@ -63,11 +63,25 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         }
         opts.image_size = [s[0], s[1]];
     }
+    // The folders created for the output go again if the export fails.
+    let mut created = None;
     if let Some(dir) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        created = dir
+            .ancestors()
+            .take_while(|d| !d.exists())
+            .last()
+            .map(Path::to_path_buf);
         common::out_dir(dir)?;
     }
-    let report = export_weight_file(&a.checkpoint, Some(&cfg), &opts, &a.out)
-        .with_context(|| format!("exporting {}", a.checkpoint.display()))?;
+    let report = match export_weight_file(&a.checkpoint, Some(&cfg), &opts, &a.out) {
+        Ok(r) => r,
+        Err(e) => {
+            if let Some(d) = &created {
+                let _ = std::fs::remove_dir_all(d);
+            }
+            return Err(e).with_context(|| format!("exporting {}", a.checkpoint.display()));
+        }
+    };
     ui.info(format!(
         "wrote {} ({} nodes, {} parameters, opset {}, IR {}{})",
         report.model_path.display(),

@@ -720,6 +720,16 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
         .output()
         .unwrap();
     assert_one_line_error(&bad, "tiny.safetensors");
+    // A failed export removes the folders it created for its output.
+    let bad = bin()
+        .args(["export", "--checkpoint"])
+        .arg(&ck)
+        .arg("--out")
+        .arg(tmp.path().join("new/sub/x.json"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&bad, "x.json");
+    assert!(!tmp.path().join("new").exists());
 }
 
 /// The reference fixture folder (`$MONOSCENE_FIXTURES`, default `../shared/reference` beside the
