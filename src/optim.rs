@@ -152,7 +152,9 @@ impl AdamW {
         let written = candle_core::safetensors::save(&map, &tmp)
             .map_err(OptimError::from)
             .and_then(|()| {
-                std::fs::rename(&tmp, path).map_err(|source| OptimError::Io { path: p, source })
+                std::fs::rename(&tmp, path)
+                    .and_then(|()| monoscene_model::weights::readable_by_all(path))
+                    .map_err(|source| OptimError::Io { path: p, source })
             });
         if written.is_err() {
             let _ = std::fs::remove_file(&tmp);

@@ -174,7 +174,8 @@ pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()>
     };
     let written = safetensors::serialize_to_file(tensors, Some(meta), &tmp)
         .map_err(|e| TrainError::Invalid(format!("{}: cannot write: {e}", path.display())))
-        .and_then(|()| std::fs::rename(&tmp, path).map_err(io));
+        .and_then(|()| std::fs::rename(&tmp, path).map_err(io))
+        .and_then(|()| monoscene_model::weights::readable_by_all(path).map_err(io));
     if written.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }

@@ -631,6 +631,13 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
         "state.json",
     ] {
         assert!(a.join(f).exists(), "{f}");
+        // Readable like every output (safetensors writes 0600 temporary files).
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(a.join(f)).unwrap().permissions().mode();
+            assert_eq!(mode & 0o044, 0o044, "{f}: mode {mode:o}");
+        }
     }
     let la = step_losses(&a);
     assert_eq!(la.len(), 6);

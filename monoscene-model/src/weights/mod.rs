@@ -652,7 +652,23 @@ impl WeightFile {
         std::fs::rename(&tmp, out).map_err(|e| {
             let _ = std::fs::remove_file(&tmp);
             Error::io(out, e)
-        })
+        })?;
+        readable_by_all(out).map_err(|e| Error::io(out, e))
+    }
+}
+
+/// Gives a written safetensors file the mode of the other outputs, 0644 (`safetensors` writes
+/// through a 0600 temporary file, whose mode the rename keeps). A no-op off Unix.
+pub fn readable_by_all(path: &Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = path;
+        Ok(())
     }
 }
 
