@@ -127,6 +127,25 @@ const OPTIONS: &[&str] = &[
     "no_context_prior",
 ];
 
+/// What the `--config` option `k` must be, when `x` is not that.
+fn type_error(k: &str, x: &toml::Value) -> Option<&'static str> {
+    use toml::Value as V;
+    let count = |x: &V| matches!(x, V::Integer(i) if *i >= 0);
+    let (ok, want) = match k {
+        "preset" | "data_root" | "preprocess_root" | "out" | "init" | "backbone" => {
+            (matches!(x, V::String(_)), "a string")
+        }
+        "lr" | "weight_decay" => (matches!(x, V::Float(_) | V::Integer(_)), "a number"),
+        "milestones" => (
+            matches!(x, V::Array(a) if a.iter().all(count)),
+            "a list of epochs",
+        ),
+        k if k.starts_with("no_") => (matches!(x, V::Boolean(_)), "true or false"),
+        _ => (count(x), "a whole number, 0 or more"),
+    };
+    (!ok).then_some(want)
+}
+
 /// The options that `--resume` accepts besides the run folder (a new budget).
 fn check_resume_flags(a: &Args) -> Result<()> {
     let given = [
@@ -190,6 +209,9 @@ fn resolve(a: &Args) -> Result<Value> {
             }
             if matches!(x, toml::Value::Float(f) if !f.is_finite()) {
                 bail!("{}: option {k} is not a finite number", p.display());
+            }
+            if let Some(want) = type_error(k, x) {
+                bail!("{}: option {k} must be {want}, got {x}", p.display());
             }
         }
         v = serde_json::to_value(t)

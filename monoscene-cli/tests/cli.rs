@@ -462,6 +462,10 @@ fn train_refuses_bad_settings() {
         &train(&["--config", toml_s, "--out", run_s]),
         "unknown option learning_rate",
     );
+    std::fs::write(&toml, "feature = \"wide\"\n").unwrap();
+    let st = train(&["--config", toml_s, "--out", run_s]);
+    assert_one_line_error(&st, "c.toml");
+    assert_one_line_error(&st, "option feature must be a whole number");
     std::fs::write(&toml, "lr = nan\n").unwrap();
     assert_one_line_error(&train(&["--config", toml_s, "--out", run_s]), "c.toml");
     assert_one_line_error(&train(&["--lr", "NaN", "--out", run_s]), "--lr");
