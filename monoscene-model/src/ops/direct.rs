@@ -233,12 +233,14 @@ fn pad_input(x: &[f32], g: &Geometry, w: &Wide) -> Vec<f32> {
                         let b = w.source(1, u1, r[1]);
                         let srow = &src[(a * i1 + b) * i2..][..i2];
                         let drow = &mut dc[u0 * w.plane + u1 * w.row..][..w.row];
+                        let c0 = w.source(2, cols.start, r[2]);
                         if g.s[2] == 1 {
-                            let c0 = w.source(2, cols.start, r[2]);
                             drow[cols.clone()].copy_from_slice(&srow[c0..c0 + cols.len()]);
                         } else {
-                            for u2 in cols.clone() {
-                                drow[u2] = srow[w.source(2, u2, r[2])];
+                            // Every s-th input (the source index is linear in the column).
+                            let src = srow[c0..].iter().step_by(g.s[2]);
+                            for (d, v) in drow[cols.clone()].iter_mut().zip(src) {
+                                *d = *v;
                             }
                         }
                     }
