@@ -48,6 +48,16 @@ pub enum Preset {
     Kitti,
 }
 
+impl Preset {
+    /// The name as typed on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Nyu => "nyu",
+            Preset::Kitti => "kitti",
+        }
+    }
+}
+
 impl From<Preset> for Dataset {
     fn from(p: Preset) -> Self {
         match p {
@@ -86,10 +96,10 @@ pub fn open_checkpoint(path: &Path, preset: Option<Preset>) -> Result<(WeightFil
         let want: Dataset = p.into();
         if cfg.dataset != want {
             bail!(
-                "{}: a {} checkpoint, but --preset {:?} was given",
+                "{}: a {} checkpoint, but --preset {} was given",
                 path.display(),
                 cfg.dataset.name(),
-                p
+                p.name()
             );
         }
     }

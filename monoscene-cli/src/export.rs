@@ -47,9 +47,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         let want: Dataset = p.into();
         if cfg.dataset != want {
             bail!(
-                "{}: a {} checkpoint, but --preset {p:?} was given",
+                "{}: a {} checkpoint, but --preset {} was given",
                 a.checkpoint.display(),
-                cfg.dataset.name()
+                cfg.dataset.name(),
+                p.name()
             );
         }
     }
@@ -68,6 +69,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     if let Some(dir) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         created = dir
             .ancestors()
+            .filter(|d| !d.as_os_str().is_empty())
             .take_while(|d| !d.exists())
             .last()
             .map(Path::to_path_buf);

@@ -51,7 +51,7 @@ pub struct Args {
     #[arg(long)]
     save_logits: bool,
     /// Run the convolutions with bf16 products and f32 sums (about 1.5x faster on CPUs with
-    /// AVX512-BF16; on the official NYUv2 network 99.8 % of the labels stay the same).
+    /// AVX512-BF16; on the official NYUv2 network 99.6 % of the labels stay the same).
     #[arg(long)]
     bf16: bool,
 }
@@ -312,12 +312,32 @@ pub fn write_outputs(
     Ok(files)
 }
 
+/// The extensions of the files predict writes, after the image's stem.
+const OUTPUTS: [&str; 4] = ["labels.npy", "png", "ply", "logits.npy"];
+
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let device = common::device()?;
     // The output folder, image and camera are checked before the weights are loaded.
     if a.out.exists() && !a.out.is_dir() {
         bail!("--out {}: exists and is not a folder", a.out.display());
+    }
+    // No output may replace an input (`--out` the image's folder, a PNG image).
+    let stem = common::stem(&a.image);
+    let inputs: Vec<PathBuf> = [Some(&a.image), a.scan.as_ref(), a.calib.as_ref()]
+        .into_iter()
+        .flatten()
+        .chain([&a.checkpoint])
+        .filter_map(|p| p.canonicalize().ok())
+        .collect();
+    for ext in OUTPUTS {
+        let p = a.out.join(format!("{stem}.{ext}"));
+        if p.canonicalize().is_ok_and(|c| inputs.contains(&c)) {
+            bail!(
+                "{}: an output of predict would replace this input; choose another --out",
+                p.display()
+            );
+        }
     }
     let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;
     let dataset = cfg.dataset;
@@ -335,7 +355,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         origin,
         &pred,
         &a.out,
-        &common::stem(&a.image),
+        &stem,
         a.save_logits,
     )?;
     let info = classes(dataset);

@@ -448,10 +448,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     )?;
     curves.finish();
     ui.info(format!(
-        "trained {} steps ({:.0} s); best validation mIoU {:.4}; files in {}",
+        "the run is at step {} ({:.0} s of training); best validation mIoU {:.2} %; files in {}",
         state.step,
         state.train_seconds,
-        state.best_miou.max(0.0),
+        100.0 * state.best_miou.max(0.0),
         out.display()
     ));
     Ok(())

@@ -540,6 +540,18 @@ fn predict_with_a_custom_camera() {
         .save(&tiny)
         .unwrap();
     assert_one_line_error(&predict(&tiny, &[]), "too small");
+    // The rendering would replace the PNG input in its own folder.
+    let st = bin()
+        .args(["--quiet", "predict", "--intrinsics", "260,260,160,120"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--out")
+        .arg(tmp.path())
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "would replace");
     // Poses that are not rigid are refused, naming the file.
     let pose = tmp.path().join("scaled_pose.txt");
     std::fs::write(&pose, "2 0 0 0\n0 0 2 0\n0 -2 0 0\n0 0 0 1\n").unwrap();
@@ -741,6 +753,15 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
         .unwrap();
     assert_one_line_error(&bad, "x.json");
     assert!(!tmp.path().join("new").exists());
+    let bad = bin()
+        .current_dir(tmp.path())
+        .args(["export", "--checkpoint"])
+        .arg(&ck)
+        .args(["--out", "rel/sub/x.json"])
+        .output()
+        .unwrap();
+    assert_one_line_error(&bad, "x.json");
+    assert!(!tmp.path().join("rel").exists());
 }
 
 /// The reference fixture folder (`$MONOSCENE_FIXTURES`, default `../shared/reference` beside the
@@ -967,4 +988,14 @@ fn demo_writes_its_summary() {
             .unwrap();
         assert_one_line_error(&st, what);
     }
+    // A data folder it did not make is left alone.
+    let proj = tmp.path().join("proj");
+    std::fs::create_dir_all(proj.join("data/mine")).unwrap();
+    let st = bin()
+        .args(["--quiet", "demo", "--minutes", "0.01", "--out"])
+        .arg(&proj)
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "not made by a demo");
+    assert!(proj.join("data/mine").exists());
 }
