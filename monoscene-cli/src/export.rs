@@ -62,6 +62,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         if s.len() != 2 {
             bail!("--image-size takes H,W, got {s:?}");
         }
+        // As predict: the network's deepest features are 1:32.
+        if s[0] < 32 || s[1] < 32 {
+            bail!("--image-size {},{}: at least 32 pixels a side", s[0], s[1]);
+        }
         opts.image_size = [s[0], s[1]];
     }
     // The folders created for the output go again if the export fails.

@@ -753,6 +753,14 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
         .unwrap();
     assert_one_line_error(&bad, "x.json");
     assert!(!tmp.path().join("new").exists());
+    let small = bin()
+        .args(["export", "--image-size", "16,16", "--checkpoint"])
+        .arg(&ck)
+        .arg("--out")
+        .arg(tmp.path().join("small.onnx"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&small, "at least 32");
     let bad = bin()
         .current_dir(tmp.path())
         .args(["export", "--checkpoint"])
