@@ -146,39 +146,26 @@ fn type_error(k: &str, x: &toml::Value) -> Option<&'static str> {
     (!ok).then_some(want)
 }
 
-/// The options that `--resume` accepts besides the run folder (a new budget).
+/// Refuses the flags `--resume` would ignore: a resumed run keeps its settings and may only
+/// be given a new budget (`--max-steps`, `--epochs`).
 fn check_resume_flags(a: &Args) -> Result<()> {
-    let given = [
-        ("--preset", a.preset.is_some()),
-        ("--data-root", a.data_root.is_some()),
-        ("--preprocess-root", a.preprocess_root.is_some()),
-        ("--out", a.out.is_some()),
-        ("--config", a.config.is_some()),
-        ("--batch-size", a.batch_size.is_some()),
-        ("--lr", a.lr.is_some()),
-        ("--weight-decay", a.weight_decay.is_some()),
-        ("--milestones", a.milestones.is_some()),
-        ("--seed", a.seed.is_some()),
-        ("--init", a.init.is_some()),
-        ("--backbone", a.backbone.is_some()),
-        ("--feature", a.feature.is_some()),
-        ("--frustum-size", a.frustum_size.is_some()),
-        ("--downscale", a.downscale.is_some()),
-        ("--checkpoint-every", a.checkpoint_every.is_some()),
-        ("--max-val-scenes", a.max_val_scenes.is_some()),
-        ("--no-ce-loss", a.no_ce_loss),
-        ("--no-sem-scal-loss", a.no_sem_scal_loss),
-        ("--no-geo-scal-loss", a.no_geo_scal_loss),
-        ("--no-fp-loss", a.no_fp_loss),
-        ("--no-relation-loss", a.no_relation_loss),
-        ("--no-context-prior", a.no_context_prior),
-    ];
-    let set: Vec<&str> = given.iter().filter(|g| g.1).map(|g| g.0).collect();
-    if !set.is_empty() {
+    let mut given: Vec<String> = [("--config", a.config.is_some()), ("--out", a.out.is_some())]
+        .iter()
+        .filter(|g| g.1)
+        .map(|g| g.0.to_string())
+        .collect();
+    if let Value::Object(f) = flags(a)? {
+        given.extend(
+            f.keys()
+                .filter(|k| !["max_steps", "epochs"].contains(&k.as_str()))
+                .map(|k| format!("--{}", k.replace('_', "-"))),
+        );
+    }
+    if !given.is_empty() {
         bail!(
             "--resume continues a run with its own settings (RUN/train.json); only --max-steps \
              and --epochs may change, but {} given",
-            set.join(", ")
+            given.join(", ")
         );
     }
     Ok(())
@@ -217,20 +204,35 @@ fn resolve(a: &Args) -> Result<Value> {
         v = serde_json::to_value(t)
             .with_context(|| format!("{}: unsupported values", p.display()))?;
     }
+    if let Value::Object(f) = flags(a)? {
+        for (k, x) in f {
+            v[k] = x;
+        }
+    }
+    // Paths relative to the working directory are stored absolute.
+    for k in ["data_root", "preprocess_root", "init"] {
+        if let Some(p) = get::<Option<PathBuf>>(&v, k, None)? {
+            v[k] = json!(absolute(&p)?);
+        }
+    }
+    Ok(v)
+}
+
+/// The options given as flags, by their `--config` names (`--config` and `--out` aside).
+fn flags(a: &Args) -> Result<Value> {
     for (flag, x) in [("--lr", a.lr), ("--weight-decay", a.weight_decay)] {
+        // (JSON has no NaN: it would read as "not given".)
         if matches!(x, Some(x) if !x.is_finite()) {
             bail!("{flag} must be a finite number");
         }
     }
+    let mut v = json!({});
     let mut set = |k: &str, x: Value| {
         if !x.is_null() {
             v[k] = x;
         }
     };
-    set(
-        "preset",
-        json!(a.preset.map(|p| format!("{p:?}").to_lowercase())),
-    );
+    set("preset", json!(a.preset.map(Preset::name)));
     set("data_root", json!(a.data_root));
     set("preprocess_root", json!(a.preprocess_root));
     set("init", json!(a.init));
@@ -257,12 +259,6 @@ fn resolve(a: &Args) -> Result<Value> {
     ] {
         if on {
             v[k] = json!(true);
-        }
-    }
-    // Paths relative to the working directory are stored absolute.
-    for k in ["data_root", "preprocess_root", "init"] {
-        if let Some(p) = get::<Option<PathBuf>>(&v, k, None)? {
-            v[k] = json!(absolute(&p)?);
         }
     }
     Ok(v)
