@@ -924,6 +924,13 @@ fn preprocess_caches_labels_that_eval_then_uses() {
         std::fs::read(&b).unwrap(),
         "same metrics with the cache"
     );
+    // Per-class IoU in the classes' (logit) order.
+    let text = std::fs::read_to_string(&a).unwrap();
+    let at = |k: &str| text.find(&format!("\"{k}\"")).unwrap();
+    assert!(
+        at("ceiling") < at("window") && at("window") < at("bed"),
+        "{text}"
+    );
     let eval = |extra: &[&str]| {
         bin()
             .args(["--quiet", "eval", "--preset", "nyu", "--checkpoint"])
