@@ -98,7 +98,15 @@ impl SceneDataset {
                 o.frustum_size = opts.frustum_size;
                 o.n_relations = opts.n_relations;
                 // NYUv2 has no validation split: the reference validates on the test split.
-                let split = if split == "val" { "test" } else { split };
+                let split = match split {
+                    "val" => "test",
+                    "train" | "test" | "" => split,
+                    other => {
+                        return Err(DataError::Invalid(format!(
+                            "unknown NYUv2 split {other:?} (train, val or test)"
+                        )))
+                    }
+                };
                 let d = NyuDataset::open(root, split, o)?;
                 Inner::Nyu(match cache {
                     Some(c) => d.with_cache(c),

@@ -942,6 +942,7 @@ fn preprocess_caches_labels_that_eval_then_uses() {
             .unwrap()
     };
     assert_one_line_error(&eval(&["--max-scenes", "0"]), "--max-scenes");
+    assert_one_line_error(&eval(&["--split", "bogus"]), "unknown NYUv2 split");
     let folder = tmp.path().to_str().unwrap();
     assert_one_line_error(&eval(&["--json", folder]), "is a folder");
 }
