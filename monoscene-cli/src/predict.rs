@@ -133,7 +133,7 @@ fn fit_image(
 }
 
 /// The prepared sample, the grid's scene-frame origin.
-fn prepare(a: &Args, dataset: Dataset) -> Result<(Sample, [f64; 3])> {
+fn prepare(a: &Args, dataset: Dataset, ui: &Ui) -> Result<(Sample, [f64; 3])> {
     if !a.image.exists() {
         bail!("{}: no such image", a.image.display());
     }
@@ -155,7 +155,18 @@ fn prepare(a: &Args, dataset: Dataset) -> Result<(Sample, [f64; 3])> {
             cx: k[2],
             cy: k[3],
         };
+        let size = (image.width, image.height);
         let (image, intr) = fit_image(image, intr, dataset, &a.image)?;
+        if (image.width, image.height) != size {
+            ui.info(format!(
+                "scaled {} from {}x{} to {}x{} (and its intrinsics)",
+                a.image.display(),
+                size.0,
+                size.1,
+                image.width,
+                image.height
+            ));
+        }
         let (s, vol) = custom_sample(dataset, &name, &image, intr, pose)
             .context("--pose: the camera pose is not invertible")?;
         if !s
@@ -341,7 +352,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     }
     let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;
     let dataset = cfg.dataset;
-    let (sample, origin) = prepare(&a, dataset)?;
+    let (sample, origin) = prepare(&a, dataset, ui)?;
     let model = common::load_weights(file, &cfg, &device)?;
     let t = std::time::Instant::now();
     let pred = with_precision(common::precision(a.bf16), || {

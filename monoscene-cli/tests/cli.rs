@@ -528,12 +528,19 @@ fn predict_with_a_custom_camera() {
     image::RgbImage::from_pixel(1400, 1000, image::Rgb([90, 100, 110]))
         .save(&big)
         .unwrap();
-    let st = predict(&big, &[]);
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    let st = bin()
+        .args(["predict", "--intrinsics", "260,260,160,120"])
+        .arg("--checkpoint")
+        .arg(&ck)
+        .arg("--image")
+        .arg(&big)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(st.status.success(), "{err}");
+    assert!(err.contains("from 1400x1000 to"), "{err}");
     assert_eq!(read_npy_u8(&out.join("big.labels.npy")).len(), 60 * 36 * 60);
     let tiny = tmp.path().join("tiny.png");
     image::RgbImage::from_pixel(16, 12, image::Rgb([1, 2, 3]))
