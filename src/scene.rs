@@ -1,7 +1,7 @@
 //! Where a dataset's voxel grid sits: the scene frame of its output labels (for renderings and
 //! point clouds), and samples for a custom camera with the scene volume placed in front of it.
 
-use monoscene_data::camera::{invert4, vox2pix, Extrinsics, Intrinsics, VoxelVolume};
+use monoscene_data::camera::{invert4, rotation_det, vox2pix, Extrinsics, Intrinsics, VoxelVolume};
 use monoscene_data::image::RgbImage;
 use monoscene_data::sample::ScaledProjection;
 use monoscene_data::{kitti, nyu, Sample};
@@ -83,11 +83,7 @@ pub fn check_pose(pose: &[[f64; 4]; 4]) -> Result<(), String> {
             }
         }
     }
-    let r = |i: usize, j: usize| pose[i][j];
-    let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1))
-        - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
-        + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
-    if det < 0.0 {
+    if rotation_det(pose) < 0.0 {
         return Err("its rotation part is a reflection (determinant -1)".into());
     }
     if forward(pose).is_none() {

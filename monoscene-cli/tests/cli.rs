@@ -40,6 +40,14 @@ fn read_npy_u8(p: &Path) -> Vec<u8> {
     b[10 + hl..].to_vec()
 }
 
+fn assert_success(out: &std::process::Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 fn assert_one_line_error(out: &std::process::Output, needle: &str) {
     assert_eq!(
         out.status.code(),
@@ -73,11 +81,7 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     for f in [
         "NYU0001_0000_color.labels.npy",
         "NYU0001_0000_color.png",
@@ -118,11 +122,7 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
         .arg(&out16)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     let f32s = |p: &Path| -> Vec<f32> {
         read_npy_u8(p)
             .chunks_exact(4)
@@ -171,11 +171,7 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
         .arg(&json)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let mut m = monoscene::losses::SscMetrics::nyu();
     score(&mut m, &pred, &sample).unwrap();
@@ -206,11 +202,7 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
         .arg(&conv)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     let a = candle_core::safetensors::load(&ck, &dev).unwrap();
     let b = candle_core::safetensors::load(&conv, &dev).unwrap();
     assert_eq!(a.len(), b.len());
@@ -493,90 +485,54 @@ fn predict_with_a_custom_camera() {
     .save(&img)
     .unwrap();
     let out = tmp.path().join("o");
-    let st = bin()
-        .args(["--quiet", "predict", "--intrinsics", "260,260,160,120"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&img)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let labels = read_npy_u8(&out.join("room.labels.npy"));
-    assert_eq!(labels.len(), 60 * 36 * 60);
-    let predict = |image: &Path, extra: &[&str]| {
+    // predict with the camera `intrinsics` (quietly unless told otherwise).
+    let predict = |intrinsics: &str, image: &Path, out: &Path, extra: &[&str]| {
         bin()
-            .args(["--quiet", "predict", "--intrinsics", "260,260,160,120"])
+            .args(["predict", "--intrinsics", intrinsics])
             .arg("--checkpoint")
             .arg(&ck)
             .arg("--image")
             .arg(image)
             .args(extra)
             .arg("--out")
-            .arg(&out)
+            .arg(out)
             .output()
             .unwrap()
     };
+    let k = "260,260,160,120";
+    assert_success(&predict(k, &img, &out, &["--quiet"]));
+    let labels = read_npy_u8(&out.join("room.labels.npy"));
+    assert_eq!(labels.len(), 60 * 36 * 60);
     // An image of more than 4x NYUv2's pixels is scaled down (with its intrinsics).
     let big = tmp.path().join("big.png");
     image::RgbImage::from_pixel(1400, 1000, image::Rgb([90, 100, 110]))
         .save(&big)
         .unwrap();
-    let st = bin()
-        .args(["predict", "--intrinsics", "260,260,160,120"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&big)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let st = predict(k, &big, &out, &[]);
+    assert_success(&st);
     let err = String::from_utf8_lossy(&st.stderr);
-    assert!(st.status.success(), "{err}");
     assert!(err.contains("from 1400x1000 to"), "{err}");
     assert_eq!(read_npy_u8(&out.join("big.labels.npy")).len(), 60 * 36 * 60);
     let tiny = tmp.path().join("tiny.png");
     image::RgbImage::from_pixel(16, 12, image::Rgb([1, 2, 3]))
         .save(&tiny)
         .unwrap();
-    assert_one_line_error(&predict(&tiny, &[]), "too small");
+    assert_one_line_error(&predict(k, &tiny, &out, &["--quiet"]), "too small");
     // The rendering would replace the PNG input in its own folder.
-    let st = bin()
-        .args(["--quiet", "predict", "--intrinsics", "260,260,160,120"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&img)
-        .arg("--out")
-        .arg(tmp.path())
-        .output()
-        .unwrap();
-    assert_one_line_error(&st, "would replace");
+    assert_one_line_error(&predict(k, &img, tmp.path(), &["--quiet"]), "would replace");
     // Poses that are not rigid are refused, naming the file.
     let pose = tmp.path().join("scaled_pose.txt");
     std::fs::write(&pose, "2 0 0 0\n0 0 2 0\n0 -2 0 0\n0 0 0 1\n").unwrap();
-    let pose_s = pose.to_str().unwrap();
-    let st = predict(&img, &["--pose", pose_s]);
+    let st = predict(
+        k,
+        &img,
+        &out,
+        &["--quiet", "--pose", pose.to_str().unwrap()],
+    );
     assert_one_line_error(&st, "scaled_pose.txt");
     assert_one_line_error(&st, "orthonormal");
     // A camera whose image sees none of the volume.
-    let st = bin()
-        .args(["--quiet", "predict", "--intrinsics", "260,260,90000,120"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&img)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let st = predict("260,260,90000,120", &img, &out, &["--quiet"]);
     assert_one_line_error(&st, "in view");
 }
 
@@ -631,11 +587,7 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
     // Uninterrupted.
     let a = tmp.path().join("a");
     let st = args(&a, "6").output().unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     let text = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
     for k in [
@@ -691,11 +643,7 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
         .arg(&b)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     let lb = step_losses(&b);
     assert_eq!(la, lb, "resumed run equals the uninterrupted one");
 }
@@ -730,11 +678,7 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     assert!(std::fs::metadata(&out).unwrap().len() > 100_000);
     let sidecar = std::fs::read_dir(out.parent().unwrap())
         .unwrap()
@@ -805,11 +749,7 @@ fn predict_on_the_semantic_kitti_sample() {
         .arg(&cache)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     assert!(cache.join("08/000000.safetensors").exists());
     let cfg = Config {
         backbone: Backbone::B0,
@@ -835,11 +775,7 @@ fn predict_on_the_semantic_kitti_sample() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     let labels = read_npy_u8(&out.join("000000.labels.npy"));
     // The library's forward on the same inputs.
     let dev = Device::Cpu;
@@ -892,11 +828,7 @@ fn preprocess_caches_labels_that_eval_then_uses() {
         .arg(&cache)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     let cached = cache.join("NYUtest/NYU0001_0000.safetensors");
     assert!(cached.exists());
     let t = candle_core::safetensors::load(&cached, &Device::Cpu).unwrap();
@@ -920,11 +852,7 @@ fn preprocess_caches_labels_that_eval_then_uses() {
             c.arg("--preprocess-root").arg(p);
         }
         let st = c.output().unwrap();
-        assert!(
-            st.status.success(),
-            "{}",
-            String::from_utf8_lossy(&st.stderr)
-        );
+        assert_success(&st);
     }
     assert_eq!(
         std::fs::read(&a).unwrap(),
@@ -973,11 +901,7 @@ fn demo_writes_its_summary() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    assert_success(&st);
     let v: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     for k in ["model", "baseline_empty", "baseline_majority"] {

@@ -94,6 +94,13 @@ impl Extrinsics {
     }
 }
 
+/// The determinant of the rotation (upper-left 3x3) part of a 4x4 transform.
+pub fn rotation_det(m: &[[f64; 4]; 4]) -> f64 {
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+}
+
 /// Inverts a 4x4 matrix by LU decomposition with partial pivoting (the LAPACK `gesv` route
 /// `numpy.linalg.inv` takes). `None` when the matrix is singular.
 #[allow(clippy::needless_range_loop)] // index loops read like the LU algorithm

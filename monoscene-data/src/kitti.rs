@@ -159,10 +159,7 @@ impl KittiCalib {
                 ),
             ));
         }
-        let r = |i: usize, j: usize| tr[i][j];
-        let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1))
-            - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
-            + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
+        let det = crate::camera::rotation_det(&tr);
         if det.abs() < 1e-6 {
             return Err(DataError::format(
                 path,

@@ -87,11 +87,11 @@ proptest! {
         p2[0] = p2[0].abs() + 1.0;
         p2[5] = p2[5].abs() + 1.0;
         p2[10] = p2[10].abs() + 1.0;
-        let r = |i: usize, j: usize| tr[4 * i + j];
-        let det = r(0, 0) * (r(1, 1) * r(2, 2) - r(1, 2) * r(2, 1))
-            - r(0, 1) * (r(1, 0) * r(2, 2) - r(1, 2) * r(2, 0))
-            + r(0, 2) * (r(1, 0) * r(2, 1) - r(1, 1) * r(2, 0));
-        prop_assume!(det.abs() > 1e-3);
+        let mut m = [[0.0; 4]; 4];
+        for i in 0..12 {
+            m[i / 4][i % 4] = tr[i];
+        }
+        prop_assume!(monoscene_data::camera::rotation_det(&m).abs() > 1e-3);
         let fmt = |v: &[f64; 12]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
         let text = format!("P0: {}\nP2: {}\nTr: {}\n", fmt(&p2), fmt(&p2), fmt(&tr));
         let c = KittiCalib::parse(text.as_bytes(), Path::new("calib.txt")).unwrap();
