@@ -8,6 +8,7 @@
 //! ```
 
 pub use monoscene_data as data;
+#[cfg(feature = "onnx")]
 pub use monoscene_export as export;
 pub use monoscene_losses as losses;
 pub use monoscene_model as model;

@@ -1,10 +1,10 @@
-//! A small ONNX graph builder over the prost types of `candle_onnx::onnx`: values with their
+//! A small ONNX graph builder over the prost types of [`crate::onnx`]: values with their
 //! static shapes, initializers named after state-dict keys, BatchNorm folding into the
 //! preceding convolution, and one helper per operator the network needs.
 
 use crate::error::{ExportError, Result};
 use crate::weights::Weights;
-use candle_onnx::onnx::{
+use crate::onnx::{
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
     AttributeProto, NodeProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
 };

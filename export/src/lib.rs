@@ -56,17 +56,17 @@
 pub mod error;
 mod graph;
 mod net;
+pub mod onnx;
 pub mod sidecar;
 pub mod weights;
 mod write;
 
-pub use candle_onnx::onnx;
 pub use error::{ExportError, Result};
 pub use sidecar::{ModelJson, TensorSpec};
 pub use weights::Weights;
 pub use write::{external_data_path, PROTOBUF_LIMIT};
 
-use candle_onnx::onnx::{
+use crate::onnx::{
     tensor_proto::DataType, GraphProto, ModelProto, OperatorSetIdProto, StringStringEntryProto,
 };
 use graph::{value_info, GraphBuilder, Precision};

@@ -6,7 +6,7 @@
 
 use crate::error::{ExportError, Result};
 use crate::graph::{Bn, ConvGeom, GraphBuilder, Value};
-use candle_onnx::onnx::tensor_proto::DataType;
+use crate::onnx::tensor_proto::DataType;
 use monoscene_model::efficientnet::{BlockKind, Config as EfficientNetConfig};
 use monoscene_model::ops::same_padding;
 use monoscene_model::{Config, Dataset};

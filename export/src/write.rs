@@ -3,7 +3,7 @@
 //! limit); every file is written to a temporary sibling and renamed into place.
 
 use crate::error::{ExportError, Result};
-use candle_onnx::onnx::{tensor_proto::DataLocation, ModelProto, StringStringEntryProto};
+use crate::onnx::{tensor_proto::DataLocation, ModelProto, StringStringEntryProto};
 use prost::Message;
 use std::io::Write;
 use std::path::{Path, PathBuf};

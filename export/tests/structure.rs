@@ -1,6 +1,6 @@
 //! The exported graph's structure: onnx's checker and strict shape inference (through
 //! `$MONOSCENE_PYTHON` / `python3` with the `onnx` package; SKIPPED without one), a
-//! structural walk of the model as candle-onnx reads it, the key coverage of the state
+//! structural walk of the model (read back by candle-onnx too), the key coverage of the state
 //! dict, the sidecar, weight files and the errors of bad options and weights.
 
 mod common;
@@ -93,7 +93,32 @@ fn passes_the_onnx_checker_and_strict_shape_inference() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// Walks a model as candle-onnx decodes it: every node input is a graph input, an
+/// Reads an exported model with our message types, after checking that candle-onnx (an
+/// independent reader, generated from `onnx.proto3`) decodes the same graph.
+fn read_model(path: &std::path::Path) -> ModelProto {
+    use prost::Message;
+    let theirs = candle_onnx::read_file(path).unwrap();
+    let ours = ModelProto::decode(std::fs::read(path).unwrap().as_slice()).unwrap();
+    let (tg, og) = (theirs.graph.unwrap(), ours.graph.clone().unwrap());
+    assert_eq!(theirs.ir_version, ours.ir_version);
+    assert_eq!(theirs.metadata_props.len(), ours.metadata_props.len());
+    assert_eq!(tg.node.len(), og.node.len());
+    for (t, o) in tg.node.iter().zip(&og.node) {
+        assert_eq!((&t.op_type, &t.input, &t.output), (&o.op_type, &o.input, &o.output));
+        assert_eq!(t.attribute.len(), o.attribute.len(), "{}", o.name);
+        for (ta, oa) in t.attribute.iter().zip(&o.attribute) {
+            assert_eq!((&ta.name, ta.r#type, &ta.ints, ta.i), (&oa.name, oa.r#type, &oa.ints, oa.i));
+        }
+    }
+    assert_eq!(tg.initializer.len(), og.initializer.len());
+    for (t, o) in tg.initializer.iter().zip(&og.initializer) {
+        assert_eq!((&t.name, &t.dims, t.data_type), (&o.name, &o.dims, o.data_type));
+        assert_eq!(t.raw_data, o.raw_data, "{}", o.name);
+    }
+    ours
+}
+
+/// Walks a model as our types decode it: every node input is a graph input, an
 /// initializer or an earlier node's output (topological order), names are unique, the
 /// graph's inputs and outputs are as documented, initializers are the network's
 /// state-dict keys with their shapes (plus int64 / zero constants), no BatchNorm is left.
@@ -244,7 +269,7 @@ fn loads_with_candle_onnx_and_is_well_formed() {
     ] {
         let path = dir.join("model.onnx");
         export_onnx(&cfg, &synthetic(), &opts, &path).unwrap();
-        let m = candle_onnx::read_file(&path).unwrap();
+        let m = read_model(&path);
         let ops = check_structure(&m, &cfg, &opts);
         eprintln!("{:?}: {ops:?}", cfg.dataset);
         assert_eq!(ops.get("ConvTranspose"), Some(&upsamples));
@@ -555,7 +580,7 @@ fn exports_a_weight_file_and_reports_bad_ones() {
     let report = export_weight_file(&file, Some(&cfg), &opts, &out).unwrap();
     assert!(out.exists() && report.sidecar_path.is_some());
     // Same model as from the synthetic VarBuilder: same initializers, bit for bit.
-    let a = candle_onnx::read_file(&out).unwrap();
+    let a = read_model(&out);
     let b = build_model(&cfg, &synthetic(), &opts).unwrap().model;
     let (ga, gb) = (a.graph.unwrap(), b.graph.unwrap());
     assert_eq!(ga.initializer, gb.initializer);

@@ -67,19 +67,28 @@ impl From<Preset> for Dataset {
     }
 }
 
-/// The convolution precision of a `--bf16` flag.
+/// The convolution precision of a `--bf16` flag; says once on stderr when this CPU (or the
+/// forced kernel path) has no bf16 products, so the run is f32.
 pub fn precision(bf16: bool) -> monoscene::model::ops::Precision {
-    use monoscene::model::ops::Precision;
+    use monoscene::model::ops::{bf16_available, isa, Precision};
     if bf16 {
+        if !bf16_available() {
+            eprintln!(
+                "note: --bf16 needs AVX512-BF16, which the {} kernel path of this CPU lacks: running in f32",
+                isa()
+            );
+        }
         Precision::Bf16
     } else {
         Precision::F32
     }
 }
 
-/// The compute device: the first CUDA GPU when built with `cuda` and one is present, else CPU.
+/// The compute device. Only the CPU: the convolutions and FLoSP's gather have CPU kernels
+/// alone, so no GPU is offered until they have GPU ones (the libraries take the device as an
+/// argument and never assume it).
 pub fn device() -> Result<Device> {
-    Ok(Device::cuda_if_available(0)?)
+    Ok(Device::Cpu)
 }
 
 /// Opens a checkpoint (`.ckpt` or `.safetensors`) and reads its configuration, checking it

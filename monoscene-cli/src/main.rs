@@ -6,6 +6,7 @@ mod convert;
 mod curves;
 mod demo;
 mod eval;
+#[cfg(feature = "onnx")]
 mod export;
 mod output;
 mod predict;
@@ -37,6 +38,7 @@ enum Command {
     Train(Box<train::Args>),
     /// Convert an official Lightning checkpoint to safetensors (config in the metadata).
     Convert(convert::Args),
+    #[cfg(feature = "onnx")]
     /// Export the network to ONNX (verified against onnxruntime in the tests).
     Export(export::Args),
     /// Cache the downsampled labels of a dataset.
@@ -90,11 +92,17 @@ fn main() -> ExitCode {
     keep_freed_memory();
     let cli = Cli::parse();
     let ui = common::Ui { quiet: cli.quiet };
+    // A forced kernel path the CPU cannot run is refused before any work.
+    if let Err(e) = monoscene::model::ops::Isa::from_env() {
+        eprintln!("error: {e}");
+        return ExitCode::from(2);
+    }
     let result = match cli.command {
         Command::Predict(a) => predict::run(a, &ui),
         Command::Eval(a) => eval::run(a, &ui),
         Command::Train(a) => train::run(*a, &ui),
         Command::Convert(a) => convert::run(a, &ui),
+        #[cfg(feature = "onnx")]
         Command::Export(a) => export::run(a, &ui),
         Command::Preprocess(a) => preprocess::run(a, &ui),
         Command::Demo(a) => demo::run(a, &ui),

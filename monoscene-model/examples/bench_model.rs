@@ -4,6 +4,7 @@
 //!
 //! `cargo run --release -p monoscene-model --example bench_model [-- --runs N] [--model nyu|kitti] [--bf16]`
 //!
+//! `MONOSCENE_ISA=avx512|avx2|generic` forces a kernel path (named in each line: `"isa"`).
 //! `--bf16` runs the convolutions with bf16 products (`ops::Precision::Bf16`). Each model runs
 //! one untimed warm-up forward, then N timed ones (default 3). `benches/torch_model.py` times
 //! the PyTorch reference the same way.
@@ -105,10 +106,11 @@ fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
     };
     let g = cfg.full_scene_size;
     println!(
-        "{{\"model\": \"{name}\", \"precision\": \"{precision:?}\", \"input\": [{h}, {w}], \"output\": [{}, {}, {}, {}], \
+        "{{\"model\": \"{name}\", \"precision\": \"{precision:?}\", \"isa\": \"{}\", \"input\": [{h}, {w}], \"output\": [{}, {}, {}, {}], \
          \"threads\": {}, \"runs\": {runs}, \"median_s\": {:.3}, \"min_s\": {:.3}, \
          \"times_s\": [{}], \"median_2d_s\": {:.3}, \"median_3d_s\": {:.3}, \
          \"build_s\": {build_s:.3}, \"peak_rss_mb\": {:.0}}}",
+        monoscene_model::ops::isa(),
         cfg.n_classes,
         g[0],
         g[1],
@@ -126,6 +128,8 @@ fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
 
 fn main() -> Result<()> {
     alloc::keep_freed_memory();
+    // `MONOSCENE_ISA` forces a kernel path; one this CPU cannot run is refused.
+    monoscene_model::ops::Isa::from_env().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
     let args: Vec<String> = std::env::args().collect();
     let arg = |flag: &str| {
         args.iter()

@@ -3,7 +3,8 @@
 //! `{"op", "shape", "pass": "forward"|"backward", "median_ms", "gflops", "peak_rss_mb"}`.
 //!
 //! Each case runs in a child process of its own (`--case NAME`) so that its peak RSS is its own.
-//! `--list` prints the case names; `--runs N` sets the number of timed runs (default 5);
+//! `MONOSCENE_ISA=avx512|avx2|generic` forces a kernel path (each line names the one it ran:
+//! `"isa"`). `--list` prints the case names; `--runs N` sets the number of timed runs (default 5);
 //! `--bf16` runs the forward passes with bf16 products (`ops::Precision::Bf16`; the backward
 //! stays f32), adding `"precision": "Bf16"` to each line.
 
@@ -197,9 +198,10 @@ fn run_case(c: &Case, runs: usize, precision: Precision) -> Result<()> {
     ] {
         let ms = median(times);
         println!(
-            "{{\"op\": \"{}\", \"shape\": \"{}\", \"pass\": \"{pass}\",{} \"median_ms\": {ms:.2}, \"gflops\": {:.1}, \"peak_rss_mb\": {rss:.0}}}",
+            "{{\"op\": \"{}\", \"shape\": \"{}\", \"pass\": \"{pass}\", \"isa\": \"{}\",{} \"median_ms\": {ms:.2}, \"gflops\": {:.1}, \"peak_rss_mb\": {rss:.0}}}",
             c.op,
             c.shape,
+            isa(),
             if bf16_fwd && pass == "forward" {
                 " \"precision\": \"Bf16\","
             } else {
@@ -214,6 +216,8 @@ fn run_case(c: &Case, runs: usize, precision: Precision) -> Result<()> {
 
 fn main() -> Result<()> {
     alloc::keep_freed_memory();
+    // `MONOSCENE_ISA` forces a kernel path; one this CPU cannot run is refused.
+    Isa::from_env().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
     let args: Vec<String> = std::env::args().collect();
     let flag = |name: &str| {
         args.iter()

@@ -20,9 +20,13 @@
 //! Kernels 3 wide along the last axis go through `winograd.rs` (f32, stride 1), which runs
 //! these kernels on its components.
 
+use super::isa::{isa, Isa};
 use super::kernel::Geometry;
+use super::simd::F32x;
 use super::winograd;
 use rayon::prelude::*;
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::{__m256, __m512};
 
 /// Output channels per register tile of the forward kernel.
 const MR: usize = 8;
@@ -66,7 +70,7 @@ pub fn applicable(g: &Geometry) -> bool {
         && g.cin * g.ksize() >= MIN_ROWS
         && g.s.iter().all(|&s| s > 0)
         && (g.s == [1; 3] || weights <= activations)
-        && avx512()
+        && isa() != Isa::Generic
 }
 
 /// Whether `g` has stride 1 and no negative padding after: its padded input holds the whole
@@ -101,17 +105,6 @@ fn avx512_bf16() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx512bf16")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -295,7 +288,7 @@ fn for_each_segment(
 /// (`winograd.rs`, which runs this kernel, in the same precision, on its components).
 /// Requires [`applicable`].
 pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
-    let bf16 = bf16 && avx512_bf16() && plain(g);
+    let bf16 = bf16 && super::isa::bf16_available() && plain(g);
     if let Some(o) = winograd::orient(g) {
         winograd::forward(x, w, &o, bf16)
     } else if bf16 {
@@ -396,6 +389,7 @@ impl Plan {
 
 /// [`forward`] in f32 with this kernel. Requires [`applicable`].
 pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let isa = isa();
     let plan = Plan::new(g);
     let kdim = g.cin * g.ksize();
     let isz = g.isize();
@@ -428,9 +422,11 @@ pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
         plan.run(g, kdim, KC.min(kdim), yb, |len, k0, kn, cb, pos, c| {
             // SAFETY: the packed weights hold kdim * MR floats per block; every offset plus a
             // wide position below q stays inside the (padded) input, and the kernel reads no
-            // further than `len` positions; the tile has MR rows of nc >= len floats from `c`.
+            // further than `len` positions; the tile has MR rows of nc >= len floats from `c`;
+            // `isa` is this thread's path, which the CPU runs.
             unsafe {
                 gemm_tile(
+                    isa,
                     len,
                     kn,
                     a.as_ptr().add((cb * kdim + k0) * MR),
@@ -583,15 +579,18 @@ unsafe fn interleave_bf16_avx512(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]
 }
 
 /// `c[m][0..len] (+)= sum_k a[k][m] * b[offs[k]..][0..len]` for the MR x len tile at `c` (row
-/// stride `ldc`, `len <= NR`); overwrites when `first`. Reads no further than `len` positions;
-/// the tile's columns up to the next multiple of 16 get written (zeros past `len`).
+/// stride `ldc`, `len <= NR`) with the kernels of `isa`; overwrites when `first`. Reads no
+/// further than `len` positions; the tile's columns up to the next multiple of 16 may get
+/// written (zeros past `len`).
 ///
 /// # Safety
 /// `a` holds `kn * MR` floats, `offs` `kn` offsets, `b + offs[k] + len` is readable for every
-/// k, and `c` has MR rows of `len` rounded up to 16 writable floats at stride `ldc`.
+/// k, `c` has MR rows of `len` rounded up to 16 writable floats at stride `ldc`, and the CPU
+/// runs `isa`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn gemm_tile(
+    isa: Isa,
     len: usize,
     kn: usize,
     a: *const f32,
@@ -601,30 +600,34 @@ unsafe fn gemm_tile(
     ldc: usize,
     first: bool,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: the caller's contract; `applicable` checked AVX-512 support.
+    // SAFETY: the caller's contract.
     unsafe {
-        let nv = len.div_ceil(16);
-        let mask = u16::MAX >> (16 * nv - len);
-        match (nv, mask == u16::MAX) {
-            (1, _) => gemm_tile_avx512::<1, true>(kn, a, offs, b, c, ldc, first, mask),
-            (2, _) => gemm_tile_avx512::<2, true>(kn, a, offs, b, c, ldc, first, mask),
-            // Full register tiles (nearly all) load without a mask.
-            (_, true) => gemm_tile_avx512::<NV, false>(kn, a, offs, b, c, ldc, first, mask),
-            (_, false) => gemm_tile_avx512::<NV, true>(kn, a, offs, b, c, ldc, first, mask),
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => gemm_tile_avx512(len, kn, a, offs, b, c, ldc, first),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => gemm_tile_avx2(len, kn, a, offs, b, c, ldc, first),
+            // One lane at a time: correct anywhere, only fast where the compiler vectorizes it
+            // (`applicable` sends the generic path to im2col + GEMM instead).
+            _ => {
+                for m in 0..MR {
+                    for j in 0..len {
+                        let (a, b, c) = (a.add(m), b.add(j), c.add(m * ldc + j));
+                        tile::<f32, 1, 1, false>(kn, a, offs, b, c, ldc, first, 0);
+                    }
+                }
+            }
         }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (len, kn, a, offs, b, c, ldc, first);
-        unreachable!("direct kernels require x86-64 with AVX-512 (checked by `applicable`)")
     }
 }
 
+/// The forward tile on AVX-512: 8 channels x 3 vectors of 16 positions (24 of the 32 zmm
+/// registers hold sums).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_tile_avx512<const V: usize, const MASKED: bool>(
+unsafe fn gemm_tile_avx512(
+    len: usize,
     kn: usize,
     a: *const f32,
     offs: *const usize,
@@ -632,48 +635,117 @@ unsafe fn gemm_tile_avx512<const V: usize, const MASKED: bool>(
     c: *mut f32,
     ldc: usize,
     first: bool,
-    mask: u16,
 ) {
-    use std::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); V]; MR];
-    for k in 0..kn {
-        // SAFETY: the caller's contract; the last vector's load is masked to `len`.
-        unsafe {
-            let p = b.add(*offs.add(k));
-            if k + PF < kn {
-                let q = b.add(*offs.add(k + PF)) as *const i8;
-                for j in 0..V {
-                    _mm_prefetch::<_MM_HINT_T0>(q.add(64 * j));
-                }
-            }
-            let mut bv = [_mm512_setzero_ps(); V];
-            for (j, v) in bv.iter_mut().enumerate() {
-                *v = if MASKED && j + 1 == V {
-                    _mm512_maskz_loadu_ps(mask, p.add(16 * j))
-                } else {
-                    _mm512_loadu_ps(p.add(16 * j))
-                };
-            }
-            let ak = a.add(k * MR);
-            for (m, row) in acc.iter_mut().enumerate() {
-                let av = _mm512_set1_ps(*ak.add(m));
-                for (r, v) in row.iter_mut().zip(&bv) {
-                    *r = _mm512_fmadd_ps(av, *v, *r);
+    let nv = len.div_ceil(16);
+    let tail = len - 16 * (nv - 1);
+    // SAFETY: the caller's contract; the last vector's load is limited to `tail` floats.
+    unsafe {
+        match (nv, tail == 16) {
+            (1, _) => tile::<__m512, MR, 1, true>(kn, a, offs, b, c, ldc, first, tail),
+            (2, _) => tile::<__m512, MR, 2, true>(kn, a, offs, b, c, ldc, first, tail),
+            // Full register tiles (nearly all) load without a mask.
+            (_, true) => tile::<__m512, MR, NV, false>(kn, a, offs, b, c, ldc, first, tail),
+            (_, false) => tile::<__m512, MR, NV, true>(kn, a, offs, b, c, ldc, first, tail),
+        }
+    }
+}
+
+/// Channels per AVX2 register tile.
+const MR_AVX2: usize = 4;
+/// 8-float vectors per AVX2 register tile row.
+const NV_AVX2: usize = 2;
+
+/// The forward tile on AVX2: the MR x NR tile as sub-tiles of 4 channels x 2 vectors of 8
+/// positions. 8 of the 16 ymm registers hold sums, 2 the input, 1 the weight: a 4 x 3 tile
+/// would need all 16 and the compiler spills one (a third slower, measured on Zen 3), while
+/// 4 x 2 still runs its 8 FMAs against 6 loads, within two load ports.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_tile_avx2(
+    len: usize,
+    kn: usize,
+    a: *const f32,
+    offs: *const usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+) {
+    const P: usize = NV_AVX2 * 8;
+    for p0 in (0..len).step_by(P) {
+        let n = (len - p0).min(P);
+        let nv = n.div_ceil(8);
+        let tail = n - 8 * (nv - 1);
+        for m0 in (0..MR).step_by(MR_AVX2) {
+            // SAFETY: the caller's contract, for rows m0.. and positions p0..p0 + n.
+            unsafe {
+                let (a, b, c) = (a.add(m0), b.add(p0), c.add(m0 * ldc + p0));
+                match (nv, tail == 8) {
+                    (1, _) => tile::<__m256, MR_AVX2, 1, true>(kn, a, offs, b, c, ldc, first, tail),
+                    (_, true) => {
+                        tile::<__m256, MR_AVX2, NV_AVX2, false>(kn, a, offs, b, c, ldc, first, tail)
+                    }
+                    (_, false) => {
+                        tile::<__m256, MR_AVX2, NV_AVX2, true>(kn, a, offs, b, c, ldc, first, tail)
+                    }
                 }
             }
         }
     }
-    for (m, row) in acc.iter().enumerate() {
-        for (j, v) in row.iter().enumerate() {
-            // SAFETY: the caller's contract.
-            unsafe {
-                let cp = c.add(m * ldc + 16 * j);
-                let v = if first {
-                    *v
+}
+
+/// The register tile of the forward kernel, for any vector width: `c[m][..]` (+)= `sum_k
+/// a[k * MR + m] * b[offs[k]..]` for M channels and N vectors of positions, the last vector
+/// holding `tail` positions when `MASKED`.
+///
+/// # Safety
+/// Inside a function with `V`'s target features; pointers as [`gemm_tile`]'s for M rows and
+/// `N * LANES` positions (of which the last vector reads `tail` when `MASKED`).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile<V: F32x, const M: usize, const N: usize, const MASKED: bool>(
+    kn: usize,
+    a: *const f32,
+    offs: *const usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+    tail: usize,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut acc = [[V::zero(); N]; M];
+        for k in 0..kn {
+            let p = b.add(*offs.add(k));
+            if k + PF < kn {
+                let q = b.add(*offs.add(k + PF));
+                for j in (0..N * V::LANES).step_by(16) {
+                    V::prefetch(q.add(j));
+                }
+            }
+            let mut bv = [V::zero(); N];
+            for (j, v) in bv.iter_mut().enumerate() {
+                *v = if MASKED && j + 1 == N {
+                    V::load_first(p.add(V::LANES * j), tail)
                 } else {
-                    _mm512_add_ps(_mm512_loadu_ps(cp), *v)
+                    V::load(p.add(V::LANES * j))
                 };
-                _mm512_storeu_ps(cp, v);
+            }
+            let ak = a.add(k * MR);
+            for (m, row) in acc.iter_mut().enumerate() {
+                let av = V::splat(*ak.add(m));
+                for (r, v) in row.iter_mut().zip(&bv) {
+                    *r = r.fmadd(av, *v);
+                }
+            }
+        }
+        for (m, row) in acc.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                let cp = c.add(m * ldc + V::LANES * j);
+                let v = if first { *v } else { V::load(cp).add(*v) };
+                v.store(cp);
             }
         }
     }
@@ -793,6 +865,7 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
 /// broadcast scalars (8 taps), and the sum runs along the wide positions. Tasks own disjoint
 /// tap ranges of one (tap, channel) accumulator.
 pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+    let isa = isa();
     let wd = Wide::new(g);
     let kdim = g.cin * g.ksize();
     let isz = g.isize();
@@ -850,6 +923,7 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
                         // has WT rows of cv floats per tile.
                         unsafe {
                             wgrad_tile(
+                                isa,
                                 nv,
                                 nq,
                                 gt.as_ptr().add((od * wd.q + q0) * cv + c0),
@@ -877,13 +951,15 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
 }
 
 /// `acc[t][c..c + 16 nv] += sum_q xp[xs[t] + q] * gt[q * ld..][c..c + 16 nv]` for `nq`
-/// positions, WT taps.
+/// positions, WT taps, with the kernels of `isa`.
 ///
 /// # Safety
 /// `gt` has `nq` rows of `16 * nv` readable floats at stride `ld`; `xp + xs[t]` has `nq`
-/// readable floats; `acc` has WT rows of `16 * nv` floats at stride `ld`.
+/// readable floats; `acc` has WT rows of `16 * nv` floats at stride `ld`; the CPU runs `isa`.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn wgrad_tile(
+    isa: Isa,
     nv: usize,
     nq: usize,
     gt: *const f32,
@@ -892,25 +968,27 @@ unsafe fn wgrad_tile(
     xs: &[usize; WT],
     acc: *mut f32,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    // SAFETY: the caller's contract; `applicable` checked AVX-512 support.
+    // SAFETY: the caller's contract.
     unsafe {
-        match nv {
-            1 => wgrad_tile_avx512::<1>(nq, gt, ld, xp, xs, acc),
-            2 => wgrad_tile_avx512::<2>(nq, gt, ld, xp, xs, acc),
-            _ => wgrad_tile_avx512::<NV>(nq, gt, ld, xp, xs, acc),
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => wgrad_tile_avx512(nv, nq, gt, ld, xp, xs, acc),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => wgrad_tile_avx2(nv, nq, gt, ld, xp, xs, acc),
+            _ => {
+                for c0 in (0..16 * nv).step_by(16) {
+                    wtile::<f32, WT, 16>(nq, gt.add(c0), ld, xp, xs, acc.add(c0));
+                }
+            }
         }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (nv, nq, gt, ld, xp, xs, acc);
-        unreachable!("direct kernels require x86-64 with AVX-512 (checked by `applicable`)")
     }
 }
 
+/// The weight-gradient tile on AVX-512: 8 taps x 3 vectors of 16 channels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn wgrad_tile_avx512<const V: usize>(
+unsafe fn wgrad_tile_avx512(
+    nv: usize,
     nq: usize,
     gt: *const f32,
     ld: usize,
@@ -918,31 +996,83 @@ unsafe fn wgrad_tile_avx512<const V: usize>(
     xs: &[usize; WT],
     acc: *mut f32,
 ) {
-    use std::arch::x86_64::*;
     // SAFETY: the caller's contract.
     unsafe {
-        let mut r = [[_mm512_setzero_ps(); V]; WT];
-        for (t, row) in r.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = _mm512_loadu_ps(acc.add(t * ld + 16 * j));
+        match nv {
+            1 => wtile::<__m512, WT, 1>(nq, gt, ld, xp, xs, acc),
+            2 => wtile::<__m512, WT, 2>(nq, gt, ld, xp, xs, acc),
+            _ => wtile::<__m512, WT, NV>(nq, gt, ld, xp, xs, acc),
+        }
+    }
+}
+
+/// The weight-gradient tile on AVX2: sub-tiles of 4 taps x 2 vectors of 8 channels (8 ymm
+/// registers of sums; see [`gemm_tile_avx2`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn wgrad_tile_avx2(
+    nv: usize,
+    nq: usize,
+    gt: *const f32,
+    ld: usize,
+    xp: *const f32,
+    xs: &[usize; WT],
+    acc: *mut f32,
+) {
+    const T: usize = WT / 2;
+    let width = 16 * nv;
+    for t0 in (0..WT).step_by(T) {
+        let xt: [usize; T] = std::array::from_fn(|t| xs[t0 + t]);
+        for c0 in (0..width).step_by(NV_AVX2 * 8) {
+            // SAFETY: the caller's contract, for taps t0.. and channels c0..; width is a
+            // multiple of 16, so every block is two whole vectors of 8.
+            unsafe {
+                let (g, a) = (gt.add(c0), acc.add(t0 * ld + c0));
+                wtile::<__m256, T, NV_AVX2>(nq, g, ld, xp, &xt, a)
             }
         }
-        let p: [*const f32; WT] = std::array::from_fn(|t| xp.add(xs[t]));
+    }
+}
+
+/// The register tile of the weight gradient, for any vector width: T taps x N vectors of
+/// channels summed over `nq` positions.
+///
+/// # Safety
+/// Inside a function with `V`'s target features; pointers as [`wgrad_tile`]'s for T taps and
+/// `N * LANES` channels.
+#[inline(always)]
+unsafe fn wtile<V: F32x, const T: usize, const N: usize>(
+    nq: usize,
+    gt: *const f32,
+    ld: usize,
+    xp: *const f32,
+    xs: &[usize; T],
+    acc: *mut f32,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut r = [[V::zero(); N]; T];
+        for (t, row) in r.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = V::load(acc.add(t * ld + V::LANES * j));
+            }
+        }
+        let p: [*const f32; T] = std::array::from_fn(|t| xp.add(xs[t]));
         for q in 0..nq {
-            let mut gv = [_mm512_setzero_ps(); V];
+            let mut gv = [V::zero(); N];
             for (j, v) in gv.iter_mut().enumerate() {
-                *v = _mm512_loadu_ps(gt.add(q * ld + 16 * j));
+                *v = V::load(gt.add(q * ld + V::LANES * j));
             }
             for (t, row) in r.iter_mut().enumerate() {
-                let xb = _mm512_set1_ps(*p[t].add(q));
+                let xb = V::splat(*p[t].add(q));
                 for (a, v) in row.iter_mut().zip(&gv) {
-                    *a = _mm512_fmadd_ps(xb, *v, *a);
+                    *a = a.fmadd(xb, *v);
                 }
             }
         }
         for (t, row) in r.iter().enumerate() {
             for (j, v) in row.iter().enumerate() {
-                _mm512_storeu_ps(acc.add(t * ld + 16 * j), *v);
+                v.store(acc.add(t * ld + V::LANES * j));
             }
         }
     }
@@ -952,7 +1082,7 @@ unsafe fn wgrad_tile_avx512<const V: usize>(
 mod tests {
     use super::*;
     use crate::ops::kernel;
-    use crate::ops::testutil::{bf16_close, close, geometry, rand};
+    use crate::ops::testutil::{bf16_close, close, for_each_isa, geometry, rand};
 
     /// The vector bf16 conversion equals the scalar one (round to nearest even), with and
     /// without a second channel, on lengths that leave a scalar tail.
@@ -985,10 +1115,6 @@ mod tests {
     /// channel counts, asymmetric padding, dilation, anisotropic kernels and batches.
     #[test]
     fn direct_matches_im2col() {
-        if !avx512() {
-            eprintln!("SKIPPED direct_matches_im2col: this CPU has no AVX-512");
-            return;
-        }
         let g = |n, cin, cout, i, k, d, lo, hi| geometry(n, cin, cout, i, k, [1; 3], d, lo, hi);
         let gs = geometry;
         let cases = [
@@ -1067,34 +1193,38 @@ mod tests {
                 )
             },
         ];
-        for (case, g) in cases.iter().enumerate() {
-            let g = *g;
-            assert!(applicable(&g), "case {case}");
-            let (isz, osz, ks) = (g.isize(), g.osize(), g.ksize());
-            let x = rand(g.n * g.cin * isz, 1 + case as u64);
-            let w = rand(g.cout * g.cin * ks, 100 + case as u64);
-            let gy = rand(g.n * g.cout * osz, 200 + case as u64);
-            let what = format!("case {case} {g:?}");
-            close(
-                &forward_f32(&x, &w, &g),
-                &kernel::im2col_forward(&x, &w, &g),
-                &format!("forward {what}"),
-            );
-            close(
-                &backward_weight_f32(&x, &gy, &g),
-                &kernel::im2col_backward_weight(&x, &gy, &g),
-                &format!("weight {what}"),
-            );
-            if avx512_bf16() && plain(&g) {
-                bf16_close(&forward(&x, &w, &g, true), &forward_f32(&x, &w, &g), &what);
-            }
-            if let Some(t) = adjoint(&g) {
+        // Every path this CPU runs; the generic one through its one-lane tiles (which
+        // `applicable` otherwise leaves to im2col).
+        for_each_isa(|isa| {
+            for (case, g) in cases.iter().enumerate() {
+                let g = *g;
+                assert_eq!(applicable(&g), isa != Isa::Generic, "case {case}");
+                let (isz, osz, ks) = (g.isize(), g.osize(), g.ksize());
+                let x = rand(g.n * g.cin * isz, 1 + case as u64);
+                let w = rand(g.cout * g.cin * ks, 100 + case as u64);
+                let gy = rand(g.n * g.cout * osz, 200 + case as u64);
+                let what = format!("{isa}: case {case} {g:?}");
                 close(
-                    &backward_data(&gy, &w, &g, &t),
-                    &kernel::im2col_backward_data(&gy, &w, &g),
-                    &format!("data {what}"),
+                    &forward_f32(&x, &w, &g),
+                    &kernel::im2col_forward(&x, &w, &g),
+                    &format!("forward {what}"),
                 );
+                close(
+                    &backward_weight_f32(&x, &gy, &g),
+                    &kernel::im2col_backward_weight(&x, &gy, &g),
+                    &format!("weight {what}"),
+                );
+                if super::super::isa::bf16_available() && plain(&g) {
+                    bf16_close(&forward(&x, &w, &g, true), &forward_f32(&x, &w, &g), &what);
+                }
+                if let Some(t) = adjoint(&g) {
+                    close(
+                        &backward_data(&gy, &w, &g, &t),
+                        &kernel::im2col_backward_data(&gy, &w, &g),
+                        &format!("data {what}"),
+                    );
+                }
             }
-        }
+        });
     }
 }

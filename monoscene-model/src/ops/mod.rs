@@ -32,10 +32,12 @@ mod conv;
 mod conv2d;
 mod depthwise;
 mod direct;
+mod isa;
 mod kernel;
 mod pool;
 mod precision;
 mod resize;
+mod simd;
 mod subpixel;
 #[cfg(test)]
 mod testutil;
@@ -59,5 +61,6 @@ pub(crate) fn cpu_f32<'a>(
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};
 pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
 pub use pool::avg_pool3d;
+pub use isa::{bf16_available, isa, with_isa, Isa, IsaError, ISA_ENV};
 pub use precision::{precision, with_precision, Precision};
 pub use resize::resize_bilinear;

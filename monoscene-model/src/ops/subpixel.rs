@@ -130,12 +130,17 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, classes: &[Class]) -> 
 mod tests {
     use super::*;
     use crate::ops::kernel;
-    use crate::ops::testutil::{close, geometry, rand};
+    use crate::ops::isa::{isa, Isa};
+    use crate::ops::testutil::{close, for_each_isa, geometry, rand};
 
     /// Against the im2col / col2im adjoint: the decoder's k3 s2 p1 (even and odd outputs),
     /// anisotropic strides, a k2 s2 kernel and a stride larger than the kernel.
     #[test]
     fn matches_im2col_adjoint() {
+        for_each_isa(check_adjoint);
+    }
+
+    fn check_adjoint(isa_run: Isa) {
         // cin (gx channels), cout (gy channels), i (gx size), k, s, p
         let cases = [
             (16, 40, [8, 10, 6], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
@@ -148,10 +153,7 @@ mod tests {
         for (case, &(cin, cout, i, k, s, p)) in cases.iter().enumerate() {
             let g = geometry(2, cin, cout, i, k, s, [1; 3], p, p);
             let Some(classes) = plan(&g) else {
-                assert!(
-                    !std::arch::is_x86_feature_detected!("avx512f"),
-                    "case {case}: no plan with AVX-512"
-                );
+                assert_eq!(isa(), Isa::Generic, "case {case}: no plan on a vector path");
                 continue;
             };
             let (osz, ks) = (g.osize(), g.ksize());
@@ -164,8 +166,6 @@ mod tests {
             );
             ran += 1;
         }
-        if ran == 0 {
-            eprintln!("SKIPPED subpixel matches_im2col_adjoint: no AVX-512");
-        }
+        assert_eq!(ran > 0, isa_run != Isa::Generic, "{isa_run}");
     }
 }

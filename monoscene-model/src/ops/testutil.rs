@@ -1,6 +1,16 @@
 //! Helpers of the kernels' unit tests: seeded inputs, geometries, comparisons.
 
+use super::isa::{with_isa, Isa};
 use super::kernel::Geometry;
+
+/// Runs `f` on every kernel path this CPU runs (named in its output), best first.
+pub fn for_each_isa(mut f: impl FnMut(Isa)) {
+    let paths = Isa::available();
+    eprintln!("kernel paths tested on this CPU: {paths:?}");
+    for isa in paths {
+        with_isa(isa, || f(isa)).expect("an available path");
+    }
+}
 
 /// `n` values in [-1, 1) from a seeded LCG.
 pub fn rand(n: usize, seed: u64) -> Vec<f32> {

@@ -445,19 +445,27 @@ fn transform_output(
 mod tests {
     use super::*;
     use crate::ops::kernel;
-    use crate::ops::testutil::{bf16_close, close, geometry, rand};
+    use crate::ops::isa::Isa;
+    use crate::ops::testutil::{bf16_close, close, for_each_isa, geometry, rand};
 
     /// Winograd against the tiled im2col kernel: 3x3x3 and 1x1x3 kernels, dilation 1-3 along
     /// the last axis (residue classes with different lengths), row lengths that leave partial
     /// tiles, asymmetric padding, batches; along H where that saves products (cases 1, 5, 6).
     #[test]
     fn winograd_matches_im2col() {
-        if !direct::applicable(&geometry(
-            1, 16, 16, [4; 3], [3; 3], [1; 3], [1; 3], [1; 3], [1; 3],
-        )) {
-            eprintln!("SKIPPED winograd_matches_im2col: this CPU has no AVX-512");
-            return;
-        }
+        // Every vector path this CPU runs (the generic path has no direct kernels, so no
+        // Winograd either).
+        for_each_isa(|isa| {
+            if isa == Isa::Generic {
+                let g = geometry(1, 16, 16, [4, 12, 16], [3; 3], [1; 3], [1; 3], [1; 3], [1; 3]);
+                assert!(orient(&g).is_none());
+            } else {
+                winograd_cases();
+            }
+        });
+    }
+
+    fn winograd_cases() {
         let g = |n, cin, cout, i, k, d, lo, hi| geometry(n, cin, cout, i, k, [1; 3], d, lo, hi);
         let cases = [
             g(1, 16, 16, [4, 12, 16], [3; 3], [1; 3], [1; 3], [1; 3]),
@@ -536,7 +544,7 @@ mod tests {
             let x = rand(g.n * g.cin * g.isize(), 1 + case as u64);
             let w = rand(g.cout * g.cin * g.ksize(), 100 + case as u64);
             let gy = rand(g.n * g.cout * g.osize(), 200 + case as u64);
-            if std::arch::is_x86_feature_detected!("avx512bf16") {
+            if crate::ops::isa::bf16_available() {
                 // bf16 products in the components: within bf16 rounding of f32.
                 let what = format!("case {case}");
                 bf16_close(

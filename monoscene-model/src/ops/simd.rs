@@ -1,0 +1,185 @@
+//! One vector register of f32 lanes, over the widths the kernels are written for: each kernel
+//! is one generic source (`#[inline(always)]`, generic over [`F32x`]) compiled inside a
+//! `#[target_feature]` function per instruction set, which the dispatcher picks at run time
+//! ([`super::isa`]). The register tile sizes stay per instruction set (32 zmm against 16 ymm
+//! registers), as const parameters of the generic kernels.
+//!
+//! Every method is `unsafe`: it may only run inside a function compiled with the vector
+//! type's target features, on pointers valid for the lanes it touches.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+/// A vector of `LANES` f32.
+pub(super) trait F32x: Copy {
+    /// Lanes per vector.
+    const LANES: usize;
+    /// All zeros.
+    unsafe fn zero() -> Self;
+    /// `v` in every lane.
+    unsafe fn splat(v: f32) -> Self;
+    /// `LANES` floats from `p` (unaligned).
+    unsafe fn load(p: *const f32) -> Self;
+    /// The first `n < LANES` floats from `p`, zeros after; reads nothing past them.
+    unsafe fn load_first(p: *const f32, n: usize) -> Self;
+    /// Stores all lanes at `p` (unaligned).
+    unsafe fn store(self, p: *mut f32);
+    /// `a * b + self`, fused.
+    unsafe fn fmadd(self, a: Self, b: Self) -> Self;
+    /// `self + b`.
+    unsafe fn add(self, b: Self) -> Self;
+    /// Prefetches the cache line at `p` into L1.
+    unsafe fn prefetch(p: *const f32);
+}
+
+#[cfg(target_arch = "x86_64")]
+impl F32x for __m512 {
+    const LANES: usize = 16;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        unsafe { _mm512_setzero_ps() }
+    }
+    #[inline(always)]
+    unsafe fn splat(v: f32) -> Self {
+        unsafe { _mm512_set1_ps(v) }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        unsafe { _mm512_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn load_first(p: *const f32, n: usize) -> Self {
+        unsafe { _mm512_maskz_loadu_ps(((1u32 << n) - 1) as u16, p) }
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32) {
+        unsafe { _mm512_storeu_ps(p, self) }
+    }
+    #[inline(always)]
+    unsafe fn fmadd(self, a: Self, b: Self) -> Self {
+        unsafe { _mm512_fmadd_ps(a, b, self) }
+    }
+    #[inline(always)]
+    unsafe fn add(self, b: Self) -> Self {
+        unsafe { _mm512_add_ps(self, b) }
+    }
+    #[inline(always)]
+    unsafe fn prefetch(p: *const f32) {
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.cast()) }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl F32x for __m256 {
+    const LANES: usize = 8;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        unsafe { _mm256_setzero_ps() }
+    }
+    #[inline(always)]
+    unsafe fn splat(v: f32) -> Self {
+        unsafe { _mm256_set1_ps(v) }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        unsafe { _mm256_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn load_first(p: *const f32, n: usize) -> Self {
+        // Lane j is loaded where j < n (the sign bit of each mask lane).
+        unsafe {
+            let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes);
+            _mm256_maskload_ps(p, mask)
+        }
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32) {
+        unsafe { _mm256_storeu_ps(p, self) }
+    }
+    #[inline(always)]
+    unsafe fn fmadd(self, a: Self, b: Self) -> Self {
+        unsafe { _mm256_fmadd_ps(a, b, self) }
+    }
+    #[inline(always)]
+    unsafe fn add(self, b: Self) -> Self {
+        unsafe { _mm256_add_ps(self, b) }
+    }
+    #[inline(always)]
+    unsafe fn prefetch(p: *const f32) {
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.cast()) }
+    }
+}
+
+/// One lane: the kernels' portable form (the generic path, other architectures).
+impl F32x for f32 {
+    const LANES: usize = 1;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        0.0
+    }
+    #[inline(always)]
+    unsafe fn splat(v: f32) -> Self {
+        v
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        unsafe { *p }
+    }
+    #[inline(always)]
+    unsafe fn load_first(_: *const f32, _: usize) -> Self {
+        // n < LANES = 1: nothing to read.
+        0.0
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32) {
+        unsafe { *p = self }
+    }
+    #[inline(always)]
+    unsafe fn fmadd(self, a: Self, b: Self) -> Self {
+        // Unfused: `mul_add` is a library call without hardware FMA.
+        a * b + self
+    }
+    #[inline(always)]
+    unsafe fn add(self, b: Self) -> Self {
+        self + b
+    }
+    #[inline(always)]
+    unsafe fn prefetch(_: *const f32) {}
+}
+
+/// Defines `fn name(args) -> ret` whose body is compiled three times, for AVX-512, for AVX2 +
+/// FMA and for the baseline, and runs the copy of this thread's [`super::isa::isa`]: loops the
+/// compiler vectorizes (element-wise maps, independent partial sums) get the vector width of
+/// the CPU in a binary built for any x86-64. The body must not depend on which copy runs (no
+/// intrinsics; the compiler does not contract `a * b + c` into FMA, so every copy rounds
+/// alike).
+macro_rules! multiversion {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma")]
+            unsafe fn v4($($arg: $ty),*) $(-> $ret)? {
+                imp($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn v3($($arg: $ty),*) $(-> $ret)? {
+                imp($($arg),*)
+            }
+            match $crate::ops::isa::isa() {
+                // SAFETY: `isa()` returns only paths this CPU runs.
+                #[cfg(target_arch = "x86_64")]
+                $crate::ops::isa::Isa::Avx512 => unsafe { v4($($arg),*) },
+                // SAFETY: as above.
+                #[cfg(target_arch = "x86_64")]
+                $crate::ops::isa::Isa::Avx2 => unsafe { v3($($arg),*) },
+                _ => imp($($arg),*),
+            }
+        }
+    };
+}
+pub(super) use multiversion;
