@@ -20,6 +20,7 @@
 //! Kernels 3 wide along the last axis go through `winograd.rs` (f32, stride 1), which runs
 //! these kernels on its components.
 
+use super::boxes;
 use super::isa::{isa, Isa};
 use super::kernel::Geometry;
 use super::simd::F32x;
@@ -28,14 +29,18 @@ use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::{__m256, __m512};
 
-/// Output channels per register tile of the forward kernel.
+/// Output channels per register tile of the forward kernel on AVX-512 (and of its weight
+/// packing; see [`pack_width`]).
 const MR: usize = 8;
 /// 16-float vectors per register tile row of the forward kernel.
 const NV: usize = 3;
 /// Positions per register tile of the forward kernel.
 const NR: usize = NV * 16;
-/// Taps per tile of the weight-gradient kernel (its output channels are NR, as NV vectors).
+/// Taps per tile of the weight-gradient kernel on AVX-512 (its output channels are NR, as NV
+/// vectors); on AVX2 [`WT_AVX2`].
 const WT: usize = 8;
+/// Taps per tile of the weight-gradient kernel on AVX2 (6 x 2 vectors: 12 ymm sums).
+const WT_AVX2: usize = 6;
 /// Wide positions per block of the weight gradient (its transposed output gradient, WQ x 48
 /// floats, stays in L1 across the taps).
 const WQ: usize = 128;
@@ -282,7 +287,8 @@ fn for_each_segment(
     }
 }
 
-/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...), in f32,
+/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...), in f32
+/// (small grids with many channels through `boxes.rs`, which skips the padding taps),
 /// or with bf16 products (f32 accumulation) when `bf16`, the CPU has AVX512-BF16 and `g` is
 /// [`plain`]. Kernels 3 wide along the last axis go through Winograd where it saves work
 /// (`winograd.rs`, which runs this kernel, in the same precision, on its components).
@@ -293,36 +299,47 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
         winograd::forward(x, w, &o, bf16)
     } else if bf16 {
         forward_bf16(x, w, g)
+    } else if boxes::worth(g, cost(g)) {
+        boxes::forward(x, w, g)
     } else {
         forward_f32(x, w, g)
     }
 }
 
+/// Products per (input, output channel) pair of [`forward_f32`]: every tap at every wide
+/// position of its register tiles.
+fn cost(g: &Geometry) -> usize {
+    g.o[0] * Wide::new(g).q.div_ceil(NR) * NR * g.ksize()
+}
+
 /// The shape of the forward kernel's work for one geometry.
 struct Plan {
     wd: Wide,
-    /// Output channels rounded up to MR.
+    /// Output channels per packed weight block and register tile.
+    mr: usize,
+    /// Output channels rounded up to mr.
     cpad: usize,
     /// Wide positions per work item (a multiple of NR).
     nc: usize,
-    /// Output channels per work item (a multiple of MR).
+    /// Output channels per work item (a multiple of mr).
     gsize: usize,
     groups: usize,
     chunks: usize,
 }
 
 impl Plan {
-    fn new(g: &Geometry) -> Self {
+    fn new(g: &Geometry, mr: usize) -> Self {
         let wd = Wide::new(g);
-        let cpad = g.cout.div_ceil(MR) * MR;
+        let cpad = g.cout.div_ceil(mr) * mr;
         // Work items: (channel group, output plane, chunk of wide positions). The output tile
         // of an item (gsize x nc floats) stays near PANEL; chunks are long so that each weight
         // panel is reused across many positions.
         let nc = wd.q.div_ceil(NR).min(NC_BLOCKS) * NR;
-        let per_group = ((PANEL / nc) / MR).max(1);
-        let groups = (cpad / MR).div_ceil(per_group);
-        let gsize = (cpad / MR).div_ceil(groups) * MR;
+        let per_group = ((PANEL / nc) / mr).max(1);
+        let groups = (cpad / mr).div_ceil(per_group);
+        let gsize = (cpad / mr).div_ceil(groups) * mr;
         Self {
+            mr,
             wd,
             cpad,
             nc,
@@ -365,9 +382,9 @@ impl Plan {
                     let kn = kc.min(rows - k0);
                     for jb in 0..qn.div_ceil(NR) {
                         let len = (qn - jb * NR).min(NR);
-                        for cb in 0..cn / MR {
-                            let c = ct[cb * MR * nc + jb * NR..].as_mut_ptr();
-                            tile(len, k0, kn, c0 / MR + cb, od * wd.plane + q0 + jb * NR, c);
+                        for cb in 0..cn / self.mr {
+                            let c = ct[cb * self.mr * nc + jb * NR..].as_mut_ptr();
+                            tile(len, k0, kn, c0 / self.mr + cb, od * wd.plane + q0 + jb * NR, c);
                         }
                     }
                 }
@@ -390,16 +407,17 @@ impl Plan {
 /// [`forward`] in f32 with this kernel. Requires [`applicable`].
 pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let isa = isa();
-    let plan = Plan::new(g);
+    let mr = pack_width(isa);
+    let plan = Plan::new(g, mr);
     let kdim = g.cin * g.ksize();
     let isz = g.isize();
     let osz = g.osize();
-    // Weights packed as [channel block][row][MR], zero rows past cout.
+    // Weights packed as [channel block][row][mr], zero rows past cout.
     let mut a = vec![0f32; plan.cpad * kdim];
     for co in 0..g.cout {
-        let (cb, m) = (co / MR, co % MR);
+        let (cb, m) = (co / mr, co % mr);
         for (r, v) in w[co * kdim..(co + 1) * kdim].iter().enumerate() {
-            a[(cb * kdim + r) * MR + m] = *v;
+            a[(cb * kdim + r) * mr + m] = *v;
         }
     }
     let offs = offsets(g, &plan.wd);
@@ -420,16 +438,16 @@ pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             &padded
         };
         plan.run(g, kdim, KC.min(kdim), yb, |len, k0, kn, cb, pos, c| {
-            // SAFETY: the packed weights hold kdim * MR floats per block; every offset plus a
+            // SAFETY: the packed weights hold kdim * mr floats per block; every offset plus a
             // wide position below q stays inside the (padded) input, and the kernel reads no
-            // further than `len` positions; the tile has MR rows of nc >= len floats from `c`;
+            // further than `len` positions; the tile has mr rows of nc >= len floats from `c`;
             // `isa` is this thread's path, which the CPU runs.
             unsafe {
                 gemm_tile(
                     isa,
                     len,
                     kn,
-                    a.as_ptr().add((cb * kdim + k0) * MR),
+                    a.as_ptr().add((cb * kdim + k0) * mr),
                     offs.as_ptr().add(k0),
                     xp.as_ptr().add(pos),
                     c,
@@ -454,7 +472,7 @@ fn to_bf16(v: f32) -> u16 {
 /// [`forward`] with bf16 products with this kernel. Requires [`applicable`], [`plain`] and
 /// AVX512-BF16.
 pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
-    let plan = Plan::new(g);
+    let plan = Plan::new(g, MR);
     let wd = plan.wd;
     let ks = g.ksize();
     let pairs = g.cin.div_ceil(2);
@@ -578,14 +596,16 @@ unsafe fn interleave_bf16_avx512(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]
     n
 }
 
-/// `c[m][0..len] (+)= sum_k a[k][m] * b[offs[k]..][0..len]` for the MR x len tile at `c` (row
-/// stride `ldc`, `len <= NR`) with the kernels of `isa`; overwrites when `first`. Reads no
+/// `c[m][0..len] (+)= sum_k a[k][m] * b[offs[k]..][0..len]` for the `pack_width(isa)` x len
+/// tile at `c` (row stride `ldc`, `len <= NR`) with the kernels of `isa`; overwrites when
+/// `first`. Reads no
 /// further than `len` positions; the tile's columns up to the next multiple of 16 may get
 /// written (zeros past `len`).
 ///
 /// # Safety
-/// `a` holds `kn * MR` floats, `offs` `kn` offsets, `b + offs[k] + len` is readable for every
-/// k, `c` has MR rows of `len` rounded up to 16 writable floats at stride `ldc`, and the CPU
+/// `a` holds `kn * pack_width(isa)` floats, `offs` `kn` offsets, `b + offs[k] + len` is
+/// readable for every k, `c` has `pack_width(isa)` rows of `len` rounded up to 16 writable
+/// floats at stride `ldc`, and the CPU
 /// runs `isa`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -613,7 +633,7 @@ unsafe fn gemm_tile(
                 for m in 0..MR {
                     for j in 0..len {
                         let (a, b, c) = (a.add(m), b.add(j), c.add(m * ldc + j));
-                        tile::<f32, 1, 1, false>(kn, a, offs, b, c, ldc, first, 0);
+                        tile::<f32, 1, 1, false>(kn, a, MR, offs, b, c, ldc, first, 0);
                     }
                 }
             }
@@ -641,24 +661,33 @@ unsafe fn gemm_tile_avx512(
     // SAFETY: the caller's contract; the last vector's load is limited to `tail` floats.
     unsafe {
         match (nv, tail == 16) {
-            (1, _) => tile::<__m512, MR, 1, true>(kn, a, offs, b, c, ldc, first, tail),
-            (2, _) => tile::<__m512, MR, 2, true>(kn, a, offs, b, c, ldc, first, tail),
+            (1, _) => tile::<__m512, MR, 1, true>(kn, a, MR, offs, b, c, ldc, first, tail),
+            (2, _) => tile::<__m512, MR, 2, true>(kn, a, MR, offs, b, c, ldc, first, tail),
             // Full register tiles (nearly all) load without a mask.
-            (_, true) => tile::<__m512, MR, NV, false>(kn, a, offs, b, c, ldc, first, tail),
-            (_, false) => tile::<__m512, MR, NV, true>(kn, a, offs, b, c, ldc, first, tail),
+            (_, true) => tile::<__m512, MR, NV, false>(kn, a, MR, offs, b, c, ldc, first, tail),
+            (_, false) => tile::<__m512, MR, NV, true>(kn, a, MR, offs, b, c, ldc, first, tail),
         }
     }
 }
 
-/// Channels per AVX2 register tile.
-const MR_AVX2: usize = 4;
+/// Output channels per AVX2 register tile (and weight packing).
+const MR_AVX2: usize = 6;
 /// 8-float vectors per AVX2 register tile row.
 const NV_AVX2: usize = 2;
 
-/// The forward tile on AVX2: the MR x NR tile as sub-tiles of 4 channels x 2 vectors of 8
-/// positions. 8 of the 16 ymm registers hold sums, 2 the input, 1 the weight: a 4 x 3 tile
-/// would need all 16 and the compiler spills one (a third slower, measured on Zen 3), while
-/// 4 x 2 still runs its 8 FMAs against 6 loads, within two load ports.
+/// Output channels per packed weight block of the forward kernel on `isa`.
+fn pack_width(isa: Isa) -> usize {
+    if isa == Isa::Avx2 {
+        MR_AVX2
+    } else {
+        MR
+    }
+}
+
+/// The forward tile on AVX2: the 6 x NR tile as sub-tiles of 6 channels x 2 vectors of 8
+/// positions: 12 of the 16 ymm registers hold sums, 2 the input, 1 the weight. (4 x 3 needs
+/// all 16 and the compiler spills one; 4 x 2 leaves the FMAs waiting on their latency: both
+/// a third slower on Zen 3.)
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -673,30 +702,25 @@ unsafe fn gemm_tile_avx2(
     first: bool,
 ) {
     const P: usize = NV_AVX2 * 8;
+    const M: usize = MR_AVX2;
     for p0 in (0..len).step_by(P) {
         let n = (len - p0).min(P);
         let nv = n.div_ceil(8);
         let tail = n - 8 * (nv - 1);
-        for m0 in (0..MR).step_by(MR_AVX2) {
-            // SAFETY: the caller's contract, for rows m0.. and positions p0..p0 + n.
-            unsafe {
-                let (a, b, c) = (a.add(m0), b.add(p0), c.add(m0 * ldc + p0));
-                match (nv, tail == 8) {
-                    (1, _) => tile::<__m256, MR_AVX2, 1, true>(kn, a, offs, b, c, ldc, first, tail),
-                    (_, true) => {
-                        tile::<__m256, MR_AVX2, NV_AVX2, false>(kn, a, offs, b, c, ldc, first, tail)
-                    }
-                    (_, false) => {
-                        tile::<__m256, MR_AVX2, NV_AVX2, true>(kn, a, offs, b, c, ldc, first, tail)
-                    }
-                }
+        // SAFETY: the caller's contract, for positions p0..p0 + n.
+        unsafe {
+            let (b, c) = (b.add(p0), c.add(p0));
+            match (nv, tail == 8) {
+                (1, _) => tile::<__m256, M, 1, true>(kn, a, M, offs, b, c, ldc, first, tail),
+                (_, true) => tile::<__m256, M, NV_AVX2, false>(kn, a, M, offs, b, c, ldc, first, tail),
+                (_, false) => tile::<__m256, M, NV_AVX2, true>(kn, a, M, offs, b, c, ldc, first, tail),
             }
         }
     }
 }
 
 /// The register tile of the forward kernel, for any vector width: `c[m][..]` (+)= `sum_k
-/// a[k * MR + m] * b[offs[k]..]` for M channels and N vectors of positions, the last vector
+/// a[k * lda + m] * b[offs[k]..]` for M channels and N vectors of positions, the last vector
 /// holding `tail` positions when `MASKED`.
 ///
 /// # Safety
@@ -707,6 +731,7 @@ unsafe fn gemm_tile_avx2(
 unsafe fn tile<V: F32x, const M: usize, const N: usize, const MASKED: bool>(
     kn: usize,
     a: *const f32,
+    lda: usize,
     offs: *const usize,
     b: *const f32,
     c: *mut f32,
@@ -733,7 +758,7 @@ unsafe fn tile<V: F32x, const M: usize, const N: usize, const MASKED: bool>(
                     V::load(p.add(V::LANES * j))
                 };
             }
-            let ak = a.add(k * MR);
+            let ak = a.add(k * lda);
             for (m, row) in acc.iter_mut().enumerate() {
                 let av = V::splat(*ak.add(m));
                 for (r, v) in row.iter_mut().zip(&bv) {
@@ -874,14 +899,15 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
     // Channels padded to whole vectors, taps to whole tiles (the extra taps repeat the last one
     // and land in rows that are dropped).
     let cv = g.cout.div_ceil(16) * 16;
-    let ktiles = kdim.div_ceil(WT);
+    let wt = if isa == Isa::Avx2 { WT_AVX2 } else { WT };
+    let ktiles = kdim.div_ceil(wt);
     let offs = offsets(g, &wd);
     let tap_off = |r: usize| offs[r.min(kdim - 1)];
     let cblocks = cv.div_ceil(NR);
     let tranges = (4 * rayon::current_num_threads()).clamp(1, ktiles);
     let per_range = ktiles.div_ceil(tranges);
     let tranges = ktiles.div_ceil(per_range);
-    let mut acc = vec![0f32; ktiles * WT * cv];
+    let mut acc = vec![0f32; ktiles * wt * cv];
     let out = Shared(acc.as_mut_ptr());
     for b in 0..g.n {
         let xp = pad_input(&x[b * g.cin * isz..(b + 1) * g.cin * isz], g, &wd);
@@ -916,11 +942,11 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
                         let c0 = cb * NR;
                         let nv = ((cv - c0) / 16).min(NV);
                         let xs: [usize; WT] =
-                            std::array::from_fn(|j| base + q0 + tap_off(t * WT + j));
+                            std::array::from_fn(|j| base + q0 + tap_off(t * wt + j));
                         // SAFETY: gt holds nq rows of cv floats from (od, q0), c0 + 16 nv <= cv;
                         // every offset plus a wide position below q stays inside the padded
                         // input; tasks own disjoint (tile, channel block) parts of acc, which
-                        // has WT rows of cv floats per tile.
+                        // has wt rows of cv floats per tile.
                         unsafe {
                             wgrad_tile(
                                 isa,
@@ -930,7 +956,7 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
                                 cv,
                                 xp.as_ptr(),
                                 &xs,
-                                out.get().add(t * WT * cv + c0),
+                                out.get().add(t * wt * cv + c0),
                             )
                         }
                     }
@@ -951,11 +977,12 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
 }
 
 /// `acc[t][c..c + 16 nv] += sum_q xp[xs[t] + q] * gt[q * ld..][c..c + 16 nv]` for `nq`
-/// positions, WT taps, with the kernels of `isa`.
+/// positions, `WT` taps (`WT_AVX2` on AVX2: the first of `xs`), with the kernels of `isa`.
 ///
 /// # Safety
 /// `gt` has `nq` rows of `16 * nv` readable floats at stride `ld`; `xp + xs[t]` has `nq`
-/// readable floats; `acc` has WT rows of `16 * nv` floats at stride `ld`; the CPU runs `isa`.
+/// readable floats; `acc` has as many rows as taps of `16 * nv` floats at stride `ld`; the CPU
+/// runs `isa`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn wgrad_tile(
@@ -1006,7 +1033,7 @@ unsafe fn wgrad_tile_avx512(
     }
 }
 
-/// The weight-gradient tile on AVX2: sub-tiles of 4 taps x 2 vectors of 8 channels (8 ymm
+/// The weight-gradient tile on AVX2: 6 taps x sub-tiles of 2 vectors of 8 channels (12 ymm
 /// registers of sums; see [`gemm_tile_avx2`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
@@ -1019,18 +1046,11 @@ unsafe fn wgrad_tile_avx2(
     xs: &[usize; WT],
     acc: *mut f32,
 ) {
-    const T: usize = WT / 2;
-    let width = 16 * nv;
-    for t0 in (0..WT).step_by(T) {
-        let xt: [usize; T] = std::array::from_fn(|t| xs[t0 + t]);
-        for c0 in (0..width).step_by(NV_AVX2 * 8) {
-            // SAFETY: the caller's contract, for taps t0.. and channels c0..; width is a
-            // multiple of 16, so every block is two whole vectors of 8.
-            unsafe {
-                let (g, a) = (gt.add(c0), acc.add(t0 * ld + c0));
-                wtile::<__m256, T, NV_AVX2>(nq, g, ld, xp, &xt, a)
-            }
-        }
+    let xt: [usize; WT_AVX2] = std::array::from_fn(|t| xs[t]);
+    for c0 in (0..16 * nv).step_by(NV_AVX2 * 8) {
+        // SAFETY: the caller's contract, for channels c0..; the width is a multiple of 16, so
+        // every block is two whole vectors of 8.
+        unsafe { wtile::<__m256, WT_AVX2, NV_AVX2>(nq, gt.add(c0), ld, xp, &xt, acc.add(c0)) }
     }
 }
 

@@ -28,6 +28,7 @@
 //! ```
 
 mod batch_norm;
+mod boxes;
 mod conv;
 mod conv2d;
 mod depthwise;

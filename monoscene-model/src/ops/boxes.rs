@@ -1,0 +1,406 @@
+//! Stride-1 convolutions on small grids with many channels (the 3D CRP's ASPP: 800 channels on
+//! NYUv2's 15x9x15 at dilations 1-3), computing only the kernel taps that land inside the input.
+//!
+//! On such grids the direct kernel's layout costs twice: every padded row carries `d (k - 1)`
+//! positions that are not outputs, and a third of the taps of the border positions read
+//! padding (at 15x9x15, dilation 2: 57 % of its products are useful). Here the output is cut
+//! into boxes within which every position has the same valid taps (along each axis the valid
+//! taps of output `o` are a range that changes only near the borders), and each box runs only
+//! its own taps: the sum over (tap, input channel) of input rows times weight rows, with the
+//! input transposed to (position, channel) so that any positions of a box, in any row, form a
+//! register tile. Register tiles: positions (broadcasts) x output channels (vectors).
+
+use super::isa::{isa, Isa};
+use super::kernel::Geometry;
+use super::simd::F32x;
+use rayon::prelude::*;
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::{__m256, __m512};
+use std::ops::Range;
+
+/// Input channels per pass over a box's tiles (their weight block stays in L1).
+const KC: usize = 256;
+/// Positions per slab (their KC input channels stay in L2).
+const MC: usize = 192;
+/// Fewest input and output channels: below, the direct kernel's layout costs little.
+const MIN_CHANNELS: usize = 64;
+
+/// The register tile of a path: (positions, vectors of output channels, lanes).
+fn tile_shape(isa: Isa) -> (usize, usize, usize) {
+    match isa {
+        // 24 of 32 zmm registers hold sums.
+        Isa::Avx512 => (8, 3, 16),
+        // 12 of 16 ymm registers hold sums, 2 the weights, 1 the broadcast input.
+        Isa::Avx2 => (6, 2, 8),
+        Isa::Generic => (1, 1, 1),
+    }
+}
+
+/// Along one axis: runs of outputs sharing a valid tap range, `(outputs, taps)`; outputs with
+/// no valid tap are left out (their sum is zero).
+fn runs(o: usize, i: usize, k: usize, d: usize, p: usize) -> Vec<(Range<usize>, Range<usize>)> {
+    let taps = |x: usize| {
+        // Tap t is valid when p <= x + t d < p + i.
+        let lo = p.saturating_sub(x).div_ceil(d);
+        let hi = (p + i).saturating_sub(x).div_ceil(d).min(k);
+        lo.min(hi)..hi
+    };
+    let mut out: Vec<(Range<usize>, Range<usize>)> = Vec::new();
+    for x in 0..o {
+        let t = taps(x);
+        if t.is_empty() {
+            continue;
+        }
+        match out.last_mut() {
+            Some((xs, ts)) if *ts == t && xs.end == x => xs.end = x + 1,
+            _ => out.push((x..x + 1, t)),
+        }
+    }
+    out
+}
+
+/// A box of outputs with the same valid taps.
+struct Region {
+    /// Its positions in the plan's position list.
+    pos: Range<usize>,
+    /// Its taps: (flat tap index, offset of the tap's input position from the output's base).
+    taps: Vec<(usize, isize)>,
+}
+
+/// The boxes of one geometry.
+struct Plan {
+    regions: Vec<Region>,
+    /// Every output position with a valid tap, box by box: (flat output index, input index of
+    /// its tap (0, 0, 0), which may lie before the input).
+    pos: Vec<(usize, isize)>,
+}
+
+impl Plan {
+    fn new(g: &Geometry) -> Self {
+        let ax: [Vec<(Range<usize>, Range<usize>)>; 3] =
+            std::array::from_fn(|a| runs(g.o[a], g.i[a], g.k[a], g.d[a], g.p[a]));
+        let [_, i1, i2] = g.i.map(|v| v as isize);
+        let (mut regions, mut pos) = (Vec::new(), Vec::new());
+        for (x0, t0) in &ax[0] {
+            for (x1, t1) in &ax[1] {
+                for (x2, t2) in &ax[2] {
+                    let start = pos.len();
+                    for od in x0.clone() {
+                        for oh in x1.clone() {
+                            for ow in x2.clone() {
+                                let base = ((od as isize - g.p[0] as isize) * i1
+                                    + (oh as isize - g.p[1] as isize))
+                                    * i2
+                                    + (ow as isize - g.p[2] as isize);
+                                pos.push(((od * g.o[1] + oh) * g.o[2] + ow, base));
+                            }
+                        }
+                    }
+                    let mut taps = Vec::new();
+                    for a in t0.clone() {
+                        for b in t1.clone() {
+                            for c in t2.clone() {
+                                let off = ((a * g.d[0]) as isize * i1 + (b * g.d[1]) as isize)
+                                    * i2
+                                    + (c * g.d[2]) as isize;
+                                taps.push(((a * g.k[1] + b) * g.k[2] + c, off));
+                            }
+                        }
+                    }
+                    regions.push(Region {
+                        pos: start..pos.len(),
+                        taps,
+                    });
+                }
+            }
+        }
+        Self { regions, pos }
+    }
+
+    /// Products per (input, output channel) pair: valid taps, partial tiles rounded up.
+    fn cost(&self, mt: usize) -> usize {
+        self.regions
+            .iter()
+            .map(|r| r.pos.len().div_ceil(mt) * mt * r.taps.len())
+            .sum()
+    }
+}
+
+/// Whether this kernel runs `g` faster than the direct one whose products per channel pair
+/// are `direct_cost`: stride 1, one group, many channels, a vector path, and at most four
+/// fifths of the direct kernel's products (its tiles are shorter).
+pub fn worth(g: &Geometry, direct_cost: usize) -> bool {
+    let isa = isa();
+    if isa == Isa::Generic
+        || g.groups != 1
+        || g.s != [1; 3]
+        || g.cin < MIN_CHANNELS
+        || g.cout < MIN_CHANNELS
+    {
+        return false;
+    }
+    // Small grids only: the plan lists every output position.
+    if g.osize() > 1 << 16 {
+        return false;
+    }
+    let (mt, _, _) = tile_shape(isa);
+    5 * Plan::new(g).cost(mt) <= 4 * direct_cost
+}
+
+/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...) over the
+/// valid taps only. Requires [`worth`].
+pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let isa = isa();
+    let (mt, nv, lanes) = tile_shape(isa);
+    let nrb = nv * lanes;
+    let plan = Plan::new(g);
+    let (isz, osz, ks, cin) = (g.isize(), g.osize(), g.ksize(), g.cin);
+    let cblocks = g.cout.div_ceil(nrb);
+    // Weights as [channel block][tap][input channel][nrb output channels], zeros past cout.
+    let mut wp = vec![0f32; cblocks * ks * cin * nrb];
+    wp.par_chunks_mut(ks * cin * nrb)
+        .enumerate()
+        .for_each(|(cb, dst)| {
+            for j in 0..nrb.min(g.cout - cb * nrb) {
+                let co = cb * nrb + j;
+                for ci in 0..cin {
+                    for kk in 0..ks {
+                        dst[(kk * cin + ci) * nrb + j] = w[(co * cin + ci) * ks + kk];
+                    }
+                }
+            }
+        });
+    let mut y = vec![0f32; g.n * g.cout * osz];
+    let npos = plan.pos.len();
+    for (xb, yb) in x.chunks_exact(cin * isz).zip(y.chunks_exact_mut(g.cout * osz)) {
+        // The input as (position, channel).
+        let mut xt = vec![0f32; isz * cin];
+        xt.par_chunks_mut(cin * 64).enumerate().for_each(|(blk, dst)| {
+            for (r, row) in dst.chunks_exact_mut(cin).enumerate() {
+                let q = blk * 64 + r;
+                for (ci, v) in row.iter_mut().enumerate() {
+                    *v = xb[ci * isz + q];
+                }
+            }
+        });
+        // Tasks own ranges of channel blocks. Per (tap, KC channels) a box's positions go in
+        // slabs of MC, whose input rows (MC x KC floats) stay in L2 across the task's channel
+        // blocks; each block's weights (KC x nrb) stay in L1 across the slab's tiles.
+        let tasks = rayon::current_num_threads().clamp(1, cblocks);
+        let per_task = cblocks.div_ceil(tasks);
+        let slab = (npos + mt) * nrb;
+        let blocks: Vec<Vec<f32>> = (0..cblocks.div_ceil(per_task))
+            .into_par_iter()
+            .map(|task| {
+                let cbs = task * per_task..((task + 1) * per_task).min(cblocks);
+                let mut acc = vec![0f32; cbs.len() * slab];
+                for r in &plan.regions {
+                    for &(kk, off) in &r.taps {
+                        for ci0 in (0..cin).step_by(KC) {
+                            let kc = KC.min(cin - ci0);
+                            for m0 in r.pos.clone().step_by(MC) {
+                                let m1 = (m0 + MC).min(r.pos.end);
+                                for (bi, cb) in cbs.clone().enumerate() {
+                                    let wk = &wp[((cb * ks + kk) * cin + ci0) * nrb..];
+                                    let ab = &mut acc[bi * slab..(bi + 1) * slab];
+                                    for t0 in (m0..m1).step_by(mt) {
+                                        let n = mt.min(m1 - t0);
+                                        // Rows past the slab repeat its last position and sum
+                                        // into the scratch rows after the positions.
+                                        let xs: [usize; 8] = std::array::from_fn(|m| {
+                                            let p = plan.pos[t0 + m.min(n - 1)].1 + off;
+                                            p as usize * cin + ci0
+                                        });
+                                        let rows: [usize; 8] = std::array::from_fn(|m| {
+                                            if m < n {
+                                                t0 + m
+                                            } else {
+                                                npos
+                                            }
+                                        });
+                                        // SAFETY: every valid tap of a box's position reads
+                                        // an input position inside the grid (`runs`), whose
+                                        // kc channels from ci0 are in xt; wk holds kc rows of
+                                        // nrb; ab has npos + mt rows of nrb; the path is the
+                                        // caller's, which the CPU runs.
+                                        unsafe {
+                                            box_tile(
+                                                isa,
+                                                kc,
+                                                xt.as_ptr(),
+                                                &xs,
+                                                wk.as_ptr(),
+                                                nrb,
+                                                ab.as_mut_ptr(),
+                                                &rows,
+                                            )
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+                acc
+            })
+            .collect();
+        yb.par_chunks_mut(osz).enumerate().for_each(|(co, plane)| {
+            let (cb, j) = (co / nrb, co % nrb);
+            let acc = &blocks[cb / per_task][(cb % per_task) * slab..];
+            for (q, &(opos, _)) in plan.pos.iter().enumerate() {
+                plane[opos] = acc[q * nrb + j];
+            }
+        });
+    }
+    y
+}
+
+/// `acc[rows[m]][..nrb] += sum_c x[xs[m] + c] * w[c * nrb..][..nrb]` for `kc` channels and the
+/// positions of the path's tile.
+///
+/// # Safety
+/// `x + xs[m]` has `kc` readable floats for every m of the tile, `w` has `kc` rows of `nrb`,
+/// `acc + rows[m] * nrb` has `nrb` writable floats; the CPU runs `isa`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn box_tile(
+    isa: Isa,
+    kc: usize,
+    x: *const f32,
+    xs: &[usize; 8],
+    w: *const f32,
+    nrb: usize,
+    acc: *mut f32,
+    rows: &[usize; 8],
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => box_tile_avx512(kc, x, xs, w, nrb, acc, rows),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => box_tile_avx2(kc, x, xs, w, nrb, acc, rows),
+            _ => tile::<f32, 1, 1>(kc, x, xs, w, nrb, acc, rows),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn box_tile_avx512(
+    kc: usize,
+    x: *const f32,
+    xs: &[usize; 8],
+    w: *const f32,
+    nrb: usize,
+    acc: *mut f32,
+    rows: &[usize; 8],
+) {
+    // SAFETY: the caller's contract.
+    unsafe { tile::<__m512, 8, 3>(kc, x, xs, w, nrb, acc, rows) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn box_tile_avx2(
+    kc: usize,
+    x: *const f32,
+    xs: &[usize; 8],
+    w: *const f32,
+    nrb: usize,
+    acc: *mut f32,
+    rows: &[usize; 8],
+) {
+    // SAFETY: the caller's contract.
+    unsafe { tile::<__m256, 6, 2>(kc, x, xs, w, nrb, acc, rows) }
+}
+
+/// The register tile: M positions x N vectors of output channels.
+///
+/// # Safety
+/// As [`box_tile`] for the first M positions, inside a function with `V`'s features.
+#[inline(always)]
+unsafe fn tile<V: F32x, const M: usize, const N: usize>(
+    kc: usize,
+    x: *const f32,
+    xs: &[usize; 8],
+    w: *const f32,
+    nrb: usize,
+    acc: *mut f32,
+    rows: &[usize; 8],
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut r = [[V::zero(); N]; M];
+        for (m, row) in r.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = V::load(acc.add(rows[m] * nrb + V::LANES * j));
+            }
+        }
+        let p: [*const f32; M] = std::array::from_fn(|m| x.add(xs[m]));
+        for c in 0..kc {
+            let mut wv = [V::zero(); N];
+            for (j, v) in wv.iter_mut().enumerate() {
+                *v = V::load(w.add(c * nrb + V::LANES * j));
+            }
+            for (m, row) in r.iter_mut().enumerate() {
+                let xb = V::splat(*p[m].add(c));
+                for (a, v) in row.iter_mut().zip(&wv) {
+                    *a = a.fmadd(xb, *v);
+                }
+            }
+        }
+        for (m, row) in r.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                v.store(acc.add(rows[m] * nrb + V::LANES * j));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::kernel;
+    use crate::ops::testutil::{close, for_each_isa, geometry, rand};
+
+    /// Runs of valid taps: the CRP's 15 outputs at dilation 2 split 2 + 11 + 2; a padding
+    /// larger than the kernel's reach leaves outputs without taps.
+    #[test]
+    fn runs_of_valid_taps() {
+        assert_eq!(
+            runs(15, 15, 3, 2, 2),
+            vec![(0..2, 1..3), (2..13, 0..3), (13..15, 0..2)]
+        );
+        assert_eq!(runs(4, 2, 1, 1, 1), vec![(1..3, 0..1)]);
+        assert_eq!(runs(5, 5, 3, 1, 0), vec![(0..3, 0..3), (3..4, 0..2), (4..5, 0..1)]);
+    }
+
+    /// Against im2col on every vector path: the CRP's shapes at dilations 1-3 (scaled down in
+    /// channels), anisotropic kernels, asymmetric and oversized padding, partial tiles, batches.
+    #[test]
+    fn matches_im2col() {
+        let g = |n, cin, cout, i, k, d, lo, hi| geometry(n, cin, cout, i, k, [1; 3], d, lo, hi);
+        let cases = [
+            g(1, 64, 70, [7, 5, 7], [3; 3], [2; 3], [2; 3], [2; 3]),
+            g(2, 65, 64, [5, 4, 6], [3; 3], [1; 3], [1; 3], [1; 3]),
+            g(1, 64, 64, [6, 5, 6], [3; 3], [3; 3], [3; 3], [3; 3]),
+            g(1, 64, 96, [4, 5, 3], [1, 3, 3], [1, 2, 1], [0, 3, 1], [0, 1, 2]),
+            g(1, 300, 64, [3, 3, 3], [3; 3], [1; 3], [2; 3], [2; 3]),
+        ];
+        for_each_isa(|isa| {
+            if isa == Isa::Generic {
+                return;
+            }
+            for (case, g) in cases.iter().enumerate() {
+                let x = rand(g.n * g.cin * g.isize(), 1 + case as u64);
+                let w = rand(g.cout * g.cin * g.ksize(), 50 + case as u64);
+                close(
+                    &forward(&x, &w, g),
+                    &kernel::im2col_forward(&x, &w, g),
+                    &format!("{isa}: case {case} {g:?}"),
+                );
+            }
+        });
+    }
+}
