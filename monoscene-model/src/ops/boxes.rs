@@ -8,7 +8,8 @@
 //! taps of output `o` are a range that changes only near the borders), and each box runs only
 //! its own taps: the sum over (tap, input channel) of input rows times weight rows, with the
 //! input transposed to (position, channel) so that any positions of a box, in any row, form a
-//! register tile. Register tiles: positions (broadcasts) x output channels (vectors).
+//! register tile. Register tiles: positions (broadcasts) x output channels (vectors); the
+//! weight gradient runs the same tiles with the sum along a box's positions.
 
 use super::isa::{isa, Isa};
 use super::kernel::Geometry;
@@ -194,23 +195,35 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             .map(|task| {
                 let cbs = task * per_task..((task + 1) * per_task).min(cblocks);
                 let mut acc = vec![0f32; cbs.len() * slab];
+                let mut xpack = vec![0f32; MC.div_ceil(mt) * mt * KC];
                 for r in &plan.regions {
                     for &(kk, off) in &r.taps {
                         for ci0 in (0..cin).step_by(KC) {
                             let kc = KC.min(cin - ci0);
                             for m0 in r.pos.clone().step_by(MC) {
                                 let m1 = (m0 + MC).min(r.pos.end);
+                                // The slab's input, tile by tile as [channel][position of the
+                                // tile] (one stream of broadcasts); rows past the slab repeat
+                                // its last position.
+                                let tiles = (m1 - m0).div_ceil(mt);
+                                for (t, dst) in xpack.chunks_exact_mut(mt * kc).take(tiles).enumerate() {
+                                    for m in 0..mt {
+                                        let q = (m0 + t * mt + m).min(m1 - 1);
+                                        let src = (plan.pos[q].1 + off) as usize * cin + ci0;
+                                        for (c, v) in xt[src..src + kc].iter().enumerate() {
+                                            dst[c * mt + m] = *v;
+                                        }
+                                    }
+                                }
                                 for (bi, cb) in cbs.clone().enumerate() {
                                     let wk = &wp[((cb * ks + kk) * cin + ci0) * nrb..];
                                     let ab = &mut acc[bi * slab..(bi + 1) * slab];
-                                    for t0 in (m0..m1).step_by(mt) {
+                                    for t in 0..tiles {
+                                        let t0 = m0 + t * mt;
                                         let n = mt.min(m1 - t0);
-                                        // Rows past the slab repeat its last position and sum
-                                        // into the scratch rows after the positions.
-                                        let xs: [usize; 8] = std::array::from_fn(|m| {
-                                            let p = plan.pos[t0 + m.min(n - 1)].1 + off;
-                                            p as usize * cin + ci0
-                                        });
+                                        let xs: [usize; 8] = std::array::from_fn(|m| t * mt * kc + m);
+                                        // Rows past the slab sum into the scratch rows after
+                                        // the positions.
                                         let rows: [usize; 8] = std::array::from_fn(|m| {
                                             if m < n {
                                                 t0 + m
@@ -218,17 +231,16 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
                                                 npos
                                             }
                                         });
-                                        // SAFETY: every valid tap of a box's position reads
-                                        // an input position inside the grid (`runs`), whose
-                                        // kc channels from ci0 are in xt; wk holds kc rows of
-                                        // nrb; ab has npos + mt rows of nrb; the path is the
-                                        // caller's, which the CPU runs.
+                                        // SAFETY: xpack holds `tiles` tiles of kc x mt floats;
+                                        // wk holds kc rows of nrb; ab has npos + mt rows of
+                                        // nrb; the path is the caller's, which the CPU runs.
                                         unsafe {
                                             box_tile(
                                                 isa,
                                                 kc,
-                                                xt.as_ptr(),
+                                                xpack.as_ptr(),
                                                 &xs,
+                                                mt,
                                                 wk.as_ptr(),
                                                 nrb,
                                                 ab.as_mut_ptr(),
@@ -255,11 +267,84 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     y
 }
 
-/// `acc[rows[m]][..nrb] += sum_c x[xs[m] + c] * w[c * nrb..][..nrb]` for `kc` channels and the
-/// positions of the path's tile.
+/// Weight gradient over the valid taps: `x` (n, cin, i...), `gy` (n, cout, o...) -> (cout,
+/// cin, k...). Requires [`worth`].
+///
+/// Per box and tap it is the box tile with the roles turned: the sum runs along the box's
+/// positions, the broadcasts are input channels (the tap's shifted input, gathered in the
+/// box's position order) and the vectors output channels of the output gradient (transposed
+/// to position order).
+pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+    let isa = isa();
+    let (mt, nv, lanes) = tile_shape(isa);
+    let nrb = nv * lanes;
+    let plan = Plan::new(g);
+    let (isz, osz, ks, cin, cout) = (g.isize(), g.osize(), g.ksize(), g.cin, g.cout);
+    let cblocks = cout.div_ceil(nrb);
+    let npos = plan.pos.len();
+    // Per channel block, (tap, input channel + mt scratch rows, nrb output channels).
+    let per_tap = cin + mt;
+    let mut accs = vec![vec![0f32; ks * per_tap * nrb]; cblocks];
+    for (xb, gyb) in x.chunks_exact(cin * isz).zip(gy.chunks_exact(cout * osz)) {
+        // The output gradient as [channel block][box position][nrb], zeros past cout.
+        let mut gyt = vec![0f32; cblocks * npos * nrb];
+        gyt.par_chunks_mut(npos * nrb)
+            .enumerate()
+            .for_each(|(cb, dst)| {
+                for j in 0..nrb.min(cout - cb * nrb) {
+                    let src = &gyb[(cb * nrb + j) * osz..][..osz];
+                    for (q, &(opos, _)) in plan.pos.iter().enumerate() {
+                        dst[q * nrb + j] = src[opos];
+                    }
+                }
+            });
+        for r in &plan.regions {
+            let len = r.pos.len();
+            let mut xg = vec![0f32; cin * len];
+            for &(kk, off) in &r.taps {
+                // The tap's input at the box's positions, (channel, position).
+                xg.par_chunks_mut(len).enumerate().for_each(|(ci, dst)| {
+                    let src = &xb[ci * isz..][..isz];
+                    for (d, &(_, base)) in dst.iter_mut().zip(&plan.pos[r.pos.clone()]) {
+                        *d = src[(base + off) as usize];
+                    }
+                });
+                accs.par_iter_mut().enumerate().for_each(|(cb, acc)| {
+                    let w = &gyt[(cb * npos + r.pos.start) * nrb..];
+                    for ci0 in (0..cin).step_by(mt) {
+                        let n = mt.min(cin - ci0);
+                        let xs: [usize; 8] = std::array::from_fn(|m| (ci0 + m.min(n - 1)) * len);
+                        let rows: [usize; 8] = std::array::from_fn(|m| {
+                            kk * per_tap + if m < n { ci0 + m } else { cin }
+                        });
+                        // SAFETY: xg holds len floats per channel; w len rows of nrb (the
+                        // box's positions of this channel block); acc has ks * per_tap rows
+                        // of nrb; the path is the caller's, which the CPU runs.
+                        unsafe {
+                            box_tile(isa, len, xg.as_ptr(), &xs, 1, w.as_ptr(), nrb, acc.as_mut_ptr(), &rows)
+                        }
+                    }
+                });
+            }
+        }
+    }
+    let mut gw = vec![0f32; cout * cin * ks];
+    gw.par_chunks_mut(cin * ks).enumerate().for_each(|(co, dst)| {
+        let (acc, j) = (&accs[co / nrb], co % nrb);
+        for ci in 0..cin {
+            for kk in 0..ks {
+                dst[ci * ks + kk] = acc[(kk * per_tap + ci) * nrb + j];
+            }
+        }
+    });
+    gw
+}
+
+/// `acc[rows[m]][..nrb] += sum_c x[xs[m] + c xstep] * w[c * nrb..][..nrb]` for `kc` channels
+/// and the positions of the path's tile.
 ///
 /// # Safety
-/// `x + xs[m]` has `kc` readable floats for every m of the tile, `w` has `kc` rows of `nrb`,
+/// `x + xs[m] + c xstep` is readable for every c < kc and m of the tile, `w` has `kc` rows of `nrb`,
 /// `acc + rows[m] * nrb` has `nrb` writable floats; the CPU runs `isa`.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
@@ -268,6 +353,7 @@ unsafe fn box_tile(
     kc: usize,
     x: *const f32,
     xs: &[usize; 8],
+    xstep: usize,
     w: *const f32,
     nrb: usize,
     acc: *mut f32,
@@ -277,10 +363,10 @@ unsafe fn box_tile(
     unsafe {
         match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => box_tile_avx512(kc, x, xs, w, nrb, acc, rows),
+            Isa::Avx512 => box_tile_avx512(kc, x, xs, xstep, w, nrb, acc, rows),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => box_tile_avx2(kc, x, xs, w, nrb, acc, rows),
-            _ => tile::<f32, 1, 1>(kc, x, xs, w, nrb, acc, rows),
+            Isa::Avx2 => box_tile_avx2(kc, x, xs, xstep, w, nrb, acc, rows),
+            _ => tile::<f32, 1, 1>(kc, x, xs, xstep, w, nrb, acc, rows),
         }
     }
 }
@@ -291,13 +377,14 @@ unsafe fn box_tile_avx512(
     kc: usize,
     x: *const f32,
     xs: &[usize; 8],
+    xstep: usize,
     w: *const f32,
     nrb: usize,
     acc: *mut f32,
     rows: &[usize; 8],
 ) {
     // SAFETY: the caller's contract.
-    unsafe { tile::<__m512, 8, 3>(kc, x, xs, w, nrb, acc, rows) }
+    unsafe { tile::<__m512, 8, 3>(kc, x, xs, xstep, w, nrb, acc, rows) }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -306,13 +393,14 @@ unsafe fn box_tile_avx2(
     kc: usize,
     x: *const f32,
     xs: &[usize; 8],
+    xstep: usize,
     w: *const f32,
     nrb: usize,
     acc: *mut f32,
     rows: &[usize; 8],
 ) {
     // SAFETY: the caller's contract.
-    unsafe { tile::<__m256, 6, 2>(kc, x, xs, w, nrb, acc, rows) }
+    unsafe { tile::<__m256, 6, 2>(kc, x, xs, xstep, w, nrb, acc, rows) }
 }
 
 /// The register tile: M positions x N vectors of output channels.
@@ -324,6 +412,7 @@ unsafe fn tile<V: F32x, const M: usize, const N: usize>(
     kc: usize,
     x: *const f32,
     xs: &[usize; 8],
+    xstep: usize,
     w: *const f32,
     nrb: usize,
     acc: *mut f32,
@@ -344,7 +433,7 @@ unsafe fn tile<V: F32x, const M: usize, const N: usize>(
                 *v = V::load(w.add(c * nrb + V::LANES * j));
             }
             for (m, row) in r.iter_mut().enumerate() {
-                let xb = V::splat(*p[m].add(c));
+                let xb = V::splat(*p[m].add(c * xstep));
                 for (a, v) in row.iter_mut().zip(&wv) {
                     *a = a.fmadd(xb, *v);
                 }
@@ -395,10 +484,16 @@ mod tests {
             for (case, g) in cases.iter().enumerate() {
                 let x = rand(g.n * g.cin * g.isize(), 1 + case as u64);
                 let w = rand(g.cout * g.cin * g.ksize(), 50 + case as u64);
+                let gy = rand(g.n * g.cout * g.osize(), 90 + case as u64);
                 close(
                     &forward(&x, &w, g),
                     &kernel::im2col_forward(&x, &w, g),
-                    &format!("{isa}: case {case} {g:?}"),
+                    &format!("forward {isa}: case {case} {g:?}"),
+                );
+                close(
+                    &backward_weight(&x, &gy, g),
+                    &kernel::im2col_backward_weight(&x, &gy, g),
+                    &format!("weight {isa}: case {case} {g:?}"),
                 );
             }
         });

@@ -878,6 +878,8 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f
 pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     if let Some(o) = winograd::orient(g) {
         winograd::backward_weight(x, gy, &o)
+    } else if boxes::worth(g, cost(g)) {
+        boxes::backward_weight(x, gy, g)
     } else {
         backward_weight_f32(x, gy, g)
     }
