@@ -136,3 +136,55 @@ pub fn stem(path: &Path) -> String {
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "scene".into())
 }
+
+/// Wall-clock seconds of a command's stages, for `--verbose`.
+pub struct Stages {
+    last: std::time::Instant,
+    start: std::time::Instant,
+    done: Vec<(&'static str, f64)>,
+}
+
+impl Default for Stages {
+    fn default() -> Self {
+        let now = std::time::Instant::now();
+        Self {
+            last: now,
+            start: now,
+            done: Vec::new(),
+        }
+    }
+}
+
+impl Stages {
+    /// Ends the stage `name` (it began where the previous one ended).
+    pub fn mark(&mut self, name: &'static str) {
+        let now = std::time::Instant::now();
+        self.done.push((name, (now - self.last).as_secs_f64()));
+        self.last = now;
+    }
+
+    /// Seconds of the stage `name` (0 when it did not run).
+    pub fn seconds(&self, name: &str) -> f64 {
+        self.done
+            .iter()
+            .filter(|(n, _)| *n == name)
+            .map(|(_, t)| t)
+            .sum()
+    }
+
+    /// One line: every stage, the total, and the total outside the stage `main`.
+    pub fn line(&self, main: &str) -> String {
+        let total = (self.last - self.start).as_secs_f64();
+        let parts: Vec<String> = self
+            .done
+            .iter()
+            .map(|(n, t)| format!("{n} {t:.3} s"))
+            .collect();
+        format!(
+            "times: {}; total {total:.2} s, {:.2} s outside the {main}",
+            parts.join(", "),
+            total - self.seconds(main)
+        )
+    }
+}
+

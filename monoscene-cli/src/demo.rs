@@ -264,6 +264,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             &a.out,
             &stem,
             false,
+            &mut crate::common::Stages::default(),
         )?);
         if let Some(gt) = &sample.target {
             let p = render_grid(Dataset::Nyu, sample, origin, &pred.labels, pred.dims)?;

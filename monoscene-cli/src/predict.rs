@@ -1,6 +1,6 @@
 //! `monoscene predict`: one image to a voxel grid, its rendering and its point cloud.
 
-use crate::common::{self, Preset, Ui};
+use crate::common::{self, Preset, Stages, Ui};
 use crate::output::{write_npy_f32, write_npy_u8};
 use crate::render::{save_png, Frustum, VoxelScene};
 use anyhow::{bail, Context, Result};
@@ -54,6 +54,10 @@ pub struct Args {
     /// AVX512-BF16; on the official NYUv2 network 99.6 % of the labels stay the same).
     #[arg(long)]
     bf16: bool,
+    /// Print the seconds of each stage (checkpoint, image and camera, weights, forward,
+    /// rendering, each output file).
+    #[arg(long)]
+    verbose: bool,
 }
 
 fn read_pose(path: &Path) -> Result<[[f64; 4]; 4]> {
@@ -279,6 +283,8 @@ pub fn render_grid(
 }
 
 /// Writes the labels, rendering, point cloud (and logits) of a prediction; returns the paths.
+/// Each stage's time goes to `stages`.
+#[allow(clippy::too_many_arguments)]
 pub fn write_outputs(
     dataset: Dataset,
     sample: &Sample,
@@ -287,17 +293,21 @@ pub fn write_outputs(
     out: &Path,
     stem: &str,
     logits: bool,
+    stages: &mut Stages,
 ) -> Result<Vec<PathBuf>> {
     let d = pred.dims;
     // Everything that can fail on the inputs comes before the first file is written.
     let rendering = render_grid(dataset, sample, origin, &pred.labels, d)?;
     let place =
         GridPlacement::of(dataset, sample, origin).context("the camera pose is not invertible")?;
+    stages.mark("rendering");
     common::out_dir(out)?;
     let labels_path = out.join(format!("{stem}.labels.npy"));
     write_npy_u8(&labels_path, &d, &pred.labels)?;
+    stages.mark("labels.npy");
     let png = out.join(format!("{stem}.png"));
     save_png(&rendering, &png)?;
+    stages.mark("png");
     let info = classes(dataset);
     let ply = out.join(format!("{stem}.ply"));
     VoxelScene {
@@ -313,11 +323,13 @@ pub fn write_outputs(
         hidden: &[],
     }
     .write_ply(&ply)?;
+    stages.mark("ply");
     let mut files = vec![labels_path, png, ply];
     if logits {
         let p = out.join(format!("{stem}.logits.npy"));
         let v: Vec<f32> = pred.logits.flatten_all()?.to_vec1()?;
         write_npy_f32(&p, pred.logits.dims(), &v)?;
+        stages.mark("logits.npy");
         files.push(p);
     }
     Ok(files)
@@ -328,6 +340,7 @@ const OUTPUTS: [&str; 4] = ["labels.npy", "png", "ply", "logits.npy"];
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    let mut stages = Stages::default();
     let device = common::device()?;
     // The output folder, image and camera are checked before the weights are loaded.
     if a.out.exists() && !a.out.is_dir() {
@@ -351,15 +364,18 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         }
     }
     let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;
+    stages.mark("checkpoint header");
     let dataset = cfg.dataset;
     let (sample, origin) = prepare(&a, dataset, ui)?;
+    stages.mark("image and camera");
     let model = common::load_weights(file, &cfg, &device)?;
-    let t = std::time::Instant::now();
+    stages.mark("weights");
     let pred = with_precision(common::precision(a.bf16), || {
         predict(&model, &sample, &device)
     })
     .context("running the network")?;
-    ui.info(format!("forward: {:.2} s", t.elapsed().as_secs_f64()));
+    stages.mark("forward");
+    ui.info(format!("forward: {:.2} s", stages.seconds("forward")));
     let files = write_outputs(
         dataset,
         &sample,
@@ -368,6 +384,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         &a.out,
         &stem,
         a.save_logits,
+        &mut stages,
     )?;
     let info = classes(dataset);
     let mut counts = vec![0usize; info.names.len()];
@@ -386,6 +403,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     ui.info(format!("predicted voxels: {}", occupied.join(", ")));
     for f in files {
         println!("{}", f.display());
+    }
+    if a.verbose {
+        eprintln!("{}", stages.line("forward"));
     }
     Ok(())
 }

@@ -143,9 +143,14 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
         err <= 0.05 * scale,
         "bf16 logits: max error {err} of {scale}"
     );
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512bf16") {
+    // Where the CPU has no bf16 products, --bf16 says so in one line (and runs f32).
+    let note = String::from_utf8_lossy(&st.stderr).contains("note: --bf16");
+    if monoscene::model::ops::bf16_available() {
         assert!(err > 0.0, "--bf16 gave bit-identical logits");
+        assert!(!note);
+    } else {
+        assert!(note, "{}", String::from_utf8_lossy(&st.stderr));
+        assert_eq!(err, 0.0);
     }
     let labels16 = read_npy_u8(&out16.join("NYU0001_0000_color.labels.npy"));
     let same = labels16
@@ -472,6 +477,59 @@ fn train_refuses_bad_settings() {
         .output()
         .unwrap();
     assert_one_line_error(&resume, "--feature");
+}
+
+/// `MONOSCENE_ISA` forces each kernel path the CPU runs (the labels stay those of the default
+/// path); a path it cannot run, or a name that is none, is refused in one line; `--verbose`
+/// prints the stages' seconds.
+#[test]
+fn kernel_paths_forced_from_the_environment() {
+    use monoscene::model::ops::Isa;
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let img = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
+    let scan = nyu_dir().join("NYUtest/NYU0001_0000.bin");
+    let run = |isa: Option<&str>, out: &Path| {
+        let mut c = bin();
+        if let Some(i) = isa {
+            c.env("MONOSCENE_ISA", i);
+        }
+        c.args(["--quiet", "predict", "--verbose"])
+            .arg("--checkpoint")
+            .arg(&ck)
+            .arg("--image")
+            .arg(&img)
+            .arg("--scan")
+            .arg(&scan)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let base = tmp.path().join("default");
+    let st = run(None, &base);
+    assert_success(&st);
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(
+        err.contains("times: checkpoint header") && err.contains("s outside the forward"),
+        "{err}"
+    );
+    let want = read_npy_u8(&base.join("NYU0001_0000_color.labels.npy"));
+    for isa in Isa::ALL {
+        let out = tmp.path().join(isa.name());
+        let st = run(Some(isa.name()), &out);
+        if !isa.supported() {
+            assert_one_line_error(&st, "this CPU cannot run it");
+            assert!(!out.exists());
+            continue;
+        }
+        assert_success(&st);
+        let got = read_npy_u8(&out.join("NYU0001_0000_color.labels.npy"));
+        let same = got.iter().zip(&want).filter(|(a, b)| a == b).count();
+        assert!(same * 1000 >= 999 * want.len(), "{isa}: {same} of {}", want.len());
+    }
+    let st = run(Some("sse9"), &tmp.path().join("bad"));
+    assert_one_line_error(&st, "MONOSCENE_ISA=\"sse9\" is not one of avx512, avx2, generic");
 }
 
 #[test]
