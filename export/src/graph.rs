@@ -3,11 +3,11 @@
 //! preceding convolution, and one helper per operator the network needs.
 
 use crate::error::{ExportError, Result};
-use crate::weights::Weights;
 use crate::onnx::{
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto, type_proto,
     AttributeProto, NodeProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
 };
+use crate::weights::Weights;
 use monoscene_model::weights::ShapeMap;
 use std::collections::{BTreeSet, HashMap, HashSet};
 

@@ -104,15 +104,24 @@ fn read_model(path: &std::path::Path) -> ModelProto {
     assert_eq!(theirs.metadata_props.len(), ours.metadata_props.len());
     assert_eq!(tg.node.len(), og.node.len());
     for (t, o) in tg.node.iter().zip(&og.node) {
-        assert_eq!((&t.op_type, &t.input, &t.output), (&o.op_type, &o.input, &o.output));
+        assert_eq!(
+            (&t.op_type, &t.input, &t.output),
+            (&o.op_type, &o.input, &o.output)
+        );
         assert_eq!(t.attribute.len(), o.attribute.len(), "{}", o.name);
         for (ta, oa) in t.attribute.iter().zip(&o.attribute) {
-            assert_eq!((&ta.name, ta.r#type, &ta.ints, ta.i), (&oa.name, oa.r#type, &oa.ints, oa.i));
+            assert_eq!(
+                (&ta.name, ta.r#type, &ta.ints, ta.i),
+                (&oa.name, oa.r#type, &oa.ints, oa.i)
+            );
         }
     }
     assert_eq!(tg.initializer.len(), og.initializer.len());
     for (t, o) in tg.initializer.iter().zip(&og.initializer) {
-        assert_eq!((&t.name, &t.dims, t.data_type), (&o.name, &o.dims, o.data_type));
+        assert_eq!(
+            (&t.name, &t.dims, t.data_type),
+            (&o.name, &o.dims, o.data_type)
+        );
         assert_eq!(t.raw_data, o.raw_data, "{}", o.name);
     }
     ours

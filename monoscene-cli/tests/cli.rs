@@ -526,10 +526,17 @@ fn kernel_paths_forced_from_the_environment() {
         assert_success(&st);
         let got = read_npy_u8(&out.join("NYU0001_0000_color.labels.npy"));
         let same = got.iter().zip(&want).filter(|(a, b)| a == b).count();
-        assert!(same * 1000 >= 999 * want.len(), "{isa}: {same} of {}", want.len());
+        assert!(
+            same * 1000 >= 999 * want.len(),
+            "{isa}: {same} of {}",
+            want.len()
+        );
     }
     let st = run(Some("sse9"), &tmp.path().join("bad"));
-    assert_one_line_error(&st, "MONOSCENE_ISA=\"sse9\" is not one of avx512, avx2, generic");
+    assert_one_line_error(
+        &st,
+        "MONOSCENE_ISA=\"sse9\" is not one of avx512, avx2, generic",
+    );
 }
 
 #[test]

@@ -101,8 +101,7 @@ impl Plan {
                     for a in t0.clone() {
                         for b in t1.clone() {
                             for c in t2.clone() {
-                                let off = ((a * g.d[0]) as isize * i1 + (b * g.d[1]) as isize)
-                                    * i2
+                                let off = ((a * g.d[0]) as isize * i1 + (b * g.d[1]) as isize) * i2
                                     + (c * g.d[2]) as isize;
                                 taps.push(((a * g.k[1] + b) * g.k[2] + c, off));
                             }
@@ -173,89 +172,98 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
         });
     let mut y = vec![0f32; g.n * g.cout * osz];
     let npos = plan.pos.len();
-    for (xb, yb) in x.chunks_exact(cin * isz).zip(y.chunks_exact_mut(g.cout * osz)) {
+    for (xb, yb) in x
+        .chunks_exact(cin * isz)
+        .zip(y.chunks_exact_mut(g.cout * osz))
+    {
         // The input as (position, channel).
         let mut xt = vec![0f32; isz * cin];
-        xt.par_chunks_mut(cin * 64).enumerate().for_each(|(blk, dst)| {
-            for (r, row) in dst.chunks_exact_mut(cin).enumerate() {
-                let q = blk * 64 + r;
-                for (ci, v) in row.iter_mut().enumerate() {
-                    *v = xb[ci * isz + q];
+        xt.par_chunks_mut(cin * 64)
+            .enumerate()
+            .for_each(|(blk, dst)| {
+                for (r, row) in dst.chunks_exact_mut(cin).enumerate() {
+                    let q = blk * 64 + r;
+                    for (ci, v) in row.iter_mut().enumerate() {
+                        *v = xb[ci * isz + q];
+                    }
                 }
-            }
-        });
+            });
         // Tasks own ranges of channel blocks. Per (tap, KC channels) a box's positions go in
         // slabs of MC, whose input rows (MC x KC floats) stay in L2 across the task's channel
         // blocks; each block's weights (KC x nrb) stay in L1 across the slab's tiles.
         let tasks = rayon::current_num_threads().clamp(1, cblocks);
         let per_task = cblocks.div_ceil(tasks);
         let slab = (npos + mt) * nrb;
-        let blocks: Vec<Vec<f32>> = (0..cblocks.div_ceil(per_task))
-            .into_par_iter()
-            .map(|task| {
-                let cbs = task * per_task..((task + 1) * per_task).min(cblocks);
-                let mut acc = vec![0f32; cbs.len() * slab];
-                let mut xpack = vec![0f32; MC.div_ceil(mt) * mt * KC];
-                for r in &plan.regions {
-                    for &(kk, off) in &r.taps {
-                        for ci0 in (0..cin).step_by(KC) {
-                            let kc = KC.min(cin - ci0);
-                            for m0 in r.pos.clone().step_by(MC) {
-                                let m1 = (m0 + MC).min(r.pos.end);
-                                // The slab's input, tile by tile as [channel][position of the
-                                // tile] (one stream of broadcasts); rows past the slab repeat
-                                // its last position.
-                                let tiles = (m1 - m0).div_ceil(mt);
-                                for (t, dst) in xpack.chunks_exact_mut(mt * kc).take(tiles).enumerate() {
-                                    for m in 0..mt {
-                                        let q = (m0 + t * mt + m).min(m1 - 1);
-                                        let src = (plan.pos[q].1 + off) as usize * cin + ci0;
-                                        for (c, v) in xt[src..src + kc].iter().enumerate() {
-                                            dst[c * mt + m] = *v;
+        let blocks: Vec<Vec<f32>> =
+            (0..cblocks.div_ceil(per_task))
+                .into_par_iter()
+                .map(|task| {
+                    let cbs = task * per_task..((task + 1) * per_task).min(cblocks);
+                    let mut acc = vec![0f32; cbs.len() * slab];
+                    let mut xpack = vec![0f32; MC.div_ceil(mt) * mt * KC];
+                    for r in &plan.regions {
+                        for &(kk, off) in &r.taps {
+                            for ci0 in (0..cin).step_by(KC) {
+                                let kc = KC.min(cin - ci0);
+                                for m0 in r.pos.clone().step_by(MC) {
+                                    let m1 = (m0 + MC).min(r.pos.end);
+                                    // The slab's input, tile by tile as [channel][position of the
+                                    // tile] (one stream of broadcasts); rows past the slab repeat
+                                    // its last position.
+                                    let tiles = (m1 - m0).div_ceil(mt);
+                                    for (t, dst) in
+                                        xpack.chunks_exact_mut(mt * kc).take(tiles).enumerate()
+                                    {
+                                        for m in 0..mt {
+                                            let q = (m0 + t * mt + m).min(m1 - 1);
+                                            let src = (plan.pos[q].1 + off) as usize * cin + ci0;
+                                            for (c, v) in xt[src..src + kc].iter().enumerate() {
+                                                dst[c * mt + m] = *v;
+                                            }
                                         }
                                     }
-                                }
-                                for (bi, cb) in cbs.clone().enumerate() {
-                                    let wk = &wp[((cb * ks + kk) * cin + ci0) * nrb..];
-                                    let ab = &mut acc[bi * slab..(bi + 1) * slab];
-                                    for t in 0..tiles {
-                                        let t0 = m0 + t * mt;
-                                        let n = mt.min(m1 - t0);
-                                        let xs: [usize; 8] = std::array::from_fn(|m| t * mt * kc + m);
-                                        // Rows past the slab sum into the scratch rows after
-                                        // the positions.
-                                        let rows: [usize; 8] = std::array::from_fn(|m| {
-                                            if m < n {
-                                                t0 + m
-                                            } else {
-                                                npos
+                                    for (bi, cb) in cbs.clone().enumerate() {
+                                        let wk = &wp[((cb * ks + kk) * cin + ci0) * nrb..];
+                                        let ab = &mut acc[bi * slab..(bi + 1) * slab];
+                                        for t in 0..tiles {
+                                            let t0 = m0 + t * mt;
+                                            let n = mt.min(m1 - t0);
+                                            let xs: [usize; 8] =
+                                                std::array::from_fn(|m| t * mt * kc + m);
+                                            // Rows past the slab sum into the scratch rows after
+                                            // the positions.
+                                            let rows: [usize; 8] = std::array::from_fn(|m| {
+                                                if m < n {
+                                                    t0 + m
+                                                } else {
+                                                    npos
+                                                }
+                                            });
+                                            // SAFETY: xpack holds `tiles` tiles of kc x mt floats;
+                                            // wk holds kc rows of nrb; ab has npos + mt rows of
+                                            // nrb; the path is the caller's, which the CPU runs.
+                                            unsafe {
+                                                box_tile(
+                                                    isa,
+                                                    kc,
+                                                    xpack.as_ptr(),
+                                                    &xs,
+                                                    mt,
+                                                    wk.as_ptr(),
+                                                    nrb,
+                                                    ab.as_mut_ptr(),
+                                                    &rows,
+                                                )
                                             }
-                                        });
-                                        // SAFETY: xpack holds `tiles` tiles of kc x mt floats;
-                                        // wk holds kc rows of nrb; ab has npos + mt rows of
-                                        // nrb; the path is the caller's, which the CPU runs.
-                                        unsafe {
-                                            box_tile(
-                                                isa,
-                                                kc,
-                                                xpack.as_ptr(),
-                                                &xs,
-                                                mt,
-                                                wk.as_ptr(),
-                                                nrb,
-                                                ab.as_mut_ptr(),
-                                                &rows,
-                                            )
                                         }
                                     }
                                 }
                             }
                         }
                     }
-                }
-                acc
-            })
-            .collect();
+                    acc
+                })
+                .collect();
         yb.par_chunks_mut(osz).enumerate().for_each(|(co, plane)| {
             let (cb, j) = (co / nrb, co % nrb);
             let acc = &blocks[cb / per_task][(cb % per_task) * slab..];
@@ -321,7 +329,17 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
                         // box's positions of this channel block); acc has ks * per_tap rows
                         // of nrb; the path is the caller's, which the CPU runs.
                         unsafe {
-                            box_tile(isa, len, xg.as_ptr(), &xs, 1, w.as_ptr(), nrb, acc.as_mut_ptr(), &rows)
+                            box_tile(
+                                isa,
+                                len,
+                                xg.as_ptr(),
+                                &xs,
+                                1,
+                                w.as_ptr(),
+                                nrb,
+                                acc.as_mut_ptr(),
+                                &rows,
+                            )
                         }
                     }
                 });
@@ -329,14 +347,16 @@ pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
         }
     }
     let mut gw = vec![0f32; cout * cin * ks];
-    gw.par_chunks_mut(cin * ks).enumerate().for_each(|(co, dst)| {
-        let (acc, j) = (&accs[co / nrb], co % nrb);
-        for ci in 0..cin {
-            for kk in 0..ks {
-                dst[ci * ks + kk] = acc[(kk * per_tap + ci) * nrb + j];
+    gw.par_chunks_mut(cin * ks)
+        .enumerate()
+        .for_each(|(co, dst)| {
+            let (acc, j) = (&accs[co / nrb], co % nrb);
+            for ci in 0..cin {
+                for kk in 0..ks {
+                    dst[ci * ks + kk] = acc[(kk * per_tap + ci) * nrb + j];
+                }
             }
-        }
-    });
+        });
     gw
 }
 
@@ -373,6 +393,7 @@ unsafe fn box_tile(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn box_tile_avx512(
     kc: usize,
     x: *const f32,
@@ -389,6 +410,7 @@ unsafe fn box_tile_avx512(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn box_tile_avx2(
     kc: usize,
     x: *const f32,
@@ -408,6 +430,7 @@ unsafe fn box_tile_avx2(
 /// # Safety
 /// As [`box_tile`] for the first M positions, inside a function with `V`'s features.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn tile<V: F32x, const M: usize, const N: usize>(
     kc: usize,
     x: *const f32,
@@ -462,7 +485,10 @@ mod tests {
             vec![(0..2, 1..3), (2..13, 0..3), (13..15, 0..2)]
         );
         assert_eq!(runs(4, 2, 1, 1, 1), vec![(1..3, 0..1)]);
-        assert_eq!(runs(5, 5, 3, 1, 0), vec![(0..3, 0..3), (3..4, 0..2), (4..5, 0..1)]);
+        assert_eq!(
+            runs(5, 5, 3, 1, 0),
+            vec![(0..3, 0..3), (3..4, 0..2), (4..5, 0..1)]
+        );
     }
 
     /// Against im2col on every vector path: the CRP's shapes at dilations 1-3 (scaled down in
@@ -474,7 +500,16 @@ mod tests {
             g(1, 64, 70, [7, 5, 7], [3; 3], [2; 3], [2; 3], [2; 3]),
             g(2, 65, 64, [5, 4, 6], [3; 3], [1; 3], [1; 3], [1; 3]),
             g(1, 64, 64, [6, 5, 6], [3; 3], [3; 3], [3; 3], [3; 3]),
-            g(1, 64, 96, [4, 5, 3], [1, 3, 3], [1, 2, 1], [0, 3, 1], [0, 1, 2]),
+            g(
+                1,
+                64,
+                96,
+                [4, 5, 3],
+                [1, 3, 3],
+                [1, 2, 1],
+                [0, 3, 1],
+                [0, 1, 2],
+            ),
             g(1, 300, 64, [3, 3, 3], [3; 3], [1; 3], [2; 3], [2; 3]),
         ];
         for_each_isa(|isa| {

@@ -384,7 +384,14 @@ impl Plan {
                         let len = (qn - jb * NR).min(NR);
                         for cb in 0..cn / self.mr {
                             let c = ct[cb * self.mr * nc + jb * NR..].as_mut_ptr();
-                            tile(len, k0, kn, c0 / self.mr + cb, od * wd.plane + q0 + jb * NR, c);
+                            tile(
+                                len,
+                                k0,
+                                kn,
+                                c0 / self.mr + cb,
+                                od * wd.plane + q0 + jb * NR,
+                                c,
+                            );
                         }
                     }
                 }
@@ -712,8 +719,12 @@ unsafe fn gemm_tile_avx2(
             let (b, c) = (b.add(p0), c.add(p0));
             match (nv, tail == 8) {
                 (1, _) => tile::<__m256, M, 1, true>(kn, a, M, offs, b, c, ldc, first, tail),
-                (_, true) => tile::<__m256, M, NV_AVX2, false>(kn, a, M, offs, b, c, ldc, first, tail),
-                (_, false) => tile::<__m256, M, NV_AVX2, true>(kn, a, M, offs, b, c, ldc, first, tail),
+                (_, true) => {
+                    tile::<__m256, M, NV_AVX2, false>(kn, a, M, offs, b, c, ldc, first, tail)
+                }
+                (_, false) => {
+                    tile::<__m256, M, NV_AVX2, true>(kn, a, M, offs, b, c, ldc, first, tail)
+                }
             }
         }
     }

@@ -61,7 +61,7 @@ pub(crate) fn cpu_f32<'a>(
 }
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};
 pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
-pub use pool::avg_pool3d;
 pub use isa::{bf16_available, isa, with_isa, Isa, IsaError, ISA_ENV};
+pub use pool::avg_pool3d;
 pub use precision::{precision, with_precision, Precision};
 pub use resize::resize_bilinear;

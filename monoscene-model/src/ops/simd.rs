@@ -147,39 +147,3 @@ impl F32x for f32 {
     #[inline(always)]
     unsafe fn prefetch(_: *const f32) {}
 }
-
-/// Defines `fn name(args) -> ret` whose body is compiled three times, for AVX-512, for AVX2 +
-/// FMA and for the baseline, and runs the copy of this thread's [`super::isa::isa`]: loops the
-/// compiler vectorizes (element-wise maps, independent partial sums) get the vector width of
-/// the CPU in a binary built for any x86-64. The body must not depend on which copy runs (no
-/// intrinsics; the compiler does not contract `a * b + c` into FMA, so every copy rounds
-/// alike).
-macro_rules! multiversion {
-    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
-        $(#[$meta])*
-        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
-            #[inline(always)]
-            fn imp($($arg: $ty),*) $(-> $ret)? $body
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma")]
-            unsafe fn v4($($arg: $ty),*) $(-> $ret)? {
-                imp($($arg),*)
-            }
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,fma")]
-            unsafe fn v3($($arg: $ty),*) $(-> $ret)? {
-                imp($($arg),*)
-            }
-            match $crate::ops::isa::isa() {
-                // SAFETY: `isa()` returns only paths this CPU runs.
-                #[cfg(target_arch = "x86_64")]
-                $crate::ops::isa::Isa::Avx512 => unsafe { v4($($arg),*) },
-                // SAFETY: as above.
-                #[cfg(target_arch = "x86_64")]
-                $crate::ops::isa::Isa::Avx2 => unsafe { v3($($arg),*) },
-                _ => imp($($arg),*),
-            }
-        }
-    };
-}
-pub(super) use multiversion;

@@ -129,8 +129,8 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, classes: &[Class]) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::kernel;
     use crate::ops::isa::{isa, Isa};
+    use crate::ops::kernel;
     use crate::ops::testutil::{close, for_each_isa, geometry, rand};
 
     /// Against the im2col / col2im adjoint: the decoder's k3 s2 p1 (even and odd outputs),

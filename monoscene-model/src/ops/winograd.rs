@@ -444,8 +444,8 @@ fn transform_output(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::kernel;
     use crate::ops::isa::Isa;
+    use crate::ops::kernel;
     use crate::ops::testutil::{bf16_close, close, for_each_isa, geometry, rand};
 
     /// Winograd against the tiled im2col kernel: 3x3x3 and 1x1x3 kernels, dilation 1-3 along
@@ -457,7 +457,17 @@ mod tests {
         // Winograd either).
         for_each_isa(|isa| {
             if isa == Isa::Generic {
-                let g = geometry(1, 16, 16, [4, 12, 16], [3; 3], [1; 3], [1; 3], [1; 3], [1; 3]);
+                let g = geometry(
+                    1,
+                    16,
+                    16,
+                    [4, 12, 16],
+                    [3; 3],
+                    [1; 3],
+                    [1; 3],
+                    [1; 3],
+                    [1; 3],
+                );
                 assert!(orient(&g).is_none());
             } else {
                 winograd_cases();
