@@ -393,3 +393,87 @@ fn resize_without_align_corners_matches_pytorch_formula() {
     let v: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
     assert_eq!(v, vec![0.0, 0.25, 0.75, 1.0]);
 }
+
+/// Every kernel path this CPU runs gives the same convolutions, forward and both gradients,
+/// through the public ops: the direct tiles, Winograd, the valid-tap boxes (a small grid with
+/// many channels) and a strided and a transposed convolution, against the generic path
+/// (im2col + GEMM).
+#[test]
+fn every_kernel_path_agrees_with_the_generic_one() {
+    let cases: [(&[usize], &[usize], Conv3dConfig); 4] = [
+        (
+            &[1, 16, 6, 12, 16],
+            &[24, 16, 3, 3, 3],
+            Conv3dConfig {
+                padding: [1; 3],
+                ..Default::default()
+            },
+        ),
+        (
+            &[1, 64, 5, 4, 6],
+            &[72, 64, 3, 3, 3],
+            Conv3dConfig {
+                padding: [2; 3],
+                dilation: [2; 3],
+                ..Default::default()
+            },
+        ),
+        (
+            &[2, 12, 7, 8, 9],
+            &[16, 12, 3, 3, 3],
+            Conv3dConfig {
+                padding: [1; 3],
+                stride: [2; 3],
+                ..Default::default()
+            },
+        ),
+        (
+            &[1, 40, 4, 5, 6],
+            &[16, 40, 1, 1, 1],
+            Conv3dConfig::default(),
+        ),
+    ];
+    let run = |x: &Tensor, w: &Tensor, cfg: Conv3dConfig| {
+        let (xv, wv) = (Var::from_tensor(x).unwrap(), Var::from_tensor(w).unwrap());
+        let y = conv3d(xv.as_tensor(), wv.as_tensor(), None, cfg).unwrap();
+        let g = (y.sqr().unwrap().sum_all().unwrap()).backward().unwrap();
+        let t = conv_transpose3d(
+            &y,
+            wv.as_tensor(),
+            None,
+            ConvTranspose3dConfig {
+                padding: cfg.padding,
+                stride: cfg.stride,
+                dilation: cfg.dilation,
+                ..Default::default()
+            },
+        );
+        (
+            y.clone(),
+            g.get(xv.as_tensor()).unwrap().clone(),
+            g.get(wv.as_tensor()).unwrap().clone(),
+            t.unwrap(),
+        )
+    };
+    for (case, (xs, ws, cfg)) in cases.iter().enumerate() {
+        let (x, w) = (rand(xs, 1 + case as u64), rand(ws, 20 + case as u64));
+        let want = with_isa(Isa::Generic, || run(&x, &w, *cfg)).unwrap();
+        for isa in Isa::available() {
+            let got = with_isa(isa, || run(&x, &w, *cfg)).unwrap();
+            let scale = |t: &Tensor| 1e-5 * (1.0 + max_diff(t, &t.zeros_like().unwrap()));
+            for (what, a, b) in [
+                ("y", &got.0, &want.0),
+                ("grad x", &got.1, &want.1),
+                ("grad w", &got.2, &want.2),
+            ] {
+                let d = max_diff(a, b);
+                assert!(d <= scale(b) * 10.0, "{isa} case {case} {what}: {d}");
+            }
+            let d = max_diff(&got.3, &want.3);
+            assert!(
+                d <= scale(&want.3) * 10.0,
+                "{isa} case {case} transposed: {d}"
+            );
+        }
+    }
+}

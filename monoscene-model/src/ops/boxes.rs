@@ -491,6 +491,23 @@ mod tests {
         );
     }
 
+    /// The CRP's ASPP convolutions take this kernel on the vector paths; a large grid (the
+    /// 3D UNet's) and few channels stay on the direct one.
+    #[test]
+    fn chosen_for_the_crp_only() {
+        let g = |c, i, d| geometry(1, c, c, i, [3; 3], [1; 3], [d; 3], [d; 3], [d; 3]);
+        let cost = crate::ops::direct::cost;
+        for_each_isa(|isa| {
+            for d in 1..=3 {
+                let crp = g(800, [15, 9, 15], d);
+                assert_eq!(worth(&crp, cost(&crp)), isa != Isa::Generic, "{isa} d{d}");
+            }
+            for other in [g(200, [30, 18, 30], 1), g(32, [15, 9, 15], 2)] {
+                assert!(!worth(&other, cost(&other)), "{isa} {other:?}");
+            }
+        });
+    }
+
     /// Against im2col on every vector path: the CRP's shapes at dilations 1-3 (scaled down in
     /// channels), anisotropic kernels, asymmetric and oversized padding, partial tiles, batches.
     #[test]

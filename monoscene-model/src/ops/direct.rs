@@ -308,7 +308,7 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
 
 /// Products per (input, output channel) pair of [`forward_f32`]: every tap at every wide
 /// position of its register tiles.
-fn cost(g: &Geometry) -> usize {
+pub(super) fn cost(g: &Geometry) -> usize {
     g.o[0] * Wide::new(g).q.div_ceil(NR) * NR * g.ksize()
 }
 

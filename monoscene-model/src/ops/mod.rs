@@ -3,16 +3,20 @@
 //! TensorFlow "same" padding (and a one-call depthwise path), and bilinear resizing.
 //!
 //! The convolutions are candle custom ops on the CPU with hand-written backward passes:
-//! - convolutions (nearly all of MonoScene's work) run through direct implicit-GEMM AVX-512
-//!   kernels on a padded copy of the input, no im2col (`direct.rs`; strided ones on the input
-//!   split into the stride's residue classes); those with stride 1 and 3 taps along the last
-//!   axis through Winograd F(4, 3) along it (or along H where that saves products), around the
-//!   same kernel (`winograd.rs`: half the multiply-adds); the adjoint of a strided one (a strided transposed convolution) as
-//!   stride-1 sub-pixel classes (`subpixel.rs`);
-//! - the rest (groups, few channels, CPUs without AVX-512) through a tiled im2col with bounded
+//! - convolutions (nearly all of MonoScene's work) run through direct implicit-GEMM kernels on
+//!   a padded copy of the input, no im2col (`direct.rs`; strided ones on the input split into
+//!   the stride's residue classes); those with stride 1 and 3 taps along the last axis through
+//!   Winograd F(4, 3) along it (or along H where that saves products), around the same kernel
+//!   (`winograd.rs`: half the multiply-adds); small grids with many channels (the CRP) over
+//!   their valid taps only (`boxes.rs`); the adjoint of a strided one (a strided transposed
+//!   convolution) as stride-1 sub-pixel classes (`subpixel.rs`);
+//! - the rest (groups, few channels, the generic path) through a tiled im2col with bounded
 //!   scratch memory feeding one GEMM per tile and group (`kernel.rs`);
 //! - depthwise convolutions through a direct kernel, one call for all channels.
 //!
+//! The vector kernels are written once over the vector width (`simd.rs`) and compiled for
+//! AVX-512 and for AVX2 + FMA; [`isa`] picks one at run time (the best the CPU has,
+//! `MONOSCENE_ISA`, or a [`with_isa`] scope), so one binary runs on any x86-64 CPU.
 //! [`with_precision`] runs a scope's forward convolutions with bf16 products and f32 sums.
 //! Everything else is a composition of differentiable candle ops.
 //!
