@@ -13,7 +13,7 @@
 
 use super::isa::{isa, Isa};
 use super::kernel::Geometry;
-use super::simd::F32x;
+use super::simd::{outer_tile, F32x};
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::{__m256, __m512};
@@ -76,10 +76,30 @@ struct Plan {
     pos: Vec<(usize, isize)>,
 }
 
+/// The runs of [`runs`] along each axis of `g`.
+fn axes(g: &Geometry) -> [Vec<(Range<usize>, Range<usize>)>; 3] {
+    std::array::from_fn(|a| runs(g.o[a], g.i[a], g.k[a], g.d[a], g.p[a]))
+}
+
+/// Products per (input, output channel) pair over the boxes of `g`: valid taps, partial tiles
+/// of `mt` positions rounded up (from the runs alone, without listing the positions).
+fn cost(g: &Geometry, mt: usize) -> usize {
+    let ax = axes(g);
+    let mut total = 0;
+    for (x0, t0) in &ax[0] {
+        for (x1, t1) in &ax[1] {
+            for (x2, t2) in &ax[2] {
+                let n = x0.len() * x1.len() * x2.len();
+                total += n.div_ceil(mt) * mt * t0.len() * t1.len() * t2.len();
+            }
+        }
+    }
+    total
+}
+
 impl Plan {
     fn new(g: &Geometry) -> Self {
-        let ax: [Vec<(Range<usize>, Range<usize>)>; 3] =
-            std::array::from_fn(|a| runs(g.o[a], g.i[a], g.k[a], g.d[a], g.p[a]));
+        let ax = axes(g);
         let [_, i1, i2] = g.i.map(|v| v as isize);
         let (mut regions, mut pos) = (Vec::new(), Vec::new());
         for (x0, t0) in &ax[0] {
@@ -116,14 +136,6 @@ impl Plan {
         }
         Self { regions, pos }
     }
-
-    /// Products per (input, output channel) pair: valid taps, partial tiles rounded up.
-    fn cost(&self, mt: usize) -> usize {
-        self.regions
-            .iter()
-            .map(|r| r.pos.len().div_ceil(mt) * mt * r.taps.len())
-            .sum()
-    }
 }
 
 /// Whether this kernel runs `g` faster than the direct one whose products per channel pair
@@ -144,7 +156,7 @@ pub fn worth(g: &Geometry, direct_cost: usize) -> bool {
         return false;
     }
     let (mt, _, _) = tile_shape(isa);
-    5 * Plan::new(g).cost(mt) <= 4 * direct_cost
+    5 * cost(g, mt) <= 4 * direct_cost
 }
 
 /// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...) over the
@@ -425,7 +437,7 @@ unsafe fn box_tile_avx2(
     unsafe { tile::<__m256, 6, 2>(kc, x, xs, xstep, w, nrb, acc, rows) }
 }
 
-/// The register tile: M positions x N vectors of output channels.
+/// The register tile: M positions x N vectors of output channels ([`outer_tile`]).
 ///
 /// # Safety
 /// As [`box_tile`] for the first M positions, inside a function with `V`'s features.
@@ -443,30 +455,9 @@ unsafe fn tile<V: F32x, const M: usize, const N: usize>(
 ) {
     // SAFETY: the caller's contract.
     unsafe {
-        let mut r = [[V::zero(); N]; M];
-        for (m, row) in r.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = V::load(acc.add(rows[m] * nrb + V::LANES * j));
-            }
-        }
-        let p: [*const f32; M] = std::array::from_fn(|m| x.add(xs[m]));
-        for c in 0..kc {
-            let mut wv = [V::zero(); N];
-            for (j, v) in wv.iter_mut().enumerate() {
-                *v = V::load(w.add(c * nrb + V::LANES * j));
-            }
-            for (m, row) in r.iter_mut().enumerate() {
-                let xb = V::splat(*p[m].add(c * xstep));
-                for (a, v) in row.iter_mut().zip(&wv) {
-                    *a = a.fmadd(xb, *v);
-                }
-            }
-        }
-        for (m, row) in r.iter().enumerate() {
-            for (j, v) in row.iter().enumerate() {
-                v.store(acc.add(rows[m] * nrb + V::LANES * j));
-            }
-        }
+        let xm: [*const f32; M] = std::array::from_fn(|m| x.add(xs[m]));
+        let am: [*mut f32; M] = std::array::from_fn(|m| acc.add(rows[m] * nrb));
+        outer_tile::<V, M, N>(kc, &xm, xstep, w, nrb, &am)
     }
 }
 

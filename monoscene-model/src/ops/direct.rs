@@ -23,7 +23,7 @@
 use super::boxes;
 use super::isa::{isa, Isa};
 use super::kernel::Geometry;
-use super::simd::F32x;
+use super::simd::{outer_tile, F32x};
 use super::winograd;
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
@@ -104,17 +104,6 @@ pub fn adjoint(g: &Geometry) -> Option<Geometry> {
         ..*g
     };
     applicable(&t).then_some(t)
-}
-
-fn avx512_bf16() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512bf16")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 /// The layout of the padded input and the wide positions.
@@ -566,7 +555,7 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
 fn interleave_bf16(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]) {
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if avx512_bf16() {
+    if super::isa::bf16_available() {
         // SAFETY: AVX512-BF16 is present; the function reads and writes within the slices.
         done = unsafe { interleave_bf16_avx512(r0, r1, dst) };
     }
@@ -605,15 +594,13 @@ unsafe fn interleave_bf16_avx512(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]
 
 /// `c[m][0..len] (+)= sum_k a[k][m] * b[offs[k]..][0..len]` for the `pack_width(isa)` x len
 /// tile at `c` (row stride `ldc`, `len <= NR`) with the kernels of `isa`; overwrites when
-/// `first`. Reads no
-/// further than `len` positions; the tile's columns up to the next multiple of 16 may get
-/// written (zeros past `len`).
+/// `first`. Reads no further than `len` positions; the tile's columns up to the next multiple
+/// of 16 may get written (zeros past `len`).
 ///
 /// # Safety
 /// `a` holds `kn * pack_width(isa)` floats, `offs` `kn` offsets, `b + offs[k] + len` is
 /// readable for every k, `c` has `pack_width(isa)` rows of `len` rounded up to 16 writable
-/// floats at stride `ldc`, and the CPU
-/// runs `isa`.
+/// floats at stride `ldc`, and the CPU runs `isa`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn gemm_tile(
@@ -663,18 +650,8 @@ unsafe fn gemm_tile_avx512(
     ldc: usize,
     first: bool,
 ) {
-    let nv = len.div_ceil(16);
-    let tail = len - 16 * (nv - 1);
-    // SAFETY: the caller's contract; the last vector's load is limited to `tail` floats.
-    unsafe {
-        match (nv, tail == 16) {
-            (1, _) => tile::<__m512, MR, 1, true>(kn, a, MR, offs, b, c, ldc, first, tail),
-            (2, _) => tile::<__m512, MR, 2, true>(kn, a, MR, offs, b, c, ldc, first, tail),
-            // Full register tiles (nearly all) load without a mask.
-            (_, true) => tile::<__m512, MR, NV, false>(kn, a, MR, offs, b, c, ldc, first, tail),
-            (_, false) => tile::<__m512, MR, NV, true>(kn, a, MR, offs, b, c, ldc, first, tail),
-        }
-    }
+    // SAFETY: the caller's contract.
+    unsafe { tiles::<__m512, MR, NV>(len, kn, a, offs, b, c, ldc, first) }
 }
 
 /// Output channels per AVX2 register tile (and weight packing).
@@ -691,10 +668,9 @@ fn pack_width(isa: Isa) -> usize {
     }
 }
 
-/// The forward tile on AVX2: the 6 x NR tile as sub-tiles of 6 channels x 2 vectors of 8
-/// positions: 12 of the 16 ymm registers hold sums, 2 the input, 1 the weight. (4 x 3 needs
-/// all 16 and the compiler spills one; 4 x 2 leaves the FMAs waiting on their latency: both
-/// a third slower on Zen 3.)
+/// The forward tile on AVX2: 6 channels x 2 vectors of 8 positions at a time: 12 of the 16
+/// ymm registers hold sums, 2 the input, 1 the weight. (4 x 3 needs all 16 and the compiler
+/// spills one; 4 x 2 leaves the FMAs waiting on their latency: both a third slower on Zen 3.)
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -708,23 +684,43 @@ unsafe fn gemm_tile_avx2(
     ldc: usize,
     first: bool,
 ) {
-    const P: usize = NV_AVX2 * 8;
-    const M: usize = MR_AVX2;
-    for p0 in (0..len).step_by(P) {
-        let n = (len - p0).min(P);
-        let nv = n.div_ceil(8);
-        let tail = n - 8 * (nv - 1);
+    // SAFETY: the caller's contract.
+    unsafe { tiles::<__m256, MR_AVX2, NV_AVX2>(len, kn, a, offs, b, c, ldc, first) }
+}
+
+/// The `len` positions of a forward tile as register tiles of M channels x N vectors (at most
+/// 3), the last one with fewer vectors and a masked last load where `len` ends inside it.
+/// Full register tiles (nearly all) load without a mask.
+///
+/// # Safety
+/// As [`gemm_tile`]'s, with `M` rows; inside a function with `V`'s target features.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tiles<V: F32x, const M: usize, const N: usize>(
+    len: usize,
+    kn: usize,
+    a: *const f32,
+    offs: *const usize,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+) {
+    let width = N * V::LANES;
+    for p0 in (0..len).step_by(width) {
+        let n = (len - p0).min(width);
+        let nv = n.div_ceil(V::LANES);
+        let tail = n - V::LANES * (nv - 1);
         // SAFETY: the caller's contract, for positions p0..p0 + n.
         unsafe {
             let (b, c) = (b.add(p0), c.add(p0));
-            match (nv, tail == 8) {
-                (1, _) => tile::<__m256, M, 1, true>(kn, a, M, offs, b, c, ldc, first, tail),
-                (_, true) => {
-                    tile::<__m256, M, NV_AVX2, false>(kn, a, M, offs, b, c, ldc, first, tail)
+            match nv {
+                _ if nv == N && tail == V::LANES => {
+                    tile::<V, M, N, false>(kn, a, M, offs, b, c, ldc, first, tail)
                 }
-                (_, false) => {
-                    tile::<__m256, M, NV_AVX2, true>(kn, a, M, offs, b, c, ldc, first, tail)
-                }
+                _ if nv == N => tile::<V, M, N, true>(kn, a, M, offs, b, c, ldc, first, tail),
+                1 => tile::<V, M, 1, true>(kn, a, M, offs, b, c, ldc, first, tail),
+                _ => tile::<V, M, 2, true>(kn, a, M, offs, b, c, ldc, first, tail),
             }
         }
     }
@@ -1068,7 +1064,7 @@ unsafe fn wgrad_tile_avx2(
 }
 
 /// The register tile of the weight gradient, for any vector width: T taps x N vectors of
-/// channels summed over `nq` positions.
+/// channels summed over `nq` positions ([`outer_tile`]).
 ///
 /// # Safety
 /// Inside a function with `V`'s target features; pointers as [`wgrad_tile`]'s for T taps and
@@ -1084,30 +1080,9 @@ unsafe fn wtile<V: F32x, const T: usize, const N: usize>(
 ) {
     // SAFETY: the caller's contract.
     unsafe {
-        let mut r = [[V::zero(); N]; T];
-        for (t, row) in r.iter_mut().enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = V::load(acc.add(t * ld + V::LANES * j));
-            }
-        }
-        let p: [*const f32; T] = std::array::from_fn(|t| xp.add(xs[t]));
-        for q in 0..nq {
-            let mut gv = [V::zero(); N];
-            for (j, v) in gv.iter_mut().enumerate() {
-                *v = V::load(gt.add(q * ld + V::LANES * j));
-            }
-            for (t, row) in r.iter_mut().enumerate() {
-                let xb = V::splat(*p[t].add(q));
-                for (a, v) in row.iter_mut().zip(&gv) {
-                    *a = a.fmadd(xb, *v);
-                }
-            }
-        }
-        for (t, row) in r.iter().enumerate() {
-            for (j, v) in row.iter().enumerate() {
-                v.store(acc.add(t * ld + V::LANES * j));
-            }
-        }
+        let x: [*const f32; T] = std::array::from_fn(|t| xp.add(xs[t]));
+        let rows: [*mut f32; T] = std::array::from_fn(|t| acc.add(t * ld));
+        outer_tile::<V, T, N>(nq, &x, 1, gt, ld, &rows)
     }
 }
 

@@ -93,9 +93,10 @@ impl Isa {
 
     /// The path of a name, if this CPU runs it.
     pub fn parse(name: &str) -> Result<Isa, IsaError> {
+        let wanted = name.trim().to_ascii_lowercase();
         let isa = Self::ALL
             .into_iter()
-            .find(|i| i.name() == name.trim().to_ascii_lowercase())
+            .find(|i| i.name() == wanted)
             .ok_or_else(|| IsaError::Unknown(name.chars().take(32).collect()))?;
         if isa.supported() {
             Ok(isa)
@@ -141,8 +142,9 @@ pub fn isa() -> Isa {
 ///
 /// ```
 /// use monoscene_model::ops::{isa, with_isa, Isa};
-/// let r = with_isa(Isa::Generic, || isa()).unwrap();
+/// let r = with_isa(Isa::Generic, || isa())?;
 /// assert_eq!(r, Isa::Generic);
+/// # Ok::<(), monoscene_model::ops::IsaError>(())
 /// ```
 pub fn with_isa<R>(isa: Isa, f: impl FnOnce() -> R) -> Result<R, IsaError> {
     if !isa.supported() {

@@ -147,3 +147,49 @@ impl F32x for f32 {
     #[inline(always)]
     unsafe fn prefetch(_: *const f32) {}
 }
+
+/// The register tile of the sums whose broadcasts come from M separate rows (the direct
+/// kernel's weight gradient, the valid-tap boxes both ways): `acc[m][..N * LANES] +=
+/// sum_{k < kn} x[m][k * xstep] * w[k * ldw..][..N * LANES]`, M x N vectors of sums held in
+/// registers across the `kn` steps.
+///
+/// # Safety
+/// Inside a function with `V`'s target features; `x[m] + k * xstep` readable for k < kn,
+/// `w + k * ldw` has `N * LANES` readable floats for k < kn, `acc[m]` has `N * LANES`
+/// readable and writable floats.
+#[inline(always)]
+pub(super) unsafe fn outer_tile<V: F32x, const M: usize, const N: usize>(
+    kn: usize,
+    x: &[*const f32; M],
+    xstep: usize,
+    w: *const f32,
+    ldw: usize,
+    acc: &[*mut f32; M],
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut r = [[V::zero(); N]; M];
+        for (row, a) in r.iter_mut().zip(acc) {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = V::load(a.add(V::LANES * j));
+            }
+        }
+        for k in 0..kn {
+            let mut wv = [V::zero(); N];
+            for (j, v) in wv.iter_mut().enumerate() {
+                *v = V::load(w.add(k * ldw + V::LANES * j));
+            }
+            for (row, xm) in r.iter_mut().zip(x) {
+                let xb = V::splat(*xm.add(k * xstep));
+                for (a, v) in row.iter_mut().zip(&wv) {
+                    *a = a.fmadd(xb, *v);
+                }
+            }
+        }
+        for (row, a) in r.iter().zip(acc) {
+            for (j, v) in row.iter().enumerate() {
+                v.store(a.add(V::LANES * j));
+            }
+        }
+    }
+}
