@@ -139,17 +139,15 @@ pub fn stem(path: &Path) -> String {
 
 /// Wall-clock seconds of a command's stages, for `--verbose`.
 pub struct Stages {
+    /// Where the current stage began.
     last: std::time::Instant,
-    start: std::time::Instant,
     done: Vec<(&'static str, f64)>,
 }
 
 impl Default for Stages {
     fn default() -> Self {
-        let now = std::time::Instant::now();
         Self {
-            last: now,
-            start: now,
+            last: std::time::Instant::now(),
             done: Vec::new(),
         }
     }
@@ -174,7 +172,7 @@ impl Stages {
 
     /// One line: every stage, the total, and the total outside the stage `main`.
     pub fn line(&self, main: &str) -> String {
-        let total = (self.last - self.start).as_secs_f64();
+        let total: f64 = self.done.iter().map(|(_, t)| t).sum();
         let parts: Vec<String> = self
             .done
             .iter()
