@@ -34,6 +34,45 @@ pub struct SampleOptions {
     pub downscale: usize,
 }
 
+/// The largest `frustum_size` (the reference uses 8 per side).
+pub const MAX_FRUSTUM_SIZE: usize = 64;
+/// The smallest image side the network takes (its 2D UNet downsamples 32 times).
+pub const MIN_IMAGE_SIDE: usize = 32;
+
+impl SampleOptions {
+    /// Checks the options for `dataset`: frustums per side in 1..=[`MAX_FRUSTUM_SIZE`],
+    /// 2 or 4 relations, and a downscaling that leaves at least [`MIN_IMAGE_SIDE`] pixels a
+    /// side of the dataset's images.
+    pub fn validate(&self, dataset: Dataset) -> Result<(), DataError> {
+        let bad = |m: String| Err(DataError::Invalid(m));
+        if !(1..=MAX_FRUSTUM_SIZE).contains(&self.frustum_size) {
+            return bad(format!(
+                "frustum size {} is not in 1..={MAX_FRUSTUM_SIZE}",
+                self.frustum_size
+            ));
+        }
+        if self.n_relations != 2 && self.n_relations != 4 {
+            return bad(format!(
+                "relation count must be 4 or 2, got {}",
+                self.n_relations
+            ));
+        }
+        let (w, h) = match dataset {
+            Dataset::Nyu => (monoscene_data::nyu::IMG_W, monoscene_data::nyu::IMG_H),
+            Dataset::Kitti => (monoscene_data::kitti::IMG_W, monoscene_data::kitti::IMG_H),
+        };
+        let max = w.min(h) / MIN_IMAGE_SIDE;
+        if !(1..=max).contains(&self.downscale) {
+            return bad(format!(
+                "image downscaling factor {} is not in 1..={max} ({w}x{h} images, at least \
+                 {MIN_IMAGE_SIDE} pixels a side)",
+                self.downscale
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// A sample seen by a camera with `factor` times fewer pixels per side: the normalized image
 /// averaged over `factor` x `factor` blocks, the intrinsics and the projected pixels divided
 /// by `factor` (floor, as FLoSP's `pixel // scale`). For fast CPU training of small models.
@@ -88,6 +127,7 @@ impl SceneDataset {
         cache: Option<&Path>,
         opts: SampleOptions,
     ) -> Result<Self, DataError> {
+        opts.validate(dataset)?;
         let inner = match dataset {
             Dataset::Nyu => {
                 let mut o = if opts.train {
@@ -130,7 +170,7 @@ impl SceneDataset {
         };
         Ok(Self {
             inner,
-            downscale: opts.downscale.max(1),
+            downscale: opts.downscale,
         })
     }
 

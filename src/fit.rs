@@ -44,6 +44,31 @@ pub struct FitOptions {
     pub max_val_scenes: usize,
 }
 
+impl FitOptions {
+    /// Checks that the options describe a run: at least one epoch, step, sample per batch
+    /// and step between checkpoints.
+    pub fn validate(&self) -> Result<()> {
+        for (name, v) in [
+            ("epochs", self.epochs),
+            ("batch size", self.batch_size),
+            ("checkpoint interval", self.checkpoint_every),
+            ("maximum step count", self.max_steps.unwrap_or(1)),
+        ] {
+            if v == 0 {
+                return Err(TrainError::Invalid(format!(
+                    "the {name} must be at least 1"
+                )));
+            }
+        }
+        if self.max_seconds.is_some_and(|s| s.is_nan() || s <= 0.0) {
+            return Err(TrainError::Invalid(
+                "the time budget must be positive".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Where a run is; saved as `state.json` with every checkpoint.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RunState {
@@ -253,6 +278,7 @@ pub fn fit(
     mut state: RunState,
     observer: &mut dyn Observer,
 ) -> Result<RunState> {
+    opts.validate()?;
     let loader = Loader::from_arc(
         train,
         LoaderConfig::train(opts.batch_size, opts.seed),

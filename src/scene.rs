@@ -1,7 +1,9 @@
 //! Where a dataset's voxel grid sits: the scene frame of its output labels (for renderings and
 //! point clouds), and samples for a custom camera with the scene volume placed in front of it.
 
-use monoscene_data::camera::{invert4, rotation_det, vox2pix, Extrinsics, Intrinsics, VoxelVolume};
+use monoscene_data::camera::{
+    invert4, rigid_pose_error, vox2pix, Extrinsics, Intrinsics, VoxelVolume,
+};
 use monoscene_data::image::RgbImage;
 use monoscene_data::sample::ScaledProjection;
 use monoscene_data::{kitti, nyu, Sample};
@@ -65,26 +67,8 @@ pub fn default_pose(dataset: Dataset) -> [[f64; 4]; 4] {
 /// must not look (nearly) straight up or down, which leaves no horizontal direction to put the
 /// gravity-aligned volume in.
 pub fn check_pose(pose: &[[f64; 4]; 4]) -> Result<(), String> {
-    if pose.iter().flatten().any(|v| !v.is_finite()) {
-        return Err("the pose has non-finite values".into());
-    }
-    if pose[3] != [0.0, 0.0, 0.0, 1.0] {
-        return Err(format!("its last row is {:?}, not [0, 0, 0, 1]", pose[3]));
-    }
-    for i in 0..3 {
-        for j in 0..3 {
-            let dot: f64 = (0..3).map(|r| pose[r][i] * pose[r][j]).sum();
-            let want = if i == j { 1.0 } else { 0.0 };
-            if (dot - want).abs() > 1e-3 {
-                return Err(
-                    "its rotation part is not orthonormal (a rigid camera pose has no scale or shear)"
-                        .into(),
-                );
-            }
-        }
-    }
-    if rotation_det(pose) < 0.0 {
-        return Err("its rotation part is a reflection (determinant -1)".into());
+    if let Some(why) = rigid_pose_error(pose) {
+        return Err(why);
     }
     if forward(pose).is_none() {
         return Err("the camera looks straight up or down (the scene's z is up)".into());

@@ -7,7 +7,7 @@ use candle_nn::{VarBuilder, VarMap};
 use monoscene_data::rng::Rng;
 use monoscene_data::Batch;
 use monoscene_losses::{LossInputs, Losses};
-use monoscene_model::weights::{WeightFile, CONFIG_METADATA_KEY};
+use monoscene_model::weights::{all_finite, trainable_vars, WeightFile, CONFIG_METADATA_KEY};
 use monoscene_model::{Config, MonoScene};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -30,6 +30,9 @@ pub enum TrainError {
     /// A batch lacks what the enabled losses need, or a file does not fit.
     #[error("{0}")]
     Invalid(String),
+    /// The loss or the weights became NaN or infinite (the weights were not saved).
+    #[error("{0}")]
+    NonFinite(String),
     /// Reading or writing a file failed.
     #[error("{path}: {source}")]
     Io {
@@ -161,6 +164,14 @@ pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()>
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect();
     drop(data);
+    for (k, t) in &tensors {
+        if !all_finite(t)? {
+            return Err(TrainError::NonFinite(format!(
+                "{}: not written: variable {k} is NaN or infinite",
+                path.display()
+            )));
+        }
+    }
     let mut meta = HashMap::new();
     meta.insert(
         CONFIG_METADATA_KEY.to_string(),
@@ -324,8 +335,26 @@ impl Trainer {
     /// One optimisation step on `batch`; returns the losses before the update.
     pub fn step(&mut self, batch: &Batch) -> Result<StepLosses> {
         let (terms, losses) = self.losses(batch)?;
+        // A diverged run stops here, before its weights reach a checkpoint (the last one
+        // written stays the last good one).
+        if !losses.total.is_finite() {
+            return Err(TrainError::NonFinite(format!(
+                "the loss is {} at this step: training diverged (a lower learning rate?); the \
+                 weights were not updated",
+                losses.total
+            )));
+        }
         let grads = terms.total.backward()?;
         self.optimizer.step(&grads)?;
+        for v in trainable_vars(&self.varmap) {
+            if !all_finite(v.as_tensor())? {
+                return Err(TrainError::NonFinite(
+                    "an update made weights NaN or infinite: training diverged (a lower \
+                     learning rate?); nothing of this step was saved"
+                        .into(),
+                ));
+            }
+        }
         Ok(losses)
     }
 

@@ -94,11 +94,23 @@ pub fn device() -> Result<Device> {
 /// Opens a checkpoint (`.ckpt` or `.safetensors`) and reads its configuration, checking it
 /// against `--preset` if given, without loading the weights (so that the other arguments can
 /// be checked before the seconds that loading takes).
-pub fn open_checkpoint(path: &Path, preset: Option<Preset>) -> Result<(WeightFile, Config)> {
+/// Says (unless quiet) which calls the file's pickle asked for that were read as inert data.
+pub fn open_checkpoint(
+    path: &Path,
+    preset: Option<Preset>,
+    ui: &Ui,
+) -> Result<(WeightFile, Config)> {
     if !path.exists() {
         bail!("{}: no such checkpoint", path.display());
     }
     let file = WeightFile::open(path).with_context(|| format!("opening {}", path.display()))?;
+    if !file.foreign_calls().is_empty() {
+        ui.info(format!(
+            "note: {}: its pickle asks to call {}; nothing was run (read as inert data)",
+            path.display(),
+            file.foreign_calls().join(", ")
+        ));
+    }
     let cfg = MonoScene::config_of(&file)
         .with_context(|| format!("reading the configuration of {}", path.display()))?;
     if let Some(p) = preset {

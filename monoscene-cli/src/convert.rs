@@ -1,7 +1,7 @@
 //! `monoscene convert`: an official Lightning checkpoint to safetensors.
 
 use crate::common::Ui;
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use monoscene::model::weights::WeightFile;
 use monoscene::model::MonoScene;
 use std::path::PathBuf;
@@ -19,13 +19,7 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
-    if !a.checkpoint.exists() {
-        bail!("{}: no such checkpoint", a.checkpoint.display());
-    }
-    let file = WeightFile::open(&a.checkpoint)
-        .with_context(|| format!("reading {}", a.checkpoint.display()))?;
-    let cfg = MonoScene::config_of(&file)
-        .with_context(|| format!("configuring from {}", a.checkpoint.display()))?;
+    let (file, cfg) = crate::common::open_checkpoint(&a.checkpoint, None, ui)?;
     // Check every key and shape against the network before writing anything.
     let file = {
         let device = candle_core::Device::Cpu;

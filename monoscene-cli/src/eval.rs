@@ -118,7 +118,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     }
     let device = common::device()?;
     // The dataset is opened and checked before the weights are loaded.
-    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;
+    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
     let opts = SampleOptions {
         train: false,
         frustum_size: 8,

@@ -4,8 +4,6 @@
 use crate::common::{self, Preset, Ui};
 use anyhow::{bail, Context, Result};
 use monoscene::export::{export_weight_file, ExportOptions};
-use monoscene::model::weights::WeightFile;
-use monoscene::model::{Dataset, MonoScene};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `monoscene export`.
@@ -36,24 +34,8 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
-    if !a.checkpoint.exists() {
-        bail!("{}: no such checkpoint", a.checkpoint.display());
-    }
-    let file = WeightFile::open(&a.checkpoint)
-        .with_context(|| format!("reading {}", a.checkpoint.display()))?;
-    let cfg = MonoScene::config_of(&file)
-        .with_context(|| format!("configuring from {}", a.checkpoint.display()))?;
-    if let Some(p) = a.preset {
-        let want: Dataset = p.into();
-        if cfg.dataset != want {
-            bail!(
-                "{}: a {} checkpoint, but --preset {} was given",
-                a.checkpoint.display(),
-                cfg.dataset.name(),
-                p.name()
-            );
-        }
-    }
+    // The exporter opens the file again itself; this reads and checks its configuration.
+    let (_, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
     let mut opts = ExportOptions::for_dataset(cfg.dataset);
     opts.opset = a.opset;
     opts.fp16 = a.fp16;

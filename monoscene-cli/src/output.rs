@@ -1,12 +1,140 @@
-//! Files the commands write: `.npy` arrays and JSON, always atomically.
+//! Files the commands write: `.npy` arrays, JSON, and any set of files that must appear all
+//! together or not at all ([`OutputSet`]).
 
-use crate::render::write_atomic;
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Writes a C-order `.npy` array of `dtype` (`|u1` or `<f4`) with raw little-endian `data`.
-fn write_npy(path: &Path, dtype: &str, shape: &[usize], data: &[u8]) -> Result<()> {
+/// Files written together: each is written to a temporary sibling and synced as it is
+/// staged; [`OutputSet::commit`] renames them into place only once every one is written, so
+/// a failure leaves none of them (and no temporary file) behind.
+#[derive(Default)]
+pub struct OutputSet {
+    /// (temporary file, destination), in staging order.
+    staged: Vec<(PathBuf, PathBuf)>,
+}
+
+/// A temporary name next to `path`, unique within the machine (process id and a counter), so
+/// concurrent commands writing one folder never share one.
+fn temp_sibling(path: &Path) -> Result<PathBuf> {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let name = path
+        .file_name()
+        .with_context(|| format!("{}: output path has no file name", path.display()))?
+        .to_string_lossy();
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    Ok(path.with_file_name(format!(".{name}.{}.{n}.tmp", std::process::id())))
+}
+
+/// The folder of `path` (`.` for a bare file name).
+fn folder(path: &Path) -> &Path {
+    path.parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
+}
+
+impl OutputSet {
+    /// An empty set.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Writes the file that will become `path` (its contents through `write`).
+    pub fn stage(
+        &mut self,
+        path: &Path,
+        write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
+    ) -> Result<()> {
+        if path.is_dir() {
+            bail!(
+                "{}: is a folder, so this output cannot be written",
+                path.display()
+            );
+        }
+        let tmp = temp_sibling(path)?;
+        let result = (|| -> std::io::Result<()> {
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&tmp)?;
+            write(&mut f)?;
+            f.sync_all()
+        })();
+        if let Err(e) = result {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e).with_context(|| format!("writing {}", path.display()));
+        }
+        self.staged.push((tmp, path.to_path_buf()));
+        Ok(())
+    }
+
+    /// Stages `bytes` as `path`.
+    pub fn stage_bytes(&mut self, path: &Path, bytes: &[u8]) -> Result<()> {
+        self.stage(path, |f| f.write_all(bytes))
+    }
+
+    /// Moves every staged file into place and returns the destinations. Every destination is
+    /// checked before the first rename; should a rename still fail, the files already moved
+    /// are removed again.
+    pub fn commit(mut self) -> Result<Vec<PathBuf>> {
+        let staged = std::mem::take(&mut self.staged);
+        if let Some((_, dst)) = staged.iter().find(|(_, dst)| dst.is_dir()) {
+            let dst = dst.clone();
+            self.staged = staged;
+            bail!(
+                "{}: is a folder, so this output cannot be written",
+                dst.display()
+            );
+        }
+        let mut done: Vec<PathBuf> = Vec::with_capacity(staged.len());
+        let mut rest = staged.into_iter();
+        while let Some((tmp, dst)) = rest.next() {
+            if let Err(e) = std::fs::rename(&tmp, &dst) {
+                let _ = std::fs::remove_file(&tmp);
+                for (t, _) in rest {
+                    let _ = std::fs::remove_file(t);
+                }
+                for d in &done {
+                    let _ = std::fs::remove_file(d);
+                }
+                return Err(e).with_context(|| format!("renaming into {}", dst.display()));
+            }
+            done.push(dst);
+        }
+        // The renames are durable once their folders are synced (best effort: not every
+        // file system lets a folder be opened for it).
+        let mut folders: Vec<&Path> = done.iter().map(|d| folder(d)).collect();
+        folders.dedup();
+        for f in folders {
+            if let Ok(dir) = std::fs::File::open(f) {
+                let _ = dir.sync_all();
+            }
+        }
+        Ok(done)
+    }
+}
+
+impl Drop for OutputSet {
+    fn drop(&mut self) {
+        for (tmp, _) in &self.staged {
+            let _ = std::fs::remove_file(tmp);
+        }
+    }
+}
+
+/// Writes one file atomically (an [`OutputSet`] of one).
+pub fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
+) -> Result<()> {
+    let mut set = OutputSet::new();
+    set.stage(path, write)?;
+    set.commit().map(|_| ())
+}
+
+/// A C-order `.npy` array of `dtype` (`|u1` or `<f4`) with raw little-endian `data`.
+fn npy(dtype: &str, shape: &[usize], data: &[u8]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let tuple = if dims.len() == 1 {
         format!("({},)", dims[0])
@@ -18,23 +146,23 @@ fn write_npy(path: &Path, dtype: &str, shape: &[usize], data: &[u8]) -> Result<(
     let unpadded = 10 + header.len() + 1;
     header.push_str(&" ".repeat(unpadded.div_ceil(64) * 64 - unpadded));
     header.push('\n');
-    write_atomic(path, |f| {
-        f.write_all(b"\x93NUMPY\x01\x00")?;
-        f.write_all(&(header.len() as u16).to_le_bytes())?;
-        f.write_all(header.as_bytes())?;
-        f.write_all(data)
-    })
+    let mut out = Vec::with_capacity(10 + header.len() + data.len());
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(data);
+    out
 }
 
-/// Writes a `u8` array.
-pub fn write_npy_u8(path: &Path, shape: &[usize], data: &[u8]) -> Result<()> {
-    write_npy(path, "|u1", shape, data)
+/// A `u8` `.npy` array.
+pub fn npy_u8(shape: &[usize], data: &[u8]) -> Vec<u8> {
+    npy("|u1", shape, data)
 }
 
-/// Writes an `f32` array.
-pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
+/// An `f32` `.npy` array.
+pub fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
     let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
-    write_npy(path, "<f4", shape, &bytes)
+    npy("<f4", shape, &bytes)
 }
 
 /// Writes pretty JSON.
@@ -51,7 +179,7 @@ mod tests {
     fn npy_header_is_aligned_and_readable() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("a.npy");
-        write_npy_u8(&p, &[2, 3, 4], &[7u8; 24]).unwrap();
+        write_atomic(&p, |f| f.write_all(&npy_u8(&[2, 3, 4], &[7u8; 24]))).unwrap();
         let b = std::fs::read(&p).unwrap();
         assert_eq!(&b[..6], b"\x93NUMPY");
         let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
@@ -62,5 +190,35 @@ mod tests {
             "{h}"
         );
         assert_eq!(b.len(), 10 + hl + 24);
+    }
+
+    #[test]
+    fn an_output_set_is_written_whole_or_not_at_all() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("x.npy"), dir.path().join("x.ply"));
+        std::fs::create_dir(&b).unwrap();
+        let mut set = OutputSet::new();
+        set.stage_bytes(&a, b"a").unwrap();
+        // The folder in the way is found when staging, and dropping the set cleans up.
+        assert!(set.stage_bytes(&b, b"b").is_err());
+        drop(set);
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(left.len(), 1, "only the folder stays: {left:?}");
+        // A folder that appears after staging stops the commit before any rename.
+        std::fs::remove_dir(&b).unwrap();
+        let mut set = OutputSet::new();
+        set.stage_bytes(&a, b"a").unwrap();
+        set.stage_bytes(&b, b"b").unwrap();
+        std::fs::create_dir(&b).unwrap();
+        assert!(set.commit().is_err());
+        assert!(!a.exists());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+        std::fs::remove_dir(&b).unwrap();
+        let mut set = OutputSet::new();
+        set.stage_bytes(&a, b"a").unwrap();
+        set.stage_bytes(&b, b"b").unwrap();
+        assert_eq!(set.commit().unwrap(), vec![a.clone(), b.clone()]);
+        assert_eq!(std::fs::read(&b).unwrap(), b"b");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
     }
 }

@@ -1,8 +1,8 @@
 //! `monoscene predict`: one image to a voxel grid, its rendering and its point cloud.
 
 use crate::common::{self, Preset, Stages, Ui};
-use crate::output::{write_npy_f32, write_npy_u8};
-use crate::render::{save_png, Frustum, VoxelScene};
+use crate::output::{npy_f32, npy_u8, OutputSet};
+use crate::render::{png, Frustum, VoxelScene};
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
 use monoscene::data::camera::Intrinsics;
@@ -302,15 +302,17 @@ pub fn write_outputs(
         GridPlacement::of(dataset, sample, origin).context("the camera pose is not invertible")?;
     stages.mark("rendering");
     common::out_dir(out)?;
-    let labels_path = out.join(format!("{stem}.labels.npy"));
-    write_npy_u8(&labels_path, &d, &pred.labels)?;
+    // All of the outputs or none: each is staged, then all are renamed into place.
+    let mut set = OutputSet::new();
+    set.stage_bytes(
+        &out.join(format!("{stem}.labels.npy")),
+        &npy_u8(&d, &pred.labels),
+    )?;
     stages.mark("labels.npy");
-    let png = out.join(format!("{stem}.png"));
-    save_png(&rendering, &png)?;
+    set.stage_bytes(&out.join(format!("{stem}.png")), &png(&rendering)?)?;
     stages.mark("png");
     let info = classes(dataset);
-    let ply = out.join(format!("{stem}.ply"));
-    VoxelScene {
+    let ply = VoxelScene {
         labels: &pred.labels,
         dims: d,
         axes: place.axes,
@@ -322,17 +324,18 @@ pub fn write_outputs(
         frustum: None,
         hidden: &[],
     }
-    .write_ply(&ply)?;
+    .ply()?;
+    set.stage_bytes(&out.join(format!("{stem}.ply")), &ply)?;
     stages.mark("ply");
-    let mut files = vec![labels_path, png, ply];
     if logits {
-        let p = out.join(format!("{stem}.logits.npy"));
         let v: Vec<f32> = pred.logits.flatten_all()?.to_vec1()?;
-        write_npy_f32(&p, pred.logits.dims(), &v)?;
+        set.stage_bytes(
+            &out.join(format!("{stem}.logits.npy")),
+            &npy_f32(pred.logits.dims(), &v),
+        )?;
         stages.mark("logits.npy");
-        files.push(p);
     }
-    Ok(files)
+    set.commit()
 }
 
 /// The extensions of the files predict writes, after the image's stem.
@@ -363,7 +366,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             );
         }
     }
-    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset)?;
+    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
     stages.mark("checkpoint header");
     let dataset = cfg.dataset;
     let (sample, origin) = prepare(&a, dataset, ui)?;

@@ -2,6 +2,7 @@
 //! cubes (z-buffered, outlined, outside-FOV voxels darker, the camera frustum drawn), and a PLY
 //! point cloud of the voxel centres for MeshLab / CloudCompare.
 
+use crate::output::write_atomic;
 use anyhow::{bail, Context, Result};
 use std::io::Write;
 use std::path::Path;
@@ -396,8 +397,8 @@ impl VoxelScene<'_> {
         Ok(img)
     }
 
-    /// Writes the occupied voxel centres with their class colours as a binary PLY point cloud.
-    pub fn write_ply(&self, path: &Path) -> Result<()> {
+    /// The occupied voxel centres with their class colours as a binary PLY point cloud.
+    pub fn ply(&self) -> Result<Vec<u8>> {
         self.check()?;
         let [dx, dy, dz] = self.dims;
         let mut body = Vec::new();
@@ -424,48 +425,24 @@ impl VoxelScene<'_> {
              property float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\n\
              property uchar blue\nproperty uchar label\nend_header\n"
         );
-        write_atomic(path, |f| {
-            f.write_all(header.as_bytes())?;
-            f.write_all(&body)
-        })
+        let mut out = header.into_bytes();
+        out.extend_from_slice(&body);
+        Ok(out)
     }
 }
 
-/// Writes a file through a temporary sibling and a rename, so no half-written file is left.
-pub fn write_atomic(
-    path: &Path,
-    write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
-) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .context("output path has no file name")?
-        .to_string_lossy();
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let result = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        write(&mut f)?;
-        f.sync_all()
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e).with_context(|| format!("writing {}", path.display()));
-    }
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        anyhow::Error::new(e).context(format!("renaming into {}", path.display()))
-    })
+/// An image encoded as PNG.
+pub fn png(img: &image::RgbImage) -> Result<Vec<u8>> {
+    let mut buf = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut buf, image::ImageFormat::Png)
+        .context("encoding a PNG")?;
+    Ok(buf.into_inner())
 }
 
 /// Saves an image as PNG atomically.
 pub fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
-    let mut buf = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut buf, image::ImageFormat::Png)
-        .with_context(|| format!("encoding {}", path.display()))?;
-    write_atomic(path, |f| f.write_all(buf.get_ref()))
+    let bytes = png(img)?;
+    write_atomic(path, |f| f.write_all(&bytes))
 }
 
 /// Places two images side by side (with a white gutter), e.g. prediction and ground truth.
@@ -543,11 +520,7 @@ mod tests {
         let img = scene(&labels, &colors, Some(f)).render(160, 120).unwrap();
         let dark = img.pixels().filter(|p| p.0 == [38, 38, 51]).count();
         assert!(dark > 50, "frustum lines drawn: {dark}");
-        let dir = std::env::temp_dir().join(format!("monoscene-render-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("s.ply");
-        scene(&labels, &colors, None).write_ply(&path).unwrap();
-        let bytes = std::fs::read(&path).unwrap();
+        let bytes = scene(&labels, &colors, None).ply().unwrap();
         let text = String::from_utf8_lossy(&bytes[..200]);
         assert!(text.contains("element vertex 256"), "{text}");
         let header_end = bytes
@@ -556,7 +529,6 @@ mod tests {
             .unwrap()
             + 11;
         assert_eq!(bytes.len() - header_end, 256 * 16);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -389,9 +389,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         n_relations: cfg.n_relations,
         downscale: get(v, "downscale", 1)?,
     };
-    if sample_opts.downscale == 0 {
-        bail!("the image downscaling factor must be 1 (full resolution) or more, got 0");
-    }
+    // Every option is checked before anything is written (the run folder, train.json).
+    sample_opts.validate(dataset)?;
+    fit_opts.validate()?;
+    cfg.validate()?;
     let train = Arc::new(
         SceneDataset::open(dataset, &root, "train", cache.as_deref(), sample_opts)
             .with_context(|| format!("opening the training split of {}", root.display()))?,

@@ -64,10 +64,13 @@ fn take<'a>(m: &'a HashMap<String, Tensor>, key: &str, path: &Path) -> Result<&'
         .ok_or_else(|| DataError::format(path, format!("cache file has no tensor {key:?}")))
 }
 
+/// The label grid `key` of the shape `dims`, every label a class below `n_classes` or 255
+/// (unknown).
 fn grid_from(
     m: &HashMap<String, Tensor>,
     key: &str,
     dims: [usize; 3],
+    n_classes: usize,
     path: &Path,
 ) -> Result<Grid<u8>> {
     let t = take(m, key, path)?;
@@ -85,6 +88,12 @@ fn grid_from(
         .flatten_all()
         .and_then(|t| t.to_vec1::<u8>())
         .map_err(|e| DataError::format(path, e.to_string()))?;
+    if let Some(l) = v.iter().find(|&&l| l != 255 && l as usize >= n_classes) {
+        return Err(DataError::format(
+            path,
+            format!("tensor {key:?} holds label {l}, beyond the {n_classes} classes"),
+        ));
+    }
     Grid::from_vec(dims, v)
 }
 
@@ -124,6 +133,7 @@ pub fn write_nyu_targets(path: &Path, t: &NyuTargets) -> Result<()> {
 
 /// Reads NYUv2 targets written by [`write_nyu_targets`].
 pub fn read_nyu_targets(path: &Path) -> Result<NyuTargets> {
+    const N: usize = crate::nyu::N_CLASSES;
     let m = load(path)?;
     let o = f32s(&m, "voxel_origin", 3, path)?;
     let p = f32s(&m, "cam_pose", 16, path)?;
@@ -131,11 +141,14 @@ pub fn read_nyu_targets(path: &Path) -> Result<NyuTargets> {
     for (i, v) in p.iter().enumerate() {
         cam_pose[i / 4][i % 4] = *v;
     }
+    if let Some(why) = crate::camera::rigid_pose_error(&cam_pose.map(|r| r.map(f64::from))) {
+        return Err(DataError::format(path, format!("camera pose: {why}")));
+    }
     Ok(NyuTargets {
         voxel_origin: [o[0], o[1], o[2]],
         cam_pose,
-        target_1_4: grid_from(&m, "target_1_4", [60, 36, 60], path)?,
-        target_1_16: grid_from(&m, "target_1_16", [15, 9, 15], path)?,
+        target_1_4: grid_from(&m, "target_1_4", [60, 36, 60], N, path)?,
+        target_1_16: grid_from(&m, "target_1_16", [15, 9, 15], N, path)?,
     })
 }
 
@@ -161,10 +174,11 @@ pub fn write_kitti_targets(path: &Path, t: &KittiTargets) -> Result<()> {
 
 /// Reads SemanticKITTI targets written by [`write_kitti_targets`].
 pub fn read_kitti_targets(path: &Path) -> Result<KittiTargets> {
+    const N: usize = crate::kitti::N_CLASSES;
     let m = load(path)?;
     Ok(KittiTargets {
-        target_1_1: grid_from(&m, "target_1_1", crate::kitti::DIMS, path)?,
-        target_1_8: grid_from(&m, "target_1_8", [32, 32, 4], path)?,
+        target_1_1: grid_from(&m, "target_1_1", crate::kitti::DIMS, N, path)?,
+        target_1_8: grid_from(&m, "target_1_8", [32, 32, 4], N, path)?,
     })
 }
 

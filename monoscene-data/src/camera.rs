@@ -94,6 +94,41 @@ impl Extrinsics {
     }
 }
 
+/// The largest translation a camera pose may have, in metres: far beyond any scene, and far
+/// from where the projection's `f32` arithmetic overflows.
+pub const MAX_TRANSLATION: f64 = 1e6;
+
+/// Why `pose` is not a rigid transform (rotation and translation), or `None` when it is:
+/// finite, last row `[0, 0, 0, 1]`, an orthonormal rotation part (1e-3) with determinant +1,
+/// a translation of at most [`MAX_TRANSLATION`].
+pub fn rigid_pose_error(pose: &[[f64; 4]; 4]) -> Option<String> {
+    if pose.iter().flatten().any(|v| !v.is_finite()) {
+        return Some("the pose is not finite".into());
+    }
+    if pose[3] != [0.0, 0.0, 0.0, 1.0] {
+        return Some(format!("its last row is {:?}, not [0, 0, 0, 1]", pose[3]));
+    }
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f64 = (0..3).map(|r| pose[r][i] * pose[r][j]).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            if (dot - want).abs() > 1e-3 {
+                return Some(
+                    "its rotation part is not orthonormal (a rigid camera pose has no scale or shear)"
+                        .into(),
+                );
+            }
+        }
+    }
+    if rotation_det(pose) < 0.0 {
+        return Some("its rotation part is a reflection (determinant -1)".into());
+    }
+    if (0..3).any(|r| pose[r][3].abs() > MAX_TRANSLATION) {
+        return Some(format!("its translation is beyond {MAX_TRANSLATION} m"));
+    }
+    None
+}
+
 /// The determinant of the rotation (upper-left 3x3) part of a 4x4 transform.
 pub fn rotation_det(m: &[[f64; 4]; 4]) -> f64 {
     m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])

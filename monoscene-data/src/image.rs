@@ -11,6 +11,12 @@ pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// ImageNet channel standard deviations (RGB).
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// The longest image side [`RgbImage::decode`] accepts (the datasets' images are at most
+/// 1241 pixels wide; a phone's 48-megapixel photo is 8000).
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+/// The most pixels [`RgbImage::decode`] accepts (8192 x 8192): the decoded RGB takes 192 MiB.
+pub const MAX_IMAGE_PIXELS: u64 = 1 << 26;
+
 /// An 8-bit RGB image, rows top to bottom, pixels interleaved `R, G, B`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RgbImage {
@@ -72,10 +78,35 @@ impl RgbImage {
                 reason: "truncated JPEG (no end-of-image marker after its last scan)".into(),
             });
         }
-        let img = image::load_from_memory(bytes).map_err(|e| DataError::ImageDecode {
+        let fail = |reason: String| DataError::ImageDecode {
             path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+            reason,
+        };
+        let reader = || {
+            image::ImageReader::new(std::io::Cursor::new(bytes))
+                .with_guessed_format()
+                .map_err(|e| fail(e.to_string()))
+        };
+        // The size comes from the header, before a pixel is decoded: a small file can
+        // declare an image of gigabytes.
+        let (w, h) = reader()?
+            .into_dimensions()
+            .map_err(|e| fail(e.to_string()))?;
+        if w.max(h) > MAX_IMAGE_SIDE || u64::from(w) * u64::from(h) > MAX_IMAGE_PIXELS {
+            return Err(fail(format!(
+                "the image is {w}x{h}; at most {MAX_IMAGE_SIDE} pixels a side and {} \
+                 megapixels are read",
+                MAX_IMAGE_PIXELS >> 20
+            )));
+        }
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_IMAGE_SIDE);
+        limits.max_image_height = Some(MAX_IMAGE_SIDE);
+        // The decoder's own buffers: at most 8 bytes a pixel (16-bit RGBA).
+        limits.max_alloc = Some(8 * MAX_IMAGE_PIXELS);
+        let mut reader = reader()?;
+        reader.limits(limits);
+        let img = reader.decode().map_err(|e| fail(e.to_string()))?;
         let rgb = img.to_rgb8();
         let (w, h) = rgb.dimensions();
         Ok(RgbImage {

@@ -59,6 +59,10 @@ pub fn volume(scale: usize) -> VoxelVolume {
     }
 }
 
+/// The largest magnitude of an entry of `P2` (focal lengths and principal points in pixels,
+/// the KITTI camera's are below 1e4).
+pub const MAX_PROJECTION_ENTRY: f64 = 1e7;
+
 /// The calibration of a sequence: the left colour camera's projection `P2` and the
 /// lidar-to-camera transform `Tr`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -94,7 +98,11 @@ impl KittiCalib {
             let (key, values) = line.split_once(':').ok_or_else(|| {
                 DataError::format(
                     path,
-                    format!("line {}: expected `KEY: values`, got {line:?}", lineno + 1),
+                    format!(
+                        "line {}: expected `KEY: values`, got {:?}",
+                        lineno + 1,
+                        line.chars().take(60).collect::<String>()
+                    ),
                 )
             })?;
             let key = key.trim();
@@ -107,7 +115,11 @@ impl KittiCalib {
                     v.parse::<f64>().map_err(|_| {
                         DataError::format(
                             path,
-                            format!("line {} ({key}): {v:?} is not a number", lineno + 1),
+                            format!(
+                                "line {} ({key}): {:?} is not a number",
+                                lineno + 1,
+                                v.chars().take(40).collect::<String>()
+                            ),
                         )
                     })
                 })
@@ -122,10 +134,14 @@ impl KittiCalib {
                     ),
                 ));
             }
-            if nums.iter().any(|v| !v.is_finite()) {
+            // The projection runs in f32: a value finite only in f64 is not finite.
+            if nums.iter().any(|v| !(*v as f32).is_finite()) {
                 return Err(DataError::format(
                     path,
-                    format!("line {} ({key}): non-finite value", lineno + 1),
+                    format!(
+                        "line {} ({key}): a value is not finite in single precision",
+                        lineno + 1
+                    ),
                 ));
             }
             let mut m = [[0f64; 4]; 3];
@@ -157,6 +173,22 @@ impl KittiCalib {
                     "P2 is not a camera projection: fx {fx} and fy {fy} must be positive and \
                      its third row must end in a non-zero scale"
                 ),
+            ));
+        }
+        if let Some(big) = p2.iter().flatten().find(|v| v.abs() > MAX_PROJECTION_ENTRY) {
+            return Err(DataError::format(
+                path,
+                format!("P2 holds {big}, beyond any camera's ({MAX_PROJECTION_ENTRY} at most)"),
+            ));
+        }
+        if let Some(big) = tr
+            .iter()
+            .flatten()
+            .find(|v| v.abs() > crate::camera::MAX_TRANSLATION)
+        {
+            return Err(DataError::format(
+                path,
+                format!("Tr holds {big}, beyond any rigid transform's"),
             ));
         }
         let det = crate::camera::rotation_det(&tr);

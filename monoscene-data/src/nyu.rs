@@ -177,8 +177,21 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<([f32; 3], [[f32; 4]; 4])> 
             format!("voxel origin {origin:?} is not finite"),
         ));
     }
-    if pose.iter().flatten().any(|v| !v.is_finite()) {
-        return Err(DataError::format(path, "camera pose is not finite"));
+    let pose64 = pose.map(|row| row.map(f64::from));
+    if let Some(why) = crate::camera::rigid_pose_error(&pose64) {
+        return Err(DataError::format(path, format!("camera pose: {why}")));
+    }
+    if origin
+        .iter()
+        .any(|v| v.abs() as f64 > crate::camera::MAX_TRANSLATION)
+    {
+        return Err(DataError::format(
+            path,
+            format!(
+                "voxel origin {origin:?} is beyond {} m",
+                crate::camera::MAX_TRANSLATION
+            ),
+        ));
     }
     Ok((origin, pose))
 }

@@ -129,7 +129,13 @@ fn cache_round_trips_and_is_used() {
     let t = monoscene_data::kitti::KittiTargets::from_1_1(
         monoscene_data::Grid::from_vec(
             [256, 256, 32],
-            (0..256 * 256 * 32).map(|i| (i % 21) as u8).collect(),
+            // Every class and the unknown label 255.
+            (0..256 * 256 * 32)
+                .map(|i| match i % 21 {
+                    20 => 255,
+                    c => c as u8,
+                })
+                .collect(),
         )
         .unwrap(),
     );

@@ -69,9 +69,58 @@ impl Error {
     }
 }
 
+/// The longest [`brief`], in bytes (and three dots).
+pub const BRIEF_LEN: usize = 80;
+
+/// `v`'s `Debug` form, cut after [`BRIEF_LEN`] bytes (formatting stops there, so a huge value
+/// costs nothing): what an error may quote of a file's contents.
+pub fn brief(v: &dyn std::fmt::Debug) -> String {
+    struct Capped {
+        text: String,
+        cut: bool,
+    }
+    impl std::fmt::Write for Capped {
+        fn write_str(&mut self, s: &str) -> std::fmt::Result {
+            let room = BRIEF_LEN - self.text.len();
+            if s.len() <= room {
+                self.text.push_str(s);
+                return Ok(());
+            }
+            let mut end = room;
+            while !s.is_char_boundary(end) {
+                end -= 1;
+            }
+            self.text.push_str(&s[..end]);
+            self.cut = true;
+            Err(std::fmt::Error)
+        }
+    }
+    let mut c = Capped {
+        text: String::new(),
+        cut: false,
+    };
+    let _ = std::fmt::write(&mut c, format_args!("{v:?}"));
+    if c.cut {
+        c.text.push_str("...");
+    }
+    c.text
+}
+
 /// Wraps an input error as a candle error (for the `Module`-style forward functions).
 pub(crate) fn input_err(msg: impl Into<String>) -> candle_core::Error {
     candle_core::Error::wrap(Error::Input(msg.into()))
+}
+
+/// A key name of a file as an error quotes it: at most [`BRIEF_LEN`] bytes of it.
+fn key(k: &str) -> String {
+    if k.len() <= BRIEF_LEN {
+        return k.to_string();
+    }
+    let mut end = BRIEF_LEN;
+    while !k.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}...", &k[..end])
 }
 
 fn describe_mismatch(
@@ -92,20 +141,23 @@ fn describe_mismatch(
     };
     let mut parts = Vec::new();
     if !missing.is_empty() {
-        let items = missing.iter().map(|(k, s)| format!("{k} {s:?}")).collect();
+        let items = missing
+            .iter()
+            .map(|(k, s)| format!("{} {s:?}", key(k)))
+            .collect();
         parts.push(format!("{} missing: {}", missing.len(), list(items)));
     }
     if !unexpected.is_empty() {
         parts.push(format!(
             "{} unexpected: {}",
             unexpected.len(),
-            list(unexpected.to_vec())
+            list(unexpected.iter().map(|k| key(k)).collect())
         ));
     }
     if !mismatched.is_empty() {
         let items = mismatched
             .iter()
-            .map(|(k, e, f)| format!("{k} (model {e:?}, file {f:?})"))
+            .map(|(k, e, f)| format!("{} (model {e:?}, file {})", key(k), brief(f)))
             .collect();
         parts.push(format!("{} mis-shaped: {}", mismatched.len(), list(items)));
     }

@@ -56,6 +56,17 @@ impl std::str::FromStr for Dataset {
     }
 }
 
+/// The largest `feature` a [`Config`] may have.
+pub const MAX_FEATURE: usize = 4096;
+/// The largest `n_classes` (labels are bytes, and 255 marks unknown voxels).
+pub const MAX_CLASSES: usize = 255;
+/// The largest `n_relations`.
+pub const MAX_RELATIONS: usize = 256;
+/// The largest `project_scale`.
+pub const MAX_PROJECT_SCALE: usize = 16;
+/// The most elements a configuration may ask of one tensor (8 GiB of f32).
+pub const MAX_TENSOR_ELEMENTS: usize = 1 << 31;
+
 /// MonoScene's configuration; start from [`Config::nyu`] or [`Config::kitti`] and override
 /// any field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -184,6 +195,46 @@ impl Config {
         if self.context_prior && grid.iter().any(|&g| g / 4 < 2) {
             return bad(format!(
                 "the CRP needs a 1:16 grid of at least 2 per axis, got {grid:?}"
+            ));
+        }
+        // Upper bounds: a configuration can come from a stranger's file, and each of these
+        // sizes is multiplied into an allocation. The reference uses feature 200 / 64, 12 / 20
+        // classes, 4 relations; the bounds leave room for experiments, not for typos.
+        for (name, value, max) in [
+            ("feature", self.feature, MAX_FEATURE),
+            ("n_classes", self.n_classes, MAX_CLASSES),
+            ("n_relations", self.n_relations, MAX_RELATIONS),
+            ("project_scale", self.project_scale, MAX_PROJECT_SCALE),
+        ] {
+            if value > max {
+                return bad(format!(
+                    "{name} {value} is above the largest this network takes, {max}"
+                ));
+            }
+        }
+        let elements = |dims: &[usize]| dims.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+        let scene = self.full_scene_size;
+        let proj = grid.iter().product::<usize>();
+        // The largest tensors: the 3D features, the class logits and the CRP relation maps
+        // (relations x supervoxels x voxels of the 1:4 grid).
+        let crp = grid.iter().map(|g| g / 4).product::<usize>();
+        let largest = [
+            elements(&scene),
+            elements(&[self.feature, proj]),
+            elements(&[self.n_classes, scene[0], scene[1], scene[2]]),
+            if self.context_prior {
+                elements(&[self.n_relations, crp, crp / 8])
+            } else {
+                Some(0)
+            },
+        ];
+        if largest
+            .iter()
+            .any(|n| n.is_none_or(|n| n > MAX_TENSOR_ELEMENTS))
+        {
+            return bad(format!(
+                "scene {scene:?} with feature {}, {} classes and {} relations needs tensors above {} elements",
+                self.feature, self.n_classes, self.n_relations, MAX_TENSOR_ELEMENTS
             ));
         }
         if !(0.0..1.0).contains(&self.drop_connect_rate) {
@@ -363,15 +414,23 @@ impl MonoScene {
     }
 
     /// The configuration [`MonoScene::load`] would use for `file`.
+    /// It is validated: a file's sizes are not trusted.
     pub fn config_of(file: &WeightFile) -> Result<Config> {
-        if let Some(cfg) = file.stored_config()? {
-            return Ok(cfg);
-        }
-        let shapes = file.shapes();
-        match file.hyper_parameters()? {
-            Some(hp) => Config::from_hyper_parameters(&hp, Some(&shapes)),
-            None => Config::infer_from_shapes(&shapes),
-        }
+        let cfg = match file.stored_config()? {
+            Some(cfg) => cfg,
+            None => {
+                let shapes = file.shapes();
+                match file.hyper_parameters()? {
+                    Some(hp) => Config::from_hyper_parameters(&hp, Some(&shapes))?,
+                    None => Config::infer_from_shapes(&shapes)?,
+                }
+            }
+        };
+        cfg.validate().map_err(|e| match e {
+            Error::Config(m) => Error::format(file.path(), format!("stored configuration: {m}")),
+            e => e,
+        })?;
+        Ok(cfg)
     }
 
     /// Loads `file` with an explicit configuration.

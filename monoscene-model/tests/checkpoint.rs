@@ -264,53 +264,6 @@ fn bad_files_give_clear_errors() {
     std::fs::remove_file(&z).unwrap();
 }
 
-/// A minimal protocol-2 pickle writer for the official checkpoint layout.
-struct Pickle(Vec<u8>);
-
-impl Pickle {
-    fn str(&mut self, s: &str) {
-        self.0.push(b'X');
-        self.0.extend((s.len() as u32).to_le_bytes());
-        self.0.extend(s.as_bytes());
-    }
-    fn int(&mut self, i: i64) {
-        self.0.push(b'J');
-        self.0.extend((i as i32).to_le_bytes());
-    }
-    fn global(&mut self, module: &str, name: &str) {
-        self.0.push(b'c');
-        self.0.extend(format!("{module}\n{name}\n").as_bytes());
-    }
-    fn tuple(&mut self, items: &[i64]) {
-        self.0.push(b'(');
-        for &i in items {
-            self.int(i);
-        }
-        self.0.push(b't');
-    }
-    fn tensor(&mut self, storage: &str, class: &str, shape: &[usize]) {
-        self.global("torch._utils", "_rebuild_tensor_v2");
-        self.0.push(b'(');
-        self.0.push(b'(');
-        self.str("storage");
-        self.global("torch", class);
-        self.str(storage);
-        self.str("cpu");
-        self.int(shape.iter().product::<usize>() as i64);
-        self.0.extend([b't', b'Q']);
-        self.int(0);
-        self.tuple(&shape.iter().map(|&d| d as i64).collect::<Vec<_>>());
-        let mut stride = vec![1i64; shape.len()];
-        for i in (0..shape.len().saturating_sub(1)).rev() {
-            stride[i] = stride[i + 1] * shape[i + 1] as i64;
-        }
-        self.tuple(&stride);
-        self.0.push(0x89);
-        self.global("collections", "OrderedDict");
-        self.0.extend([b')', b'R', b't', b'R']);
-    }
-}
-
 /// Writes a checkpoint of `cfg`'s MonoScene with synthetic weights under the official keys
 /// and `hyper_parameters` as an `AttributeDict` built by REDUCE + SETITEMS.
 fn write_official_layout(path: &Path, cfg: &Config) {
@@ -376,20 +329,7 @@ fn write_official_layout(path: &Path, cfg: &Config) {
     p.0.push(b']');
     p.0.extend([b'u', b'.']);
 
-    let mut w = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
-    let opts =
-        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    w.start_file("archive/data.pkl", opts).unwrap();
-    w.write_all(&p.0).unwrap();
-    w.start_file("archive/byteorder", opts).unwrap();
-    w.write_all(b"little").unwrap();
-    for (k, b) in blobs {
-        w.start_file(format!("archive/data/{k}"), opts).unwrap();
-        w.write_all(&b).unwrap();
-    }
-    w.start_file("archive/version", opts).unwrap();
-    w.write_all(b"3\n").unwrap();
-    w.finish().unwrap();
+    write_torch_zip(path, &p.0, &blobs);
 }
 
 #[test]

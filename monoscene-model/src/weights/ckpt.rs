@@ -6,12 +6,18 @@
 
 use super::pickle::{unpickle, TensorRef, Value};
 use super::ShapeMap;
-use crate::error::{Error, Result};
+use crate::error::{brief, Error, Result};
 use candle_core::{DType, Device, Shape, Tensor};
 use memmap2::Mmap;
 use std::collections::HashMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
+
+/// The largest tensor a checkpoint may hold (MonoScene's largest weight is a few MiB).
+const MAX_GATHER_BYTES: usize = 1 << 32;
+
+/// How many foreign callables [`Checkpoint::foreign_calls`] names.
+const FOREIGN_SHOWN: usize = 8;
 
 /// A memory-mapped torch zip checkpoint.
 pub struct Checkpoint {
@@ -22,6 +28,7 @@ pub struct Checkpoint {
     tensors: Vec<(String, TensorRef)>,
     index: HashMap<String, usize>,
     root: Value,
+    foreign: Vec<String>,
 }
 
 impl std::fmt::Debug for Checkpoint {
@@ -87,7 +94,16 @@ impl Checkpoint {
             let start = entry
                 .data_start()
                 .ok_or_else(|| fmt(format!("entry {name} has no data offset")))?;
-            entries.insert(name, (start as usize, entry.size() as usize));
+            // The central directory is the file's word only: its entries must lie inside it.
+            let (size, stored) = (entry.size(), entry.compressed_size());
+            let end = start.checked_add(size);
+            if size != stored || end.is_none_or(|e| e > mmap.len() as u64) {
+                return Err(fmt(format!(
+                    "entry {name} declares {size} bytes at offset {start}, beyond the file's {} bytes",
+                    mmap.len()
+                )));
+            }
+            entries.insert(name, (start as usize, size as usize));
         }
         drop(archive);
         let pkl_name = pkl_name.ok_or_else(|| fmt("no data.pkl in the archive".into()))?;
@@ -95,9 +111,7 @@ impl Checkpoint {
         let &(pkl_start, pkl_len) = entries
             .get(&pkl_name)
             .ok_or_else(|| fmt(format!("{pkl_name} is compressed")))?;
-        let pkl = mmap
-            .get(pkl_start..pkl_start + pkl_len)
-            .ok_or_else(|| fmt(format!("{pkl_name} lies outside the file")))?;
+        let pkl = &mmap[pkl_start..pkl_start + pkl_len];
         let root = unpickle(pkl).map_err(|e| fmt(format!("{pkl_name}: {e}")))?;
         let storages: HashMap<String, (usize, usize)> = entries
             .iter()
@@ -128,6 +142,7 @@ impl Checkpoint {
             .enumerate()
             .map(|(i, (k, _))| (k.clone(), i))
             .collect();
+        let foreign = root.foreign_calls(FOREIGN_SHOWN);
         let ckpt = Self {
             path,
             mmap,
@@ -135,6 +150,7 @@ impl Checkpoint {
             tensors,
             index,
             root,
+            foreign,
         };
         // Check every tensor's extent now, so later reads cannot fail on the layout.
         for (k, t) in &ckpt.tensors {
@@ -151,6 +167,12 @@ impl Checkpoint {
     /// The whole unpickled object (tensors as [`Value::Tensor`]).
     pub fn root(&self) -> &Value {
         &self.root
+    }
+
+    /// The callables the pickle asked to call that build no plain data (such as `os.system`
+    /// in a crafted file): read as inert values, never run. At most eight.
+    pub fn foreign_calls(&self) -> &[String] {
+        &self.foreign
     }
 
     /// Lightning's `hyper_parameters`, if present.
@@ -182,37 +204,54 @@ impl Checkpoint {
                 ),
             )
         })?;
+        let bad = |what: String| Error::format(&self.path, format!("tensor {key}: {what}"));
         if t.stride.len() != t.shape.len() {
-            return Err(Error::format(
-                &self.path,
-                format!(
-                    "tensor {key}: shape {:?} and stride {:?} differ in rank",
-                    t.shape, t.stride
-                ),
-            ));
+            return Err(bad(format!(
+                "shape {} and stride {} differ in rank",
+                brief(&t.shape),
+                brief(&t.stride)
+            )));
         }
+        // Every product and sum checked: the numbers are the file's.
         let es = t.dtype.size_in_bytes();
-        let numel: usize = t.shape.iter().product();
-        let span = if numel == 0 {
-            0
+        let numel = t
+            .shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .ok_or_else(|| bad(format!("shape {} overflows", brief(&t.shape))))?;
+        let last = if numel == 0 {
+            Some(0)
         } else {
-            1 + t
-                .shape
+            t.shape
                 .iter()
                 .zip(&t.stride)
-                .map(|(d, s)| (d - 1) * s)
-                .sum::<usize>()
+                .try_fold(0usize, |acc, (&d, &s)| {
+                    acc.checked_add((d - 1).checked_mul(s)?)
+                })
         };
-        if (t.offset + span) * es > len {
-            return Err(Error::format(
-                &self.path,
-                format!(
-                    "tensor {key}: {} elements at offset {} exceed its storage of {} bytes",
-                    span, t.offset, len
-                ),
-            ));
+        let span = last.and_then(|l| l.checked_add(usize::from(numel != 0)));
+        let bytes = span
+            .and_then(|n| n.checked_add(t.offset))
+            .and_then(|n| n.checked_mul(es));
+        // Overlapping strides (an expanded tensor) are gathered into a copy of numel
+        // elements: that copy must be one a machine can make.
+        let copy = numel.checked_mul(es).filter(|&c| c <= MAX_GATHER_BYTES);
+        match (span, bytes, copy) {
+            (Some(span), Some(bytes), Some(_)) if bytes <= len => {
+                Ok((start + t.offset * es, span * es))
+            }
+            (_, _, None) => Err(bad(format!(
+                "shape {} holds more than {} GiB",
+                brief(&t.shape),
+                MAX_GATHER_BYTES >> 30
+            ))),
+            _ => Err(bad(format!(
+                "shape {}, stride {} at offset {} exceed its storage of {len} bytes",
+                brief(&t.shape),
+                brief(&t.stride),
+                t.offset
+            ))),
         }
-        Ok((start + t.offset * es, span * es))
     }
 
     /// The raw bytes of tensor `key` (row-major, copied only when the tensor is strided),
@@ -222,9 +261,19 @@ impl Checkpoint {
         key: &str,
     ) -> Result<(std::borrow::Cow<'_, [u8]>, DType, Vec<usize>)> {
         let t = self.tensor_ref(key)?;
+        Ok((self.bytes_of(key, t)?, t.dtype, t.shape.clone()))
+    }
+
+    /// The row-major bytes of `t` (named `key` in errors).
+    fn bytes_of(&self, key: &str, t: &TensorRef) -> Result<std::borrow::Cow<'_, [u8]>> {
         let (start, span) = self.byte_range(key, t)?;
         let bytes = &self.mmap[start..start + span];
         let es = t.dtype.size_in_bytes();
+        // byte_range checked that numel (so every partial product) fits.
+        let numel: usize = t.shape.iter().product();
+        if numel == 0 {
+            return Ok(std::borrow::Cow::Borrowed(&[]));
+        }
         let contiguous = {
             let mut expect = 1;
             let mut ok = true;
@@ -237,11 +286,9 @@ impl Checkpoint {
             ok
         };
         if contiguous {
-            let numel: usize = t.shape.iter().product();
-            return Ok((bytes[..numel * es].into(), t.dtype, t.shape.clone()));
+            return Ok(bytes[..numel * es].into());
         }
         // Gather a strided tensor element by element.
-        let numel: usize = t.shape.iter().product();
         let mut out = Vec::with_capacity(numel * es);
         let mut idx = vec![0usize; t.shape.len()];
         for _ in 0..numel {
@@ -255,7 +302,7 @@ impl Checkpoint {
                 idx[d] = 0;
             }
         }
-        Ok((out.into(), t.dtype, t.shape.clone()))
+        Ok(out.into())
     }
 
     fn tensor_ref(&self, key: &str) -> Result<&TensorRef> {
@@ -274,18 +321,8 @@ impl Checkpoint {
     /// Loads a tensor that is not part of the state dict (e.g. `class_weights` of the
     /// hyper-parameters).
     pub fn load_ref(&self, t: &TensorRef, device: &Device) -> Result<Tensor> {
-        let (start, span) = self.byte_range("(hyper-parameter)", t)?;
-        let numel: usize = t.shape.iter().product();
-        let es = t.dtype.size_in_bytes();
-        if span != numel * es {
-            return Err(Error::format(&self.path, "strided hyper-parameter tensor"));
-        }
-        Ok(Tensor::from_raw_buffer(
-            &self.mmap[start..start + span],
-            t.dtype,
-            &t.shape,
-            device,
-        )?)
+        let bytes = self.bytes_of("(hyper-parameter)", t)?;
+        Ok(Tensor::from_raw_buffer(&bytes, t.dtype, &t.shape, device)?)
     }
 }
 

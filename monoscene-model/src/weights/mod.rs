@@ -268,7 +268,7 @@ pub(crate) fn shape_checked(
 }
 
 /// Whether every value of the float tensor `t` is finite (integer tensors always are).
-fn all_finite(t: &Tensor) -> candle_core::Result<bool> {
+pub fn all_finite(t: &Tensor) -> candle_core::Result<bool> {
     use rayon::prelude::*;
     if !t.dtype().is_float() {
         return Ok(true);
@@ -364,7 +364,7 @@ impl HyperParameters {
         let bad = |k: &str, v: &Value| {
             Error::format(
                 &path,
-                format!("hyper_parameters.{k} has an unexpected value {v:?}"),
+                format!("hyper_parameters.{k} has an unexpected value {}", v.brief()),
             )
         };
         let uint = |k: &str| -> Result<Option<usize>> {
@@ -510,6 +510,15 @@ impl WeightFile {
         match self {
             WeightFile::Safetensors(s) => s.path(),
             WeightFile::Checkpoint(c) => c.path(),
+        }
+    }
+
+    /// The callables a checkpoint's pickle asked to call that build no plain data (never
+    /// run; see [`Checkpoint::foreign_calls`]); none for safetensors.
+    pub fn foreign_calls(&self) -> &[String] {
+        match self {
+            WeightFile::Safetensors(_) => &[],
+            WeightFile::Checkpoint(c) => c.foreign_calls(),
         }
     }
 

@@ -5,10 +5,17 @@
 //! Lightning's `AttributeDict` (`REDUCE`/`NEWOBJ` of the class, then `SETITEMS`) read like
 //! dicts. No code is ever run.
 //!
+//! The file is a stranger's, so what it can make the reader do is bounded: values nest at
+//! most [`MAX_DEPTH`] levels (so building, comparing and dropping them cannot overflow the
+//! stack), and the copies that `DUP` and the memo make are charged against a budget
+//! proportional to the pickle's size (so a few hundred bytes cannot ask for exponential
+//! memory or quadratic time). Every length is checked against the bytes that remain.
+//!
 //! Limitation: the memo holds copies, so a container fetched from the memo (`BINGET`) after
 //! being filled is seen as it was when it was memoised (torch's writer fetches only classes,
-//! strings and finished tensors).
+//! strings and finished tensors). Copies also mean a pickle cannot build a cycle.
 
+use crate::error::brief;
 use candle_core::DType;
 use std::collections::HashMap;
 
@@ -74,8 +81,6 @@ pub enum Value {
         /// The `BUILD` state.
         state: Option<Box<Value>>,
     },
-    /// The stack marker (never in a finished value).
-    Mark,
 }
 
 impl Value {
@@ -131,6 +136,55 @@ impl Value {
         }
     }
 
+    /// A description of the value for error messages, at most
+    /// [`BRIEF_LEN`](crate::error::BRIEF_LEN) bytes
+    /// (a value from a file can be arbitrarily large).
+    pub fn brief(&self) -> String {
+        brief(self)
+    }
+
+    /// The callables (`module.name`) the pickle asked to call beyond those that build plain
+    /// data ([`DATA_CALLABLES`] and the tensor rebuilds): each was read as an inert
+    /// [`Value::Object`] and never run. At most `max` names, each once, in file order.
+    pub fn foreign_calls(&self, max: usize) -> Vec<String> {
+        let mut found: Vec<String> = Vec::new();
+        let mut todo: Vec<&Value> = vec![self];
+        while let Some(v) = todo.pop() {
+            if found.len() >= max {
+                break;
+            }
+            match v {
+                Value::List(s) | Value::Tuple(s) | Value::Set(s) => todo.extend(s.iter().rev()),
+                Value::Dict(d) => todo.extend(d.iter().rev().flat_map(|(k, x)| [x, k])),
+                Value::PersId(p) => todo.push(p),
+                Value::Object {
+                    class,
+                    args,
+                    items,
+                    list,
+                    state,
+                } => {
+                    if let Value::Global { module, name } = &**class {
+                        let known = DATA_CALLABLES
+                            .iter()
+                            .any(|(m, n)| m == module && (*n == "*" || n == name));
+                        let full = brief(&format_args!("{module}.{name}"));
+                        if !known && !found.contains(&full) {
+                            found.push(full);
+                        }
+                    }
+                    todo.extend(state.iter().map(|b| &**b));
+                    todo.extend(list.iter().rev());
+                    todo.extend(items.iter().rev().flat_map(|(k, x)| [x, k]));
+                    todo.push(args);
+                    todo.push(class);
+                }
+                _ => {}
+            }
+        }
+        found
+    }
+
     /// The elements of a list or tuple.
     pub fn as_seq(&self) -> Option<&[Value]> {
         match self {
@@ -140,6 +194,43 @@ impl Value {
         }
     }
 }
+
+/// Callables whose calls build plain data in the checkpoints MonoScene meets (module, name or
+/// `*`): Lightning's and argparse's attribute holders, numpy scalars and arrays, versions and
+/// paths. Their calls are read as [`Value::Object`]s like any other, but are not reported by
+/// [`Value::foreign_calls`].
+pub const DATA_CALLABLES: &[(&str, &str)] = &[
+    ("pytorch_lightning.utilities.parsing", "AttributeDict"),
+    ("lightning.pytorch.utilities.parsing", "AttributeDict"),
+    ("lightning_fabric.utilities.data", "AttributeDict"),
+    ("argparse", "Namespace"),
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy", "dtype"),
+    ("numpy", "ndarray"),
+    ("_codecs", "encode"),
+    ("torch.torch_version", "TorchVersion"),
+    ("torch", "device"),
+    ("torch", "Size"),
+    ("pathlib", "PosixPath"),
+    ("pathlib", "WindowsPath"),
+    ("collections", "defaultdict"),
+    ("builtins", "list"),
+    ("builtins", "tuple"),
+];
+
+/// The deepest nesting of values a pickle may build (torch and Lightning checkpoints nest
+/// fewer than 20 levels).
+pub const MAX_DEPTH: usize = 100;
+
+/// The memory a pickle's values may take, beyond [`BUDGET_PER_BYTE`] bytes per byte of the
+/// pickle, and never more than [`BUDGET_MAX`] in all: enough for any checkpoint, far from
+/// what a machine holds.
+const BUDGET_BASE: usize = 64 << 20;
+const BUDGET_PER_BYTE: usize = 32;
+const BUDGET_MAX: usize = 1 << 30;
 
 /// An unpickling error (the caller adds the file name).
 #[derive(Debug, Clone, PartialEq)]
@@ -164,41 +255,47 @@ struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> PResult<&'a [u8]> {
-        if self.pos + n > self.data.len() {
-            return err(format!("truncated pickle at byte {}", self.pos));
+        let rest = self.data.len() - self.pos;
+        if n > rest {
+            return err(format!(
+                "truncated pickle: {n} bytes wanted at byte {}, {rest} remain",
+                self.pos
+            ));
         }
         let s = &self.data[self.pos..self.pos + n];
         self.pos += n;
         Ok(s)
     }
+    fn array<const N: usize>(&mut self) -> PResult<[u8; N]> {
+        let mut a = [0u8; N];
+        a.copy_from_slice(self.take(N)?);
+        Ok(a)
+    }
     fn u8(&mut self) -> PResult<u8> {
         Ok(self.take(1)?[0])
     }
     fn u16(&mut self) -> PResult<u16> {
-        let b = self.take(2)?;
-        Ok(u16::from_le_bytes([b[0], b[1]]))
+        Ok(u16::from_le_bytes(self.array()?))
     }
     fn u32(&mut self) -> PResult<u32> {
-        let b = self.take(4)?;
-        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        Ok(u32::from_le_bytes(self.array()?))
     }
-    fn u64(&mut self) -> PResult<u64> {
-        let b = self.take(8)?;
-        let mut a = [0u8; 8];
-        a.copy_from_slice(b);
-        Ok(u64::from_le_bytes(a))
+    /// A 1-, 4- or 8-byte length field.
+    fn len(&mut self, bytes: usize) -> PResult<usize> {
+        let n = match bytes {
+            1 => self.u8()? as u64,
+            4 => self.u32()? as u64,
+            _ => u64::from_le_bytes(self.array()?),
+        };
+        usize::try_from(n).map_err(|_| PickleError(format!("length {n} in pickle is too large")))
     }
     fn line(&mut self) -> PResult<&'a str> {
-        let start = self.pos;
-        while self.pos < self.data.len() && self.data[self.pos] != b'\n' {
-            self.pos += 1;
-        }
-        if self.pos >= self.data.len() {
-            return err("unterminated text line in pickle");
-        }
-        let s = &self.data[start..self.pos];
-        self.pos += 1;
-        std::str::from_utf8(s).map_err(|_| PickleError("non-UTF-8 text in pickle".into()))
+        let rest = &self.data[self.pos..];
+        let Some(n) = rest.iter().position(|&b| b == b'\n') else {
+            return err(format!("unterminated text line at byte {}", self.pos));
+        };
+        self.pos += n + 1;
+        std::str::from_utf8(&rest[..n]).map_err(|_| PickleError("non-UTF-8 text in pickle".into()))
     }
     fn string(&mut self, n: usize) -> PResult<String> {
         let b = self.take(n)?;
@@ -216,23 +313,24 @@ fn storage_dtype(name: &str) -> PResult<DType> {
         "IntStorage" => DType::I32,
         "ShortStorage" => DType::I16,
         "ByteStorage" | "BoolStorage" => DType::U8,
-        other => return err(format!("unsupported tensor storage type {other}")),
+        other => return err(format!("unsupported tensor storage type {}", brief(&other))),
     })
 }
 
 fn usize_seq(v: &Value, what: &str) -> PResult<Vec<usize>> {
     let seq = v
         .as_seq()
-        .ok_or_else(|| PickleError(format!("tensor {what} is not a tuple: {v:?}")))?;
+        .ok_or_else(|| PickleError(format!("tensor {what} is not a tuple: {}", brief(v))))?;
     seq.iter()
-        .map(|x| match x.as_i64() {
-            Some(i) if i >= 0 => Ok(i as usize),
-            _ => err(format!("tensor {what} has a bad entry {x:?}")),
+        .map(|x| match x.as_i64().map(usize::try_from) {
+            Some(Ok(i)) => Ok(i),
+            _ => err(format!("tensor {what} has a bad entry {}", brief(x))),
         })
         .collect()
 }
 
 /// `_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, hooks, ...)`.
+/// The layout is checked against the storage when the tensor is read.
 fn rebuild_tensor(args: &Value) -> PResult<Value> {
     let a = args
         .as_seq()
@@ -242,26 +340,31 @@ fn rebuild_tensor(args: &Value) -> PResult<Value> {
     }
     let pid = match &a[0] {
         Value::PersId(p) => p,
-        other => return err(format!("tensor storage is not a persistent id: {other:?}")),
+        other => {
+            return err(format!(
+                "tensor storage is not a persistent id: {}",
+                brief(other)
+            ))
+        }
     };
     let p = pid
         .as_seq()
         .ok_or_else(|| PickleError("storage id is not a tuple".into()))?;
     if p.len() < 5 || p[0].as_str() != Some("storage") {
-        return err(format!("unexpected storage id {pid:?}"));
+        return err(format!("unexpected storage id {}", brief(pid)));
     }
     let dtype = match &p[1] {
         Value::Global { name, .. } => storage_dtype(name)?,
-        other => return err(format!("storage type is not a class: {other:?}")),
+        other => return err(format!("storage type is not a class: {}", brief(other))),
     };
     let storage = match &p[2] {
         Value::Str(s) => s.clone(),
         Value::Int(i) => i.to_string(),
-        other => return err(format!("storage key is not a string: {other:?}")),
+        other => return err(format!("storage key is not a string: {}", brief(other))),
     };
-    let offset = match a[1].as_i64() {
-        Some(o) if o >= 0 => o as usize,
-        _ => return err(format!("bad storage offset {:?}", a[1])),
+    let offset = match a[1].as_i64().map(usize::try_from) {
+        Some(Ok(o)) => o,
+        _ => return err(format!("bad storage offset {}", brief(&a[1]))),
     };
     Ok(Value::Tensor(TensorRef {
         storage,
@@ -272,19 +375,34 @@ fn rebuild_tensor(args: &Value) -> PResult<Value> {
     }))
 }
 
-/// What `callable(*args)` becomes.
+/// The elements of a list, tuple or list-like object, taken out of it.
+fn into_seq(v: Value) -> Option<Vec<Value>> {
+    match v {
+        Value::List(v) | Value::Tuple(v) => Some(v),
+        Value::Object { list, .. } if !list.is_empty() => Some(list),
+        _ => None,
+    }
+}
+
+/// What `callable(*args)` becomes (the arguments move into the result: nothing is copied).
 fn call(callable: Value, args: Value) -> PResult<Value> {
     if let Value::Global { module, name } = &callable {
         match (module.as_str(), name.as_str()) {
             ("collections", "OrderedDict") | ("builtins", "dict") | ("__builtin__", "dict") => {
-                let mut d = Vec::new();
-                if let Some([Value::List(pairs)]) = args.as_seq() {
-                    for p in pairs {
-                        if let Some([k, v]) = p.as_seq() {
-                            d.push((k.clone(), v.clone()));
-                        }
-                    }
-                }
+                let pairs = into_seq(args)
+                    .filter(|a| matches!(a.as_slice(), [Value::List(_)]))
+                    .and_then(|a| a.into_iter().next())
+                    .and_then(into_seq)
+                    .unwrap_or_default();
+                let d = pairs
+                    .into_iter()
+                    .filter_map(into_seq)
+                    .filter(|kv| kv.len() == 2)
+                    .filter_map(|kv| {
+                        let mut kv = kv.into_iter();
+                        Some((kv.next()?, kv.next()?))
+                    })
+                    .collect();
                 return Ok(Value::Dict(d));
             }
             ("torch._utils", "_rebuild_tensor_v2") | ("torch._utils", "_rebuild_tensor") => {
@@ -292,24 +410,25 @@ fn call(callable: Value, args: Value) -> PResult<Value> {
             }
             ("torch._utils", "_rebuild_parameter")
             | ("torch._utils", "_rebuild_parameter_with_state") => {
-                if let Some(first) = args.as_seq().and_then(|a| a.first()) {
-                    return Ok(first.clone());
-                }
-                return err("parameter rebuild without data");
+                return into_seq(args)
+                    .and_then(|a| a.into_iter().next())
+                    .ok_or_else(|| PickleError("parameter rebuild without data".into()));
             }
             ("torch._tensor", "_rebuild_from_type_v2") => {
-                // (func, new_type, args, state): the tensor is func(*args).
-                if let Some([func, _ty, inner, ..]) = args.as_seq() {
-                    return call(func.clone(), inner.clone());
+                // (func, new_type, args, state): the tensor is func(*args). Each level of
+                // this recursion unwraps one level of nesting, so it is bounded by MAX_DEPTH.
+                if let Some(a) = into_seq(args).filter(|a| a.len() >= 3) {
+                    let mut a = a.into_iter();
+                    if let (Some(func), Some(_ty), Some(inner)) = (a.next(), a.next(), a.next()) {
+                        return call(func, inner);
+                    }
                 }
                 return err("_rebuild_from_type_v2 with bad arguments");
             }
             ("builtins", "set") | ("builtins", "frozenset") => {
-                let items = args
-                    .as_seq()
-                    .and_then(|a| a.first())
-                    .and_then(|l| l.as_seq())
-                    .map(|s| s.to_vec())
+                let items = into_seq(args)
+                    .and_then(|a| a.into_iter().next())
+                    .and_then(into_seq)
                     .unwrap_or_default();
                 return Ok(Value::Set(items));
             }
@@ -325,58 +444,184 @@ fn call(callable: Value, args: Value) -> PResult<Value> {
     })
 }
 
+/// A value on the stack or in the memo, with a bound on its nesting depth.
+struct Slot {
+    value: Value,
+    depth: usize,
+}
+
+/// The memory `v` itself takes (its own allocation and text), without its children.
+fn own_bytes(v: &Value) -> usize {
+    std::mem::size_of::<Value>()
+        + match v {
+            Value::Str(s) => s.len(),
+            Value::Bytes(b) => b.len(),
+            Value::Global { module, name } => module.len() + name.len(),
+            Value::Tensor(t) => t.storage.len() + 16 * t.shape.len(),
+            Value::Dict(d) | Value::Object { items: d, .. } => {
+                d.len() * std::mem::size_of::<(Value, Value)>()
+            }
+            _ => 0,
+        }
+}
+
+/// Takes the memory a deep copy of `v` needs from `budget`, before the copy is made; stops
+/// as soon as the budget is spent.
+fn charge(budget: &mut usize, v: &Value) -> Option<()> {
+    *budget = budget.checked_sub(own_bytes(v))?;
+    match v {
+        Value::List(s) | Value::Tuple(s) | Value::Set(s) => {
+            s.iter().try_for_each(|x| charge(budget, x))
+        }
+        Value::Dict(d) => d.iter().try_for_each(|(k, x)| {
+            charge(budget, k)?;
+            charge(budget, x)
+        }),
+        Value::PersId(p) => charge(budget, p),
+        Value::Object {
+            class,
+            args,
+            items,
+            list,
+            state,
+        } => {
+            charge(budget, class)?;
+            charge(budget, args)?;
+            items.iter().try_for_each(|(k, x)| {
+                charge(budget, k)?;
+                charge(budget, x)
+            })?;
+            list.iter().try_for_each(|x| charge(budget, x))?;
+            state.iter().try_for_each(|s| charge(budget, s))
+        }
+        _ => Some(()),
+    }
+}
+
 struct Machine {
-    stack: Vec<Value>,
-    memo: HashMap<u64, Value>,
+    stack: Vec<Slot>,
+    /// The stack's length at each open MARK (Python's metastack).
+    marks: Vec<usize>,
+    memo: HashMap<u64, Slot>,
+    /// Bytes the values may still take.
+    budget: usize,
+    limit: usize,
 }
 
 impl Machine {
-    fn pop(&mut self) -> PResult<Value> {
-        match self.stack.pop() {
-            Some(Value::Mark) => err("unexpected mark on the pickle stack"),
-            Some(v) => Ok(v),
-            None => err("pickle stack underflow"),
-        }
+    fn over_budget<T>(&self) -> PResult<T> {
+        err(format!(
+            "the pickle builds more than {} MiB of values (copies through DUP or the memo?)",
+            self.limit >> 20
+        ))
     }
-    fn pop_mark(&mut self) -> PResult<Vec<Value>> {
-        match self.stack.iter().rposition(|v| *v == Value::Mark) {
-            Some(i) => {
-                let items = self.stack.split_off(i + 1);
-                self.stack.pop();
-                Ok(items)
+    fn spend(&mut self, bytes: usize) -> PResult<()> {
+        match self.budget.checked_sub(bytes) {
+            Some(b) => {
+                self.budget = b;
+                Ok(())
             }
-            None => err("pickle mark not found"),
+            None => self.over_budget(),
         }
     }
-    fn top(&mut self) -> PResult<&mut Value> {
+    /// Pushes a value made of children at most `child_depth` deep (0 for a leaf).
+    fn push(&mut self, value: Value, child_depth: usize) -> PResult<()> {
+        let depth = child_depth + 1;
+        if depth > MAX_DEPTH {
+            return err(format!(
+                "the pickle nests values deeper than {MAX_DEPTH} levels"
+            ));
+        }
+        self.spend(own_bytes(&value))?;
+        self.stack.push(Slot { value, depth });
+        Ok(())
+    }
+    fn leaf(&mut self, value: Value) -> PResult<()> {
+        self.push(value, 0)
+    }
+    fn floor(&self) -> usize {
+        self.marks.last().copied().unwrap_or(0)
+    }
+    fn pop(&mut self) -> PResult<Slot> {
+        if self.stack.len() <= self.floor() {
+            return err("pickle stack underflow");
+        }
+        self.stack
+            .pop()
+            .ok_or_else(|| PickleError("pickle stack underflow".into()))
+    }
+    /// The values above the last MARK, and the depth of the deepest.
+    fn pop_mark(&mut self) -> PResult<(Vec<Value>, usize)> {
+        let m = self
+            .marks
+            .pop()
+            .ok_or_else(|| PickleError("pickle mark not found".into()))?;
+        let slots = self.stack.split_off(m.min(self.stack.len()));
+        let depth = slots.iter().map(|s| s.depth).max().unwrap_or(0);
+        Ok((slots.into_iter().map(|s| s.value).collect(), depth))
+    }
+    fn top(&mut self) -> PResult<&mut Slot> {
+        if self.stack.len() <= self.floor() {
+            return err("pickle stack underflow");
+        }
         self.stack
             .last_mut()
             .ok_or_else(|| PickleError("pickle stack underflow".into()))
     }
+    /// The top value, about to receive children at most `child_depth` deep.
+    fn grow_top(&mut self, child_depth: usize) -> PResult<&mut Value> {
+        let top = self.top()?;
+        top.depth = top.depth.max(child_depth + 1);
+        if top.depth > MAX_DEPTH {
+            return err(format!(
+                "the pickle nests values deeper than {MAX_DEPTH} levels"
+            ));
+        }
+        Ok(&mut top.value)
+    }
+    /// A copy of the top of the stack, charged before it is made.
+    fn copy_top(&mut self) -> PResult<Slot> {
+        if self.stack.len() <= self.floor() {
+            return err("pickle stack underflow");
+        }
+        let Some(top) = self.stack.last() else {
+            return err("pickle stack underflow");
+        };
+        if charge(&mut self.budget, &top.value).is_none() {
+            return self.over_budget();
+        }
+        Ok(Slot {
+            value: top.value.clone(),
+            depth: top.depth,
+        })
+    }
     fn memo_put(&mut self, id: u64) -> PResult<()> {
-        let v = self.top()?.clone();
-        self.memo.insert(id, v);
+        let slot = self.copy_top()?;
+        self.memo.insert(id, slot);
         Ok(())
     }
     fn memo_get(&mut self, id: u64) -> PResult<()> {
-        match self.memo.get(&id) {
-            Some(v) => {
-                let v = v.clone();
-                self.stack.push(v);
-                Ok(())
-            }
-            None => err(format!("pickle memo entry {id} missing")),
+        let Some(slot) = self.memo.get(&id) else {
+            return err(format!("pickle memo entry {id} missing"));
+        };
+        if charge(&mut self.budget, &slot.value).is_none() {
+            return self.over_budget();
         }
+        let copy = Slot {
+            value: slot.value.clone(),
+            depth: slot.depth,
+        };
+        self.stack.push(copy);
+        Ok(())
     }
-    fn set_items(&mut self, kv: Vec<Value>) -> PResult<()> {
+    fn set_items(&mut self, kv: Vec<Value>, depth: usize) -> PResult<()> {
         if !kv.len().is_multiple_of(2) {
             return err("odd number of dict items in pickle");
         }
-        let target = self.top()?;
-        let dict = match target {
+        let dict = match self.grow_top(depth)? {
             Value::Dict(d) => d,
             Value::Object { items, .. } => items,
-            other => return err(format!("SETITEMS on a non-dict {other:?}")),
+            other => return err(format!("SETITEMS on a non-dict {}", brief(other))),
         };
         let mut it = kv.into_iter();
         while let (Some(k), Some(v)) = (it.next(), it.next()) {
@@ -384,23 +629,32 @@ impl Machine {
         }
         Ok(())
     }
-    fn append(&mut self, vals: Vec<Value>) -> PResult<()> {
-        match self.top()? {
+    fn append(&mut self, vals: Vec<Value>, depth: usize) -> PResult<()> {
+        match self.grow_top(depth)? {
             Value::List(l) => l.extend(vals),
             Value::Object { list, .. } => list.extend(vals),
             Value::Set(s) => s.extend(vals),
-            other => return err(format!("APPENDS on a non-list {other:?}")),
+            other => return err(format!("APPENDS on a non-list {}", brief(other))),
         }
         Ok(())
     }
 }
 
-/// Unpickles `data` (protocols 0 to 5, the opcodes data pickles use).
+/// Unpickles `data` (protocols 0 to 5, the opcodes data pickles use), within the bounds the
+/// module documentation names.
 pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
+    let limit = data
+        .len()
+        .saturating_mul(BUDGET_PER_BYTE)
+        .saturating_add(BUDGET_BASE)
+        .min(BUDGET_MAX);
     let mut r = Reader { data, pos: 0 };
     let mut m = Machine {
         stack: Vec::with_capacity(256),
+        marks: Vec::new(),
         memo: HashMap::new(),
+        budget: limit,
+        limit,
     };
     loop {
         let op = r.u8()?;
@@ -409,81 +663,76 @@ pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
                 r.u8()?;
             } // PROTO
             0x95 => {
-                r.u64()?;
+                r.len(8)?;
             } // FRAME
             b'.' => break,
-            b'(' => m.stack.push(Value::Mark),
-            b'}' => m.stack.push(Value::Dict(Vec::new())),
-            b']' => m.stack.push(Value::List(Vec::new())),
-            b')' => m.stack.push(Value::Tuple(Vec::new())),
-            0x8f => m.stack.push(Value::Set(Vec::new())), // EMPTY_SET
+            b'(' => m.marks.push(m.stack.len()),
+            b'}' => m.leaf(Value::Dict(Vec::new()))?,
+            b']' => m.leaf(Value::List(Vec::new()))?,
+            b')' => m.leaf(Value::Tuple(Vec::new()))?,
+            0x8f => m.leaf(Value::Set(Vec::new()))?, // EMPTY_SET
             b'd' => {
-                let kv = m.pop_mark()?;
-                m.stack.push(Value::Dict(Vec::new()));
-                m.set_items(kv)?;
+                let (kv, depth) = m.pop_mark()?;
+                m.leaf(Value::Dict(Vec::new()))?;
+                m.set_items(kv, depth)?;
             }
             b'l' => {
-                let v = m.pop_mark()?;
-                m.stack.push(Value::List(v));
+                let (v, depth) = m.pop_mark()?;
+                m.push(Value::List(v), depth)?;
             }
             b't' => {
-                let v = m.pop_mark()?;
-                m.stack.push(Value::Tuple(v));
+                let (v, depth) = m.pop_mark()?;
+                m.push(Value::Tuple(v), depth)?;
             }
             0x91 => {
-                let v = m.pop_mark()?;
-                m.stack.push(Value::Set(v));
+                let (v, depth) = m.pop_mark()?;
+                m.push(Value::Set(v), depth)?;
             } // FROZENSET
-            0x85 => {
-                let a = m.pop()?;
-                m.stack.push(Value::Tuple(vec![a]));
-            }
-            0x86 => {
-                let b = m.pop()?;
-                let a = m.pop()?;
-                m.stack.push(Value::Tuple(vec![a, b]));
-            }
-            0x87 => {
-                let c = m.pop()?;
-                let b = m.pop()?;
-                let a = m.pop()?;
-                m.stack.push(Value::Tuple(vec![a, b, c]));
-            }
+            0x85..=0x87 => {
+                let n = (op - 0x84) as usize;
+                let mut items = Vec::with_capacity(n);
+                for _ in 0..n {
+                    items.push(m.pop()?);
+                }
+                items.reverse();
+                let depth = items.iter().map(|s| s.depth).max().unwrap_or(0);
+                m.push(
+                    Value::Tuple(items.into_iter().map(|s| s.value).collect()),
+                    depth,
+                )?;
+            } // TUPLE1, TUPLE2, TUPLE3
             b'a' => {
                 let v = m.pop()?;
-                m.append(vec![v])?;
+                m.append(vec![v.value], v.depth)?;
             }
             b'e' | 0x90 => {
-                let v = m.pop_mark()?;
-                m.append(v)?;
+                let (v, depth) = m.pop_mark()?;
+                m.append(v, depth)?;
             } // APPENDS, ADDITEMS
             b's' => {
                 let v = m.pop()?;
                 let k = m.pop()?;
-                m.set_items(vec![k, v])?;
+                let depth = v.depth.max(k.depth);
+                m.set_items(vec![k.value, v.value], depth)?;
             }
             b'u' => {
-                let kv = m.pop_mark()?;
-                m.set_items(kv)?;
+                let (kv, depth) = m.pop_mark()?;
+                m.set_items(kv, depth)?;
             }
             b'J' => {
                 let v = r.u32()? as i32;
-                m.stack.push(Value::Int(v as i64));
+                m.leaf(Value::Int(v as i64))?;
             }
             b'K' => {
                 let v = r.u8()?;
-                m.stack.push(Value::Int(v as i64));
+                m.leaf(Value::Int(v as i64))?;
             }
             b'M' => {
                 let v = r.u16()?;
-                m.stack.push(Value::Int(v as i64));
+                m.leaf(Value::Int(v as i64))?;
             }
             0x8a | 0x8b => {
-                let n = if op == 0x8a {
-                    r.u8()? as usize
-                } else {
-                    r.u32()? as usize
-                };
+                let n = r.len(if op == 0x8a { 1 } else { 4 })?;
                 let b = r.take(n)?;
                 if n > 8 {
                     return err(format!("integer of {n} bytes in pickle"));
@@ -495,125 +744,114 @@ pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
                 if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
                     v -= 1i64 << (8 * n);
                 }
-                m.stack.push(Value::Int(v));
+                m.leaf(Value::Int(v))?;
             }
             b'I' | b'L' => {
                 let s = r.line()?.trim_end_matches('L');
                 let v = match s {
                     "00" => Value::Bool(false),
                     "01" => Value::Bool(true),
-                    _ => Value::Int(
-                        s.parse()
-                            .map_err(|_| PickleError(format!("bad integer {s:?} in pickle")))?,
-                    ),
+                    _ => Value::Int(s.parse().map_err(|_| {
+                        PickleError(format!("bad integer {} in pickle", brief(&s)))
+                    })?),
                 };
-                m.stack.push(v);
+                m.leaf(v)?;
             }
             b'G' => {
-                let b = r.take(8)?;
-                let mut a = [0u8; 8];
-                a.copy_from_slice(b);
-                m.stack.push(Value::Float(f64::from_be_bytes(a)));
+                let v = f64::from_be_bytes(r.array()?);
+                m.leaf(Value::Float(v))?;
             }
             b'F' => {
                 let s = r.line()?;
                 let v = s
                     .parse()
-                    .map_err(|_| PickleError(format!("bad float {s:?} in pickle")))?;
-                m.stack.push(Value::Float(v));
+                    .map_err(|_| PickleError(format!("bad float {} in pickle", brief(&s))))?;
+                m.leaf(Value::Float(v))?;
             }
-            b'N' => m.stack.push(Value::None),
-            0x88 => m.stack.push(Value::Bool(true)),
-            0x89 => m.stack.push(Value::Bool(false)),
-            b'X' => {
-                let n = r.u32()? as usize;
+            b'N' => m.leaf(Value::None)?,
+            0x88 => m.leaf(Value::Bool(true))?,
+            0x89 => m.leaf(Value::Bool(false))?,
+            b'X' | 0x8c | 0x8d => {
+                let n = r.len(match op {
+                    b'X' => 4,
+                    0x8c => 1,
+                    _ => 8,
+                })?;
                 let s = r.string(n)?;
-                m.stack.push(Value::Str(s));
-            }
-            0x8c => {
-                let n = r.u8()? as usize;
-                let s = r.string(n)?;
-                m.stack.push(Value::Str(s));
-            }
-            0x8d => {
-                let n = r.u64()? as usize;
-                let s = r.string(n)?;
-                m.stack.push(Value::Str(s));
-            }
+                m.leaf(Value::Str(s))?;
+            } // BINUNICODE, SHORT_BINUNICODE, BINUNICODE8
             b'T' | b'U' => {
-                let n = if op == b'T' {
-                    r.u32()? as usize
-                } else {
-                    r.u8()? as usize
-                };
+                let n = r.len(if op == b'T' { 4 } else { 1 })?;
                 let b = r.take(n)?;
                 let v = match std::str::from_utf8(b) {
                     Ok(s) => Value::Str(s.to_string()),
                     Err(_) => Value::Bytes(b.to_vec()),
                 };
-                m.stack.push(v);
-            }
+                m.leaf(v)?;
+            } // BINSTRING, SHORT_BINSTRING
             b'B' | b'C' | 0x8e | 0x96 => {
-                let n = match op {
-                    b'B' => r.u32()? as usize,
-                    b'C' => r.u8()? as usize,
-                    _ => r.u64()? as usize,
-                };
+                let n = r.len(match op {
+                    b'B' => 4,
+                    b'C' => 1,
+                    _ => 8,
+                })?;
                 let b = r.take(n)?.to_vec();
-                m.stack.push(Value::Bytes(b));
-            }
+                m.leaf(Value::Bytes(b))?;
+            } // BINBYTES, SHORT_BINBYTES, BINBYTES8, BYTEARRAY8
             b'V' => {
                 let s = r.line()?.to_string();
-                m.stack.push(Value::Str(s));
+                m.leaf(Value::Str(s))?;
             }
             b'c' => {
                 let module = r.line()?.to_string();
                 let name = r.line()?.to_string();
-                m.stack.push(Value::Global { module, name });
+                m.leaf(Value::Global { module, name })?;
             }
             0x93 => {
                 let name = m.pop()?;
                 let module = m.pop()?;
-                match (module, name) {
+                match (module.value, name.value) {
                     (Value::Str(module), Value::Str(name)) => {
-                        m.stack.push(Value::Global { module, name })
+                        m.leaf(Value::Global { module, name })?
                     }
-                    (a, b) => return err(format!("STACK_GLOBAL of {a:?}, {b:?}")),
+                    (a, b) => return err(format!("STACK_GLOBAL of {}, {}", brief(&a), brief(&b))),
                 }
             }
             b'R' | 0x81 => {
                 let args = m.pop()?;
                 let callable = m.pop()?;
-                let v = call(callable, args)?;
-                m.stack.push(v);
-            }
+                let depth = args.depth.max(callable.depth);
+                let v = call(callable.value, args.value)?;
+                m.push(v, depth)?;
+            } // REDUCE, NEWOBJ
             0x92 => {
-                let _kwargs = m.pop()?;
+                let kwargs = m.pop()?;
                 let args = m.pop()?;
                 let cls = m.pop()?;
-                let v = call(cls, args)?;
-                m.stack.push(v);
-            }
+                let depth = kwargs.depth.max(args.depth).max(cls.depth);
+                let v = call(cls.value, args.value)?;
+                m.push(v, depth)?;
+            } // NEWOBJ_EX
             b'b' => {
                 let state = m.pop()?;
-                match m.top()? {
-                    Value::Object { state: s, .. } => *s = Some(Box::new(state)),
+                match m.grow_top(state.depth)? {
+                    Value::Object { state: s, .. } => *s = Some(Box::new(state.value)),
                     Value::Dict(d) => {
-                        if let Value::Dict(extra) = state {
+                        if let Value::Dict(extra) = state.value {
                             d.extend(extra);
                         }
                     }
                     // Tensors and plain values ignore their state.
                     _ => {}
                 }
-            }
+            } // BUILD
             b'Q' => {
                 let pid = m.pop()?;
-                m.stack.push(Value::PersId(Box::new(pid)));
+                m.push(Value::PersId(Box::new(pid.value)), pid.depth)?;
             }
             b'P' => {
                 let s = r.line()?.to_string();
-                m.stack.push(Value::PersId(Box::new(Value::Str(s))));
+                m.push(Value::PersId(Box::new(Value::Str(s))), 1)?;
             }
             b'h' => {
                 let id = r.u8()? as u64;
@@ -627,7 +865,7 @@ pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
                 let s = r.line()?;
                 let id = s
                     .parse()
-                    .map_err(|_| PickleError(format!("bad memo id {s:?}")))?;
+                    .map_err(|_| PickleError(format!("bad memo id {}", brief(&s))))?;
                 m.memo_get(id)?;
             }
             b'q' => {
@@ -642,23 +880,27 @@ pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
                 let s = r.line()?;
                 let id = s
                     .parse()
-                    .map_err(|_| PickleError(format!("bad memo id {s:?}")))?;
+                    .map_err(|_| PickleError(format!("bad memo id {}", brief(&s))))?;
                 m.memo_put(id)?;
             }
             0x94 => {
                 let id = m.memo.len() as u64;
                 m.memo_put(id)?;
-            }
+            } // MEMOIZE
             b'0' => {
-                m.stack.pop();
-            }
+                if m.stack.len() > m.floor() {
+                    m.pop()?;
+                } else {
+                    m.pop_mark()?;
+                }
+            } // POP (of a value, or of an empty mark, as Python does)
             b'1' => {
                 m.pop_mark()?;
             }
             b'2' => {
-                let v = m.top()?.clone();
+                let v = m.copy_top()?;
                 m.stack.push(v);
-            }
+            } // DUP
             other => {
                 return err(format!(
                     "unsupported pickle opcode 0x{other:02x} at byte {}",
@@ -667,8 +909,7 @@ pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
             }
         }
     }
-    let v = m.pop()?;
-    Ok(v)
+    Ok(m.pop()?.value)
 }
 
 #[cfg(test)]
@@ -699,5 +940,94 @@ mod tests {
         assert_eq!(v, Value::Int(-1));
         assert!(unpickle(&[0x80, 2, b'X', 9, 0, 0, 0, b'a']).is_err());
         assert!(unpickle(&[0x80, 2, 0x07, b'.']).is_err());
+    }
+
+    fn refused(p: &[u8], what: &str) {
+        let t = std::time::Instant::now();
+        let e = unpickle(p).expect_err("a hostile pickle was accepted").0;
+        assert!(e.contains(what), "{e}");
+        assert!(e.len() < 300, "error of {} bytes", e.len());
+        assert!(t.elapsed().as_secs() < 5, "took {:?}", t.elapsed());
+    }
+
+    #[test]
+    fn deep_nesting_is_refused_not_overflowed() {
+        let mut p = vec![0x80, 2];
+        p.extend(std::iter::repeat_n(b'(', 200_000));
+        p.extend(std::iter::repeat_n(b'l', 200_000));
+        p.push(b'.');
+        refused(&p, "deeper than");
+        // Nesting through the memo: each round wraps the previous list in a new one.
+        let mut p = vec![0x80, 2, b']', b'q', 0];
+        for _ in 0..5000 {
+            p.extend([b']', b'h', 0, b'a', b'q', 0, b'0']);
+        }
+        p.push(b'.');
+        assert!(unpickle(&p).is_err());
+        // Just inside the bound is fine.
+        let mut p = vec![0x80, 2];
+        p.extend(std::iter::repeat_n(b'(', MAX_DEPTH - 1));
+        p.extend(std::iter::repeat_n(b'l', MAX_DEPTH - 1));
+        p.extend([b']', b'a', b'.']);
+        assert!(unpickle(&p).is_ok());
+    }
+
+    #[test]
+    fn copies_are_bounded() {
+        // DUP then APPEND doubles the list each round.
+        let mut p = b"\x80\x02]".to_vec();
+        for _ in 0..40 {
+            p.extend(b"2a");
+        }
+        p.push(b'.');
+        refused(&p, "MiB of values");
+        // Memo get/put doubling.
+        let mut p = b"\x80\x02]q\x00".to_vec();
+        for _ in 0..40 {
+            p.extend(b"h\x00h\x00aq\x00");
+        }
+        p.push(b'.');
+        refused(&p, "MiB of values");
+        // Re-memoising a growing list: quadratic copying.
+        let mut p = b"\x80\x02]".to_vec();
+        for _ in 0..100_000 {
+            p.extend(b"K\x00aq\x00");
+        }
+        p.push(b'.');
+        refused(&p, "MiB of values");
+    }
+
+    #[test]
+    fn huge_lengths_are_refused() {
+        for op in [0x8d, 0x8e, 0x96] {
+            let mut p = vec![0x80, 4, op];
+            p.extend([0xff; 8]);
+            p.extend(b"abc.");
+            refused(&p, "bytes wanted");
+        }
+        refused(b"\x80\x02X\xff\xff\xff\xffabc.", "truncated");
+        refused(b"\x80\x02\x8b\xff\xff\xff\xffabc.", "truncated");
+    }
+
+    #[test]
+    fn errors_quote_a_short_prefix() {
+        // A long string used as a dict (SETITEMS on a non-dict).
+        let mut p = b"\x80\x02X".to_vec();
+        let text = "x".repeat(1 << 20);
+        p.extend((text.len() as u32).to_le_bytes());
+        p.extend(text.as_bytes());
+        p.extend(b"K\x00K\x00s.");
+        refused(&p, "non-dict");
+        let v = Value::Str("y".repeat(10_000));
+        assert!(v.brief().len() <= crate::error::BRIEF_LEN + 3);
+        assert_eq!(Value::Int(3).brief(), "Int(3)");
+    }
+
+    #[test]
+    fn marks_fence_the_stack() {
+        // POP_MARK and stack underflow across a mark.
+        assert_eq!(unpickle(b"\x80\x02K\x01(K\x021.").unwrap(), Value::Int(1));
+        assert!(unpickle(b"\x80\x02K\x01(a.").is_err());
+        assert!(unpickle(b"\x80\x02(.").is_err());
     }
 }

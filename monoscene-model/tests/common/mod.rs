@@ -252,3 +252,95 @@ fn zero_grad_bias_weight(key: &str) -> Option<String> {
     last.starts_with("up_")
         .then(|| format!("{stem}.main.0.weight"))
 }
+
+/// A minimal protocol-2 pickle writer for the official checkpoint layout.
+pub struct Pickle(pub Vec<u8>);
+
+impl Pickle {
+    pub fn str(&mut self, s: &str) {
+        self.0.push(b'X');
+        self.0.extend((s.len() as u32).to_le_bytes());
+        self.0.extend(s.as_bytes());
+    }
+    pub fn int(&mut self, i: i64) {
+        self.0.push(b'J');
+        self.0.extend((i as i32).to_le_bytes());
+    }
+    pub fn global(&mut self, module: &str, name: &str) {
+        self.0.push(b'c');
+        self.0.extend(format!("{module}\n{name}\n").as_bytes());
+    }
+    pub fn tuple(&mut self, items: &[i64]) {
+        self.0.push(b'(');
+        for &i in items {
+            self.int(i);
+        }
+        self.0.push(b't');
+    }
+    /// An int of any size (LONG1, eight bytes).
+    pub fn long(&mut self, i: i64) {
+        self.0.extend([0x8a, 8]);
+        self.0.extend(i.to_le_bytes());
+    }
+    fn longs(&mut self, items: &[i64]) {
+        self.0.push(b'(');
+        for &i in items {
+            self.long(i);
+        }
+        self.0.push(b't');
+    }
+    /// A contiguous tensor at offset 0 of its storage.
+    pub fn tensor(&mut self, storage: &str, class: &str, shape: &[usize]) {
+        let mut stride = vec![1i64; shape.len()];
+        for i in (0..shape.len().saturating_sub(1)).rev() {
+            stride[i] = stride[i + 1] * shape[i + 1] as i64;
+        }
+        let shape: Vec<i64> = shape.iter().map(|&d| d as i64).collect();
+        self.tensor_at(storage, class, &shape, &stride, 0);
+    }
+    /// `_rebuild_tensor_v2` with any layout (the numbers are written as they are given).
+    pub fn tensor_at(
+        &mut self,
+        storage: &str,
+        class: &str,
+        shape: &[i64],
+        stride: &[i64],
+        offset: i64,
+    ) {
+        self.global("torch._utils", "_rebuild_tensor_v2");
+        self.0.push(b'(');
+        self.0.push(b'(');
+        self.str("storage");
+        self.global("torch", class);
+        self.str(storage);
+        self.str("cpu");
+        self.long(shape.iter().product::<i64>());
+        self.0.extend([b't', b'Q']);
+        self.long(offset);
+        self.longs(shape);
+        self.longs(stride);
+        self.0.push(0x89);
+        self.global("collections", "OrderedDict");
+        self.0.extend([b')', b'R', b't', b'R']);
+    }
+}
+
+/// Writes a torch zip checkpoint: `archive/data.pkl` with `pickle`, one stored
+/// `archive/data/KEY` entry per blob, and torch's `byteorder` and `version` entries.
+pub fn write_torch_zip(path: &std::path::Path, pickle: &[u8], blobs: &[(String, Vec<u8>)]) {
+    use std::io::Write;
+    let mut w = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    w.start_file("archive/data.pkl", opts).unwrap();
+    w.write_all(pickle).unwrap();
+    w.start_file("archive/byteorder", opts).unwrap();
+    w.write_all(b"little").unwrap();
+    for (k, b) in blobs {
+        w.start_file(format!("archive/data/{k}"), opts).unwrap();
+        w.write_all(b).unwrap();
+    }
+    w.start_file("archive/version", opts).unwrap();
+    w.write_all(b"3\n").unwrap();
+    w.finish().unwrap();
+}
