@@ -279,3 +279,94 @@ fn corrupt_cache_file() {
         "npy",
     );
 }
+
+/// Finite but meaningless poses: a scaled rotation of 3e38 entries, a translation beyond any
+/// scene.
+#[test]
+fn non_rigid_pose() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut b = header();
+    b[12..16].copy_from_slice(&3e38f32.to_le_bytes());
+    runs(&mut b, &[(0, TOTAL as u32)]);
+    let p = write(dir.path(), "scaled.bin", &b);
+    check(NyuScan::read(&p).unwrap_err(), &p, "not orthonormal");
+    let mut b = header();
+    // Row 0, column 3: the x translation.
+    b[24..28].copy_from_slice(&1e30f32.to_le_bytes());
+    runs(&mut b, &[(0, TOTAL as u32)]);
+    let p = write(dir.path(), "far.bin", &b);
+    check(NyuScan::read(&p).unwrap_err(), &p, "translation");
+}
+
+/// A calibration finite in f64 but not in the f32 the projection runs in.
+#[test]
+fn calib_beyond_single_precision() {
+    let dir = tempfile::tempdir().unwrap();
+    let tr = "1 0 0 0 0 1 0 0 0 0 1 0";
+    for (name, p2, what) in [
+        (
+            "f1.txt",
+            "1e308 0 600 0 0 707 180 0 0 0 1 0",
+            "single precision",
+        ),
+        (
+            "f2.txt",
+            "1e20 0 600 0 0 707 180 0 0 0 1 0",
+            "beyond any camera",
+        ),
+    ] {
+        let p = write(dir.path(), name, format!("P2: {p2}\nTr: {tr}\n").as_bytes());
+        check(KittiCalib::read(&p).unwrap_err(), &p, what);
+    }
+}
+
+/// A cache file tampered with: a label beyond the classes, a wrong dtype, a wrong shape; each
+/// error names the cache file.
+#[test]
+fn tampered_cache_files() {
+    use candle_core::{DType, Device, Tensor};
+    use monoscene_data::cache::{read_kitti_targets, write_kitti_targets};
+    let dir = tempfile::tempdir().unwrap();
+    let grid = monoscene_data::Grid::from_vec([256, 256, 32], vec![0u8; 256 * 256 * 32]).unwrap();
+    let good = dir.path().join("good.safetensors");
+    write_kitti_targets(&good, &KittiTargets::from_1_1(grid)).unwrap();
+    let tensors = candle_core::safetensors::load(&good, &Device::Cpu).unwrap();
+    let with = |name: &str, key: &str, t: Tensor| {
+        let mut m = tensors.clone();
+        m.insert(key.to_string(), t);
+        let p = dir.path().join(name);
+        candle_core::safetensors::save(&m, &p).unwrap();
+        p
+    };
+    let mut labels = vec![0u8; 32 * 32 * 4];
+    labels[7] = 200;
+    let cases = [
+        (
+            with(
+                "label.safetensors",
+                "target_1_8",
+                Tensor::from_vec(labels, (32, 32, 4), &Device::Cpu).unwrap(),
+            ),
+            "label 200",
+        ),
+        (
+            with(
+                "dtype.safetensors",
+                "target_1_8",
+                Tensor::zeros((32, 32, 4), DType::F32, &Device::Cpu).unwrap(),
+            ),
+            "expected u8",
+        ),
+        (
+            with(
+                "shape.safetensors",
+                "target_1_8",
+                Tensor::zeros((32, 32, 5), DType::U8, &Device::Cpu).unwrap(),
+            ),
+            "expected u8",
+        ),
+    ];
+    for (p, what) in cases {
+        check(read_kitti_targets(&p).unwrap_err(), &p, what);
+    }
+}

@@ -1,5 +1,5 @@
-//! Property tests of the `.bin` and `calib.txt` parsers: arbitrary input never panics, and
-//! well-formed input decodes to what was encoded.
+//! Property tests of the `.bin`, `calib.txt`, `.npy` and cache readers: arbitrary input and
+//! mutations of valid files never panic, and well-formed input decodes to what was encoded.
 
 use monoscene_data::kitti::KittiCalib;
 use monoscene_data::labels::NYU_37_TO_12;
@@ -101,4 +101,71 @@ proptest! {
         }
         prop_assert_eq!(c.tr[3], [0.0, 0.0, 0.0, 1.0]);
     }
+
+    #[test]
+    fn mutated_files_never_panic(
+        which in 0usize..3,
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>(), 0u8..3), 1..8),
+    ) {
+        let valid = valid_files();
+        let mut b = valid[which].clone();
+        for (at, v, kind) in edits {
+            let at = at % b.len();
+            match kind {
+                0 => b[at] = v,
+                1 => b.truncate(at.max(1)),
+                _ => b.insert(at, v),
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m");
+        std::fs::write(&p, &b).unwrap();
+        let e = match which {
+            0 => NyuScan::parse(&b, Path::new("m")).err().map(|e| e.to_string()),
+            1 => monoscene_data::cache::read_npy_labels(&p).err().map(|e| e.to_string()),
+            _ => monoscene_data::cache::read_kitti_targets(&p).err().map(|e| e.to_string()),
+        };
+        if let Some(e) = e {
+            prop_assert!(e.contains('m') && e.len() < 600, "{e}");
+        }
+    }
+}
+
+/// A valid NYUv2 `.bin`, `.npy` label grid and SemanticKITTI cache file (built once).
+fn valid_files() -> &'static [Vec<u8>; 3] {
+    static FILES: std::sync::OnceLock<[Vec<u8>; 3]> = std::sync::OnceLock::new();
+    FILES.get_or_init(|| {
+        let pose = [
+            [1.0, 0.0, 0.0, 0.1],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, -1.0, 0.0, 1.4],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let mut labels = vec![0u8; TOTAL];
+        labels[..5000].fill(3);
+        let bin = encode_bin([0.0, 0.0, 0.0], &pose, &labels).unwrap();
+        let header = "{'descr': '|u1', 'fortran_order': False, 'shape': (32, 32, 4), }";
+        let mut npy = b"\x93NUMPY\x01\x00".to_vec();
+        let padded = format!("{header:<117}\n");
+        npy.extend((padded.len() as u16).to_le_bytes());
+        npy.extend(padded.as_bytes());
+        npy.extend(vec![1u8; 32 * 32 * 4]);
+        let dir = tempfile::tempdir().unwrap();
+        let c = dir.path().join("c.safetensors");
+        let grid =
+            monoscene_data::Grid::from_vec([256, 256, 32], vec![0u8; 256 * 256 * 32]).unwrap();
+        monoscene_data::cache::write_kitti_targets(
+            &c,
+            &monoscene_data::kitti::KittiTargets::from_1_1(grid),
+        )
+        .unwrap();
+        let cache = std::fs::read(&c).unwrap();
+        // The seeds are valid: the mutations start from files the readers accept.
+        let n = dir.path().join("n.npy");
+        std::fs::write(&n, &npy).unwrap();
+        monoscene_data::cache::read_npy_labels(&n).unwrap();
+        monoscene_data::cache::read_kitti_targets(&c).unwrap();
+        NyuScan::parse(&bin, Path::new("b")).unwrap();
+        [bin, npy, cache]
+    })
 }
