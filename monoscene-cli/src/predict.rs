@@ -61,6 +61,13 @@ pub struct Args {
 }
 
 fn read_pose(path: &Path) -> Result<[[f64; 4]; 4]> {
+    // Sixteen numbers: a file of more than 64 KiB is no pose.
+    let len = std::fs::metadata(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .len();
+    if len > 64 << 10 {
+        bail!("{}: {len} bytes is no 4x4 pose", path.display());
+    }
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let v: Vec<f64> = text
@@ -146,8 +153,16 @@ fn prepare(a: &Args, dataset: Dataset, ui: &Ui) -> Result<(Sample, [f64; 3])> {
     let name = common::stem(&a.image);
     let mut rng = Rng::new(0);
     if let Some(k) = &a.intrinsics {
-        if k.len() != 4 || k.iter().any(|v| !v.is_finite()) || k[0] <= 0.0 || k[1] <= 0.0 {
-            bail!("--intrinsics: fx, fy must be positive and all values finite, got {k:?}");
+        let max = monoscene::data::camera::MAX_INTRINSIC;
+        if k.len() != 4
+            || k.iter().any(|v| !v.is_finite() || v.abs() > max)
+            || k[0] <= 0.0
+            || k[1] <= 0.0
+        {
+            bail!(
+                "--intrinsics: fx, fy must be positive and all values finite and at most {max:e} \
+                 pixels, got {k:?}"
+            );
         }
         let pose = match &a.pose {
             Some(p) => read_pose(p)?,

@@ -256,3 +256,37 @@ fn train_checks_every_option_before_writing_and_stops_when_it_diverges() {
         }
     }
 }
+
+#[test]
+fn camera_values_beyond_single_precision_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let out = tmp.path().join("out");
+    let custom = |extra: &[&str]| {
+        bin()
+            .args(["--quiet", "predict", "--preset", "nyu", "--checkpoint"])
+            .arg(&ck)
+            .arg("--image")
+            .arg(nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"))
+            .arg("--out")
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    assert_one_line_error(
+        &custom(&["--intrinsics", "1e308,500,320,240"]),
+        "--intrinsics",
+    );
+    // A pose file far larger than sixteen numbers.
+    let pose = tmp.path().join("pose.txt");
+    std::fs::write(&pose, "1 ".repeat(1 << 20)).unwrap();
+    let st = custom(&[
+        "--intrinsics",
+        "500,500,320,240",
+        "--pose",
+        pose.to_str().unwrap(),
+    ]);
+    assert_one_line_error(&st, "pose.txt");
+    assert!(entries(&out).is_empty());
+}

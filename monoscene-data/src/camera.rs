@@ -94,6 +94,10 @@ impl Extrinsics {
     }
 }
 
+/// The largest magnitude of an intrinsic (focal lengths and principal point, in pixels; the
+/// datasets' are below 1e4): beyond it the projection's `f32` arithmetic loses the pixel.
+pub const MAX_INTRINSIC: f64 = 1e7;
+
 /// The largest translation a camera pose may have, in metres: far beyond any scene, and far
 /// from where the projection's `f32` arithmetic overflows.
 pub const MAX_TRANSLATION: f64 = 1e6;

@@ -59,10 +59,6 @@ pub fn volume(scale: usize) -> VoxelVolume {
     }
 }
 
-/// The largest magnitude of an entry of `P2` (focal lengths and principal points in pixels,
-/// the KITTI camera's are below 1e4).
-pub const MAX_PROJECTION_ENTRY: f64 = 1e7;
-
 /// The calibration of a sequence: the left colour camera's projection `P2` and the
 /// lidar-to-camera transform `Tr`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -175,10 +171,11 @@ impl KittiCalib {
                 ),
             ));
         }
-        if let Some(big) = p2.iter().flatten().find(|v| v.abs() > MAX_PROJECTION_ENTRY) {
+        let max = crate::camera::MAX_INTRINSIC;
+        if let Some(big) = p2.iter().flatten().find(|v| v.abs() > max) {
             return Err(DataError::format(
                 path,
-                format!("P2 holds {big}, beyond any camera's ({MAX_PROJECTION_ENTRY} at most)"),
+                format!("P2 holds {big}, beyond any camera's ({max:e} at most)"),
             ));
         }
         if let Some(big) = tr
