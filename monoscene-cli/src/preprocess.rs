@@ -2,9 +2,7 @@
 
 use crate::common::{self, Preset, Ui};
 use anyhow::{bail, Context, Result};
-use monoscene::data::cache::{
-    kitti_cache_path, nyu_cache_path, write_kitti_targets, write_nyu_targets,
-};
+use monoscene::data::cache::{kitti_cache_path, nyu_cache_path};
 use monoscene::data::kitti::{KittiDataset, KittiOptions, KittiTargets};
 use monoscene::data::nyu::{NyuDataset, NyuOptions, NyuScan};
 use std::path::PathBuf;
@@ -46,7 +44,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                     let t = NyuScan::read(bin)
                         .with_context(|| format!("reading {}", bin.display()))?
                         .targets();
-                    write_nyu_targets(&nyu_cache_path(&a.out, split, name), &t)?;
+                    t.write_cache(&nyu_cache_path(&a.out, split, name))?;
                     written += 1;
                     pb.inc(1);
                 }
@@ -89,7 +87,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                     if let Some(dir) = p.parent() {
                         common::out_dir(dir)?;
                     }
-                    write_kitti_targets(&p, &t)?;
+                    t.write_cache(&p)?;
                     written += 1;
                 }
                 pb.inc(1);

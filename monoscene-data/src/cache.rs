@@ -4,8 +4,6 @@
 
 use crate::error::{write_atomic_with, DataError, Result};
 use crate::grid::Grid;
-use crate::kitti::KittiTargets;
-use crate::nyu::{NyuScan, NyuTargets};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -24,7 +22,7 @@ pub fn nyu_cache_path(dir: &Path, split: &str, name: &str) -> PathBuf {
 
 /// Whether the cache file `cached` may stand for `source`: it exists and is not older than
 /// `source` (a source that is gone leaves the cache valid).
-fn fresh(cached: &Path, source: &Path) -> bool {
+pub(crate) fn fresh(cached: &Path, source: &Path) -> bool {
     let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
     match (modified(cached), modified(source)) {
         (Some(c), Some(s)) => c >= s,
@@ -38,7 +36,7 @@ pub fn kitti_cache_path(dir: &Path, sequence: &str, frame_id: &str) -> PathBuf {
     dir.join(sequence).join(format!("{frame_id}.safetensors"))
 }
 
-fn grid_tensor(g: &Grid<u8>) -> Result<Tensor> {
+pub(crate) fn grid_tensor(g: &Grid<u8>) -> Result<Tensor> {
     let d = g.dims();
     Ok(Tensor::from_vec(
         g.as_slice().to_vec(),
@@ -47,14 +45,14 @@ fn grid_tensor(g: &Grid<u8>) -> Result<Tensor> {
     )?)
 }
 
-fn save(path: &Path, tensors: HashMap<String, Tensor>) -> Result<()> {
+pub(crate) fn save(path: &Path, tensors: HashMap<String, Tensor>) -> Result<()> {
     write_atomic_with(path, |tmp| {
         candle_core::safetensors::save(&tensors, tmp)
             .map_err(|e| DataError::format(tmp, e.to_string()))
     })
 }
 
-fn load(path: &Path) -> Result<HashMap<String, Tensor>> {
+pub(crate) fn load(path: &Path) -> Result<HashMap<String, Tensor>> {
     candle_core::safetensors::load(path, &Device::Cpu)
         .map_err(|e| DataError::format(path, format!("cannot read cache file: {e}")))
 }
@@ -66,7 +64,7 @@ fn take<'a>(m: &'a HashMap<String, Tensor>, key: &str, path: &Path) -> Result<&'
 
 /// The label grid `key` of the shape `dims`, every label a class below `n_classes` or 255
 /// (unknown).
-fn grid_from(
+pub(crate) fn grid_from(
     m: &HashMap<String, Tensor>,
     key: &str,
     dims: [usize; 3],
@@ -97,7 +95,12 @@ fn grid_from(
     Grid::from_vec(dims, v)
 }
 
-fn f32s(m: &HashMap<String, Tensor>, key: &str, n: usize, path: &Path) -> Result<Vec<f32>> {
+pub(crate) fn f32s(
+    m: &HashMap<String, Tensor>,
+    key: &str,
+    n: usize,
+    path: &Path,
+) -> Result<Vec<f32>> {
     let t = take(m, key, path)?;
     if t.dtype() != DType::F32 || t.elem_count() != n {
         return Err(DataError::format(
@@ -112,92 +115,6 @@ fn f32s(m: &HashMap<String, Tensor>, key: &str, n: usize, path: &Path) -> Result
     t.flatten_all()
         .and_then(|t| t.to_vec1::<f32>())
         .map_err(|e| DataError::format(path, e.to_string()))
-}
-
-/// Writes NYUv2 targets to `path` (atomically).
-pub fn write_nyu_targets(path: &Path, t: &NyuTargets) -> Result<()> {
-    let mut m = HashMap::new();
-    m.insert(
-        "voxel_origin".to_string(),
-        Tensor::from_vec(t.voxel_origin.to_vec(), 3, &Device::Cpu)?,
-    );
-    let pose: Vec<f32> = t.cam_pose.iter().flatten().copied().collect();
-    m.insert(
-        "cam_pose".to_string(),
-        Tensor::from_vec(pose, (4, 4), &Device::Cpu)?,
-    );
-    m.insert("target_1_4".to_string(), grid_tensor(&t.target_1_4)?);
-    m.insert("target_1_16".to_string(), grid_tensor(&t.target_1_16)?);
-    save(path, m)
-}
-
-/// Reads NYUv2 targets written by [`write_nyu_targets`].
-pub fn read_nyu_targets(path: &Path) -> Result<NyuTargets> {
-    const N: usize = crate::nyu::N_CLASSES;
-    let m = load(path)?;
-    let o = f32s(&m, "voxel_origin", 3, path)?;
-    let p = f32s(&m, "cam_pose", 16, path)?;
-    let mut cam_pose = [[0f32; 4]; 4];
-    for (i, v) in p.iter().enumerate() {
-        cam_pose[i / 4][i % 4] = *v;
-    }
-    if let Some(why) = crate::camera::rigid_pose_error(&cam_pose.map(|r| r.map(f64::from))) {
-        return Err(DataError::format(path, format!("camera pose: {why}")));
-    }
-    Ok(NyuTargets {
-        voxel_origin: [o[0], o[1], o[2]],
-        cam_pose,
-        target_1_4: grid_from(&m, "target_1_4", [60, 36, 60], N, path)?,
-        target_1_16: grid_from(&m, "target_1_16", [15, 9, 15], N, path)?,
-    })
-}
-
-/// The targets of NYUv2 scan `name` of `split` through the cache in `dir`: read when cached
-/// (and not older than `bin`), else decoded from `bin` and written.
-pub fn nyu_targets_cached(dir: &Path, split: &str, name: &str, bin: &Path) -> Result<NyuTargets> {
-    let path = nyu_cache_path(dir, split, name);
-    if fresh(&path, bin) {
-        return read_nyu_targets(&path);
-    }
-    let t = NyuScan::read(bin)?.targets();
-    write_nyu_targets(&path, &t)?;
-    Ok(t)
-}
-
-/// Writes SemanticKITTI targets to `path` (atomically).
-pub fn write_kitti_targets(path: &Path, t: &KittiTargets) -> Result<()> {
-    let mut m = HashMap::new();
-    m.insert("target_1_1".to_string(), grid_tensor(&t.target_1_1)?);
-    m.insert("target_1_8".to_string(), grid_tensor(&t.target_1_8)?);
-    save(path, m)
-}
-
-/// Reads SemanticKITTI targets written by [`write_kitti_targets`].
-pub fn read_kitti_targets(path: &Path) -> Result<KittiTargets> {
-    const N: usize = crate::kitti::N_CLASSES;
-    let m = load(path)?;
-    Ok(KittiTargets {
-        target_1_1: grid_from(&m, "target_1_1", crate::kitti::DIMS, N, path)?,
-        target_1_8: grid_from(&m, "target_1_8", [32, 32, 4], N, path)?,
-    })
-}
-
-/// The targets of a SemanticKITTI frame through the cache in `dir`: read when cached (and not
-/// older than its label files), else read from them and written.
-pub fn kitti_targets_cached(
-    dir: &Path,
-    sequence: &str,
-    frame_id: &str,
-    label: &Path,
-    invalid: &Path,
-) -> Result<KittiTargets> {
-    let path = kitti_cache_path(dir, sequence, frame_id);
-    if fresh(&path, label) && fresh(&path, invalid) {
-        return read_kitti_targets(&path);
-    }
-    let t = KittiTargets::read(label, invalid)?;
-    write_kitti_targets(&path, &t)?;
-    Ok(t)
 }
 
 /// Reads a label grid from a `.npy` file (the reference's preprocessed SemanticKITTI labels:

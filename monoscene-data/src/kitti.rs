@@ -1,6 +1,7 @@
 //! SemanticKITTI in its release layout: `dataset/sequences/NN/{calib.txt, image_2/*.png,
 //! voxels/*.label|.invalid|.bin|.occluded}`.
 
+use crate::cache;
 use crate::camera::{vox2pix, Extrinsics, Intrinsics, VoxelVolume};
 use crate::error::{read_file, DataError, Result};
 use crate::grid::Grid;
@@ -9,6 +10,7 @@ use crate::labels::{downsample_labels, kitti_remap_lut, unpackbits, UNKNOWN};
 use crate::rng::Rng;
 use crate::sample::{Sample, ScaledProjection};
 use crate::supervision::{local_frustums, RelationMatrix};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Width of the image crop the network sees.
@@ -544,8 +546,7 @@ impl KittiDataset {
         };
         match &self.cache_dir {
             Some(dir) => {
-                crate::cache::kitti_targets_cached(dir, &f.sequence, &f.frame_id, label, invalid)
-                    .map(Some)
+                KittiTargets::cached(dir, &f.sequence, &f.frame_id, label, invalid).map(Some)
             }
             None => KittiTargets::read(label, invalid).map(Some),
         }
@@ -588,4 +589,48 @@ pub(crate) fn list_stems(dir: &Path, ext: &str) -> Result<Vec<String>> {
     }
     out.sort();
     Ok(out)
+}
+
+/// The preprocess cache of SemanticKITTI targets (see [`crate::cache`]).
+impl KittiTargets {
+    /// Writes the targets to the cache file `path` (atomically).
+    pub fn write_cache(&self, path: &Path) -> Result<()> {
+        let mut m = HashMap::new();
+        m.insert(
+            "target_1_1".to_string(),
+            cache::grid_tensor(&self.target_1_1)?,
+        );
+        m.insert(
+            "target_1_8".to_string(),
+            cache::grid_tensor(&self.target_1_8)?,
+        );
+        cache::save(path, m)
+    }
+
+    /// Reads targets written by [`KittiTargets::write_cache`], checking every label.
+    pub fn read_cache(path: &Path) -> Result<Self> {
+        let m = cache::load(path)?;
+        Ok(KittiTargets {
+            target_1_1: cache::grid_from(&m, "target_1_1", DIMS, N_CLASSES, path)?,
+            target_1_8: cache::grid_from(&m, "target_1_8", [32, 32, 4], N_CLASSES, path)?,
+        })
+    }
+
+    /// The targets of frame `sequence/frame_id` through the cache in `dir`: read when cached
+    /// (and not older than its label files), else read from them and written.
+    pub fn cached(
+        dir: &Path,
+        sequence: &str,
+        frame_id: &str,
+        label: &Path,
+        invalid: &Path,
+    ) -> Result<Self> {
+        let path = cache::kitti_cache_path(dir, sequence, frame_id);
+        if cache::fresh(&path, label) && cache::fresh(&path, invalid) {
+            return Self::read_cache(&path);
+        }
+        let t = KittiTargets::read(label, invalid)?;
+        t.write_cache(&path)?;
+        Ok(t)
+    }
 }

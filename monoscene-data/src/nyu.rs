@@ -2,6 +2,7 @@
 //! `NAME.bin` scan files (voxel origin, camera pose, run-length encoded 240x144x240 labels in
 //! 37 class ids) and `NAME_color.jpg` 640x480 images.
 
+use crate::cache;
 use crate::camera::{vox2pix, Extrinsics, Intrinsics, VoxelVolume};
 use crate::error::{read_file, DataError, Result};
 use crate::grid::Grid;
@@ -10,6 +11,8 @@ use crate::labels::{downsample_labels, NYU_37_TO_12, UNKNOWN};
 use crate::rng::Rng;
 use crate::sample::{Sample, ScaledProjection};
 use crate::supervision::{local_frustums, RelationMatrix};
+use candle_core::{Device, Tensor};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Image width.
@@ -436,7 +439,7 @@ impl NyuDataset {
     pub fn targets(&self, index: usize) -> Result<NyuTargets> {
         let (name, bin, _) = self.scan(index)?;
         match &self.cache_dir {
-            Some(dir) => crate::cache::nyu_targets_cached(dir, &self.split, name, bin),
+            Some(dir) => NyuTargets::cached(dir, &self.split, name, bin),
             None => Ok(NyuScan::read(bin)?.targets()),
         }
     }
@@ -478,4 +481,62 @@ pub fn list_scans(dir: &Path) -> Result<Vec<(String, PathBuf, PathBuf)>> {
     }
     scans.sort();
     Ok(scans)
+}
+
+/// The preprocess cache of NYUv2 targets (see [`crate::cache`]).
+impl NyuTargets {
+    /// Writes the targets to the cache file `path` (atomically).
+    pub fn write_cache(&self, path: &Path) -> Result<()> {
+        let mut m = HashMap::new();
+        m.insert(
+            "voxel_origin".to_string(),
+            Tensor::from_vec(self.voxel_origin.to_vec(), 3, &Device::Cpu)?,
+        );
+        let pose: Vec<f32> = self.cam_pose.iter().flatten().copied().collect();
+        m.insert(
+            "cam_pose".to_string(),
+            Tensor::from_vec(pose, (4, 4), &Device::Cpu)?,
+        );
+        m.insert(
+            "target_1_4".to_string(),
+            cache::grid_tensor(&self.target_1_4)?,
+        );
+        m.insert(
+            "target_1_16".to_string(),
+            cache::grid_tensor(&self.target_1_16)?,
+        );
+        cache::save(path, m)
+    }
+
+    /// Reads targets written by [`NyuTargets::write_cache`], checking every value.
+    pub fn read_cache(path: &Path) -> Result<Self> {
+        let m = cache::load(path)?;
+        let o = cache::f32s(&m, "voxel_origin", 3, path)?;
+        let p = cache::f32s(&m, "cam_pose", 16, path)?;
+        let mut cam_pose = [[0f32; 4]; 4];
+        for (i, v) in p.iter().enumerate() {
+            cam_pose[i / 4][i % 4] = *v;
+        }
+        if let Some(why) = crate::camera::rigid_pose_error(&cam_pose.map(|r| r.map(f64::from))) {
+            return Err(DataError::format(path, format!("camera pose: {why}")));
+        }
+        Ok(NyuTargets {
+            voxel_origin: [o[0], o[1], o[2]],
+            cam_pose,
+            target_1_4: cache::grid_from(&m, "target_1_4", [60, 36, 60], N_CLASSES, path)?,
+            target_1_16: cache::grid_from(&m, "target_1_16", [15, 9, 15], N_CLASSES, path)?,
+        })
+    }
+
+    /// The targets of scan `name` of `split` through the cache in `dir`: read when cached
+    /// (and not older than `bin`), else decoded from `bin` and written.
+    pub fn cached(dir: &Path, split: &str, name: &str, bin: &Path) -> Result<Self> {
+        let path = cache::nyu_cache_path(dir, split, name);
+        if cache::fresh(&path, bin) {
+            return Self::read_cache(&path);
+        }
+        let t = NyuScan::read(bin)?.targets();
+        t.write_cache(&path)?;
+        Ok(t)
+    }
 }

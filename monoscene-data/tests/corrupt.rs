@@ -264,7 +264,7 @@ fn corrupt_cache_file() {
     let dir = tempfile::tempdir().unwrap();
     let p = write(dir.path(), "X.safetensors", b"garbage");
     check(
-        monoscene_data::cache::read_nyu_targets(&p).unwrap_err(),
+        monoscene_data::nyu::NyuTargets::read_cache(&p).unwrap_err(),
         &p,
         "cache",
     );
@@ -325,11 +325,10 @@ fn calib_beyond_single_precision() {
 #[test]
 fn tampered_cache_files() {
     use candle_core::{DType, Device, Tensor};
-    use monoscene_data::cache::{read_kitti_targets, write_kitti_targets};
     let dir = tempfile::tempdir().unwrap();
     let grid = monoscene_data::Grid::from_vec([256, 256, 32], vec![0u8; 256 * 256 * 32]).unwrap();
     let good = dir.path().join("good.safetensors");
-    write_kitti_targets(&good, &KittiTargets::from_1_1(grid)).unwrap();
+    KittiTargets::from_1_1(grid).write_cache(&good).unwrap();
     let tensors = candle_core::safetensors::load(&good, &Device::Cpu).unwrap();
     let with = |name: &str, key: &str, t: Tensor| {
         let mut m = tensors.clone();
@@ -367,6 +366,6 @@ fn tampered_cache_files() {
         ),
     ];
     for (p, what) in cases {
-        check(read_kitti_targets(&p).unwrap_err(), &p, what);
+        check(KittiTargets::read_cache(&p).unwrap_err(), &p, what);
     }
 }

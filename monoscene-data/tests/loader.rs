@@ -140,8 +140,11 @@ fn cache_round_trips_and_is_used() {
         .unwrap(),
     );
     let p = cache::kitti_cache_path(&cache_dir, "00", "000001");
-    cache::write_kitti_targets(&p, &t).unwrap();
-    assert_eq!(cache::read_kitti_targets(&p).unwrap(), t);
+    t.write_cache(&p).unwrap();
+    assert_eq!(
+        monoscene_data::kitti::KittiTargets::read_cache(&p).unwrap(),
+        t
+    );
 }
 
 /// Splits that hold scans of the same name (the synthetic splits do) keep apart in one cache,

@@ -123,7 +123,7 @@ proptest! {
         let e = match which {
             0 => NyuScan::parse(&b, Path::new("m")).err().map(|e| e.to_string()),
             1 => monoscene_data::cache::read_npy_labels(&p).err().map(|e| e.to_string()),
-            _ => monoscene_data::cache::read_kitti_targets(&p).err().map(|e| e.to_string()),
+            _ => monoscene_data::kitti::KittiTargets::read_cache(&p).err().map(|e| e.to_string()),
         };
         if let Some(e) = e {
             prop_assert!(e.contains('m') && e.len() < 600, "{e}");
@@ -154,17 +154,15 @@ fn valid_files() -> &'static [Vec<u8>; 3] {
         let c = dir.path().join("c.safetensors");
         let grid =
             monoscene_data::Grid::from_vec([256, 256, 32], vec![0u8; 256 * 256 * 32]).unwrap();
-        monoscene_data::cache::write_kitti_targets(
-            &c,
-            &monoscene_data::kitti::KittiTargets::from_1_1(grid),
-        )
-        .unwrap();
+        monoscene_data::kitti::KittiTargets::from_1_1(grid)
+            .write_cache(&c)
+            .unwrap();
         let cache = std::fs::read(&c).unwrap();
         // The seeds are valid: the mutations start from files the readers accept.
         let n = dir.path().join("n.npy");
         std::fs::write(&n, &npy).unwrap();
         monoscene_data::cache::read_npy_labels(&n).unwrap();
-        monoscene_data::cache::read_kitti_targets(&c).unwrap();
+        monoscene_data::kitti::KittiTargets::read_cache(&c).unwrap();
         NyuScan::parse(&bin, Path::new("b")).unwrap();
         [bin, npy, cache]
     })

@@ -5,7 +5,8 @@ use candle_core::{DType, Tensor};
 use crate::error::{Error, Result};
 use crate::prep::{to_f64_vec, Labels, LogitDims};
 use crate::softmax::working_dtype;
-use crate::voxel::{voxel_stats, Backend, Needs};
+use crate::stats::Needs;
+use crate::voxel::{voxel_stats, Backend};
 use crate::zero_loss;
 
 /// Weighted cross-entropy of the voxel logits, exactly PyTorch's

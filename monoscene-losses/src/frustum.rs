@@ -7,7 +7,8 @@ use candle_core::{DType, Tensor};
 use crate::error::{Error, Result};
 use crate::prep::{to_f64_vec, LogitDims};
 use crate::softmax::working_dtype;
-use crate::voxel::{voxel_stats, Backend, FrustumMembership, Needs};
+use crate::stats::{FrustumMembership, Needs};
+use crate::voxel::{voxel_stats, Backend};
 use crate::zero_loss;
 
 /// Frustum proportion loss, as the reference training step computes it: for each frustum `f`

@@ -1,5 +1,5 @@
 //! Fused CPU kernels, as candle custom operations with a backward pass: the voxel statistics
-//! ([`crate::voxel`]) and the relation BCE. Each forward is one parallel pass over the logits
+//! (what [`crate::stats::Needs`] asks for) and the relation BCE. Each forward is one parallel pass over the logits
 //! that accumulates in `f64`; each backward is one more pass that writes the gradient. They
 //! compute exactly what the composed implementations compute (the tests compare both).
 
@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::prep::{Labels, LogitDims, IGNORED};
-use crate::voxel::{FrustumMembership, Needs};
+use crate::stats::{FrustumMembership, Needs};
 
 /// Voxels (or relation entries) per parallel task.
 const CHUNK: usize = 1024;

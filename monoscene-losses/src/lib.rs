@@ -79,6 +79,7 @@ mod reduce;
 mod relation;
 mod scal;
 mod softmax;
+mod stats;
 mod total;
 mod voxel;
 

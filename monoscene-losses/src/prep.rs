@@ -6,14 +6,10 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Storage, Tensor, WithDType};
 
 use crate::error::{Error, Result};
+use crate::reduce::BLOCK;
 
 /// Label value of an unknown voxel in the targets.
 pub const UNKNOWN: u32 = 255;
-
-/// Voxels per block of the blocked reductions: every bin of a block sums at most this many
-/// `f32` values, and the blocks are then added in `f64`, so that sums over millions of voxels
-/// keep ~1e-7 relative accuracy (a plain running `f32` sum would lose about two digits).
-pub(crate) const BLOCK: usize = 512;
 
 /// Internal marker of an unknown (255) voxel in [`Labels::y`].
 pub(crate) const IGNORED: u32 = u32::MAX;

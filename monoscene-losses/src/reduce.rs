@@ -3,11 +3,15 @@
 use candle_core::{DType, Tensor};
 
 use crate::error::Result;
-use crate::prep::BLOCK;
+
+/// Voxels per block of the blocked reductions: every bin of a block sums at most this many
+/// `f32` values, and the blocks are then added in `f64`, so that sums over millions of voxels
+/// keep ~1e-7 relative accuracy (a plain running `f32` sum would lose about two digits).
+pub(crate) const BLOCK: usize = 512;
 
 /// Sums the columns of `src` (`(C, N)`) into `k` bins: column `j` is added to bin
 /// `ids[j] % k` of block `ids[j] / k` (the ids come from the host with the block already
-/// folded in, see [`crate::prep::Labels::class_bins`]); the per-block partial sums (at most
+/// folded in, as `Labels::class_bins` makes them); the per-block partial sums (at most
 /// [`BLOCK`] `f32` terms each) are then added in `f64`. Returns `(C, k)` in `f64`.
 ///
 /// Differentiable with respect to `src` (candle's `index_add` backward is an `index_select`).

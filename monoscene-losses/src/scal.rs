@@ -5,7 +5,8 @@ use candle_core::{DType, Tensor};
 use crate::bce::bce_one;
 use crate::error::{Error, Result};
 use crate::prep::{Labels, LogitDims};
-use crate::voxel::{voxel_stats, Backend, Needs, VoxelStats};
+use crate::stats::Needs;
+use crate::voxel::{voxel_stats, Backend, VoxelStats};
 use crate::zero_loss;
 
 /// Semantic Scene-Class Affinity loss: for every class `c` present in the target (label `c`

@@ -11,7 +11,8 @@ use crate::prep::{Labels, LogitDims};
 use crate::relation::relation_bce;
 use crate::scal::{confusion_of, geo_scal_from_confusion, sem_scal_from_confusion};
 use crate::softmax::working_dtype;
-use crate::voxel::{voxel_stats, Backend, FrustumMembership, Needs};
+use crate::stats::{FrustumMembership, Needs};
+use crate::voxel::{voxel_stats, Backend};
 
 /// Which loss terms the training objective includes (the reference's `CE_ssc_loss`,
 /// `sem_scal_loss`, `geo_scal_loss`, `fp_loss` and `relation_loss` switches), so that an

@@ -5,6 +5,7 @@ use crate::efficientnet::{Backbone, Config as EfficientNetConfig};
 use crate::error::{input_err, Error, Result};
 use crate::flosp::{FLoSP, Layout};
 use crate::unet2d::{Features2d, UNet2d};
+pub use crate::unet3d::Output;
 use crate::unet3d::{UNet3d, UNet3dKitti, UNet3dNyu};
 use crate::weights::{HyperParameters, ShapeMap, WeightFile};
 use candle_core::{DType, Device, Tensor};
@@ -341,22 +342,6 @@ pub fn infer_backbone(shapes: &ShapeMap, prefix: &str) -> Option<Backbone> {
                     && !shapes.contains_key(&dw(s, st.repeats))
             })
     })
-}
-
-/// The network's outputs.
-#[derive(Clone, Debug)]
-pub struct Output {
-    /// Semantic scene completion logits (N, classes, X, Y, Z).
-    pub ssc_logit: Tensor,
-    /// CRP relation logits (N, relations, supervoxels, voxels), when the CRP is on.
-    pub p_logits: Option<Tensor>,
-}
-
-impl Output {
-    /// The predicted class of each voxel (N, X, Y, Z), as u32.
-    pub fn labels(&self) -> candle_core::Result<Tensor> {
-        self.ssc_logit.argmax(1)
-    }
 }
 
 /// The MonoScene network (`net_rgb` and `net_3d_decoder`, the reference's key prefixes).

@@ -5,9 +5,24 @@
 use crate::aspp::SegmentationHead;
 use crate::crp::CpMegaVoxels;
 use crate::ddr::{Downsample, Process, Upsample};
-use crate::monoscene::Output;
 use candle_core::{Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
+
+/// The network's outputs (the 3D UNet's: the whole network ends in it).
+#[derive(Clone, Debug)]
+pub struct Output {
+    /// Semantic scene completion logits (N, classes, X, Y, Z).
+    pub ssc_logit: Tensor,
+    /// CRP relation logits (N, relations, supervoxels, voxels), when the CRP is on.
+    pub p_logits: Option<Tensor>,
+}
+
+impl Output {
+    /// The predicted class of each voxel (N, X, Y, Z), as u32.
+    pub fn labels(&self) -> candle_core::Result<Tensor> {
+        self.ssc_logit.argmax(1)
+    }
+}
 
 /// BatchNorm momentum of the 3D UNets (the reference's `bn_momentum=0.1`).
 const BN_MOMENTUM: f64 = 0.1;

@@ -13,8 +13,8 @@
 mod render;
 mod rooms;
 
-pub use render::{render, render_classes, render_hits, Material, MaterialKind, SurfaceHit};
-pub use rooms::{generate, Part, RoomStructure, SyntheticScene};
+pub use render::{render, render_classes, render_hits, SurfaceHit};
+pub use rooms::{generate, Material, MaterialKind, Part, RoomStructure, SyntheticScene};
 
 use crate::error::{write_atomic, DataError, Result};
 use rayon::prelude::*;

@@ -2,45 +2,11 @@
 //! procedural texture, Lambert shading from a ceiling light with hard shadows, ambient light
 //! and glowing windows.
 
-use super::rooms::{Part, SyntheticScene};
+use super::rooms::{MaterialKind, Part, SyntheticScene};
 use crate::image::RgbImage;
 use crate::labels::UNKNOWN;
 use crate::nyu::{CX, CY, FOCAL, IMG_H, IMG_W};
 use rayon::prelude::*;
-
-/// Surface pattern families.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum MaterialKind {
-    /// Matte paint with faint mottling (walls, ceiling).
-    Plaster,
-    /// Floor boards.
-    Planks,
-    /// Floor tiles with grout lines.
-    Tiles,
-    /// Wood grain (tables, bed frames).
-    Wood,
-    /// Woven cloth (beds, sofas).
-    Fabric,
-    /// Smooth plastic / painted surface (chairs, small objects).
-    Plastic,
-    /// Cabinet fronts with door / drawer seams.
-    Cabinet,
-    /// A dark screen with a thin bezel (TVs).
-    Screen,
-    /// Window glass with a frame and cross bars; emissive.
-    Glass,
-}
-
-/// The appearance of a part.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Material {
-    /// Pattern family.
-    pub kind: MaterialKind,
-    /// Base albedo (sRGB-ish, 0..1).
-    pub color: [f32; 3],
-    /// Seed of the pattern's noise.
-    pub pattern_seed: u32,
-}
 
 fn hash3(x: i64, y: i64, z: i64, seed: u32) -> f64 {
     let mut h = (x as u64).wrapping_mul(0x9E37_79B1_85EB_CA87)

@@ -1,11 +1,44 @@
 //! Procedural rooms: layout, furniture as unions of axis-aligned boxes, and voxelization of
 //! the exact ground truth into NYUv2's 240x144x240 grid.
 
-use super::render::{Material, MaterialKind};
 use crate::grid::Grid;
 use crate::labels::{NYU_37_TO_12, UNKNOWN};
 use crate::nyu::FULL_DIMS;
 use crate::rng::Rng;
+
+/// Surface pattern families.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MaterialKind {
+    /// Matte paint with faint mottling (walls, ceiling).
+    Plaster,
+    /// Floor boards.
+    Planks,
+    /// Floor tiles with grout lines.
+    Tiles,
+    /// Wood grain (tables, bed frames).
+    Wood,
+    /// Woven cloth (beds, sofas).
+    Fabric,
+    /// Smooth plastic / painted surface (chairs, small objects).
+    Plastic,
+    /// Cabinet fronts with door / drawer seams.
+    Cabinet,
+    /// A dark screen with a thin bezel (TVs).
+    Screen,
+    /// Window glass with a frame and cross bars; emissive.
+    Glass,
+}
+
+/// The appearance of a part.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Material {
+    /// Pattern family.
+    pub kind: MaterialKind,
+    /// Base albedo (sRGB-ish, 0..1).
+    pub color: [f32; 3],
+    /// Seed of the pattern's noise.
+    pub pattern_seed: u32,
+}
 
 /// Edge of a full-resolution NYUv2 voxel, metres (1:4 voxels are 0.08 m).
 pub const FULL_VOXEL: f64 = 0.02;

@@ -11,8 +11,8 @@
 //! register tile. Register tiles: positions (broadcasts) x output channels (vectors); the
 //! weight gradient runs the same tiles with the sum along a box's positions.
 
+use super::geometry::Geometry;
 use super::isa::{isa, Isa};
-use super::kernel::Geometry;
 use super::simd::{outer_tile, F32x};
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
@@ -464,7 +464,7 @@ unsafe fn tile<V: F32x, const M: usize, const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::kernel;
+    use crate::ops::im2col;
     use crate::ops::testutil::{close, for_each_isa, geometry, rand};
 
     /// Runs of valid taps: the CRP's 15 outputs at dilation 2 split 2 + 11 + 2; a padding
@@ -530,12 +530,12 @@ mod tests {
                 let gy = rand(g.n * g.cout * g.osize(), 90 + case as u64);
                 close(
                     &forward(&x, &w, g),
-                    &kernel::im2col_forward(&x, &w, g),
+                    &im2col::forward(&x, &w, g),
                     &format!("forward {isa}: case {case} {g:?}"),
                 );
                 close(
                     &backward_weight(&x, &gy, g),
-                    &kernel::im2col_backward_weight(&x, &gy, g),
+                    &im2col::backward_weight(&x, &gy, g),
                     &format!("weight {isa}: case {case} {g:?}"),
                 );
             }

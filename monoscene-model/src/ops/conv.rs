@@ -1,8 +1,8 @@
 //! 3-D convolution and transposed convolution (and 2-D ones as depth-1 3-D ones) as candle
 //! custom ops with hand-written backward passes.
 
-use super::kernel::Geometry;
-use super::{depthwise, kernel};
+use super::geometry::Geometry;
+use super::{depthwise, plan};
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
 
 /// Configuration of [`conv3d`]; fields follow `torch.nn.functional.conv3d`, per axis (D, H, W).
@@ -176,7 +176,7 @@ impl CustomOp2 for ConvOp {
                 let y = if dw {
                     depthwise::forward(a, b, &g)
                 } else {
-                    kernel::conv_forward(a, b, &g)
+                    plan::conv_forward(a, b, &g)
                 };
                 (y, vec![g.n, g.cout, g.o[0], g.o[1], g.o[2]])
             }
@@ -184,7 +184,7 @@ impl CustomOp2 for ConvOp {
                 let gx = if dw {
                     depthwise::backward_data(a, b, &g)
                 } else {
-                    kernel::conv_backward_data(a, b, &g)
+                    plan::conv_backward_data(a, b, &g)
                 };
                 (gx, vec![g.n, g.cin, g.i[0], g.i[1], g.i[2]])
             }
@@ -192,7 +192,7 @@ impl CustomOp2 for ConvOp {
                 let gw = if dw {
                     depthwise::backward_weight(a, b, &g)
                 } else {
-                    kernel::conv_backward_weight(a, b, &g)
+                    plan::conv_backward_weight(a, b, &g)
                 };
                 let cpg = g.cin / g.groups;
                 (gw, vec![g.cout, cpg, g.k[0], g.k[1], g.k[2]])

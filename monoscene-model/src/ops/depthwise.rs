@@ -1,7 +1,7 @@
 //! Direct CPU kernels for depthwise convolutions (groups == in channels == out channels):
 //! one call for all channels, parallel over (batch, channel) planes, no im2col.
 
-use super::kernel::Geometry;
+use super::geometry::Geometry;
 use rayon::prelude::*;
 
 /// For output index range along the last axis: (first valid, end valid, first input index).

@@ -20,11 +20,9 @@
 //! Kernels 3 wide along the last axis go through `winograd.rs` (f32, stride 1), which runs
 //! these kernels on its components.
 
-use super::boxes;
+use super::geometry::Geometry;
 use super::isa::{isa, Isa};
-use super::kernel::Geometry;
 use super::simd::{outer_tile, F32x};
-use super::winograd;
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::{__m256, __m512};
@@ -273,25 +271,6 @@ fn for_each_segment(
         if lo < hi {
             f(rs + lo - q0, oh * g.o[2] + lo, hi - lo);
         }
-    }
-}
-
-/// Forward convolution `x` (n, cin, i...) * `w` (cout, cin, k...) -> (n, cout, o...), in f32
-/// (small grids with many channels through `boxes.rs`, which skips the padding taps),
-/// or with bf16 products (f32 accumulation) when `bf16`, the CPU has AVX512-BF16 and `g` is
-/// [`plain`]. Kernels 3 wide along the last axis go through Winograd where it saves work
-/// (`winograd.rs`, which runs this kernel, in the same precision, on its components).
-/// Requires [`applicable`].
-pub fn forward(x: &[f32], w: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
-    let bf16 = bf16 && super::isa::bf16_available() && plain(g);
-    if let Some(o) = winograd::orient(g) {
-        winograd::forward(x, w, &o, bf16)
-    } else if bf16 {
-        forward_bf16(x, w, g)
-    } else if boxes::worth(g, cost(g)) {
-        boxes::forward(x, w, g)
-    } else {
-        forward_f32(x, w, g)
     }
 }
 
@@ -862,9 +841,10 @@ unsafe fn gemm_tile_bf16_avx512<const V: usize>(
     }
 }
 
-/// Adjoint in the input of the convolution `g`: `gy` (n, cout, o...) -> (n, cin, i...).
-/// Requires `adjoint(g)` to be `Some(t)`, passed as `t`.
-pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f32> {
+/// The kernel of the adjoint of the stride-1 convolution `g` (cout, cin, k...) as a forward
+/// convolution on the adjoint geometry ([`adjoint`]): (cin, cout, k...) with every axis
+/// flipped.
+pub fn flipped(w: &[f32], g: &Geometry) -> Vec<f32> {
     let ks = g.ksize();
     // wt[ci][co][ks - 1 - kk] = w[co][ci][kk]: flipping all three axes reverses the flat tap.
     let mut wt = vec![0f32; g.cin * g.cout * ks];
@@ -877,22 +857,11 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, t: &Geometry) -> Vec<f
             }
         }
     }
-    forward(gy, &wt, t, false)
+    wt
 }
 
-/// Weight gradient of the convolution `g`: `x` (n, cin, i...), `gy` (n, cout, o...) ->
-/// (cout, cin, k...), through Winograd where [`forward`] would take it. Requires [`applicable`].
-pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
-    if let Some(o) = winograd::orient(g) {
-        winograd::backward_weight(x, gy, &o)
-    } else if boxes::worth(g, cost(g)) {
-        boxes::backward_weight(x, gy, g)
-    } else {
-        backward_weight_f32(x, gy, g)
-    }
-}
-
-/// [`backward_weight`] with this kernel. Requires [`applicable`].
+/// The weight gradient of `g` with this kernel: `x` (n, cin, i...), `gy` (n, cout, o...) ->
+/// (cout, cin, k...). Requires [`applicable`].
 ///
 /// It runs as the forward kernel does with the roles turned: the output gradient, transposed to
 /// (wide position, channel), gives the vectors (48 output channels), the shifted padded input the
@@ -1089,8 +1058,8 @@ unsafe fn wtile<V: F32x, const T: usize, const N: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::kernel;
     use crate::ops::testutil::{bf16_close, close, for_each_isa, geometry, rand};
+    use crate::ops::{im2col, plan};
 
     /// The vector bf16 conversion equals the scalar one (round to nearest even), with and
     /// without a second channel, on lengths that leave a scalar tail.
@@ -1214,21 +1183,25 @@ mod tests {
                 let what = format!("{isa}: case {case} {g:?}");
                 close(
                     &forward_f32(&x, &w, &g),
-                    &kernel::im2col_forward(&x, &w, &g),
+                    &im2col::forward(&x, &w, &g),
                     &format!("forward {what}"),
                 );
                 close(
                     &backward_weight_f32(&x, &gy, &g),
-                    &kernel::im2col_backward_weight(&x, &gy, &g),
+                    &im2col::backward_weight(&x, &gy, &g),
                     &format!("weight {what}"),
                 );
                 if super::super::isa::bf16_available() && plain(&g) {
-                    bf16_close(&forward(&x, &w, &g, true), &forward_f32(&x, &w, &g), &what);
+                    bf16_close(
+                        &plan::forward(&x, &w, &g, true),
+                        &forward_f32(&x, &w, &g),
+                        &what,
+                    );
                 }
                 if let Some(t) = adjoint(&g) {
                     close(
-                        &backward_data(&gy, &w, &g, &t),
-                        &kernel::im2col_backward_data(&gy, &w, &g),
+                        &plan::forward(&gy, &flipped(&w, &g), &t, false),
+                        &im2col::backward_data(&gy, &w, &g),
                         &format!("data {what}"),
                     );
                 }

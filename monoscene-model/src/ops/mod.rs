@@ -11,8 +11,10 @@
 //!   their valid taps only (`boxes.rs`); the adjoint of a strided one (a strided transposed
 //!   convolution) as stride-1 sub-pixel classes (`subpixel.rs`);
 //! - the rest (groups, few channels, the generic path) through a tiled im2col with bounded
-//!   scratch memory feeding one GEMM per tile and group (`kernel.rs`);
+//!   scratch memory feeding one GEMM per tile and group (`im2col.rs`);
 //! - depthwise convolutions through a direct kernel, one call for all channels.
+//!
+//! `plan.rs` makes the choice between them, in one place (which path, and why).
 //!
 //! The vector kernels are written once over the vector width (`simd.rs`) and compiled for
 //! AVX-512 and for AVX2 + FMA; [`isa`] picks one at run time (the best the CPU has,
@@ -37,8 +39,10 @@ mod conv;
 mod conv2d;
 mod depthwise;
 mod direct;
+mod geometry;
+mod im2col;
 mod isa;
-mod kernel;
+mod plan;
 mod pool;
 mod precision;
 mod resize;

@@ -8,7 +8,7 @@
 //! with a sub-kernel (the taps in reverse order) and padding `-min offset`.
 
 use super::direct;
-use super::kernel::Geometry;
+use super::geometry::Geometry;
 use rayon::prelude::*;
 
 /// One residue class: its taps per axis (in correlation order), output size and geometry.
@@ -82,8 +82,15 @@ pub fn plan(g: &Geometry) -> Option<Vec<Class>> {
 }
 
 /// Adjoint in the input of the strided convolution `g`: `gy` (n, cout, o...) with `w` (cout,
-/// cin, k...) -> (n, cin, i...), through the classes of [`plan`].
-pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, classes: &[Class]) -> Vec<f32> {
+/// cin, k...) -> (n, cin, i...), through the classes of [`plan`], each a stride-1 forward
+/// convolution run by `forward` (`gy`, sub-kernel, class geometry).
+pub fn backward_data(
+    gy: &[f32],
+    w: &[f32],
+    g: &Geometry,
+    classes: &[Class],
+    forward: impl Fn(&[f32], &[f32], &Geometry) -> Vec<f32>,
+) -> Vec<f32> {
     let isz = g.isize();
     let mut gx = vec![0f32; g.n * g.cin * isz];
     for c in classes {
@@ -106,7 +113,7 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, classes: &[Class]) -> 
                 }
             }
         }
-        let out = direct::forward(gy, &v, t, false);
+        let out = forward(gy, &v, t);
         let [n0, n1, n2] = c.size;
         let csz = n0 * n1 * n2;
         gx.par_chunks_mut(isz)
@@ -130,8 +137,8 @@ pub fn backward_data(gy: &[f32], w: &[f32], g: &Geometry, classes: &[Class]) -> 
 mod tests {
     use super::*;
     use crate::ops::isa::{isa, Isa};
-    use crate::ops::kernel;
     use crate::ops::testutil::{close, for_each_isa, geometry, rand};
+    use crate::ops::{im2col, plan};
 
     /// Against the im2col / col2im adjoint: the decoder's k3 s2 p1 (even and odd outputs),
     /// anisotropic strides, a k2 s2 kernel and a stride larger than the kernel.
@@ -160,8 +167,10 @@ mod tests {
             let gy = rand(2 * cout * osz, 1 + case as u64);
             let w = rand(cout * cin * ks, 100 + case as u64);
             close(
-                &backward_data(&gy, &w, &g, &classes),
-                &kernel::im2col_backward_data(&gy, &w, &g),
+                &backward_data(&gy, &w, &g, &classes, |gy, v, t| {
+                    plan::forward(gy, v, t, false)
+                }),
+                &im2col::backward_data(&gy, &w, &g),
                 &format!("case {case} {g:?}"),
             );
             ran += 1;

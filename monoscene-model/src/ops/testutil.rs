@@ -1,7 +1,7 @@
 //! Helpers of the kernels' unit tests: seeded inputs, geometries, comparisons.
 
+use super::geometry::Geometry;
 use super::isa::{with_isa, Isa};
-use super::kernel::Geometry;
 
 /// Runs `f` on every kernel path this CPU runs (named in its output), best first.
 pub fn for_each_isa(mut f: impl FnMut(Isa)) {

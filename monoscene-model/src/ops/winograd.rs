@@ -16,7 +16,7 @@
 //! component outputs, at most [`SLAB_FLOATS`] floats of scratch.
 
 use super::direct;
-use super::kernel::Geometry;
+use super::geometry::Geometry;
 use rayon::prelude::*;
 
 /// Outputs per tile.
@@ -445,8 +445,8 @@ fn transform_output(
 mod tests {
     use super::*;
     use crate::ops::isa::Isa;
-    use crate::ops::kernel;
     use crate::ops::testutil::{bf16_close, close, for_each_isa, geometry, rand};
+    use crate::ops::{im2col, plan};
 
     /// Winograd against the tiled im2col kernel: 3x3x3 and 1x1x3 kernels, dilation 1-3 along
     /// the last axis (residue classes with different lengths), row lengths that leave partial
@@ -565,7 +565,7 @@ mod tests {
             }
             close(
                 &forward(&x, &w, &o, false),
-                &kernel::im2col_forward(&x, &w, &g),
+                &im2col::forward(&x, &w, &g),
                 &format!("forward case {case} {g:?}"),
             );
             // Slabs of one output plane and of a few (halo planes transformed twice).
@@ -575,13 +575,13 @@ mod tests {
             ] {
                 close(
                     &forward_in_slabs(&x, &w, &o, false, budget),
-                    &kernel::im2col_forward(&x, &w, &g),
+                    &im2col::forward(&x, &w, &g),
                     &format!("forward in slabs ({budget}) case {case} {g:?}"),
                 );
             }
             close(
                 &backward_weight(&x, &gy, &o),
-                &kernel::im2col_backward_weight(&x, &gy, &g),
+                &im2col::backward_weight(&x, &gy, &g),
                 &format!("weight case {case} {g:?}"),
             );
             // The adjoint in the input: Winograd on the flipped kernel.
@@ -592,8 +592,8 @@ mod tests {
                 continue; // its planes are too short
             }
             close(
-                &direct::backward_data(&gy, &w, &g, &t),
-                &kernel::im2col_backward_data(&gy, &w, &g),
+                &plan::forward(&gy, &direct::flipped(&w, &g), &t, false),
+                &im2col::backward_data(&gy, &w, &g),
                 &format!("data case {case} {g:?}"),
             );
         }

@@ -1,15 +1,10 @@
-//! CPU kernels of the convolutions, and the choice between them.
-//!
-//! Every convolution (3-D, 2-D as a 3-D one with depth 1, transposed) is one of three linear
-//! maps of the same geometry: the forward map `x -> y`, its adjoint in the input (`gy -> gx`,
-//! which is also the transposed convolution's forward) and the map to the weight gradient
-//! (`(x, gy) -> gw`). [`conv_forward`], [`conv_backward_data`] and [`conv_backward_weight`]
-//! run each through the direct kernels where they apply (`direct.rs` with `winograd.rs`,
-//! `subpixel.rs`), else through the tiled im2col / col2im here, around one GEMM per tile and
-//! group. The im2col matrix is never built whole: output positions are processed in tiles of
-//! whole output rows so that scratch memory stays near [`TILE_FLOATS`].
+//! The generic convolution kernels: the three maps of a convolution (forward, adjoint in the
+//! input, weight gradient) through a tiled im2col / col2im around one GEMM per tile and group,
+//! for every geometry (groups, few channels, CPUs without a vector path). The im2col matrix is
+//! never built whole: output positions are processed in tiles of whole output rows so that
+//! scratch memory stays near [`TILE_FLOATS`].
 
-use super::{direct, subpixel};
+use super::geometry::Geometry;
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
@@ -20,65 +15,19 @@ pub const TILE_FLOATS: usize = 1 << 20;
 /// Fewest output columns per tile, so that the GEMM stays efficient for very deep inputs.
 const MIN_TILE_COLS: usize = 256;
 
-/// The geometry of one convolution, input side `i` and output side `o` per spatial axis.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Geometry {
-    /// Batch size.
-    pub n: usize,
-    /// Input channels of the (forward) convolution.
-    pub cin: usize,
-    /// Output channels of the (forward) convolution.
-    pub cout: usize,
-    /// Groups.
-    pub groups: usize,
-    /// Input spatial size (D, H, W).
-    pub i: [usize; 3],
-    /// Output spatial size (D, H, W).
-    pub o: [usize; 3],
-    /// Kernel size.
-    pub k: [usize; 3],
-    /// Stride.
-    pub s: [usize; 3],
-    /// Dilation.
-    pub d: [usize; 3],
-    /// Padding before the first element on each axis (the padding after is implied by `o`).
-    pub p: [usize; 3],
+/// Rows of the im2col matrix per group.
+fn rows_per_group(g: &Geometry) -> usize {
+    g.cin / g.groups * g.ksize()
 }
 
-impl Geometry {
-    /// Output size of a convolution with padding `lo` before and `hi` after, or `None` when the
-    /// padded input is smaller than the dilated kernel.
-    pub fn out_size(i: usize, k: usize, s: usize, d: usize, lo: usize, hi: usize) -> Option<usize> {
-        let span = d * (k - 1) + 1;
-        let padded = i + lo + hi;
-        (padded >= span && s > 0).then(|| (padded - span) / s + 1)
-    }
-
-    /// Taps of the kernel.
-    pub(crate) fn ksize(&self) -> usize {
-        self.k[0] * self.k[1] * self.k[2]
-    }
-    /// Input positions per channel.
-    pub(crate) fn isize(&self) -> usize {
-        self.i[0] * self.i[1] * self.i[2]
-    }
-    /// Output positions per channel.
-    pub(crate) fn osize(&self) -> usize {
-        self.o[0] * self.o[1] * self.o[2]
-    }
-    /// Rows of the im2col matrix per group.
-    fn rows_per_group(&self) -> usize {
-        self.cin / self.groups * self.ksize()
-    }
-    /// Output rows (D, H pairs) per tile.
-    fn lines_per_tile(&self) -> usize {
-        let rows = self.cin * self.ksize();
-        let per_line = (rows * self.o[2]).max(1);
-        let min_lines = MIN_TILE_COLS.div_ceil(self.o[2].max(1));
-        (TILE_FLOATS / per_line)
-            .max(min_lines)
-            .clamp(1, self.o[0] * self.o[1])
-    }
+/// Output rows (D, H pairs) per tile.
+fn lines_per_tile(g: &Geometry) -> usize {
+    let rows = g.cin * g.ksize();
+    let per_line = (rows * g.o[2]).max(1);
+    let min_lines = MIN_TILE_COLS.div_ceil(g.o[2].max(1));
+    (TILE_FLOATS / per_line)
+        .max(min_lines)
+        .clamp(1, g.o[0] * g.o[1])
 }
 
 fn parallelism() -> Parallelism {
@@ -250,46 +199,17 @@ fn matmul(
 /// Tiles of output lines: (first line, number of lines).
 fn tiles(g: &Geometry) -> impl Iterator<Item = (usize, usize)> {
     let total = g.o[0] * g.o[1];
-    let step = g.lines_per_tile();
+    let step = lines_per_tile(g);
     (0..total)
         .step_by(step)
         .map(move |l0| (l0, step.min(total - l0)))
 }
 
-/// Forward convolution: `x` (n, cin, i...), `w` (cout, cin/groups, k...) -> `y` (n, cout, o...).
-pub fn conv_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
-    if direct::applicable(g) {
-        direct::forward(x, w, g, super::precision::bf16())
-    } else {
-        im2col_forward(x, w, g)
-    }
-}
-
-/// Adjoint of the forward convolution in its input: `gy` (n, cout, o...) -> `gx` (n, cin, i...).
-pub fn conv_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
-    if let Some(t) = direct::adjoint(g) {
-        direct::backward_data(gy, w, g, &t)
-    } else if let Some(classes) = subpixel::plan(g) {
-        subpixel::backward_data(gy, w, g, &classes)
-    } else {
-        im2col_backward_data(gy, w, g)
-    }
-}
-
-/// Weight gradient: `x` (n, cin, i...), `gy` (n, cout, o...) -> `gw` (cout, cin/groups, k...).
-pub fn conv_backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
-    if direct::applicable(g) {
-        direct::backward_weight(x, gy, g)
-    } else {
-        im2col_backward_weight(x, gy, g)
-    }
-}
-
-/// [`conv_forward`] through the tiled im2col.
-pub(crate) fn im2col_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+/// The forward convolution `x` (n, cin, i...) * `w` (cout, cin/groups, k...) -> (n, cout, o...).
+pub(crate) fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let (osz, isz) = (g.osize(), g.isize());
     let mut y = vec![0f32; g.n * g.cout * osz];
-    let rpg = g.rows_per_group();
+    let rpg = rows_per_group(g);
     let cpg = g.cout / g.groups;
     let mut col = Vec::new();
     for b in 0..g.n {
@@ -322,11 +242,11 @@ pub(crate) fn im2col_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     y
 }
 
-/// [`conv_backward_data`] through the tiled im2col / col2im.
-pub(crate) fn im2col_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+/// The adjoint in the input, `gy` (n, cout, o...) -> `gx` (n, cin, i...), through the tiled im2col / col2im.
+pub(crate) fn backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let (osz, isz) = (g.osize(), g.isize());
     let mut gx = vec![0f32; g.n * g.cin * isz];
-    let rpg = g.rows_per_group();
+    let rpg = rows_per_group(g);
     let cpg = g.cout / g.groups;
     let mut col = Vec::new();
     // The transposed tile has only rows * cols entries, same bound as im2col's.
@@ -367,10 +287,10 @@ pub(crate) fn im2col_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f
     gx
 }
 
-/// [`conv_backward_weight`] through the tiled im2col.
-pub(crate) fn im2col_backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+/// The weight gradient, `x` (n, cin, i...) and `gy` (n, cout, o...) -> `gw` (cout, cin/groups, k...).
+pub(crate) fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let (osz, isz) = (g.osize(), g.isize());
-    let rpg = g.rows_per_group();
+    let rpg = rows_per_group(g);
     let cpg = g.cout / g.groups;
     let mut gw = vec![0f32; g.cout * rpg];
     let mut col = Vec::new();
