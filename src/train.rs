@@ -122,32 +122,25 @@ pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<()> {
 /// Copies the weights of `file` (same state-dict keys) into `varmap`; every variable must be
 /// present with its shape (extra keys such as `num_batches_tracked` are ignored).
 pub fn load_into(varmap: &VarMap, file: &WeightFile) -> Result<()> {
-    let shapes = file.shapes();
     let data = varmap
         .data()
         .lock()
         .map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?;
-    let mut problems = Vec::new();
+    // The same check as loading for inference: every missing, unexpected and mis-shaped key.
+    let expected: monoscene_model::weights::ShapeMap = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+        .collect();
+    monoscene_model::weights::check_shapes(file.path(), &expected, &file.shapes())?;
     for (name, var) in data.iter() {
-        match shapes.get(name) {
-            None => problems.push(format!("missing {name}")),
-            Some(s) if s.as_slice() != var.dims() => {
-                problems.push(format!("{name}: file {s:?}, model {:?}", var.dims()))
-            }
-            _ => {}
+        let t = file.tensor(name, var.device())?.to_dtype(var.dtype())?;
+        if !all_finite(&t)? {
+            return Err(TrainError::NonFinite(format!(
+                "{}: tensor {name} has non-finite values (NaN or infinity)",
+                file.path().display()
+            )));
         }
-    }
-    if !problems.is_empty() {
-        problems.sort();
-        return Err(TrainError::Invalid(format!(
-            "{}: does not fit the model: {}",
-            file.path().display(),
-            problems.join(", ")
-        )));
-    }
-    for (name, var) in data.iter() {
-        let t = file.tensor(name, var.device())?;
-        var.set(&t.to_dtype(var.dtype())?)?;
+        var.set(&t)?;
     }
     Ok(())
 }

@@ -39,6 +39,24 @@ impl Ui {
     }
 }
 
+/// `text` as one printable line of at most `max` bytes (and three dots): control characters
+/// (newlines, terminal escapes) become spaces.
+pub fn printable(text: &str, max: usize) -> String {
+    let mut out: String = text
+        .chars()
+        .map(|c| if c.is_control() { ' ' } else { c })
+        .collect();
+    if out.len() > max {
+        let mut end = max;
+        while !out.is_char_boundary(end) {
+            end -= 1;
+        }
+        out.truncate(end);
+        out.push_str("...");
+    }
+    out
+}
+
 /// The dataset preset of the command line.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Preset {
@@ -108,7 +126,7 @@ pub fn open_checkpoint(
         ui.info(format!(
             "note: {}: its pickle asks to call {}; nothing was run (read as inert data)",
             path.display(),
-            file.foreign_calls().join(", ")
+            printable(&file.foreign_calls().join(", "), 400)
         ));
     }
     let cfg = MonoScene::config_of(&file)
@@ -127,8 +145,39 @@ pub fn open_checkpoint(
     Ok((file, cfg))
 }
 
+/// Refuses a network whose parameters alone, at `bytes_per_parameter` each (4 to run it, 16
+/// to train it: weights, gradients and two optimizer moments), need more memory than the
+/// machine has available (`MemAvailable`; no check where it cannot be read). A lower bound:
+/// the activations come on top.
+pub fn check_memory(cfg: &Config, bytes_per_parameter: u64, what: &str) -> Result<()> {
+    let shapes = monoscene::model::weights::expected_shapes(|vb| MonoScene::new(cfg, vb))?;
+    let params: u64 = shapes
+        .values()
+        .map(|s| s.iter().product::<usize>() as u64)
+        .sum();
+    let need = params.saturating_mul(bytes_per_parameter);
+    let available = std::fs::read_to_string("/proc/meminfo").ok().and_then(|m| {
+        m.lines()
+            .find_map(|l| l.strip_prefix("MemAvailable:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+            .map(|kib| kib * 1024)
+    });
+    if let Some(avail) = available.filter(|&a| need > a) {
+        bail!(
+            "{what} this network (feature {}, {:.2} G parameters) needs at least {:.1} GiB, \
+             and this machine has {:.1} GiB available",
+            cfg.feature,
+            params as f64 / 1e9,
+            need as f64 / (1u64 << 30) as f64,
+            avail as f64 / (1u64 << 30) as f64
+        );
+    }
+    Ok(())
+}
+
 /// Loads the weights of a checkpoint opened by [`open_checkpoint`] onto `device`.
 pub fn load_weights(file: WeightFile, cfg: &Config, device: &Device) -> Result<MonoScene> {
+    check_memory(cfg, 4, "running")?;
     let path = file.path().to_path_buf();
     MonoScene::load_with_config(file, cfg, device)
         .with_context(|| format!("loading {}", path.display()))

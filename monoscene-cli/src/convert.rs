@@ -19,6 +19,7 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    crate::output::check_destination(&a.out)?;
     let (file, cfg) = crate::common::open_checkpoint(&a.checkpoint, None, ui)?;
     // Check every key and shape against the network before writing anything.
     let file = {

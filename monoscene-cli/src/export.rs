@@ -34,6 +34,8 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    crate::output::check_destination(&a.out)?;
+    crate::output::check_destination(&a.out.with_extension("json"))?;
     // The exporter opens the file again itself; this reads and checks its configuration.
     let (_, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
     let mut opts = ExportOptions::for_dataset(cfg.dataset);

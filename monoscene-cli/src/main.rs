@@ -73,18 +73,19 @@ fn no_library_backtraces() {
 /// The error and its causes on one line, each cause once (an I/O error's message often
 /// already ends in its source's).
 fn one_line(e: &anyhow::Error) -> String {
-    let mut out = String::new();
+    // Each cause once (contexts often repeat their source's text), each cut to a printable
+    // prefix: a message can quote what a stranger's file holds.
+    let mut seen = String::new();
+    let mut parts = Vec::new();
     for cause in e.chain() {
         let msg = cause.to_string();
-        if out.contains(&msg) {
+        if seen.contains(&msg) {
             continue;
         }
-        if !out.is_empty() {
-            out.push_str(": ");
-        }
-        out.push_str(&msg);
+        seen.push_str(&msg);
+        parts.push(common::printable(&msg, 400));
     }
-    out.replace('\n', " ")
+    common::printable(&parts.join(": "), 1200)
 }
 
 fn main() -> ExitCode {

@@ -27,6 +27,25 @@ fn temp_sibling(path: &Path) -> Result<PathBuf> {
     Ok(path.with_file_name(format!(".{name}.{}.{n}.tmp", std::process::id())))
 }
 
+/// Refuses an output path that exists as anything but a regular file (or a link, which the
+/// rename replaces, leaving its target alone): a folder, or a device such as `/dev/full`
+/// that the rename would replace.
+pub fn check_destination(path: &Path) -> Result<()> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.is_dir() => {
+            bail!(
+                "{}: is a folder, so this output cannot be written",
+                path.display()
+            )
+        }
+        Ok(m) if !m.is_file() && !m.file_type().is_symlink() => bail!(
+            "{}: exists and is not a regular file, so this output cannot be written",
+            path.display()
+        ),
+        _ => Ok(()),
+    }
+}
+
 /// The folder of `path` (`.` for a bare file name).
 fn folder(path: &Path) -> &Path {
     path.parent()
@@ -46,12 +65,7 @@ impl OutputSet {
         path: &Path,
         write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
     ) -> Result<()> {
-        if path.is_dir() {
-            bail!(
-                "{}: is a folder, so this output cannot be written",
-                path.display()
-            );
-        }
+        check_destination(path)?;
         let tmp = temp_sibling(path)?;
         let result = (|| -> std::io::Result<()> {
             let mut f = std::fs::OpenOptions::new()
@@ -79,13 +93,12 @@ impl OutputSet {
     /// are removed again.
     pub fn commit(mut self) -> Result<Vec<PathBuf>> {
         let staged = std::mem::take(&mut self.staged);
-        if let Some((_, dst)) = staged.iter().find(|(_, dst)| dst.is_dir()) {
-            let dst = dst.clone();
+        if let Some(e) = staged
+            .iter()
+            .find_map(|(_, dst)| check_destination(dst).err())
+        {
             self.staged = staged;
-            bail!(
-                "{}: is a folder, so this output cannot be written",
-                dst.display()
-            );
+            return Err(e);
         }
         let mut done: Vec<PathBuf> = Vec::with_capacity(staged.len());
         let mut rest = staged.into_iter();

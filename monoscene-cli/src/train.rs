@@ -393,6 +393,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     sample_opts.validate(dataset)?;
     fit_opts.validate()?;
     cfg.validate()?;
+    common::check_memory(&cfg, 16, "training")?;
     let train = Arc::new(
         SceneDataset::open(dataset, &root, "train", cache.as_deref(), sample_opts)
             .with_context(|| format!("opening the training split of {}", root.display()))?,

@@ -290,3 +290,88 @@ fn camera_values_beyond_single_precision_are_refused() {
     assert_one_line_error(&st, "pose.txt");
     assert!(entries(&out).is_empty());
 }
+
+#[test]
+fn what_a_file_says_reaches_the_terminal_short_and_printable() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let s = |p: &mut Vec<u8>, t: &str| {
+        p.push(b'X');
+        p.extend((t.len() as u32).to_le_bytes());
+        p.extend(t.as_bytes());
+    };
+    // A 3 MB key whose storage is missing, and a call to a "module" with a newline and a
+    // terminal escape in its name.
+    let mut p = vec![0x80, 2, b'}', b'('];
+    s(&mut p, &"K".repeat(3_000_000));
+    p.extend(b"ctorch._utils\n_rebuild_tensor_v2\n((");
+    s(&mut p, "storage");
+    p.extend(b"ctorch\nFloatStorage\n");
+    s(&mut p, "missing");
+    s(&mut p, "cpu");
+    p.extend(b"K\x04tQK\x00(K\x04t(K\x01t\x89ccollections\nOrderedDict\n)RtR");
+    s(&mut p, "x");
+    s(&mut p, "mod\nule\x1b[31m");
+    s(&mut p, "na\nme");
+    p.extend([0x93, b')', b'R', b'u', b'.']);
+    let ck = tmp.path().join("long_key.ckpt");
+    zip_ckpt(&ck, &p, &[]);
+    let st = bin()
+        .args(["predict", "--preset", "nyu", "--checkpoint"])
+        .arg(&ck)
+        .arg("--image")
+        .arg(nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"))
+        .arg("--scan")
+        .arg(nyu_dir().join("NYUtest/NYU0001_0000.bin"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert_eq!(st.status.code(), Some(2), "{}", &err[..err.len().min(2000)]);
+    assert!(err.len() < 2000, "{} bytes of stderr", err.len());
+    assert!(!err.contains('\x1b'), "a raw escape reached the terminal");
+    assert_eq!(err.lines().count(), 1, "one line: {err}");
+    assert!(
+        err.contains("long_key.ckpt") && err.contains("missing"),
+        "{err}"
+    );
+    assert!(entries(&out).is_empty());
+}
+
+#[test]
+fn outputs_that_are_not_regular_files_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let fifo = tmp.path().join("fifo.safetensors");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+    if !made.is_ok_and(|s| s.success()) {
+        eprintln!("SKIPPED: mkfifo is not available");
+        return;
+    }
+    let st = bin()
+        .args(["convert", "--checkpoint"])
+        .arg(&ck)
+        .arg("--out")
+        .arg(&fifo)
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "not a regular file");
+    use std::os::unix::fs::FileTypeExt;
+    assert!(std::fs::symlink_metadata(&fifo)
+        .unwrap()
+        .file_type()
+        .is_fifo());
+}
+
+#[test]
+fn training_a_network_beyond_the_memory_is_refused_up_front() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "train", 1, 5).unwrap();
+    monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
+    let run = tmp.path().join("run");
+    let st = train(&data, &run, &["--feature", "4096", "--downscale", "8"]);
+    assert_one_line_error(&st, "needs at least");
+    assert!(!run.exists());
+}

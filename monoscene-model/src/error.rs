@@ -111,8 +111,9 @@ pub(crate) fn input_err(msg: impl Into<String>) -> candle_core::Error {
     candle_core::Error::wrap(Error::Input(msg.into()))
 }
 
-/// A key name of a file as an error quotes it: at most [`BRIEF_LEN`] bytes of it.
-fn key(k: &str) -> String {
+/// A text read from a file (a key name, a message quoting one) as an error quotes it: at most
+/// [`BRIEF_LEN`] bytes of it.
+pub(crate) fn prefix(k: &str) -> String {
     if k.len() <= BRIEF_LEN {
         return k.to_string();
     }
@@ -143,7 +144,7 @@ fn describe_mismatch(
     if !missing.is_empty() {
         let items = missing
             .iter()
-            .map(|(k, s)| format!("{} {s:?}", key(k)))
+            .map(|(k, s)| format!("{} {s:?}", prefix(k)))
             .collect();
         parts.push(format!("{} missing: {}", missing.len(), list(items)));
     }
@@ -151,13 +152,13 @@ fn describe_mismatch(
         parts.push(format!(
             "{} unexpected: {}",
             unexpected.len(),
-            list(unexpected.iter().map(|k| key(k)).collect())
+            list(unexpected.iter().map(|k| prefix(k)).collect())
         ));
     }
     if !mismatched.is_empty() {
         let items = mismatched
             .iter()
-            .map(|(k, e, f)| format!("{} (model {e:?}, file {})", key(k), brief(f)))
+            .map(|(k, e, f)| format!("{} (model {e:?}, file {})", prefix(k), brief(f)))
             .collect();
         parts.push(format!("{} mis-shaped: {}", mismatched.len(), list(items)));
     }

@@ -51,7 +51,8 @@ impl std::str::FromStr for Dataset {
                 Ok(Dataset::Kitti)
             }
             _ => Err(Error::Config(format!(
-                "unknown dataset {s:?} (NYU or kitti)"
+                "unknown dataset {} (NYU or kitti)",
+                crate::error::brief(&s)
             ))),
         }
     }
@@ -158,6 +159,14 @@ impl Config {
             return bad(format!(
                 "project_res holds {s}; the 2D scales are 1, 2, 4 and 8"
             ));
+        }
+        if let Some(s) = self
+            .project_res
+            .iter()
+            .enumerate()
+            .find_map(|(i, s)| self.project_res[..i].contains(s).then_some(s))
+        {
+            return bad(format!("project_res holds the scale {s} twice"));
         }
         if self.n_classes == 0 {
             return bad("n_classes is 0".into());

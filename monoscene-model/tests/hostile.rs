@@ -126,6 +126,31 @@ fn copies_through_dup_and_the_memo_are_bounded() {
 }
 
 #[test]
+fn the_stack_marks_and_memo_are_within_the_budget() {
+    // 40 million MARKs, 40 million Nones, 20 million memo puts: each refused within the budget.
+    let mut marks = vec![0x80, 2];
+    marks.extend(std::iter::repeat_n(b'(', 40_000_000));
+    marks.extend(b"N.");
+    let mut leaves = vec![0x80, 2];
+    leaves.extend(std::iter::repeat_n(b'N', 40_000_000));
+    leaves.push(b'.');
+    let mut memo = vec![0x80, 2, b'N'];
+    for i in 0..20_000_000u32 {
+        memo.push(b'r');
+        memo.extend(i.to_le_bytes());
+    }
+    memo.push(b'.');
+    for (what, p) in [("marks", marks), ("leaves", leaves), ("memo", memo)] {
+        let e = bounded(what, 20, 1200, || {
+            monoscene_model::weights::pickle::unpickle(&p)
+                .unwrap_err()
+                .0
+        });
+        assert!(e.contains("MiB of values"), "{what}: {e}");
+    }
+}
+
+#[test]
 fn huge_length_fields_are_refused() {
     let dir = scratch();
     // BINUNICODE8, BINBYTES8, BYTEARRAY8 with a length of 2^64 - 1.
@@ -167,7 +192,13 @@ fn tensor_layouts_that_wrap_or_overflow_are_refused() {
             "exceed its storage",
         ),
         ("size.ckpt", &[1 << 32, 1 << 32], &[0, 0], 0, "overflows"),
-        ("expanded.ckpt", &[1 << 20, 1 << 20], &[0, 0], 0, "GiB"),
+        (
+            "expanded.ckpt",
+            &[1 << 20, 1 << 20],
+            &[0, 0],
+            0,
+            "repeats its storage",
+        ),
     ];
     for (name, shape, stride, offset, needle) in cases {
         let (p, blobs) = one_tensor(shape, stride, offset);
@@ -194,6 +225,23 @@ fn tensor_layouts_that_wrap_or_overflow_are_refused() {
         &[("0".into(), vec![0u8; 16])],
     );
     refused(&path, "exceed its storage");
+    // Class weights of 2^30 elements repeating one 4-byte float (stride 0).
+    let mut p = Pickle(vec![0x80, 2, b'}', b'(']);
+    p.str("state_dict");
+    p.0.extend([b'}', b'(']);
+    p.str("w");
+    p.tensor("0", "FloatStorage", &[4]);
+    p.0.push(b'u');
+    p.str("hyper_parameters");
+    p.0.extend([b'}', b'(']);
+    p.str("class_weights");
+    p.tensor_at("1", "FloatStorage", &[1 << 30], &[0], 0);
+    p.0.extend([b'u', b'u', b'.']);
+    let blobs = [("0".into(), vec![0u8; 16]), ("1".into(), vec![0u8; 4])];
+    let path = ckpt(dir.path(), "repeated.ckpt", &p.0, &blobs);
+    bounded("repeated class weights", 5, 64, || {
+        refused(&path, "one weight per class")
+    });
 }
 
 #[test]
@@ -462,4 +510,16 @@ fn mutated_and_random_weight_files_never_panic_long() {
     for seed in 1..=20u64 {
         fuzz(10_000, seed.wrapping_mul(0x2545_f491_4f6c_dd1d));
     }
+}
+
+/// The decoder's bilinear resize of a tall, narrow feature map takes memory in proportion to
+/// its input and output, not to their product.
+#[test]
+fn resizing_a_tall_image_stays_small() {
+    use candle_core::{DType, Device, Tensor};
+    let x = Tensor::ones((1, 40, 4096, 16), DType::F32, &Device::Cpu).unwrap();
+    let y = bounded("tall resize", 10, 256, || {
+        monoscene_model::ops::resize_bilinear(&x, 8192, 32, true).unwrap()
+    });
+    assert_eq!(y.dims(), &[1, 40, 8192, 32]);
 }

@@ -47,12 +47,13 @@ pub fn resize_bilinear(x: &Tensor, h: usize, w: usize, align_corners: bool) -> R
     let x = x.to_dtype(cd)?;
     // Along W: (N*C*H, W_in) x (W_in, W).
     let y = x.reshape((n * c * ih, iw))?.matmul(&mw.t()?)?;
-    // Along H: (H, H_in) x (H_in, W) for every (n, c).
-    let y = y.reshape((n * c, ih, w))?;
-    let y = mh
-        .unsqueeze(0)?
-        .broadcast_as((n * c, h, ih))?
+    // Along H: (H, H_in) x (H_in, N*C*W), one product (a batched one would copy the (H, H_in)
+    // matrix N*C times: gigabytes for a tall image).
+    let y = y
+        .reshape((n * c, ih, w))?
+        .transpose(0, 1)?
         .contiguous()?
-        .matmul(&y)?;
-    y.reshape((n, c, h, w))?.to_dtype(dtype)
+        .reshape((ih, n * c * w))?;
+    let y = mh.matmul(&y)?.reshape((h, n * c, w))?.transpose(0, 1)?;
+    y.contiguous()?.reshape((n, c, h, w))?.to_dtype(dtype)
 }

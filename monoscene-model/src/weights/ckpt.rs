@@ -6,15 +6,16 @@
 
 use super::pickle::{unpickle, TensorRef, Value};
 use super::ShapeMap;
-use crate::error::{brief, Error, Result};
+use crate::error::{brief, prefix, Error, Result};
 use candle_core::{DType, Device, Shape, Tensor};
 use memmap2::Mmap;
 use std::collections::HashMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-/// The largest tensor a checkpoint may hold (MonoScene's largest weight is a few MiB).
-const MAX_GATHER_BYTES: usize = 1 << 32;
+/// The largest copy an expanded tensor (overlapping strides) may ask for: MonoScene's
+/// largest weight is a few MiB, and no MonoScene tensor is stored expanded.
+const MAX_GATHER_BYTES: usize = 1 << 28;
 
 /// How many foreign callables [`Checkpoint::foreign_calls`] names.
 const FOREIGN_SHOWN: usize = 8;
@@ -199,11 +200,13 @@ impl Checkpoint {
             Error::format(
                 &self.path,
                 format!(
-                    "tensor {key}: storage data/{} missing from the archive",
-                    t.storage
+                    "tensor {}: storage data/{} missing from the archive",
+                    prefix(key),
+                    prefix(&t.storage)
                 ),
             )
         })?;
+        let key = prefix(key);
         let bad = |what: String| Error::format(&self.path, format!("tensor {key}: {what}"));
         if t.stride.len() != t.shape.len() {
             return Err(bad(format!(
@@ -234,16 +237,19 @@ impl Checkpoint {
             .and_then(|n| n.checked_add(t.offset))
             .and_then(|n| n.checked_mul(es));
         // Overlapping strides (an expanded tensor) are gathered into a copy of numel
-        // elements: that copy must be one a machine can make.
-        let copy = numel.checked_mul(es).filter(|&c| c <= MAX_GATHER_BYTES);
+        // elements, more than the file holds: that copy is bounded.
+        let copy = numel
+            .checked_mul(es)
+            .filter(|&c| c <= MAX_GATHER_BYTES || span.is_some_and(|s| numel <= s));
         match (span, bytes, copy) {
             (Some(span), Some(bytes), Some(_)) if bytes <= len => {
                 Ok((start + t.offset * es, span * es))
             }
             (_, _, None) => Err(bad(format!(
-                "shape {} holds more than {} GiB",
+                "shape {} with strides {} repeats its storage into more than {} MiB",
                 brief(&t.shape),
-                MAX_GATHER_BYTES >> 30
+                brief(&t.stride),
+                MAX_GATHER_BYTES >> 20
             ))),
             _ => Err(bad(format!(
                 "shape {}, stride {} at offset {} exceed its storage of {len} bytes",
@@ -309,7 +315,12 @@ impl Checkpoint {
         self.index
             .get(key)
             .map(|&i| &self.tensors[i].1)
-            .ok_or_else(|| Error::format(&self.path, format!("no tensor {key} in the state dict")))
+            .ok_or_else(|| {
+                Error::format(
+                    &self.path,
+                    format!("no tensor {} in the state dict", prefix(key)),
+                )
+            })
     }
 
     /// Loads tensor `key` onto `device` (one copy out of the memory map).

@@ -173,22 +173,31 @@ impl SafetensorsFile {
         let file = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
         // SAFETY: read-only map; the file must not be truncated while it is open.
         let mmap = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(&path, e))?;
-        let (n, meta) = safetensors::SafeTensors::read_metadata(&mmap)
-            .map_err(|e| Error::format(&path, format!("not a safetensors file: {e}")))?;
+        let (n, meta) = safetensors::SafeTensors::read_metadata(&mmap).map_err(|e| {
+            let e = crate::error::prefix(&e.to_string());
+            Error::format(&path, format!("not a safetensors file: {e}"))
+        })?;
         let data_start = 8 + n;
         let mut tensors = HashMap::new();
         for (name, info) in meta.tensors() {
             let dtype = st_dtype(info.dtype).ok_or_else(|| {
                 Error::format(
                     &path,
-                    format!("tensor {name}: unsupported dtype {:?}", info.dtype),
+                    format!(
+                        "tensor {}: unsupported dtype {:?}",
+                        crate::error::prefix(&name),
+                        info.dtype
+                    ),
                 )
             })?;
             let (a, b) = info.data_offsets;
             if data_start + b > mmap.len() {
                 return Err(Error::format(
                     &path,
-                    format!("tensor {name} lies outside the file"),
+                    format!(
+                        "tensor {} lies outside the file",
+                        crate::error::prefix(&name)
+                    ),
                 ));
             }
             tensors.insert(name, (dtype, info.shape.clone(), a, b));
@@ -432,6 +441,22 @@ impl HyperParameters {
         };
         let class_weights = match v.get("class_weights") {
             None | Some(Value::None) => None,
+            // One weight per class: a longer tensor is no class weighting (and its layout
+            // could ask for gigabytes).
+            Some(Value::Tensor(t))
+                if t.shape
+                    .iter()
+                    .try_fold(1usize, |n, &d| n.checked_mul(d))
+                    .is_none_or(|n| n > crate::monoscene::MAX_CLASSES) =>
+            {
+                return Err(Error::format(
+                    &path,
+                    format!(
+                        "hyper_parameters.class_weights has shape {}, more than one weight per class",
+                        crate::error::brief(&t.shape)
+                    ),
+                ))
+            }
             Some(Value::Tensor(t)) => match ckpt {
                 Some(c) => Some(
                     c.load_ref(t, &Device::Cpu)?
@@ -551,7 +576,10 @@ impl WeightFile {
                 Some(j) => serde_json::from_str(j).map(Some).map_err(|e| {
                     Error::format(
                         s.path(),
-                        format!("bad {HPARAMS_METADATA_KEY} metadata: {e}"),
+                        format!(
+                            "bad {HPARAMS_METADATA_KEY} metadata: {}",
+                            crate::error::prefix(&e.to_string())
+                        ),
                     )
                 }),
             },
@@ -565,6 +593,7 @@ impl WeightFile {
             WeightFile::Safetensors(s) => match s.metadata().get(CONFIG_METADATA_KEY) {
                 None => Ok(None),
                 Some(j) => serde_json::from_str(j).map(Some).map_err(|e| {
+                    let e = crate::error::prefix(&e.to_string());
                     Error::format(s.path(), format!("bad {CONFIG_METADATA_KEY} metadata: {e}"))
                 }),
             },

@@ -226,11 +226,11 @@ pub const DATA_CALLABLES: &[(&str, &str)] = &[
 pub const MAX_DEPTH: usize = 100;
 
 /// The memory a pickle's values may take, beyond [`BUDGET_PER_BYTE`] bytes per byte of the
-/// pickle, and never more than [`BUDGET_MAX`] in all: enough for any checkpoint, far from
-/// what a machine holds.
+/// pickle, and never more than [`BUDGET_MAX`] in all: enough for any checkpoint (a MonoScene
+/// Lightning checkpoint's values take a few MiB), far from what a machine holds.
 const BUDGET_BASE: usize = 64 << 20;
 const BUDGET_PER_BYTE: usize = 32;
-const BUDGET_MAX: usize = 1 << 30;
+const BUDGET_MAX: usize = 512 << 20;
 
 /// An unpickling error (the caller adds the file name).
 #[derive(Debug, Clone, PartialEq)]
@@ -450,9 +450,10 @@ struct Slot {
     depth: usize,
 }
 
-/// The memory `v` itself takes (its own allocation and text), without its children.
+/// The memory `v` itself takes (its own allocation and text), without its children: its slot
+/// counted twice, for the slack of the vectors that hold it.
 fn own_bytes(v: &Value) -> usize {
-    std::mem::size_of::<Value>()
+    2 * std::mem::size_of::<Slot>()
         + match v {
             Value::Str(s) => s.len(),
             Value::Bytes(b) => b.len(),
@@ -596,6 +597,8 @@ impl Machine {
         })
     }
     fn memo_put(&mut self, id: u64) -> PResult<()> {
+        // The table's own entry, with its slack.
+        self.spend(2 * std::mem::size_of::<(u64, Slot)>())?;
         let slot = self.copy_top()?;
         self.memo.insert(id, slot);
         Ok(())
@@ -666,7 +669,10 @@ pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
                 r.len(8)?;
             } // FRAME
             b'.' => break,
-            b'(' => m.marks.push(m.stack.len()),
+            b'(' => {
+                m.spend(2 * std::mem::size_of::<usize>())?;
+                m.marks.push(m.stack.len());
+            }
             b'}' => m.leaf(Value::Dict(Vec::new()))?,
             b']' => m.leaf(Value::List(Vec::new()))?,
             b')' => m.leaf(Value::Tuple(Vec::new()))?,
