@@ -156,12 +156,12 @@ fn prepare(a: &Args, dataset: Dataset, ui: &Ui) -> Result<(Sample, [f64; 3])> {
         let max = monoscene::data::camera::MAX_INTRINSIC;
         if k.len() != 4
             || k.iter().any(|v| !v.is_finite() || v.abs() > max)
-            || k[0] <= 0.0
-            || k[1] <= 0.0
+            || k[0] < 1.0
+            || k[1] < 1.0
         {
             bail!(
-                "--intrinsics: fx, fy must be positive and all values finite and at most {max:e} \
-                 pixels, got {k:?}"
+                "--intrinsics: fx, fy must be at least 1 pixel and all values finite and at most \
+                 {max:e} pixels, got {k:?}"
             );
         }
         let pose = match &a.pose {
