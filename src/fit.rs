@@ -182,14 +182,10 @@ impl RunDir {
     pub fn checkpoint(&self, trainer: &Trainer, state: &RunState) -> Result<()> {
         trainer.save(&self.last(), &self.optimizer())?;
         let p = self.state();
-        let tmp = p.with_extension("json.tmp");
-        let written = std::fs::write(&tmp, state.to_json().to_string())
-            .and_then(|()| std::fs::rename(&tmp, &p))
-            .map_err(self.io(&p));
-        if written.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        written
+        Ok(monoscene_model::weights::write_atomic(
+            &p,
+            state.to_json().to_string().as_bytes(),
+        )?)
     }
 
     /// Restores a killed run: weights, optimizer, loop state; `metrics.jsonl` is cut back to
@@ -226,12 +222,7 @@ impl RunDir {
             if !body.is_empty() {
                 body.push('\n');
             }
-            let tmp = m.with_extension("jsonl.tmp");
-            let written = std::fs::write(&tmp, body).and_then(|()| std::fs::rename(&tmp, &m));
-            if written.is_err() {
-                let _ = std::fs::remove_file(&tmp);
-            }
-            written.map_err(self.io(&m))?;
+            monoscene_model::weights::write_atomic(&m, body.as_bytes())?;
         }
         Ok(state)
     }

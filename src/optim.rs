@@ -12,6 +12,12 @@ pub enum OptimError {
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// Writing a state file failed.
+    #[error(transparent)]
+    Write(#[from] monoscene_model::Error),
+    /// Serialising the state failed.
+    #[error(transparent)]
+    Serialize(#[from] safetensors::SafeTensorError),
     /// Reading or writing a state file failed.
     #[error("{path}: {source}")]
     Io {
@@ -147,19 +153,8 @@ impl AdamW {
             );
         }
         map.insert("lr".into(), Tensor::new(&[self.cfg.lr], &Device::Cpu)?);
-        let p = path.display().to_string();
-        let tmp = path.with_extension("safetensors.tmp");
-        let written = candle_core::safetensors::save(&map, &tmp)
-            .map_err(OptimError::from)
-            .and_then(|()| {
-                std::fs::rename(&tmp, path)
-                    .and_then(|()| monoscene_model::weights::readable_by_all(path))
-                    .map_err(|source| OptimError::Io { path: p, source })
-            });
-        if written.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        written
+        let bytes = safetensors::serialize(map.iter(), None)?;
+        Ok(monoscene_model::weights::write_atomic(path, &bytes)?)
     }
 
     /// Restores the state written by [`AdamW::save`]; every parameter must be present with its shape.

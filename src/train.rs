@@ -171,19 +171,9 @@ pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()>
         serde_json::to_string(config).map_err(|e| TrainError::Invalid(e.to_string()))?,
     );
     meta.insert("format".into(), "pt".into());
-    let tmp = path.with_extension("safetensors.tmp");
-    let io = |source| TrainError::Io {
-        path: path.display().to_string(),
-        source,
-    };
-    let written = safetensors::serialize_to_file(tensors, Some(meta), &tmp)
-        .map_err(|e| TrainError::Invalid(format!("{}: cannot write: {e}", path.display())))
-        .and_then(|()| std::fs::rename(&tmp, path).map_err(io))
-        .and_then(|()| monoscene_model::weights::readable_by_all(path).map_err(io));
-    if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written
+    let bytes = safetensors::serialize(tensors, Some(meta))
+        .map_err(|e| TrainError::Invalid(format!("{}: cannot write: {e}", path.display())))?;
+    Ok(monoscene_model::weights::write_atomic(path, &bytes)?)
 }
 
 /// A model being trained: its variables, optimizer and schedule.

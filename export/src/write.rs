@@ -18,70 +18,39 @@ const INLINE_THRESHOLD: usize = 1024;
 /// Offsets of external tensors are multiples of this (a page, so runtimes can map them).
 const ALIGN: u64 = 4096;
 
-/// A temporary sibling of `path` (same directory, so the final rename is atomic).
-pub(crate) fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "model".into());
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
-}
-
-/// A file being written atomically: a temporary sibling renamed onto the target by
-/// [`AtomicFile::commit`], removed if dropped uncommitted.
+/// A file being written atomically (the `atomic-write-file` crate: a temporary sibling
+/// renamed onto the target by [`AtomicFile::commit`], removed if dropped uncommitted).
 pub(crate) struct AtomicFile {
     target: PathBuf,
-    tmp: PathBuf,
-    file: Option<std::io::BufWriter<std::fs::File>>,
+    file: std::io::BufWriter<atomic_write_file::AtomicWriteFile>,
 }
 
 impl AtomicFile {
     /// Creates the temporary file for `target`.
     pub fn create(target: &Path) -> Result<Self> {
-        let tmp = temp_path(target);
-        let file = std::fs::File::create(&tmp).map_err(|e| ExportError::io(&tmp, e))?;
+        let file = atomic_write_file::AtomicWriteFile::open(target)
+            .map_err(|e| ExportError::io(target, e))?;
         Ok(Self {
             target: target.to_path_buf(),
-            tmp,
-            file: Some(std::io::BufWriter::with_capacity(1 << 20, file)),
+            file: std::io::BufWriter::with_capacity(1 << 20, file),
         })
     }
 
     /// Appends `bytes`.
     pub fn write_all(&mut self, bytes: &[u8]) -> Result<()> {
-        match self.file.as_mut() {
-            Some(f) => f
-                .write_all(bytes)
-                .map_err(|e| ExportError::io(&self.target, e)),
-            None => Err(ExportError::io(
-                &self.target,
-                std::io::Error::other("file already committed"),
-            )),
-        }
+        self.file
+            .write_all(bytes)
+            .map_err(|e| ExportError::io(&self.target, e))
     }
 
-    /// Flushes, syncs and renames the file into place.
-    pub fn commit(mut self) -> Result<()> {
-        let f = self.file.take().ok_or_else(|| {
-            ExportError::io(
-                &self.target,
-                std::io::Error::other("file already committed"),
-            )
-        })?;
-        let f = f
+    /// Flushes, syncs and renames the file into place (and syncs its folder).
+    pub fn commit(self) -> Result<()> {
+        let target = self.target;
+        let f = self
+            .file
             .into_inner()
-            .map_err(|e| ExportError::io(&self.target, e.into_error()))?;
-        f.sync_all().map_err(|e| ExportError::io(&self.target, e))?;
-        drop(f);
-        std::fs::rename(&self.tmp, &self.target).map_err(|e| ExportError::io(&self.target, e))
-    }
-}
-
-impl Drop for AtomicFile {
-    fn drop(&mut self) {
-        if self.file.take().is_some() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+            .map_err(|e| ExportError::io(&target, e.into_error()))?;
+        f.commit().map_err(|e| ExportError::io(&target, e))
     }
 }
 
@@ -190,10 +159,14 @@ mod tests {
             f.write_all(b"abc").unwrap();
         }
         assert!(!target.exists());
-        assert!(!temp_path(&target).exists());
+        assert_eq!(
+            std::fs::read_dir(&dir).unwrap().count(),
+            0,
+            "no temporary file stays"
+        );
         write_atomic(&target, b"hello").unwrap();
         assert_eq!(std::fs::read(&target).unwrap(), b"hello");
-        assert!(!temp_path(&target).exists());
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -2,29 +2,18 @@
 //! together or not at all ([`OutputSet`]).
 
 use anyhow::{bail, Context, Result};
+use atomic_write_file::AtomicWriteFile;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Files written together: each is written to a temporary sibling and synced as it is
-/// staged; [`OutputSet::commit`] renames them into place only once every one is written, so
+/// Files written together: each is written to a temporary sibling (`atomic-write-file`) as it
+/// is staged; [`OutputSet::commit`] moves them into place only once every one is written, so
 /// a failure leaves none of them (and no temporary file) behind.
 #[derive(Default)]
 pub struct OutputSet {
-    /// (temporary file, destination), in staging order.
-    staged: Vec<(PathBuf, PathBuf)>,
-}
-
-/// A temporary name next to `path`, unique within the machine (process id and a counter), so
-/// concurrent commands writing one folder never share one.
-fn temp_sibling(path: &Path) -> Result<PathBuf> {
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let name = path
-        .file_name()
-        .with_context(|| format!("{}: output path has no file name", path.display()))?
-        .to_string_lossy();
-    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    Ok(path.with_file_name(format!(".{name}.{}.{n}.tmp", std::process::id())))
+    /// Written, uncommitted files and their destinations, in staging order (dropping one
+    /// removes its temporary file).
+    staged: Vec<(AtomicWriteFile, PathBuf)>,
 }
 
 /// Refuses an output path that exists as anything but a regular file (or a link, which the
@@ -46,103 +35,52 @@ pub fn check_destination(path: &Path) -> Result<()> {
     }
 }
 
-/// The folder of `path` (`.` for a bare file name).
-fn folder(path: &Path) -> &Path {
-    path.parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."))
-}
-
 impl OutputSet {
     /// An empty set.
     pub fn new() -> Self {
         Self::default()
     }
 
-    /// Writes the file that will become `path` (its contents through `write`).
-    pub fn stage(
-        &mut self,
-        path: &Path,
-        write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
-    ) -> Result<()> {
+    /// Writes `bytes` to the temporary file that will become `path`.
+    pub fn stage_bytes(&mut self, path: &Path, bytes: &[u8]) -> Result<()> {
         check_destination(path)?;
-        let tmp = temp_sibling(path)?;
-        let result = (|| -> std::io::Result<()> {
-            let mut f = std::fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .open(&tmp)?;
-            write(&mut f)?;
-            f.sync_all()
-        })();
-        if let Err(e) = result {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(e).with_context(|| format!("writing {}", path.display()));
-        }
-        self.staged.push((tmp, path.to_path_buf()));
+        let mut f =
+            AtomicWriteFile::open(path).with_context(|| format!("writing {}", path.display()))?;
+        f.write_all(bytes)
+            .with_context(|| format!("writing {}", path.display()))?;
+        self.staged.push((f, path.to_path_buf()));
         Ok(())
     }
 
-    /// Stages `bytes` as `path`.
-    pub fn stage_bytes(&mut self, path: &Path, bytes: &[u8]) -> Result<()> {
-        self.stage(path, |f| f.write_all(bytes))
-    }
-
-    /// Moves every staged file into place and returns the destinations. Every destination is
-    /// checked before the first rename; should a rename still fail, the files already moved
-    /// are removed again.
+    /// Moves every staged file into place (each synced, renamed, its folder synced) and
+    /// returns the destinations. Every destination is checked before the first one moves;
+    /// should a move still fail, the files already moved are removed again.
     pub fn commit(mut self) -> Result<Vec<PathBuf>> {
-        let staged = std::mem::take(&mut self.staged);
-        if let Some(e) = staged
+        if let Some(e) = self
+            .staged
             .iter()
             .find_map(|(_, dst)| check_destination(dst).err())
         {
-            self.staged = staged;
             return Err(e);
         }
-        let mut done: Vec<PathBuf> = Vec::with_capacity(staged.len());
-        let mut rest = staged.into_iter();
-        while let Some((tmp, dst)) = rest.next() {
-            if let Err(e) = std::fs::rename(&tmp, &dst) {
-                let _ = std::fs::remove_file(&tmp);
-                for (t, _) in rest {
-                    let _ = std::fs::remove_file(t);
-                }
+        let mut done: Vec<PathBuf> = Vec::with_capacity(self.staged.len());
+        for (f, dst) in std::mem::take(&mut self.staged) {
+            if let Err(e) = f.commit() {
                 for d in &done {
                     let _ = std::fs::remove_file(d);
                 }
-                return Err(e).with_context(|| format!("renaming into {}", dst.display()));
+                return Err(e).with_context(|| format!("writing {}", dst.display()));
             }
             done.push(dst);
-        }
-        // The renames are durable once their folders are synced (best effort: not every
-        // file system lets a folder be opened for it).
-        let mut folders: Vec<&Path> = done.iter().map(|d| folder(d)).collect();
-        folders.dedup();
-        for f in folders {
-            if let Ok(dir) = std::fs::File::open(f) {
-                let _ = dir.sync_all();
-            }
         }
         Ok(done)
     }
 }
 
-impl Drop for OutputSet {
-    fn drop(&mut self) {
-        for (tmp, _) in &self.staged {
-            let _ = std::fs::remove_file(tmp);
-        }
-    }
-}
-
 /// Writes one file atomically (an [`OutputSet`] of one).
-pub fn write_atomic(
-    path: &Path,
-    write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
-) -> Result<()> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut set = OutputSet::new();
-    set.stage(path, write)?;
+    set.stage_bytes(path, bytes)?;
     set.commit().map(|_| ())
 }
 
@@ -181,7 +119,7 @@ pub fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
 /// Writes pretty JSON.
 pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;
-    write_atomic(path, |f| f.write_all(text.as_bytes()))
+    write_atomic(path, text.as_bytes())
 }
 
 #[cfg(test)]
@@ -192,7 +130,7 @@ mod tests {
     fn npy_header_is_aligned_and_readable() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("a.npy");
-        write_atomic(&p, |f| f.write_all(&npy_u8(&[2, 3, 4], &[7u8; 24]))).unwrap();
+        write_atomic(&p, &npy_u8(&[2, 3, 4], &[7u8; 24])).unwrap();
         let b = std::fs::read(&p).unwrap();
         assert_eq!(&b[..6], b"\x93NUMPY");
         let hl = u16::from_le_bytes([b[8], b[9]]) as usize;

@@ -4,7 +4,6 @@
 
 use crate::output::write_atomic;
 use anyhow::{bail, Context, Result};
-use std::io::Write;
 use std::path::Path;
 
 /// A labelled voxel grid placed in a right-handed world frame.
@@ -442,7 +441,7 @@ pub fn png(img: &image::RgbImage) -> Result<Vec<u8>> {
 /// Saves an image as PNG atomically.
 pub fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
     let bytes = png(img)?;
-    write_atomic(path, |f| f.write_all(&bytes))
+    write_atomic(path, &bytes)
 }
 
 /// Places two images side by side (with a white gutter), e.g. prediction and ground truth.

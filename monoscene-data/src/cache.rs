@@ -2,7 +2,7 @@
 //! training does not decode the NYUv2 run-length files or remap SemanticKITTI labels every
 //! epoch; plus a reader for the reference's own `.npy` label files.
 
-use crate::error::{write_atomic_with, DataError, Result};
+use crate::error::{write_atomic, DataError, Result};
 use crate::grid::Grid;
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
@@ -46,10 +46,9 @@ pub(crate) fn grid_tensor(g: &Grid<u8>) -> Result<Tensor> {
 }
 
 pub(crate) fn save(path: &Path, tensors: HashMap<String, Tensor>) -> Result<()> {
-    write_atomic_with(path, |tmp| {
-        candle_core::safetensors::save(&tensors, tmp)
-            .map_err(|e| DataError::format(tmp, e.to_string()))
-    })
+    let bytes = safetensors::serialize(tensors.iter(), None)
+        .map_err(|e| DataError::format(path, format!("cannot write the cache file: {e}")))?;
+    write_atomic(path, &bytes)
 }
 
 pub(crate) fn load(path: &Path) -> Result<HashMap<String, Tensor>> {

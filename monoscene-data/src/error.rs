@@ -82,44 +82,15 @@ pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| DataError::io(path, e))
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, flushed, then
-/// renamed over the destination, so a reader never sees a half-written file.
+/// Writes `bytes` to `path` atomically (all of it or nothing: the `atomic-write-file`
+/// crate's temporary sibling, fsync and rename), creating its folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    write_atomic_with(path, |tmp| {
-        let mut f = std::fs::File::create(tmp).map_err(|e| DataError::io(tmp, e))?;
-        f.write_all(bytes).map_err(|e| DataError::io(tmp, e))?;
-        f.sync_all().map_err(|e| DataError::io(tmp, e))
-    })
-}
-
-/// Atomic write through a writer callback: `write` fills a temporary file next to `path`,
-/// which is then renamed over `path`; on failure the temporary file is removed.
-pub fn write_atomic_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    std::fs::create_dir_all(&dir).map_err(|e| DataError::io(&dir, e))?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .ok_or_else(|| DataError::Invalid(format!("{}: not a file path", path.display())))?;
-    let tmp = dir.join(format!(
-        ".{name}.{}.{}.tmp",
-        std::process::id(),
-        unique_counter()
-    ));
-    let result =
-        write(&tmp).and_then(|()| std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e)));
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     }
-    result
-}
-
-fn unique_counter() -> u64 {
-    use std::sync::atomic::{AtomicU64, Ordering};
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    COUNTER.fetch_add(1, Ordering::Relaxed)
+    let mut f =
+        atomic_write_file::AtomicWriteFile::open(path).map_err(|e| DataError::io(path, e))?;
+    f.write_all(bytes).map_err(|e| DataError::io(path, e))?;
+    f.commit().map_err(|e| DataError::io(path, e))
 }

@@ -682,39 +682,19 @@ impl WeightFile {
                 .map_err(|e| Error::Config(format!("cannot serialise hyper-parameters: {e}")))?;
             meta.insert(HPARAMS_METADATA_KEY.to_string(), j);
         }
-        let tmp = temp_path(out);
-        safetensors::serialize_to_file(views, Some(meta), &tmp).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            Error::format(out, format!("cannot write safetensors: {e}"))
-        })?;
-        std::fs::rename(&tmp, out).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            Error::io(out, e)
-        })?;
-        readable_by_all(out).map_err(|e| Error::io(out, e))
+        let bytes = safetensors::serialize(views, Some(meta))
+            .map_err(|e| Error::format(out, format!("cannot write safetensors: {e}")))?;
+        write_atomic(out, &bytes)
     }
 }
 
-/// Gives a written safetensors file the mode of the other outputs, 0644 (`safetensors` writes
-/// through a 0600 temporary file, whose mode the rename keeps). A no-op off Unix.
-pub fn readable_by_all(path: &Path) -> std::io::Result<()> {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = path;
-        Ok(())
-    }
-}
-
-/// A temporary sibling of `path` (same directory, so the final rename is atomic).
-fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "weights".into());
-    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
+/// Writes `bytes` to `path` atomically: all of it or, on any failure, nothing (a temporary
+/// sibling with a random name, synced, renamed into place, the folder synced; the
+/// `atomic-write-file` crate). The writer of every file of the workspace but the data
+/// crate's cache, which calls that crate itself.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let mut f = atomic_write_file::AtomicWriteFile::open(path).map_err(|e| Error::io(path, e))?;
+    f.write_all(bytes).map_err(|e| Error::io(path, e))?;
+    f.commit().map_err(|e| Error::io(path, e))
 }
