@@ -1,9 +1,10 @@
-//! MonoScene in Rust: facade crate re-exporting the workspace crates, plus the pieces that
-//! join them (the optimizer of the training loop).
+//! MonoScene in Rust: facade crate re-exporting the workspace crates, plus the pipeline that
+//! joins them: training (optimizer, learning-rate schedule, step, fit loop, checkpoints and
+//! resume), inference and its scoring, the datasets behind one interface, custom scenes.
 //!
 //! ```
 //! use monoscene::optim::MultiStepLr;
-//! let sched = MultiStepLr { base_lr: 1e-4, milestones: vec![20, 25], gamma: 0.1 };
+//! let sched = MultiStepLr { base_lr: 1e-4, milestones: vec![20], gamma: 0.1 };
 //! assert!((sched.lr_at(21) - 1e-5).abs() < 1e-15);
 //! ```
 

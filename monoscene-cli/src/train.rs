@@ -49,7 +49,8 @@ pub struct Args {
     /// Weight decay (AdamW).
     #[arg(long)]
     weight_decay: Option<f64>,
-    /// Epochs at which the learning rate is multiplied by 0.1 (comma-separated).
+    /// Epochs at which the learning rate is multiplied by 0.1 (comma-separated; default 20,
+    /// the reference's).
     #[arg(long, value_delimiter = ',')]
     milestones: Option<Vec<usize>>,
     /// Stop after this many steps.
@@ -368,7 +369,8 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             weight_decay,
             ..Default::default()
         },
-        milestones: get(v, "milestones", vec![20, 25])?,
+        // The reference's MultiStepLR(milestones=[20], gamma=0.1).
+        milestones: get(v, "milestones", vec![20])?,
         gamma: 0.1,
         losses,
         class_weights: info.weights.clone(),
