@@ -248,8 +248,24 @@ pub fn validate(
     Ok(metrics)
 }
 
+/// The process's peak resident memory so far, in bytes (`VmHWM`; `None` where there is no
+/// `/proc/self/status`).
+pub fn peak_memory() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kib * 1024)
+}
+
 fn step_record(state: &RunState, lr: f64, l: &StepLosses) -> Value {
-    let mut v = json!({"step": state.step, "epoch": state.epoch, "lr": lr, "loss": l.total});
+    let mut v = json!({"step": state.step, "epoch": state.epoch, "lr": lr, "loss": l.total,
+                       "peak_rss_mb": peak_memory().map(|b| b >> 20)});
     for name in ["ce", "sem_scal", "geo_scal", "frustum", "relation"] {
         v[name] = l.terms.get(name).map_or(Value::Null, |x| json!(x));
     }

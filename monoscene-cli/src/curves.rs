@@ -44,8 +44,11 @@ impl Curves {
 impl Observer for Curves {
     fn step(&mut self, s: &RunState, lr: f64, l: &StepLosses) {
         self.bar.set_position(s.step as u64);
+        let peak = monoscene::fit::peak_memory()
+            .map(|b| format!(" peak {:.1} GiB", b as f64 / (1u64 << 30) as f64))
+            .unwrap_or_default();
         self.bar.set_message(format!(
-            "epoch {} step {} loss {:.4} lr {lr:.1e}",
+            "epoch {} step {} loss {:.4} lr {lr:.1e}{peak}",
             s.epoch, s.step, l.total
         ));
         self.bar.tick();

@@ -607,10 +607,21 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
     let text = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
     for k in [
-        "step", "epoch", "lr", "loss", "ce", "sem_scal", "geo_scal", "frustum", "relation",
+        "step",
+        "epoch",
+        "lr",
+        "loss",
+        "ce",
+        "sem_scal",
+        "geo_scal",
+        "frustum",
+        "relation",
+        "peak_rss_mb",
     ] {
         assert!(first[k].is_number(), "{k} in {first}");
     }
+    // The peak memory of the process, in MiB: a trained network's weights at the least.
+    assert!(first["peak_rss_mb"].as_u64().unwrap() > 10, "{first}");
     assert!(text
         .lines()
         .any(|l| l.contains("\"validation\"") && l.contains("miou")));
