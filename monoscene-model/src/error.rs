@@ -75,6 +75,17 @@ pub const BRIEF_LEN: usize = 80;
 /// `v`'s `Debug` form, cut after [`BRIEF_LEN`] bytes (formatting stops there, so a huge value
 /// costs nothing): what an error may quote of a file's contents.
 pub fn brief(v: &dyn std::fmt::Debug) -> String {
+    capped(format_args!("{v:?}"))
+}
+
+/// A text read from a file (a key name, a message quoting one) as an error quotes it: at most
+/// [`BRIEF_LEN`] bytes of it.
+pub(crate) fn prefix(k: &str) -> String {
+    capped(format_args!("{k}"))
+}
+
+/// `args` formatted up to [`BRIEF_LEN`] bytes (and three dots when cut).
+fn capped(args: std::fmt::Arguments) -> String {
     struct Capped {
         text: String,
         cut: bool,
@@ -99,7 +110,7 @@ pub fn brief(v: &dyn std::fmt::Debug) -> String {
         text: String::new(),
         cut: false,
     };
-    let _ = std::fmt::write(&mut c, format_args!("{v:?}"));
+    let _ = std::fmt::write(&mut c, args);
     if c.cut {
         c.text.push_str("...");
     }
@@ -109,19 +120,6 @@ pub fn brief(v: &dyn std::fmt::Debug) -> String {
 /// Wraps an input error as a candle error (for the `Module`-style forward functions).
 pub(crate) fn input_err(msg: impl Into<String>) -> candle_core::Error {
     candle_core::Error::wrap(Error::Input(msg.into()))
-}
-
-/// A text read from a file (a key name, a message quoting one) as an error quotes it: at most
-/// [`BRIEF_LEN`] bytes of it.
-pub(crate) fn prefix(k: &str) -> String {
-    if k.len() <= BRIEF_LEN {
-        return k.to_string();
-    }
-    let mut end = BRIEF_LEN;
-    while !k.is_char_boundary(end) {
-        end -= 1;
-    }
-    format!("{}...", &k[..end])
 }
 
 fn describe_mismatch(

@@ -93,6 +93,22 @@ fn one_tensor(shape: &[i64], stride: &[i64], offset: i64) -> (Vec<u8>, Vec<(Stri
     (p.0, vec![("0".to_string(), vec![0u8; 64])])
 }
 
+/// A Lightning-like checkpoint pickle: `{"state_dict": {key: a float tensor of `size` in
+/// storage "0"}, "hyper_parameters": {what `hyper` writes}}`.
+fn with_hyper_parameters(key: &str, size: usize, hyper: impl FnOnce(&mut Pickle)) -> Vec<u8> {
+    let mut p = Pickle(vec![0x80, 2, b'}', b'(']);
+    p.str("state_dict");
+    p.0.extend([b'}', b'(']);
+    p.str(key);
+    p.tensor("0", "FloatStorage", &[size]);
+    p.0.push(b'u');
+    p.str("hyper_parameters");
+    p.0.extend([b'}', b'(']);
+    hyper(&mut p);
+    p.0.extend([b'u', b'u', b'.']);
+    p.0
+}
+
 #[test]
 fn deep_nesting_is_refused_without_overflowing_the_stack() {
     let dir = scratch();
@@ -206,39 +222,24 @@ fn tensor_layouts_that_wrap_or_overflow_are_refused() {
         bounded(name, 5, 64, || refused(&path, needle));
     }
     // The hyper-parameters' class weights are read through the same checks.
-    let mut p = Pickle(vec![0x80, 2, b'}', b'(']);
-    p.str("state_dict");
-    p.0.push(b'}');
-    p.0.push(b'(');
-    p.str("w");
-    p.tensor("0", "FloatStorage", &[4]);
-    p.0.push(b'u');
-    p.str("hyper_parameters");
-    p.0.extend([b'}', b'(']);
-    p.str("class_weights");
-    p.tensor_at("0", "FloatStorage", &[4], &[1], (1i64 << 62) - 2);
-    p.0.extend([b'u', b'u', b'.']);
+    let p = with_hyper_parameters("w", 4, |p| {
+        p.str("class_weights");
+        p.tensor_at("0", "FloatStorage", &[4], &[1], (1i64 << 62) - 2);
+    });
     let path = ckpt(
         dir.path(),
         "weights.ckpt",
-        &p.0,
+        &p,
         &[("0".into(), vec![0u8; 16])],
     );
     refused(&path, "exceed its storage");
     // Class weights of 2^30 elements repeating one 4-byte float (stride 0).
-    let mut p = Pickle(vec![0x80, 2, b'}', b'(']);
-    p.str("state_dict");
-    p.0.extend([b'}', b'(']);
-    p.str("w");
-    p.tensor("0", "FloatStorage", &[4]);
-    p.0.push(b'u');
-    p.str("hyper_parameters");
-    p.0.extend([b'}', b'(']);
-    p.str("class_weights");
-    p.tensor_at("1", "FloatStorage", &[1 << 30], &[0], 0);
-    p.0.extend([b'u', b'u', b'.']);
+    let p = with_hyper_parameters("w", 4, |p| {
+        p.str("class_weights");
+        p.tensor_at("1", "FloatStorage", &[1 << 30], &[0], 0);
+    });
     let blobs = [("0".into(), vec![0u8; 16]), ("1".into(), vec![0u8; 4])];
-    let path = ckpt(dir.path(), "repeated.ckpt", &p.0, &blobs);
+    let path = ckpt(dir.path(), "repeated.ckpt", &p, &blobs);
     bounded("repeated class weights", 5, 64, || {
         refused(&path, "one weight per class")
     });
@@ -304,23 +305,16 @@ fn configurations_beyond_the_architecture_are_refused() {
         "{e}"
     );
     // A checkpoint whose hyper-parameters ask for a billion relations.
-    let mut p = Pickle(vec![0x80, 2, b'}', b'(']);
-    p.str("state_dict");
-    p.0.extend([b'}', b'(']);
-    p.str("net_3d_decoder.ssc_head_1_4.conv_classes.weight");
-    p.tensor("0", "FloatStorage", &[1]);
-    p.0.push(b'u');
-    p.str("hyper_parameters");
-    p.0.extend([b'}', b'(']);
-    p.str("dataset");
-    p.str("NYU");
-    p.str("n_relations");
-    p.int(1_000_000_000);
-    p.0.extend([b'u', b'u', b'.']);
+    let p = with_hyper_parameters("net_3d_decoder.ssc_head_1_4.conv_classes.weight", 1, |p| {
+        p.str("dataset");
+        p.str("NYU");
+        p.str("n_relations");
+        p.int(1_000_000_000);
+    });
     let path = ckpt(
         dir.path(),
         "relations.ckpt",
-        &p.0,
+        &p,
         &[("0".into(), vec![0u8; 4])],
     );
     let e = bounded("n_relations 1e9", 5, 64, || {

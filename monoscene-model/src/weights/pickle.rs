@@ -153,36 +153,42 @@ impl Value {
             if found.len() >= max {
                 break;
             }
-            match v {
-                Value::List(s) | Value::Tuple(s) | Value::Set(s) => todo.extend(s.iter().rev()),
-                Value::Dict(d) => todo.extend(d.iter().rev().flat_map(|(k, x)| [x, k])),
-                Value::PersId(p) => todo.push(p),
-                Value::Object {
-                    class,
-                    args,
-                    items,
-                    list,
-                    state,
-                } => {
-                    if let Value::Global { module, name } = &**class {
-                        let known = DATA_CALLABLES
-                            .iter()
-                            .any(|(m, n)| m == module && (*n == "*" || n == name));
-                        let full = brief(&format_args!("{module}.{name}"));
-                        if !known && !found.contains(&full) {
-                            found.push(full);
-                        }
+            if let Value::Object { class, .. } = v {
+                if let Value::Global { module, name } = &**class {
+                    let known = DATA_CALLABLES
+                        .iter()
+                        .any(|(m, n)| m == module && (*n == "*" || n == name));
+                    let full = brief(&format_args!("{module}.{name}"));
+                    if !known && !found.contains(&full) {
+                        found.push(full);
                     }
-                    todo.extend(state.iter().map(|b| &**b));
-                    todo.extend(list.iter().rev());
-                    todo.extend(items.iter().rev().flat_map(|(k, x)| [x, k]));
-                    todo.push(args);
-                    todo.push(class);
                 }
-                _ => {}
             }
+            todo.extend(v.children().into_iter().rev());
         }
         found
+    }
+
+    /// The values directly inside this one, in file order.
+    fn children(&self) -> Vec<&Value> {
+        match self {
+            Value::List(s) | Value::Tuple(s) | Value::Set(s) => s.iter().collect(),
+            Value::Dict(d) => d.iter().flat_map(|(k, x)| [k, x]).collect(),
+            Value::PersId(p) => vec![&**p],
+            Value::Object {
+                class,
+                args,
+                items,
+                list,
+                state,
+            } => [&**class, &**args]
+                .into_iter()
+                .chain(items.iter().flat_map(|(k, x)| [k, x]))
+                .chain(list.iter())
+                .chain(state.as_deref())
+                .collect(),
+            _ => Vec::new(),
+        }
     }
 
     /// The elements of a list or tuple.
@@ -470,33 +476,16 @@ fn own_bytes(v: &Value) -> usize {
 /// as soon as the budget is spent.
 fn charge(budget: &mut usize, v: &Value) -> Option<()> {
     *budget = budget.checked_sub(own_bytes(v))?;
-    match v {
-        Value::List(s) | Value::Tuple(s) | Value::Set(s) => {
-            s.iter().try_for_each(|x| charge(budget, x))
-        }
-        Value::Dict(d) => d.iter().try_for_each(|(k, x)| {
-            charge(budget, k)?;
-            charge(budget, x)
-        }),
-        Value::PersId(p) => charge(budget, p),
-        Value::Object {
-            class,
-            args,
-            items,
-            list,
-            state,
-        } => {
-            charge(budget, class)?;
-            charge(budget, args)?;
-            items.iter().try_for_each(|(k, x)| {
-                charge(budget, k)?;
-                charge(budget, x)
-            })?;
-            list.iter().try_for_each(|x| charge(budget, x))?;
-            state.iter().try_for_each(|s| charge(budget, s))
-        }
-        _ => Some(()),
-    }
+    v.children().into_iter().try_for_each(|c| charge(budget, c))
+}
+
+/// A copy of `slot`, its memory taken from `budget` before the copy is made.
+fn charged_copy(budget: &mut usize, slot: &Slot) -> Option<Slot> {
+    charge(budget, &slot.value)?;
+    Some(Slot {
+        value: slot.value.clone(),
+        depth: slot.depth,
+    })
 }
 
 struct Machine {
@@ -543,13 +532,16 @@ impl Machine {
     fn floor(&self) -> usize {
         self.marks.last().copied().unwrap_or(0)
     }
-    fn pop(&mut self) -> PResult<Slot> {
-        if self.stack.len() <= self.floor() {
-            return err("pickle stack underflow");
+    /// The index of the top of the stack, which must lie above the last MARK.
+    fn top_index(&self) -> PResult<usize> {
+        match self.stack.len() {
+            n if n > self.floor() => Ok(n - 1),
+            _ => err("pickle stack underflow"),
         }
-        self.stack
-            .pop()
-            .ok_or_else(|| PickleError("pickle stack underflow".into()))
+    }
+    fn pop(&mut self) -> PResult<Slot> {
+        let i = self.top_index()?;
+        Ok(self.stack.remove(i))
     }
     /// The values above the last MARK, and the depth of the deepest.
     fn pop_mark(&mut self) -> PResult<(Vec<Value>, usize)> {
@@ -562,12 +554,8 @@ impl Machine {
         Ok((slots.into_iter().map(|s| s.value).collect(), depth))
     }
     fn top(&mut self) -> PResult<&mut Slot> {
-        if self.stack.len() <= self.floor() {
-            return err("pickle stack underflow");
-        }
-        self.stack
-            .last_mut()
-            .ok_or_else(|| PickleError("pickle stack underflow".into()))
+        let i = self.top_index()?;
+        Ok(&mut self.stack[i])
     }
     /// The top value, about to receive children at most `child_depth` deep.
     fn grow_top(&mut self, child_depth: usize) -> PResult<&mut Value> {
@@ -582,19 +570,11 @@ impl Machine {
     }
     /// A copy of the top of the stack, charged before it is made.
     fn copy_top(&mut self) -> PResult<Slot> {
-        if self.stack.len() <= self.floor() {
-            return err("pickle stack underflow");
+        let i = self.top_index()?;
+        match charged_copy(&mut self.budget, &self.stack[i]) {
+            Some(copy) => Ok(copy),
+            None => self.over_budget(),
         }
-        let Some(top) = self.stack.last() else {
-            return err("pickle stack underflow");
-        };
-        if charge(&mut self.budget, &top.value).is_none() {
-            return self.over_budget();
-        }
-        Ok(Slot {
-            value: top.value.clone(),
-            depth: top.depth,
-        })
     }
     fn memo_put(&mut self, id: u64) -> PResult<()> {
         // The table's own entry, with its slack.
@@ -607,15 +587,13 @@ impl Machine {
         let Some(slot) = self.memo.get(&id) else {
             return err(format!("pickle memo entry {id} missing"));
         };
-        if charge(&mut self.budget, &slot.value).is_none() {
-            return self.over_budget();
+        match charged_copy(&mut self.budget, slot) {
+            Some(copy) => {
+                self.stack.push(copy);
+                Ok(())
+            }
+            None => self.over_budget(),
         }
-        let copy = Slot {
-            value: slot.value.clone(),
-            depth: slot.depth,
-        };
-        self.stack.push(copy);
-        Ok(())
     }
     fn set_items(&mut self, kv: Vec<Value>, depth: usize) -> PResult<()> {
         if !kv.len().is_multiple_of(2) {
