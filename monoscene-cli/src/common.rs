@@ -246,3 +246,21 @@ impl Stages {
         )
     }
 }
+
+/// The error and its causes on one line, each cause once (an I/O error's message often
+/// already ends in its source's).
+pub fn one_line(e: &anyhow::Error) -> String {
+    // Each cause once (contexts often repeat their source's text), each cut to a printable
+    // prefix: a message can quote what a stranger's file holds.
+    let mut seen = String::new();
+    let mut parts = Vec::new();
+    for cause in e.chain() {
+        let msg = cause.to_string();
+        if seen.contains(&msg) {
+            continue;
+        }
+        seen.push_str(&msg);
+        parts.push(printable(&msg, 400));
+    }
+    printable(&parts.join(": "), 1200)
+}

@@ -6,8 +6,8 @@
 
 use crate::common::{self, Ui};
 use crate::curves::Curves;
-use crate::output::write_json;
-use crate::predict::{render_grid, write_outputs};
+use crate::output::{write_atomic, write_json};
+use crate::predict::{write_outputs, Extras, GridView};
 use crate::render::{save_png, side_by_side};
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
@@ -255,6 +255,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     if let Some((sample, pred)) = &first {
         let origin = test.grid_origin(0)?;
         let stem = test.name(0);
+        let extras = Extras {
+            logits: false,
+            html: true,
+        };
         files.extend(write_outputs(
             Dataset::Nyu,
             sample,
@@ -262,15 +266,25 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             pred,
             &a.out,
             &stem,
-            false,
+            extras,
             &mut crate::common::Stages::default(),
         )?);
         if let Some(gt) = &sample.target {
-            let p = render_grid(Dataset::Nyu, sample, origin, &pred.labels, pred.dims)?;
-            let g = render_grid(Dataset::Nyu, sample, origin, gt.as_slice(), pred.dims)?;
+            let view = GridView::new(Dataset::Nyu, sample, origin, pred.dims)?;
             let both = a.out.join(format!("{stem}.prediction_vs_truth.png"));
-            save_png(&side_by_side(&p, &g), &both)?;
+            save_png(
+                &side_by_side(&view.render(&pred.labels)?, &view.render(gt.as_slice())?),
+                &both,
+            )?;
             files.push(both);
+            let title = format!("{stem}: prediction and ground truth");
+            let grids = [
+                ("prediction", &pred.labels[..]),
+                ("ground truth", gt.as_slice()),
+            ];
+            let page = a.out.join(format!("{stem}.prediction_vs_truth.html"));
+            write_atomic(&page, view.page(&title, &grids, sample)?.as_bytes())?;
+            files.push(page);
         }
     }
     println!("{model_m}");

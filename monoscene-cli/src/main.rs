@@ -8,11 +8,13 @@ mod demo;
 mod eval;
 #[cfg(feature = "onnx")]
 mod export;
+mod inputs;
 mod output;
 mod predict;
 mod preprocess;
 mod render;
 mod train;
+mod viewer;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -30,7 +32,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Predict the voxel grid of one image (labels .npy, rendering .png, point cloud .ply).
+    /// Predict the voxel grids of images (labels .npy, rendering .png, point cloud .ply, 3D view
+    /// .html).
     Predict(predict::Args),
     /// Evaluate a checkpoint on a dataset split (SC / SSC metrics).
     Eval(eval::Args),
@@ -70,24 +73,6 @@ fn no_library_backtraces() {
     }
 }
 
-/// The error and its causes on one line, each cause once (an I/O error's message often
-/// already ends in its source's).
-fn one_line(e: &anyhow::Error) -> String {
-    // Each cause once (contexts often repeat their source's text), each cut to a printable
-    // prefix: a message can quote what a stranger's file holds.
-    let mut seen = String::new();
-    let mut parts = Vec::new();
-    for cause in e.chain() {
-        let msg = cause.to_string();
-        if seen.contains(&msg) {
-            continue;
-        }
-        seen.push_str(&msg);
-        parts.push(common::printable(&msg, 400));
-    }
-    common::printable(&parts.join(": "), 1200)
-}
-
 fn main() -> ExitCode {
     no_library_backtraces();
     keep_freed_memory();
@@ -111,7 +96,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", one_line(&e));
+            eprintln!("error: {}", common::one_line(&e));
             ExitCode::from(2)
         }
     }

@@ -1,13 +1,17 @@
-//! `monoscene predict`: one image to a voxel grid, its rendering and its point cloud.
+//! `monoscene predict`: images to voxel grids, their renderings, point clouds and
+//! interactive views; the model is loaded once for all the images.
 
 use crate::common::{self, Preset, Stages, Ui};
+use crate::inputs::{self, Camera, Cameras, Input};
 use crate::output::{npy_f32, npy_u8, OutputSet};
 use crate::render::{png, Frustum, VoxelScene};
+use crate::viewer::{self, class_counts, input_image, Panel};
 use anyhow::{bail, Context, Result};
-use monoscene::classes::classes;
+use monoscene::classes::{classes, ClassInfo};
 use monoscene::data::camera::Intrinsics;
 use monoscene::data::image::RgbImage;
-use monoscene::data::kitti::{self, KittiCalib, KittiOptions};
+use monoscene::data::kitti::{self, KittiOptions};
+use monoscene::data::kitti360;
 use monoscene::data::nyu::{self, NyuOptions, NyuScan};
 use monoscene::data::rng::Rng;
 use monoscene::data::Sample;
@@ -26,17 +30,25 @@ pub struct Args {
     /// Dataset geometry; must match the checkpoint's (read from it when omitted).
     #[arg(long, value_enum)]
     preset: Option<Preset>,
-    /// RGB image (PNG or JPEG).
-    #[arg(long)]
-    image: PathBuf,
-    /// NYUv2 `.bin` scan giving the camera pose and volume origin.
+    /// RGB images (PNG or JPEG), or folders of them. A NYUv2 image `NAME_color.jpg` takes its
+    /// camera from `NAME.bin` beside it unless `--scan` names one; from a folder of a NYUv2
+    /// model only the `*_color` images are read. The model is loaded once for all of them.
+    #[arg(long, num_args = 1.., required_unless_present = "sequence")]
+    image: Vec<PathBuf>,
+    /// A SemanticKITTI sequence folder (`image_2/*.png` and `calib.txt`) or a KITTI-360 one
+    /// (`data_2d_raw/SEQ`, holding `image_00/data_rect/*.png`: the fixed KITTI-360
+    /// calibration), for a SemanticKITTI model.
+    #[arg(long, conflicts_with_all = ["image", "scan", "calib", "intrinsics"])]
+    sequence: Option<PathBuf>,
+    /// NYUv2 `.bin` scan giving the camera pose and volume origin of the one `--image`.
     #[arg(long, conflicts_with_all = ["calib", "intrinsics"])]
     scan: Option<PathBuf>,
-    /// SemanticKITTI `calib.txt` (P2 and Tr).
+    /// SemanticKITTI `calib.txt` (P2 and Tr), shared by the images.
     #[arg(long, conflicts_with = "intrinsics")]
     calib: Option<PathBuf>,
-    /// A custom pinhole camera `fx,fy,cx,cy`; the scene volume is placed in front of it. Images
-    /// of more than 4x the dataset's pixels are scaled down with their intrinsics.
+    /// A custom pinhole camera `fx,fy,cx,cy`, shared by the images; the scene volume is
+    /// placed in front of it. Images of more than 4x the dataset's pixels are scaled down with
+    /// their intrinsics.
     #[arg(long, value_delimiter = ',')]
     intrinsics: Option<Vec<f64>>,
     /// Camera-to-scene pose for `--intrinsics`: a text file of 16 numbers (row-major 4x4, a
@@ -44,18 +56,25 @@ pub struct Args {
     /// volume is placed along the camera's horizontal viewing direction.
     #[arg(long, requires = "intrinsics")]
     pose: Option<PathBuf>,
-    /// Output folder.
+    /// Output folder: one set of files per image, named after it.
     #[arg(long)]
     out: PathBuf,
     /// Also write the logits (`STEM.logits.npy`, f32, C x grid).
     #[arg(long)]
     save_logits: bool,
+    /// Do not write the interactive 3D view (`STEM.html`).
+    #[arg(long)]
+    no_html: bool,
+    /// Stop at the first image that cannot be predicted. Without it such an image is reported
+    /// and skipped, the others are predicted, and the exit code is 2.
+    #[arg(long)]
+    strict: bool,
     /// Run the convolutions with bf16 products and f32 sums (about 1.5x faster on CPUs with
     /// AVX512-BF16; on the official NYUv2 network 99.6 % of the labels stay the same).
     #[arg(long)]
     bf16: bool,
     /// Print the seconds of each stage (checkpoint, image and camera, weights, forward,
-    /// rendering, each output file).
+    /// rendering, each output file) of each image.
     #[arg(long)]
     verbose: bool,
 }
@@ -143,107 +162,97 @@ fn fit_image(
     Ok((image, k))
 }
 
-/// The prepared sample, the grid's scene-frame origin.
-fn prepare(a: &Args, dataset: Dataset, ui: &Ui) -> Result<(Sample, [f64; 3])> {
-    if !a.image.exists() {
-        bail!("{}: no such image", a.image.display());
+/// The checked `--intrinsics` and `--pose`, when given.
+fn custom_camera(a: &Args, dataset: Dataset) -> Result<Option<(Intrinsics, [[f64; 4]; 4])>> {
+    let Some(k) = &a.intrinsics else {
+        return Ok(None);
+    };
+    let max = monoscene::data::camera::MAX_INTRINSIC;
+    if k.len() != 4 || k.iter().any(|v| !v.is_finite() || v.abs() > max) || k[0] < 1.0 || k[1] < 1.0
+    {
+        bail!(
+            "--intrinsics: fx, fy must be at least 1 pixel and all values finite and at most \
+             {max:e} pixels, got {k:?}"
+        );
     }
-    let image =
-        RgbImage::open(&a.image).with_context(|| format!("reading {}", a.image.display()))?;
-    let name = common::stem(&a.image);
+    let pose = match &a.pose {
+        Some(p) => read_pose(p)?,
+        None => default_pose(dataset),
+    };
+    let intr = Intrinsics {
+        fx: k[0],
+        fy: k[1],
+        cx: k[2],
+        cy: k[3],
+    };
+    Ok(Some((intr, pose)))
+}
+
+/// The prepared sample of one input, the grid's scene-frame origin.
+fn prepare(input: &Input, dataset: Dataset, ui: &Ui) -> Result<(Sample, [f64; 3])> {
+    let path = &input.image;
+    let image = RgbImage::open(path).with_context(|| format!("reading {}", path.display()))?;
+    let name = &input.stem;
     let mut rng = Rng::new(0);
-    if let Some(k) = &a.intrinsics {
-        let max = monoscene::data::camera::MAX_INTRINSIC;
-        if k.len() != 4
-            || k.iter().any(|v| !v.is_finite() || v.abs() > max)
-            || k[0] < 1.0
-            || k[1] < 1.0
-        {
-            bail!(
-                "--intrinsics: fx, fy must be at least 1 pixel and all values finite and at most \
-                 {max:e} pixels, got {k:?}"
-            );
+    match &input.camera {
+        Camera::Custom { k, pose } => {
+            let size = (image.width, image.height);
+            let (image, intr) = fit_image(image, *k, dataset, path)?;
+            if (image.width, image.height) != size {
+                ui.info(format!(
+                    "scaled {} from {}x{} to {}x{} (and its intrinsics)",
+                    path.display(),
+                    size.0,
+                    size.1,
+                    image.width,
+                    image.height
+                ));
+            }
+            let (s, vol) = custom_sample(dataset, name, &image, intr, *pose)
+                .context("--pose: the camera pose is not invertible")?;
+            if !s
+                .projections
+                .iter()
+                .any(|p| p.projection.fov_mask.contains(&true))
+            {
+                bail!(
+                    "no voxel of the scene volume is in view of this camera (check --intrinsics \
+                     and --pose: the camera looks along its z axis, image y down)"
+                );
+            }
+            Ok((s, vol.origin))
         }
-        let pose = match &a.pose {
-            Some(p) => read_pose(p)?,
-            None => default_pose(dataset),
-        };
-        let intr = Intrinsics {
-            fx: k[0],
-            fy: k[1],
-            cx: k[2],
-            cy: k[3],
-        };
-        let size = (image.width, image.height);
-        let (image, intr) = fit_image(image, intr, dataset, &a.image)?;
-        if (image.width, image.height) != size {
-            ui.info(format!(
-                "scaled {} from {}x{} to {}x{} (and its intrinsics)",
-                a.image.display(),
-                size.0,
-                size.1,
-                image.width,
-                image.height
-            ));
-        }
-        let (s, vol) = custom_sample(dataset, &name, &image, intr, pose)
-            .context("--pose: the camera pose is not invertible")?;
-        if !s
-            .projections
-            .iter()
-            .any(|p| p.projection.fov_mask.contains(&true))
-        {
-            bail!(
-                "no voxel of the scene volume is in view of this camera (check --intrinsics \
-                 and --pose: the camera looks along its z axis, image y down)"
-            );
-        }
-        return Ok((s, vol.origin));
-    }
-    match dataset {
-        Dataset::Nyu => {
-            let scan = a
-                .scan
-                .as_ref()
-                .context("NYUv2 needs --scan NYU.bin (or --intrinsics)")?;
+        Camera::Scan(scan) => {
+            if !scan.is_file() {
+                bail!(
+                    "{}: no NYUv2 scan {} (give --scan, or --intrinsics)",
+                    path.display(),
+                    scan.display()
+                );
+            }
             let targets = NyuScan::read(scan)
                 .with_context(|| format!("reading {}", scan.display()))?
                 .targets();
             let o = targets.voxel_origin;
-            let s = nyu::build_sample(
-                &name,
-                &targets,
-                image,
-                &a.image,
-                &NyuOptions::eval(),
-                &mut rng,
-            )
-            .with_context(|| {
+            let s = nyu::build_sample(name, &targets, image, path, &NyuOptions::eval(), &mut rng)
+                .with_context(|| {
                 format!(
                     "preparing {} with the camera of {}",
-                    a.image.display(),
+                    path.display(),
                     scan.display()
                 )
             })?;
             Ok((s, [o[0] as f64, o[1] as f64, o[2] as f64]))
         }
-        Dataset::Kitti => {
-            let calib = a
-                .calib
-                .as_ref()
-                .context("SemanticKITTI needs --calib calib.txt (or --intrinsics)")?;
-            let c =
-                KittiCalib::read(calib).with_context(|| format!("reading {}", calib.display()))?;
-            let s = kitti::build_sample(
-                &name,
-                &c,
-                None,
-                image,
-                &a.image,
-                &KittiOptions::eval(),
-                &mut rng,
-            )
-            .with_context(|| format!("preparing {}", a.image.display()))?;
+        Camera::Calib(c) => {
+            let s =
+                kitti::build_sample(name, c, None, image, path, &KittiOptions::eval(), &mut rng)
+                    .with_context(|| format!("preparing {}", path.display()))?;
+            Ok((s, kitti::VOX_ORIGIN))
+        }
+        Camera::Kitti360 => {
+            let s = kitti360::build_sample(name, image, path)
+                .with_context(|| format!("preparing {}", path.display()))?;
             Ok((s, kitti::VOX_ORIGIN))
         }
     }
@@ -258,47 +267,98 @@ fn hidden_classes(dataset: Dataset) -> &'static [u8] {
     }
 }
 
-/// Renders `labels` (the output grid of `sample`) with the dataset's colours and the camera.
-pub fn render_grid(
+/// The output grid of a sample in the scene: where it lies, what of it the camera sees, the
+/// camera, and the dataset's classes; every picture of a grid of that sample is drawn in it.
+pub struct GridView {
     dataset: Dataset,
-    sample: &Sample,
-    origin: [f64; 3],
-    labels: &[u8],
     dims: [usize; 3],
-) -> Result<image::RgbImage> {
-    let place =
-        GridPlacement::of(dataset, sample, origin).context("the camera pose is not invertible")?;
-    let info = classes(dataset);
-    let fov: Option<Vec<bool>> =
-        output_fov(sample, dims)?.map(|f| f.into_iter().map(|v| v != 0).collect());
-    let k = &sample.intrinsics;
-    let far = match dataset {
-        Dataset::Nyu => 4.0,
-        Dataset::Kitti => 35.0,
-    };
-    let frustum = Frustum::pinhole(
-        [k.fx, k.fy, k.cx, k.cy],
-        (sample.img_w as u32, sample.img_h as u32),
-        &place.cam_pose,
-        far,
-    );
-    let scene = VoxelScene {
-        labels,
-        dims,
-        axes: place.axes,
-        origin: place.origin,
-        voxel_size: place.voxel_size,
-        up: place.up,
-        colors: &info.colors,
-        fov: fov.as_deref(),
-        frustum: Some(frustum),
-        hidden: hidden_classes(dataset),
-    };
-    scene.render(960, 720)
+    place: GridPlacement,
+    fov: Option<Vec<bool>>,
+    frustum: Frustum,
+    classes: ClassInfo,
 }
 
-/// Writes the labels, rendering, point cloud (and logits) of a prediction; returns the paths.
-/// Each stage's time goes to `stages`.
+impl GridView {
+    /// The view of the `dims` output grid of `sample`, whose volume starts at `origin`.
+    pub fn new(
+        dataset: Dataset,
+        sample: &Sample,
+        origin: [f64; 3],
+        dims: [usize; 3],
+    ) -> Result<Self> {
+        let place = GridPlacement::of(dataset, sample, origin)
+            .context("the camera pose is not invertible")?;
+        let fov = output_fov(sample, dims)?.map(|f| f.into_iter().map(|v| v != 0).collect());
+        let k = &sample.intrinsics;
+        let far = match dataset {
+            Dataset::Nyu => 4.0,
+            Dataset::Kitti => 35.0,
+        };
+        let frustum = Frustum::pinhole(
+            [k.fx, k.fy, k.cx, k.cy],
+            (sample.img_w as u32, sample.img_h as u32),
+            &place.cam_pose,
+            far,
+        );
+        Ok(Self {
+            dataset,
+            dims,
+            place,
+            fov,
+            frustum,
+            classes: classes(dataset),
+        })
+    }
+
+    /// `labels` (over this grid) with the dataset's colours, the FOV mask and the camera.
+    pub fn scene<'a>(&'a self, labels: &'a [u8]) -> VoxelScene<'a> {
+        VoxelScene {
+            labels,
+            dims: self.dims,
+            axes: self.place.axes,
+            origin: self.place.origin,
+            voxel_size: self.place.voxel_size,
+            up: self.place.up,
+            colors: &self.classes.colors,
+            fov: self.fov.as_deref(),
+            frustum: Some(self.frustum),
+            hidden: hidden_classes(self.dataset),
+        }
+    }
+
+    /// The oblique rendering of `labels`.
+    pub fn render(&self, labels: &[u8]) -> Result<image::RgbImage> {
+        self.scene(labels).render(960, 720)
+    }
+
+    /// The interactive page of the named grids side by side, the input image beside them.
+    pub fn page(&self, title: &str, grids: &[(&str, &[u8])], sample: &Sample) -> Result<String> {
+        let scenes: Vec<VoxelScene> = grids.iter().map(|(_, l)| self.scene(l)).collect();
+        let panels: Vec<Panel> = grids
+            .iter()
+            .zip(&scenes)
+            .map(|((name, _), scene)| Panel { name, scene })
+            .collect();
+        viewer::page(
+            title,
+            &self.classes.names,
+            &panels,
+            input_image(sample).as_ref(),
+        )
+    }
+}
+
+/// Which optional files `predict` writes.
+#[derive(Clone, Copy, Debug)]
+pub struct Extras {
+    /// `STEM.logits.npy`.
+    pub logits: bool,
+    /// `STEM.html`.
+    pub html: bool,
+}
+
+/// Writes the labels, rendering, point cloud (and logits, interactive view) of a prediction,
+/// all or none; returns the paths. Each stage's time goes to `stages`.
 #[allow(clippy::too_many_arguments)]
 pub fn write_outputs(
     dataset: Dataset,
@@ -307,42 +367,40 @@ pub fn write_outputs(
     pred: &Prediction,
     out: &Path,
     stem: &str,
-    logits: bool,
+    extras: Extras,
     stages: &mut Stages,
 ) -> Result<Vec<PathBuf>> {
-    let d = pred.dims;
     // Everything that can fail on the inputs comes before the first file is written.
-    let rendering = render_grid(dataset, sample, origin, &pred.labels, d)?;
-    let place =
-        GridPlacement::of(dataset, sample, origin).context("the camera pose is not invertible")?;
+    let view = GridView::new(dataset, sample, origin, pred.dims)?;
+    let rendering = view.render(&pred.labels)?;
     stages.mark("rendering");
     common::out_dir(out)?;
     // All of the outputs or none: each is staged, then all are renamed into place.
     let mut set = OutputSet::new();
     set.stage_bytes(
         &out.join(format!("{stem}.labels.npy")),
-        &npy_u8(&d, &pred.labels),
+        &npy_u8(&pred.dims, &pred.labels),
     )?;
     stages.mark("labels.npy");
     set.stage_bytes(&out.join(format!("{stem}.png")), &png(&rendering)?)?;
     stages.mark("png");
-    let info = classes(dataset);
+    // The point cloud holds every class, in view or not.
     let ply = VoxelScene {
-        labels: &pred.labels,
-        dims: d,
-        axes: place.axes,
-        origin: place.origin,
-        voxel_size: place.voxel_size,
-        up: place.up,
-        colors: &info.colors,
         fov: None,
         frustum: None,
         hidden: &[],
+        ..view.scene(&pred.labels)
     }
     .ply()?;
     set.stage_bytes(&out.join(format!("{stem}.ply")), &ply)?;
     stages.mark("ply");
-    if logits {
+    if extras.html {
+        let title = format!("{stem}: MonoScene prediction");
+        let page = view.page(&title, &[("prediction", &pred.labels)], sample)?;
+        set.stage_bytes(&out.join(format!("{stem}.html")), page.as_bytes())?;
+        stages.mark("html");
+    }
+    if extras.logits {
         let v: Vec<f32> = pred.logits.flatten_all()?.to_vec1()?;
         set.stage_bytes(
             &out.join(format!("{stem}.logits.npy")),
@@ -354,63 +412,50 @@ pub fn write_outputs(
 }
 
 /// The extensions of the files predict writes, after the image's stem.
-const OUTPUTS: [&str; 4] = ["labels.npy", "png", "ply", "logits.npy"];
+const OUTPUTS: [&str; 5] = ["labels.npy", "png", "ply", "html", "logits.npy"];
 
-/// Runs the command.
-pub fn run(a: Args, ui: &Ui) -> Result<()> {
-    let mut stages = Stages::default();
-    let device = common::device()?;
-    // The output folder, image and camera are checked before the weights are loaded.
-    if a.out.exists() && !a.out.is_dir() {
-        bail!("--out {}: exists and is not a folder", a.out.display());
-    }
+/// The inputs of the command line, checked, with no output replacing an input file.
+fn inputs(a: &Args, dataset: Dataset) -> Result<Vec<Input>> {
+    let inputs = match &a.sequence {
+        Some(dir) => inputs::from_sequence(dir, dataset)?,
+        None => {
+            let cams = Cameras {
+                scan: a.scan.as_deref(),
+                calib: a.calib.as_deref(),
+                custom: custom_camera(a, dataset)?,
+            };
+            inputs::from_images(&a.image, dataset, &cams)?
+        }
+    };
     // No output may replace an input (`--out` the image's folder, a PNG image).
-    let stem = common::stem(&a.image);
-    let inputs: Vec<PathBuf> = [Some(&a.image), a.scan.as_ref(), a.calib.as_ref()]
-        .into_iter()
-        .flatten()
-        .chain([&a.checkpoint])
+    let mut read: Vec<PathBuf> = inputs
+        .iter()
+        .flat_map(|i| i.files())
+        .chain([a.checkpoint.as_path()])
+        .chain(a.calib.as_deref())
         .filter_map(|p| p.canonicalize().ok())
         .collect();
-    for ext in OUTPUTS {
-        let p = a.out.join(format!("{stem}.{ext}"));
-        if p.canonicalize().is_ok_and(|c| inputs.contains(&c)) {
-            bail!(
-                "{}: an output of predict would replace this input; choose another --out",
-                p.display()
-            );
+    read.sort();
+    for i in &inputs {
+        for ext in OUTPUTS {
+            let p = a.out.join(format!("{}.{ext}", i.stem));
+            if p.canonicalize()
+                .is_ok_and(|c| read.binary_search(&c).is_ok())
+            {
+                bail!(
+                    "{}: an output of predict would replace this input; choose another --out",
+                    p.display()
+                );
+            }
         }
     }
-    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
-    stages.mark("checkpoint header");
-    let dataset = cfg.dataset;
-    let (sample, origin) = prepare(&a, dataset, ui)?;
-    stages.mark("image and camera");
-    let model = common::load_weights(file, &cfg, &device)?;
-    stages.mark("weights");
-    let pred = with_precision(common::precision(a.bf16), || {
-        predict(&model, &sample, &device)
-    })
-    .context("running the network")?;
-    stages.mark("forward");
-    ui.info(format!("forward: {:.2} s", stages.seconds("forward")));
-    let files = write_outputs(
-        dataset,
-        &sample,
-        origin,
-        &pred,
-        &a.out,
-        &stem,
-        a.save_logits,
-        &mut stages,
-    )?;
+    Ok(inputs)
+}
+
+/// The predicted voxels per class, as a line.
+fn voxel_line(dataset: Dataset, labels: &[u8]) -> String {
     let info = classes(dataset);
-    let mut counts = vec![0usize; info.names.len()];
-    for &l in &pred.labels {
-        if let Some(c) = counts.get_mut(l as usize) {
-            *c += 1;
-        }
-    }
+    let counts = class_counts(labels, info.names.len());
     let occupied: Vec<String> = counts
         .iter()
         .enumerate()
@@ -418,12 +463,118 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         .filter(|(_, c)| **c > 0)
         .map(|(i, c)| format!("{} {c}", info.names[i]))
         .collect();
-    ui.info(format!("predicted voxels: {}", occupied.join(", ")));
-    for f in files {
-        println!("{}", f.display());
+    format!("predicted voxels: {}", occupied.join(", "))
+}
+
+/// Runs the command.
+pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    let started = std::time::Instant::now();
+    let mut stages = Stages::default();
+    let device = common::device()?;
+    // The output folder, images and cameras are checked before the weights are loaded.
+    if a.out.exists() && !a.out.is_dir() {
+        bail!("--out {}: exists and is not a folder", a.out.display());
     }
-    if a.verbose {
-        eprintln!("{}", stages.line("forward"));
+    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
+    stages.mark("checkpoint header");
+    let dataset = cfg.dataset;
+    let inputs = inputs(&a, dataset)?;
+    let extras = Extras {
+        logits: a.save_logits,
+        html: !a.no_html,
+    };
+    let many = inputs.len() > 1;
+    let bar = if many {
+        ui.bar(inputs.len(), "predict")
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut file = Some(file);
+    let mut model = None;
+    let mut skipped: Vec<String> = Vec::new();
+    for input in &inputs {
+        // An input's own failure skips it (or, with --strict or alone, ends the command);
+        // the model's loading is everyone's and ends it.
+        let prepared = match prepare(input, dataset, ui) {
+            Err(e) if !many || a.strict => return Err(e),
+            p => p,
+        };
+        stages.mark("image and camera");
+        if let (None, Some(f)) = (&model, file.take()) {
+            model = Some(common::load_weights(f, &cfg, &device)?);
+            stages.mark("weights");
+        }
+        let Some(model) = &model else { break };
+        let result = prepared.and_then(|(sample, origin)| {
+            let pred = with_precision(common::precision(a.bf16), || {
+                predict(model, &sample, &device)
+            })
+            .context("running the network")?;
+            stages.mark("forward");
+            let files = write_outputs(
+                dataset,
+                &sample,
+                origin,
+                &pred,
+                &a.out,
+                &input.stem,
+                extras,
+                &mut stages,
+            )?;
+            Ok((pred, files))
+        });
+        match result {
+            Ok((pred, files)) => {
+                if !many {
+                    ui.info(format!("forward: {:.2} s", stages.seconds("forward")));
+                    ui.info(voxel_line(dataset, &pred.labels));
+                }
+                bar.suspend(|| {
+                    for f in files {
+                        println!("{}", f.display());
+                    }
+                });
+            }
+            Err(e) if many && !a.strict => {
+                let mut why = common::one_line(&e);
+                let name = input.image.display().to_string();
+                if !why.contains(&name) {
+                    why = format!("{name}: {why}");
+                }
+                // Shown even with --quiet: it is no progress report.
+                bar.suspend(|| eprintln!("warning: skipped {why}"));
+                skipped.push(why);
+            }
+            Err(e) => return Err(e),
+        }
+        if a.verbose {
+            let line = stages.line("forward");
+            bar.suspend(|| eprintln!("{}: {line}", input.image.display()));
+        }
+        stages = Stages::default();
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if many {
+        let n = inputs.len();
+        let done = n - skipped.len();
+        let secs = started.elapsed().as_secs_f64();
+        ui.info(format!(
+            "predicted {done} of {n} images in {secs:.1} s ({:.3} images/s){}",
+            done as f64 / secs.max(1e-9),
+            if skipped.is_empty() {
+                String::new()
+            } else {
+                format!("; skipped {}", skipped.len())
+            }
+        ));
+    }
+    if let Some(why) = skipped.first() {
+        bail!(
+            "{} of {} images could not be predicted (the first: {why})",
+            skipped.len(),
+            inputs.len(),
+        );
     }
     Ok(())
 }

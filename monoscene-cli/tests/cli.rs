@@ -294,7 +294,21 @@ fn arguments_are_checked_before_the_weights_load() {
             .output()
             .unwrap()
     };
-    assert_one_line_error(&predict(&[]), "needs --scan");
+    // Without --scan the image's NAME.bin beside it is read: here none.
+    let alone = tmp.path().join("alone_color.jpg");
+    std::fs::copy(&img, &alone).unwrap();
+    let st = bin()
+        .args(["--quiet", "predict", "--checkpoint"])
+        .arg(&ck)
+        .arg("--image")
+        .arg(&alone)
+        .arg("--out")
+        .arg(tmp.path().join("out"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "no NYUv2 scan");
+    assert_one_line_error(&st, "alone.bin");
+    assert_one_line_error(&predict(&[]), &key);
     let file = tmp.path().join("a-file");
     std::fs::write(&file, b"x").unwrap();
     let st = bin()
@@ -750,15 +764,6 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
     assert!(!tmp.path().join("rel").exists());
 }
 
-/// The reference fixture folder (`$MONOSCENE_FIXTURES`, default `../shared/reference` beside the
-/// workspace), when present.
-fn fixtures() -> Option<PathBuf> {
-    let dir = std::env::var_os("MONOSCENE_FIXTURES")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference"));
-    dir.is_dir().then_some(dir)
-}
-
 #[test]
 fn predict_on_the_semantic_kitti_sample() {
     let Some(fx) = fixtures() else {
@@ -948,6 +953,45 @@ fn demo_writes_its_summary() {
     assert!(files
         .iter()
         .any(|f| f.as_str().unwrap().ends_with("prediction_vs_truth.png")));
+    // The held-out room's interactive view: prediction and ground truth side by side, the
+    // prediction's grid the one in its labels file.
+    let page = files
+        .iter()
+        .map(|f| PathBuf::from(f.as_str().unwrap()))
+        .find(|f| f.to_string_lossy().ends_with("prediction_vs_truth.html"))
+        .expect("the side-by-side view");
+    let data = page_data(&std::fs::read_to_string(&page).unwrap());
+    let names: Vec<&str> = data["scenes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["prediction", "ground truth"]);
+    let labels_file = page
+        .to_string_lossy()
+        .replace(".prediction_vs_truth.html", ".labels.npy");
+    assert_eq!(
+        page_labels(&data["scenes"][0]),
+        read_npy_u8(Path::new(&labels_file))
+    );
+    let truth = page_labels(&data["scenes"][1]);
+    assert!(
+        truth.iter().any(|&l| l > 1 && l < 12),
+        "the room has furniture"
+    );
+    match chromium() {
+        Some(browser) => {
+            let colors: Vec<[u8; 3]> = data["classes"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|c| serde_json::from_value(c["color"].clone()).unwrap())
+                .collect();
+            check_in_browser(&browser, &page, &colors, tmp.path());
+        }
+        None => eprintln!("SKIPPED: the demo's view in a browser: no chromium on the PATH"),
+    }
     // Budgets and sizes it cannot run.
     for (flag, value, what) in [
         ("--minutes", "NaN", "--minutes"),

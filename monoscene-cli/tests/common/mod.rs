@@ -13,6 +13,15 @@ pub fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_monoscene"))
 }
 
+/// The reference fixture folder (`$MONOSCENE_FIXTURES`, default `../shared/reference` beside the
+/// workspace), when present.
+pub fn fixtures() -> Option<PathBuf> {
+    let dir = std::env::var_os("MONOSCENE_FIXTURES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference"));
+    dir.is_dir().then_some(dir)
+}
+
 pub fn nyu_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../monoscene-data/tests/fixtures")
 }
@@ -58,4 +67,136 @@ pub fn assert_one_line_error(out: &std::process::Output, needle: &str) {
     assert_eq!(lines.len(), 1, "one line: {err}");
     assert!(lines[0].contains(needle), "{needle:?} in {err}");
     assert!(!err.contains("panicked"), "{err}");
+}
+
+/// The data a viewer page (`STEM.html`) embeds, parsed.
+pub fn page_data(html: &str) -> serde_json::Value {
+    let start = html.find("id=\"data\">").expect("a data element") + "id=\"data\">".len();
+    let end = start + html[start..].find("</script>").expect("its end");
+    serde_json::from_str(&html[start..end]).expect("JSON data")
+}
+
+/// A panel's labels, decoded as the page decodes them (base64 of value / LEB128 run pairs).
+pub fn page_labels(scene: &serde_json::Value) -> Vec<u8> {
+    use base64::Engine;
+    let code = base64::engine::general_purpose::STANDARD
+        .decode(scene["labels"].as_str().unwrap())
+        .unwrap();
+    let (mut out, mut i) = (Vec::new(), 0);
+    while i < code.len() {
+        let v = code[i];
+        let (mut n, mut shift) = (0usize, 0);
+        loop {
+            let c = code[i + 1];
+            i += 1;
+            n |= ((c & 127) as usize) << shift;
+            shift += 7;
+            if c & 128 == 0 {
+                break;
+            }
+        }
+        i += 1;
+        out.extend(std::iter::repeat_n(v, n));
+    }
+    out
+}
+
+/// A headless Chromium for the viewer tests: `$MONOSCENE_CHROMIUM`, or `chromium` on the
+/// path (Debian's package; `.ci/run` installs it).
+pub fn chromium() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("MONOSCENE_CHROMIUM") {
+        return Some(PathBuf::from(p));
+    }
+    let path = std::env::var_os("PATH")?;
+    std::env::split_paths(&path)
+        .flat_map(|d| ["chromium", "chromium-browser"].map(|n| d.join(n)))
+        .find(|p| p.is_file())
+}
+
+/// Chromium headless on `page` (a file, with `hash` after `#`): software WebGL2, a fixed
+/// window, scripts given 8 s of virtual time. `what` is `--screenshot=OUT.png` or
+/// `--dump-dom`; returns stdout.
+pub fn browse(browser: &Path, page: &Path, hash: &str, what: &str) -> String {
+    let url = format!("file://{}#{hash}", page.canonicalize().unwrap().display());
+    let profile = tempfile::tempdir().unwrap();
+    let out = Command::new(browser)
+        .args([
+            "--headless=new",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--use-gl=swiftshader",
+            "--enable-unsafe-swiftshader",
+            "--window-size=1200,800",
+            "--hide-scrollbars",
+            "--virtual-time-budget=8000",
+        ])
+        .arg(format!("--user-data-dir={}", profile.path().display()))
+        .arg(what)
+        .arg(url)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Checks a page in the browser: it renders without errors, its screenshot shows the scene in
+/// the class colours, and a drag turns it. `colors` are the class colours (id 0 = empty).
+pub fn check_in_browser(browser: &Path, page: &Path, colors: &[[u8; 3]], dir: &Path) {
+    let dom = browse(browser, page, "", "--dump-dom");
+    let body = &dom[dom.find("<body").unwrap()..];
+    let body = &body[..body.find('>').unwrap()];
+    assert!(!body.contains("data-errors"), "errors in the page: {dom}");
+    assert!(body.contains("data-frames=\""), "never drawn: {body}");
+    let voxels: usize = body
+        .split("data-voxels=\"")
+        .nth(1)
+        .and_then(|r| r.split('"').next())
+        .and_then(|n| n.parse().ok())
+        .expect("data-voxels");
+    assert!(voxels > 0, "no voxel drawn: {body}");
+
+    let shot = |hash: &str, name: &str| {
+        let png = dir.join(name);
+        browse(
+            browser,
+            page,
+            hash,
+            &format!("--screenshot={}", png.display()),
+        );
+        image::open(&png).unwrap().to_rgb8()
+    };
+    let a = shot("", "a.png");
+    // The canvas is right of the 310-pixel side column.
+    let (mut scene, mut matched) = (0usize, 0usize);
+    for (x, _, p) in a.enumerate_pixels() {
+        if x < 320 || p.0.iter().all(|&v| v > 245) {
+            continue;
+        }
+        scene += 1;
+        let q = p.0.map(|v| v as f64);
+        // A class colour, shaded (faces, edges, outside the view): q = s c.
+        let hit = colors[1..].iter().any(|c| {
+            let c = c.map(|v| v as f64);
+            let s = (q[0] * c[0] + q[1] * c[1] + q[2] * c[2])
+                / (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).max(1.0);
+            (0.15..=1.05).contains(&s) && (0..3).all(|k| (q[k] - s * c[k]).abs() <= 10.0)
+        });
+        matched += hit as usize;
+    }
+    let canvas = ((a.width() - 320) * a.height()) as usize;
+    assert!(
+        scene * 50 > canvas,
+        "the scene covers {scene} of {canvas} pixels"
+    );
+    assert!(
+        matched * 100 > scene * 85,
+        "{matched} of {scene} scene pixels in class colours"
+    );
+    let b = shot("drag=160,60", "b.png");
+    let moved = a.pixels().zip(b.pixels()).filter(|(p, q)| p != q).count();
+    assert!(moved * 100 > canvas, "a drag changed {moved} pixels");
 }

@@ -1,0 +1,203 @@
+//! What `predict` runs on: images (files or folders) or a sequence folder, each with its
+//! camera, resolved and checked before the network is loaded.
+
+use anyhow::{bail, Context, Result};
+use monoscene::data::camera::Intrinsics;
+use monoscene::data::kitti::KittiCalib;
+use monoscene::model::Dataset;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Where the camera of an input comes from.
+#[derive(Clone)]
+pub enum Camera {
+    /// A NYUv2 `.bin` scan (pose and volume origin), read with the input.
+    Scan(PathBuf),
+    /// A SemanticKITTI calibration shared by the inputs.
+    Calib(KittiCalib),
+    /// A pinhole camera and camera-to-scene pose shared by the inputs.
+    Custom {
+        /// `fx, fy, cx, cy` in pixels of the image as given.
+        k: Intrinsics,
+        /// Camera-to-scene pose.
+        pose: [[f64; 4]; 4],
+    },
+    /// KITTI-360's rectified camera 00, with its fixed calibration.
+    Kitti360,
+}
+
+/// One image to predict.
+#[derive(Clone)]
+pub struct Input {
+    /// The image file.
+    pub image: PathBuf,
+    /// Its camera.
+    pub camera: Camera,
+    /// The outputs' file-name stem (`STEM.labels.npy`, ...).
+    pub stem: String,
+}
+
+impl Input {
+    /// The files this input reads (none of the outputs may replace one).
+    pub fn files(&self) -> Vec<&Path> {
+        match &self.camera {
+            Camera::Scan(s) => vec![self.image.as_path(), s.as_path()],
+            _ => vec![self.image.as_path()],
+        }
+    }
+}
+
+/// Image file extensions `predict` reads from folders.
+const IMAGE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
+
+fn is_image(p: &Path) -> bool {
+    p.is_file()
+        && p.extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+/// The images in `dir`, sorted by name; with `nyu_colour`, only NYUv2's `NAME_color.*`.
+fn images_in(dir: &Path, nyu_colour: bool) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let p = e
+            .with_context(|| format!("reading {}", dir.display()))?
+            .path();
+        if is_image(&p) && (!nyu_colour || crate::common::stem(&p).ends_with("_color")) {
+            out.push(p);
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        let what = if nyu_colour {
+            "no NYUv2 images (NAME_color.jpg beside NAME.bin)"
+        } else {
+            "no PNG or JPEG images"
+        };
+        bail!("{}: {what}", dir.display());
+    }
+    Ok(out)
+}
+
+/// The NYUv2 scan beside an image: `NAME.bin` for `NAME_color.jpg` (whether it exists is the
+/// input's own matter: one image without its scan is skipped, not the whole folder).
+fn scan_beside(image: &Path) -> PathBuf {
+    let stem = crate::common::stem(image);
+    let name = stem.strip_suffix("_color").unwrap_or(&stem);
+    image.with_file_name(format!("{name}.bin"))
+}
+
+/// The cameras given on the command line.
+pub struct Cameras<'a> {
+    /// `--scan`.
+    pub scan: Option<&'a Path>,
+    /// `--calib`.
+    pub calib: Option<&'a Path>,
+    /// `--intrinsics` (checked) and `--pose` (read).
+    pub custom: Option<(Intrinsics, [[f64; 4]; 4])>,
+}
+
+/// The inputs of `--image` paths (files or folders) for a model of `dataset`.
+pub fn from_images(paths: &[PathBuf], dataset: Dataset, cams: &Cameras) -> Result<Vec<Input>> {
+    let calib = match cams.calib {
+        Some(c) if cams.custom.is_none() => {
+            Some(KittiCalib::read(c).with_context(|| format!("reading {}", c.display()))?)
+        }
+        _ => None,
+    };
+    if dataset == Dataset::Kitti && calib.is_none() && cams.custom.is_none() {
+        bail!("SemanticKITTI needs --calib calib.txt (or --intrinsics)");
+    }
+    let nyu_scans = dataset == Dataset::Nyu && cams.custom.is_none();
+    let mut images = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            images.extend(images_in(p, nyu_scans)?);
+        } else if p.exists() {
+            images.push(p.clone());
+        } else {
+            bail!("{}: no such image", p.display());
+        }
+    }
+    if cams.scan.is_some() && images.len() > 1 {
+        bail!(
+            "--scan gives the camera of one image, and {} were given: leave it out to read each \
+             NAME_color.jpg's NAME.bin beside it",
+            images.len()
+        );
+    }
+    let inputs: Vec<Input> = images
+        .into_iter()
+        .map(|image| {
+            let camera = if let Some((k, pose)) = cams.custom {
+                Camera::Custom { k, pose }
+            } else if let Some(c) = calib {
+                Camera::Calib(c)
+            } else if let Some(s) = cams.scan {
+                Camera::Scan(s.to_path_buf())
+            } else {
+                Camera::Scan(scan_beside(&image))
+            };
+            let stem = crate::common::stem(&image);
+            Input {
+                image,
+                camera,
+                stem,
+            }
+        })
+        .collect();
+    distinct_stems(&inputs)?;
+    Ok(inputs)
+}
+
+/// The inputs of a sequence folder: SemanticKITTI's (`image_2/*.png` with `calib.txt`) or
+/// KITTI-360's (`data_2d_raw/SEQ`, holding `image_00/data_rect/*.png`).
+pub fn from_sequence(dir: &Path, dataset: Dataset) -> Result<Vec<Input>> {
+    if dataset != Dataset::Kitti {
+        bail!(
+            "--sequence {}: sequences are SemanticKITTI's or KITTI-360's, and this checkpoint is \
+             a NYUv2 model",
+            dir.display()
+        );
+    }
+    let (images, camera) = if dir.join("image_2").is_dir() {
+        let calib = dir.join("calib.txt");
+        let c = KittiCalib::read(&calib).with_context(|| format!("reading {}", calib.display()))?;
+        (dir.join("image_2"), Camera::Calib(c))
+    } else if dir.join("image_00/data_rect").is_dir() {
+        (dir.join("image_00/data_rect"), Camera::Kitti360)
+    } else {
+        bail!(
+            "--sequence {}: neither a SemanticKITTI sequence (image_2/ and calib.txt) nor a \
+             KITTI-360 one (image_00/data_rect/)",
+            dir.display()
+        );
+    };
+    let inputs: Vec<Input> = images_in(&images, false)?
+        .into_iter()
+        .map(|image| Input {
+            stem: crate::common::stem(&image),
+            image,
+            camera: camera.clone(),
+        })
+        .collect();
+    distinct_stems(&inputs)?;
+    Ok(inputs)
+}
+
+/// Refuses two inputs whose outputs would have the same names.
+fn distinct_stems(inputs: &[Input]) -> Result<()> {
+    let mut seen: BTreeMap<&str, &Path> = BTreeMap::new();
+    for i in inputs {
+        if let Some(other) = seen.insert(&i.stem, &i.image) {
+            bail!(
+                "{} and {} would both write {}.*: predict them into different --out folders",
+                other.display(),
+                i.image.display(),
+                i.stem
+            );
+        }
+    }
+    Ok(())
+}
