@@ -1,7 +1,9 @@
 //! `monoscene eval`: SC / SSC metrics of a checkpoint on a dataset split.
 
+use crate::charts;
 use crate::common::{self, Preset, Ui};
-use crate::output::write_json;
+use crate::output::{check_destination, OutputSet};
+use crate::render;
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
 use monoscene::data::rng::Rng;
@@ -11,7 +13,7 @@ use monoscene::losses::{Scope, SscMetrics, SscStats};
 use monoscene::model::ops::{with_precision, Precision};
 use monoscene::model::MonoScene;
 use serde_json::{json, Value};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `monoscene eval`.
 #[derive(clap::Args)]
@@ -32,7 +34,8 @@ pub struct Args {
     /// Split: train, val or test.
     #[arg(long, default_value = "test")]
     split: String,
-    /// Write the metrics as JSON here.
+    /// Write the metrics as JSON here, and a bar chart of the per-class IoU beside it
+    /// (`NAME.iou.png` for `NAME.json`).
     #[arg(long)]
     json: Option<PathBuf>,
     /// Evaluate at most this many scenes.
@@ -41,6 +44,11 @@ pub struct Args {
     /// Run the convolutions with bf16 products and f32 sums (see `predict --bf16`).
     #[arg(long)]
     bf16: bool,
+}
+
+/// The per-class IoU chart beside the JSON report: `NAME.iou.png` for `NAME.json`.
+fn chart_path(json: &Path) -> PathBuf {
+    json.with_extension("iou.png")
 }
 
 /// The metrics of one scope as JSON fractions.
@@ -112,6 +120,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         if p.is_dir() {
             bail!("--json {}: is a folder, not a file", p.display());
         }
+        check_destination(&chart_path(p))?;
         if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
             common::out_dir(dir)?;
         }
@@ -146,8 +155,26 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     )?;
     println!("{metrics}");
     if let Some(p) = &a.json {
-        write_json(p, &metrics_json(&metrics, n))?;
-        ui.info(format!("wrote {}", p.display()));
+        let chart = chart_path(p);
+        let png = match metrics.stats(Scope::Whole) {
+            Some(s) => {
+                let info = classes(cfg.dataset);
+                let title = format!(
+                    "SSC IoU per class: mIoU {:.1} %, {n} scenes",
+                    100.0 * s.miou
+                );
+                charts::class_iou_png(&title, &info.names, &s.iou_per_class, &info.colors)?
+            }
+            None => bail!("no voxel was scored: nothing to write to {}", p.display()),
+        };
+        // The two files, or neither.
+        let mut set = OutputSet::new();
+        let text = serde_json::to_string_pretty(&metrics_json(&metrics, n))?;
+        set.stage_bytes(p, text.as_bytes())?;
+        set.stage_bytes(&chart, &render::png(&png)?)?;
+        for f in set.commit()? {
+            ui.info(format!("wrote {}", f.display()));
+        }
     }
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! The `monoscene` command line: train, eval, predict, convert, preprocess, demo.
 //! Thin: it parses, reports progress and calls the libraries.
 
+mod charts;
 mod common;
 mod convert;
 mod curves;

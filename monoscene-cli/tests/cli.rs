@@ -147,6 +147,22 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
     }
     assert!(v["in_fov"]["iou"].is_number() && v["out_fov"]["miou"].is_number());
     assert_eq!(v["iou_per_class"].as_object().unwrap().len(), 11);
+    // Beside it, the per-class IoU bars: one bar per class in its colour, as long as its IoU.
+    let chart = image::open(tmp.path().join("m.iou.png")).unwrap().to_rgb8();
+    let info = monoscene::classes::classes(monoscene::model::Dataset::Nyu);
+    for (c, color) in info.colors.iter().enumerate().skip(1) {
+        let px = chart.pixels().filter(|p| p.0 == *color).count();
+        let iou = s.iou_per_class[c];
+        // Bars are 28 pixels high on a 100 % axis of about 700 pixels.
+        if iou > 0.02 {
+            assert!(
+                px as f64 > 0.5 * iou * 700.0 * 28.0,
+                "class {c}: {px} pixels for {iou}"
+            );
+        } else if iou == 0.0 {
+            assert!(px < 100, "class {c}: {px} pixels for an IoU of 0");
+        }
+    }
 
     // convert round-trips a safetensors checkpoint: same tensors, same config.
     let conv = tmp.path().join("conv.safetensors");
