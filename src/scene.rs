@@ -6,7 +6,7 @@ use monoscene_data::camera::{
 };
 use monoscene_data::image::RgbImage;
 use monoscene_data::sample::ScaledProjection;
-use monoscene_data::{kitti, nyu, Sample};
+use monoscene_data::{kitti, nyu, DataError, Sample};
 use monoscene_model::Dataset;
 
 /// The output grid of a sample in its scene frame.
@@ -167,4 +167,63 @@ pub fn custom_sample(
         },
         volume,
     ))
+}
+
+/// Fewest pixels per side of an image: the network's deepest features are 1:32.
+pub const MIN_SIDE: usize = 32;
+
+/// Most pixels of a custom camera's image: 4x the dataset's own image (the network's memory
+/// grows with the image; larger ones are scaled down by [`fit_image`]).
+pub fn max_pixels(dataset: Dataset) -> usize {
+    4 * match dataset {
+        Dataset::Nyu => nyu::IMG_W * nyu::IMG_H,
+        Dataset::Kitti => kitti::IMG_W * kitti::IMG_H,
+    }
+}
+
+/// Checks a custom pinhole camera: finite, focal lengths of at least one pixel, no value
+/// beyond [`MAX_INTRINSIC`](monoscene_data::camera::MAX_INTRINSIC) pixels.
+pub fn check_intrinsics(k: &Intrinsics) -> Result<(), String> {
+    let max = monoscene_data::camera::MAX_INTRINSIC;
+    let v = [k.fx, k.fy, k.cx, k.cy];
+    if v.iter().any(|x| !x.is_finite() || x.abs() > max) || k.fx < 1.0 || k.fy < 1.0 {
+        return Err(format!(
+            "fx, fy must be at least 1 pixel and all values finite and at most {max:e} pixels, \
+             got {v:?}"
+        ));
+    }
+    Ok(())
+}
+
+/// A custom camera's image and intrinsics, scaled down to [`max_pixels`] when larger (the
+/// intrinsics with it: pixel centres map as `u' + 0.5 = (u + 0.5) s`). Images with a side
+/// under [`MIN_SIDE`] are refused.
+pub fn fit_image(
+    image: RgbImage,
+    k: Intrinsics,
+    dataset: Dataset,
+) -> Result<(RgbImage, Intrinsics), DataError> {
+    let (w, h) = (image.width, image.height);
+    if w < MIN_SIDE || h < MIN_SIDE {
+        return Err(DataError::Invalid(format!(
+            "{w}x{h} is too small (at least {MIN_SIDE} pixels a side)"
+        )));
+    }
+    let max = max_pixels(dataset);
+    if w * h <= max {
+        return Ok((image, k));
+    }
+    let f = (max as f64 / (w * h) as f64).sqrt();
+    let (nw, nh) = (
+        ((w as f64 * f).floor() as usize).max(MIN_SIDE),
+        ((h as f64 * f).floor() as usize).max(MIN_SIDE),
+    );
+    let (sx, sy) = (nw as f64 / w as f64, nh as f64 / h as f64);
+    let k = Intrinsics {
+        fx: k.fx * sx,
+        fy: k.fy * sy,
+        cx: (k.cx + 0.5) * sx - 0.5,
+        cy: (k.cy + 0.5) * sy - 0.5,
+    };
+    Ok((image.resized(nw, nh)?, k))
 }

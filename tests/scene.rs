@@ -92,3 +92,85 @@ fn only_rigid_non_vertical_poses_place_the_volume() {
     nan[0][3] = f64::NAN;
     assert!(check_pose(&nan).is_err());
 }
+
+/// `infer::prepare` keeps the model's rules for every caller: the camera must suit the
+/// dataset, a custom image at least 32 pixels a side (a large one scaled down with its
+/// intrinsics), intrinsics of at least a pixel.
+#[test]
+fn prepare_checks_cameras_and_image_sizes_for_every_caller() {
+    use monoscene::infer::{prepare, Camera};
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("monoscene-data/tests/fixtures/NYUtest");
+    let image = dir.join("NYU0001_0000_color.jpg");
+    let scan = Camera::NyuScan(dir.join("NYU0001_0000.bin"));
+    let p = prepare(Dataset::Nyu, &image, &scan).unwrap();
+    assert_eq!(
+        (p.sample.img_w, p.sample.img_h, p.scaled_from),
+        (640, 480, None)
+    );
+    let e = prepare(Dataset::Kitti, &image, &scan)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("NYUv2 scan") && e.contains("SemanticKITTI model"),
+        "{e}"
+    );
+    let e = prepare(Dataset::Nyu, &image, &Camera::Kitti360)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("NYUv2 model"), "{e}");
+    let missing = Camera::NyuScan(dir.join("nope.bin"));
+    let e = prepare(Dataset::Nyu, &image, &missing)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nope.bin"), "{e}");
+
+    let pinhole = |fx: f64| Camera::Pinhole {
+        intrinsics: Intrinsics {
+            fx,
+            fy: fx,
+            cx: 320.0,
+            cy: 240.0,
+        },
+        pose: None,
+    };
+    let e = prepare(Dataset::Nyu, &image, &pinhole(0.5))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("at least 1 pixel"), "{e}");
+    let tmp = std::env::temp_dir().join(format!("monoscene-prepare-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let tiny = tmp.join("tiny.png");
+    RgbImage::from_raw(16, 40, vec![128; 16 * 40 * 3])
+        .unwrap()
+        .to_png(&tiny)
+        .unwrap();
+    let e = prepare(Dataset::Nyu, &tiny, &pinhole(500.0))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("too small") && e.contains("tiny.png"), "{e}");
+    // 2560x1920 is 16x NYUv2's pixels: scaled to 4x (1280x960), the intrinsics with it.
+    let big = tmp.join("big.png");
+    RgbImage::from_raw(2560, 1920, vec![90; 2560 * 1920 * 3])
+        .unwrap()
+        .to_png(&big)
+        .unwrap();
+    let cam = Camera::Pinhole {
+        intrinsics: Intrinsics {
+            fx: 2000.0,
+            fy: 2000.0,
+            cx: 1279.5,
+            cy: 959.5,
+        },
+        pose: None,
+    };
+    let p = prepare(Dataset::Nyu, &big, &cam).unwrap();
+    assert_eq!(p.scaled_from, Some((2560, 1920)));
+    assert_eq!((p.sample.img_w, p.sample.img_h), (1280, 960));
+    let k = p.sample.intrinsics;
+    assert!(
+        (k.fx - 1000.0).abs() < 1e-9 && (k.cx - 639.5).abs() < 1e-9,
+        "{k:?}"
+    );
+    std::fs::remove_dir_all(&tmp).unwrap();
+}

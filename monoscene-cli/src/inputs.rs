@@ -4,27 +4,10 @@
 use anyhow::{bail, Context, Result};
 use monoscene::data::camera::Intrinsics;
 use monoscene::data::kitti::KittiCalib;
+pub use monoscene::infer::Camera;
 use monoscene::model::Dataset;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-
-/// Where the camera of an input comes from.
-#[derive(Clone)]
-pub enum Camera {
-    /// A NYUv2 `.bin` scan (pose and volume origin), read with the input.
-    Scan(PathBuf),
-    /// A SemanticKITTI calibration shared by the inputs.
-    Calib(KittiCalib),
-    /// A pinhole camera and camera-to-scene pose shared by the inputs.
-    Custom {
-        /// `fx, fy, cx, cy` in pixels of the image as given.
-        k: Intrinsics,
-        /// Camera-to-scene pose.
-        pose: [[f64; 4]; 4],
-    },
-    /// KITTI-360's rectified camera 00, with its fixed calibration.
-    Kitti360,
-}
 
 /// One image to predict.
 #[derive(Clone)]
@@ -41,7 +24,7 @@ impl Input {
     /// The files this input reads (none of the outputs may replace one).
     pub fn files(&self) -> Vec<&Path> {
         match &self.camera {
-            Camera::Scan(s) => vec![self.image.as_path(), s.as_path()],
+            Camera::NyuScan(s) => vec![self.image.as_path(), s.as_path()],
             _ => vec![self.image.as_path()],
         }
     }
@@ -130,14 +113,17 @@ pub fn from_images(paths: &[PathBuf], dataset: Dataset, cams: &Cameras) -> Resul
     let inputs: Vec<Input> = images
         .into_iter()
         .map(|image| {
-            let camera = if let Some((k, pose)) = cams.custom {
-                Camera::Custom { k, pose }
+            let camera = if let Some((intrinsics, pose)) = cams.custom {
+                Camera::Pinhole {
+                    intrinsics,
+                    pose: Some(pose),
+                }
             } else if let Some(c) = calib {
-                Camera::Calib(c)
+                Camera::Kitti(c)
             } else if let Some(s) = cams.scan {
-                Camera::Scan(s.to_path_buf())
+                Camera::NyuScan(s.to_path_buf())
             } else {
-                Camera::Scan(scan_beside(&image))
+                Camera::NyuScan(scan_beside(&image))
             };
             let stem = crate::common::stem(&image);
             Input {
@@ -164,7 +150,7 @@ pub fn from_sequence(dir: &Path, dataset: Dataset) -> Result<Vec<Input>> {
     let (images, camera) = if dir.join("image_2").is_dir() {
         let calib = dir.join("calib.txt");
         let c = KittiCalib::read(&calib).with_context(|| format!("reading {}", calib.display()))?;
-        (dir.join("image_2"), Camera::Calib(c))
+        (dir.join("image_2"), Camera::Kitti(c))
     } else if dir.join("image_00/data_rect").is_dir() {
         (dir.join("image_00/data_rect"), Camera::Kitti360)
     } else {

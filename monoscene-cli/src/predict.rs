@@ -9,16 +9,11 @@ use crate::viewer::{self, class_counts, input_image, Panel};
 use anyhow::{bail, Context, Result};
 use monoscene::classes::{classes, ClassInfo};
 use monoscene::data::camera::Intrinsics;
-use monoscene::data::image::RgbImage;
-use monoscene::data::kitti::{self, KittiOptions};
-use monoscene::data::kitti360;
-use monoscene::data::nyu::{self, NyuOptions, NyuScan};
-use monoscene::data::rng::Rng;
 use monoscene::data::Sample;
-use monoscene::infer::{output_fov, predict, Prediction};
+use monoscene::infer::{self, output_fov, predict, Prediction};
 use monoscene::model::ops::with_precision;
 use monoscene::model::Dataset;
-use monoscene::scene::{check_pose, custom_sample, default_pose, GridPlacement};
+use monoscene::scene::{check_intrinsics, check_pose, default_pose, GridPlacement};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `monoscene predict`.
@@ -113,77 +108,24 @@ fn read_pose(path: &Path) -> Result<[[f64; 4]; 4]> {
     Ok(m)
 }
 
-/// Most pixels of a custom camera's image: 4x the dataset's own image (larger ones are
-/// scaled down, with their intrinsics: the network's memory grows with the image).
-fn max_pixels(dataset: Dataset) -> usize {
-    4 * match dataset {
-        Dataset::Nyu => nyu::IMG_W * nyu::IMG_H,
-        Dataset::Kitti => kitti::IMG_W * kitti::IMG_H,
-    }
-}
-
-/// Fewest pixels per side: the network's deepest features are 1:32.
-const MIN_SIDE: usize = 32;
-
-/// A custom camera's image and intrinsics, scaled down to [`max_pixels`] when larger.
-fn fit_image(
-    image: RgbImage,
-    k: Intrinsics,
-    dataset: Dataset,
-    path: &Path,
-) -> Result<(RgbImage, Intrinsics)> {
-    let (w, h) = (image.width, image.height);
-    if w < MIN_SIDE || h < MIN_SIDE {
-        bail!(
-            "{}: {w}x{h} is too small (at least {MIN_SIDE} pixels a side)",
-            path.display()
-        );
-    }
-    let max = max_pixels(dataset);
-    if w * h <= max {
-        return Ok((image, k));
-    }
-    let f = (max as f64 / (w * h) as f64).sqrt();
-    let (nw, nh) = (
-        ((w as f64 * f).floor() as usize).max(MIN_SIDE),
-        ((h as f64 * f).floor() as usize).max(MIN_SIDE),
-    );
-    let (sx, sy) = (nw as f64 / w as f64, nh as f64 / h as f64);
-    // Pixel centres: u' + 0.5 = (u + 0.5) s.
-    let k = Intrinsics {
-        fx: k.fx * sx,
-        fy: k.fy * sy,
-        cx: (k.cx + 0.5) * sx - 0.5,
-        cy: (k.cy + 0.5) * sy - 0.5,
-    };
-    let image = image
-        .resized(nw, nh)
-        .with_context(|| format!("scaling {} down", path.display()))?;
-    Ok((image, k))
-}
-
 /// The checked `--intrinsics` and `--pose`, when given.
 fn custom_camera(a: &Args, dataset: Dataset) -> Result<Option<(Intrinsics, [[f64; 4]; 4])>> {
     let Some(k) = &a.intrinsics else {
         return Ok(None);
     };
-    let max = monoscene::data::camera::MAX_INTRINSIC;
-    if k.len() != 4 || k.iter().any(|v| !v.is_finite() || v.abs() > max) || k[0] < 1.0 || k[1] < 1.0
-    {
-        bail!(
-            "--intrinsics: fx, fy must be at least 1 pixel and all values finite and at most \
-             {max:e} pixels, got {k:?}"
-        );
+    if k.len() != 4 {
+        bail!("--intrinsics: four values fx,fy,cx,cy, got {k:?}");
     }
-    let pose = match &a.pose {
-        Some(p) => read_pose(p)?,
-        None => default_pose(dataset),
-    };
     let intr = Intrinsics {
         fx: k[0],
         fy: k[1],
         cx: k[2],
         cy: k[3],
+    };
+    check_intrinsics(&intr).map_err(|why| anyhow::anyhow!("--intrinsics: {why}"))?;
+    let pose = match &a.pose {
+        Some(p) => read_pose(p)?,
+        None => default_pose(dataset),
     };
     Ok(Some((intr, pose)))
 }
@@ -191,71 +133,24 @@ fn custom_camera(a: &Args, dataset: Dataset) -> Result<Option<(Intrinsics, [[f64
 /// The prepared sample of one input, the grid's scene-frame origin.
 fn prepare(input: &Input, dataset: Dataset, ui: &Ui) -> Result<(Sample, [f64; 3])> {
     let path = &input.image;
-    let image = RgbImage::open(path).with_context(|| format!("reading {}", path.display()))?;
-    let name = &input.stem;
-    let mut rng = Rng::new(0);
-    match &input.camera {
-        Camera::Custom { k, pose } => {
-            let size = (image.width, image.height);
-            let (image, intr) = fit_image(image, *k, dataset, path)?;
-            if (image.width, image.height) != size {
-                ui.info(format!(
-                    "scaled {} from {}x{} to {}x{} (and its intrinsics)",
-                    path.display(),
-                    size.0,
-                    size.1,
-                    image.width,
-                    image.height
-                ));
-            }
-            let (s, vol) = custom_sample(dataset, name, &image, intr, *pose)
-                .context("--pose: the camera pose is not invertible")?;
-            if !s
-                .projections
-                .iter()
-                .any(|p| p.projection.fov_mask.contains(&true))
-            {
-                bail!(
-                    "no voxel of the scene volume is in view of this camera (check --intrinsics \
-                     and --pose: the camera looks along its z axis, image y down)"
-                );
-            }
-            Ok((s, vol.origin))
-        }
-        Camera::Scan(scan) => {
-            if !scan.is_file() {
-                bail!(
-                    "{}: no NYUv2 scan {} (give --scan, or --intrinsics)",
-                    path.display(),
-                    scan.display()
-                );
-            }
-            let targets = NyuScan::read(scan)
-                .with_context(|| format!("reading {}", scan.display()))?
-                .targets();
-            let o = targets.voxel_origin;
-            let s = nyu::build_sample(name, &targets, image, path, &NyuOptions::eval(), &mut rng)
-                .with_context(|| {
-                format!(
-                    "preparing {} with the camera of {}",
-                    path.display(),
-                    scan.display()
-                )
-            })?;
-            Ok((s, [o[0] as f64, o[1] as f64, o[2] as f64]))
-        }
-        Camera::Calib(c) => {
-            let s =
-                kitti::build_sample(name, c, None, image, path, &KittiOptions::eval(), &mut rng)
-                    .with_context(|| format!("preparing {}", path.display()))?;
-            Ok((s, kitti::VOX_ORIGIN))
-        }
-        Camera::Kitti360 => {
-            let s = kitti360::build_sample(name, image, path)
-                .with_context(|| format!("preparing {}", path.display()))?;
-            Ok((s, kitti::VOX_ORIGIN))
-        }
+    let p = infer::prepare(dataset, path, &input.camera).with_context(|| match &input.camera {
+        Camera::NyuScan(scan) => format!(
+            "preparing {} with the camera of {}",
+            path.display(),
+            scan.display()
+        ),
+        _ => format!("preparing {}", path.display()),
+    })?;
+    if let Some((w, h)) = p.scaled_from {
+        let s = &p.sample;
+        ui.info(format!(
+            "scaled {} from {w}x{h} to {}x{} (and its intrinsics)",
+            path.display(),
+            s.img_w,
+            s.img_h
+        ));
     }
+    Ok((p.sample, p.origin))
 }
 
 /// Classes the renderings leave out: NYUv2's ceiling (it would cover the room, as in the

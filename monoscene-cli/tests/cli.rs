@@ -671,6 +671,15 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
             assert_eq!(mode & 0o044, 0o044, "{f}: mode {mode:o}");
         }
     }
+    // The curves: a line per loss term in its colour, drawn by the binary after validation.
+    let curves = image::open(a.join("curves.png")).unwrap().to_rgb8();
+    for (i, c) in [[20u8, 20, 20], [214, 39, 40], [31, 119, 180]]
+        .iter()
+        .enumerate()
+    {
+        let n = curves.pixels().filter(|p| p.0 == *c).count();
+        assert!(n > 100, "line {i} of curves.png: {n} pixels");
+    }
     let la = step_losses(&a);
     assert_eq!(la.len(), 6);
     // The same two scenes alternate: compare each scene's loss with its value an epoch later.
