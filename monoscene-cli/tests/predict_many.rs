@@ -226,6 +226,32 @@ fn a_folder_of_nyu_images_is_predicted_with_one_model_load() {
     want.sort();
     assert_eq!(files_in(&strict), want);
 
+    // With a camera of its own (--intrinsics), a folder's every PNG and JPEG is an input.
+    let custom = tmp.path().join("custom");
+    let st = run_predict(
+        &ck,
+        &[
+            "--quiet".as_ref(),
+            "--no-html".as_ref(),
+            "--image".as_ref(),
+            dir.as_os_str(),
+            "--intrinsics".as_ref(),
+            "518.9,519.5,320,240".as_ref(),
+            "--out".as_ref(),
+            custom.as_os_str(),
+        ],
+    );
+    assert_eq!(st.status.code(), Some(2), "{}", stderr(&st));
+    assert!(stderr(&st).contains("b_color.jpg"), "{}", stderr(&st));
+    let stems: std::collections::BTreeSet<String> = files_in(&custom)
+        .iter()
+        .map(|f| f.split('.').next().unwrap().to_string())
+        .collect();
+    assert_eq!(
+        stems.into_iter().collect::<Vec<_>>(),
+        ["a_color", "c_color", "depth"]
+    );
+
     // Refused before anything is loaded or written: two images that would write the same
     // files, --scan for several images, a folder without NYUv2 images.
     let other = tmp.path().join("other");
