@@ -1,7 +1,8 @@
 //! 3D atrous spatial pyramid pooling (`ASPP`, from LMSCNet) and the completion head
 //! (`SegmentationHead`: 3x3x3 conv, ASPP, 3x3x3 conv to class logits).
 
-use crate::layers::{Conv3d, Norm};
+use crate::layers::{Act, Conv3d, Norm};
+use crate::ops::epilogue::add_act;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
@@ -37,17 +38,18 @@ impl Aspp {
 
 impl ModuleT for Aspp {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        // The sum accumulates into the first branch's output (in place in eval mode).
         let mut y: Option<Tensor> = None;
         for (c1, b1, c2, b2) in &self.branches {
-            let h = b1.after(c1, x, train)?.relu()?;
+            let h = b1.after_act(c1, x, train, Act::Relu)?;
             let h = b2.after(c2, &h, train)?;
             y = Some(match y {
                 None => h,
-                Some(acc) => (acc + h)?,
+                Some(acc) => add_act(acc, &[&h], Act::Identity)?,
             });
         }
         match y {
-            Some(y) => (y + x)?.relu(),
+            Some(y) => add_act(y, &[x], Act::Relu),
             None => candle_core::bail!("aspp: no branches"),
         }
     }
@@ -81,7 +83,7 @@ impl SegmentationHead {
 
 impl ModuleT for SegmentationHead {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let x = self.conv0.forward(x)?.relu()?;
+        let x = self.conv0.forward_act(x, Act::Relu)?;
         let x = self.aspp.forward_t(&x, train)?;
         self.conv_classes.forward(&x)
     }

@@ -2,7 +2,8 @@
 //! factorises a 3x3x3 convolution into 1x1x3, 1x3x1 and 3x1x1 ones with cross-links, and the
 //! `Process`, `Downsample` and `Upsample` stages built from it.
 
-use crate::layers::{Conv3d, ConvTranspose3d, Norm};
+use crate::layers::{Act, Conv3d, ConvTranspose3d, Norm};
+use crate::ops::epilogue::add_act;
 use crate::ops::{avg_pool3d, Conv3dConfig, ConvTranspose3dConfig};
 use candle_core::{Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
@@ -140,27 +141,29 @@ impl Bottleneck3d {
 
 impl ModuleT for Bottleneck3d {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let out1 = self.bn1.after(&self.conv1, x, train)?.relu()?;
+        // Sums accumulate into a fresh conv output, and ReLUs that end a sum whose input is
+        // not needed again run in the same pass (in place in eval mode).
+        let out1 = self.bn1.after_act(&self.conv1, x, train, Act::Relu)?;
         let mut out2 = self.bn2.after(&self.conv2, &out1, train)?;
         let out2_relu = out2.relu()?;
         let mut out3 = self.bn3.after(&self.conv3, &out2_relu, train)?;
         if self.stride != 1 {
             out2 = self.downsample2.forward_t(&out2, train)?;
         }
-        out3 = (out3 + &out2)?;
+        out3 = add_act(out3, &[&out2], Act::Identity)?;
         let out3_relu = out3.relu()?;
         let out4 = self.bn4.after(&self.conv4, &out3_relu, train)?;
         if self.stride != 1 {
             out2 = self.downsample3.forward_t(&out2, train)?;
             out3 = self.downsample4.forward_t(&out3, train)?;
         }
-        let out4 = ((out4 + out2)? + out3)?;
-        let out5 = self.bn5.after(&self.conv5, &out4.relu()?, train)?;
+        let out4 = add_act(out4, &[&out2, &out3], Act::Relu)?;
+        let out5 = self.bn5.after(&self.conv5, &out4, train)?;
         let residual = match &self.downsample {
             Some(d) => d.forward_t(x, train)?,
             None => x.clone(),
         };
-        (out5 + residual)?.relu()
+        add_act(out5, &[&residual], Act::Relu)
     }
 }
 
@@ -277,6 +280,6 @@ impl Upsample {
 
 impl ModuleT for Upsample {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.after(&self.deconv, x, train)?.relu()
+        self.bn.after_act(&self.deconv, x, train, Act::Relu)
     }
 }

@@ -6,7 +6,7 @@
 //! `blocks.S.I.conv_dw`, ..., `conv_head`, `bn2`); the classifier is not built (MonoScene
 //! replaces it with an identity).
 
-use crate::layers::{sigmoid, Conv2d, Conv2dSpec, Norm, Padding2d};
+use crate::layers::{sigmoid, Act, Conv2d, Conv2dSpec, Norm, Padding2d};
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -333,9 +333,9 @@ impl Block {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let mut h = x.clone();
         if let Some((conv, bn)) = &self.conv_pw {
-            h = bn.after(conv, &h, train)?.silu()?;
+            h = bn.after_act(conv, &h, train, Act::Silu)?;
         }
-        h = self.bn_dw.after(&self.conv_dw, &h, train)?.silu()?;
+        h = self.bn_dw.after_act(&self.conv_dw, &h, train, Act::Silu)?;
         h = self.se.forward(&h)?;
         h = self.bn_out.after(&self.conv_out, &h, train)?;
         if self.residual {

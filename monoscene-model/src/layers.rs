@@ -2,6 +2,8 @@
 //! `nn.ConvTranspose3d` with their state-dict keys `weight` / `bias`), over [`crate::ops`], and
 //! the activations.
 
+use crate::ops::epilogue::bias_act;
+pub use crate::ops::epilogue::Act;
 use crate::ops::{
     conv2d, conv2d_same, conv3d, conv_transpose3d, BatchNorm, Conv2dConfig, Conv3dConfig,
     ConvTranspose3dConfig,
@@ -89,21 +91,15 @@ impl Conv2d {
     }
 }
 
-impl Module for Conv2d {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl Conv2d {
+    /// The convolution with weights `w` and no bias.
+    fn conv(&self, x: &Tensor, w: &Tensor) -> Result<Tensor> {
         match self.padding {
-            Padding2d::Same => conv2d_same(
-                x,
-                &self.weight,
-                self.bias.as_ref(),
-                self.stride,
-                self.dilation,
-                self.groups,
-            ),
+            Padding2d::Same => conv2d_same(x, w, None, self.stride, self.dilation, self.groups),
             Padding2d::Symmetric(padding) => conv2d(
                 x,
-                &self.weight,
-                self.bias.as_ref(),
+                w,
+                None,
                 Conv2dConfig {
                     stride: [self.stride; 2],
                     padding,
@@ -112,6 +108,17 @@ impl Module for Conv2d {
                 },
             ),
         }
+    }
+
+    /// `act(self(x))`, the bias and activation in one pass where no gradient is tracked.
+    pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
+        bias_act(self.conv(x, &self.weight)?, self.bias.as_ref(), act)
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_act(x, Act::Identity)
     }
 }
 
@@ -171,9 +178,20 @@ impl Conv3d {
     }
 }
 
+impl Conv3d {
+    /// `act(self(x))`, the bias and activation in one pass where no gradient is tracked.
+    pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
+        bias_act(
+            conv3d(x, &self.weight, None, self.cfg)?,
+            self.bias.as_ref(),
+            act,
+        )
+    }
+}
+
 impl Module for Conv3d {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        conv3d(x, &self.weight, self.bias.as_ref(), self.cfg)
+        self.forward_act(x, Act::Identity)
     }
 }
 
@@ -223,9 +241,15 @@ impl Module for ConvTranspose3d {
 /// A convolution whose output channels can absorb a per-channel affine map (an eval-mode
 /// BatchNorm folded into its weights and bias).
 pub trait FoldAffine: Module {
-    /// The layer with `y * scale + shift` (per output channel) folded in: weights scaled,
-    /// bias `bias * scale + shift`. Weights are used detached (eval mode).
-    fn forward_folded(&self, x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor>;
+    /// `act` of the layer with `y * scale + shift` (per output channel) folded in: weights
+    /// scaled, bias `bias * scale + shift`. Weights are used detached (eval mode).
+    fn forward_folded(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        shift: &Tensor,
+        act: Act,
+    ) -> Result<Tensor>;
     /// Number of weight elements (folding costs one pass over them).
     fn weight_elems(&self) -> usize;
 }
@@ -249,14 +273,15 @@ fn fold(
 }
 
 impl FoldAffine for Conv2d {
-    fn forward_folded(&self, x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    fn forward_folded(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        shift: &Tensor,
+        act: Act,
+    ) -> Result<Tensor> {
         let (w, b) = fold(&self.weight, self.bias.as_ref(), 0, scale, shift)?;
-        Conv2d {
-            weight: w,
-            bias: Some(b),
-            ..self.clone()
-        }
-        .forward(x)
+        bias_act(self.conv(x, &w)?, Some(&b), act)
     }
     fn weight_elems(&self) -> usize {
         self.weight.elem_count()
@@ -264,9 +289,15 @@ impl FoldAffine for Conv2d {
 }
 
 impl FoldAffine for Conv3d {
-    fn forward_folded(&self, x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    fn forward_folded(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        shift: &Tensor,
+        act: Act,
+    ) -> Result<Tensor> {
         let (w, b) = fold(&self.weight, self.bias.as_ref(), 0, scale, shift)?;
-        conv3d(x, &w, Some(&b), self.cfg)
+        bias_act(conv3d(x, &w, None, self.cfg)?, Some(&b), act)
     }
     fn weight_elems(&self) -> usize {
         self.weight.elem_count()
@@ -274,18 +305,25 @@ impl FoldAffine for Conv3d {
 }
 
 impl FoldAffine for ConvTranspose3d {
-    fn forward_folded(&self, x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    fn forward_folded(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        shift: &Tensor,
+        act: Act,
+    ) -> Result<Tensor> {
         if self.cfg.groups > 1 {
             // Grouped transposed weights interleave output channels; do not fold.
             let y = self.forward(x)?;
             let mut shape = vec![1; y.rank()];
             shape[1] = scale.dim(0)?;
-            return y
+            let y = y
                 .broadcast_mul(&scale.reshape(shape.as_slice())?)?
-                .broadcast_add(&shift.reshape(shape.as_slice())?);
+                .broadcast_add(&shift.reshape(shape.as_slice())?)?;
+            return bias_act(y, None, act);
         }
         let (w, b) = fold(&self.weight, self.bias.as_ref(), 1, scale, shift)?;
-        conv_transpose3d(x, &w, Some(&b), self.cfg)
+        bias_act(conv_transpose3d(x, &w, None, self.cfg)?, Some(&b), act)
     }
     fn weight_elems(&self) -> usize {
         self.weight.elem_count()
@@ -294,7 +332,7 @@ impl FoldAffine for ConvTranspose3d {
 
 /// `nn.LeakyReLU()` (negative slope 0.01).
 pub fn leaky_relu(x: &Tensor) -> Result<Tensor> {
-    x.maximum(&(x * 0.01)?)
+    Act::LeakyRelu.tensor(x)
 }
 
 /// `torch.sigmoid`, differentiable.
@@ -338,11 +376,23 @@ impl Norm {
     /// its weights are smaller than the input (one pass over the weights instead of two over
     /// the activations); training mode runs them one after the other.
     pub fn after<C: FoldAffine>(&self, conv: &C, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.after_act(conv, x, train, Act::Identity)
+    }
+
+    /// `act(self(conv(x)))`: [`Norm::after`] with the activation in the same pass over the
+    /// output in eval mode ([`crate::ops::epilogue`]).
+    pub fn after_act<C: FoldAffine>(
+        &self,
+        conv: &C,
+        x: &Tensor,
+        train: bool,
+        act: Act,
+    ) -> Result<Tensor> {
         if train || conv.weight_elems() > x.elem_count() {
-            return self.forward_t(&conv.forward(x)?, train);
+            return bias_act(self.forward_t(&conv.forward(x)?, train)?, None, act);
         }
         let (scale, shift) = self.eval_affine()?;
-        conv.forward_folded(&x.detach(), &scale, &shift)
+        conv.forward_folded(&x.detach(), &scale, &shift, act)
     }
 }
 

@@ -254,18 +254,8 @@ fn f32c(t: &Tensor) -> Result<Tensor> {
 fn add_bias(y: Tensor, bias: Option<&Tensor>, like: &Tensor) -> Result<Tensor> {
     let dtype = like.dtype();
     let y = y.to_device(like.device())?.to_dtype(dtype)?;
-    match bias {
-        None => Ok(y),
-        Some(b) => {
-            let c = y.dim(1)?;
-            if b.dims() != [c] {
-                bail!("conv: bias has shape {:?}, expected [{c}]", b.dims())
-            }
-            let mut shape = vec![1usize; y.rank()];
-            shape[1] = c;
-            y.broadcast_add(&b.to_dtype(dtype)?.reshape(shape)?)
-        }
-    }
+    // In place where no gradient is tracked (eval mode).
+    super::epilogue::bias_act(y, bias, super::epilogue::Act::Identity)
 }
 
 /// A forward convolution with explicit per-axis padding before (`lo`) and after (`hi`).

@@ -39,6 +39,7 @@ mod conv;
 mod conv2d;
 mod depthwise;
 mod direct;
+pub mod epilogue;
 mod geometry;
 mod im2col;
 mod isa;

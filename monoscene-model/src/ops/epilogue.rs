@@ -1,0 +1,270 @@
+//! What follows a convolution, done in place where no gradient needs the intermediate: its
+//! bias (a folded batch norm's shift) and activation in one pass over the output, and sums
+//! accumulated into their first term.
+//!
+//! Out of place, a 32-channel 256x256x32 activation (SemanticKITTI's completion head) costs
+//! a fresh 268 MB tensor and a pass over memory for the bias, another for the ReLU and one per
+//! sum; in place, one pass. The values are those of the out-of-place ops, bit for bit (the
+//! same operations in the same order). A tensor is changed in place only when nothing tracks
+//! it for a gradient (eval mode, where the layers detach) and it is a contiguous f32 CPU
+//! tensor; otherwise these are the ordinary differentiable ops. The caller hands over a tensor
+//! it alone holds (a fresh layer output), which is then reused.
+
+use candle_core::{bail, CpuStorage, DType, InplaceOp1, InplaceOp2, Layout, Result, Tensor};
+use rayon::prelude::*;
+
+/// Elements per parallel chunk of an in-place pass.
+const CHUNK: usize = 1 << 15;
+
+/// An activation after a layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Act {
+    /// None.
+    Identity,
+    /// `max(x, 0)`.
+    Relu,
+    /// `x * sigmoid(x)` (EfficientNet's swish).
+    Silu,
+    /// `max(x, 0.01 x)` (the 2D decoder's).
+    LeakyRelu,
+}
+
+impl Act {
+    /// On one value: the expressions of candle's CPU ops (`relu`, `silu`, `maximum`).
+    #[inline(always)]
+    fn value(self, v: f32) -> f32 {
+        match self {
+            Act::Identity => v,
+            Act::Relu => v.max(0f32),
+            Act::Silu => v / (1.0 + (-v).exp()),
+            Act::LeakyRelu => {
+                let w = v * 0.01;
+                if v < w {
+                    w
+                } else {
+                    v
+                }
+            }
+        }
+    }
+
+    /// On a tensor, differentiably (out of place).
+    pub fn tensor(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Act::Identity => Ok(x.clone()),
+            Act::Relu => x.relu(),
+            Act::Silu => x.silu(),
+            Act::LeakyRelu => x.maximum(&(x * 0.01)?),
+        }
+    }
+}
+
+/// Whether `t` may be changed in place: untracked, contiguous f32 on the CPU.
+fn in_place(t: &Tensor) -> bool {
+    !t.track_op() && t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous()
+}
+
+fn slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> Result<&'a mut [f32]> {
+    let (a, b) = match l.contiguous_offsets() {
+        Some(o) => o,
+        None => bail!("{what}: the tensor is not contiguous"),
+    };
+    match s {
+        CpuStorage::F32(v) => Ok(&mut v[a..b]),
+        _ => bail!("{what}: f32 only"),
+    }
+}
+
+/// `act(y + bias)` per channel (dim 1), on contiguous `(n, c, ...)` data.
+struct BiasAct<'a> {
+    bias: Option<&'a [f32]>,
+    channels: usize,
+    act: Act,
+}
+
+impl InplaceOp1 for BiasAct<'_> {
+    fn name(&self) -> &'static str {
+        "bias-act"
+    }
+
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> Result<()> {
+        let v = slice_mut(s, l, "bias-act")?;
+        let dims = l.dims();
+        let plane: usize = dims.iter().skip(2).product();
+        let (act, c) = (self.act, self.channels.max(1));
+        match self.bias {
+            Some(bias) => {
+                // Whole channel planes per chunk, about CHUNK elements.
+                let plane = plane.max(1);
+                let per = (CHUNK / plane).max(1);
+                v.par_chunks_mut(per * plane)
+                    .enumerate()
+                    .for_each(|(k, chunk)| {
+                        for (j, p) in chunk.chunks_mut(plane).enumerate() {
+                            let b = bias[(k * per + j) % c];
+                            p.iter_mut().for_each(|x| *x = act.value(*x + b));
+                        }
+                    })
+            }
+            None => v
+                .par_chunks_mut(CHUNK)
+                .for_each(|p| p.iter_mut().for_each(|x| *x = act.value(*x))),
+        }
+        Ok(())
+    }
+}
+
+/// `act(a + b)` into `a`.
+struct AddAct(Act);
+
+impl InplaceOp2 for AddAct {
+    fn name(&self) -> &'static str {
+        "add-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let a = slice_mut(s1, l1, "add-act")?;
+        let b = match (s2, l2.contiguous_offsets()) {
+            (CpuStorage::F32(v), Some((i, j))) => &v[i..j],
+            _ => bail!("add-act: the term is not a contiguous f32 tensor"),
+        };
+        if a.len() != b.len() {
+            bail!("add-act: {} and {} elements", a.len(), b.len())
+        }
+        let act = self.0;
+        a.par_chunks_mut(CHUNK)
+            .zip(b.par_chunks(CHUNK))
+            .for_each(|(a, b)| {
+                a.iter_mut()
+                    .zip(b)
+                    .for_each(|(x, y)| *x = act.value(*x + *y))
+            });
+        Ok(())
+    }
+}
+
+/// `act(y + bias)`, the bias per channel of dim 1 (`None`: the activation alone).
+pub fn bias_act(y: Tensor, bias: Option<&Tensor>, act: Act) -> Result<Tensor> {
+    if bias.is_none() && act == Act::Identity {
+        return Ok(y);
+    }
+    let c = if y.rank() >= 2 { y.dim(1)? } else { 0 };
+    if let Some(b) = bias {
+        if b.dims() != [c] {
+            bail!("bias has shape {:?}, expected [{c}]", b.dims())
+        }
+    }
+    let fits = |b: &Tensor| !b.track_op() && b.device().is_cpu() && b.dtype() == DType::F32;
+    if in_place(&y) && bias.is_none_or(fits) {
+        let values = bias.map(|b| b.to_vec1::<f32>()).transpose()?;
+        y.inplace_op1(&BiasAct {
+            bias: values.as_deref(),
+            channels: c,
+            act,
+        })?;
+        return Ok(y);
+    }
+    let y = match bias {
+        Some(b) => {
+            let mut shape = vec![1usize; y.rank()];
+            shape[1] = c;
+            y.broadcast_add(&b.to_dtype(y.dtype())?.reshape(shape)?)?
+        }
+        None => y,
+    };
+    act.tensor(&y)
+}
+
+/// `act(((acc + t0) + t1) + ...)`: into `acc` where nothing tracks the tensors.
+pub fn add_act(acc: Tensor, terms: &[&Tensor], act: Act) -> Result<Tensor> {
+    let same = terms.iter().all(|t| in_place(t) && t.dims() == acc.dims());
+    if in_place(&acc) && same {
+        for (k, t) in terms.iter().enumerate() {
+            let a = if k + 1 == terms.len() {
+                act
+            } else {
+                Act::Identity
+            };
+            acc.inplace_op2(t, &AddAct(a))?;
+        }
+        if terms.is_empty() {
+            return bias_act(acc, None, act);
+        }
+        return Ok(acc);
+    }
+    let mut y = acc;
+    for t in terms {
+        y = (y + *t)?;
+    }
+    act.tensor(&y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn sample(seed: u32, shape: (usize, usize, usize, usize)) -> Tensor {
+        let n = shape.0 * shape.1 * shape.2 * shape.3;
+        let v: Vec<f32> = (0..n)
+            .map(|i| {
+                (((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / 65536.0
+                    - 128.0)
+                    / 32.0
+            })
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn bits(t: &Tensor) -> Vec<u32> {
+        t.flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .into_iter()
+            .map(f32::to_bits)
+            .collect()
+    }
+
+    #[test]
+    fn in_place_equals_out_of_place_bit_for_bit() {
+        let shape = (2, 3, 5, 7);
+        let bias = Tensor::new(&[0.5f32, -1.0, 2.0], &Device::Cpu).unwrap();
+        for act in [Act::Identity, Act::Relu, Act::Silu, Act::LeakyRelu] {
+            let y = sample(1, shape);
+            let want = act
+                .tensor(
+                    &y.broadcast_add(&bias.reshape((1, 3, 1, 1)).unwrap())
+                        .unwrap(),
+                )
+                .unwrap();
+            let got = bias_act(y.copy().unwrap(), Some(&bias), act).unwrap();
+            assert_eq!(bits(&got), bits(&want), "{act:?}");
+            let (a, b, c) = (sample(2, shape), sample(3, shape), sample(4, shape));
+            let want = act.tensor(&((&a + &b).unwrap() + &c).unwrap()).unwrap();
+            let got = add_act(a.copy().unwrap(), &[&b, &c], act).unwrap();
+            assert_eq!(bits(&got), bits(&want), "{act:?}");
+        }
+    }
+
+    #[test]
+    fn tracked_tensors_keep_their_gradients() {
+        // A variable is never changed in place, and the result backpropagates.
+        let v = Var::from_tensor(&sample(5, (1, 2, 2, 2))).unwrap();
+        let before = bits(v.as_tensor());
+        let bias = Tensor::new(&[1f32, -1.0], &Device::Cpu).unwrap();
+        let y = bias_act(v.as_tensor().clone(), Some(&bias), Act::Relu).unwrap();
+        assert_eq!(bits(v.as_tensor()), before);
+        let g = y.sum_all().unwrap().backward().unwrap();
+        assert!(g.get(v.as_tensor()).is_some());
+        let z = add_act(v.as_tensor().clone(), &[&y], Act::Identity).unwrap();
+        assert_eq!(bits(v.as_tensor()), before);
+        assert!(z.track_op());
+    }
+}
