@@ -6,7 +6,7 @@
 use crate::dataset::SceneDataset;
 use crate::infer::{predict, score};
 use crate::train::{Result, StepLosses, TrainError, Trainer};
-use monoscene_data::loader::{Dataset as LoaderDataset, Loader, LoaderConfig};
+use monoscene_data::loader::{Loader, LoaderConfig, SampleSource};
 use monoscene_data::rng::Rng;
 use monoscene_data::Sample;
 use monoscene_losses::{Scope, SscMetrics};
@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-impl LoaderDataset for SceneDataset {
+impl SampleSource for SceneDataset {
     fn len(&self) -> usize {
         SceneDataset::len(self)
     }

@@ -51,7 +51,9 @@ pub use monoscene_losses as losses;
 pub use monoscene_model as model;
 
 pub mod classes;
+pub mod config;
 pub mod dataset;
+pub mod demo;
 pub mod fit;
 pub mod infer;
 pub mod optim;

@@ -35,9 +35,9 @@ impl Curves {
         }
     }
 
-    /// Ends the progress bar.
-    pub fn finish(&self) {
-        self.bar.finish_and_clear();
+    /// The progress bar (a handle: ending it ends this one).
+    pub fn bar(&self) -> ProgressBar {
+        self.bar.clone()
     }
 }
 

@@ -84,7 +84,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     set.commit().map(|_| ())
 }
 
-/// A C-order `.npy` array of `dtype` (`|u1` or `<f4`) with raw little-endian `data`.
+/// A C-order `.npy` array of `dtype` (`|u1` or `<f4`) with raw little-endian `data`, as bytes:
+/// candle's `Tensor::write_npy` writes only to a path, and an output set stages bytes so that
+/// all of a command's files appear together (the tests read ours back with candle's reader).
 fn npy(dtype: &str, shape: &[usize], data: &[u8]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let tuple = if dims.len() == 1 {
@@ -141,6 +143,14 @@ mod tests {
             "{h}"
         );
         assert_eq!(b.len(), 10 + hl + 24);
+        // candle's reader agrees, for both dtypes.
+        let t = candle_core::Tensor::read_npy(&p).unwrap();
+        assert_eq!(t.dims(), [2, 3, 4]);
+        assert_eq!(t.flatten_all().unwrap().to_vec1::<u8>().unwrap(), [7u8; 24]);
+        let f = dir.path().join("f.npy");
+        write_atomic(&f, &npy_f32(&[3], &[1.5, -2.0, 0.25])).unwrap();
+        let t = candle_core::Tensor::read_npy(&f).unwrap();
+        assert_eq!(t.to_vec1::<f32>().unwrap(), [1.5, -2.0, 0.25]);
     }
 
     #[test]

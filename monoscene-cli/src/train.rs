@@ -3,16 +3,13 @@
 
 use crate::common::{self, Preset, Ui};
 use crate::curves::Curves;
-use crate::output::write_json;
+use crate::output::write_atomic;
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
+use monoscene::config::TrainConfig;
 use monoscene::dataset::{SampleOptions, SceneDataset};
-use monoscene::fit::{fit, FitOptions, RunDir, RunState};
-use monoscene::losses::Losses;
-use monoscene::model::{Backbone, Config, Dataset};
-use monoscene::optim::AdamWConfig;
-use monoscene::train::{TrainOptions, Trainer};
-use serde_json::{json, Value};
+use monoscene::fit::{fit, RunDir, RunState};
+use monoscene::train::Trainer;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -31,7 +28,8 @@ pub struct Args {
     /// Run folder (checkpoints, metrics.jsonl, curves.png).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// A TOML file with any of these options (same names, `_` for `-`).
+    /// A TOML file with any of these options (same names, `_` for `-`; see
+    /// `monoscene::config::TrainConfig`).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Continue the killed run in this folder.
@@ -100,68 +98,50 @@ pub struct Args {
     no_context_prior: bool,
 }
 
-/// The options a `--config` file may set (the flags' names, `_` for `-`).
-const OPTIONS: &[&str] = &[
-    "preset",
-    "data_root",
-    "preprocess_root",
-    "out",
-    "epochs",
-    "batch_size",
-    "lr",
-    "weight_decay",
-    "milestones",
-    "max_steps",
-    "seed",
-    "init",
-    "backbone",
-    "feature",
-    "frustum_size",
-    "downscale",
-    "checkpoint_every",
-    "max_val_scenes",
-    "no_ce_loss",
-    "no_sem_scal_loss",
-    "no_geo_scal_loss",
-    "no_fp_loss",
-    "no_relation_loss",
-    "no_context_prior",
-];
-
-/// What the `--config` option `k` must be, when `x` is not that.
-fn type_error(k: &str, x: &toml::Value) -> Option<&'static str> {
-    use toml::Value as V;
-    let count = |x: &V| matches!(x, V::Integer(i) if *i >= 0);
-    let (ok, want) = match k {
-        "preset" | "data_root" | "preprocess_root" | "out" | "init" | "backbone" => {
-            (matches!(x, V::String(_)), "a string")
-        }
-        "lr" | "weight_decay" => (matches!(x, V::Float(_) | V::Integer(_)), "a number"),
-        "milestones" => (
-            matches!(x, V::Array(a) if a.iter().all(count)),
-            "a list of epochs",
-        ),
-        k if k.starts_with("no_") => (matches!(x, V::Boolean(_)), "true or false"),
-        _ => (count(x), "a whole number, 0 or more"),
-    };
-    (!ok).then_some(want)
+/// The flags that set an option of the run (`--config`, `--out` and `--resume` aside), by
+/// name, when given.
+fn given_flags(a: &Args) -> Vec<&'static str> {
+    let flags = [
+        ("--preset", a.preset.is_some()),
+        ("--data-root", a.data_root.is_some()),
+        ("--preprocess-root", a.preprocess_root.is_some()),
+        ("--init", a.init.is_some()),
+        ("--epochs", a.epochs.is_some()),
+        ("--batch-size", a.batch_size.is_some()),
+        ("--lr", a.lr.is_some()),
+        ("--weight-decay", a.weight_decay.is_some()),
+        ("--milestones", a.milestones.is_some()),
+        ("--max-steps", a.max_steps.is_some()),
+        ("--seed", a.seed.is_some()),
+        ("--backbone", a.backbone.is_some()),
+        ("--feature", a.feature.is_some()),
+        ("--frustum-size", a.frustum_size.is_some()),
+        ("--downscale", a.downscale.is_some()),
+        ("--checkpoint-every", a.checkpoint_every.is_some()),
+        ("--max-val-scenes", a.max_val_scenes.is_some()),
+        ("--no-ce-loss", a.no_ce_loss),
+        ("--no-sem-scal-loss", a.no_sem_scal_loss),
+        ("--no-geo-scal-loss", a.no_geo_scal_loss),
+        ("--no-fp-loss", a.no_fp_loss),
+        ("--no-relation-loss", a.no_relation_loss),
+        ("--no-context-prior", a.no_context_prior),
+    ];
+    flags.iter().filter(|f| f.1).map(|f| f.0).collect()
 }
 
 /// Refuses the flags `--resume` would ignore: a resumed run keeps its settings and may only
 /// be given a new budget (`--max-steps`, `--epochs`).
 fn check_resume_flags(a: &Args) -> Result<()> {
-    let mut given: Vec<String> = [("--config", a.config.is_some()), ("--out", a.out.is_some())]
+    let mut given: Vec<&str> = [("--config", a.config.is_some()), ("--out", a.out.is_some())]
         .iter()
         .filter(|g| g.1)
-        .map(|g| g.0.to_string())
+        .map(|g| g.0)
         .collect();
-    if let Value::Object(f) = flags(a)? {
-        given.extend(
-            f.keys()
-                .filter(|k| !["max_steps", "epochs"].contains(&k.as_str()))
-                .map(|k| format!("--{}", k.replace('_', "-"))),
-        );
-    }
+    given.extend(
+        given_flags(a)
+            .into_iter()
+            .filter(|f| !["--max-steps", "--epochs"].contains(f)),
+    );
     if !given.is_empty() {
         bail!(
             "--resume continues a run with its own settings (RUN/train.json); only --max-steps \
@@ -179,232 +159,113 @@ fn absolute(p: &std::path::Path) -> Result<PathBuf> {
         .with_context(|| format!("{}: cannot make the path absolute", p.display()))
 }
 
-/// The resolved settings of a run (saved as `RUN/train.json`).
-fn resolve(a: &Args) -> Result<Value> {
-    let mut v = json!({});
-    if let Some(p) = &a.config {
-        let text =
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        let t: toml::Table =
-            toml::from_str(&text).with_context(|| format!("{}: not valid TOML", p.display()))?;
-        for (k, x) in &t {
-            if !OPTIONS.contains(&k.as_str()) {
-                bail!(
-                    "{}: unknown option {k} (the options are {})",
-                    p.display(),
-                    OPTIONS.join(", ")
-                );
-            }
-            if matches!(x, toml::Value::Float(f) if !f.is_finite()) {
-                bail!("{}: option {k} is not a finite number", p.display());
-            }
-            if let Some(want) = type_error(k, x) {
-                bail!("{}: option {k} must be {want}, got {x}", p.display());
-            }
-        }
-        v = serde_json::to_value(t)
-            .with_context(|| format!("{}: unsupported values", p.display()))?;
-    }
-    if let Value::Object(f) = flags(a)? {
-        for (k, x) in f {
-            v[k] = x;
-        }
-    }
-    // Paths relative to the working directory are stored absolute.
-    for k in ["data_root", "preprocess_root", "init"] {
-        if let Some(p) = get::<Option<PathBuf>>(&v, k, None)? {
-            v[k] = json!(absolute(&p)?);
-        }
-    }
-    Ok(v)
-}
-
-/// The options given as flags, by their `--config` names (`--config` and `--out` aside).
-fn flags(a: &Args) -> Result<Value> {
+/// The settings of a new run: `--config`'s, the flags merged onto them.
+fn resolve(a: &Args) -> Result<TrainConfig> {
     for (flag, x) in [("--lr", a.lr), ("--weight-decay", a.weight_decay)] {
-        // (JSON has no NaN: it would read as "not given".)
         if matches!(x, Some(x) if !x.is_finite()) {
             bail!("{flag} must be a finite number");
         }
     }
-    let mut v = json!({});
-    let mut set = |k: &str, x: Value| {
-        if !x.is_null() {
-            v[k] = x;
-        }
+    let mut c = match &a.config {
+        Some(p) => TrainConfig::from_toml_file(p)?,
+        None => TrainConfig::default(),
     };
-    set("preset", json!(a.preset.map(Preset::name)));
-    set("data_root", json!(a.data_root));
-    set("preprocess_root", json!(a.preprocess_root));
-    set("init", json!(a.init));
-    set("epochs", json!(a.epochs));
-    set("batch_size", json!(a.batch_size));
-    set("lr", json!(a.lr));
-    set("weight_decay", json!(a.weight_decay));
-    set("milestones", json!(a.milestones));
-    set("max_steps", json!(a.max_steps));
-    set("seed", json!(a.seed));
-    set("backbone", json!(a.backbone));
-    set("feature", json!(a.feature));
-    set("frustum_size", json!(a.frustum_size));
-    set("downscale", json!(a.downscale));
-    set("checkpoint_every", json!(a.checkpoint_every));
-    set("max_val_scenes", json!(a.max_val_scenes));
-    for (k, on) in [
-        ("no_ce_loss", a.no_ce_loss),
-        ("no_sem_scal_loss", a.no_sem_scal_loss),
-        ("no_geo_scal_loss", a.no_geo_scal_loss),
-        ("no_fp_loss", a.no_fp_loss),
-        ("no_relation_loss", a.no_relation_loss),
-        ("no_context_prior", a.no_context_prior),
-    ] {
-        if on {
-            v[k] = json!(true);
+    // A flag given replaces the file's value.
+    fn set<T: Clone>(to: &mut T, flag: &Option<T>) {
+        if let Some(v) = flag {
+            *to = v.clone();
         }
     }
-    Ok(v)
-}
-
-fn get<T: serde::de::DeserializeOwned>(v: &Value, k: &str, default: T) -> Result<T> {
-    match v.get(k) {
-        None | Some(Value::Null) => Ok(default),
-        Some(x) => {
-            serde_json::from_value(x.clone()).with_context(|| format!("option {k}: bad value {x}"))
+    fn set_some<T: Clone>(to: &mut Option<T>, flag: &Option<T>) {
+        if flag.is_some() {
+            *to = flag.clone();
         }
     }
-}
-
-fn backbone(name: &str) -> Result<Backbone> {
-    Ok(
-        match name
-            .to_ascii_lowercase()
-            .trim_start_matches("tf_efficientnet_")
-            .trim_end_matches("_ns")
-        {
-            "b0" => Backbone::B0,
-            "b1" => Backbone::B1,
-            "b2" => Backbone::B2,
-            "b3" => Backbone::B3,
-            "b4" => Backbone::B4,
-            "b5" => Backbone::B5,
-            "b6" => Backbone::B6,
-            "b7" => Backbone::B7,
-            other => bail!("unknown backbone {other:?} (b0 .. b7)"),
-        },
-    )
+    if let Some(p) = a.preset {
+        c.preset = Some(p.into());
+    }
+    set_some(&mut c.data_root, &a.data_root);
+    set_some(&mut c.preprocess_root, &a.preprocess_root);
+    set_some(&mut c.init, &a.init);
+    set_some(&mut c.out, &a.out);
+    set(&mut c.epochs, &a.epochs);
+    set(&mut c.batch_size, &a.batch_size);
+    set(&mut c.lr, &a.lr);
+    set(&mut c.weight_decay, &a.weight_decay);
+    set(&mut c.milestones, &a.milestones);
+    set_some(&mut c.max_steps, &a.max_steps);
+    set(&mut c.seed, &a.seed);
+    if let Some(b) = &a.backbone {
+        c.backbone = b.parse().context("--backbone")?;
+    }
+    set_some(&mut c.feature, &a.feature);
+    set(&mut c.frustum_size, &a.frustum_size);
+    set(&mut c.downscale, &a.downscale);
+    set(&mut c.checkpoint_every, &a.checkpoint_every);
+    set_some(&mut c.max_val_scenes, &a.max_val_scenes);
+    c.no_ce_loss |= a.no_ce_loss;
+    c.no_sem_scal_loss |= a.no_sem_scal_loss;
+    c.no_geo_scal_loss |= a.no_geo_scal_loss;
+    c.no_fp_loss |= a.no_fp_loss;
+    c.no_relation_loss |= a.no_relation_loss;
+    c.no_context_prior |= a.no_context_prior;
+    // Paths relative to the working directory are stored absolute.
+    for p in [&mut c.data_root, &mut c.preprocess_root, &mut c.init]
+        .into_iter()
+        .flatten()
+    {
+        *p = absolute(p)?;
+    }
+    Ok(c)
 }
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
-    let (settings, out, resuming) = match &a.resume {
+    let (c, out, resuming) = match &a.resume {
         Some(dir) => {
             check_resume_flags(&a)?;
-            let p = dir.join("train.json");
-            let text =
-                std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-            let mut v: Value = serde_json::from_str(&text)
-                .with_context(|| format!("{}: not JSON", p.display()))?;
+            let mut c = TrainConfig::from_json_file(&dir.join("train.json"))?;
             // A resumed run may be given a new budget.
-            for (k, x) in [
-                ("max_steps", json!(a.max_steps)),
-                ("epochs", json!(a.epochs)),
-            ] {
-                if !x.is_null() {
-                    v[k] = x;
-                }
+            if let Some(n) = a.max_steps {
+                c.max_steps = Some(n);
             }
-            (v, dir.clone(), true)
+            if let Some(n) = a.epochs {
+                c.epochs = n;
+            }
+            (c, dir.clone(), true)
         }
         None => {
-            let v = resolve(&a)?;
-            let out = a
-                .out
-                .clone()
-                .or_else(|| get::<Option<PathBuf>>(&v, "out", None).ok().flatten());
-            let out = out.context("--out RUN is required")?;
+            let c = resolve(&a)?;
+            let out = c.out.clone().context("--out RUN is required")?;
             if out.join("train.json").exists() {
                 bail!(
                     "{} already holds a run; continue it with --resume {0} or choose another --out",
                     out.display()
                 );
             }
-            (v, out, false)
+            (c, out, false)
         }
     };
-    let v = &settings;
-    let preset: String = get(v, "preset", String::new())?;
-    let dataset = match preset.as_str() {
-        "nyu" => Dataset::Nyu,
-        "kitti" => Dataset::Kitti,
-        "" => bail!("--preset nyu|kitti is required"),
-        p => bail!("unknown preset {p:?}"),
-    };
-    let root: PathBuf =
-        get::<Option<PathBuf>>(v, "data_root", None)?.context("--data-root is required")?;
-    let cache: Option<PathBuf> = get(v, "preprocess_root", None)?;
-    let mut cfg = Config::preset(dataset);
-    cfg.backbone = backbone(&get(v, "backbone", "b7".to_string())?)?;
-    cfg.feature = get(v, "feature", cfg.feature)?;
-    if get(v, "no_context_prior", false)? {
-        cfg.context_prior = false;
-    }
-    let info = classes(dataset);
-    let losses = Losses {
-        ce: !get(v, "no_ce_loss", false)?,
-        sem_scal: !get(v, "no_sem_scal_loss", false)?,
-        geo_scal: !get(v, "no_geo_scal_loss", false)?,
-        frustum: !get(v, "no_fp_loss", false)?,
-        relation: !get(v, "no_relation_loss", false)? && cfg.context_prior,
-    };
-    let (lr, weight_decay): (f64, f64) = (get(v, "lr", 1e-4)?, get(v, "weight_decay", 1e-4)?);
-    if lr.is_nan() || lr <= 0.0 {
-        bail!("the learning rate must be positive, got {lr}");
-    }
-    if weight_decay.is_nan() || weight_decay < 0.0 {
-        bail!("the weight decay must be zero or positive, got {weight_decay}");
-    }
-    let options = TrainOptions {
-        adamw: AdamWConfig {
-            lr,
-            weight_decay,
-            ..Default::default()
-        },
-        // The reference's MultiStepLR(milestones=[20], gamma=0.1).
-        milestones: get(v, "milestones", vec![20])?,
-        gamma: 0.1,
-        losses,
-        class_weights: info.weights.clone(),
-        seed: get(v, "seed", 0)?,
-    };
-    let fit_opts = FitOptions {
-        epochs: get(v, "epochs", 30)?,
-        max_steps: get(v, "max_steps", None)?,
-        max_seconds: None,
-        batch_size: get(v, "batch_size", 1)?,
-        seed: options.seed,
-        checkpoint_every: get(v, "checkpoint_every", 100)?,
-        max_val_scenes: get(v, "max_val_scenes", usize::MAX)?,
-    };
-    let sample_opts = SampleOptions {
-        train: true,
-        frustum_size: get(v, "frustum_size", 8)?,
-        n_relations: cfg.n_relations,
-        downscale: get(v, "downscale", 1)?,
-    };
     // Every option is checked before anything is written (the run folder, train.json).
-    sample_opts.validate(dataset)?;
-    fit_opts.validate()?;
-    cfg.validate()?;
+    c.validate()?;
+    let dataset = c.dataset()?;
+    let root = c.data_root.clone().context("--data-root is required")?;
+    let cfg = c.model()?;
+    let info = classes(dataset);
+    let options = c.train_options(info.weights.clone())?;
+    let fit_opts = c.fit_options()?;
+    let sample_opts = c.sample_options(&cfg)?;
     common::check_memory(&cfg, 16, "training")?;
+    let cache = c.preprocess_root.as_deref();
     let train = Arc::new(
-        SceneDataset::open(dataset, &root, "train", cache.as_deref(), sample_opts)
+        SceneDataset::open(dataset, &root, "train", cache, sample_opts)
             .with_context(|| format!("opening the training split of {}", root.display()))?,
     );
     let val = SceneDataset::open(
         dataset,
         &root,
         "val",
-        cache.as_deref(),
+        cache,
         SampleOptions {
             train: false,
             ..sample_opts
@@ -412,8 +273,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     )
     .with_context(|| format!("opening the validation split of {}", root.display()))?;
     let device = common::device()?;
-    let init: Option<PathBuf> = get(v, "init", None)?;
-    let mut trainer = Trainer::new(&cfg, options, init.as_deref(), &device)?;
+    let mut trainer = Trainer::new(&cfg, options, c.init.as_deref(), &device)?;
     let run = RunDir::create(&out)?;
     let state = if resuming {
         let s = run
@@ -427,7 +287,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         ));
         s
     } else {
-        write_json(&out.join("train.json"), v)?;
+        write_atomic(&out.join("train.json"), c.to_json().as_bytes())?;
         RunState::default()
     };
     let total = fit_opts.max_steps.unwrap_or(usize::MAX).min(
@@ -446,7 +306,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         state,
         &mut curves,
     )?;
-    curves.finish();
+    curves.bar().finish_and_clear();
     ui.info(format!(
         "the run is at step {} ({:.0} s of training); best validation mIoU {:.2} %; files in {}",
         state.step,

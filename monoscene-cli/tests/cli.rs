@@ -75,10 +75,12 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
         .unwrap();
     assert_success(&st);
     let f32s = |p: &Path| -> Vec<f32> {
-        read_npy_u8(p)
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect()
+        Tensor::read_npy(p)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
     };
     let (l32, l16) = (
         f32s(&out.join("NYU0001_0000_color.logits.npy")),
@@ -438,12 +440,13 @@ fn train_refuses_bad_settings() {
     let toml_s = toml.to_str().unwrap();
     assert_one_line_error(
         &train(&["--config", toml_s, "--out", run_s]),
-        "unknown option learning_rate",
+        "unknown field `learning_rate`",
     );
     std::fs::write(&toml, "feature = \"wide\"\n").unwrap();
     let st = train(&["--config", toml_s, "--out", run_s]);
     assert_one_line_error(&st, "c.toml");
-    assert_one_line_error(&st, "option feature must be a whole number");
+    assert_one_line_error(&st, "feature");
+    assert_one_line_error(&st, "invalid type");
     std::fs::write(&toml, "lr = nan\n").unwrap();
     assert_one_line_error(&train(&["--config", toml_s, "--out", run_s]), "c.toml");
     assert_one_line_error(&train(&["--lr", "NaN", "--out", run_s]), "--lr");

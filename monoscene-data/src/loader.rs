@@ -12,7 +12,7 @@ use std::thread::JoinHandle;
 
 /// Anything that produces samples by index. `rng` is the sample's own random stream (for
 /// augmentation), derived from the loader seed, the epoch and the index.
-pub trait Dataset: Send + Sync {
+pub trait SampleSource: Send + Sync {
     /// Number of samples.
     fn len(&self) -> usize;
 
@@ -25,7 +25,7 @@ pub trait Dataset: Send + Sync {
     fn sample(&self, index: usize, rng: &mut Rng) -> Result<Sample>;
 }
 
-impl Dataset for crate::nyu::NyuDataset {
+impl SampleSource for crate::nyu::NyuDataset {
     fn len(&self) -> usize {
         self.scans.len()
     }
@@ -34,7 +34,7 @@ impl Dataset for crate::nyu::NyuDataset {
     }
 }
 
-impl Dataset for crate::kitti::KittiDataset {
+impl SampleSource for crate::kitti::KittiDataset {
     fn len(&self) -> usize {
         self.frames.len()
     }
@@ -43,7 +43,7 @@ impl Dataset for crate::kitti::KittiDataset {
     }
 }
 
-impl Dataset for crate::kitti360::Kitti360Dataset {
+impl SampleSource for crate::kitti360::Kitti360Dataset {
     fn len(&self) -> usize {
         self.images.len()
     }
@@ -92,13 +92,13 @@ impl LoaderConfig {
 }
 
 /// Produces the batches of a dataset epoch by epoch.
-pub struct Loader<D: Dataset + 'static> {
+pub struct Loader<D: SampleSource + 'static> {
     dataset: Arc<D>,
     config: LoaderConfig,
     device: Device,
 }
 
-impl<D: Dataset + 'static> Loader<D> {
+impl<D: SampleSource + 'static> Loader<D> {
     /// A loader over `dataset` whose batches live on `device`.
     pub fn new(dataset: D, config: LoaderConfig, device: Device) -> Result<Self> {
         Self::from_arc(Arc::new(dataset), config, device)

@@ -2,7 +2,7 @@
 
 use candle_core::Device;
 use monoscene_data::cache;
-use monoscene_data::loader::{Dataset, Loader, LoaderConfig};
+use monoscene_data::loader::{Loader, LoaderConfig, SampleSource};
 use monoscene_data::nyu::{NyuDataset, NyuOptions, NyuScan};
 use monoscene_data::rng::Rng;
 use monoscene_data::synthetic;
@@ -124,7 +124,7 @@ fn cache_round_trips_and_is_used() {
     // Reading again comes from the cache: it still works without the .bin.
     std::fs::remove_file(&ds.scans[0].1).unwrap();
     assert_eq!(ds.targets(0).unwrap(), direct);
-    assert_eq!(Dataset::len(&ds), 2);
+    assert_eq!(SampleSource::len(&ds), 2);
     // KITTI targets round-trip too.
     let t = monoscene_data::kitti::KittiTargets::from_1_1(
         monoscene_data::Grid::from_vec(

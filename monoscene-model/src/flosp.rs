@@ -2,40 +2,32 @@
 //! into the image, takes the 2D feature at its pixel (zero outside the field of view); the
 //! network sums these over several 2D scales.
 
+use crate::dataset::Dataset;
 use crate::error::input_err;
 use candle_core::{CpuStorage, CustomOp1, DType, Layout as MemLayout, Result, Shape, Tensor};
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
-/// The order in which the dataset flattens the projected voxel grid.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub enum Layout {
-    /// NYUv2: the projection's grid is (X, Z, Y) (60 x 60 x 36) and the output is permuted
-    /// to the label layout (X, Y, Z) (60 x 36 x 60).
-    Nyu,
-    /// SemanticKITTI: projection grid and output are both (X, Y, Z) (e.g. 256 x 256 x 32).
-    Kitti,
-}
-
-/// FLoSP for one scene size, projection scale and layout.
+/// FLoSP for one scene size, projection scale and dataset.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct FLoSP {
     /// The full scene size (X, Y, Z) in voxels of the output scale.
     pub scene_size: [usize; 3],
     /// The 3D scale the projection is made at (the grid is `scene_size / project_scale`).
     pub project_scale: usize,
-    /// The flattening order of the projected voxels.
-    pub layout: Layout,
+    /// Its dataset, which fixes the order of the projected voxels (NYUv2: the
+    /// projection's grid is (X, Z, Y), the output permuted to the label layout (X, Y, Z);
+    /// SemanticKITTI: (X, Y, Z) for both).
+    pub dataset: Dataset,
 }
 
 impl FLoSP {
-    /// FLoSP for `scene_size` (X, Y, Z), `project_scale` and `layout`.
-    pub fn new(scene_size: [usize; 3], project_scale: usize, layout: Layout) -> Self {
+    /// FLoSP for `scene_size` (X, Y, Z), `project_scale` and `dataset`.
+    pub fn new(scene_size: [usize; 3], project_scale: usize, dataset: Dataset) -> Self {
         Self {
             scene_size,
             project_scale,
-            layout,
+            dataset,
         }
     }
 
@@ -119,9 +111,9 @@ impl FLoSP {
         let hw = (h * w) as i64;
         let s = pixel_scale as i64;
         // Source position (in the projection's voxel order) of output voxel (x, y, z).
-        let src_pos = |x: usize, y: usize, z: usize| match self.layout {
-            Layout::Kitti => (x * gy + y) * gz + z,
-            Layout::Nyu => (x * gz + z) * gy + y,
+        let src_pos = |x: usize, y: usize, z: usize| match self.dataset {
+            Dataset::Kitti => (x * gy + y) * gz + z,
+            Dataset::Nyu => (x * gz + z) * gy + y,
         };
         let mut idx = Vec::with_capacity(n);
         for x in 0..gx {

@@ -37,6 +37,7 @@
 
 pub mod aspp;
 pub mod crp;
+pub mod dataset;
 pub mod ddr;
 pub mod efficientnet;
 pub mod error;
@@ -48,6 +49,7 @@ pub mod unet2d;
 pub mod unet3d;
 pub mod weights;
 
+pub use dataset::Dataset;
 pub use efficientnet::Backbone;
 pub use error::{Error, Result};
-pub use monoscene::{Config, Dataset, MonoScene, Output};
+pub use monoscene::{Config, MonoScene, Output};

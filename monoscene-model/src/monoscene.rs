@@ -1,9 +1,10 @@
 //! MonoScene: the 2D UNet on the image, FLoSP lifting its features at several scales to the
 //! 3D grid (summed), and the dataset's 3D UNet with the context relation prior.
 
+use crate::dataset::Dataset;
 use crate::efficientnet::{Backbone, Config as EfficientNetConfig};
 use crate::error::{input_err, Error, Result};
-use crate::flosp::{FLoSP, Layout};
+use crate::flosp::FLoSP;
 use crate::unet2d::{Features2d, UNet2d};
 pub use crate::unet3d::Output;
 use crate::unet3d::{UNet3d, UNet3dKitti, UNet3dNyu};
@@ -12,51 +13,6 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-
-/// The dataset a MonoScene network is built for (it picks the 3D UNet and the voxel layout).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub enum Dataset {
-    /// NYUv2 (indoor, 60x36x60 output at 1:4).
-    #[serde(rename = "NYU")]
-    Nyu,
-    /// SemanticKITTI (outdoor, 256x256x32 output at 1:1).
-    #[serde(rename = "kitti")]
-    Kitti,
-}
-
-impl Dataset {
-    /// The reference's name (`"NYU"`, `"kitti"`).
-    pub fn name(self) -> &'static str {
-        match self {
-            Dataset::Nyu => "NYU",
-            Dataset::Kitti => "kitti",
-        }
-    }
-
-    /// FLoSP's voxel layout for this dataset.
-    pub fn layout(self) -> Layout {
-        match self {
-            Dataset::Nyu => Layout::Nyu,
-            Dataset::Kitti => Layout::Kitti,
-        }
-    }
-}
-
-impl std::str::FromStr for Dataset {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "nyu" | "nyuv2" => Ok(Dataset::Nyu),
-            "kitti" | "semantic_kitti" | "semantickitti" | "kitti360" | "kitti-360" => {
-                Ok(Dataset::Kitti)
-            }
-            _ => Err(Error::Config(format!(
-                "unknown dataset {} (NYU or kitti)",
-                crate::error::brief(&s)
-            ))),
-        }
-    }
-}
 
 /// The largest `feature` a [`Config`] may have.
 pub const MAX_FEATURE: usize = 4096;
@@ -393,7 +349,7 @@ impl MonoScene {
             config: cfg.clone(),
             net_rgb,
             net_3d_decoder,
-            flosp: FLoSP::new(cfg.full_scene_size, cfg.project_scale, cfg.dataset.layout()),
+            flosp: FLoSP::new(cfg.full_scene_size, cfg.project_scale, cfg.dataset),
         })
     }
 

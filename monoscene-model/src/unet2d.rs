@@ -5,13 +5,10 @@
 //! channels with a 1x1 convolution.
 
 use crate::efficientnet::{Config as EfficientNetConfig, EfficientNet};
-use crate::layers::{leaky_relu, Conv2d, Conv2dSpec, Norm};
+use crate::layers::{Act, Conv2d, Conv2dSpec, Norm};
 use crate::ops::resize_bilinear;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
-
-/// The 2D scales of the decoder's outputs (1:1 .. 1:16).
-pub const SCALES: [usize; 5] = [1, 2, 4, 8, 16];
 
 /// `UpSampleBN`: resize to the skip's size, concatenate, then `_net` = (conv3x3, BN,
 /// LeakyReLU) x 2.
@@ -39,8 +36,8 @@ impl UpSampleBn {
         let (_, _, h, w) = concat_with.dims4()?;
         let up = resize_bilinear(x, h, w, true)?;
         let f = Tensor::cat(&[&up, concat_with], 1)?;
-        let f = leaky_relu(&self.bn1.after(&self.conv1, &f, train)?)?;
-        leaky_relu(&self.bn2.after(&self.conv2, &f, train)?)
+        let f = self.bn1.after_act(&self.conv1, &f, train, Act::LeakyRelu)?;
+        self.bn2.after_act(&self.conv2, &f, train, Act::LeakyRelu)
     }
 }
 

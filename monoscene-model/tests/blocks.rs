@@ -12,8 +12,9 @@ use common::*;
 use monoscene_model::aspp::{Aspp, SegmentationHead};
 use monoscene_model::crp::CpMegaVoxels;
 use monoscene_model::ddr::{Bottleneck3d, Bottleneck3dConfig, Downsample, Process, Upsample};
-use monoscene_model::flosp::{FLoSP, Layout};
+use monoscene_model::flosp::FLoSP;
 use monoscene_model::weights::synthetic_tensor;
+use monoscene_model::Dataset;
 use std::collections::HashMap;
 
 const REL: f32 = 1e-4;
@@ -204,8 +205,8 @@ fn fixture_states_are_the_synthetic_weights() {
 fn flosp_matches_reference() {
     let f = fixture();
     for (case, layout, ps) in [
-        ("flosp_NYU", Layout::Nyu, 1),
-        ("flosp_kitti", Layout::Kitti, 2),
+        ("flosp_NYU", Dataset::Nyu, 1),
+        ("flosp_kitti", Dataset::Kitti, 2),
     ] {
         let flosp = FLoSP::new([8, 6, 4], ps, layout);
         let y = flosp
@@ -221,7 +222,7 @@ fn flosp_matches_reference() {
 
 #[test]
 fn flosp_rejects_pixels_outside_the_map() {
-    let flosp = FLoSP::new([2, 2, 2], 1, Layout::Kitti);
+    let flosp = FLoSP::new([2, 2, 2], 1, Dataset::Kitti);
     let x2d = Tensor::zeros((1, 2, 2), DType::F32, &Device::Cpu).unwrap();
     let mut pix = vec![0i64; 16];
     pix[0] = 5; // x = 5, y = 1 -> index 7 > 4
@@ -240,7 +241,7 @@ fn flosp_gradient_scatters_back_to_the_pixels() {
     // The gather's backward equals that of the reference formulation (a zero column and
     // index_select), repeated pixels summed and out-of-view voxels dropped.
     let dev = Device::Cpu;
-    let flosp = FLoSP::new([4, 6, 2], 1, Layout::Nyu);
+    let flosp = FLoSP::new([4, 6, 2], 1, Dataset::Nyu);
     let n = 48;
     let x2d = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 5, 7), &dev).unwrap()).unwrap();
     let pix: Vec<i64> = (0..n)

@@ -41,10 +41,14 @@ pub fn small_checkpoint(dir: &Path) -> PathBuf {
     p
 }
 
+/// A `u8` `.npy` file's values, read with candle's reader (a check of our writer too).
 pub fn read_npy_u8(p: &Path) -> Vec<u8> {
-    let b = std::fs::read(p).unwrap();
-    let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
-    b[10 + hl..].to_vec()
+    candle_core::Tensor::read_npy(p)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<u8>()
+        .unwrap()
 }
 
 pub fn assert_success(out: &std::process::Output) {
