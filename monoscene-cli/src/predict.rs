@@ -444,7 +444,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         }
         if a.verbose {
             let line = stages.line("forward");
-            bar.suspend(|| eprintln!("{}: {line}", input.image.display()));
+            match many {
+                true => bar.suspend(|| eprintln!("{}: {line}", input.image.display())),
+                false => eprintln!("{line}"),
+            }
         }
         stages = Stages::default();
         bar.inc(1);
