@@ -89,6 +89,8 @@ pub struct TrainConfig {
     pub epochs: usize,
     /// Batch size.
     pub batch_size: usize,
+    /// Batches per optimisation step (gradient accumulation).
+    pub accumulate: usize,
     /// AdamW learning rate.
     pub lr: f64,
     /// AdamW weight decay.
@@ -137,6 +139,7 @@ impl Default for TrainConfig {
             out: None,
             epochs: 30,
             batch_size: 1,
+            accumulate: 1,
             lr: 1e-4,
             weight_decay: 1e-4,
             // The reference's MultiStepLR(milestones=[20], gamma=0.1).
@@ -294,6 +297,7 @@ impl TrainConfig {
             max_steps: self.max_steps,
             max_seconds: None,
             batch_size: self.batch_size,
+            accumulate: self.accumulate,
             seed: self.seed,
             checkpoint_every: self.checkpoint_every,
             max_val_scenes: self.max_val_scenes.unwrap_or(usize::MAX),

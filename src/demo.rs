@@ -272,6 +272,7 @@ pub fn run(
         max_steps: None,
         max_seconds: Some(opts.minutes * 60.0),
         batch_size: 1,
+        accumulate: 1,
         seed: opts.seed,
         checkpoint_every: 50,
         max_val_scenes: VAL_SCENES,

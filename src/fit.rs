@@ -36,6 +36,9 @@ pub struct FitOptions {
     pub max_seconds: Option<f64>,
     /// Samples per batch.
     pub batch_size: usize,
+    /// Batches per optimisation step (gradient accumulation; 1: none). The reference's
+    /// effective batch is 4, over GPUs.
+    pub accumulate: usize,
     /// Seed of the data order and augmentation.
     pub seed: u64,
     /// Checkpoint every this many steps (and at every epoch end).
@@ -51,6 +54,7 @@ impl FitOptions {
         for (name, v) in [
             ("epochs", self.epochs),
             ("batch size", self.batch_size),
+            ("number of batches per step", self.accumulate),
             ("checkpoint interval", self.checkpoint_every),
             ("maximum step count", self.max_steps.unwrap_or(1)),
         ] {
@@ -238,12 +242,9 @@ pub fn validate(
     let mut metrics = SscMetrics::with_class_names(names.to_vec());
     let mut rng = Rng::new(0);
     for i in 0..data.len().min(max) {
-        let sample = data
-            .sample(i, &mut rng)
-            .map_err(|e| TrainError::Invalid(e.to_string()))?;
-        let pred = predict(trainer.model(), &sample, trainer.device())
-            .map_err(|e| TrainError::Invalid(e.to_string()))?;
-        score(&mut metrics, &pred, &sample).map_err(|e| TrainError::Invalid(e.to_string()))?;
+        let sample = data.sample(i, &mut rng)?;
+        let pred = predict(trainer.model(), &sample, trainer.device())?;
+        score(&mut metrics, &pred, &sample)?;
     }
     Ok(metrics)
 }
@@ -290,8 +291,7 @@ pub fn fit(
         train,
         LoaderConfig::train(opts.batch_size, opts.seed),
         trainer.device().clone(),
-    )
-    .map_err(|e| TrainError::Invalid(e.to_string()))?;
+    )?;
     if loader.is_empty() {
         return Err(TrainError::Invalid(format!(
             "the training split has fewer scenes than one batch of {}",
@@ -310,14 +310,19 @@ pub fn fit(
             batches.next();
         }
         let mut stopped = false;
-        for batch in batches {
-            let batch = batch.map_err(|e| TrainError::Invalid(e.to_string()))?;
+        let mut batches = batches.peekable();
+        while batches.peek().is_some() {
+            // `accumulate` batches per step (fewer at the end of an epoch).
+            let group = batches
+                .by_ref()
+                .take(opts.accumulate.max(1))
+                .collect::<std::result::Result<Vec<_>, _>>()?;
             let lr = trainer.lr();
             let t = Instant::now();
-            let losses = trainer.step(&batch)?;
+            let losses = trainer.step_accumulated(&group)?;
             state.train_seconds += t.elapsed().as_secs_f64();
             state.step += 1;
-            state.batch_in_epoch += 1;
+            state.batch_in_epoch += group.len();
             run.append(&step_record(&state, lr, &losses))?;
             observer.step(&state, lr, &losses);
             if state.step.is_multiple_of(opts.checkpoint_every.max(1)) {

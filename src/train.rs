@@ -27,6 +27,15 @@ pub enum TrainError {
     /// The optimizer state failed.
     #[error(transparent)]
     Optim(#[from] OptimError),
+    /// Reading or preparing a sample failed.
+    #[error(transparent)]
+    Data(#[from] monoscene_data::DataError),
+    /// Predicting or scoring a validation scene failed.
+    #[error(transparent)]
+    Infer(#[from] crate::infer::InferError),
+    /// Writing the configuration into the weights' metadata failed.
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
     /// A batch lacks what the enabled losses need, or a file does not fit.
     #[error("{0}")]
     Invalid(String),
@@ -168,7 +177,7 @@ pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()>
     let mut meta = HashMap::new();
     meta.insert(
         CONFIG_METADATA_KEY.to_string(),
-        serde_json::to_string(config).map_err(|e| TrainError::Invalid(e.to_string()))?,
+        serde_json::to_string(config)?,
     );
     meta.insert("format".into(), "pt".into());
     let bytes = safetensors::serialize(tensors, Some(meta))
@@ -269,8 +278,7 @@ impl Trainer {
         let masks = match l.frustum {
             true => Some(
                 batch
-                    .frustum_masks()
-                    .map_err(|e| TrainError::Invalid(e.to_string()))?
+                    .frustum_masks()?
                     .ok_or_else(|| TrainError::Invalid("batch has no frustums".into()))?,
             ),
             false => None,
@@ -317,19 +325,72 @@ impl Trainer {
 
     /// One optimisation step on `batch`; returns the losses before the update.
     pub fn step(&mut self, batch: &Batch) -> Result<StepLosses> {
-        let (terms, losses) = self.losses(batch)?;
-        // A diverged run stops here, before its weights reach a checkpoint (the last one
-        // written stays the last good one).
-        if !losses.total.is_finite() {
-            return Err(TrainError::NonFinite(format!(
-                "the loss is {} at this step: training diverged (a lower learning rate?); the \
-                 weights were not updated",
-                losses.total
-            )));
+        self.step_accumulated(std::slice::from_ref(batch))
+    }
+
+    /// One optimisation step on the mean loss of `batches` (gradient accumulation: each
+    /// batch's gradients, of its loss over their number, are summed before the one update;
+    /// batch norm sees each batch alone, as on one GPU of a multi-GPU run). Returns the mean
+    /// losses before the update.
+    pub fn step_accumulated(&mut self, batches: &[Batch]) -> Result<StepLosses> {
+        let k = batches.len();
+        if k == 0 {
+            return Err(TrainError::Invalid(
+                "a step needs at least one batch".into(),
+            ));
         }
-        let grads = terms.total.backward()?;
+        let vars = trainable_vars(&self.varmap);
+        let mut sums: Vec<Option<Tensor>> = vec![None; vars.len()];
+        let mut mean = StepLosses {
+            terms: BTreeMap::new(),
+            total: 0.0,
+        };
+        let mut last = None;
+        for batch in batches {
+            let (terms, losses) = self.losses(batch)?;
+            // A diverged run stops here, before its weights reach a checkpoint (the last one
+            // written stays the last good one).
+            if !losses.total.is_finite() {
+                return Err(TrainError::NonFinite(format!(
+                    "the loss is {} at this step: training diverged (a lower learning rate?); \
+                     the weights were not updated",
+                    losses.total
+                )));
+            }
+            let total = if k == 1 {
+                terms.total
+            } else {
+                (terms.total / k as f64)?
+            };
+            let grads = total.backward()?;
+            if k > 1 {
+                for (sum, v) in sums.iter_mut().zip(&vars) {
+                    if let Some(g) = grads.get(v.as_tensor()) {
+                        *sum = Some(match sum.take() {
+                            None => g.clone(),
+                            Some(a) => (a + g)?,
+                        });
+                    }
+                }
+            }
+            for (name, v) in losses.terms {
+                *mean.terms.entry(name).or_insert(0.0) += v / k as f64;
+            }
+            mean.total += losses.total / k as f64;
+            last = Some(grads);
+        }
+        let Some(mut grads) = last else {
+            return Err(TrainError::Invalid(
+                "a step needs at least one batch".into(),
+            ));
+        };
+        for (sum, v) in sums.into_iter().zip(&vars) {
+            if let Some(g) = sum {
+                grads.insert(v.as_tensor(), g);
+            }
+        }
         self.optimizer.step(&grads)?;
-        for v in trainable_vars(&self.varmap) {
+        for v in vars {
             if !all_finite(v.as_tensor())? {
                 return Err(TrainError::NonFinite(
                     "an update made weights NaN or infinite: training diverged (a lower \
@@ -338,7 +399,7 @@ impl Trainer {
                 ));
             }
         }
-        Ok(losses)
+        Ok(mean)
     }
 
     /// Writes the weights (with the config) to `weights` and the optimizer state to `optimizer`.

@@ -134,3 +134,53 @@ fn training_lowers_the_loss_and_resumes_exactly() {
     assert_eq!(m.config(), &cfg);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The trainable weights of a trainer (batch-norm running statistics aside: they follow the
+/// order in which the batches came).
+fn trainable(t: &Trainer, dir: &std::path::Path, name: &str) -> Vec<(String, Vec<f32>)> {
+    let p = dir.join(name);
+    monoscene::train::save_weights_of(t, &p).unwrap();
+    let mut w: Vec<(String, Vec<f32>)> = candle_core::safetensors::load(&p, &Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .filter(|(k, _)| !k.contains("running_") && !k.contains("num_batches"))
+        .map(|(k, v)| (k, v.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect();
+    w.sort_by(|a, b| a.0.cmp(&b.0));
+    w
+}
+
+#[test]
+fn accumulation_steps_on_the_mean_of_the_batches() {
+    let dev = Device::Cpu;
+    let cfg = small_config();
+    let (b1, b2) = (batch(&cfg, &dev), batch(&cfg, &dev));
+    let fresh = || Trainer::new(&cfg, options(), None, &dev).unwrap();
+    let dir = std::env::temp_dir().join(format!("monoscene-accumulate-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // The loss reported is the mean of the two batches' losses.
+    let probe = fresh();
+    let (l1, l2) = (
+        probe.losses(&b1).unwrap().1.total,
+        probe.losses(&b2).unwrap().1.total,
+    );
+    let mut a = fresh();
+    let la = a.step_accumulated(&[b1.clone(), b2.clone()]).unwrap();
+    assert!(
+        (la.total - (l1 + l2) / 2.0).abs() <= 1e-9 * la.total.abs(),
+        "{la:?}"
+    );
+    // Both batches count alike: their order does not change the update.
+    let mut b = fresh();
+    b.step_accumulated(&[b2.clone(), b1.clone()]).unwrap();
+    let (wa, wb) = (
+        trainable(&a, &dir, "a.safetensors"),
+        trainable(&b, &dir, "b.safetensors"),
+    );
+    assert_eq!(wa, wb);
+    // And it is not the step of either batch alone.
+    let mut c = fresh();
+    c.step(&b2).unwrap();
+    assert_ne!(wa, trainable(&c, &dir, "c.safetensors"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

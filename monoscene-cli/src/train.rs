@@ -41,6 +41,10 @@ pub struct Args {
     /// Batch size.
     #[arg(long)]
     batch_size: Option<usize>,
+    /// Batches per optimisation step (gradient accumulation: the mean loss of N batches;
+    /// the reference's effective batch is 4, over GPUs).
+    #[arg(long)]
+    accumulate: Option<usize>,
     /// Learning rate (AdamW).
     #[arg(long)]
     lr: Option<f64>,
@@ -108,6 +112,7 @@ fn given_flags(a: &Args) -> Vec<&'static str> {
         ("--init", a.init.is_some()),
         ("--epochs", a.epochs.is_some()),
         ("--batch-size", a.batch_size.is_some()),
+        ("--accumulate", a.accumulate.is_some()),
         ("--lr", a.lr.is_some()),
         ("--weight-decay", a.weight_decay.is_some()),
         ("--milestones", a.milestones.is_some()),
@@ -190,6 +195,7 @@ fn resolve(a: &Args) -> Result<TrainConfig> {
     set_some(&mut c.out, &a.out);
     set(&mut c.epochs, &a.epochs);
     set(&mut c.batch_size, &a.batch_size);
+    set(&mut c.accumulate, &a.accumulate);
     set(&mut c.lr, &a.lr);
     set(&mut c.weight_decay, &a.weight_decay);
     set(&mut c.milestones, &a.milestones);
@@ -290,11 +296,12 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         write_atomic(&out.join("train.json"), c.to_json().as_bytes())?;
         RunState::default()
     };
-    let total = fit_opts.max_steps.unwrap_or(usize::MAX).min(
-        fit_opts
-            .epochs
-            .saturating_mul(train.len() / fit_opts.batch_size.max(1)),
-    );
+    let total = fit_opts
+        .max_steps
+        .unwrap_or(usize::MAX)
+        .min(fit_opts.epochs.saturating_mul(
+            (train.len() / fit_opts.batch_size.max(1)).div_ceil(fit_opts.accumulate.max(1)),
+        ));
     let mut curves = Curves::new(out.clone(), ui, Some(total));
     let state = fit(
         &mut trainer,

@@ -715,6 +715,21 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
     assert_success(&st);
     let lb = step_losses(&b);
     assert_eq!(la, lb, "resumed run equals the uninterrupted one");
+
+    // Gradient accumulation over both scenes: a step per epoch, resumed step for step too.
+    let c = tmp.path().join("c");
+    assert_success(&args(&c, "3").args(["--accumulate", "2"]).output().unwrap());
+    let lc = step_losses(&c);
+    assert_eq!(lc.len(), 3, "one step per epoch of two scenes: {lc:?}");
+    let d = tmp.path().join("d");
+    assert_success(&args(&d, "1").args(["--accumulate", "2"]).output().unwrap());
+    let st = bin()
+        .args(["--quiet", "train", "--max-steps", "3", "--resume"])
+        .arg(&d)
+        .output()
+        .unwrap();
+    assert_success(&st);
+    assert_eq!(step_losses(&d), lc, "an accumulating run resumes exactly");
 }
 
 #[test]
