@@ -7,6 +7,7 @@
 //! replaces it with an identity).
 
 use crate::layers::{sigmoid, Act, Conv2d, Conv2dSpec, Norm, Padding2d};
+use crate::ops::epilogue::add_act;
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -339,7 +340,11 @@ impl Block {
         h = self.se.forward(&h)?;
         h = self.bn_out.after(&self.conv_out, &h, train)?;
         if self.residual {
-            h = (drop_connect(&h, self.drop_connect_rate, train)? + x)?;
+            h = add_act(
+                drop_connect(&h, self.drop_connect_rate, train)?,
+                &[x],
+                Act::Identity,
+            )?;
         }
         Ok(h)
     }

@@ -5,6 +5,8 @@ use crate::dataset::Dataset;
 use crate::efficientnet::{Backbone, Config as EfficientNetConfig};
 use crate::error::{input_err, Error, Result};
 use crate::flosp::FLoSP;
+use crate::layers::Act;
+use crate::ops::epilogue::add_act;
 use crate::unet2d::{Features2d, UNet2d};
 pub use crate::unet3d::Output;
 use crate::unet3d::{UNet3d, UNet3dKitti, UNet3dNyu};
@@ -481,7 +483,7 @@ impl MonoScene {
                 let p = self.flosp.forward_at_scale(&feat, &pix_i, &mask_i, s)?;
                 x3d = Some(match x3d {
                     None => p,
-                    Some(acc) => (acc + p)?,
+                    Some(acc) => add_act(acc, &[&p], Act::Identity)?,
                 });
             }
             x3ds.push(x3d.ok_or_else(|| input_err("project_res is empty"))?);

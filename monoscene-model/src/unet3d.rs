@@ -5,6 +5,8 @@
 use crate::aspp::SegmentationHead;
 use crate::crp::CpMegaVoxels;
 use crate::ddr::{Downsample, Process, Upsample};
+use crate::layers::Act;
+use crate::ops::epilogue::add_act;
 use candle_core::{Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
@@ -118,8 +120,17 @@ impl UNet3dNyu {
         let x3d_1_8 = self.process_1_4.forward_t(x3d, train)?;
         let x3d_1_16 = self.process_1_8.forward_t(&x3d_1_8, train)?;
         let (x3d_1_16, p_logits) = crp_forward(&self.cp_mega_voxels, x3d_1_16, train)?;
-        let up_1_8 = (self.up_1_16_1_8.forward_t(&x3d_1_16, train)? + x3d_1_8)?;
-        let up_1_4 = (self.up_1_8_1_4.forward_t(&up_1_8, train)? + x3d)?;
+        // Skips add into the fresh upsampled tensors (in place in eval mode).
+        let up_1_8 = add_act(
+            self.up_1_16_1_8.forward_t(&x3d_1_16, train)?,
+            &[&x3d_1_8],
+            Act::Identity,
+        )?;
+        let up_1_4 = add_act(
+            self.up_1_8_1_4.forward_t(&up_1_8, train)?,
+            &[x3d],
+            Act::Identity,
+        )?;
         Ok(Output {
             ssc_logit: self.ssc_head_1_4.forward_t(&up_1_4, train)?,
             p_logits,
@@ -189,8 +200,17 @@ impl UNet3dKitti {
         let x3d_l2 = self.process_l1.forward_t(x3d, train)?;
         let x3d_l3 = self.process_l2.forward_t(&x3d_l2, train)?;
         let (x3d_l3, p_logits) = crp_forward(&self.cp_mega_voxels, x3d_l3, train)?;
-        let up_l2 = (self.up_13_l2.forward_t(&x3d_l3, train)? + x3d_l2)?;
-        let up_l1 = (self.up_12_l1.forward_t(&up_l2, train)? + x3d)?;
+        // Skips add into the fresh upsampled tensors (in place in eval mode).
+        let up_l2 = add_act(
+            self.up_13_l2.forward_t(&x3d_l3, train)?,
+            &[&x3d_l2],
+            Act::Identity,
+        )?;
+        let up_l1 = add_act(
+            self.up_12_l1.forward_t(&up_l2, train)?,
+            &[x3d],
+            Act::Identity,
+        )?;
         let up_full = self.up_l1_lfull.forward_t(&up_l1, train)?;
         Ok(Output {
             ssc_logit: self.ssc_head.forward_t(&up_full, train)?,
