@@ -826,16 +826,7 @@ fn predict_on_the_semantic_kitti_sample() {
         .unwrap();
     assert_success(&st);
     assert!(cache.join("08/000000.safetensors").exists());
-    let cfg = Config {
-        backbone: Backbone::B0,
-        feature: 8,
-        ..Config::kitti()
-    };
-    let vm = VarMap::new();
-    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-    init_weights(&vm, 2).unwrap();
-    let ck = tmp.path().join("kitti_small.safetensors");
-    save_weights(&vm, &cfg, &ck).unwrap();
+    let ck = kitti_checkpoint(tmp.path());
     let out = tmp.path().join("k");
     let img = seq.join("image_2/000000.png");
     let st = bin()

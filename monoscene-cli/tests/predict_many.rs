@@ -2,14 +2,12 @@
 //! browser, folders of NYUv2 images, SemanticKITTI and KITTI-360 sequences; one model load,
 //! one complete output set per input, unreadable inputs skipped.
 
-use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::Device;
 use monoscene::data::rng::Rng;
 use monoscene::infer::predict;
-use monoscene::model::{Backbone, Config, MonoScene};
-use monoscene::train::{init_weights, save_weights};
+use monoscene::model::MonoScene;
 use std::ffi::OsStr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Output;
 
 mod common;
@@ -302,21 +300,6 @@ fn a_folder_of_nyu_images_is_predicted_with_one_model_load() {
     );
     assert_one_line_error(&st, "no NYUv2 images");
     assert!(!refused.exists());
-}
-
-/// A small SemanticKITTI-geometry model with seeded random weights.
-fn kitti_checkpoint(dir: &Path) -> PathBuf {
-    let cfg = Config {
-        backbone: Backbone::B0,
-        feature: 8,
-        ..Config::kitti()
-    };
-    let vm = VarMap::new();
-    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-    init_weights(&vm, 2).unwrap();
-    let ck = dir.join("kitti_small.safetensors");
-    save_weights(&vm, &cfg, &ck).unwrap();
-    ck
 }
 
 #[test]

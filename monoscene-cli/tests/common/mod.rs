@@ -41,6 +41,21 @@ pub fn small_checkpoint(dir: &Path) -> PathBuf {
     p
 }
 
+/// A small SemanticKITTI-geometry model with seeded random weights.
+pub fn kitti_checkpoint(dir: &Path) -> PathBuf {
+    let cfg = Config {
+        backbone: Backbone::B0,
+        feature: 8,
+        ..Config::kitti()
+    };
+    let vm = VarMap::new();
+    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    init_weights(&vm, 2).unwrap();
+    let ck = dir.join("kitti_small.safetensors");
+    save_weights(&vm, &cfg, &ck).unwrap();
+    ck
+}
+
 /// A `u8` `.npy` file's values, read with candle's reader (a check of our writer too).
 pub fn read_npy_u8(p: &Path) -> Vec<u8> {
     candle_core::Tensor::read_npy(p)
