@@ -74,8 +74,10 @@ impl SampleOptions {
 }
 
 /// A sample seen by a camera with `factor` times fewer pixels per side: the normalized image
-/// averaged over `factor` x `factor` blocks, the intrinsics and the projected pixels divided
-/// by `factor` (floor, as FLoSP's `pixel // scale`). For fast CPU training of small models.
+/// averaged over `factor` x `factor` blocks, the intrinsics scaled with it
+/// ([`Intrinsics::scaled`](monoscene_data::camera::Intrinsics::scaled): a block's centre is the
+/// centre of its pixels) and the projected pixels divided by `factor` (floor, as FLoSP's
+/// `pixel // scale`). For fast CPU training of small models.
 pub fn downscale(sample: &mut Sample, factor: usize) {
     if factor <= 1 {
         return;
@@ -99,12 +101,8 @@ pub fn downscale(sample: &mut Sample, factor: usize) {
     sample.image = img;
     sample.img_w = w;
     sample.img_h = h;
-    let f = factor as f64;
-    let k = &mut sample.intrinsics;
-    k.fx /= f;
-    k.fy /= f;
-    k.cx /= f;
-    k.cy /= f;
+    let s = 1.0 / factor as f64;
+    sample.intrinsics = sample.intrinsics.scaled(s, s);
     for p in &mut sample.projections {
         let pr = &mut p.projection;
         for (px, fov) in pr.pix.iter_mut().zip(pr.fov_mask.iter_mut()) {

@@ -196,8 +196,8 @@ pub fn check_intrinsics(k: &Intrinsics) -> Result<(), String> {
 }
 
 /// A custom camera's image and intrinsics, scaled down to [`max_pixels`] when larger (the
-/// intrinsics with it: pixel centres map as `u' + 0.5 = (u + 0.5) s`). Images with a side
-/// under [`MIN_SIDE`] are refused.
+/// intrinsics with it: [`Intrinsics::scaled`]). Images with a side under [`MIN_SIDE`] are
+/// refused.
 pub fn fit_image(
     image: RgbImage,
     k: Intrinsics,
@@ -218,12 +218,6 @@ pub fn fit_image(
         ((w as f64 * f).floor() as usize).max(MIN_SIDE),
         ((h as f64 * f).floor() as usize).max(MIN_SIDE),
     );
-    let (sx, sy) = (nw as f64 / w as f64, nh as f64 / h as f64);
-    let k = Intrinsics {
-        fx: k.fx * sx,
-        fy: k.fy * sy,
-        cx: (k.cx + 0.5) * sx - 0.5,
-        cy: (k.cy + 0.5) * sy - 0.5,
-    };
+    let k = k.scaled(nw as f64 / w as f64, nh as f64 / h as f64);
     Ok((image.resized(nw, nh)?, k))
 }

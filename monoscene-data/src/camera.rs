@@ -35,6 +35,19 @@ impl Intrinsics {
         }
     }
 
+    /// The intrinsics of the image resampled by `sx` across and `sy` down (a resize, or a
+    /// block average with `1 / factor`). Pixel centres sit at integer coordinates, as the
+    /// projection rounds to them, so a centre maps as `u' + 0.5 = (u + 0.5) s`. The one
+    /// convention for every rescaled image (custom cameras' large images, `--downscale`).
+    pub fn scaled(&self, sx: f64, sy: f64) -> Self {
+        Intrinsics {
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: (self.cx + 0.5) * sx - 0.5,
+            cy: (self.cy + 0.5) * sy - 0.5,
+        }
+    }
+
     /// The 3x3 matrix `[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
     pub fn matrix(&self) -> [[f64; 3]; 3] {
         [
@@ -475,6 +488,25 @@ fn round_i64_f64(v: f64) -> i64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scaling_maps_pixel_centres_to_pixel_centres() {
+        let k = Intrinsics {
+            fx: 500.0,
+            fy: 400.0,
+            cx: 319.5,
+            cy: 239.5,
+        };
+        // Halved: the centre of pixels 0 and 1 (0.5) is the centre of block 0, and the
+        // image centre stays the image centre.
+        let h = k.scaled(0.5, 0.5);
+        assert_eq!((h.fx, h.fy), (250.0, 200.0));
+        assert_eq!((h.cx, h.cy), (159.5, 119.5));
+        let back = h.scaled(2.0, 2.0);
+        assert_eq!(back, k);
+        let p = |k: &Intrinsics, x: f64| k.fx * x + k.cx;
+        assert!(((p(&k, 0.1) + 0.5) * 0.5 - 0.5 - p(&h, 0.1)).abs() < 1e-12);
+    }
 
     #[test]
     #[allow(clippy::needless_range_loop)]
