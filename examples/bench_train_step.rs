@@ -1,21 +1,33 @@
-//! One training step of the demo model (B0, feature 16, NYUv2 geometry, all losses, the demo's
-//! 160x120 images) on a synthetic room, timed by phase:
-//! `cargo run --release --example bench_train_step [-- --dump batch.safetensors]`.
+//! One training step of MonoScene on a synthetic or sample scene, timed by phase, with the
+//! peak memory: `cargo run --release --example bench_train_step [-- OPTIONS]`.
 //!
-//! `DOWNSCALE` (default 4, the demo's) sets the image downscaling, `LOSSES=ce` keeps only the
-//! cross-entropy. `--dump F` also writes the batch (image, projection, masks, targets, frustum
-//! data, relation matrices, class weights) so that `benches/torch_train_step.py` times the
-//! PyTorch reference on the very same inputs.
+//! * `--size demo` (default): the demo model (B0, feature 16, NYUv2 geometry, all losses) on
+//!   the demo's 160x120 images; `--size full`: the official networks, B7 with feature 200 on
+//!   NYUv2 640x480 rooms, or feature 64 on the SemanticKITTI sample of the fixtures
+//!   (`$MONOSCENE_FIXTURES/samples/semantic_kitti`, 1220x370), batch 1, CRP and every loss on.
+//! * `--preset nyu|kitti` (default nyu; kitti needs `--size full`).
+//! * `--checkpointing off|blocks|all` (default off); `--steps N` timed steps (default 3 for
+//!   the demo, 1 at full size); `--memory-report` prints the saved activations by block.
+//! * `DOWNSCALE` (default 4 for the demo, 1 at full size) sets the image downscaling of the
+//!   NYUv2 rooms, `LOSSES=ce` keeps only the cross-entropy.
+//! * `--dump F` also writes the batch (image, projection, masks, targets, frustum data,
+//!   relation matrices, class weights) so that `benches/torch_train_step.py` times the
+//!   PyTorch reference on the very same inputs.
+//!
+//! The peak resident memory (`VmHWM`) is the process's: run one setting per process.
 
 use candle_core::Device;
 use monoscene::classes::classes;
 use monoscene::data::rng::Rng;
 use monoscene::data::synthetic;
 use monoscene::dataset::{SampleOptions, SceneDataset};
+use monoscene::fit::peak_memory;
 use monoscene::losses::Losses;
+use monoscene::model::recompute::Checkpointing;
 use monoscene::model::{Backbone, Config, Dataset};
 use monoscene::optim::AdamWConfig;
 use monoscene::train::{TrainOptions, Trainer};
+use std::path::PathBuf;
 use std::time::Instant;
 
 /// The global allocator: mimalloc, which keeps freed memory for reuse (see `keep_freed_memory`).
@@ -31,25 +43,75 @@ fn keep_freed_memory() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
 }
 
+/// The value after `--name`, if given.
+fn flag(args: &[String], name: &str) -> Option<String> {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .cloned()
+}
+
+fn gib(b: u64) -> f64 {
+    b as f64 / (1u64 << 30) as f64
+}
+
 fn main() -> anyhow::Result<()> {
     keep_freed_memory();
-    let dir = std::env::temp_dir().join(format!("monoscene-bench-step-{}", std::process::id()));
-    synthetic::write_split(&dir, "train", 2, 0)?;
+    let args: Vec<String> = std::env::args().collect();
+    let full = match flag(&args, "--size").as_deref() {
+        None | Some("demo") => false,
+        Some("full") => true,
+        Some(other) => anyhow::bail!("--size {other}: demo or full"),
+    };
+    let dataset: Dataset = flag(&args, "--preset")
+        .as_deref()
+        .unwrap_or("nyu")
+        .parse()?;
+    let checkpointing: Checkpointing = flag(&args, "--checkpointing")
+        .as_deref()
+        .unwrap_or("off")
+        .parse()
+        .map_err(anyhow::Error::msg)?;
+    let steps: usize = match flag(&args, "--steps") {
+        Some(n) => n.parse()?,
+        None if full => 1,
+        None => 3,
+    };
     let ds: usize = std::env::var("DOWNSCALE")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(4);
+        .unwrap_or(if full { 1 } else { 4 });
+    let dir = std::env::temp_dir().join(format!("monoscene-bench-step-{}", std::process::id()));
     let opts = SampleOptions {
         train: true,
         frustum_size: 8,
         n_relations: 4,
         downscale: ds,
     };
-    let data = SceneDataset::open(Dataset::Nyu, &dir, "train", None, opts)?;
-    let cfg = Config {
-        backbone: Backbone::B0,
-        feature: 16,
-        ..Config::nyu()
+    let (data, cfg) = match (dataset, full) {
+        (Dataset::Nyu, _) => {
+            synthetic::write_split(&dir, "train", 2, 0)?;
+            let data = SceneDataset::open(Dataset::Nyu, &dir, "train", None, opts)?;
+            let cfg = match full {
+                true => Config::nyu(),
+                false => Config {
+                    backbone: Backbone::B0,
+                    feature: 16,
+                    ..Config::nyu()
+                },
+            };
+            (data, cfg)
+        }
+        (Dataset::Kitti, true) => {
+            let fixtures = std::env::var_os("MONOSCENE_FIXTURES")
+                .map(PathBuf::from)
+                .unwrap_or_else(|| PathBuf::from("../shared/reference"));
+            let root = fixtures.join("samples/semantic_kitti");
+            let data = SceneDataset::open(Dataset::Kitti, &root, "val", None, opts)
+                .map_err(|e| anyhow::anyhow!("{e} (the SemanticKITTI sample of the fixtures)"))?;
+            (data, Config::kitti())
+        }
+        (Dataset::Kitti, false) => anyhow::bail!("--preset kitti needs --size full"),
     };
     let losses = match std::env::var("LOSSES").as_deref() {
         Ok("ce") => Losses {
@@ -66,20 +128,16 @@ fn main() -> anyhow::Result<()> {
         milestones: vec![],
         gamma: 0.1,
         losses,
-        class_weights: classes(Dataset::Nyu).weights,
+        class_weights: classes(dataset).weights,
         seed: 0,
+        checkpointing,
     };
     let dev = Device::Cpu;
     let mut trainer = Trainer::new(&cfg, to, None, &dev)?;
     let t = Instant::now();
     let sample = data.sample(0, &mut Rng::new(0))?;
     let batch = sample.to_batch(&dev)?;
-    let args: Vec<String> = std::env::args().collect();
-    if let Some(path) = args
-        .iter()
-        .position(|a| a == "--dump")
-        .and_then(|i| args.get(i + 1))
-    {
+    if let Some(path) = flag(&args, "--dump") {
         let need = |t: &Option<candle_core::Tensor>, what: &str| {
             t.clone()
                 .ok_or_else(|| anyhow::anyhow!("the training sample has no {what}"))
@@ -106,9 +164,9 @@ fn main() -> anyhow::Result<()> {
         );
         m.insert(
             "class_weights".into(),
-            candle_core::Tensor::new(classes(Dataset::Nyu).weights.as_slice(), &dev)?,
+            candle_core::Tensor::new(classes(dataset).weights.as_slice(), &dev)?,
         );
-        candle_core::safetensors::save(&m, path)?;
+        candle_core::safetensors::save(&m, &path)?;
         println!(
             "{{\"dump\": \"{path}\", \"frustums\": {}}}",
             batch.n_frustums
@@ -118,29 +176,62 @@ fn main() -> anyhow::Result<()> {
         "{{\"phase\": \"data\", \"ms\": {:.1}}}",
         t.elapsed().as_secs_f64() * 1e3
     );
-    for _ in 0..3 {
-        let t = Instant::now();
-        let pix = batch.projected_pix(1).expect("scale 1");
-        let fov = batch.fov_mask(1).expect("scale 1");
-        let out = trainer.model().forward_t(&batch.img, pix, fov, true)?;
-        let tm = t.elapsed().as_secs_f64();
-        drop(out);
-        println!(
-            "{{\"phase\": \"model forward (train mode)\", \"ms\": {:.0}}}",
-            tm * 1e3
-        );
-        let t = Instant::now();
-        let (terms, _) = trainer.losses(&batch)?;
-        let tf = t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        let grads = terms.total.backward()?;
-        let tb = t.elapsed().as_secs_f64();
-        drop(grads);
+    println!(
+        "{{\"setting\": {{\"size\": \"{}\", \"preset\": \"{}\", \"checkpointing\": \"{checkpointing}\", \"backbone\": \"{}\", \"feature\": {}, \"image\": [{}, {}]}}}}",
+        if full { "full" } else { "demo" },
+        format!("{dataset:?}").to_lowercase(),
+        cfg.backbone,
+        cfg.feature,
+        sample.img_w,
+        sample.img_h
+    );
+    if args.iter().any(|a| a == "--memory-report") {
+        let saved = trainer.memory_report(&batch)?;
+        let total: u64 = saved.iter().map(|s| s.bytes).sum();
+        println!("{{\"memory_report_gib\": {:.3}}}", gib(total));
+        for s in saved.iter().take(20) {
+            println!(
+                "{{\"block\": \"{}\", \"gib\": {:.3}}}",
+                s.name,
+                gib(s.bytes)
+            );
+        }
+    }
+    let mut step_ms = Vec::new();
+    for _ in 0..steps {
+        if !full {
+            // The phases one by one (the full step below is timed apart).
+            let t = Instant::now();
+            let pix = batch.projected_pix(cfg.project_scale).expect("projection");
+            let fov = batch.fov_mask(cfg.project_scale).expect("FOV mask");
+            let out = trainer.model().forward_t(&batch.img, pix, fov, true)?;
+            let tm = t.elapsed().as_secs_f64();
+            drop(out);
+            let t = Instant::now();
+            let (terms, _) = trainer.losses(&batch)?;
+            let tf = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let grads = monoscene::model::recompute::backward(&terms.total)?;
+            let tb = t.elapsed().as_secs_f64();
+            drop(grads);
+            println!("{{\"phase\": \"model forward (train mode)\", \"ms\": {:.0}}} {{\"phase\": \"forward+losses\", \"ms\": {:.0}}} {{\"phase\": \"backward\", \"ms\": {:.0}}}", tm * 1e3, tf * 1e3, tb * 1e3);
+        }
         let t = Instant::now();
         trainer.step(&batch)?;
         let ts = t.elapsed().as_secs_f64();
-        println!("{{\"phase\": \"forward+losses\", \"ms\": {:.0}}} {{\"phase\": \"backward\", \"ms\": {:.0}}} {{\"phase\": \"full step\", \"ms\": {:.0}}}", tf * 1e3, tb * 1e3, ts * 1e3);
+        step_ms.push(ts * 1e3);
+        println!(
+            "{{\"phase\": \"full step\", \"ms\": {:.0}, \"peak_rss_gib\": {:.2}}}",
+            ts * 1e3,
+            peak_memory().map_or(f64::NAN, gib)
+        );
     }
+    step_ms.sort_by(f64::total_cmp);
+    println!(
+        "{{\"summary\": {{\"checkpointing\": \"{checkpointing}\", \"median_step_ms\": {:.0}, \"peak_rss_gib\": {:.2}}}}}",
+        step_ms.get(step_ms.len() / 2).copied().unwrap_or(f64::NAN),
+        peak_memory().map_or(f64::NAN, gib)
+    );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }

@@ -8,6 +8,7 @@ use crate::fit::FitOptions;
 use crate::optim::AdamWConfig;
 use crate::train::TrainOptions;
 use monoscene_losses::Losses;
+use monoscene_model::recompute::Checkpointing;
 use monoscene_model::{Backbone, Config, Dataset};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -91,6 +92,10 @@ pub struct TrainConfig {
     pub batch_size: usize,
     /// Batches per optimisation step (gradient accumulation).
     pub accumulate: usize,
+    /// Activation checkpointing (`off`, `blocks`, `all`). `blocks` by default: the full-size
+    /// NYUv2 step in half the memory for about 1.3x the time, and the SemanticKITTI step at
+    /// all on a 24 GB machine.
+    pub checkpointing: Checkpointing,
     /// AdamW learning rate.
     pub lr: f64,
     /// AdamW weight decay.
@@ -140,6 +145,7 @@ impl Default for TrainConfig {
             epochs: 30,
             batch_size: 1,
             accumulate: 1,
+            checkpointing: Checkpointing::Blocks,
             lr: 1e-4,
             weight_decay: 1e-4,
             // The reference's MultiStepLR(milestones=[20], gamma=0.1).
@@ -287,6 +293,7 @@ impl TrainConfig {
             losses: self.losses(),
             class_weights,
             seed: self.seed,
+            checkpointing: self.checkpointing,
         })
     }
 
@@ -301,6 +308,7 @@ impl TrainConfig {
             seed: self.seed,
             checkpoint_every: self.checkpoint_every,
             max_val_scenes: self.max_val_scenes.unwrap_or(usize::MAX),
+            memory_report: false,
         };
         f.validate()
             .map_err(|e| ConfigError::Invalid(e.to_string()))?;

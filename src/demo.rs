@@ -23,6 +23,7 @@ use candle_core::Device;
 use monoscene_data::rng::Rng;
 use monoscene_data::{synthetic, DataError, Sample};
 use monoscene_losses::{Losses, SscMetrics};
+use monoscene_model::recompute::Checkpointing;
 use monoscene_model::{Backbone, Config, Dataset, MonoScene};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -264,6 +265,8 @@ pub fn run(
         losses: Losses::ALL,
         class_weights: info.weights.clone(),
         seed: opts.seed,
+        // The demo's network is small: every activation fits.
+        checkpointing: Checkpointing::Off,
     };
     let mut trainer = Trainer::new(&cfg, options, None, &device)?;
     let run = RunDir::create(&out.join("run"))?;
@@ -276,6 +279,7 @@ pub fn run(
         seed: opts.seed,
         checkpoint_every: 50,
         max_val_scenes: VAL_SCENES,
+        memory_report: false,
     };
     event(Event::Training { config: &cfg });
     let state = fit(

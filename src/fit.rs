@@ -10,6 +10,7 @@ use monoscene_data::loader::{Loader, LoaderConfig, SampleSource};
 use monoscene_data::rng::Rng;
 use monoscene_data::Sample;
 use monoscene_losses::{Scope, SscMetrics};
+use monoscene_model::recompute::Saved;
 use serde_json::{json, Value};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -45,6 +46,9 @@ pub struct FitOptions {
     pub checkpoint_every: usize,
     /// Validate on at most this many scenes after each epoch.
     pub max_val_scenes: usize,
+    /// Before the first step, report what the training forward keeps by region
+    /// ([`Observer::memory_report`]).
+    pub memory_report: bool,
 }
 
 impl FitOptions {
@@ -122,6 +126,8 @@ pub trait Observer {
     fn step(&mut self, _state: &RunState, _lr: f64, _losses: &StepLosses) {}
     /// After each validation, with the validated model's run folder.
     fn validated(&mut self, _state: &RunState, _metrics: &SscMetrics, _trainer: &Trainer) {}
+    /// Once, before the first step, when [`FitOptions::memory_report`] is set.
+    fn memory_report(&mut self, _saved: &[Saved]) {}
 }
 
 /// An observer that does nothing.
@@ -302,6 +308,7 @@ pub fn fit(
         opts.max_steps.is_some_and(|m| s.step >= m)
             || opts.max_seconds.is_some_and(|m| s.train_seconds >= m)
     };
+    let mut report_memory = opts.memory_report;
     while state.epoch < opts.epochs && !out_of_budget(&state) {
         trainer.start_epoch(state.epoch);
         let mut batches = loader.epoch(state.epoch as u64);
@@ -317,6 +324,11 @@ pub fn fit(
                 .by_ref()
                 .take(opts.accumulate.max(1))
                 .collect::<std::result::Result<Vec<_>, _>>()?;
+            if std::mem::take(&mut report_memory) {
+                if let Some(first) = group.first() {
+                    observer.memory_report(&trainer.memory_report(first)?);
+                }
+            }
             let lr = trainer.lr();
             let t = Instant::now();
             let losses = trainer.step_accumulated(&group)?;

@@ -7,6 +7,7 @@ use candle_nn::{VarBuilder, VarMap};
 use monoscene_data::rng::Rng;
 use monoscene_data::Batch;
 use monoscene_losses::{LossInputs, Losses};
+use monoscene_model::recompute::{self, Checkpointing, Saved};
 use monoscene_model::weights::{all_finite, trainable_vars, WeightFile, CONFIG_METADATA_KEY};
 use monoscene_model::{Config, MonoScene};
 use std::collections::{BTreeMap, HashMap};
@@ -70,6 +71,9 @@ pub struct TrainOptions {
     pub class_weights: Vec<f32>,
     /// Seed of the weight initialisation.
     pub seed: u64,
+    /// Which regions the training forward recomputes in the backward pass (activation
+    /// checkpointing: less memory, more time; the gradients are the same).
+    pub checkpointing: Checkpointing,
 }
 
 /// The loss terms of one step, as plain numbers.
@@ -269,7 +273,9 @@ impl Trainer {
             .projected_pix(scale)
             .ok_or_else(|| missing("projected pixels"))?;
         let fov = batch.fov_mask(scale).ok_or_else(|| missing("FOV mask"))?;
-        let out = self.model.forward_t(&batch.img, pix, fov, true)?;
+        let out = recompute::with_mode(self.options.checkpointing, || {
+            self.model.forward_t(&batch.img, pix, fov, true)
+        })?;
         let target = batch
             .target
             .as_ref()
@@ -323,6 +329,20 @@ impl Trainer {
         ))
     }
 
+    /// What the training forward of `batch` keeps for the backward pass, by region (the
+    /// largest first; see [`recompute::report`]). Nothing changes: no weight, no statistic.
+    pub fn memory_report(&self, batch: &Batch) -> Result<Vec<Saved>> {
+        let scale = self.model.config().project_scale;
+        let missing =
+            |what: &str| TrainError::Invalid(format!("batch has no {what} at scale {scale}"));
+        let pix = batch
+            .projected_pix(scale)
+            .ok_or_else(|| missing("projected pixels"))?;
+        let fov = batch.fov_mask(scale).ok_or_else(|| missing("FOV mask"))?;
+        let (_, saved) = recompute::report(|| self.model.forward_t(&batch.img, pix, fov, true))?;
+        Ok(saved)
+    }
+
     /// One optimisation step on `batch`; returns the losses before the update.
     pub fn step(&mut self, batch: &Batch) -> Result<StepLosses> {
         self.step_accumulated(std::slice::from_ref(batch))
@@ -362,7 +382,7 @@ impl Trainer {
             } else {
                 (terms.total / k as f64)?
             };
-            let grads = total.backward()?;
+            let grads = recompute::backward(&total)?;
             if k > 1 {
                 for (sum, v) in sums.iter_mut().zip(&vars) {
                     if let Some(g) = grads.get(v.as_tensor()) {

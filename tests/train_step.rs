@@ -4,6 +4,7 @@
 use candle_core::{DType, Device, Tensor};
 use monoscene::data::Batch;
 use monoscene::losses::Losses;
+use monoscene::model::recompute::Checkpointing;
 use monoscene::model::{Backbone, Config};
 use monoscene::optim::AdamWConfig;
 use monoscene::train::{TrainOptions, Trainer};
@@ -80,6 +81,7 @@ fn options() -> TrainOptions {
         },
         class_weights: vec![0.05, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
         seed: 3,
+        checkpointing: Checkpointing::Off,
     }
 }
 
@@ -183,4 +185,92 @@ fn accumulation_steps_on_the_mean_of_the_batches() {
     c.step(&b2).unwrap();
     assert_ne!(wa, trainable(&c, &dir, "c.safetensors"));
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn checkpointing_changes_memory_not_the_training() {
+    let dev = Device::Cpu;
+    let cfg = small_config();
+    let b = batch(&cfg, &dev);
+    let run = |checkpointing| {
+        let mut t = Trainer::new(
+            &cfg,
+            TrainOptions {
+                checkpointing,
+                ..options()
+            },
+            None,
+            &dev,
+        )
+        .unwrap();
+        (0..3)
+            .map(|_| t.step(&b).unwrap().total)
+            .collect::<Vec<_>>()
+    };
+    let plain = run(Checkpointing::Off);
+    for mode in [Checkpointing::Blocks, Checkpointing::All] {
+        let got = run(mode);
+        // The first forward is the same computation. The gradients differ by rounding only
+        // (1e-5, `monoscene-model/tests/recompute.rs`), but AdamW's first updates move each
+        // weight by about lr * sign(g), so a gradient of rounding size (a bias ahead of a
+        // batch norm) may flip: the next losses agree to 1e-2.
+        assert_eq!(got[0], plain[0], "{mode}");
+        for i in 1..3 {
+            let d = (got[i] - plain[i]).abs();
+            assert!(d <= 1e-2 * plain[i], "{mode}: {got:?} / {plain:?}");
+        }
+    }
+}
+
+#[test]
+fn the_memory_report_names_the_blocks_and_changes_nothing() {
+    let dev = Device::Cpu;
+    let cfg = small_config();
+    let b = batch(&cfg, &dev);
+    let mut t = Trainer::new(&cfg, options(), None, &dev).unwrap();
+    let saved = t.memory_report(&b).unwrap();
+    let names: Vec<&str> = saved.iter().map(|s| s.name.as_str()).collect();
+    for want in [
+        "net_rgb.encoder.original_model.blocks.1",
+        "net_rgb.decoder.up1._net.0",
+        "flosp",
+        "net_3d_decoder.process_1_4",
+        "net_3d_decoder.CP_mega_voxels",
+        "net_3d_decoder.ssc_head_1_4.conv0",
+        "net_3d_decoder.ssc_head_1_4.aspp.2",
+    ] {
+        assert!(names.contains(&want), "{want} not in {names:?}");
+    }
+    assert!(saved.windows(2).all(|w| w[0].bytes >= w[1].bytes));
+    assert!(saved.iter().all(|s| s.bytes > 0));
+    // The head keeps at least the outputs of its convolutions but the last: 16 channels x
+    // 2048 voxels x 4 bytes each.
+    let head: u64 = saved
+        .iter()
+        .filter(|s| s.name.starts_with("net_3d_decoder.ssc_head_1_4."))
+        .map(|s| s.bytes)
+        .sum();
+    assert!(head >= 6 * 16 * 2048 * 4, "{head}");
+    // The report changed nothing, running statistics included: the weights are a fresh
+    // trainer's, value for value, and so is the next step.
+    let mut fresh = Trainer::new(&cfg, options(), None, &dev).unwrap();
+    let dir = std::env::temp_dir().join(format!("monoscene-report-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (a, f) = (dir.join("a.safetensors"), dir.join("f.safetensors"));
+    monoscene::train::save_weights_of(&t, &a).unwrap();
+    monoscene::train::save_weights_of(&fresh, &f).unwrap();
+    let (wa, wf) = (
+        candle_core::safetensors::load(&a, &dev).unwrap(),
+        candle_core::safetensors::load(&f, &dev).unwrap(),
+    );
+    assert_eq!(wa.len(), wf.len());
+    for (k, v) in &wa {
+        let flat = |t: &Tensor| -> Vec<f32> {
+            let t = t.to_dtype(DType::F32).unwrap().flatten_all().unwrap();
+            t.to_vec1().unwrap()
+        };
+        assert!(flat(v) == flat(&wf[k]), "{k} changed");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert_eq!(t.step(&b).unwrap().total, fresh.step(&b).unwrap().total);
 }

@@ -7,9 +7,13 @@ use crate::render::save_png;
 use indicatif::ProgressBar;
 use monoscene::fit::{Observer, RunState};
 use monoscene::losses::{Scope, SscMetrics};
+use monoscene::model::recompute::Saved;
 use monoscene::train::{StepLosses, Trainer};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+
+/// Blocks named one by one in `--memory-report` (the rest in one sum).
+const MEMORY_REPORT_LINES: usize = 15;
 
 /// Observer of a training run.
 pub struct Curves {
@@ -59,6 +63,34 @@ impl Observer for Curves {
         for (k, v) in &l.terms {
             self.losses.entry(k.clone()).or_default().push((s.step, *v));
         }
+    }
+
+    /// Printed on stdout even with `--quiet`: it was asked for.
+    fn memory_report(&mut self, saved: &[Saved]) {
+        let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
+        let total: u64 = saved.iter().map(|s| s.bytes).sum();
+        let mut lines = vec![format!(
+            "memory report: the training forward keeps {:.3} GiB for the backward pass in {} \
+             blocks without checkpointing (the largest first):",
+            gib(total),
+            saved.len()
+        )];
+        for s in saved.iter().take(MEMORY_REPORT_LINES) {
+            lines.push(format!("  {:>8.3} GiB  {}", gib(s.bytes), s.name));
+        }
+        if saved.len() > MEMORY_REPORT_LINES {
+            let rest: u64 = saved[MEMORY_REPORT_LINES..].iter().map(|s| s.bytes).sum();
+            lines.push(format!(
+                "  {:>8.3} GiB  the {} others",
+                gib(rest),
+                saved.len() - MEMORY_REPORT_LINES
+            ));
+        }
+        self.bar.suspend(|| {
+            for l in &lines {
+                println!("{l}");
+            }
+        });
     }
 
     fn validated(&mut self, s: &RunState, m: &SscMetrics, _t: &Trainer) {

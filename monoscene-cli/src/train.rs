@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
 use monoscene::config::TrainConfig;
 use monoscene::dataset::{SampleOptions, SceneDataset};
-use monoscene::fit::{fit, RunDir, RunState};
+use monoscene::fit::{fit, FitOptions, RunDir, RunState};
 use monoscene::train::Trainer;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -45,6 +45,15 @@ pub struct Args {
     /// the reference's effective batch is 4, over GPUs).
     #[arg(long)]
     accumulate: Option<usize>,
+    /// Activation checkpointing: `off` keeps every activation for the backward pass,
+    /// `blocks` (the default) recomputes each stage / level in it, `all` each block (less
+    /// memory, more time, the same gradients). May change on --resume.
+    #[arg(long)]
+    checkpointing: Option<String>,
+    /// Before the first step, print what the training forward keeps for the backward pass,
+    /// by block (the largest first).
+    #[arg(long)]
+    memory_report: bool,
     /// Learning rate (AdamW).
     #[arg(long)]
     lr: Option<f64>,
@@ -113,6 +122,7 @@ fn given_flags(a: &Args) -> Vec<&'static str> {
         ("--epochs", a.epochs.is_some()),
         ("--batch-size", a.batch_size.is_some()),
         ("--accumulate", a.accumulate.is_some()),
+        ("--checkpointing", a.checkpointing.is_some()),
         ("--lr", a.lr.is_some()),
         ("--weight-decay", a.weight_decay.is_some()),
         ("--milestones", a.milestones.is_some()),
@@ -145,12 +155,12 @@ fn check_resume_flags(a: &Args) -> Result<()> {
     given.extend(
         given_flags(a)
             .into_iter()
-            .filter(|f| !["--max-steps", "--epochs"].contains(f)),
+            .filter(|f| !["--max-steps", "--epochs", "--checkpointing"].contains(f)),
     );
     if !given.is_empty() {
         bail!(
-            "--resume continues a run with its own settings (RUN/train.json); only --max-steps \
-             and --epochs may change, but {} given",
+            "--resume continues a run with its own settings (RUN/train.json); only --max-steps, \
+             --epochs and --checkpointing may change, but {} given",
             given.join(", ")
         );
     }
@@ -162,6 +172,17 @@ fn check_resume_flags(a: &Args) -> Result<()> {
 fn absolute(p: &std::path::Path) -> Result<PathBuf> {
     std::path::absolute(p)
         .with_context(|| format!("{}: cannot make the path absolute", p.display()))
+}
+
+/// `--checkpointing`, when given.
+fn set_checkpointing(c: &mut TrainConfig, a: &Args) -> Result<()> {
+    if let Some(m) = &a.checkpointing {
+        c.checkpointing = m
+            .parse()
+            .map_err(anyhow::Error::msg)
+            .context("--checkpointing")?;
+    }
+    Ok(())
 }
 
 /// The settings of a new run: `--config`'s, the flags merged onto them.
@@ -204,6 +225,7 @@ fn resolve(a: &Args) -> Result<TrainConfig> {
     if let Some(b) = &a.backbone {
         c.backbone = b.parse().context("--backbone")?;
     }
+    set_checkpointing(&mut c, a)?;
     set_some(&mut c.feature, &a.feature);
     set(&mut c.frustum_size, &a.frustum_size);
     set(&mut c.downscale, &a.downscale);
@@ -238,6 +260,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             if let Some(n) = a.epochs {
                 c.epochs = n;
             }
+            set_checkpointing(&mut c, &a)?;
             (c, dir.clone(), true)
         }
         None => {
@@ -259,7 +282,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let cfg = c.model()?;
     let info = classes(dataset);
     let options = c.train_options(info.weights.clone())?;
-    let fit_opts = c.fit_options()?;
+    let fit_opts = FitOptions {
+        memory_report: a.memory_report,
+        ..c.fit_options()?
+    };
     let sample_opts = c.sample_options(&cfg)?;
     common::check_memory(&cfg, 16, "training")?;
     let cache = c.preprocess_root.as_deref();

@@ -452,6 +452,9 @@ fn train_refuses_bad_settings() {
     assert_one_line_error(&train(&["--lr", "NaN", "--out", run_s]), "--lr");
     assert_one_line_error(&train(&["--lr=-1", "--out", run_s]), "must be positive");
     assert_one_line_error(&train(&["--downscale", "0", "--out", run_s]), "downscaling");
+    let st = train(&["--checkpointing", "most", "--out", run_s]);
+    assert_one_line_error(&st, "--checkpointing");
+    assert_one_line_error(&st, "off, blocks or all");
     assert!(!run.join("train.json").exists(), "nothing written");
     std::fs::create_dir_all(&run).unwrap();
     std::fs::write(run.join("train.json"), "{}").unwrap();
@@ -730,6 +733,45 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
         .unwrap();
     assert_success(&st);
     assert_eq!(step_losses(&d), lc, "an accumulating run resumes exactly");
+
+    // Without activation checkpointing (the default is `blocks`): the same first step, the
+    // saved activations reported by block on stdout (asked for, so even with --quiet), and a
+    // resumed run may change the mode.
+    let e = tmp.path().join("e");
+    let st = args(&e, "1")
+        .args(["--checkpointing", "off", "--memory-report"])
+        .output()
+        .unwrap();
+    assert_success(&st);
+    let report = String::from_utf8_lossy(&st.stdout);
+    assert!(
+        report.starts_with("memory report: the training forward keeps"),
+        "{report}"
+    );
+    for block in [
+        "net_rgb.decoder.up1",
+        "flosp",
+        "net_3d_decoder.ssc_head_1_4",
+    ] {
+        assert!(report.contains(block), "{block} not in {report}");
+    }
+    let le = step_losses(&e);
+    assert_eq!(le[0], la[0], "checkpointing changes no forward");
+    let st = bin()
+        .args([
+            "--quiet",
+            "train",
+            "--max-steps",
+            "2",
+            "--checkpointing",
+            "all",
+            "--resume",
+        ])
+        .arg(&e)
+        .output()
+        .unwrap();
+    assert_success(&st);
+    assert_eq!(step_losses(&e).len(), 2);
 }
 
 #[test]
@@ -1050,4 +1092,46 @@ fn demo_writes_its_summary() {
         .unwrap();
     assert_one_line_error(&st, "not made by a demo");
     assert!(proj.join("data/mine").exists());
+}
+
+/// `monoscene train` at full size, end to end: the official NYUv2 network (B7, feature 200)
+/// on two 640x480 synthetic rooms, two steps and a validation with the default
+/// checkpointing, within 12 GiB. About 5 minutes on two cores:
+/// `cargo test --release -p monoscene-cli --test cli -- --ignored train_at_full_size`.
+#[test]
+#[ignore]
+fn train_at_full_size_fits_in_12_gib() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "train", 2, 5).unwrap();
+    monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
+    let run = tmp.path().join("run");
+    let st = bin()
+        .args(["--quiet", "train", "--preset", "nyu", "--max-steps", "2"])
+        .args(["--max-val-scenes", "1", "--memory-report", "--data-root"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert_success(&st);
+    let steps: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let peak = steps
+        .iter()
+        .filter_map(|s| s["peak_rss_mb"].as_u64())
+        .max()
+        .unwrap();
+    eprintln!("peak {peak} MiB; {}", String::from_utf8_lossy(&st.stdout));
+    assert_eq!(steps.iter().filter(|s| s["loss"].is_number()).count(), 2);
+    assert!(steps.iter().any(|s| s["kind"] == "validation"));
+    assert!(peak <= 12 * 1024, "peak {peak} MiB");
+    let cfg = monoscene::model::MonoScene::load(run.join("last.safetensors"), &Device::Cpu)
+        .unwrap()
+        .config()
+        .clone();
+    assert_eq!((cfg.backbone, cfg.feature), (Backbone::B7, 200));
 }

@@ -3,6 +3,7 @@
 
 use crate::layers::{Act, Conv3d, Norm};
 use crate::ops::epilogue::add_act;
+use crate::recompute::{self, Level};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
@@ -12,6 +13,8 @@ use candle_nn::{ModuleT, VarBuilder};
 #[derive(Clone, Debug)]
 pub struct Aspp {
     branches: Vec<(Conv3d, Norm, Conv3d, Norm)>,
+    /// The state-dict prefix, naming its branches in memory reports.
+    name: String,
 }
 
 impl Aspp {
@@ -32,26 +35,44 @@ impl Aspp {
                 ))
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { branches })
+        Ok(Self {
+            branches,
+            name: vb.prefix(),
+        })
     }
 }
 
 impl ModuleT for Aspp {
+    /// Each branch, with the sum so far, is a checkpointing region: at the full SemanticKITTI
+    /// grid one branch keeps 1.3 GB for the backward pass, the whole block 4.
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        // The sum accumulates into the first branch's output (in place in eval mode).
+        let n = self.branches.len();
         let mut y: Option<Tensor> = None;
-        for (c1, b1, c2, b2) in &self.branches {
-            let h = b1.after_act(c1, x, train, Act::Relu)?;
-            let h = b2.after(c2, &h, train)?;
-            y = Some(match y {
-                None => h,
-                Some(acc) => add_act(acc, &[&h], Act::Identity)?,
-            });
+        for (i, branch) in self.branches.iter().enumerate() {
+            let (c1, b1, c2, b2) = branch.clone();
+            let last = i + 1 == n;
+            let mut inputs = vec![x];
+            inputs.extend(y.as_ref());
+            let name = format!("{}.aspp.{i}", self.name);
+            y = Some(recompute::region1(
+                Level::Both,
+                &name,
+                train,
+                &inputs,
+                move |xs| {
+                    let h = b1.after_act(&c1, &xs[0], train, Act::Relu)?;
+                    let h = b2.after(&c2, &h, train)?;
+                    // The sum accumulates into the fresh branch output (in place in eval mode),
+                    // in the order h0 + h1 + ... + x.
+                    let mut terms: Vec<&Tensor> = xs[1..].iter().collect();
+                    if last {
+                        terms.push(&xs[0]);
+                    }
+                    add_act(h, &terms, if last { Act::Relu } else { Act::Identity })
+                },
+            )?);
         }
-        match y {
-            Some(y) => add_act(y, &[x], Act::Relu),
-            None => candle_core::bail!("aspp: no branches"),
-        }
+        y.ok_or_else(|| candle_core::Error::Msg("aspp: no branches".into()))
     }
 }
 
@@ -62,6 +83,8 @@ pub struct SegmentationHead {
     conv0: Conv3d,
     aspp: Aspp,
     conv_classes: Conv3d,
+    /// The state-dict prefix, naming it in memory reports.
+    name: String,
 }
 
 impl SegmentationHead {
@@ -77,13 +100,25 @@ impl SegmentationHead {
             conv0: Conv3d::k3(inplanes, planes, 1, true, vb.pp("conv0"))?,
             aspp: Aspp::new(planes, dilations, vb.clone())?,
             conv_classes: Conv3d::k3(planes, n_classes, 1, true, vb.pp("conv_classes"))?,
+            name: vb.prefix(),
         })
+    }
+
+    /// Its state-dict prefix.
+    pub fn name(&self) -> &str {
+        &self.name
     }
 }
 
 impl ModuleT for SegmentationHead {
+    /// `conv0` and each ASPP branch are checkpointing regions (`conv_classes` keeps only its
+    /// input, which the last branch's region keeps anyway).
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let x = self.conv0.forward_act(x, Act::Relu)?;
+        let conv0 = self.conv0.clone();
+        let name = format!("{}.conv0", self.name);
+        let x = recompute::region1(Level::Both, &name, train, &[x], move |xs| {
+            conv0.forward_act(&xs[0], Act::Relu)
+        })?;
         let x = self.aspp.forward_t(&x, train)?;
         self.conv_classes.forward(&x)
     }

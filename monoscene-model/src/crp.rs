@@ -22,6 +22,8 @@ pub struct CpMegaVoxels {
     context_prior_logits: Vec<Conv3d>,
     resize_conv: Conv3d,
     resize_process: Process,
+    /// The state-dict prefix, naming it in memory reports.
+    name: String,
 }
 
 /// The CRP outputs.
@@ -88,7 +90,13 @@ impl CpMegaVoxels {
                 vb.pp("resize.0"),
             )?,
             resize_process: Process::new(feature, &[1], bn_momentum, vb.pp("resize.1"))?,
+            name: vb.prefix(),
         })
+    }
+
+    /// Its state-dict prefix.
+    pub fn name(&self) -> &str {
+        &self.name
     }
 
     /// Runs the block on `x` (N, feature, X, Y, Z) with X, Y, Z the configured size.

@@ -5,6 +5,7 @@
 use crate::layers::{Act, Conv3d, ConvTranspose3d, Norm};
 use crate::ops::epilogue::add_act;
 use crate::ops::{avg_pool3d, Conv3dConfig, ConvTranspose3dConfig};
+use crate::recompute::{self, Level};
 use candle_core::{Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
@@ -172,6 +173,8 @@ impl ModuleT for Bottleneck3d {
 #[derive(Clone, Debug)]
 pub struct Process {
     main: Vec<Bottleneck3d>,
+    /// The state-dict prefix, naming its blocks in memory reports.
+    name: String,
 }
 
 impl Process {
@@ -200,15 +203,23 @@ impl Process {
                 )
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { main })
+        Ok(Self {
+            main,
+            name: vb.prefix(),
+        })
     }
 }
 
 impl ModuleT for Process {
+    /// Each bottleneck is a region of its own in `All` checkpointing.
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let mut h = x.clone();
-        for b in &self.main {
-            h = b.forward_t(&h, train)?;
+        for (i, b) in self.main.iter().enumerate() {
+            let b2 = b.clone();
+            let name = format!("{}.main.{i}", self.name);
+            h = recompute::region1(Level::Fine, &name, train, &[&h], move |xs| {
+                b2.forward_t(&xs[0], train)
+            })?;
         }
         Ok(h)
     }
@@ -219,6 +230,8 @@ impl ModuleT for Process {
 #[derive(Clone, Debug)]
 pub struct Downsample {
     main: Bottleneck3d,
+    /// The state-dict prefix, naming it in memory reports.
+    name: String,
 }
 
 impl Downsample {
@@ -236,7 +249,10 @@ impl Downsample {
             },
             vb.pp("main"),
         )?;
-        Ok(Self { main })
+        Ok(Self {
+            main,
+            name: vb.prefix(),
+        })
     }
 }
 
@@ -249,7 +265,10 @@ impl ModuleT for Downsample {
                 x.dims()
             )));
         }
-        self.main.forward_t(x, train)
+        let main = self.main.clone();
+        recompute::region1(Level::Fine, &self.name, train, &[x], move |xs| {
+            main.forward_t(&xs[0], train)
+        })
     }
 }
 
@@ -259,6 +278,8 @@ impl ModuleT for Downsample {
 pub struct Upsample {
     deconv: ConvTranspose3d,
     bn: Norm,
+    /// The state-dict prefix, naming it in memory reports.
+    name: String,
 }
 
 impl Upsample {
@@ -274,7 +295,13 @@ impl Upsample {
         Ok(Self {
             deconv: ConvTranspose3d::new(cin, cout, [3; 3], cfg, true, vb.pp("main.0"))?,
             bn: bn3d(cout, bn_momentum, vb.pp("main.1"))?,
+            name: vb.prefix(),
         })
+    }
+
+    /// Its state-dict prefix.
+    pub fn name(&self) -> &str {
+        &self.name
     }
 }
 

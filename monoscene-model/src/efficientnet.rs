@@ -8,6 +8,7 @@
 
 use crate::layers::{sigmoid, Act, Conv2d, Conv2dSpec, Norm, Padding2d};
 use crate::ops::epilogue::add_act;
+use crate::recompute::{self, Level};
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -260,10 +261,13 @@ fn drop_connect(x: &Tensor, rate: f64, train: bool) -> Result<Tensor> {
     let n = x.dim(0)?;
     let mut shape = vec![1; x.rank()];
     shape[0] = n;
-    let mask = (Tensor::rand(0f32, 1f32, n, x.device())? + keep)?
-        .floor()?
-        .to_dtype(x.dtype())?
-        .reshape(shape)?;
+    // Replayed when the block is recomputed in the backward pass (activation checkpointing).
+    let mask = recompute::replayable(|| {
+        (Tensor::rand(0f32, 1f32, n, x.device())? + keep)?
+            .floor()?
+            .to_dtype(x.dtype())?
+            .reshape(shape)
+    })?;
     (x / keep)?.broadcast_mul(&mask)
 }
 
@@ -278,6 +282,8 @@ struct Block {
     bn_out: Norm,
     residual: bool,
     drop_connect_rate: f64,
+    /// The state-dict prefix (`blocks.S.I`), naming it in memory reports.
+    name: String,
 }
 
 impl Block {
@@ -328,10 +334,19 @@ impl Block {
             bn_out: bn(out_chs, out_bn)?,
             residual: stride == 1 && in_chs == out_chs,
             drop_connect_rate,
+            name: vb.prefix(),
         })
     }
 
+    /// The block, a region of its own in `All` checkpointing.
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let this = self.clone();
+        recompute::region1(Level::Fine, &self.name, train, &[x], move |xs| {
+            this.forward_plain(&xs[0], train)
+        })
+    }
+
+    fn forward_plain(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let mut h = x.clone();
         if let Some((conv, bn)) = &self.conv_pw {
             h = bn.after_act(conv, &h, train, Act::Silu)?;
@@ -361,6 +376,8 @@ pub struct EfficientNet {
     bn2: Norm,
     stage_chs: Vec<usize>,
     num_features: usize,
+    /// The state-dict prefix, naming the regions of memory reports.
+    name: String,
 }
 
 impl EfficientNet {
@@ -424,6 +441,7 @@ impl EfficientNet {
             bn2,
             stage_chs,
             num_features,
+            name: vb.prefix(),
         })
     }
 
@@ -452,21 +470,46 @@ impl EfficientNet {
         let x = x.to_dtype(DType::F32)?;
         let mut feats = Vec::with_capacity(14);
         feats.push(x.clone());
-        let stem = self.conv_stem.forward(&x)?;
-        feats.push(stem.clone());
-        let act = self.bn1.forward_t(&stem, train)?.silu()?;
+        // Stem, each stage and the head are checkpointing regions.
+        let (conv, bn) = (self.conv_stem.clone(), self.bn1.clone());
+        let stem = recompute::region(
+            Level::Both,
+            &format!("{}.conv_stem", self.name),
+            train,
+            &[&x],
+            move |xs| {
+                let stem = conv.forward(&xs[0])?;
+                let act = bn.forward_t(&stem, train)?.silu()?;
+                Ok(vec![stem, act])
+            },
+        )?;
+        let [stem, act] = <[Tensor; 2]>::try_from(stem)
+            .map_err(|_| candle_core::Error::Msg("efficientnet: stem outputs".into()))?;
+        feats.push(stem);
         feats.push(act.clone());
         feats.push(act.clone());
         let mut h = act;
-        for stage in &self.stages {
-            for block in stage {
-                h = block.forward_t(&h, train)?;
-            }
+        for (si, stage) in self.stages.iter().enumerate() {
+            let blocks = stage.clone();
+            let name = format!("{}.blocks.{si}", self.name);
+            h = recompute::region1(Level::Coarse, &name, train, &[&h], move |xs| {
+                let mut h = xs[0].clone();
+                for block in &blocks {
+                    h = block.forward_t(&h, train)?;
+                }
+                Ok(h)
+            })?;
             feats.push(h.clone());
         }
-        let head = self.conv_head.forward(&h)?;
-        feats.push(head.clone());
+        let conv = self.conv_head.clone();
+        let name = format!("{}.conv_head", self.name);
+        let head = recompute::region1(Level::Both, &name, train, &[&h], move |xs| {
+            conv.forward(&xs[0])
+        })?;
+        // Outside the region: the decoder uses `head`, not `act2`, and a region's backward
+        // would give bn2 (zero) gradients that the plain graph does not.
         let act2 = self.bn2.forward_t(&head, train)?.silu()?;
+        feats.push(head);
         feats.push(act2.clone());
         feats.push(act2);
         Ok(feats)

@@ -11,6 +11,7 @@
 //! * [`monoscene`]: [`Config`] presets and the whole [`MonoScene`] network.
 //! * [`weights`]: safetensors and Lightning `.ckpt` loading, key checks, synthetic weights.
 //! * [`ops`]: the differentiable 3D / TF-"same" / resize operators underneath.
+//! * [`recompute`]: activation checkpointing for memory-lean training.
 //!
 //! ```
 //! use candle_core::{DType, Device, Tensor};
@@ -45,6 +46,7 @@ pub mod flosp;
 pub mod layers;
 pub mod monoscene;
 pub mod ops;
+pub mod recompute;
 pub mod unet2d;
 pub mod unet3d;
 pub mod weights;

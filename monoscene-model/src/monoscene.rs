@@ -7,6 +7,7 @@ use crate::error::{input_err, Error, Result};
 use crate::flosp::FLoSP;
 use crate::layers::Act;
 use crate::ops::epilogue::add_act;
+use crate::recompute::{self, Level};
 use crate::unet2d::{Features2d, UNet2d};
 pub use crate::unet3d::Output;
 use crate::unet3d::{UNet3d, UNet3dKitti, UNet3dNyu};
@@ -474,17 +475,54 @@ impl MonoScene {
         let mut x3ds = Vec::with_capacity(bs);
         for i in 0..bs {
             let (pix_i, mask_i) = (pix.get(i)?, mask.get(i)?);
+            let feats = self
+                .config
+                .project_res
+                .iter()
+                .map(|&s| {
+                    x_rgb
+                        .scale(s)
+                        .ok_or_else(|| input_err(format!("no 2D output at scale 1:{s}")))?
+                        .get(i)
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            // Checkpointing regions of at most three features each (candle's custom ops take
+            // three arguments): the first sums up to three scales, each next one adds up to
+            // two to the sum so far.
             let mut x3d: Option<Tensor> = None;
-            for &s in &self.config.project_res {
-                let feat = x_rgb
-                    .scale(s)
-                    .ok_or_else(|| input_err(format!("no 2D output at scale 1:{s}")))?
-                    .get(i)?;
-                let p = self.flosp.forward_at_scale(&feat, &pix_i, &mask_i, s)?;
-                x3d = Some(match x3d {
-                    None => p,
-                    Some(acc) => add_act(acc, &[&p], Act::Identity)?,
-                });
+            let mut done = 0;
+            while done < feats.len() {
+                let take = if x3d.is_none() { 3 } else { 2 }.min(feats.len() - done);
+                let scales = self.config.project_res[done..done + take].to_vec();
+                let mut inputs: Vec<&Tensor> = x3d.iter().collect();
+                inputs.extend(&feats[done..done + take]);
+                inputs.extend([&pix_i, &mask_i]);
+                let (flosp, has_acc) = (self.flosp, x3d.is_some());
+                x3d = Some(recompute::region1(
+                    Level::Both,
+                    "flosp",
+                    train,
+                    &inputs,
+                    move |xs| {
+                        let off = usize::from(has_acc);
+                        let (pix, mask) = (&xs[off + scales.len()], &xs[off + scales.len() + 1]);
+                        let mut sum: Option<Tensor> = None;
+                        for (j, &s) in scales.iter().enumerate() {
+                            let p = flosp.forward_at_scale(&xs[off + j], pix, mask, s)?;
+                            sum = Some(match sum {
+                                None => p,
+                                Some(acc) => add_act(acc, &[&p], Act::Identity)?,
+                            });
+                        }
+                        let sum = sum.ok_or_else(|| input_err("flosp: no scale"))?;
+                        // The sum so far is a term, not the accumulator: it is an input.
+                        match has_acc {
+                            true => add_act(sum, &[&xs[0]], Act::Identity),
+                            false => Ok(sum),
+                        }
+                    },
+                )?);
+                done += take;
             }
             x3ds.push(x3d.ok_or_else(|| input_err("project_res is empty"))?);
         }

@@ -7,6 +7,7 @@
 use crate::efficientnet::{Config as EfficientNetConfig, EfficientNet};
 use crate::layers::{Act, Conv2d, Conv2dSpec, Norm};
 use crate::ops::resize_bilinear;
+use crate::recompute::{self, Level};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -18,13 +19,17 @@ struct UpSampleBn {
     bn1: Norm,
     conv2: Conv2d,
     bn2: Norm,
+    /// The state-dict prefix, naming it in memory reports.
+    name: String,
 }
 
 impl UpSampleBn {
     fn new(skip_input: usize, out: usize, vb: VarBuilder) -> Result<Self> {
+        let name = vb.prefix();
         let vb = vb.pp("_net");
         let spec = Conv2dSpec::torch(3, 1, true);
         Ok(Self {
+            name,
             conv1: Conv2d::new(skip_input, out, spec, vb.pp("0"))?,
             bn1: Norm::new(out, 1e-5, 0.1, vb.pp("1"))?,
             conv2: Conv2d::new(out, out, spec, vb.pp("3"))?,
@@ -32,12 +37,22 @@ impl UpSampleBn {
         })
     }
 
+    /// One decoder step: two checkpointing regions, one per convolution (the first region
+    /// of the SemanticKITTI network's last step keeps 1.5 GB for the backward pass).
     fn forward_t(&self, x: &Tensor, concat_with: &Tensor, train: bool) -> Result<Tensor> {
-        let (_, _, h, w) = concat_with.dims4()?;
-        let up = resize_bilinear(x, h, w, true)?;
-        let f = Tensor::cat(&[&up, concat_with], 1)?;
-        let f = self.bn1.after_act(&self.conv1, &f, train, Act::LeakyRelu)?;
-        self.bn2.after_act(&self.conv2, &f, train, Act::LeakyRelu)
+        let (conv1, bn1) = (self.conv1.clone(), self.bn1.clone());
+        let name = format!("{}._net.0", self.name);
+        let f = recompute::region1(Level::Both, &name, train, &[x, concat_with], move |xs| {
+            let (_, _, h, w) = xs[1].dims4()?;
+            let up = resize_bilinear(&xs[0], h, w, true)?;
+            let f = Tensor::cat(&[&up, &xs[1]], 1)?;
+            bn1.after_act(&conv1, &f, train, Act::LeakyRelu)
+        })?;
+        let (conv2, bn2) = (self.conv2.clone(), self.bn2.clone());
+        let name = format!("{}._net.3", self.name);
+        recompute::region1(Level::Both, &name, train, &[&f], move |xs| {
+            bn2.after_act(&conv2, &xs[0], train, Act::LeakyRelu)
+        })
     }
 }
 

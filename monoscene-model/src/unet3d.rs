@@ -7,6 +7,7 @@ use crate::crp::CpMegaVoxels;
 use crate::ddr::{Downsample, Process, Upsample};
 use crate::layers::Act;
 use crate::ops::epilogue::add_act;
+use crate::recompute::{self, Level};
 use candle_core::{Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
@@ -34,6 +35,8 @@ const BN_MOMENTUM: f64 = 0.1;
 struct ProcessDown {
     process: Process,
     down: Downsample,
+    /// The state-dict prefix, naming it in memory reports.
+    name: String,
 }
 
 impl ProcessDown {
@@ -41,13 +44,27 @@ impl ProcessDown {
         Ok(Self {
             process: Process::new(feature, &[1, 2, 3], BN_MOMENTUM, vb.pp("0"))?,
             down: Downsample::new(feature, BN_MOMENTUM, vb.pp("1"))?,
+            name: vb.prefix(),
         })
     }
 
+    /// One encoder level, a checkpointing region (its blocks are finer ones).
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.down
-            .forward_t(&self.process.forward_t(x, train)?, train)
+        let this = self.clone();
+        recompute::region1(Level::Coarse, &self.name, train, &[x], move |xs| {
+            this.down
+                .forward_t(&this.process.forward_t(&xs[0], train)?, train)
+        })
     }
+}
+
+/// `up(x) + skip`, one decoder level of either UNet and a checkpointing region.
+fn up_skip(up: &Upsample, x: &Tensor, skip: &Tensor, train: bool) -> Result<Tensor> {
+    let block = up.clone();
+    recompute::region1(Level::Both, up.name(), train, &[x, skip], move |xs| {
+        // The skip adds into the fresh upsampled tensor (in place in eval mode).
+        add_act(block.forward_t(&xs[0], train)?, &[&xs[1]], Act::Identity)
+    })
 }
 
 fn crp_forward(
@@ -57,8 +74,15 @@ fn crp_forward(
 ) -> Result<(Tensor, Option<Tensor>)> {
     match crp {
         Some(crp) => {
-            let out = crp.forward_t(&x, train)?;
-            Ok((out.x, Some(out.p_logits)))
+            // A checkpointing region with two outputs.
+            let c = crp.clone();
+            let out = recompute::region(Level::Both, crp.name(), train, &[&x], move |xs| {
+                let out = c.forward_t(&xs[0], train)?;
+                Ok(vec![out.x, out.p_logits])
+            })?;
+            let [x, p_logits] = <[Tensor; 2]>::try_from(out)
+                .map_err(|_| candle_core::Error::Msg("crp: outputs".into()))?;
+            Ok((x, Some(p_logits)))
         }
         None => Ok((x, None)),
     }
@@ -120,17 +144,8 @@ impl UNet3dNyu {
         let x3d_1_8 = self.process_1_4.forward_t(x3d, train)?;
         let x3d_1_16 = self.process_1_8.forward_t(&x3d_1_8, train)?;
         let (x3d_1_16, p_logits) = crp_forward(&self.cp_mega_voxels, x3d_1_16, train)?;
-        // Skips add into the fresh upsampled tensors (in place in eval mode).
-        let up_1_8 = add_act(
-            self.up_1_16_1_8.forward_t(&x3d_1_16, train)?,
-            &[&x3d_1_8],
-            Act::Identity,
-        )?;
-        let up_1_4 = add_act(
-            self.up_1_8_1_4.forward_t(&up_1_8, train)?,
-            &[x3d],
-            Act::Identity,
-        )?;
+        let up_1_8 = up_skip(&self.up_1_16_1_8, &x3d_1_16, &x3d_1_8, train)?;
+        let up_1_4 = up_skip(&self.up_1_8_1_4, &up_1_8, x3d, train)?;
         Ok(Output {
             ssc_logit: self.ssc_head_1_4.forward_t(&up_1_4, train)?,
             p_logits,
@@ -200,18 +215,13 @@ impl UNet3dKitti {
         let x3d_l2 = self.process_l1.forward_t(x3d, train)?;
         let x3d_l3 = self.process_l2.forward_t(&x3d_l2, train)?;
         let (x3d_l3, p_logits) = crp_forward(&self.cp_mega_voxels, x3d_l3, train)?;
-        // Skips add into the fresh upsampled tensors (in place in eval mode).
-        let up_l2 = add_act(
-            self.up_13_l2.forward_t(&x3d_l3, train)?,
-            &[&x3d_l2],
-            Act::Identity,
-        )?;
-        let up_l1 = add_act(
-            self.up_12_l1.forward_t(&up_l2, train)?,
-            &[x3d],
-            Act::Identity,
-        )?;
-        let up_full = self.up_l1_lfull.forward_t(&up_l1, train)?;
+        let up_l2 = up_skip(&self.up_13_l2, &x3d_l3, &x3d_l2, train)?;
+        let up_l1 = up_skip(&self.up_12_l1, &up_l2, x3d, train)?;
+        let up = self.up_l1_lfull.clone();
+        let name = self.up_l1_lfull.name();
+        let up_full = recompute::region1(Level::Both, name, train, &[&up_l1], move |xs| {
+            up.forward_t(&xs[0], train)
+        })?;
         Ok(Output {
             ssc_logit: self.ssc_head.forward_t(&up_full, train)?,
             p_logits,

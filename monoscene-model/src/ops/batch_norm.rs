@@ -87,7 +87,12 @@ impl BatchNorm {
 impl BatchNorm {
     /// The running statistics after a train step with batch `mean` and biased `var` (C, f32)
     /// over `count` values per channel: momentum, and the unbiased variance, as PyTorch.
+    /// Not while a checkpointed region runs again in the backward pass (or a memory report
+    /// runs): its first forward has updated them already.
     fn update_running(&self, mean: &Tensor, var: &Tensor, count: usize) -> Result<()> {
+        if !crate::recompute::side_effects_allowed() {
+            return Ok(());
+        }
         let m = self.momentum;
         let rm =
             ((self.running_mean.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (mean * m)?)?;
