@@ -22,10 +22,18 @@ Usage (from the repository root):
     python benches/torch_train_step.py --reference REF \\
         --batch /tmp/demo_batch.safetensors [--runs 3] [--threads 2]
 
+`--size full` builds the official network instead (as the reference's `UNet2D.build`, on
+`tf_efficientnet_b7_ns`, feature 200, or `--feature F`) for the batch of
+`bench_train_step --size full --dump F`; `--limit-gib G` caps the process's address space
+(`RLIMIT_AS`), so that running out of memory is an allocation error that the script reports
+(`{"died": ...}` with the peak resident memory reached), not the kernel's OOM killer. Each
+run also reports its peak resident memory.
+
 Needs torch, geffnet, numpy and safetensors (not pytorch_lightning).
 """
 import argparse
 import json
+import resource
 import statistics
 import sys
 import time
@@ -42,12 +50,22 @@ PROJECT_RES = ["1", "2", "4", "8"]
 N_RELATIONS = 4
 
 
-def build_model():
-    """net_rgb (UNet2D on B0), projects (FLoSP per 2D scale) and net_3d_decoder (UNet3D NYU)."""
+def build_model(full):
+    """net_rgb (UNet2D on B0, or the reference's B7 one when `full`), projects (FLoSP per 2D
+    scale) and net_3d_decoder (UNet3D NYU)."""
     import geffnet
     from monoscene.models.unet2d import UNet2D, UpSampleBN
     from monoscene.models.flosp import FLoSP
     from monoscene.models.unet3d_nyu import UNet3D
+
+    if full:
+        # As UNet2D.build (which downloads pretrained weights through torch.hub): B7 without
+        # global_pool and classifier, 2560 features; DecoderBN's channels are B7's own.
+        backend = geffnet.create_model("tf_efficientnet_b7_ns", pretrained=False)
+        backend.global_pool = nn.Identity()
+        backend.classifier = nn.Identity()
+        net_rgb = UNet2D(backend, num_features=2560, out_feature=FEATURE, use_decoder=True)
+        return assemble(net_rgb), {}
 
     # As UNet2D.build, but on B0: drop global_pool and classifier, num_features = conv_head's
     # channels (1280 for B0, 2560 for B7).
@@ -68,6 +86,13 @@ def build_model():
     dec.up8 = UpSampleBN(dec.feature_1_16 + ch[6], dec.feature_1_8)
     dec.up4 = UpSampleBN(dec.feature_1_8 + ch[5], dec.feature_1_4)
     dec.up2 = UpSampleBN(dec.feature_1_4 + ch[4], dec.feature_1_2)
+    return assemble(net_rgb), ch
+
+
+def assemble(net_rgb):
+    """The whole network around `net_rgb`, as the reference's MonoScene module holds it."""
+    from monoscene.models.flosp import FLoSP
+    from monoscene.models.unet3d_nyu import UNet3D
 
     model = nn.Module()
     model.net_rgb = net_rgb
@@ -78,7 +103,7 @@ def build_model():
         N_CLASSES, nn.BatchNorm3d, n_relations=N_RELATIONS, feature=FEATURE,
         full_scene_size=FULL_SCENE_SIZE, context_prior=True,
     )
-    return model, ch
+    return model
 
 
 def load_batch(path):
@@ -159,38 +184,61 @@ def emit(obj):
     print(json.dumps(obj), flush=True)
 
 
+def peak_gib():
+    """This process's peak resident memory so far (ru_maxrss is in KiB on Linux)."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reference", required=True, help="extracted astra-vision/MonoScene tree")
     ap.add_argument("--batch", required=True, help="bench_train_step --dump output")
     ap.add_argument("--runs", type=int, default=3, help="timed steps after 1 warm-up")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--size", choices=["demo", "full"], default="demo")
+    ap.add_argument("--feature", type=int, help="3D feature size (16 demo, 200 full)")
+    ap.add_argument("--limit-gib", type=float, help="cap the address space (RLIMIT_AS)")
     args = ap.parse_args()
+    global FEATURE
+    FEATURE = args.feature or (200 if args.size == "full" else 16)
+    if args.limit_gib:
+        cap = int(args.limit_gib * 2**30)
+        resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
     sys.path.insert(0, args.reference)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
-    model, ch = build_model()
+    model, ch = build_model(args.size == "full")
     model.train()
     params = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
     batch, class_weights = load_batch(args.batch)
-    emit({"model": "tf_efficientnet_b0_ns, feature %d" % FEATURE, "encoder_taps": ch,
+    backbone = "tf_efficientnet_b7_ns" if args.size == "full" else "tf_efficientnet_b0_ns"
+    emit({"model": "%s, feature %d" % (backbone, FEATURE), "encoder_taps": ch,
           "params": params, "threads": torch.get_num_threads(), "torch": torch.__version__})
 
     rows, first_terms = [], None
     for run in range(args.runs + 1):
-        t0 = time.perf_counter()
-        opt.zero_grad()
-        t1 = time.perf_counter()
-        out = forward(model, batch)
-        t2 = time.perf_counter()
-        loss, terms = losses(out, batch, class_weights)
-        t3 = time.perf_counter()
-        loss.backward()
-        t4 = time.perf_counter()
-        opt.step()
-        t5 = time.perf_counter()
+        phase = "forward"
+        try:
+            t0 = time.perf_counter()
+            opt.zero_grad()
+            t1 = time.perf_counter()
+            out = forward(model, batch)
+            t2 = time.perf_counter()
+            loss, terms = losses(out, batch, class_weights)
+            t3 = time.perf_counter()
+            phase = "backward"
+            loss.backward()
+            t4 = time.perf_counter()
+            phase = "optimizer"
+            opt.step()
+            t5 = time.perf_counter()
+        except (RuntimeError, MemoryError) as e:
+            emit({"died": "out of memory" if "alloc" in str(e) or isinstance(e, MemoryError)
+                  else str(e)[:200], "phase": phase, "step": run, "feature": FEATURE,
+                  "limit_gib": args.limit_gib, "peak_rss_gib": peak_gib()})
+            sys.exit(3)
         if first_terms is None:
             first_terms = {k: v.item() for k, v in terms.items()}
             first_terms["total"] = loss.item()
@@ -202,13 +250,15 @@ def main():
         rows.append(row)
         for phase, s in row.items():
             emit({"phase": phase, "ms": round(s * 1e3, 1)})
+        emit({"peak_rss_gib": peak_gib()})
 
     med = lambda k: round(statistics.median(r[k] for r in rows) * 1e3, 1)
     emit({"summary": {"median_full_step_ms": med("full step"),
                       "median_forward_losses_ms": med("forward+losses"),
                       "median_backward_ms": med("backward"),
                       "median_model_forward_ms": med("model forward"),
-                      "params": params, "loss_terms": first_terms}})
+                      "params": params, "feature": FEATURE, "peak_rss_gib": peak_gib(),
+                      "loss_terms": first_terms}})
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
-//! MonoScene in Rust: facade crate re-exporting the workspace crates, plus the pipeline that
-//! joins them: training (optimizer, learning-rate schedule, step, fit loop, checkpoints and
-//! resume), inference and its scoring, the datasets behind one interface, custom scenes.
+//! MonoScene in Rust: the facade. It re-exports the workspace crates (the network, the data,
+//! the losses, training from `monoscene-train`) and adds what joins them for a user: the
+//! front door of inference ([`infer`]), the classes' names, colours and weights
+//! ([`classes`]) and the demo as a library call ([`demo`]).
 //!
 //! From an image file and its camera to labels, through the front door
 //! [`infer::Predictor`] (the README shows the same lines; a test keeps them equal):
@@ -49,13 +50,20 @@ pub use monoscene_data as data;
 pub use monoscene_export as export;
 pub use monoscene_losses as losses;
 pub use monoscene_model as model;
+/// The typed training settings (`monoscene-train`).
+pub use monoscene_train::config;
+/// The training loop (`monoscene-train`).
+pub use monoscene_train::fit;
+/// The optimizer and its schedule (`monoscene-train`).
+pub use monoscene_train::optim;
+/// The training step (`monoscene-train`).
+pub use monoscene_train::train;
+
+/// The datasets behind one interface (`monoscene-data`).
+pub use monoscene_data::dataset;
+/// Custom cameras and the model's image rules (`monoscene-data`).
+pub use monoscene_data::scene;
 
 pub mod classes;
-pub mod config;
-pub mod dataset;
 pub mod demo;
-pub mod fit;
 pub mod infer;
-pub mod optim;
-pub mod scene;
-pub mod train;

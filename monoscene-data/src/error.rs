@@ -51,6 +51,9 @@ pub enum DataError {
     /// A caller passed arguments that do not fit together (shapes, sizes, indices).
     #[error("invalid argument: {0}")]
     Invalid(String),
+    /// A dataset name that is none of ours (at most 40 characters of it).
+    #[error("unknown dataset {0:?} (NYU or kitti)")]
+    UnknownDataset(String),
     /// A candle tensor operation failed while converting to tensors.
     #[error("tensor conversion: {0}")]
     Tensor(#[from] candle_core::Error),

@@ -17,6 +17,10 @@
 //! * [`cache`]: the preprocess cache (safetensors, atomic writes) and `.npy` label reading.
 //! * [`loader`]: batches with parallel preparation and bounded prefetch.
 //! * [`synthetic`]: procedural rooms written in the NYUv2 format.
+//! * [`dataset`]: [`Dataset`] (which one a network is built for) and [`SceneDataset`], a split
+//!   of either on disk behind one interface.
+//! * [`scene`]: where a dataset's voxel grid sits, samples for a custom camera, and the
+//!   model's image rules (the 32-pixel minimum, the largest image).
 //!
 //! Samples are plain Rust arrays ([`Sample`]); [`Batch::collate`] stacks them into the candle
 //! tensors the network (`img` `(B,3,H,W)` f32, `projected_pix` `(B,N,2)` i64, `fov_mask`
@@ -49,6 +53,7 @@
 
 pub mod cache;
 pub mod camera;
+pub mod dataset;
 pub mod error;
 pub mod grid;
 pub mod image;
@@ -59,9 +64,11 @@ pub mod loader;
 pub mod nyu;
 pub mod rng;
 pub mod sample;
+pub mod scene;
 pub mod supervision;
 pub mod synthetic;
 
+pub use dataset::{Dataset, SampleOptions, SceneDataset};
 pub use error::{DataError, Result};
 pub use grid::Grid;
 pub use sample::{Batch, Sample};

@@ -46,6 +46,9 @@ pub enum Error {
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// Preparing a sample's tensors failed.
+    #[error(transparent)]
+    Data(#[from] monoscene_data::DataError),
 }
 
 /// The crate's result type.

@@ -2,9 +2,9 @@
 //! into the image, takes the 2D feature at its pixel (zero outside the field of view); the
 //! network sums these over several 2D scales.
 
-use crate::dataset::Dataset;
 use crate::error::input_err;
 use candle_core::{CpuStorage, CustomOp1, DType, Layout as MemLayout, Result, Shape, Tensor};
+use monoscene_data::Dataset;
 use rayon::prelude::*;
 use std::sync::Arc;
 

@@ -9,6 +9,7 @@
 //! * [`crp`]: the 3D Context Relation Prior.
 //! * [`unet3d`]: the NYUv2 and SemanticKITTI 3D UNets.
 //! * [`monoscene`]: [`Config`] presets and the whole [`MonoScene`] network.
+//! * [`predict`]: the network on one data sample, to labels.
 //! * [`weights`]: safetensors and Lightning `.ckpt` loading, key checks, synthetic weights.
 //! * [`ops`]: the differentiable 3D / TF-"same" / resize operators underneath.
 //! * [`recompute`]: activation checkpointing for memory-lean training.
@@ -38,7 +39,6 @@
 
 pub mod aspp;
 pub mod crp;
-pub mod dataset;
 pub mod ddr;
 pub mod efficientnet;
 pub mod error;
@@ -46,12 +46,14 @@ pub mod flosp;
 pub mod layers;
 pub mod monoscene;
 pub mod ops;
+pub mod predict;
 pub mod recompute;
 pub mod unet2d;
 pub mod unet3d;
 pub mod weights;
 
-pub use dataset::Dataset;
 pub use efficientnet::Backbone;
 pub use error::{Error, Result};
 pub use monoscene::{Config, MonoScene, Output};
+/// The dataset a network is built for (defined beside the data it names).
+pub use monoscene_data::Dataset;

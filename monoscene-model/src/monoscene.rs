@@ -1,7 +1,6 @@
 //! MonoScene: the 2D UNet on the image, FLoSP lifting its features at several scales to the
 //! 3D grid (summed), and the dataset's 3D UNet with the context relation prior.
 
-use crate::dataset::Dataset;
 use crate::efficientnet::{Backbone, Config as EfficientNetConfig};
 use crate::error::{input_err, Error, Result};
 use crate::flosp::FLoSP;
@@ -14,6 +13,7 @@ use crate::unet3d::{UNet3d, UNet3dKitti, UNet3dNyu};
 use crate::weights::{HyperParameters, ShapeMap, WeightFile};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
+use monoscene_data::Dataset;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -220,7 +220,7 @@ impl Config {
     /// always uses B7); pass the state dict's `shapes` to detect it.
     pub fn from_hyper_parameters(hp: &HyperParameters, shapes: Option<&ShapeMap>) -> Result<Self> {
         let dataset: Dataset = match &hp.dataset {
-            Some(d) => d.parse()?,
+            Some(d) => d.parse().map_err(|e| Error::Config(format!("{e}")))?,
             None => match shapes.and_then(|s| Self::infer_dataset(s, "net_3d_decoder.")) {
                 Some(d) => d,
                 None => return Err(Error::Config("hyper-parameters name no dataset".into())),

@@ -105,7 +105,9 @@ pub(crate) enum Level {
 /// for the backward pass.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Saved {
-    /// The region's state-dict prefix (or the name of a weightless step, such as `flosp`).
+    /// The region's name: its state-dict prefix where it has one of its own
+    /// (`net_rgb.encoder.original_model.blocks.1`, `net_rgb.decoder.up1._net.0`), else a
+    /// name under its block (`net_3d_decoder.ssc_head_1_4.aspp.0`) or of its step (`flosp`).
     pub name: String,
     /// Bytes of the distinct tensors in its graph, weights and inputs not counted.
     pub bytes: u64,

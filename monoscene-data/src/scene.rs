@@ -1,13 +1,11 @@
 //! Where a dataset's voxel grid sits: the scene frame of its output labels (for renderings and
 //! point clouds), and samples for a custom camera with the scene volume placed in front of it.
 
-use monoscene_data::camera::{
-    invert4, rigid_pose_error, vox2pix, Extrinsics, Intrinsics, VoxelVolume,
-};
-use monoscene_data::image::RgbImage;
-use monoscene_data::sample::ScaledProjection;
-use monoscene_data::{kitti, nyu, DataError, Sample};
-use monoscene_model::Dataset;
+use crate::camera::{invert4, rigid_pose_error, vox2pix, Extrinsics, Intrinsics, VoxelVolume};
+use crate::dataset::Dataset;
+use crate::image::RgbImage;
+use crate::sample::ScaledProjection;
+use crate::{kitti, nyu, DataError, Sample};
 
 /// The output grid of a sample in its scene frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -182,9 +180,9 @@ pub fn max_pixels(dataset: Dataset) -> usize {
 }
 
 /// Checks a custom pinhole camera: finite, focal lengths of at least one pixel, no value
-/// beyond [`MAX_INTRINSIC`](monoscene_data::camera::MAX_INTRINSIC) pixels.
+/// beyond [`MAX_INTRINSIC`](crate::camera::MAX_INTRINSIC) pixels.
 pub fn check_intrinsics(k: &Intrinsics) -> Result<(), String> {
-    let max = monoscene_data::camera::MAX_INTRINSIC;
+    let max = crate::camera::MAX_INTRINSIC;
     let v = [k.fx, k.fy, k.cx, k.cy];
     if v.iter().any(|x| !x.is_finite() || x.abs() > max) || k.fx < 1.0 || k.fy < 1.0 {
         return Err(format!(

@@ -3,10 +3,10 @@
 //! [`TrainConfig::default`], and only here; they are the reference's (MultiStepLR at epoch
 //! 20 with gamma 0.1, AdamW 1e-4 / 1e-4, 30 epochs, frustum size 8).
 
-use crate::dataset::SampleOptions;
 use crate::fit::FitOptions;
 use crate::optim::AdamWConfig;
 use crate::train::TrainOptions;
+use monoscene_data::SampleOptions;
 use monoscene_losses::Losses;
 use monoscene_model::recompute::Checkpointing;
 use monoscene_model::{Backbone, Config, Dataset};

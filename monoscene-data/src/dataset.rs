@@ -1,12 +1,50 @@
-//! The datasets behind one interface, so that training, evaluation and preprocessing do not
-//! care which one they read.
+//! The datasets: which one a network is built for (it fixes the 3D UNet, the output grid and
+//! the order in which FLoSP fills the projected voxels), and their splits on disk behind one
+//! interface, so that training, evaluation and preprocessing do not care which one they read.
 
-use monoscene_data::kitti::{KittiDataset, KittiOptions};
-use monoscene_data::nyu::{NyuDataset, NyuOptions};
-use monoscene_data::rng::Rng;
-use monoscene_data::{DataError, Sample};
-use monoscene_model::Dataset;
+use crate::kitti::{KittiDataset, KittiOptions};
+use crate::loader::SampleSource;
+use crate::nyu::{NyuDataset, NyuOptions};
+use crate::rng::Rng;
+use crate::{DataError, Sample};
+use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// The dataset a MonoScene network is built for (it picks the 3D UNet and the voxel layout).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Dataset {
+    /// NYUv2 (indoor, 60x36x60 output at 1:4).
+    #[serde(rename = "NYU")]
+    Nyu,
+    /// SemanticKITTI (outdoor, 256x256x32 output at 1:1).
+    #[serde(rename = "kitti")]
+    Kitti,
+}
+
+impl Dataset {
+    /// The reference's name (`"NYU"`, `"kitti"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Dataset::Nyu => "NYU",
+            Dataset::Kitti => "kitti",
+        }
+    }
+}
+
+impl std::str::FromStr for Dataset {
+    type Err = DataError;
+    fn from_str(s: &str) -> Result<Self, DataError> {
+        match s.to_ascii_lowercase().as_str() {
+            "nyu" | "nyuv2" => Ok(Dataset::Nyu),
+            "kitti" | "semantic_kitti" | "semantickitti" | "kitti360" | "kitti-360" => {
+                Ok(Dataset::Kitti)
+            }
+            _ => Err(DataError::UnknownDataset(
+                s.chars().take(40).collect::<String>(),
+            )),
+        }
+    }
+}
 
 /// A split of NYUv2 or SemanticKITTI on disk.
 #[derive(Debug, Clone)]
@@ -58,8 +96,8 @@ impl SampleOptions {
             ));
         }
         let (w, h) = match dataset {
-            Dataset::Nyu => (monoscene_data::nyu::IMG_W, monoscene_data::nyu::IMG_H),
-            Dataset::Kitti => (monoscene_data::kitti::IMG_W, monoscene_data::kitti::IMG_H),
+            Dataset::Nyu => (crate::nyu::IMG_W, crate::nyu::IMG_H),
+            Dataset::Kitti => (crate::kitti::IMG_W, crate::kitti::IMG_H),
         };
         let max = w.min(h) / MIN_IMAGE_SIDE;
         if !(1..=max).contains(&self.downscale) {
@@ -75,7 +113,7 @@ impl SampleOptions {
 
 /// A sample seen by a camera with `factor` times fewer pixels per side: the normalized image
 /// averaged over `factor` x `factor` blocks, the intrinsics scaled with it
-/// ([`Intrinsics::scaled`](monoscene_data::camera::Intrinsics::scaled): a block's centre is the
+/// ([`Intrinsics::scaled`](crate::camera::Intrinsics::scaled): a block's centre is the
 /// centre of its pixels) and the projected pixels divided by `factor` (floor, as FLoSP's
 /// `pixel // scale`). For fast CPU training of small models.
 pub fn downscale(sample: &mut Sample, factor: usize) {
@@ -222,7 +260,17 @@ impl SceneDataset {
                 let o = d.targets(i)?.voxel_origin;
                 Ok([o[0] as f64, o[1] as f64, o[2] as f64])
             }
-            Inner::Kitti(_) => Ok(monoscene_data::kitti::VOX_ORIGIN),
+            Inner::Kitti(_) => Ok(crate::kitti::VOX_ORIGIN),
         }
+    }
+}
+
+/// The loader's view of a split.
+impl SampleSource for SceneDataset {
+    fn len(&self) -> usize {
+        SceneDataset::len(self)
+    }
+    fn sample(&self, index: usize, rng: &mut Rng) -> crate::Result<Sample> {
+        SceneDataset::sample(self, index, rng)
     }
 }

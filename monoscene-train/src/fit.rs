@@ -3,28 +3,19 @@
 //! atomically into a run folder, `metrics.jsonl`, and resumption exactly where a killed run
 //! stopped.
 
-use crate::dataset::SceneDataset;
-use crate::infer::{predict, score};
+use crate::eval::score;
 use crate::train::{Result, StepLosses, TrainError, Trainer};
-use monoscene_data::loader::{Loader, LoaderConfig, SampleSource};
+use monoscene_data::loader::{Loader, LoaderConfig};
 use monoscene_data::rng::Rng;
-use monoscene_data::Sample;
+use monoscene_data::SceneDataset;
 use monoscene_losses::{Scope, SscMetrics};
+use monoscene_model::predict::predict;
 use monoscene_model::recompute::Saved;
 use serde_json::{json, Value};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
-
-impl SampleSource for SceneDataset {
-    fn len(&self) -> usize {
-        SceneDataset::len(self)
-    }
-    fn sample(&self, index: usize, rng: &mut Rng) -> monoscene_data::Result<Sample> {
-        SceneDataset::sample(self, index, rng)
-    }
-}
 
 /// How long and how to train.
 #[derive(Clone, Debug, PartialEq)]

@@ -31,9 +31,6 @@ pub enum TrainError {
     /// Reading or preparing a sample failed.
     #[error(transparent)]
     Data(#[from] monoscene_data::DataError),
-    /// Predicting or scoring a validation scene failed.
-    #[error(transparent)]
-    Infer(#[from] crate::infer::InferError),
     /// Writing the configuration into the weights' metadata failed.
     #[error(transparent)]
     Json(#[from] serde_json::Error),
