@@ -211,13 +211,14 @@ impl Process {
 }
 
 impl ModuleT for Process {
-    /// Each bottleneck is a region of its own in `All` checkpointing.
+    /// Each bottleneck is a checkpointing region of its own (at the NYUv2 network's first
+    /// level three of them and the downsampling keep 2.7 GB for the backward pass).
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, b) in self.main.iter().enumerate() {
             let b2 = b.clone();
             let name = format!("{}.main.{i}", self.name);
-            h = recompute::region1(Level::Fine, &name, train, &[&h], move |xs| {
+            h = recompute::region1(Level::Both, &name, train, &[&h], move |xs| {
                 b2.forward_t(&xs[0], train)
             })?;
         }
@@ -266,7 +267,7 @@ impl ModuleT for Downsample {
             )));
         }
         let main = self.main.clone();
-        recompute::region1(Level::Fine, &self.name, train, &[x], move |xs| {
+        recompute::region1(Level::Both, &self.name, train, &[x], move |xs| {
             main.forward_t(&xs[0], train)
         })
     }

@@ -56,10 +56,10 @@ pub enum Checkpointing {
     /// Nothing: every activation is kept (the fastest step, the most memory).
     #[default]
     Off,
-    /// The natural boundaries: EfficientNet stages, decoder stages, FLoSP, each 3D UNet
-    /// level, the context prior and the completion head.
+    /// The natural boundaries: EfficientNet stages, decoder convolutions, FLoSP, each block of
+    /// the 3D UNet, the context prior and the completion head's branches.
     Blocks,
-    /// Every block inside them too (each MBConv, DDR and upsampling block), so that the
+    /// As `Blocks`, with each MBConv block in place of the EfficientNet stages, so that the
     /// largest region recomputed at once is smaller.
     All,
 }

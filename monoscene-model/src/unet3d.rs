@@ -35,8 +35,6 @@ const BN_MOMENTUM: f64 = 0.1;
 struct ProcessDown {
     process: Process,
     down: Downsample,
-    /// The state-dict prefix, naming it in memory reports.
-    name: String,
 }
 
 impl ProcessDown {
@@ -44,17 +42,13 @@ impl ProcessDown {
         Ok(Self {
             process: Process::new(feature, &[1, 2, 3], BN_MOMENTUM, vb.pp("0"))?,
             down: Downsample::new(feature, BN_MOMENTUM, vb.pp("1"))?,
-            name: vb.prefix(),
         })
     }
 
-    /// One encoder level, a checkpointing region (its blocks are finer ones).
+    /// One encoder level (each of its blocks is a checkpointing region).
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let this = self.clone();
-        recompute::region1(Level::Coarse, &self.name, train, &[x], move |xs| {
-            this.down
-                .forward_t(&this.process.forward_t(&xs[0], train)?, train)
-        })
+        self.down
+            .forward_t(&self.process.forward_t(x, train)?, train)
     }
 }
 

@@ -260,16 +260,21 @@ impl Trainer {
         self.optimizer.set_lr(self.schedule.lr_at(epoch));
     }
 
-    /// The enabled loss terms of the model's training-mode forward on `batch`.
-    pub fn losses(&self, batch: &Batch) -> Result<(monoscene_losses::LossTerms, StepLosses)> {
-        let cfg = self.model.config();
-        let scale = cfg.project_scale;
+    /// The batch's voxel projection and FOV mask at the model's projection scale.
+    fn projection<'a>(&self, batch: &'a Batch) -> Result<(&'a Tensor, &'a Tensor)> {
+        let scale = self.model.config().project_scale;
         let missing =
             |what: &str| TrainError::Invalid(format!("batch has no {what} at scale {scale}"));
         let pix = batch
             .projected_pix(scale)
             .ok_or_else(|| missing("projected pixels"))?;
         let fov = batch.fov_mask(scale).ok_or_else(|| missing("FOV mask"))?;
+        Ok((pix, fov))
+    }
+
+    /// The enabled loss terms of the model's training-mode forward on `batch`.
+    pub fn losses(&self, batch: &Batch) -> Result<(monoscene_losses::LossTerms, StepLosses)> {
+        let (pix, fov) = self.projection(batch)?;
         let out = recompute::with_mode(self.options.checkpointing, || {
             self.model.forward_t(&batch.img, pix, fov, true)
         })?;
@@ -329,13 +334,7 @@ impl Trainer {
     /// What the training forward of `batch` keeps for the backward pass, by region (the
     /// largest first; see [`recompute::report`]). Nothing changes: no weight, no statistic.
     pub fn memory_report(&self, batch: &Batch) -> Result<Vec<Saved>> {
-        let scale = self.model.config().project_scale;
-        let missing =
-            |what: &str| TrainError::Invalid(format!("batch has no {what} at scale {scale}"));
-        let pix = batch
-            .projected_pix(scale)
-            .ok_or_else(|| missing("projected pixels"))?;
-        let fov = batch.fov_mask(scale).ok_or_else(|| missing("FOV mask"))?;
+        let (pix, fov) = self.projection(batch)?;
         let (_, saved) = recompute::report(|| self.model.forward_t(&batch.img, pix, fov, true))?;
         Ok(saved)
     }
