@@ -101,6 +101,36 @@ pub(crate) enum Level {
     Both,
 }
 
+impl Level {
+    /// Whether `mode` recomputes regions of this level (and a report, which divides the
+    /// network as `Blocks` does, measures them).
+    fn recomputed_in(self, mode: Checkpointing) -> bool {
+        matches!(
+            (mode, self),
+            (Checkpointing::Blocks, Level::Coarse | Level::Both)
+                | (Checkpointing::All, Level::Fine | Level::Both)
+        )
+    }
+}
+
+/// Copies of `inputs` for a region's local graph: each tracked one becomes a fresh variable
+/// (its gradient is the region's input gradient), the others are used as they are.
+fn local_inputs(inputs: &[Tensor]) -> Result<(Vec<Tensor>, Vec<Option<Var>>)> {
+    let mut local = Vec::with_capacity(inputs.len());
+    let mut vars = Vec::with_capacity(inputs.len());
+    for t in inputs {
+        if t.track_op() {
+            let v = Var::from_tensor(&t.detach())?;
+            local.push(v.as_tensor().clone());
+            vars.push(Some(v));
+        } else {
+            local.push(t.clone());
+            vars.push(None);
+        }
+    }
+    Ok((local, vars))
+}
+
 /// What a report found in one region: the bytes of the tensors its training forward keeps
 /// for the backward pass.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -251,12 +281,7 @@ where
     if reporting {
         return measure(level, name, &owned, &f);
     }
-    let wrap = matches!(
-        (mode(), level),
-        (Checkpointing::Blocks, Level::Coarse | Level::Both)
-            | (Checkpointing::All, Level::Fine | Level::Both)
-    );
-    if !wrap {
+    if !level.recomputed_in(mode()) {
         return f(&owned);
     }
     let (outs, tape) = {
@@ -338,12 +363,13 @@ where
 /// A report's visit of a region: its forward on detached copies of its inputs, so that its
 /// graph stops at them; the outputs leave without a graph.
 fn measure(level: Level, name: &str, inputs: &[Tensor], f: &RegionFn) -> Result<Vec<Tensor>> {
-    if level == Level::Fine {
-        // The report divides the network as `Blocks` does: a fine region is part of a
-        // coarse one being measured (and `INSIDE` already returned), or stands alone.
+    if !level.recomputed_in(Checkpointing::Blocks) {
+        // A fine region inside a coarse one being measured (`INSIDE` returned already).
         return f(inputs);
     }
     let _inside = Flag::set(&INSIDE, true);
+    // Every input a variable, as in training where they are tracked (a report forward's are
+    // not): the graph then stops at them and holds what the region itself keeps.
     let local: Vec<Tensor> = inputs
         .iter()
         .map(|t| Ok(Var::from_tensor(&t.detach())?.as_tensor().clone()))
@@ -464,18 +490,7 @@ impl Recompute {
             }
         }
         let _tape = RestoreTape(Some(old));
-        let mut vars: Vec<Option<Var>> = Vec::with_capacity(self.inputs.len());
-        let mut local = Vec::with_capacity(self.inputs.len());
-        for t in &self.inputs {
-            if t.track_op() {
-                let v = Var::from_tensor(&t.detach())?;
-                local.push(v.as_tensor().clone());
-                vars.push(Some(v));
-            } else {
-                local.push(t.clone());
-                vars.push(None);
-            }
-        }
+        let (local, vars) = local_inputs(&self.inputs)?;
         let outs = (self.f)(&local)?;
         if outs.len() != self.shapes.len() {
             bail!("recompute: the region gave a different number of outputs the second time")
