@@ -8,20 +8,11 @@ pub enum ExportError {
     /// The export options are invalid (or do not fit the model configuration).
     #[error("invalid export options: {0}")]
     Options(String),
-    /// The model configuration is invalid, or a weight file could not be read or does not
-    /// fit the network (every missing, unexpected and mis-shaped key is listed).
+    /// The model configuration is invalid, a weight file could not be read or does not fit
+    /// the network (every missing, unexpected and mis-shaped key is listed), or the network
+    /// could not be written as a graph (a float16 export whose folded weights overflow).
     #[error(transparent)]
     Model(#[from] monoscene_model::Error),
-    /// A weight could not be read from its source, or has the wrong size.
-    #[error("{source_name}: weight {key}: {msg}")]
-    Weight {
-        /// The weight source (a file path, or a description of an in-memory source).
-        source_name: String,
-        /// The state-dict key.
-        key: String,
-        /// What went wrong.
-        msg: String,
-    },
     /// A file could not be written (or read back).
     #[error("{path}: {source}")]
     Io {
@@ -30,8 +21,7 @@ pub enum ExportError {
         /// The underlying error.
         source: std::io::Error,
     },
-    /// The network's graph could not be assembled from the configuration and the weights'
-    /// shapes (for example, a layer whose weight does not fit its input).
+    /// The assembled graph's outputs are not what the configuration promises.
     #[error("cannot build the ONNX graph: {0}")]
     Graph(String),
     /// The model could not be serialised.

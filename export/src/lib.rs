@@ -1,6 +1,6 @@
 //! ONNX export of the MonoScene network, verified against onnxruntime.
 //!
-//! [`export_onnx`] writes the whole network (2D UNet, FLoSP, 3D UNet with the context
+//! [`export_onnx`] writes a built [`MonoScene`] (2D UNet, FLoSP, 3D UNet with the context
 //! relation prior) as one ONNX model whose graph inputs are exactly what the network's
 //! forward takes, so the camera can change without re-exporting:
 //!
@@ -12,24 +12,23 @@
 //! and whose outputs are `ssc_logit` float32 `[1, classes, X, Y, Z]` and, with
 //! [`ExportOptions::with_relations`], the CRP's `p_logits` `[1, relations, supervoxels, N]`.
 //!
-//! The graph is built from the model [`Config`] and the weights alone (any [`Weights`]
-//! source: a checkpoint, a safetensors file, a candle `VarBuilder`), mirroring the reference
-//! architecture block by block: every BatchNorm is folded into the convolution before it,
-//! TensorFlow "same" padding becomes Conv pads (the image size is fixed at export), 3D
-//! convolutions and transposed convolutions are native `Conv` / `ConvTranspose`, FLoSP is
-//! `Div` / `Mod` (pixel // scale), `Mul` / `Add` (flat index), `Where` (the out-of-view
-//! sentinel), `Gather` and `Add`. Initializers are named after the state-dict keys of the
-//! convolutions they come from (`net_rgb.encoder.original_model.conv_stem.weight`, ...).
-//! Models past protobuf's 2 GB limit store their weights as ONNX external data. A sidecar
-//! `<name>.json` next to `<name>.onnx` names the preset, the classes, the input layout and
-//! the image normalization ([`ModelJson`]); the same JSON is in the model's metadata under
-//! [`METADATA_KEY`]. [`ExportOptions::fp16`] stores weights and activations as float16
-//! (inputs and outputs stay float32).
+//! The graph is not a second description of the network: the model walks itself
+//! ([`MonoScene::to_onnx`], each block emitting its nodes beside its `forward_t`, with
+//! `monoscene-model`'s `onnx` feature). Every BatchNorm is folded into the convolution
+//! before it, TensorFlow "same" padding becomes Conv pads (the image size is fixed at
+//! export), FLoSP becomes `Div` / `Mod`, `Mul` / `Add`, `Where` and `Gather`, and
+//! initializers are named after the state-dict keys of the layers they come from
+//! (`net_rgb.encoder.original_model.conv_stem.weight`, ...). This crate adds the files:
+//! models past protobuf's 2 GB limit store their weights as ONNX external data, and a
+//! sidecar `<name>.json` next to `<name>.onnx` names the preset, the classes, the input
+//! layout and the image normalization ([`ModelJson`]); the same JSON is in the model's
+//! metadata under [`METADATA_KEY`]. [`ExportOptions::fp16`] stores weights and activations
+//! as float16 (inputs and outputs stay float32).
 //!
 //! ```
 //! use candle_core::{DType, Device};
 //! use monoscene_export::{export_onnx, ExportOptions};
-//! use monoscene_model::{weights, Backbone, Config};
+//! use monoscene_model::{weights, Backbone, Config, MonoScene};
 //!
 //! // A small NYUv2-layout network with the reference's synthetic weights.
 //! let cfg = Config {
@@ -39,11 +38,11 @@
 //!     project_res: vec![1, 2],
 //!     ..Config::nyu()
 //! };
-//! let vb = weights::synthetic_var_builder(DType::F32, &Device::Cpu);
+//! let model = MonoScene::new(&cfg, weights::synthetic_var_builder(DType::F32, &Device::Cpu))?;
 //! let opts = ExportOptions { image_size: [32, 48], ..ExportOptions::for_dataset(cfg.dataset) };
 //! let dir = std::env::temp_dir().join(format!("monoscene-export-doc-{}", std::process::id()));
 //! std::fs::create_dir_all(&dir)?;
-//! let report = export_onnx(&cfg, &vb, &opts, dir.join("model.onnx"))?;
+//! let report = export_onnx(&model, &opts, dir.join("model.onnx"))?;
 //! assert_eq!(report.outputs[0].name, "ssc_logit");
 //! assert_eq!(report.outputs[0].shape, vec![1, 12, 8, 8, 8]);
 //! assert!(dir.join("model.json").exists());
@@ -54,23 +53,20 @@
 #![warn(missing_docs)]
 
 pub mod error;
-mod graph;
-mod net;
-pub mod onnx;
 pub mod sidecar;
-pub mod weights;
 mod write;
 
 pub use error::{ExportError, Result};
+/// The ONNX protobuf messages (prost-derived, no `protoc` at build time).
+pub use monoscene_model::onnx::proto as onnx;
 pub use sidecar::{ModelJson, TensorSpec};
-pub use weights::Weights;
 pub use write::{external_data_path, PROTOBUF_LIMIT};
 
 use crate::onnx::{
     tensor_proto::DataType, GraphProto, ModelProto, OperatorSetIdProto, StringStringEntryProto,
 };
-use graph::{value_info, GraphBuilder, Precision};
-use monoscene_model::weights::{check_shapes, expected_shapes, WeightFile};
+use monoscene_model::onnx::{value_info, FloatType, Graph, Value};
+use monoscene_model::weights::{expected_shapes, WeightFile};
 use monoscene_model::{Config, Dataset, MonoScene};
 use prost::Message;
 use std::path::{Path, PathBuf};
@@ -234,33 +230,29 @@ fn spec(name: &str, dtype: &str, shape: &[usize], description: String) -> Tensor
     }
 }
 
-/// Builds the ONNX model of the network `cfg` with the parameters of `weights` in memory.
-pub fn build_model(
-    cfg: &Config,
-    weights: &dyn Weights,
-    opts: &ExportOptions,
-) -> Result<BuiltModel> {
+/// Builds the ONNX model of `model` in memory.
+pub fn build_model(model: &MonoScene, opts: &ExportOptions) -> Result<BuiltModel> {
+    let cfg = model.config();
     cfg.validate()?;
     opts.validate(cfg)?;
-    let shapes = expected_shapes(|vb| MonoScene::new(cfg, vb))?;
-    let precision = if opts.fp16 {
-        Precision::F16
+    let float = if opts.fp16 {
+        FloatType::F16
     } else {
-        Precision::F32
+        FloatType::F32
     };
-    let mut g = GraphBuilder::new(weights, &shapes, precision);
+    let mut g = Graph::new(float);
     let [h, w] = opts.image_size;
     let n = cfg.n_voxels();
     let img = g.input("img", &[1, 3, h, w]);
     let pix = g.input("projected_pix", &[n, 2]);
     let fov = g.input("fov_mask", &[n]);
-    let outs = net::monoscene(&mut g, &img, &pix, &fov, cfg)?;
-    let finish = |g: &mut GraphBuilder, v: &graph::Value, name: &str| match precision {
-        Precision::F32 => g.rename(v, name),
-        Precision::F16 => {
-            let c = g.cast(v, DataType::Float, name);
-            g.rename(&c, name)
-        }
+    let outs = model.to_onnx(&mut g, &img, &pix, &fov)?;
+    let finish = |g: &mut Graph, v: &Value, name: &str| -> Result<Value> {
+        let v = match float {
+            FloatType::F32 => v.clone(),
+            FloatType::F16 => g.cast(v, DataType::Float, name),
+        };
+        Ok(g.rename(&v, name)?)
     };
     let ssc = finish(&mut g, &outs.ssc_logit, "ssc_logit")?;
     if ssc.shape.len() != 5 || ssc.shape[..2] != [1, cfg.n_classes] {
@@ -336,18 +328,19 @@ pub fn build_model(
         voxels,
         image_normalization: sidecar::image_normalization(opts.image_size),
     };
-    let used: std::collections::BTreeSet<&String> = g.used_keys().iter().collect();
+    let shapes = expected_shapes(|vb| MonoScene::new(cfg, vb))?;
+    let used = g.used_keys();
     let unused_keys: Vec<String> = shapes
         .keys()
-        .filter(|k| !used.contains(k))
+        .filter(|k| !used.contains(*k))
         .cloned()
         .collect();
-    let parameter_count = g
-        .initializers
+    let (nodes, initializers) = g.into_parts();
+    let parameter_count = initializers
         .iter()
         .map(|t| t.dims.iter().product::<i64>() as usize)
         .sum();
-    let weight_bytes = g.initializers.iter().map(|t| t.raw_data.len()).sum();
+    let weight_bytes = initializers.iter().map(|t| t.raw_data.len()).sum();
     let dt = |d: &str| match d {
         "int64" => DataType::Int64,
         "bool" => DataType::Bool,
@@ -370,8 +363,8 @@ pub fn build_model(
             .iter()
             .map(|s| value_info(&s.name, dt(&s.dtype), &s.shape))
             .collect(),
-        node: std::mem::take(&mut g.nodes),
-        initializer: std::mem::take(&mut g.initializers),
+        node: nodes,
+        initializer: initializers,
         ..Default::default()
     };
     let model = ModelProto {
@@ -397,12 +390,10 @@ pub fn build_model(
     })
 }
 
-/// Exports the network `cfg` with the parameters of `weights` to the ONNX file `path` (and,
-/// with [`ExportOptions::sidecar`], `path` with the extension `json`). Every file is
-/// written atomically.
+/// Exports `model` to the ONNX file `path` (and, with [`ExportOptions::sidecar`], `path`
+/// with the extension `json`). Every file is written atomically.
 pub fn export_onnx(
-    cfg: &Config,
-    weights: &dyn Weights,
+    model: &MonoScene,
     opts: &ExportOptions,
     path: impl AsRef<Path>,
 ) -> Result<ExportReport> {
@@ -414,7 +405,7 @@ pub fn export_onnx(
             path.display()
         )));
     }
-    let built = build_model(cfg, weights, opts)?;
+    let built = build_model(model, opts)?;
     let BuiltModel {
         mut model,
         sidecar: mut json,
@@ -482,14 +473,14 @@ pub fn export_weight_file(
     opts: &ExportOptions,
     out: impl AsRef<Path>,
 ) -> Result<ExportReport> {
+    if let Some(cfg) = config {
+        cfg.validate()?;
+    }
     let file = WeightFile::open(weights.as_ref())?;
     let cfg = match config {
         Some(c) => c.clone(),
         None => MonoScene::config_of(&file)?,
     };
-    cfg.validate()?;
-    let expected = expected_shapes(|vb| MonoScene::new(&cfg, vb))?;
-    check_shapes(file.path(), &expected, &file.shapes())?;
     let mut opts = opts.clone();
     if opts.class_names.is_none() {
         if let Some(names) = file.hyper_parameters()?.and_then(|hp| hp.class_names) {
@@ -498,5 +489,7 @@ pub fn export_weight_file(
             }
         }
     }
-    export_onnx(&cfg, &file, &opts, out)
+    // Every key and shape is checked as the model loads (all differences in one error).
+    let model = MonoScene::load_with_config(file, &cfg, &candle_core::Device::Cpu)?;
+    export_onnx(&model, &opts, out)
 }

@@ -21,7 +21,7 @@ mod common;
 use candle_core::{DType, Device, Tensor};
 use common::*;
 use monoscene_export::{export_onnx, ExportOptions};
-use monoscene_model::{weights, Config};
+use monoscene_model::Config;
 use std::time::Instant;
 
 /// "peak RSS so far / current RSS" of this process (Linux), for the memory report.
@@ -93,7 +93,7 @@ fn official_nyu_network_matches_candle_and_pytorch() {
     };
     let cfg = Config::nyu();
     let dir = scratch(test);
-    let vb = weights::synthetic_var_builder(DType::F32, &dev);
+    let model = synthetic_model(&cfg).unwrap();
     let opts = ExportOptions {
         image_size: [h, w],
         with_relations: true,
@@ -101,7 +101,7 @@ fn official_nyu_network_matches_candle_and_pytorch() {
     };
     let t = Instant::now();
     let path = dir.join("monoscene_nyu.onnx");
-    let report = export_onnx(&cfg, &vb, &opts, &path).unwrap();
+    let report = export_onnx(&model, &opts, &path).unwrap();
     eprintln!(
         "export: {:.1} s, {} nodes, {} parameters, {:.0} MB{}",
         t.elapsed().as_secs_f64(),
@@ -146,7 +146,6 @@ fn official_nyu_network_matches_candle_and_pytorch() {
     );
 
     let (want, candle_s) = {
-        let model = synthetic_model(&cfg).unwrap();
         let t = Instant::now();
         let want = run_candle(&model, &inp).unwrap();
         (want, t.elapsed().as_secs_f64())
@@ -180,7 +179,7 @@ fn official_nyu_network_matches_candle_and_pytorch() {
     // fp16: weights and activations in half precision.
     let opts16 = ExportOptions { fp16: true, ..opts };
     let path16 = dir.join("monoscene_nyu_fp16.onnx");
-    let r16 = export_onnx(&cfg, &vb, &opts16, &path16).unwrap();
+    let r16 = export_onnx(&model, &opts16, &path16).unwrap();
     let t = Instant::now();
     let half = run_ort(env, &path16, &inp).unwrap();
     eprintln!(

@@ -7,10 +7,9 @@
 
 mod common;
 
-use candle_core::{DType, Device};
 use common::*;
 use monoscene_export::{export_onnx, ExportOptions, ExternalData};
-use monoscene_model::{weights, Backbone, Config};
+use monoscene_model::{Backbone, Config};
 
 const REL: f32 = 1e-4;
 
@@ -41,8 +40,8 @@ fn check(name: &str, cfg: &Config, opts: &ExportOptions, seed: u64) -> Option<()
     let env = ort_env(name)?;
     let dir = scratch(name);
     let path = dir.join("model.onnx");
-    let vb = weights::synthetic_var_builder(DType::F32, &Device::Cpu);
-    let report = export_onnx(cfg, &vb, opts, &path).unwrap();
+    let model = synthetic_model(cfg).unwrap();
+    let report = export_onnx(&model, opts, &path).unwrap();
     eprintln!(
         "{name}: {} nodes, {} initializers, {} parameters, {} bytes",
         report.node_count, report.initializer_count, report.parameter_count, report.model_bytes
@@ -50,7 +49,6 @@ fn check(name: &str, cfg: &Config, opts: &ExportOptions, seed: u64) -> Option<()
     let [h, w] = opts.image_size;
     let inp = random_inputs(cfg, h, w, seed);
     let onnx = run_ort(env, &path, &inp).unwrap();
-    let model = synthetic_model(cfg).unwrap();
     let want = run_candle(&model, &inp).unwrap();
     let names: Vec<&str> = if opts.with_relations {
         vec!["ssc_logit", "p_logits"]
@@ -158,20 +156,20 @@ fn external_data_model_runs_like_the_inline_one() {
     };
     let cfg = nyu_small();
     let dir = scratch("external_data");
-    let vb = weights::synthetic_var_builder(DType::F32, &Device::Cpu);
+    let model = synthetic_model(&cfg).unwrap();
     let base = ExportOptions {
         image_size: [32, 40],
         ..ExportOptions::for_dataset(cfg.dataset)
     };
     let inline = dir.join("inline.onnx");
-    let r1 = export_onnx(&cfg, &vb, &base, &inline).unwrap();
+    let r1 = export_onnx(&model, &base, &inline).unwrap();
     assert!(r1.external_data.is_none());
     let ext = dir.join("external.onnx");
     let opts = ExportOptions {
         external_data: ExternalData::Always,
         ..base
     };
-    let r2 = export_onnx(&cfg, &vb, &opts, &ext).unwrap();
+    let r2 = export_onnx(&model, &opts, &ext).unwrap();
     let (data_path, data_len) = r2.external_data.clone().unwrap();
     assert_eq!(data_path, dir.join("external.onnx.data"));
     assert_eq!(std::fs::metadata(&data_path).unwrap().len(), data_len);
@@ -205,16 +203,16 @@ fn fp16_export_agrees_with_f32() {
     let Some(env) = ort_env("fp16") else { return };
     let cfg = nyu_small();
     let dir = scratch("fp16");
-    let vb = weights::synthetic_var_builder(DType::F32, &Device::Cpu);
+    let model = synthetic_model(&cfg).unwrap();
     let base = ExportOptions {
         image_size: [61, 83],
         ..ExportOptions::for_dataset(cfg.dataset)
     };
     let f32_path = dir.join("f32.onnx");
-    let r32 = export_onnx(&cfg, &vb, &base, &f32_path).unwrap();
+    let r32 = export_onnx(&model, &base, &f32_path).unwrap();
     let f16_path = dir.join("f16.onnx");
     let opts = ExportOptions { fp16: true, ..base };
-    let r16 = export_onnx(&cfg, &vb, &opts, &f16_path).unwrap();
+    let r16 = export_onnx(&model, &opts, &f16_path).unwrap();
     assert!(r16.fp16);
     // Half the weight bytes (the int64 constants stay).
     assert!((r16.model_bytes as f64) < 0.55 * r32.model_bytes as f64);

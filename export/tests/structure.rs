@@ -34,10 +34,6 @@ fn kitti_small() -> Config {
     }
 }
 
-fn synthetic() -> candle_nn::VarBuilder<'static> {
-    weights::synthetic_var_builder(DType::F32, &Device::Cpu)
-}
-
 #[test]
 fn passes_the_onnx_checker_and_strict_shape_inference() {
     let Some(py) = python_with_onnx("onnx checker") else {
@@ -77,7 +73,7 @@ fn passes_the_onnx_checker_and_strict_shape_inference() {
     ];
     for (name, cfg, opts) in cases {
         let path = dir.join(format!("{name}.onnx"));
-        let report = export_onnx(&cfg, &synthetic(), &opts, &path).unwrap();
+        let report = export_onnx(&synthetic_model(&cfg).unwrap(), &opts, &path).unwrap();
         let inferred = onnx_check(&py, &path).unwrap();
         for o in &report.outputs {
             let want: Vec<i64> = o.shape.iter().map(|&d| d as i64).collect();
@@ -277,7 +273,7 @@ fn loads_with_candle_onnx_and_is_well_formed() {
         ),
     ] {
         let path = dir.join("model.onnx");
-        export_onnx(&cfg, &synthetic(), &opts, &path).unwrap();
+        export_onnx(&synthetic_model(&cfg).unwrap(), &opts, &path).unwrap();
         let m = read_model(&path);
         let ops = check_structure(&m, &cfg, &opts);
         eprintln!("{:?}: {ops:?}", cfg.dataset);
@@ -321,29 +317,34 @@ fn loads_with_candle_onnx_and_is_well_formed() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The state-dict entries the inference graph leaves out, as the architecture predicts.
-fn predicted_unused(cfg: &Config, shapes: &BTreeSet<String>) -> BTreeSet<String> {
-    let finest = cfg.project_res.iter().copied().min().unwrap();
-    let skip_level = |k: &str| {
-        [(1, "up1"), (2, "up2"), (4, "up4"), (8, "up8")]
-            .iter()
-            .any(|(s, name)| *s < finest && k.starts_with(&format!("net_rgb.decoder.{name}.")))
-    };
-    let unused_resize = |k: &str| {
-        [1, 2, 4, 8, 16].iter().any(|s| {
-            !cfg.project_res.contains(s)
-                && k.starts_with(&format!("net_rgb.decoder.resize_output_1_{s}."))
-        })
-    };
+/// The state-dict entries the network's own autograd finds unused: those that get no
+/// gradient from the class logits of a training-mode forward (a BatchNorm's running
+/// statistics count as used with its weight). The same set, found without the graph.
+fn untouched_by_the_gradient(cfg: &Config, shapes: &BTreeSet<String>) -> BTreeSet<String> {
+    let expected = expected_shapes(|vb| MonoScene::new(cfg, vb)).unwrap();
+    let varmap = weights::synthetic_varmap(expected.iter(), DType::F32, &Device::Cpu).unwrap();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let model = MonoScene::new(cfg, vb).unwrap();
+    let inp = random_inputs(cfg, 40, 56, 3);
+    let n = cfg.n_voxels();
+    let img = Tensor::from_vec(inp.img, (1, 3, 40, 56), &Device::Cpu).unwrap();
+    let pix = Tensor::from_vec(inp.pix, (n, 2), &Device::Cpu).unwrap();
+    let fov: Vec<u8> = inp.fov.iter().map(|&b| b as u8).collect();
+    let fov = Tensor::from_vec(fov, n, &Device::Cpu).unwrap();
+    let out = model.forward_t(&img, &pix, &fov, true).unwrap();
+    let grads = out.ssc_logit.sum_all().unwrap().backward().unwrap();
+    let data = varmap.data().lock().unwrap();
+    let has_grad = |k: &str| data.get(k).is_some_and(|v| grads.get(v).is_some());
     shapes
         .iter()
         .filter(|k| {
-            k.starts_with("net_rgb.encoder.original_model.bn2.")
-                || skip_level(k)
-                || unused_resize(k)
-                // downsample2..4 of the stride-1 bottlenecks (everything but `Downsample`).
-                || (["downsample2.", "downsample3.", "downsample4."].iter().any(|d| k.contains(d))
-                    && !k.contains(".1.main.downsample"))
+            let stat = k
+                .strip_suffix(".running_mean")
+                .or(k.strip_suffix(".running_var"));
+            match stat {
+                Some(bn) => !has_grad(&format!("{bn}.weight")),
+                None => !has_grad(k),
+            }
         })
         .cloned()
         .collect()
@@ -364,13 +365,23 @@ fn uses_every_state_dict_entry_the_architecture_needs() {
             image_size: [40, 56],
             ..ExportOptions::for_dataset(cfg.dataset)
         };
-        let built = build_model(&cfg, &synthetic(), &opts).unwrap();
+        let built = build_model(&synthetic_model(&cfg).unwrap(), &opts).unwrap();
         let shapes: BTreeSet<String> = expected_shapes(|vb| MonoScene::new(&cfg, vb))
             .unwrap()
             .into_keys()
             .collect();
         let unused: BTreeSet<String> = built.unused_keys.iter().cloned().collect();
-        assert_eq!(unused, predicted_unused(&cfg, &shapes), "{cfg:?}");
+        assert_eq!(unused, untouched_by_the_gradient(&cfg, &shapes), "{cfg:?}");
+        // What the architecture leaves out: bn2 of the encoder, downsample2..4 of the
+        // stride-1 bottlenecks, the decoder's 1:16 output and levels below the finest scale.
+        assert!(
+            unused.iter().any(|k| k.contains("original_model.bn2.")),
+            "{unused:?}"
+        );
+        assert!(unused.iter().any(|k| k.contains(".0.main.0.downsample2.")));
+        assert!(unused.iter().any(|k| k.contains("resize_output_1_16.")));
+        let coarse = cfg.project_res.iter().all(|&s| s >= 4);
+        assert_eq!(unused.iter().any(|k| k.contains("decoder.up2.")), coarse);
         // Used = initializers named after keys, or BatchNorm entries folded into them.
         let names: HashSet<&str> = built
             .model
@@ -404,7 +415,7 @@ fn sidecar_describes_inputs_classes_and_normalization() {
         with_relations: true,
         ..ExportOptions::for_dataset(cfg.dataset)
     };
-    let report = export_onnx(&cfg, &synthetic(), &opts, dir.join("net.onnx")).unwrap();
+    let report = export_onnx(&synthetic_model(&cfg).unwrap(), &opts, dir.join("net.onnx")).unwrap();
     assert_eq!(
         report.sidecar_path.as_deref(),
         Some(dir.join("net.json").as_path())
@@ -464,7 +475,7 @@ fn sidecar_describes_inputs_classes_and_normalization() {
         class_names: Some(names.clone()),
         ..ExportOptions::for_dataset(kcfg.dataset)
     };
-    export_onnx(&kcfg, &synthetic(), &kopts, dir.join("k.onnx")).unwrap();
+    export_onnx(&synthetic_model(&kcfg).unwrap(), &kopts, dir.join("k.onnx")).unwrap();
     let kjson: ModelJson =
         serde_json::from_slice(&std::fs::read(dir.join("k.json")).unwrap()).unwrap();
     assert_eq!(kjson.classes, names);
@@ -479,7 +490,7 @@ fn sidecar_describes_inputs_classes_and_normalization() {
         class_names: Some(names),
         ..kopts
     };
-    let e = export_onnx(&kcfg, &synthetic(), &bad, dir.join("k2.onnx")).unwrap_err();
+    let e = export_onnx(&synthetic_model(&kcfg).unwrap(), &bad, dir.join("k2.onnx")).unwrap_err();
     assert!(
         e.to_string().contains("19 class names") && e.to_string().contains("20 classes"),
         "{e}"
@@ -530,18 +541,26 @@ fn bad_options_are_refused_with_a_reason() {
         ),
     ];
     for (opts, want) in cases {
-        let e = export_onnx(&cfg, &synthetic(), &opts, dir.join("m.onnx")).unwrap_err();
+        let e =
+            export_onnx(&synthetic_model(&cfg).unwrap(), &opts, dir.join("m.onnx")).unwrap_err();
         assert!(matches!(e, ExportError::Options(_)), "{e:?}");
         assert!(e.to_string().contains(want), "{e} lacks {want}");
     }
-    let e = export_onnx(&cfg, &synthetic(), &base, dir.join("m.json")).unwrap_err();
+    let e = export_onnx(&synthetic_model(&cfg).unwrap(), &base, dir.join("m.json")).unwrap_err();
     assert!(e.to_string().contains("extension json"), "{e}");
-    // An invalid network configuration is the model crate's error.
+    // An invalid network configuration is the model crate's error, found before the file
+    // is opened.
     let bad_cfg = Config {
         feature: 6,
         ..cfg.clone()
     };
-    let e = export_onnx(&bad_cfg, &synthetic(), &base, dir.join("m.onnx")).unwrap_err();
+    let e = export_weight_file(
+        dir.join("none.ckpt"),
+        Some(&bad_cfg),
+        &base,
+        dir.join("m.onnx"),
+    )
+    .unwrap_err();
     assert!(
         matches!(e, ExportError::Model(_)) && e.to_string().contains("feature 6"),
         "{e}"
@@ -590,7 +609,9 @@ fn exports_a_weight_file_and_reports_bad_ones() {
     assert!(out.exists() && report.sidecar_path.is_some());
     // Same model as from the synthetic VarBuilder: same initializers, bit for bit.
     let a = read_model(&out);
-    let b = build_model(&cfg, &synthetic(), &opts).unwrap().model;
+    let b = build_model(&synthetic_model(&cfg).unwrap(), &opts)
+        .unwrap()
+        .model;
     let (ga, gb) = (a.graph.unwrap(), b.graph.unwrap());
     assert_eq!(ga.initializer, gb.initializer);
     assert_eq!(ga.node, gb.node);
@@ -636,36 +657,23 @@ fn exports_a_weight_file_and_reports_bad_ones() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The synthetic weights with one key scaled by `factor`, or failing when `factor` is NaN.
-struct Tampered {
-    inner: candle_nn::VarBuilder<'static>,
-    key: &'static str,
-    factor: f32,
-}
-
-impl monoscene_export::Weights for Tampered {
-    fn get(&self, key: &str, shape: &[usize]) -> monoscene_export::Result<Vec<f32>> {
-        let mut v = monoscene_export::Weights::get(&self.inner, key, shape)?;
-        if key == self.key {
-            if self.factor.is_nan() {
-                return Err(ExportError::Weight {
-                    source_name: self.source_name(),
-                    key: key.into(),
-                    msg: "unreadable".into(),
-                });
-            }
-            v.iter_mut().for_each(|x| *x *= self.factor);
+/// The network `cfg` with the synthetic weights, `key` scaled by `factor`.
+fn tampered(cfg: &Config, key: &str, factor: f64) -> MonoScene {
+    let shapes = expected_shapes(|vb| MonoScene::new(cfg, vb)).unwrap();
+    let mut map: HashMap<String, Tensor> = HashMap::new();
+    for (k, s) in &shapes {
+        let mut t = weights::synthetic_tensor(k, s.as_slice(), DType::F32, &Device::Cpu).unwrap();
+        if k == key {
+            t = (t * factor).unwrap();
         }
-        Ok(v)
+        map.insert(k.clone(), t);
     }
-
-    fn source_name(&self) -> String {
-        "tampered weights".into()
-    }
+    let vb = candle_nn::VarBuilder::from_tensors(map, DType::F32, &Device::Cpu);
+    MonoScene::new(cfg, vb).unwrap()
 }
 
 #[test]
-fn weight_source_errors_and_fp16_overflow_name_the_key() {
+fn fp16_overflow_names_the_key() {
     let dir = scratch("tampered");
     let cfg = Config {
         feature: 8,
@@ -677,32 +685,23 @@ fn weight_source_errors_and_fp16_overflow_name_the_key() {
         image_size: [32, 40],
         ..ExportOptions::for_dataset(cfg.dataset)
     };
-    let big = Tampered {
-        inner: synthetic(),
-        key,
-        factor: 1e6,
-    };
+    let big = tampered(&cfg, key, 1e6);
     // float32 holds the values; float16 cannot.
-    export_onnx(&cfg, &big, &opts, dir.join("f32.onnx")).unwrap();
+    export_onnx(&big, &opts, dir.join("f32.onnx")).unwrap();
     let opts16 = ExportOptions {
         fp16: true,
         ..opts.clone()
     };
-    let e = export_onnx(&cfg, &big, &opts16, dir.join("f16.onnx")).unwrap_err();
+    let e = export_onnx(&big, &opts16, dir.join("f16.onnx")).unwrap_err();
     assert!(
         e.to_string().contains(key) && e.to_string().contains("float16"),
         "{e}"
     );
     assert!(!dir.join("f16.onnx").exists());
-    let broken = Tampered {
-        inner: synthetic(),
-        key,
-        factor: f32::NAN,
-    };
-    let e = export_onnx(&cfg, &broken, &opts, dir.join("b.onnx")).unwrap_err();
-    assert_eq!(
-        e.to_string(),
-        format!("tampered weights: weight {key}: unreadable")
-    );
+    // A folded BatchNorm is checked after folding: a huge scale overflows its conv.
+    let bn = "net_3d_decoder.ssc_head_1_4.bn1.0.weight";
+    let e = export_onnx(&tampered(&cfg, bn, 1e9), &opts16, dir.join("bn.onnx")).unwrap_err();
+    let conv = "net_3d_decoder.ssc_head_1_4.conv1.0.weight";
+    assert!(e.to_string().contains(conv), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

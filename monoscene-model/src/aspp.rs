@@ -4,6 +4,11 @@
 use crate::layers::{Act, Conv3d, Norm};
 use crate::ops::epilogue::add_act;
 use crate::recompute::{self, Level};
+#[cfg(feature = "onnx")]
+use crate::{
+    layers::FoldAffine,
+    onnx::{graph_err, Graph, Value},
+};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
@@ -76,6 +81,24 @@ impl ModuleT for Aspp {
     }
 }
 
+#[cfg(feature = "onnx")]
+impl Aspp {
+    /// The block in eval mode as ONNX nodes, summed in the order of `forward_t`.
+    pub(crate) fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Value> {
+        let mut y: Option<Value> = None;
+        for (c1, b1, c2, b2) in &self.branches {
+            let h = b1.to_onnx_after(c1, g, x, Act::Relu)?;
+            let h = b2.to_onnx_after(c2, g, &h, Act::Identity)?;
+            y = Some(match y {
+                None => h,
+                Some(acc) => g.add_act(acc, &[&h], Act::Identity, &format!("{}.sum", self.name))?,
+            });
+        }
+        let y = y.ok_or_else(|| graph_err(format!("{}: ASPP without branches", self.name)))?;
+        g.add_act(y, &[x], Act::Relu, &format!("{}.residual", self.name))
+    }
+}
+
 /// `SegmentationHead(inplanes, planes, classes, dilations)`: `conv0` (3x3x3 with bias) and
 /// ReLU, the ASPP block (its keys at the head's level), `conv_classes` (3x3x3 with bias).
 #[derive(Clone, Debug)]
@@ -121,5 +144,16 @@ impl ModuleT for SegmentationHead {
         })?;
         let x = self.aspp.forward_t(&x, train)?;
         self.conv_classes.forward(&x)
+    }
+}
+
+#[cfg(feature = "onnx")]
+impl SegmentationHead {
+    /// The head in eval mode as ONNX nodes.
+    pub(crate) fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Value> {
+        let h = self.conv0.to_onnx(g, x, None)?;
+        let h = g.act(h, Act::Relu, &format!("{}.relu0", self.name));
+        let h = self.aspp.to_onnx(g, &h)?;
+        self.conv_classes.to_onnx(g, &h, None)
     }
 }

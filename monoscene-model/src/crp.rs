@@ -5,10 +5,15 @@
 //! logits are returned for the relation loss.
 
 use crate::aspp::Aspp;
-use crate::ddr::Process;
+use crate::ddr::{Process, DILATIONS};
 use crate::error::input_err;
 use crate::layers::{sigmoid, Conv3d};
 use crate::ops::Conv3dConfig;
+#[cfg(feature = "onnx")]
+use crate::{
+    layers::FoldAffine,
+    onnx::{graph_err, Graph, Value},
+};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
@@ -80,7 +85,7 @@ impl CpMegaVoxels {
         Ok(Self {
             size,
             feature,
-            aspp: Aspp::new(feature, &[1, 2, 3], vb.pp("aspp"))?,
+            aspp: Aspp::new(feature, &DILATIONS, vb.pp("aspp"))?,
             mega_context,
             context_prior_logits,
             resize_conv: Conv3d::pointwise(
@@ -134,5 +139,46 @@ impl CpMegaVoxels {
             x: h,
             p_logits: Tensor::stack(&logits, 1)?,
         })
+    }
+}
+
+#[cfg(feature = "onnx")]
+impl CpMegaVoxels {
+    /// The block in eval mode as ONNX nodes on `x` (1, feature, X, Y, Z): the enriched
+    /// features and the relation logits (1, relations, supervoxels, voxels).
+    pub(crate) fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<(Value, Value)> {
+        let p = &self.name;
+        let (bs, size) = (x.shape[0], self.size);
+        if x.shape != [bs, self.feature, size[0], size[1], size[2]] {
+            return Err(graph_err(format!(
+                "{p}: built for (N, {}, {size:?}) inputs, got {:?}",
+                self.feature, x.shape
+            )));
+        }
+        let n_vox: usize = size.iter().product();
+        let x_agg = self.aspp.to_onnx(g, x)?;
+        let mega = self.mega_context.to_onnx(g, &x_agg, None)?;
+        let m: usize = mega.spatial().iter().product();
+        let cf = 2 * self.feature;
+        let mega = g.reshape(&mega, &[bs, cf, m], &format!("{p}.mega"))?;
+        let mut contexts = vec![x.clone()];
+        let mut logits = Vec::with_capacity(self.context_prior_logits.len());
+        for conv in &self.context_prior_logits {
+            let logit = conv.to_onnx(g, &x_agg, None)?;
+            let hint = logit.name.clone();
+            let logit = g.reshape(&logit, &[bs, m, n_vox], &hint)?;
+            let prob = g.unary("Sigmoid", &logit, &hint);
+            // bmm(sigmoid(logit)^T, mega^T)^T = mega @ sigmoid(logit): (bs, 2f, N).
+            let rel = g.matmul(&mega, &prob, &hint)?;
+            contexts.push(g.reshape(&rel, &[bs, cf, size[0], size[1], size[2]], &hint)?);
+            logits.push(g.reshape(&logit, &[bs, 1, m, n_vox], &hint)?);
+        }
+        let refs: Vec<&Value> = contexts.iter().collect();
+        let h = g.concat(&refs, 1, &format!("{p}.context"))?;
+        let h = self.resize_conv.to_onnx(g, &h, None)?;
+        let h = self.resize_process.to_onnx(g, &h)?;
+        let refs: Vec<&Value> = logits.iter().collect();
+        let p_logits = g.concat(&refs, 1, &format!("{p}.P_logits"))?;
+        Ok((h, p_logits))
     }
 }

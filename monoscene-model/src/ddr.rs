@@ -3,11 +3,17 @@
 //! `Process`, `Downsample` and `Upsample` stages built from it.
 
 use crate::layers::{Act, Conv3d, ConvTranspose3d, Norm};
+#[cfg(feature = "onnx")]
+use crate::onnx::{graph_err, Graph, Value};
 use crate::ops::epilogue::add_act;
 use crate::ops::{avg_pool3d, Conv3dConfig, ConvTranspose3dConfig};
 use crate::recompute::{self, Level};
 use candle_core::{Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
+
+/// The dilations of MonoScene's 3D blocks: the bottlenecks of each encoder level's `Process`
+/// and the branches of each ASPP (the completion head's and the context prior's).
+pub const DILATIONS: [usize; 3] = [1, 2, 3];
 
 /// BatchNorm3d with PyTorch's eps and the given momentum.
 fn bn3d(c: usize, momentum: f64, vb: VarBuilder) -> Result<Norm> {
@@ -46,6 +52,15 @@ impl PoolConvBn {
         };
         self.bn.after(&self.conv, &x, train)
     }
+
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value, hint: &str) -> crate::Result<Value> {
+        let x = match self.kernel == [1; 3] {
+            true => x.clone(),
+            false => g.avg_pool(x, &self.kernel, hint)?,
+        };
+        self.bn.to_onnx_after(&self.conv, g, &x, Act::Identity)
+    }
 }
 
 /// DDR's `Bottleneck3D`.
@@ -67,6 +82,8 @@ pub struct Bottleneck3d {
     downsample3: PoolConvBn,
     downsample4: PoolConvBn,
     stride: usize,
+    /// The state-dict prefix, naming its nodes in ONNX graphs.
+    name: String,
 }
 
 /// Construction parameters of a [`Bottleneck3d`].
@@ -136,6 +153,7 @@ impl Bottleneck3d {
             downsample3: PoolConvBn::new(p, p, [s, 1, 1], m, vb.pp("downsample3"))?,
             downsample4: PoolConvBn::new(p, p, [s, 1, 1], m, vb.pp("downsample4"))?,
             stride: s,
+            name: vb.prefix(),
         })
     }
 }
@@ -165,6 +183,49 @@ impl ModuleT for Bottleneck3d {
             None => x.clone(),
         };
         add_act(out5, &[&residual], Act::Relu)
+    }
+}
+
+impl Bottleneck3d {
+    /// Its state-dict prefix.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The block in eval mode as ONNX nodes, step for step as `forward_t`.
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Value> {
+        let p = &self.name;
+        let hint = |s: &str| format!("{p}.{s}");
+        let out1 = self.bn1.to_onnx_after(&self.conv1, g, x, Act::Relu)?;
+        let mut out2 = self
+            .bn2
+            .to_onnx_after(&self.conv2, g, &out1, Act::Identity)?;
+        let out2_relu = g.act(out2.clone(), Act::Relu, &hint("relu2"));
+        let mut out3 = self
+            .bn3
+            .to_onnx_after(&self.conv3, g, &out2_relu, Act::Identity)?;
+        if self.stride != 1 {
+            out2 = self.downsample2.to_onnx(g, &out2, &hint("downsample2"))?;
+        }
+        out3 = g.add_act(out3, &[&out2], Act::Identity, &hint("add3"))?;
+        let out3_relu = g.act(out3.clone(), Act::Relu, &hint("relu3"));
+        let out4 = self
+            .bn4
+            .to_onnx_after(&self.conv4, g, &out3_relu, Act::Identity)?;
+        if self.stride != 1 {
+            out2 = self.downsample3.to_onnx(g, &out2, &hint("downsample3"))?;
+            out3 = self.downsample4.to_onnx(g, &out3, &hint("downsample4"))?;
+        }
+        let out4 = g.add_act(out4, &[&out2, &out3], Act::Relu, &hint("add4"))?;
+        let out5 = self
+            .bn5
+            .to_onnx_after(&self.conv5, g, &out4, Act::Identity)?;
+        let residual = match &self.downsample {
+            Some(d) => d.to_onnx(g, x, &hint("downsample"))?,
+            None => x.clone(),
+        };
+        g.add_act(out5, &[&residual], Act::Relu, &hint("residual"))
     }
 }
 
@@ -226,6 +287,18 @@ impl ModuleT for Process {
     }
 }
 
+#[cfg(feature = "onnx")]
+impl Process {
+    /// The stage in eval mode as ONNX nodes.
+    pub(crate) fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Value> {
+        let mut h = x.clone();
+        for b in &self.main {
+            h = b.to_onnx(g, &h)?;
+        }
+        Ok(h)
+    }
+}
+
 /// `Downsample`: a stride-2 bottleneck (`main`) `feature -> 2 * feature` channels, halving
 /// each spatial size (sizes must be even).
 #[derive(Clone, Debug)]
@@ -273,6 +346,20 @@ impl ModuleT for Downsample {
     }
 }
 
+#[cfg(feature = "onnx")]
+impl Downsample {
+    /// The stage in eval mode as ONNX nodes.
+    pub(crate) fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Value> {
+        if x.spatial().iter().any(|s| s % 2 != 0) {
+            return Err(graph_err(format!(
+                "{}: spatial sizes must be even, got {:?}",
+                self.name, x.shape
+            )));
+        }
+        self.main.to_onnx(g, x)
+    }
+}
+
 /// `Upsample`: `ConvTranspose3d(k3, s2, p1, output_padding 1)` (`main.0`), BN (`main.1`),
 /// ReLU, doubling each spatial size.
 #[derive(Clone, Debug)]
@@ -309,5 +396,13 @@ impl Upsample {
 impl ModuleT for Upsample {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         self.bn.after_act(&self.deconv, x, train, Act::Relu)
+    }
+}
+
+#[cfg(feature = "onnx")]
+impl Upsample {
+    /// The stage in eval mode as ONNX nodes.
+    pub(crate) fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Value> {
+        self.bn.to_onnx_after(&self.deconv, g, x, Act::Relu)
     }
 }

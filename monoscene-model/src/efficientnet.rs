@@ -9,6 +9,11 @@
 use crate::layers::{sigmoid, Act, Conv2d, Conv2dSpec, Norm, Padding2d};
 use crate::ops::epilogue::add_act;
 use crate::recompute::{self, Level};
+#[cfg(feature = "onnx")]
+use crate::{
+    layers::FoldAffine,
+    onnx::{graph_err, ConvGeom, Graph, Value},
+};
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -249,6 +254,20 @@ impl SqueezeExcite {
         let gate = sigmoid(&s)?.reshape((n, c, 1, 1))?;
         x.broadcast_mul(&gate)
     }
+
+    /// The block (state-dict prefix `k`) as ONNX nodes (the 1x1 convolutions as `Conv`).
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value, k: &str) -> crate::Result<Value> {
+        let pw = ConvGeom::pointwise(2);
+        let s = g.global_avg_pool(x, k);
+        let reduce = format!("{k}.conv_reduce");
+        let s = g.conv(&s, &reduce, &self.reduce_w, Some(&self.reduce_b), &pw, "")?;
+        let s = g.act(s, Act::Silu, &format!("{k}.act1"));
+        let expand = format!("{k}.conv_expand");
+        let s = g.conv(&s, &expand, &self.expand_w, Some(&self.expand_b), &pw, "")?;
+        let gate = g.unary("Sigmoid", &s, &format!("{k}.gate"));
+        Ok(g.binary("Mul", x, &gate, k))
+    }
 }
 
 /// geffnet's `drop_connect`: in training, zero whole samples with probability `rate` and
@@ -360,6 +379,24 @@ impl Block {
                 &[x],
                 Act::Identity,
             )?;
+        }
+        Ok(h)
+    }
+
+    /// [`Block::forward_plain`] in eval mode as ONNX nodes.
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Value> {
+        let mut h = x.clone();
+        if let Some((conv, bn)) = &self.conv_pw {
+            h = bn.to_onnx_after(conv, g, &h, Act::Silu)?;
+        }
+        h = self.bn_dw.to_onnx_after(&self.conv_dw, g, &h, Act::Silu)?;
+        h = self.se.to_onnx(g, &h, &format!("{}.se", self.name))?;
+        h = self
+            .bn_out
+            .to_onnx_after(&self.conv_out, g, &h, Act::Identity)?;
+        if self.residual {
+            h = g.add_act(h, &[x], Act::Identity, &format!("{}.residual", self.name))?;
         }
         Ok(h)
     }
@@ -512,6 +549,30 @@ impl EfficientNet {
         feats.push(head);
         feats.push(act2.clone());
         feats.push(act2);
+        Ok(feats)
+    }
+}
+
+#[cfg(feature = "onnx")]
+impl EfficientNet {
+    /// [`EfficientNet::features_t`] in eval mode as ONNX nodes, entry for entry; the entries
+    /// a folded graph has no value for are `None` (`conv_stem` before its folded `bn1`, and
+    /// `bn2` / `act2`, which the decoder does not use).
+    pub(crate) fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Vec<Option<Value>>> {
+        if x.shape.len() != 4 || x.channels() != self.conv_stem.weight().dim(1)? {
+            return Err(graph_err(format!("efficientnet: input {:?}", x.shape)));
+        }
+        let act = self.bn1.to_onnx_after(&self.conv_stem, g, x, Act::Silu)?;
+        let mut feats = vec![Some(x.clone()), None, Some(act.clone()), Some(act.clone())];
+        let mut h = act;
+        for stage in &self.stages {
+            for block in stage {
+                h = block.to_onnx(g, &h)?;
+            }
+            feats.push(Some(h.clone()));
+        }
+        feats.push(Some(self.conv_head.to_onnx(g, &h, None)?));
+        feats.extend([None, None]);
         Ok(feats)
     }
 }

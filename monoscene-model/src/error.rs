@@ -46,6 +46,10 @@ pub enum Error {
     /// A tensor operation failed.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// The network could not be written as an ONNX graph (feature `onnx`; for example a
+    /// float16 graph whose folded weights overflow float16).
+    #[error("cannot build the ONNX graph: {0}")]
+    Graph(String),
     /// Preparing a sample's tensors failed.
     #[error(transparent)]
     Data(#[from] monoscene_data::DataError),

@@ -3,6 +3,11 @@
 //! network sums these over several 2D scales.
 
 use crate::error::input_err;
+#[cfg(feature = "onnx")]
+use crate::{
+    onnx::{graph_err, Graph, Value},
+    ops::epilogue::Act,
+};
 use candle_core::{CpuStorage, CustomOp1, DType, Layout as MemLayout, Result, Shape, Tensor};
 use monoscene_data::Dataset;
 use rayon::prelude::*;
@@ -137,6 +142,74 @@ impl FLoSP {
             }
         }
         Ok(idx)
+    }
+}
+
+#[cfg(feature = "onnx")]
+impl FLoSP {
+    /// [`FLoSP::forward_at_scale`] of each (1, C, H, W) feature of `feats` at its pixel scale,
+    /// summed in order, as ONNX nodes on the graph inputs `pix` (N, 2) int64 and `fov` (N)
+    /// bool: `Div` / `Mod` (pixel // scale), `Mul` / `Add` (flat index), `Where` (the
+    /// out-of-view sentinel H * W), `Gather` from the features with a zero column appended.
+    /// Returns (1, C, X, Y, Z).
+    pub(crate) fn to_onnx(
+        self,
+        g: &mut Graph,
+        feats: &[(Value, usize)],
+        pix: &Value,
+        fov: &Value,
+    ) -> crate::Result<Value> {
+        let [gx, gy, gz] = self.grid();
+        let n = gx * gy * gz;
+        if pix.shape != [n, 2] || fov.shape != [n] {
+            return Err(graph_err(format!(
+                "flosp: inputs {:?} and {:?} for the {gx}x{gy}x{gz} grid",
+                pix.shape, fov.shape
+            )));
+        }
+        // The projection's voxel order to the output's (X, Y, Z): NYUv2 projects (X, Z, Y).
+        let (pix, fov) = match self.dataset {
+            Dataset::Kitti => (pix.clone(), fov.clone()),
+            Dataset::Nyu => {
+                let p = g.reshape(pix, &[gx, gz, gy, 2], "flosp.pix")?;
+                let p = g.transpose(&p, &[0, 2, 1, 3], "flosp.pix");
+                let p = g.reshape(&p, &[n, 2], "flosp.pix")?;
+                let m = g.reshape(fov, &[gx, gz, gy], "flosp.fov")?;
+                let m = g.transpose(&m, &[0, 2, 1], "flosp.fov");
+                (p, g.reshape(&m, &[n], "flosp.fov")?)
+            }
+        };
+        let ix = g.const_i64(&[], &[0]);
+        let iy = g.const_i64(&[], &[1]);
+        let mut acc: Option<Value> = None;
+        for (feat, s) in feats {
+            let hint = format!("flosp.1_{s}");
+            let (c, h, w) = match feat.shape[..] {
+                [1, c, h, w] => (c, h, w),
+                _ => return Err(graph_err(format!("{hint}: features {:?}", feat.shape))),
+            };
+            let q = match s {
+                1 => pix.clone(),
+                &s => g.floor_div_i64(&pix, s as i64, &hint),
+            };
+            let px = g.gather(&q, &ix, &[], 1, &hint);
+            let py = g.gather(&q, &iy, &[], 1, &hint);
+            let row = g.mul_i64(&py, w as i64, &hint);
+            let flat = g.binary("Add", &row, &px, &hint);
+            // Voxels outside the view read the zero column at index H * W.
+            let sentinel = g.const_i64(&[], &[(h * w) as i64]);
+            let idx = g.where_(&fov, &flat.name, &sentinel, &hint);
+            let src = g.reshape(feat, &[c, h * w], &hint)?;
+            let zeros = g.zeros(&format!("{hint}/zero_column"), &[c, 1])?;
+            let src = g.concat(&[&src, &zeros], 1, &hint)?;
+            let x3d = g.gather(&src, &idx.name, &[n], 1, &hint);
+            let x3d = g.reshape(&x3d, &[1, c, gx, gy, gz], &hint)?;
+            acc = Some(match acc {
+                None => x3d,
+                Some(a) => g.add_act(a, &[&x3d], Act::Identity, "flosp.sum")?,
+            });
+        }
+        acc.ok_or_else(|| graph_err("flosp: no features"))
     }
 }
 

@@ -2,14 +2,33 @@
 //! `nn.ConvTranspose3d` with their state-dict keys `weight` / `bias`), over [`crate::ops`], and
 //! the activations.
 
+#[cfg(feature = "onnx")]
+use crate::onnx::{graph_err, ConvGeom, Graph, Value};
 use crate::ops::epilogue::bias_act;
 pub use crate::ops::epilogue::Act;
+#[cfg(feature = "onnx")]
+use crate::ops::same_padding;
 use crate::ops::{
     conv2d, conv2d_same, conv3d, conv_transpose3d, BatchNorm, Conv2dConfig, Conv3dConfig,
     ConvTranspose3dConfig,
 };
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
+
+/// A convolution's `weight` of `shape` and, when `bias`, its `bias` of `cout` from `vb`.
+fn weight_bias(
+    vb: &VarBuilder,
+    shape: &[usize],
+    cout: usize,
+    bias: bool,
+) -> Result<(Tensor, Option<Tensor>)> {
+    let weight = vb.get(shape, "weight")?;
+    let bias = match bias {
+        true => Some(vb.get(cout, "bias")?),
+        false => None,
+    };
+    Ok((weight, bias))
+}
 
 /// How a [`Conv2d`] pads its input.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -29,6 +48,8 @@ pub struct Conv2d {
     dilation: usize,
     groups: usize,
     padding: Padding2d,
+    /// The state-dict prefix of `weight` / `bias`.
+    key: String,
 }
 
 /// The construction parameters of a [`Conv2d`] besides the channel counts.
@@ -69,12 +90,8 @@ impl Conv2d {
         if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
             candle_core::bail!("conv2d: {cin} -> {cout} channels do not split into {groups} groups")
         }
-        let weight = vb.get((cout, cin / groups, spec.kernel, spec.kernel), "weight")?;
-        let bias = if spec.bias {
-            Some(vb.get(cout, "bias")?)
-        } else {
-            None
-        };
+        let k = spec.kernel;
+        let (weight, bias) = weight_bias(&vb, &[cout, cin / groups, k, k], cout, spec.bias)?;
         Ok(Self {
             weight,
             bias,
@@ -82,12 +99,18 @@ impl Conv2d {
             dilation: spec.dilation,
             groups,
             padding: spec.padding,
+            key: vb.prefix(),
         })
     }
 
     /// The weight tensor.
     pub fn weight(&self) -> &Tensor {
         &self.weight
+    }
+
+    /// The state-dict prefix of its `weight` / `bias`.
+    pub fn key(&self) -> &str {
+        &self.key
     }
 }
 
@@ -128,6 +151,8 @@ pub struct Conv3d {
     weight: Tensor,
     bias: Option<Tensor>,
     cfg: Conv3dConfig,
+    /// The state-dict prefix of `weight` / `bias`.
+    key: String,
 }
 
 impl Conv3d {
@@ -144,16 +169,20 @@ impl Conv3d {
         if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
             candle_core::bail!("conv3d: {cin} -> {cout} channels do not split into {groups} groups")
         }
-        let weight = vb.get(
-            (cout, cin / groups, kernel[0], kernel[1], kernel[2]),
-            "weight",
-        )?;
-        let bias = if bias {
-            Some(vb.get(cout, "bias")?)
-        } else {
-            None
-        };
-        Ok(Self { weight, bias, cfg })
+        let [kd, kh, kw] = kernel;
+        let (weight, bias) = weight_bias(&vb, &[cout, cin / groups, kd, kh, kw], cout, bias)?;
+        let key = vb.prefix();
+        Ok(Self {
+            weight,
+            bias,
+            cfg,
+            key,
+        })
+    }
+
+    /// The state-dict prefix of its `weight` / `bias`.
+    pub fn key(&self) -> &str {
+        &self.key
     }
 
     /// A 1x1x1 convolution.
@@ -201,6 +230,8 @@ pub struct ConvTranspose3d {
     weight: Tensor,
     bias: Option<Tensor>,
     cfg: ConvTranspose3dConfig,
+    /// The state-dict prefix of `weight` / `bias`.
+    key: String,
 }
 
 impl ConvTranspose3d {
@@ -219,16 +250,22 @@ impl ConvTranspose3d {
                 "conv_transpose3d: {cin} -> {cout} channels do not split into {groups} groups"
             )
         }
-        let weight = vb.get(
-            (cin, cout / groups, kernel[0], kernel[1], kernel[2]),
-            "weight",
-        )?;
-        let bias = if bias {
-            Some(vb.get(cout, "bias")?)
-        } else {
-            None
-        };
-        Ok(Self { weight, bias, cfg })
+        let [kd, kh, kw] = kernel;
+        let (weight, bias) = weight_bias(&vb, &[cin, cout / groups, kd, kh, kw], cout, bias)?;
+        let key = vb.prefix();
+        Ok(Self {
+            weight,
+            bias,
+            cfg,
+            key,
+        })
+    }
+}
+
+impl ConvTranspose3d {
+    /// The state-dict prefix of its `weight` / `bias`.
+    pub fn key(&self) -> &str {
+        &self.key
     }
 }
 
@@ -252,6 +289,9 @@ pub trait FoldAffine: Module {
     ) -> Result<Tensor>;
     /// Number of weight elements (folding costs one pass over them).
     fn weight_elems(&self) -> usize;
+    /// The layer as an ONNX node on `x`, with the eval-mode `norm` after it folded in.
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value, norm: Option<&Norm>) -> crate::Result<Value>;
 }
 
 /// `weight` scaled along `out_dim` and the folded bias.
@@ -286,6 +326,35 @@ impl FoldAffine for Conv2d {
     fn weight_elems(&self) -> usize {
         self.weight.elem_count()
     }
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value, norm: Option<&Norm>) -> crate::Result<Value> {
+        let (k, s, d) = (self.weight.dims()[2..].to_vec(), self.stride, self.dilation);
+        if x.shape.len() != 4 || k.len() != 2 {
+            return Err(graph_err(format!(
+                "{}: a 2-D convolution on input {:?}",
+                self.key, x.shape
+            )));
+        }
+        let (lo, hi) = match self.padding {
+            Padding2d::Same => {
+                let (h, w) = (
+                    same_padding(x.shape[2], k[0], s, d),
+                    same_padding(x.shape[3], k[1], s, d),
+                );
+                (vec![h.0, w.0], vec![h.1, w.1])
+            }
+            Padding2d::Symmetric(p) => (p.to_vec(), p.to_vec()),
+        };
+        let geom = ConvGeom {
+            stride: vec![s; 2],
+            dilation: vec![d; 2],
+            lo,
+            hi,
+            groups: self.groups,
+        };
+        let (w, b, doc) = onnx_params(g, &self.weight, self.bias.as_ref(), 0, norm, &self.key)?;
+        g.conv(x, &self.key, &w, b.as_ref(), &geom, &doc)
+    }
 }
 
 impl FoldAffine for Conv3d {
@@ -301,6 +370,19 @@ impl FoldAffine for Conv3d {
     }
     fn weight_elems(&self) -> usize {
         self.weight.elem_count()
+    }
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value, norm: Option<&Norm>) -> crate::Result<Value> {
+        let c = &self.cfg;
+        let geom = ConvGeom {
+            stride: c.stride.to_vec(),
+            dilation: c.dilation.to_vec(),
+            lo: c.padding.to_vec(),
+            hi: c.padding.to_vec(),
+            groups: c.groups.max(1),
+        };
+        let (w, b, doc) = onnx_params(g, &self.weight, self.bias.as_ref(), 0, norm, &self.key)?;
+        g.conv(x, &self.key, &w, b.as_ref(), &geom, &doc)
     }
 }
 
@@ -328,6 +410,49 @@ impl FoldAffine for ConvTranspose3d {
     fn weight_elems(&self) -> usize {
         self.weight.elem_count()
     }
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value, norm: Option<&Norm>) -> crate::Result<Value> {
+        if self.cfg.groups > 1 {
+            return Err(graph_err(format!(
+                "{}: grouped transposed convolutions are not exported",
+                self.key
+            )));
+        }
+        let (w, b, doc) = onnx_params(g, &self.weight, self.bias.as_ref(), 1, norm, &self.key)?;
+        let b = match b {
+            Some(b) => b,
+            None => Tensor::zeros(w.dim(1)?, w.dtype(), w.device())?,
+        };
+        g.conv_transpose(x, &self.key, &w, &b, &self.cfg, &doc)
+    }
+}
+
+/// The weight and bias of the layer `key` with the eval-mode `norm` folded in over `out_dim`
+/// of the weight (the same [`fold`] as the eval forward's), the initializers' doc string, and
+/// the norm's entries counted as used.
+#[cfg(feature = "onnx")]
+fn onnx_params(
+    g: &mut Graph,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    out_dim: usize,
+    norm: Option<&Norm>,
+    key: &str,
+) -> crate::Result<(Tensor, Option<Tensor>, String)> {
+    let Some(norm) = norm else {
+        return Ok((weight.clone(), bias.cloned(), String::new()));
+    };
+    let (scale, shift) = norm.eval_affine()?;
+    let (w, b) = fold(weight, bias, out_dim, &scale, &shift)?;
+    let bn = norm.inner().key();
+    for t in ["weight", "bias", "running_mean", "running_var"] {
+        g.mark_used(format!("{bn}.{t}"));
+    }
+    Ok((
+        w,
+        Some(b),
+        format!("{key} with {bn} (eval-mode BatchNorm) folded in"),
+    ))
 }
 
 /// `nn.LeakyReLU()` (negative slope 0.01).
@@ -360,14 +485,25 @@ impl Norm {
         &self.0
     }
 
-    /// The eval-mode affine map `y = x * scale + shift`, per channel.
+    /// The eval-mode affine map `y = x * scale + shift`, per channel, detached.
     pub fn eval_affine(&self) -> Result<(Tensor, Tensor)> {
-        let bn = &self.0;
-        let var = bn.running_var().detach();
-        let mean = bn.running_mean().detach();
-        let scale = (bn.weight().detach() / (var + bn.eps())?.sqrt()?)?;
-        let shift = (bn.bias().detach() - (mean * &scale)?)?;
-        Ok((scale, shift))
+        let (scale, shift) = self.0.folded()?;
+        Ok((scale.detach(), shift.detach()))
+    }
+
+    /// [`Norm::after_act`] in eval mode as ONNX nodes: `conv` with this norm folded in,
+    /// then `act`.
+    #[cfg(feature = "onnx")]
+    pub(crate) fn to_onnx_after<C: FoldAffine>(
+        &self,
+        conv: &C,
+        g: &mut Graph,
+        x: &Value,
+        act: Act,
+    ) -> crate::Result<Value> {
+        let y = conv.to_onnx(g, x, Some(self))?;
+        let hint = y.name.clone();
+        Ok(g.act(y, act, &hint))
     }
 }
 

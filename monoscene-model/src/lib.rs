@@ -13,6 +13,8 @@
 //! * [`weights`]: safetensors and Lightning `.ckpt` loading, key checks, synthetic weights.
 //! * [`ops`]: the differentiable 3D / TF-"same" / resize operators underneath.
 //! * [`recompute`]: activation checkpointing for memory-lean training.
+//! * `onnx` (feature `onnx`): the built network as an ONNX graph, each block emitting its
+//!   own nodes.
 //!
 //! ```
 //! use candle_core::{DType, Device, Tensor};
@@ -45,6 +47,8 @@ pub mod error;
 pub mod flosp;
 pub mod layers;
 pub mod monoscene;
+#[cfg(feature = "onnx")]
+pub mod onnx;
 pub mod ops;
 pub mod predict;
 pub mod recompute;

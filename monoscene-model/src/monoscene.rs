@@ -531,6 +531,45 @@ impl MonoScene {
     }
 }
 
+#[cfg(feature = "onnx")]
+impl MonoScene {
+    /// The network in eval mode as ONNX nodes of `g` (block by block, each beside its
+    /// `forward_t`) on the graph inputs `img` (1, 3, H, W) float32, `projected_pix` (V, 2)
+    /// int64 and `fov_mask` (V) bool, as [`MonoScene::forward_t`] takes them for one sample.
+    /// In float16 graphs the image is cast first; the outputs are in the graph's type.
+    pub fn to_onnx(
+        &self,
+        g: &mut crate::onnx::Graph,
+        img: &crate::onnx::Value,
+        projected_pix: &crate::onnx::Value,
+        fov_mask: &crate::onnx::Value,
+    ) -> Result<crate::onnx::Outputs> {
+        use crate::onnx::{graph_err, proto::tensor_proto::DataType, FloatType};
+        if img.shape.len() != 4 || img.shape[..2] != [1, 3] {
+            return Err(graph_err(format!(
+                "img must be (1, 3, H, W), got {:?}",
+                img.shape
+            )));
+        }
+        let img = match g.float_type() {
+            FloatType::F32 => img.clone(),
+            FloatType::F16 => g.cast(img, DataType::Float16, "img"),
+        };
+        let res = &self.config.project_res;
+        let feats = self.net_rgb.to_onnx(g, &img, res)?;
+        let feats: Vec<_> = feats.into_iter().zip(res.iter().copied()).collect();
+        let x3d = self.flosp.to_onnx(g, &feats, projected_pix, fov_mask)?;
+        let [gx, gy, gz] = self.config.projected_grid();
+        if x3d.shape != [1, self.config.feature, gx, gy, gz] {
+            return Err(graph_err(format!(
+                "FLoSP gives {:?}, the 3D UNet takes (1, {}, {gx}, {gy}, {gz})",
+                x3d.shape, self.config.feature
+            )));
+        }
+        self.net_3d_decoder.to_onnx(g, &x3d)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,8 +8,22 @@ use crate::efficientnet::{Config as EfficientNetConfig, EfficientNet};
 use crate::layers::{Act, Conv2d, Conv2dSpec, Norm};
 use crate::ops::resize_bilinear;
 use crate::recompute::{self, Level};
+#[cfg(feature = "onnx")]
+use crate::{
+    layers::FoldAffine,
+    onnx::{graph_err, Graph, Value},
+};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
+
+/// The decoder's steps, coarsest first: the 2D scale of the step's output and the entry of
+/// the encoder's feature list ([`EfficientNet::features_t`]) it concatenates (stages 4, 2,
+/// 1, 0, then the image).
+const STEPS: [(usize, usize); 5] = [(16, 8), (8, 6), (4, 5), (2, 4), (1, 0)];
+
+/// The entry of the encoder's feature list the decoder starts from (`conv_head`, before
+/// `bn2`).
+const HEAD: usize = 11;
 
 /// `UpSampleBN`: resize to the skip's size, concatenate, then `_net` = (conv3x3, BN,
 /// LeakyReLU) x 2.
@@ -54,6 +68,23 @@ impl UpSampleBn {
             bn2.after_act(&conv2, &xs[0], train, Act::LeakyRelu)
         })
     }
+
+    /// The step in eval mode as ONNX nodes (no resize where the sizes already agree: an
+    /// align-corners resize to the same size is the identity).
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x: &Value, concat_with: &Value) -> crate::Result<Value> {
+        let (h, w) = match concat_with.spatial() {
+            [h, w] => (*h, *w),
+            s => return Err(graph_err(format!("{}: skip of size {s:?}", self.name))),
+        };
+        let up = match x.spatial() == [h, w] {
+            true => x.clone(),
+            false => g.resize_bilinear_ac(x, h, w, &format!("{}.up", self.name)),
+        };
+        let f = g.concat(&[&up, concat_with], 1, &format!("{}.cat", self.name))?;
+        let f = self.bn1.to_onnx_after(&self.conv1, g, &f, Act::LeakyRelu)?;
+        self.bn2.to_onnx_after(&self.conv2, g, &f, Act::LeakyRelu)
+    }
 }
 
 /// The decoder's five outputs, each with `out_feature` channels.
@@ -89,12 +120,10 @@ impl Features2d {
 #[derive(Clone, Debug)]
 pub struct DecoderBn {
     conv2: Conv2d,
-    up16: UpSampleBn,
-    up8: UpSampleBn,
-    up4: UpSampleBn,
-    up2: UpSampleBn,
-    up1: UpSampleBn,
-    resize: [Conv2d; 5],
+    /// `up16`, `up8`, `up4`, `up2`, `up1`: the steps of [`STEPS`].
+    ups: Vec<UpSampleBn>,
+    /// `resize_output_1_16` .. `resize_output_1_1`, one per step.
+    resize: Vec<Conv2d>,
 }
 
 impl DecoderBn {
@@ -111,37 +140,36 @@ impl DecoderBn {
         if stage_chs.len() < 5 {
             candle_core::bail!("decoder: needs at least 5 encoder stages, got {stage_chs:?}")
         }
-        let features = num_features;
-        let f16 = features / 2;
-        let f8 = features / 4;
-        let f4 = features / 8;
-        let f2 = features / 16;
-        let f1 = features / 32;
         // The reference's quirk: a 1x1 convolution with padding 1.
         let conv2 = Conv2d::new(
             num_features,
-            features,
+            num_features,
             Conv2dSpec::torch(1, 1, true),
             vb.pp("conv2"),
         )?;
-        let r = |cin, name: &str| {
-            Conv2d::new(cin, out_feature, Conv2dSpec::torch(1, 0, true), vb.pp(name))
-        };
-        Ok(Self {
-            conv2,
-            up16: UpSampleBn::new(features + stage_chs[4], f16, vb.pp("up16"))?,
-            up8: UpSampleBn::new(f16 + stage_chs[2], f8, vb.pp("up8"))?,
-            up4: UpSampleBn::new(f8 + stage_chs[1], f4, vb.pp("up4"))?,
-            up2: UpSampleBn::new(f4 + stage_chs[0], f2, vb.pp("up2"))?,
-            up1: UpSampleBn::new(f2 + in_chans, f1, vb.pp("up1"))?,
-            resize: [
-                r(f1, "resize_output_1_1")?,
-                r(f2, "resize_output_1_2")?,
-                r(f4, "resize_output_1_4")?,
-                r(f8, "resize_output_1_8")?,
-                r(f16, "resize_output_1_16")?,
-            ],
-        })
+        let (mut ups, mut resize) = (Vec::new(), Vec::new());
+        let mut cin = num_features;
+        for (i, (scale, skip)) in STEPS.into_iter().enumerate() {
+            let skip_chs = match skip {
+                0 => in_chans,
+                f => stage_chs[f - 4],
+            };
+            // Each step halves the channels: features / 2, / 4, .., / 32.
+            let out = num_features >> (i + 1);
+            ups.push(UpSampleBn::new(
+                cin + skip_chs,
+                out,
+                vb.pp(format!("up{scale}")),
+            )?);
+            resize.push(Conv2d::new(
+                out,
+                out_feature,
+                Conv2dSpec::torch(1, 0, true),
+                vb.pp(format!("resize_output_1_{scale}")),
+            )?);
+            cin = out;
+        }
+        Ok(Self { conv2, ups, resize })
     }
 
     /// Decodes the encoder's feature list (see [`EfficientNet::features_t`]).
@@ -152,19 +180,59 @@ impl DecoderBn {
                 features.len()
             )
         }
-        let x_d0 = self.conv2.forward(&features[11])?;
-        let x_1_16 = self.up16.forward_t(&x_d0, &features[8], train)?;
-        let x_1_8 = self.up8.forward_t(&x_1_16, &features[6], train)?;
-        let x_1_4 = self.up4.forward_t(&x_1_8, &features[5], train)?;
-        let x_1_2 = self.up2.forward_t(&x_1_4, &features[4], train)?;
-        let x_1_1 = self.up1.forward_t(&x_1_2, &features[0], train)?;
+        let mut x = self.conv2.forward(&features[HEAD])?;
+        let mut outs = Vec::with_capacity(STEPS.len());
+        for ((up, resize), (_, skip)) in self.ups.iter().zip(&self.resize).zip(STEPS) {
+            x = up.forward_t(&x, &features[skip], train)?;
+            outs.push(resize.forward(&x)?);
+        }
+        let [x_1_16, x_1_8, x_1_4, x_1_2, x_1_1] = <[Tensor; 5]>::try_from(outs)
+            .map_err(|_| candle_core::Error::Msg("decoder: outputs".into()))?;
         Ok(Features2d {
-            x_1_1: self.resize[0].forward(&x_1_1)?,
-            x_1_2: self.resize[1].forward(&x_1_2)?,
-            x_1_4: self.resize[2].forward(&x_1_4)?,
-            x_1_8: self.resize[3].forward(&x_1_8)?,
-            x_1_16: self.resize[4].forward(&x_1_16)?,
+            x_1_1,
+            x_1_2,
+            x_1_4,
+            x_1_8,
+            x_1_16,
         })
+    }
+
+    /// The decoder in eval mode as ONNX nodes on the encoder's feature list (see
+    /// [`EfficientNet::to_onnx`]): its outputs at the 2D scales of `scales`, in that order.
+    /// Steps finer than the finest of them are left out.
+    #[cfg(feature = "onnx")]
+    fn to_onnx(
+        &self,
+        g: &mut Graph,
+        features: &[Option<Value>],
+        scales: &[usize],
+    ) -> crate::Result<Vec<Value>> {
+        let feature = |i: usize| {
+            features
+                .get(i)
+                .and_then(Option::as_ref)
+                .ok_or_else(|| graph_err(format!("decoder: no encoder feature {i}")))
+        };
+        let finest = scales.iter().copied().min().unwrap_or(1);
+        let mut x = self.conv2.to_onnx(g, feature(HEAD)?, None)?;
+        let mut by_scale = Vec::new();
+        for ((up, resize), (scale, skip)) in self.ups.iter().zip(&self.resize).zip(STEPS) {
+            if scale < finest {
+                break;
+            }
+            x = up.to_onnx(g, &x, feature(skip)?)?;
+            by_scale.push((scale, resize, x.clone()));
+        }
+        scales
+            .iter()
+            .map(|&s| {
+                let (_, resize, x) = by_scale
+                    .iter()
+                    .find(|(sc, _, _)| *sc == s)
+                    .ok_or_else(|| graph_err(format!("no 2D decoder output at scale 1:{s}")))?;
+                resize.to_onnx(g, x, None)
+            })
+            .collect()
     }
 }
 
@@ -198,5 +266,18 @@ impl UNet2d {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Features2d> {
         let feats = self.encoder.features_t(x, train)?;
         self.decoder.forward_t(&feats, train)
+    }
+
+    /// The 2D UNet in eval mode as ONNX nodes on `x` (1, 3, H, W): its outputs at the 2D
+    /// scales of `scales`, in that order.
+    #[cfg(feature = "onnx")]
+    pub(crate) fn to_onnx(
+        &self,
+        g: &mut Graph,
+        x: &Value,
+        scales: &[usize],
+    ) -> crate::Result<Vec<Value>> {
+        let feats = self.encoder.to_onnx(g, x)?;
+        self.decoder.to_onnx(g, &feats, scales)
     }
 }

@@ -4,8 +4,10 @@
 
 use crate::aspp::SegmentationHead;
 use crate::crp::CpMegaVoxels;
-use crate::ddr::{Downsample, Process, Upsample};
+use crate::ddr::{Downsample, Process, Upsample, DILATIONS};
 use crate::layers::Act;
+#[cfg(feature = "onnx")]
+use crate::onnx::{Graph, Outputs, Value};
 use crate::ops::epilogue::add_act;
 use crate::recompute::{self, Level};
 use candle_core::{Result, Tensor};
@@ -30,7 +32,7 @@ impl Output {
 /// BatchNorm momentum of the 3D UNets (the reference's `bn_momentum=0.1`).
 const BN_MOMENTUM: f64 = 0.1;
 
-/// `Sequential(Process(f, [1, 2, 3]), Downsample(f))` (keys `0.main...`, `1.main...`).
+/// `Sequential(Process(f, DILATIONS), Downsample(f))` (keys `0.main...`, `1.main...`).
 #[derive(Clone, Debug)]
 struct ProcessDown {
     process: Process,
@@ -40,7 +42,7 @@ struct ProcessDown {
 impl ProcessDown {
     fn new(feature: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            process: Process::new(feature, &[1, 2, 3], BN_MOMENTUM, vb.pp("0"))?,
+            process: Process::new(feature, &DILATIONS, BN_MOMENTUM, vb.pp("0"))?,
             down: Downsample::new(feature, BN_MOMENTUM, vb.pp("1"))?,
         })
     }
@@ -49,6 +51,37 @@ impl ProcessDown {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         self.down
             .forward_t(&self.process.forward_t(x, train)?, train)
+    }
+}
+
+#[cfg(feature = "onnx")]
+impl ProcessDown {
+    fn to_onnx(&self, g: &mut Graph, x: &Value) -> crate::Result<Value> {
+        let h = self.process.to_onnx(g, x)?;
+        self.down.to_onnx(g, &h)
+    }
+}
+
+/// [`up_skip`] as ONNX nodes.
+#[cfg(feature = "onnx")]
+fn up_skip_onnx(up: &Upsample, g: &mut Graph, x: &Value, skip: &Value) -> crate::Result<Value> {
+    let y = up.to_onnx(g, x)?;
+    g.add_act(y, &[skip], Act::Identity, &format!("{}.skip", up.name()))
+}
+
+/// [`crp_forward`] as ONNX nodes.
+#[cfg(feature = "onnx")]
+fn crp_onnx(
+    crp: &Option<CpMegaVoxels>,
+    g: &mut Graph,
+    x: Value,
+) -> crate::Result<(Value, Option<Value>)> {
+    match crp {
+        Some(crp) => {
+            let (x, p) = crp.to_onnx(g, &x)?;
+            Ok((x, Some(p)))
+        }
+        None => Ok((x, None)),
     }
 }
 
@@ -126,7 +159,7 @@ impl UNet3dNyu {
                 f4,
                 f4,
                 n_classes,
-                &[1, 2, 3],
+                &DILATIONS,
                 vb.pp("ssc_head_1_4"),
             )?,
             cp_mega_voxels,
@@ -142,6 +175,20 @@ impl UNet3dNyu {
         let up_1_4 = up_skip(&self.up_1_8_1_4, &up_1_8, x3d, train)?;
         Ok(Output {
             ssc_logit: self.ssc_head_1_4.forward_t(&up_1_4, train)?,
+            p_logits,
+        })
+    }
+
+    /// [`UNet3dNyu::forward_t`] in eval mode as ONNX nodes.
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x3d: &Value) -> crate::Result<Outputs> {
+        let x3d_1_8 = self.process_1_4.to_onnx(g, x3d)?;
+        let x3d_1_16 = self.process_1_8.to_onnx(g, &x3d_1_8)?;
+        let (x3d_1_16, p_logits) = crp_onnx(&self.cp_mega_voxels, g, x3d_1_16)?;
+        let up_1_8 = up_skip_onnx(&self.up_1_16_1_8, g, &x3d_1_16, &x3d_1_8)?;
+        let up_1_4 = up_skip_onnx(&self.up_1_8_1_4, g, &up_1_8, x3d)?;
+        Ok(Outputs {
+            ssc_logit: self.ssc_head_1_4.to_onnx(g, &up_1_4)?,
             p_logits,
         })
     }
@@ -197,7 +244,7 @@ impl UNet3dKitti {
                 feature / 2,
                 feature / 2,
                 n_classes,
-                &[1, 2, 3],
+                &DILATIONS,
                 vb.pp("ssc_head"),
             )?,
             cp_mega_voxels,
@@ -221,10 +268,27 @@ impl UNet3dKitti {
             p_logits,
         })
     }
+
+    /// [`UNet3dKitti::forward_t`] in eval mode as ONNX nodes.
+    #[cfg(feature = "onnx")]
+    fn to_onnx(&self, g: &mut Graph, x3d: &Value) -> crate::Result<Outputs> {
+        let x3d_l2 = self.process_l1.to_onnx(g, x3d)?;
+        let x3d_l3 = self.process_l2.to_onnx(g, &x3d_l2)?;
+        let (x3d_l3, p_logits) = crp_onnx(&self.cp_mega_voxels, g, x3d_l3)?;
+        let up_l2 = up_skip_onnx(&self.up_13_l2, g, &x3d_l3, &x3d_l2)?;
+        let up_l1 = up_skip_onnx(&self.up_12_l1, g, &up_l2, x3d)?;
+        let up_full = self.up_l1_lfull.to_onnx(g, &up_l1)?;
+        Ok(Outputs {
+            ssc_logit: self.ssc_head.to_onnx(g, &up_full)?,
+            p_logits,
+        })
+    }
 }
 
 /// Either 3D UNet.
 #[derive(Clone, Debug)]
+// One per network, and matched on in every forward: boxing would buy nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum UNet3d {
     /// NYUv2's.
     Nyu(UNet3dNyu),
@@ -238,6 +302,15 @@ impl UNet3d {
         match self {
             UNet3d::Nyu(u) => u.forward_t(x3d, train),
             UNet3d::Kitti(u) => u.forward_t(x3d, train),
+        }
+    }
+
+    /// The UNet in eval mode as ONNX nodes on `x3d` (1, feature, X, Y, Z).
+    #[cfg(feature = "onnx")]
+    pub(crate) fn to_onnx(&self, g: &mut Graph, x3d: &Value) -> crate::Result<Outputs> {
+        match self {
+            UNet3d::Nyu(u) => u.to_onnx(g, x3d),
+            UNet3d::Kitti(u) => u.to_onnx(g, x3d),
         }
     }
 }

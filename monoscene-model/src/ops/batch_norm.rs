@@ -15,6 +15,8 @@ pub struct BatchNorm {
     running_var: Var,
     eps: f64,
     momentum: f64,
+    /// The state-dict prefix of its entries.
+    key: String,
 }
 
 impl BatchNorm {
@@ -35,7 +37,13 @@ impl BatchNorm {
             running_var: Var::from_tensor(&rv)?,
             eps,
             momentum,
+            key: vb.prefix(),
         })
+    }
+
+    /// The state-dict prefix of its entries (`...bn1`).
+    pub fn key(&self) -> &str {
+        &self.key
     }
 
     /// The running mean (updated by each training-mode forward).

@@ -16,6 +16,9 @@ use rayon::prelude::*;
 /// Elements per parallel chunk of an in-place pass.
 const CHUNK: usize = 1 << 15;
 
+/// The negative slope of [`Act::LeakyRelu`] (`nn.LeakyReLU()`'s default).
+pub const LEAKY_SLOPE: f32 = 0.01;
+
 /// An activation after a layer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Act {
@@ -38,7 +41,7 @@ impl Act {
             Act::Relu => v.max(0f32),
             Act::Silu => v / (1.0 + (-v).exp()),
             Act::LeakyRelu => {
-                let w = v * 0.01;
+                let w = v * LEAKY_SLOPE;
                 if v < w {
                     w
                 } else {
@@ -54,7 +57,7 @@ impl Act {
             Act::Identity => Ok(x.clone()),
             Act::Relu => x.relu(),
             Act::Silu => x.silu(),
-            Act::LeakyRelu => x.maximum(&(x * 0.01)?),
+            Act::LeakyRelu => x.maximum(&(x * LEAKY_SLOPE as f64)?),
         }
     }
 }
