@@ -10,6 +10,7 @@
 //! * [`unet3d`]: the NYUv2 and SemanticKITTI 3D UNets.
 //! * [`monoscene`]: [`Config`] presets and the whole [`MonoScene`] network.
 //! * [`predict`]: the network on one data sample, to labels.
+//! * [`limits`]: the largest sizes a configuration may ask for.
 //! * [`weights`]: safetensors and Lightning `.ckpt` loading, key checks, synthetic weights.
 //! * [`ops`]: the differentiable 3D / TF-"same" / resize operators underneath.
 //! * [`recompute`]: activation checkpointing for memory-lean training.
@@ -46,6 +47,7 @@ pub mod efficientnet;
 pub mod error;
 pub mod flosp;
 pub mod layers;
+pub mod limits;
 pub mod monoscene;
 #[cfg(feature = "onnx")]
 pub mod onnx;

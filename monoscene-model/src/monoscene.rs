@@ -5,6 +5,9 @@ use crate::efficientnet::{Backbone, Config as EfficientNetConfig};
 use crate::error::{input_err, Error, Result};
 use crate::flosp::FLoSP;
 use crate::layers::Act;
+use crate::limits::{
+    MAX_CLASSES, MAX_FEATURE, MAX_PROJECT_SCALE, MAX_RELATIONS, MAX_TENSOR_ELEMENTS,
+};
 use crate::ops::epilogue::add_act;
 use crate::recompute::{self, Level};
 use crate::unet2d::{Features2d, UNet2d};
@@ -16,17 +19,6 @@ use candle_nn::VarBuilder;
 use monoscene_data::Dataset;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-
-/// The largest `feature` a [`Config`] may have.
-pub const MAX_FEATURE: usize = 4096;
-/// The largest `n_classes` (labels are bytes, and 255 marks unknown voxels).
-pub const MAX_CLASSES: usize = 255;
-/// The largest `n_relations`.
-pub const MAX_RELATIONS: usize = 256;
-/// The largest `project_scale`.
-pub const MAX_PROJECT_SCALE: usize = 16;
-/// The most elements a configuration may ask of one tensor (8 GiB of f32).
-pub const MAX_TENSOR_ELEMENTS: usize = 1 << 31;
 
 /// MonoScene's configuration; start from [`Config::nyu`] or [`Config::kitti`] and override
 /// any field.

@@ -3,8 +3,8 @@
 //! (`to_onnx`, next to its `forward_t`), so the exported graph is the network `predict`
 //! runs, block for block, with its weights.
 //!
-//! The graph is eval mode: each BatchNorm is folded into the convolution before it
-//! ([`crate::ops::BatchNorm::folded`], [`crate::layers::FoldAffine`]), initializers are
+//! The graph is eval mode: each BatchNorm is folded into the convolution before it (the
+//! same folding as the eval forward's, by the layers themselves), initializers are
 //! named after the state-dict keys of the layers they come from, and shapes are static
 //! (the image size is fixed when the graph is built). Files, options and metadata are the
 //! export crate's (`monoscene-export`).

@@ -447,7 +447,7 @@ impl HyperParameters {
                 if t.shape
                     .iter()
                     .try_fold(1usize, |n, &d| n.checked_mul(d))
-                    .is_none_or(|n| n > crate::monoscene::MAX_CLASSES) =>
+                    .is_none_or(|n| n > crate::limits::MAX_CLASSES) =>
             {
                 return Err(Error::format(
                     &path,
