@@ -212,15 +212,7 @@ impl Trainer {
         if let Some(path) = init {
             load_into(&varmap, &WeightFile::open(path)?)?;
         }
-        let vars: Vec<(String, Var)> = varmap
-            .data()
-            .lock()
-            .map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?
-            .iter()
-            .filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var"))
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
-        let optimizer = AdamW::new(vars, options.adamw)?;
+        let optimizer = AdamW::new(trainable_vars(&varmap), options.adamw)?;
         if options.class_weights.len() != cfg.n_classes {
             return Err(TrainError::Invalid(format!(
                 "{} class weights for {} classes",
@@ -355,7 +347,10 @@ impl Trainer {
                 "a step needs at least one batch".into(),
             ));
         }
-        let vars = trainable_vars(&self.varmap);
+        let vars: Vec<Var> = trainable_vars(&self.varmap)
+            .into_iter()
+            .map(|(_, v)| v)
+            .collect();
         let mut sums: Vec<Option<Tensor>> = vec![None; vars.len()];
         let mut mean = StepLosses {
             terms: BTreeMap::new(),

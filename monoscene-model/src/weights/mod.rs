@@ -102,18 +102,19 @@ pub fn check_shapes(source: &Path, expected: &ShapeMap, found: &ShapeMap) -> Res
     }
 }
 
-/// The variables of `varmap` an optimiser should update: all but BatchNorm running
-/// statistics (which training-mode forwards update themselves).
-pub fn trainable_vars(varmap: &VarMap) -> Vec<Var> {
+/// The variables of `varmap` an optimiser should update, with their keys, in key order: all
+/// but BatchNorm running statistics (which training-mode forwards update themselves).
+pub fn trainable_vars(varmap: &VarMap) -> Vec<(String, Var)> {
     let Ok(data) = varmap.data().lock() else {
         return Vec::new();
     };
-    let mut named: Vec<(&String, &Var)> = data
+    let mut named: Vec<(String, Var)> = data
         .iter()
         .filter(|(k, _)| !k.ends_with("running_mean") && !k.ends_with("running_var"))
+        .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
-    named.sort_by(|a, b| a.0.cmp(b.0));
-    named.into_iter().map(|(_, v)| v.clone()).collect()
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named
 }
 
 fn st_dtype(d: safetensors::Dtype) -> Option<DType> {
@@ -688,13 +689,8 @@ impl WeightFile {
     }
 }
 
-/// Writes `bytes` to `path` atomically: all of it or, on any failure, nothing (a temporary
-/// sibling with a random name, synced, renamed into place, the folder synced; the
-/// `atomic-write-file` crate). The writer of every file of the workspace but the data
-/// crate's cache, which calls that crate itself.
+/// Writes `bytes` to `path` atomically: all of it or, on any failure, nothing (the data
+/// crate's [`monoscene_data::error::write_atomic`], the one implementation in the workspace).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let mut f = atomic_write_file::AtomicWriteFile::open(path).map_err(|e| Error::io(path, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(path, e))?;
-    f.commit().map_err(|e| Error::io(path, e))
+    Ok(monoscene_data::error::write_atomic(path, bytes)?)
 }
