@@ -30,17 +30,17 @@ use monoscene::train::{TrainOptions, Trainer};
 use std::path::PathBuf;
 use std::time::Instant;
 
-/// The global allocator: mimalloc, which keeps freed memory for reuse (see `keep_freed_memory`).
+/// The global allocator: mimalloc, with `monoscene`'s purge policy (see `set_purge_delay`).
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// Tells mimalloc never to return freed memory to the kernel (`mi_option_purge_delay`, 15 in
-/// mimalloc.h v2, set to -1): the forward allocates and frees the same large buffers layer after
-/// layer, and fresh pages cost a page fault each.
-fn keep_freed_memory() {
+/// Sets how long (ms, -1: never) mimalloc keeps freed memory before returning it to the
+/// kernel (`mi_option_purge_delay`, 15 in mimalloc.h v2), as the CLI does: one second for
+/// `monoscene train` (the full-size steps here), never for the demo (the demo-size step).
+fn set_purge_delay(ms: i64) {
     const MI_OPTION_PURGE_DELAY: i32 = 15;
     // SAFETY: sets an integer option of the allocator; valid at any time.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, ms as _) }
 }
 
 /// The value after `--name`, if given.
@@ -56,13 +56,13 @@ fn gib(b: u64) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    keep_freed_memory();
     let args: Vec<String> = std::env::args().collect();
     let full = match flag(&args, "--size").as_deref() {
         None | Some("demo") => false,
         Some("full") => true,
         Some(other) => anyhow::bail!("--size {other}: demo or full"),
     };
+    set_purge_delay(if full { 1000 } else { -1 });
     let dataset: Dataset = flag(&args, "--preset")
         .as_deref()
         .unwrap_or("nyu")

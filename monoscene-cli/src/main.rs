@@ -51,17 +51,30 @@ enum Command {
     Demo(demo::Args),
 }
 
-/// The global allocator: mimalloc, which keeps freed memory for reuse (see `keep_freed_memory`).
+/// The global allocator: mimalloc, with the purge policy of [`purge_delay_ms`].
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// Tells mimalloc never to return freed memory to the kernel (`mi_option_purge_delay`, 15 in
-/// mimalloc.h v2, set to -1): the forward allocates and frees the same large buffers layer after
-/// layer, and fresh pages cost a page fault each.
-fn keep_freed_memory() {
+/// How long (ms) mimalloc keeps freed memory before returning it to the kernel
+/// (`mi_option_purge_delay`, 15 in mimalloc.h v2), by command.
+/// * Inference never returns it (-1): the forward allocates and frees the same large buffers
+///   layer after layer, and fresh pages cost a page fault each (a sixth of a NYUv2 forward).
+/// * Training returns what lies unused for a second: a step keeps activations for minutes
+///   and the backward's recomputed regions free gigabytes in sizes the next ones do not ask
+///   for, so memory kept past that is only the peak (the full NYUv2 step: 10.4 GiB kept,
+///   7.9 GiB with a one-second purge, no slower: Zen 3); reuse within a layer is quicker.
+///   The demo's small model keeps the inference policy.
+fn purge_delay_ms(command: &Command) -> i64 {
+    match command {
+        Command::Train(_) => 1000,
+        _ => -1,
+    }
+}
+
+fn set_purge_delay(ms: i64) {
     const MI_OPTION_PURGE_DELAY: i32 = 15;
     // SAFETY: sets an integer option of the allocator; valid at any time.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, ms as _) }
 }
 
 /// Keeps library backtraces out of the one-line error messages: candle captures one into its
@@ -76,8 +89,8 @@ fn no_library_backtraces() {
 
 fn main() -> ExitCode {
     no_library_backtraces();
-    keep_freed_memory();
     let cli = Cli::parse();
+    set_purge_delay(purge_delay_ms(&cli.command));
     let ui = common::Ui { quiet: cli.quiet };
     // A forced kernel path the CPU cannot run is refused before any work.
     if let Err(e) = monoscene::model::ops::Isa::from_env() {

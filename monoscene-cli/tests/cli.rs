@@ -1096,13 +1096,14 @@ fn demo_writes_its_summary() {
 
 /// `monoscene train` at full size, end to end: the official NYUv2 network (B7, feature 200)
 /// on two 640x480 synthetic rooms, two steps and a validation with the default
-/// checkpointing, within 12.5 GiB (12.1 measured on a Zen 3 machine: 10.2 in the first step,
-/// then AdamW's two moments of 298 M parameters as well; 20.6 without checkpointing). About
-/// 6 minutes on two cores:
+/// checkpointing, within 12 GiB (10,254 MiB measured on a Zen 3 machine, with `train`'s
+/// one-second purge of freed memory; the bench's step: 7.9 GiB in the first step, 9.7 from
+/// the second with AdamW's two moments of 298 M parameters, 19.8 without checkpointing).
+/// About 4 minutes on two cores:
 /// `cargo test --release -p monoscene-cli --test cli -- --ignored train_at_full_size`.
 #[test]
 #[ignore]
-fn train_at_full_size_fits_in_12_5_gib() {
+fn train_at_full_size_fits_in_12_gib() {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     monoscene::data::synthetic::write_split(&data, "train", 2, 5).unwrap();
@@ -1130,7 +1131,7 @@ fn train_at_full_size_fits_in_12_5_gib() {
     eprintln!("peak {peak} MiB");
     assert_eq!(steps.iter().filter(|s| s["loss"].is_number()).count(), 2);
     assert!(steps.iter().any(|s| s["kind"] == "validation"));
-    assert!(peak <= 12 * 1024 + 512, "peak {peak} MiB");
+    assert!(peak <= 12 * 1024, "peak {peak} MiB");
     let cfg = monoscene::model::MonoScene::load(run.join("last.safetensors"), &Device::Cpu)
         .unwrap()
         .config()
