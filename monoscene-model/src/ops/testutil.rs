@@ -59,11 +59,16 @@ pub fn geometry(
 
 /// Asserts max|a - b| <= 1e-5 * max(1, max|b|).
 pub fn close(a: &[f32], b: &[f32], what: &str) {
+    close_within(a, b, 1e-5, what);
+}
+
+/// Asserts max|a - b| <= `tol` * max(1, max|b|).
+pub fn close_within(a: &[f32], b: &[f32], tol: f32, what: &str) {
     assert_eq!(a.len(), b.len(), "{what}: lengths");
     let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
     let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
     assert!(
-        err <= 1e-5 * scale,
+        err <= tol * scale,
         "{what}: max error {err} (scale {scale})"
     );
 }

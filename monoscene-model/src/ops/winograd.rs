@@ -11,6 +11,9 @@
 //! transformed input (tiles as its last axis) with the ξ-th transformed weights, which the
 //! direct kernel runs; each output is an `A^T` combination of the 6 component outputs.
 //! That is half the multiply-adds of the direct kernel, and no padding columns are computed.
+//! A component with 3 taps along H is itself a convolution Winograd applies to, along H: a
+//! 3x3 kernel then needs a quarter of the direct kernel's products (F(4x4, 3x3) as two
+//! one-dimensional transforms), where the activations outweigh the weights ([`nested`]).
 //!
 //! The forward runs in slabs of output planes, each with its six transformed inputs and six
 //! component outputs, at most [`SLAB_FLOATS`] floats of scratch.
@@ -156,8 +159,9 @@ pub fn orient(g: &Geometry) -> Option<Oriented> {
     if !direct::plain(g) || !direct::applicable(g) {
         return None;
     }
-    let direct_cost = g.k[2] * g.o[1] * (g.o[2] + g.d[2] * (g.k[2] - 1));
-    let swaps: &[bool] = if g.k[1] == 3 && g.k[2] == 3 {
+    // Products per output plane: the direct kernel's over wide rows, Winograd's components'.
+    let direct_cost = g.ksize() * g.o[1] * (g.o[2] + g.d[2] * (g.k[2] - 1));
+    let swaps: &[bool] = if g.k[1] == 3 {
         &[false, true]
     } else {
         &[false]
@@ -167,7 +171,7 @@ pub fn orient(g: &Geometry) -> Option<Oriented> {
         .filter_map(|&swap| {
             let og = if swap { swapped(g) } else { *g };
             let tiles = Tiles::new(&og).total;
-            let cost = ALPHA * og.o[1] * tiles;
+            let cost = og.k[0] * og.k[1] * ALPHA * og.o[1] * tiles;
             (og.k[2] == 3
                 && direct::applicable(&inner(&og, tiles, og.o[0]))
                 && 4 * cost <= 3 * direct_cost
@@ -197,6 +201,38 @@ fn swapped(g: &Geometry) -> Geometry {
 /// transforms) when `bf16` (which the caller has checked the CPU for).
 pub fn forward(x: &[f32], w: &[f32], o: &Oriented, bf16: bool) -> Vec<f32> {
     forward_in_slabs(x, w, o, bf16, SLAB_FLOATS)
+}
+
+/// The orientation a component runs Winograd in (along H, for a 3x3 kernel): where [`orient`]
+/// applies, with at least [`NESTED_MIN_CHANNELS`] channels in and out, and its activations
+/// outweighing its weights. Measured on a Zen 3 (AVX2): the NYUv2 completion head's 200 -> 200
+/// on 60x36x60 gains a sixth; 64 channels on 128x128x16 lose (the second transforms cost more
+/// than the products they save: 1.6x slower at dilation 3); the 2-D decoder's 2784 -> 1280 on
+/// 30x40 would stream 36 sets of transformed weights for 100 positions each (1.7x slower).
+fn nested(ig: &Geometry) -> Option<Oriented> {
+    let weights = ig.cout * ig.cin * ig.ksize();
+    let activations = ig.cin * ig.isize() + ig.cout * ig.osize();
+    orient(ig).filter(|_| ig.cin.min(ig.cout) >= NESTED_MIN_CHANNELS && weights <= activations)
+}
+
+/// Fewest channels (in and out) of a component that runs Winograd in turn ([`nested`]).
+const NESTED_MIN_CHANNELS: usize = 128;
+
+/// The forward of component geometry `ig`: Winograd again ([`nested`]) or the direct kernel.
+fn component_forward(u: &[f32], v: &[f32], ig: &Geometry, bf16: bool) -> Vec<f32> {
+    match nested(ig) {
+        Some(o) => forward(u, v, &o, bf16),
+        None if bf16 => direct::forward_bf16(u, v, ig),
+        None => direct::forward_f32(u, v, ig),
+    }
+}
+
+/// The weight gradient of component geometry `ig`: Winograd again ([`nested`]) or direct.
+fn component_backward_weight(u: &[f32], gy: &[f32], ig: &Geometry) -> Vec<f32> {
+    match nested(ig) {
+        Some(o) => backward_weight(u, gy, &o),
+        None => direct::backward_weight_f32(u, gy, ig),
+    }
 }
 
 /// [`forward`] with at most `budget` floats of scratch per slab of output planes.
@@ -231,11 +267,7 @@ fn forward_in_slabs(x: &[f32], w: &[f32], o: &Oriented, bf16: bool, budget: usiz
                 .into_iter()
                 .enumerate()
             {
-                m.push(if bf16 {
-                    direct::forward_bf16(&u, &v[k], &ig)
-                } else {
-                    direct::forward_f32(&u, &v[k], &ig)
-                });
+                m.push(component_forward(&u, &v[k], &ig, bf16));
             }
             transform_output(&m, o, &tiles, od0, ig.o[0], yb);
         }
@@ -248,7 +280,7 @@ fn forward_in_slabs(x: &[f32], w: &[f32], o: &Oriented, bf16: bool, budget: usiz
 ///
 /// As `y = A^T [(G w) ⊙ (B^T x)]` per tile, `dL/dw = G^T sum over tiles [(A gy) ⊙ (B^T x)]`:
 /// component ξ is the weight gradient of a (k0, k1, 1) convolution of the transformed input
-/// with the transformed output gradient, which the direct kernel runs.
+/// with the transformed output gradient.
 pub fn backward_weight(x: &[f32], gy: &[f32], o: &Oriented) -> Vec<f32> {
     let g = &o.g;
     let tiles = Tiles::new(g);
@@ -265,7 +297,7 @@ pub fn backward_weight(x: &[f32], gy: &[f32], o: &Oriented) -> Vec<f32> {
             let u = transform_input::<3>(xb, o, &tiles, &ig, 0, first);
             let gt = transform_grad::<3>(gyb, o, &tiles, first);
             for (k, (u, gk)) in u.iter().zip(&gt).enumerate() {
-                let part = direct::backward_weight_f32(u, gk, &ig);
+                let part = component_backward_weight(u, gk, &ig);
                 for (acc, p) in gv[first + k].iter_mut().zip(&part) {
                     *acc += p;
                 }
@@ -445,7 +477,7 @@ fn transform_output(
 mod tests {
     use super::*;
     use crate::ops::isa::Isa;
-    use crate::ops::testutil::{bf16_close, close, for_each_isa, geometry, rand};
+    use crate::ops::testutil::{bf16_close, close_within, for_each_isa, geometry, rand};
     use crate::ops::{im2col, plan};
 
     /// Winograd against the tiled im2col kernel: 3x3x3 and 1x1x3 kernels, dilation 1-3 along
@@ -539,12 +571,53 @@ mod tests {
                 [1, 2, 1],
                 [1, 1, 3],
             ),
+            g(
+                1,
+                128,
+                128,
+                [1, 40, 40],
+                [1, 3, 3],
+                [1; 3],
+                [0, 1, 1],
+                [0, 1, 1],
+            ),
+            g(
+                1,
+                128,
+                128,
+                [3, 20, 30],
+                [3; 3],
+                [1, 2, 1],
+                [1, 2, 1],
+                [1, 2, 1],
+            ),
+            g(
+                1,
+                256,
+                256,
+                [1, 16, 48],
+                [1, 3, 3],
+                [1; 3],
+                [0, 1, 1],
+                [0, 1, 1],
+            ),
         ];
         // Weights larger than the activations (the CRP's small planes), and planes too short
         // for the register tile, stay on the direct kernel.
         assert!(orient(&g(1, 64, 64, [3, 5, 16], [3; 3], [1; 3], [1; 3], [1; 3])).is_none());
         assert!(orient(&g(1, 16, 16, [4, 5, 16], [3; 3], [1; 3], [1; 3], [1; 3])).is_none());
-        let along_h = [false, true, false, false, false, true, true];
+        let along_h = [
+            false, true, false, false, false, true, true, false, false, false,
+        ];
+        // Whose components run Winograd along H in turn: 3 taps there, long enough planes,
+        // more activations than weights.
+        let nests = [
+            false, false, false, false, false, false, false, true, true, false,
+        ];
+        // (The last: the weights outweigh the activations.)
+        let last = cases[cases.len() - 1];
+        let t = Tiles::new(&last).total;
+        assert!(orient(&inner(&last, t, 1)).is_some() && nested(&inner(&last, t, 1)).is_none());
         for (case, g) in cases.iter().enumerate() {
             let g = *g;
             // Along H where W's rows are short next to their dilation.
@@ -554,6 +627,13 @@ mod tests {
             let x = rand(g.n * g.cin * g.isize(), 1 + case as u64);
             let w = rand(g.cout * g.cin * g.ksize(), 100 + case as u64);
             let gy = rand(g.n * g.cout * g.osize(), 200 + case as u64);
+            // Whether the components run Winograd along H in turn (else the direct kernel).
+            let ig = inner(&o.g, Tiles::new(&o.g).total, o.g.o[0]);
+            assert_eq!(nested(&ig).is_some(), nests[case], "case {case}: nested");
+            // Two transforms (F(4x4, 3x3)) round more than one: 1.4e-5 of the scale measured
+            // on the adjoint of case 8, 1e-6 for the direct kernel.
+            let tol = if nests[case] { 3e-5 } else { 1e-5 };
+            let close = |a: &[f32], b: &[f32], what: &str| close_within(a, b, tol, what);
             if crate::ops::isa::bf16_available() {
                 // bf16 products in the components: within bf16 rounding of f32.
                 let what = format!("case {case}");
