@@ -11,7 +11,8 @@
 //!
 //! Each model runs in a child process of its own, so its peak RSS is its own. One JSON line per
 //! model: `{"model", "precision", "input", "output", "threads", "runs", "median_s", "min_s", "times_s",
-//! "median_2d_s", "median_3d_s", "build_s", "peak_rss_mb"}`. The thread count is rayon's
+//! "median_2d_s", "median_3d_s", "build_s", "warmup_s", "peak_rss_mb"}` (`warmup_s`: the untimed first
+//! forward, which pays for the allocator's first page faults as a one-image `predict` does). The thread count is rayon's
 //! (`RAYON_NUM_THREADS`).
 
 #[path = "support/alloc.rs"]
@@ -80,6 +81,7 @@ fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
     let img = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?;
     let (pix, fov) = projection(cfg.n_voxels(), h, w, &dev)?;
     let (mut total, mut t2d, mut t3d) = (Vec::new(), Vec::new(), Vec::new());
+    let mut warmup_s = f64::NAN;
     // One untimed warm-up forward first (as benches/torch_model.py does): the first one also
     // pays for the allocator's first page faults.
     for run in 0..=runs {
@@ -92,6 +94,7 @@ fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
         let _ = out.ssc_logit.dims();
         let t2 = Instant::now();
         if run == 0 {
+            warmup_s = (t2 - t0).as_secs_f64();
             continue;
         }
         total.push((t2 - t0).as_secs_f64());
@@ -109,7 +112,7 @@ fn run_model(name: &str, runs: usize, precision: Precision) -> Result<()> {
         "{{\"model\": \"{name}\", \"precision\": \"{precision:?}\", \"isa\": \"{}\", \"input\": [{h}, {w}], \"output\": [{}, {}, {}, {}], \
          \"threads\": {}, \"runs\": {runs}, \"median_s\": {:.3}, \"min_s\": {:.3}, \
          \"times_s\": [{}], \"median_2d_s\": {:.3}, \"median_3d_s\": {:.3}, \
-         \"build_s\": {build_s:.3}, \"peak_rss_mb\": {:.0}}}",
+         \"build_s\": {build_s:.3}, \"warmup_s\": {warmup_s:.3}, \"peak_rss_mb\": {:.0}}}",
         monoscene_model::ops::isa(),
         cfg.n_classes,
         g[0],
