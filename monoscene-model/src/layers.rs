@@ -15,6 +15,15 @@ use crate::ops::{
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
+/// The group count of an `op` from `cin` to `cout` channels (0 meaning 1), checked to split both.
+fn split_groups(op: &str, cin: usize, cout: usize, groups: usize) -> Result<usize> {
+    let groups = groups.max(1);
+    if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
+        candle_core::bail!("{op}: {cin} -> {cout} channels do not split into {groups} groups")
+    }
+    Ok(groups)
+}
+
 /// A convolution's `weight` of `shape` and, when `bias`, its `bias` of `cout` from `vb`.
 fn weight_bias(
     vb: &VarBuilder,
@@ -86,10 +95,7 @@ impl Conv2dSpec {
 impl Conv2d {
     /// Loads the layer from `vb`.
     pub fn new(cin: usize, cout: usize, spec: Conv2dSpec, vb: VarBuilder) -> Result<Self> {
-        let groups = spec.groups.max(1);
-        if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
-            candle_core::bail!("conv2d: {cin} -> {cout} channels do not split into {groups} groups")
-        }
+        let groups = split_groups("conv2d", cin, cout, spec.groups)?;
         let k = spec.kernel;
         let (weight, bias) = weight_bias(&vb, &[cout, cin / groups, k, k], cout, spec.bias)?;
         Ok(Self {
@@ -165,10 +171,7 @@ impl Conv3d {
         bias: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let groups = cfg.groups.max(1);
-        if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
-            candle_core::bail!("conv3d: {cin} -> {cout} channels do not split into {groups} groups")
-        }
+        let groups = split_groups("conv3d", cin, cout, cfg.groups)?;
         let [kd, kh, kw] = kernel;
         let (weight, bias) = weight_bias(&vb, &[cout, cin / groups, kd, kh, kw], cout, bias)?;
         let key = vb.prefix();
@@ -244,12 +247,7 @@ impl ConvTranspose3d {
         bias: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let groups = cfg.groups.max(1);
-        if !cin.is_multiple_of(groups) || !cout.is_multiple_of(groups) {
-            candle_core::bail!(
-                "conv_transpose3d: {cin} -> {cout} channels do not split into {groups} groups"
-            )
-        }
+        let groups = split_groups("conv_transpose3d", cin, cout, cfg.groups)?;
         let [kd, kh, kw] = kernel;
         let (weight, bias) = weight_bias(&vb, &[cin, cout / groups, kd, kh, kw], cout, bias)?;
         let key = vb.prefix();

@@ -218,19 +218,32 @@ fn nested(ig: &Geometry) -> Option<Oriented> {
 /// Fewest channels (in and out) of a component that runs Winograd in turn ([`nested`]).
 const NESTED_MIN_CHANNELS: usize = 128;
 
-/// The forward of component geometry `ig`: Winograd again ([`nested`]) or the direct kernel.
-fn component_forward(u: &[f32], v: &[f32], ig: &Geometry, bf16: bool) -> Vec<f32> {
-    match nested(ig) {
-        Some(o) => forward(u, v, &o, bf16),
+/// The forward of component geometry `ig`: Winograd again in `nest` (from [`nested`]) or the
+/// direct kernel.
+fn component_forward(
+    u: &[f32],
+    v: &[f32],
+    ig: &Geometry,
+    nest: Option<&Oriented>,
+    bf16: bool,
+) -> Vec<f32> {
+    match nest {
+        Some(o) => forward(u, v, o, bf16),
         None if bf16 => direct::forward_bf16(u, v, ig),
         None => direct::forward_f32(u, v, ig),
     }
 }
 
-/// The weight gradient of component geometry `ig`: Winograd again ([`nested`]) or direct.
-fn component_backward_weight(u: &[f32], gy: &[f32], ig: &Geometry) -> Vec<f32> {
-    match nested(ig) {
-        Some(o) => backward_weight(u, gy, &o),
+/// The weight gradient of component geometry `ig`: Winograd again in `nest` (from [`nested`])
+/// or direct.
+fn component_backward_weight(
+    u: &[f32],
+    gy: &[f32],
+    ig: &Geometry,
+    nest: Option<&Oriented>,
+) -> Vec<f32> {
+    match nest {
+        Some(o) => backward_weight(u, gy, o),
         None => direct::backward_weight_f32(u, gy, ig),
     }
 }
@@ -261,13 +274,14 @@ fn forward_in_slabs(x: &[f32], w: &[f32], o: &Oriented, bf16: bool, budget: usiz
     {
         for od0 in (0..g.o[0]).step_by(slab) {
             let ig = inner(g, tiles.total, slab.min(g.o[0] - od0));
+            let nest = nested(&ig);
             // All six components in one pass over the input (per slab).
             let mut m: Vec<Vec<f32>> = Vec::with_capacity(ALPHA);
             for (k, u) in transform_input::<ALPHA>(xb, o, &tiles, &ig, od0, 0)
                 .into_iter()
                 .enumerate()
             {
-                m.push(component_forward(&u, &v[k], &ig, bf16));
+                m.push(component_forward(&u, &v[k], &ig, nest.as_ref(), bf16));
             }
             transform_output(&m, o, &tiles, od0, ig.o[0], yb);
         }
@@ -285,6 +299,7 @@ pub fn backward_weight(x: &[f32], gy: &[f32], o: &Oriented) -> Vec<f32> {
     let g = &o.g;
     let tiles = Tiles::new(g);
     let ig = inner(g, tiles.total, g.o[0]);
+    let nest = nested(&ig);
     let (isz, osz) = (g.isize(), g.osize());
     let per_tap = g.cout * g.cin * g.k[0] * g.k[1];
     let mut gv = vec![vec![0f32; per_tap]; ALPHA];
@@ -297,7 +312,7 @@ pub fn backward_weight(x: &[f32], gy: &[f32], o: &Oriented) -> Vec<f32> {
             let u = transform_input::<3>(xb, o, &tiles, &ig, 0, first);
             let gt = transform_grad::<3>(gyb, o, &tiles, first);
             for (k, (u, gk)) in u.iter().zip(&gt).enumerate() {
-                let part = component_backward_weight(u, gk, &ig);
+                let part = component_backward_weight(u, gk, &ig, nest.as_ref());
                 for (acc, p) in gv[first + k].iter_mut().zip(&part) {
                     *acc += p;
                 }
