@@ -8,9 +8,11 @@
 //! all output positions of a plane, provided positions are numbered along the padded rows
 //! ("wide" positions; the last `d (k - 1)` of each row are not outputs and are dropped). The
 //! convolution is then a GEMM whose right-hand rows are plain shifted slices of the padded input:
-//! no im2col and no packing of the large operand. A strided convolution becomes one too once its
-//! input is split into the residue classes of the stride ([`Wide`]).
-//! - forward: an 8 (output channels) x 48 (positions) register tile;
+//! no im2col. A strided convolution becomes one too once its input is split into the residue
+//! classes of the stride ([`Wide`]).
+//! - forward: an 8 (output channels) x 48 (positions) register tile (6 x 16 on AVX2), over
+//!   panels of 256 rows x 48 positions gathered from those slices into one contiguous block
+//!   for all channel blocks (read in place, every row is a line of another plane and page);
 //! - adjoint in the input (stride 1): the stride-1 convolution of the output gradient with the
 //!   flipped, transposed kernel, through the same forward kernel;
 //! - weight gradient: the output gradient transposed to (position, channel) as the vectors and
@@ -22,7 +24,7 @@
 
 use super::geometry::Geometry;
 use super::isa::{isa, Isa};
-use super::simd::{outer_tile, F32x};
+use super::simd::{outer_tile, prefetch_l2, F32x};
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::{__m256, __m512};
@@ -44,10 +46,6 @@ const WT_AVX2: usize = 6;
 const WQ: usize = 128;
 /// Floats after the padded input, so that full vectors may read past the last one.
 const SLACK: usize = 64;
-/// Rows ahead whose input the forward kernel prefetches (its rows read scattered offsets of the
-/// padded input; measured on this project's machines: a stride-2 convolution -15 %, a
-/// stride-1 one -8 %).
-const PF: usize = 16;
 /// Fewest output channels and GEMM rows for the direct kernels: below, a convolution is bound
 /// by memory traffic and the padded copy is not worth it.
 const MIN_COUT: usize = 8;
@@ -56,8 +54,7 @@ const MIN_ROWS: usize = 32;
 const PANEL: usize = 1 << 16;
 /// Most register tiles (of NR positions) per work item of the forward kernel.
 const NC_BLOCKS: usize = 21;
-/// Most rows of the implicit GEMM per pass of the forward kernel (its slice of the padded input
-/// then stays in L1 across the channel blocks).
+/// Most rows of the implicit GEMM per pass of the forward kernel (the rows of one packed panel).
 const KC: usize = 256;
 
 /// Whether the direct kernels run this geometry on this CPU: one group, at least [`MIN_COUT`]
@@ -317,17 +314,22 @@ impl Plan {
         }
     }
 
-    /// Runs every work item of one image: `tile(len, k0, kn, cb, pos, c)` accumulates the
-    /// register tile of channel block `cb` (global), GEMM rows `k0..k0 + kn` and `len <= NR`
-    /// wide positions from `pos` (relative to the image's padded input) into the tile at `c`
-    /// (row stride nc; overwrite when k0 == 0); then the tiles are copied into `y` (cout, o...).
+    /// Runs every work item of one image: `pack(len, k0, kn, pos, panel)` may copy GEMM rows
+    /// `k0..k0 + kn` of `len <= NR` wide positions from `pos` (relative to the image's padded
+    /// input) into `panel` (`panel` floats per task), once for all channel blocks; then
+    /// `tile(len, k0, kn, cb, pos, panel, c)` accumulates the register tile of channel block
+    /// `cb` (global) over those rows and positions into the tile at `c` (row stride nc;
+    /// overwrite when k0 == 0); then the tiles are copied into `y` (cout, o...).
+    #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         g: &Geometry,
         rows: usize,
         kc: usize,
         y: &mut [f32],
-        tile: impl Fn(usize, usize, usize, usize, usize, *mut f32) + Sync,
+        panel: usize,
+        pack: impl Fn(usize, usize, usize, usize, &mut [f32]) + Sync,
+        tile: impl Fn(usize, usize, usize, usize, usize, &[f32], *mut f32) + Sync,
     ) {
         let (wd, nc, gsize) = (self.wd, self.nc, self.gsize);
         let psz = g.o[1] * g.o[2];
@@ -335,8 +337,8 @@ impl Plan {
         let out = Shared(y.as_mut_ptr());
         let per_group = g.o[0] * self.chunks;
         (0..self.groups * per_group).into_par_iter().for_each_init(
-            || vec![0f32; gsize * nc],
-            |ct, item| {
+            || (vec![0f32; gsize * nc], vec![0f32; panel]),
+            |(ct, pk), item| {
                 let (grp, od, c) = (
                     item / per_group,
                     (item / self.chunks) % g.o[0],
@@ -350,16 +352,11 @@ impl Plan {
                     let kn = kc.min(rows - k0);
                     for jb in 0..qn.div_ceil(NR) {
                         let len = (qn - jb * NR).min(NR);
+                        let pos = od * wd.plane + q0 + jb * NR;
+                        pack(len, k0, kn, pos, pk);
                         for cb in 0..cn / self.mr {
                             let c = ct[cb * self.mr * nc + jb * NR..].as_mut_ptr();
-                            tile(
-                                len,
-                                k0,
-                                kn,
-                                c0 / self.mr + cb,
-                                od * wd.plane + q0 + jb * NR,
-                                c,
-                            );
+                            tile(len, k0, kn, c0 / self.mr + cb, pos, pk, c);
                         }
                     }
                 }
@@ -412,19 +409,35 @@ pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             padded = pad_input(xb, g, &plan.wd);
             &padded
         };
-        plan.run(g, kdim, KC.min(kdim), yb, |len, k0, kn, cb, pos, c| {
-            // SAFETY: the packed weights hold kdim * mr floats per block; every offset plus a
-            // wide position below q stays inside the (padded) input, and the kernel reads no
-            // further than `len` positions; the tile has mr rows of nc >= len floats from `c`;
-            // `isa` is this thread's path, which the CPU runs.
+        // The rows of each panel are gathered once into a contiguous block (NR floats a row,
+        // zeros past `len`), which every channel block then streams: read in place, each row
+        // is a line of a different plane (and page) of the input.
+        // The rows of the next panel are prefetched meanwhile: each is a stream of its own,
+        // too many for the hardware prefetcher to follow.
+        let pack = |len: usize, k0: usize, kn: usize, pos: usize, pk: &mut [f32]| {
+            for (k, row) in pk.chunks_exact_mut(NR).take(kn).enumerate() {
+                let src = &xp[offs[k0 + k] + pos..];
+                row[..len].copy_from_slice(&src[..len]);
+                row[len..].fill(0.0);
+                let next = src.as_ptr().wrapping_add(NR);
+                for j in (0..NR + 16).step_by(16) {
+                    prefetch_l2(next.wrapping_add(j));
+                }
+            }
+        };
+        let kc = KC.min(kdim);
+        plan.run(g, kdim, kc, yb, kc * NR, pack, |len, k0, kn, cb, _, pk, c| {
+            // SAFETY: the packed weights hold kdim * mr floats per block; the panel holds kn
+            // rows of NR floats; the tile has mr rows of nc >= len floats from `c`; `isa` is
+            // this thread's path, which the CPU runs.
             unsafe {
                 gemm_tile(
                     isa,
                     len,
                     kn,
                     a.as_ptr().add((cb * kdim + k0) * mr),
-                    offs.as_ptr().add(k0),
-                    xp.as_ptr().add(pos),
+                    pk.as_ptr(),
+                    NR,
                     c,
                     plan.nc,
                     k0 == 0,
@@ -508,7 +521,9 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             rows,
             (KC / 2).min(rows),
             yb,
-            |len, k0, kn, cb, pos, c| {
+            0,
+            |_, _, _, _, _| {},
+            |len, k0, kn, cb, pos, _, c| {
                 let nv = len.div_ceil(16);
                 // SAFETY: as in `forward_f32`, in pairs: the packed weights hold rows * MR pairs per
                 // block; offsets plus 2 * (a wide position below q + NR) stay inside x2's slack.
@@ -571,14 +586,14 @@ unsafe fn interleave_bf16_avx512(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]
     n
 }
 
-/// `c[m][0..len] (+)= sum_k a[k][m] * b[offs[k]..][0..len]` for the `pack_width(isa)` x len
+/// `c[m][0..len] (+)= sum_k a[k][m] * b[k * ldb..][0..len]` for the `pack_width(isa)` x len
 /// tile at `c` (row stride `ldc`, `len <= NR`) with the kernels of `isa`; overwrites when
-/// `first`. Reads no further than `len` positions; the tile's columns up to the next multiple
-/// of 16 may get written (zeros past `len`).
+/// `first`. The tile's columns up to the next multiple of 16 may get written (from the rows'
+/// floats past `len`).
 ///
 /// # Safety
-/// `a` holds `kn * pack_width(isa)` floats, `offs` `kn` offsets, `b + offs[k] + len` is
-/// readable for every k, `c` has `pack_width(isa)` rows of `len` rounded up to 16 writable
+/// `a` holds `kn * pack_width(isa)` floats, `b + k * ldb` has `len` rounded up to 16 readable
+/// floats for every k, `c` has `pack_width(isa)` rows of `len` rounded up to 16 writable
 /// floats at stride `ldc`, and the CPU runs `isa`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -587,8 +602,8 @@ unsafe fn gemm_tile(
     len: usize,
     kn: usize,
     a: *const f32,
-    offs: *const usize,
     b: *const f32,
+    ldb: usize,
     c: *mut f32,
     ldc: usize,
     first: bool,
@@ -597,16 +612,16 @@ unsafe fn gemm_tile(
     unsafe {
         match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => gemm_tile_avx512(len, kn, a, offs, b, c, ldc, first),
+            Isa::Avx512 => gemm_tile_avx512(len, kn, a, b, ldb, c, ldc, first),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => gemm_tile_avx2(len, kn, a, offs, b, c, ldc, first),
+            Isa::Avx2 => gemm_tile_avx2(len, kn, a, b, ldb, c, ldc, first),
             // One lane at a time: correct anywhere, only fast where the compiler vectorizes it
             // (`applicable` sends the generic path to im2col + GEMM instead).
             _ => {
                 for m in 0..MR {
                     for j in 0..len {
                         let (a, b, c) = (a.add(m), b.add(j), c.add(m * ldc + j));
-                        tile::<f32, 1, 1, false>(kn, a, MR, offs, b, c, ldc, first, 0);
+                        tile::<f32, 1, 1>(kn, a, MR, b, ldb, c, ldc, first);
                     }
                 }
             }
@@ -623,14 +638,14 @@ unsafe fn gemm_tile_avx512(
     len: usize,
     kn: usize,
     a: *const f32,
-    offs: *const usize,
     b: *const f32,
+    ldb: usize,
     c: *mut f32,
     ldc: usize,
     first: bool,
 ) {
     // SAFETY: the caller's contract.
-    unsafe { tiles::<__m512, MR, NV>(len, kn, a, offs, b, c, ldc, first) }
+    unsafe { tiles::<__m512, MR, NV>(len, kn, a, b, ldb, c, ldc, first) }
 }
 
 /// Output channels per AVX2 register tile (and weight packing).
@@ -657,19 +672,18 @@ unsafe fn gemm_tile_avx2(
     len: usize,
     kn: usize,
     a: *const f32,
-    offs: *const usize,
     b: *const f32,
+    ldb: usize,
     c: *mut f32,
     ldc: usize,
     first: bool,
 ) {
     // SAFETY: the caller's contract.
-    unsafe { tiles::<__m256, MR_AVX2, NV_AVX2>(len, kn, a, offs, b, c, ldc, first) }
+    unsafe { tiles::<__m256, MR_AVX2, NV_AVX2>(len, kn, a, b, ldb, c, ldc, first) }
 }
 
 /// The `len` positions of a forward tile as register tiles of M channels x N vectors (at most
-/// 3), the last one with fewer vectors and a masked last load where `len` ends inside it.
-/// Full register tiles (nearly all) load without a mask.
+/// 3), the last one with as few vectors as cover `len`.
 ///
 /// # Safety
 /// As [`gemm_tile`]'s, with `M` rows; inside a function with `V`'s target features.
@@ -679,70 +693,53 @@ unsafe fn tiles<V: F32x, const M: usize, const N: usize>(
     len: usize,
     kn: usize,
     a: *const f32,
-    offs: *const usize,
     b: *const f32,
+    ldb: usize,
     c: *mut f32,
     ldc: usize,
     first: bool,
 ) {
     let width = N * V::LANES;
     for p0 in (0..len).step_by(width) {
-        let n = (len - p0).min(width);
-        let nv = n.div_ceil(V::LANES);
-        let tail = n - V::LANES * (nv - 1);
-        // SAFETY: the caller's contract, for positions p0..p0 + n.
+        let nv = (len - p0).min(width).div_ceil(V::LANES);
+        // SAFETY: the caller's contract, for positions p0..p0 + nv * LANES.
         unsafe {
             let (b, c) = (b.add(p0), c.add(p0));
             match nv {
-                _ if nv == N && tail == V::LANES => {
-                    tile::<V, M, N, false>(kn, a, M, offs, b, c, ldc, first, tail)
-                }
-                _ if nv == N => tile::<V, M, N, true>(kn, a, M, offs, b, c, ldc, first, tail),
-                1 => tile::<V, M, 1, true>(kn, a, M, offs, b, c, ldc, first, tail),
-                _ => tile::<V, M, 2, true>(kn, a, M, offs, b, c, ldc, first, tail),
+                _ if nv == N => tile::<V, M, N>(kn, a, M, b, ldb, c, ldc, first),
+                1 => tile::<V, M, 1>(kn, a, M, b, ldb, c, ldc, first),
+                _ => tile::<V, M, 2>(kn, a, M, b, ldb, c, ldc, first),
             }
         }
     }
 }
 
 /// The register tile of the forward kernel, for any vector width: `c[m][..]` (+)= `sum_k
-/// a[k * lda + m] * b[offs[k]..]` for M channels and N vectors of positions, the last vector
-/// holding `tail` positions when `MASKED`.
+/// a[k * lda + m] * b[k * ldb..]` for M channels and N vectors of positions.
 ///
 /// # Safety
 /// Inside a function with `V`'s target features; pointers as [`gemm_tile`]'s for M rows and
-/// `N * LANES` positions (of which the last vector reads `tail` when `MASKED`).
+/// `N * LANES` positions.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn tile<V: F32x, const M: usize, const N: usize, const MASKED: bool>(
+unsafe fn tile<V: F32x, const M: usize, const N: usize>(
     kn: usize,
     a: *const f32,
     lda: usize,
-    offs: *const usize,
     b: *const f32,
+    ldb: usize,
     c: *mut f32,
     ldc: usize,
     first: bool,
-    tail: usize,
 ) {
     // SAFETY: the caller's contract.
     unsafe {
         let mut acc = [[V::zero(); N]; M];
         for k in 0..kn {
-            let p = b.add(*offs.add(k));
-            if k + PF < kn {
-                let q = b.add(*offs.add(k + PF));
-                for j in (0..N * V::LANES).step_by(16) {
-                    V::prefetch(q.add(j));
-                }
-            }
+            let p = b.add(k * ldb);
             let mut bv = [V::zero(); N];
             for (j, v) in bv.iter_mut().enumerate() {
-                *v = if MASKED && j + 1 == N {
-                    V::load_first(p.add(V::LANES * j), tail)
-                } else {
-                    V::load(p.add(V::LANES * j))
-                };
+                *v = V::load(p.add(V::LANES * j));
             }
             let ak = a.add(k * lda);
             for (m, row) in acc.iter_mut().enumerate() {
@@ -1129,6 +1126,9 @@ mod tests {
                 [0, 2, 0],
             ),
             g(1, 5, 33, [4, 5, 6], [2; 3], [1; 3], [0; 3], [0; 3]),
+            // More GEMM rows than one packed panel holds (324 > KC) and more wide positions
+            // per plane than one work item takes (1,238 > NC_BLOCKS * NR).
+            g(1, 12, 20, [2, 20, 60], [3; 3], [1; 3], [1; 3], [1; 3]),
             // Strides (residue classes): the decoder's k3 s2 p1, a strided pointwise, mixed
             // strides with dilation, stride 3 with a 2-tap kernel, odd input sizes.
             gs(1, 8, 16, [6, 8, 9], [3; 3], [2; 3], [1; 3], [1; 3], [1; 3]),

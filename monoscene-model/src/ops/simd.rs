@@ -20,16 +20,12 @@ pub(super) trait F32x: Copy {
     unsafe fn splat(v: f32) -> Self;
     /// `LANES` floats from `p` (unaligned).
     unsafe fn load(p: *const f32) -> Self;
-    /// The first `n < LANES` floats from `p`, zeros after; reads nothing past them.
-    unsafe fn load_first(p: *const f32, n: usize) -> Self;
     /// Stores all lanes at `p` (unaligned).
     unsafe fn store(self, p: *mut f32);
     /// `a * b + self`, fused.
     unsafe fn fmadd(self, a: Self, b: Self) -> Self;
     /// `self + b`.
     unsafe fn add(self, b: Self) -> Self;
-    /// Prefetches the cache line at `p` into L1.
-    unsafe fn prefetch(p: *const f32);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -48,10 +44,6 @@ impl F32x for __m512 {
         unsafe { _mm512_loadu_ps(p) }
     }
     #[inline(always)]
-    unsafe fn load_first(p: *const f32, n: usize) -> Self {
-        unsafe { _mm512_maskz_loadu_ps(((1u32 << n) - 1) as u16, p) }
-    }
-    #[inline(always)]
     unsafe fn store(self, p: *mut f32) {
         unsafe { _mm512_storeu_ps(p, self) }
     }
@@ -62,10 +54,6 @@ impl F32x for __m512 {
     #[inline(always)]
     unsafe fn add(self, b: Self) -> Self {
         unsafe { _mm512_add_ps(self, b) }
-    }
-    #[inline(always)]
-    unsafe fn prefetch(p: *const f32) {
-        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.cast()) }
     }
 }
 
@@ -85,15 +73,6 @@ impl F32x for __m256 {
         unsafe { _mm256_loadu_ps(p) }
     }
     #[inline(always)]
-    unsafe fn load_first(p: *const f32, n: usize) -> Self {
-        // Lane j is loaded where j < n (the sign bit of each mask lane).
-        unsafe {
-            let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-            let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lanes);
-            _mm256_maskload_ps(p, mask)
-        }
-    }
-    #[inline(always)]
     unsafe fn store(self, p: *mut f32) {
         unsafe { _mm256_storeu_ps(p, self) }
     }
@@ -105,10 +84,20 @@ impl F32x for __m256 {
     unsafe fn add(self, b: Self) -> Self {
         unsafe { _mm256_add_ps(self, b) }
     }
-    #[inline(always)]
-    unsafe fn prefetch(p: *const f32) {
-        unsafe { _mm_prefetch::<_MM_HINT_T0>(p.cast()) }
+}
+
+/// Asks for the cache line that holds `p` to be brought into L2 ahead of its use (a hint: it
+/// never faults, so `p` may be any address; a no-op off x86-64).
+#[inline(always)]
+pub(super) fn prefetch_l2(p: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is a hint that reads nothing architecturally and never faults; SSE is
+    // part of x86-64.
+    unsafe {
+        _mm_prefetch::<_MM_HINT_T1>(p.cast())
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 /// One lane: the kernels' portable form (the generic path, other architectures).
@@ -127,11 +116,6 @@ impl F32x for f32 {
         unsafe { *p }
     }
     #[inline(always)]
-    unsafe fn load_first(_: *const f32, _: usize) -> Self {
-        // n < LANES = 1: nothing to read.
-        0.0
-    }
-    #[inline(always)]
     unsafe fn store(self, p: *mut f32) {
         unsafe { *p = self }
     }
@@ -144,8 +128,6 @@ impl F32x for f32 {
     unsafe fn add(self, b: Self) -> Self {
         self + b
     }
-    #[inline(always)]
-    unsafe fn prefetch(_: *const f32) {}
 }
 
 /// The register tile of the sums whose broadcasts come from M separate rows (the direct
