@@ -426,24 +426,32 @@ pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             }
         };
         let kc = KC.min(kdim);
-        plan.run(g, kdim, kc, yb, kc * NR, pack, |len, k0, kn, cb, _, pk, c| {
-            // SAFETY: the packed weights hold kdim * mr floats per block; the panel holds kn
-            // rows of NR floats; the tile has mr rows of nc >= len floats from `c`; `isa` is
-            // this thread's path, which the CPU runs.
-            unsafe {
-                gemm_tile(
-                    isa,
-                    len,
-                    kn,
-                    a.as_ptr().add((cb * kdim + k0) * mr),
-                    pk.as_ptr(),
-                    NR,
-                    c,
-                    plan.nc,
-                    k0 == 0,
-                )
-            }
-        });
+        plan.run(
+            g,
+            kdim,
+            kc,
+            yb,
+            kc * NR,
+            pack,
+            |len, k0, kn, cb, _, pk, c| {
+                // SAFETY: the packed weights hold kdim * mr floats per block; the panel holds kn
+                // rows of NR floats; the tile has mr rows of nc >= len floats from `c`; `isa` is
+                // this thread's path, which the CPU runs.
+                unsafe {
+                    gemm_tile(
+                        isa,
+                        len,
+                        kn,
+                        a.as_ptr().add((cb * kdim + k0) * mr),
+                        pk.as_ptr(),
+                        NR,
+                        c,
+                        plan.nc,
+                        k0 == 0,
+                    )
+                }
+            },
+        );
     }
     y
 }

@@ -18,8 +18,9 @@
 //! The forward runs in slabs of output planes, each with its six transformed inputs and six
 //! component outputs, at most [`SLAB_FLOATS`] floats of scratch.
 
-use super::direct;
 use super::geometry::Geometry;
+use super::isa::isa;
+use super::{direct, simd};
 use rayon::prelude::*;
 
 /// Outputs per tile.
@@ -347,19 +348,21 @@ fn transform_grad<const K: usize>(
     let (t, d) = (tiles.total, g.d[2]);
     let line_len = d * M * tiles.total + d;
     let coef: [[f32; M]; K] = std::array::from_fn(|k| std::array::from_fn(|e| AT[e][first + k]));
+    let isa = isa();
     let mut out: [Vec<f32>; K] = std::array::from_fn(|_| vec![0f32; g.cout * o0 * o1 * t]);
     let rows = component_rows(&mut out, g.cout * o0, o1 * t);
+    let n = o1 * t;
     rows.into_par_iter()
         .zip(gy.par_chunks(o1 * o2))
         .for_each_init(
-            || vec![0f32; line_len],
-            |line, (mut dst, plane)| {
+            || (vec![0f32; line_len], vec![0f32; M * n]),
+            |(line, tin), (mut dst, plane)| {
                 for oh in 0..o1 {
                     gather(&mut line[..o2], &plane[oh * sb..], se);
-                    for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
-                        combine(&line[r..], d, n.div_ceil(M), &coef, &mut dst, oh * t + t0);
-                    }
+                    tile_inputs::<M>(line, d, tiles, tin, n, oh * t);
                 }
+                let inp: [&[f32]; M] = std::array::from_fn(|e| &tin[e * n..(e + 1) * n]);
+                simd::combine(isa, inp, &coef, &mut dst, 0, n);
             },
         );
     out
@@ -399,25 +402,31 @@ fn transform_input<const K: usize>(
     // One padded input row, long enough for every tile's 6 inputs (zeros past the input).
     let line_len = d * (M * tiles.total + ALPHA) + d;
     let coef: [[f32; ALPHA]; K] = std::array::from_fn(|k| BT[first + k]);
+    let isa = isa();
     let mut u: [Vec<f32>; K] = std::array::from_fn(|_| vec![0f32; g.cin * pd * ph * t]);
     let rows = component_rows(&mut u, g.cin * pd, ph * t);
+    let n = ph * t;
     rows.into_par_iter().enumerate().for_each_init(
-        || vec![0f32; line_len],
-        |line, (cd, mut dst)| {
+        || (vec![0f32; line_len], vec![0f32; ALPHA * n]),
+        |(line, tin), (cd, mut dst)| {
             let (ci, a) = (cd / pd, od0 + cd % pd);
             let Some(a) = a.checked_sub(g.p[0]).filter(|&a| a < i0) else {
                 return;
             };
             for b in 0..ph {
                 let Some(bi) = b.checked_sub(g.p[1]).filter(|&b| b < i1) else {
+                    // A padding row: its tiles' inputs are zeros.
+                    for e in 0..ALPHA {
+                        tin[e * n + b * t..][..t].fill(0.0);
+                    }
                     continue;
                 };
                 let src = &x[(ci * i0 + a) * i1 * i2 + bi * sb..];
                 gather(&mut line[g.p[2]..g.p[2] + i2], src, se);
-                for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
-                    combine(&line[r..], d, n.div_ceil(M), &coef, &mut dst, b * t + t0);
-                }
+                tile_inputs::<ALPHA>(line, d, tiles, tin, n, b * t);
             }
+            let inp: [&[f32]; ALPHA] = std::array::from_fn(|e| &tin[e * n..(e + 1) * n]);
+            simd::combine(isa, inp, &coef, &mut dst, 0, n);
         },
     );
     u
@@ -434,22 +443,25 @@ fn gather(dst: &mut [f32], src: &[f32], stride: usize) {
     }
 }
 
-/// Linear combinations of the `E` inputs of each tile along a (dilated) line:
-/// `out[k][at + j] = sum_e c[k][e] * line[d (M j + e)]` for the tiles `j < n`. The input and
-/// gradient transforms. (A 16-tile AVX-512 version with one gather per tile input was slower
-/// than this on Zen 4.)
-fn combine<const E: usize>(
+/// The `E` inputs of every tile of one padded (dilated) line, laid out as `E` rows of `n`:
+/// `tin[e * n + at + t0 + j] = line[r + d (M j + e)]` for tile `j` of residue class `r` (whose
+/// first tile is `t0`). A plane's tiles, gathered row by row, then go through the input or
+/// gradient transform in vectors, all at once ([`simd::combine`]): consecutive tiles' inputs
+/// are `M d` apart in the line, and the rows hold few tiles.
+fn tile_inputs<const E: usize>(
     line: &[f32],
     d: usize,
+    tiles: &Tiles,
+    tin: &mut [f32],
     n: usize,
-    c: &[[f32; E]],
-    out: &mut [&mut [f32]],
     at: usize,
 ) {
-    for j in 0..n {
-        let e: [f32; E] = std::array::from_fn(|e| line[d * (M * j + e)]);
-        for (ck, o) in c.iter().zip(out.iter_mut()) {
-            o[at + j] = (0..E).map(|i| ck[i] * e[i]).sum();
+    for (r, &(t0, count)) in tiles.classes.iter().enumerate() {
+        for j in 0..count.div_ceil(M) {
+            let first = r + d * M * j;
+            for e in 0..E {
+                tin[e * n + at + t0 + j] = line[first + d * e];
+            }
         }
     }
 }
@@ -468,24 +480,42 @@ fn transform_output(
     let [o0, o1, o2] = g.o;
     let (sb, se) = o.strides(o1, o2);
     let (t, d) = (tiles.total, g.d[2]);
+    let isa = isa();
+    // Per output plane: the A^T combinations of all its tiles in vectors, then each tile's M
+    // outputs scattered to their (dilated) places in its row.
     y.par_chunks_mut(o1 * o2)
         .enumerate()
         .filter(|(cd, _)| (od0..od0 + planes).contains(&(cd % o0)))
-        .for_each(|(cd, plane)| {
-            let slab_plane = (cd / o0) * planes + cd % o0 - od0;
-            for oh in 0..o1 {
-                let base = (slab_plane * o1 + oh) * t;
-                for (r, &(t0, n)) in tiles.classes.iter().enumerate() {
-                    for j in 0..n.div_ceil(M) {
-                        let c: [f32; ALPHA] = std::array::from_fn(|xi| m[xi][base + t0 + j]);
-                        for (jj, at) in AT.iter().enumerate().take(n - M * j) {
-                            plane[oh * sb + (r + d * (M * j + jj)) * se] =
-                                (0..ALPHA).map(|xi| at[xi] * c[xi]).sum();
+        .for_each_init(
+            || vec![0f32; M * o1 * t],
+            |buf, (cd, plane)| {
+                let slab_plane = (cd / o0) * planes + cd % o0 - od0;
+                let n = o1 * t;
+                let base = slab_plane * n;
+                let inp: [&[f32]; ALPHA] = std::array::from_fn(|xi| &m[xi][base..base + n]);
+                let mut chunks = buf.chunks_exact_mut(n);
+                let mut rows: [&mut [f32]; M] =
+                    std::array::from_fn(|_| chunks.next().unwrap_or_default());
+                simd::combine(isa, inp, &AT, &mut rows, 0, n);
+                let step = d * se;
+                for oh in 0..o1 {
+                    for (r, &(t0, count)) in tiles.classes.iter().enumerate() {
+                        for j in 0..count.div_ceil(M) {
+                            let (at, p) = (oh * t + t0 + j, oh * sb + (r + d * M * j) * se);
+                            if count - M * j >= M {
+                                for (jj, row) in rows.iter().enumerate() {
+                                    plane[p + jj * step] = row[at];
+                                }
+                            } else {
+                                for (jj, row) in rows.iter().enumerate().take(count - M * j) {
+                                    plane[p + jj * step] = row[at];
+                                }
+                            }
                         }
                     }
                 }
-            }
-        });
+            },
+        );
 }
 
 #[cfg(test)]
