@@ -301,7 +301,11 @@ impl Plan {
         // panel is reused across many positions.
         let nc = wd.q.div_ceil(NR).min(NC_BLOCKS) * NR;
         let per_group = ((PANEL / nc) / mr).max(1);
-        let groups = (cpad / mr).div_ceil(per_group);
+        // Enough work items to keep every thread busy to the end (a few output planes and
+        // many channels, as in the 2-D decoder, would otherwise leave one idle for a while).
+        let items = g.o[0] * wd.q.div_ceil(nc);
+        let wanted = (4 * rayon::current_num_threads()).div_ceil(items);
+        let groups = (cpad / mr).div_ceil(per_group).max(wanted).min(cpad / mr);
         let gsize = (cpad / mr).div_ceil(groups) * mr;
         Self {
             mr,
@@ -378,6 +382,17 @@ impl Plan {
 
 /// [`forward`] in f32 with this kernel. Requires [`applicable`].
 pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    forward_f32_with(x, |i| w[i], g)
+}
+
+/// [`forward_f32`] with weight `i` (of the layout (cout, cin, k...)) given by `w(i)`, which
+/// is called once per weight as they are packed (a Winograd component's transformed weights
+/// then need no buffer of their own).
+pub(super) fn forward_f32_with(
+    x: &[f32],
+    w: impl Fn(usize) -> f32 + Sync,
+    g: &Geometry,
+) -> Vec<f32> {
     let isa = isa();
     let mr = pack_width(isa);
     let plan = Plan::new(g, mr);
@@ -385,13 +400,18 @@ pub(super) fn forward_f32(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let isz = g.isize();
     let osz = g.osize();
     // Weights packed as [channel block][row][mr], zero rows past cout.
+    // (In parallel: the 2-D decoder's Winograd components pack 10.7 M weights each.)
     let mut a = vec![0f32; plan.cpad * kdim];
-    for co in 0..g.cout {
-        let (cb, m) = (co / mr, co % mr);
-        for (r, v) in w[co * kdim..(co + 1) * kdim].iter().enumerate() {
-            a[(cb * kdim + r) * mr + m] = *v;
-        }
-    }
+    a.par_chunks_exact_mut(kdim * mr)
+        .enumerate()
+        .for_each(|(cb, block)| {
+            for m in 0..mr.min(g.cout.saturating_sub(cb * mr)) {
+                let co = cb * mr + m;
+                for r in 0..kdim {
+                    block[r * mr + m] = w(co * kdim + r);
+                }
+            }
+        });
     let offs = offsets(g, &plan.wd);
     let mut y = vec![0f32; g.n * g.cout * osz];
     // An input that needs no padding (a pointwise convolution, a Winograd component) is read as

@@ -219,19 +219,26 @@ fn nested(ig: &Geometry) -> Option<Oriented> {
 /// Fewest channels (in and out) of a component that runs Winograd in turn ([`nested`]).
 const NESTED_MIN_CHANNELS: usize = 128;
 
-/// The forward of component geometry `ig`: Winograd again in `nest` (from [`nested`]) or the
-/// direct kernel.
+/// The forward of component geometry `ig` with the component-`xi` weights `G w` of `w` (the
+/// oriented weights, 3 taps last): Winograd again in `nest` (from [`nested`]) or the direct
+/// kernel. The direct f32 kernel takes the transformed weights as it packs them; the others
+/// get them as a buffer.
 fn component_forward(
     u: &[f32],
-    v: &[f32],
+    w: &[f32],
+    xi: usize,
     ig: &Geometry,
     nest: Option<&Oriented>,
     bf16: bool,
 ) -> Vec<f32> {
+    let v = |i: usize| G[xi][0] * w[3 * i] + G[xi][1] * w[3 * i + 1] + G[xi][2] * w[3 * i + 2];
+    if nest.is_none() && !bf16 {
+        return direct::forward_f32_with(u, v, ig);
+    }
+    let v: Vec<f32> = (0..w.len() / 3).into_par_iter().map(v).collect();
     match nest {
-        Some(o) => forward(u, v, o, bf16),
-        None if bf16 => direct::forward_bf16(u, v, ig),
-        None => direct::forward_f32(u, v, ig),
+        Some(o) => forward(u, &v, o, bf16),
+        None => direct::forward_bf16(u, &v, ig),
     }
 }
 
@@ -255,14 +262,6 @@ fn forward_in_slabs(x: &[f32], w: &[f32], o: &Oriented, bf16: bool, budget: usiz
     let w = o.weights(w);
     let tiles = Tiles::new(g);
     let (isz, osz) = (g.isize(), g.osize());
-    // V[ξ] (cout, cin, k0, k1) = G w along the last axis.
-    let v: Vec<Vec<f32>> = (0..ALPHA)
-        .map(|xi| {
-            w.par_chunks_exact(3)
-                .map(|c| G[xi][0] * c[0] + G[xi][1] * c[1] + G[xi][2] * c[2])
-                .collect()
-        })
-        .collect();
     // Slabs of output planes bound the scratch: per plane, six transformed inputs and six
     // component outputs. (The input planes of a slab's halo are transformed twice.)
     let ph = g.o[1] + g.d[1] * (g.k[1] - 1);
@@ -282,7 +281,7 @@ fn forward_in_slabs(x: &[f32], w: &[f32], o: &Oriented, bf16: bool, budget: usiz
                 .into_iter()
                 .enumerate()
             {
-                m.push(component_forward(&u, &v[k], &ig, nest.as_ref(), bf16));
+                m.push(component_forward(&u, &w, k, &ig, nest.as_ref(), bf16));
             }
             transform_output(&m, o, &tiles, od0, ig.o[0], yb);
         }
