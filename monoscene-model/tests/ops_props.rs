@@ -394,6 +394,67 @@ fn resize_without_align_corners_matches_pytorch_formula() {
     assert_eq!(v, vec![0.0, 0.25, 0.75, 1.0]);
 }
 
+/// The f32 CPU op (two taps per axis, scattered back in the backward pass) against the f64
+/// interpolation-matrix products, forward and input gradient: down- and upsampling, both
+/// corner conventions, a batch of several channels and a non-contiguous input.
+#[test]
+fn resize_op_matches_interpolation_matrices() {
+    let x = rand(&[2, 3, 5, 7], 61);
+    let gy_for = |h: usize, w: usize| rand(&[2, 3, h, w], 62);
+    for (h, w, ac) in [(9, 15, true), (9, 15, false), (3, 4, true), (4, 11, false)] {
+        let gy = gy_for(h, w);
+        let run = |dtype: DType| {
+            let v = Var::from_tensor(&x.to_dtype(dtype).unwrap()).unwrap();
+            let y = resize_bilinear(v.as_tensor(), h, w, ac).unwrap();
+            let loss = (&y * gy.to_dtype(dtype).unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let g = loss.backward().unwrap().get(v.as_tensor()).unwrap().clone();
+            let f = |t: &Tensor| -> Vec<f64> {
+                t.to_dtype(DType::F64)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
+            };
+            (f(&y), f(&g))
+        };
+        let ((y32, g32), (y64, g64)) = (run(DType::F32), run(DType::F64));
+        let diff = |a: &[f64], b: &[f64]| {
+            a.iter()
+                .zip(b)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
+        };
+        assert_eq!((y32.len(), g32.len()), (y64.len(), g64.len()));
+        assert!(
+            diff(&y32, &y64) < 1e-5,
+            "{h}x{w} {ac}: forward {}",
+            diff(&y32, &y64)
+        );
+        assert!(
+            diff(&g32, &g64) < 1e-5,
+            "{h}x{w} {ac}: gradient {}",
+            diff(&g32, &g64)
+        );
+    }
+    // A transposed (non-contiguous) input resizes as its contiguous copy.
+    let xt = rand(&[2, 3, 7, 5], 63).transpose(2, 3).unwrap();
+    let a = resize_bilinear(&xt, 6, 8, true).unwrap();
+    let b = resize_bilinear(&xt.contiguous().unwrap(), 6, 8, true).unwrap();
+    let d = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(d, 0.0);
+}
+
 /// Every kernel path this CPU runs gives the same convolutions, forward and both gradients,
 /// through the public ops: the direct tiles, Winograd, the valid-tap boxes (a small grid with
 /// many channels) and a strided and a transposed convolution, against the generic path
