@@ -119,7 +119,8 @@ impl BatchNorm {
     fn train_fused(&self, x: &Tensor, count: usize) -> Result<Tensor> {
         let (n, c) = (x.dim(0)?, x.dim(1)?);
         let inner = count / n;
-        let (mean, var) = with_slice(x, |s| batch_stats(s, n, c, inner))?;
+        let (mean, var) =
+            super::with_slice(x, "batch_norm: the input", |s| batch_stats(s, n, c, inner))?;
         let dev = x.device();
         self.update_running(
             &Tensor::new(mean.as_slice(), dev)?,
@@ -290,15 +291,6 @@ impl CustomOp3 for ChannelAffine {
     }
 }
 
-/// Runs `f` on the elements of a contiguous f32 CPU tensor.
-fn with_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(cpu) = &*storage else {
-        bail!("batch_norm: expected a CPU tensor")
-    };
-    super::cpu_f32(cpu, layout, "batch_norm: the tensor").map(f)
-}
-
 /// Per-channel mean and biased variance of `x` (n, c, inner), summed in f64: the variance of
 /// the f32 deviations from the f32 mean, as PyTorch's CPU kernel.
 fn batch_stats(x: &[f32], n: usize, c: usize, inner: usize) -> (Vec<f32>, Vec<f32>) {
@@ -404,8 +396,8 @@ impl CustomOp3 for TrainNorm {
         let count = (n * inner) as f32;
         let grad = grad.contiguous()?;
         let w: Vec<f32> = w.to_vec1()?;
-        let gx = with_slice(x, |xs| {
-            with_slice(&grad, |gs| {
+        let gx = super::with_slice(x, "batch_norm: the input", |xs| {
+            super::with_slice(&grad, "batch_norm: the gradient", |gs| {
                 let (sg, sgx) = self.grad_sums(xs, gs, n, inner);
                 let mut gx = vec![0f32; xs.len()];
                 if inner > 0 {

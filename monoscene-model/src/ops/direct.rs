@@ -431,9 +431,9 @@ pub(super) fn forward_f32_with(
         };
         // The rows of each panel are gathered once into a contiguous block (NR floats a row,
         // zeros past `len`), which every channel block then streams: read in place, each row
-        // is a line of a different plane (and page) of the input.
-        // The rows of the next panel are prefetched meanwhile: each is a stream of its own,
-        // too many for the hardware prefetcher to follow.
+        // is a line of a different plane (and page) of the input. The next panel's rows are
+        // prefetched meanwhile: each is a stream of its own, too many for the hardware
+        // prefetcher to follow.
         let pack = |len: usize, k0: usize, kn: usize, pos: usize, pk: &mut [f32]| {
             for (k, row) in pk.chunks_exact_mut(NR).take(kn).enumerate() {
                 let src = &xp[offs[k0 + k] + pos..];

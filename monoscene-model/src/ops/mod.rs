@@ -68,6 +68,18 @@ pub(crate) fn cpu_f32<'a>(
         None => candle_core::bail!("{what} must be contiguous"),
     }
 }
+/// Runs `f` on the elements of a contiguous f32 CPU tensor (`what` names it in the error).
+pub(crate) fn with_slice<R>(
+    t: &candle_core::Tensor,
+    what: &str,
+    f: impl FnOnce(&[f32]) -> R,
+) -> candle_core::Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else {
+        candle_core::bail!("{what}: expected a CPU tensor")
+    };
+    cpu_f32(cpu, layout, what).map(f)
+}
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};
 pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
 pub use isa::{bf16_available, isa, with_isa, Isa, IsaError, ISA_ENV};

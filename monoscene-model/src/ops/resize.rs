@@ -77,20 +77,22 @@ impl CustomOp1 for Bilinear {
         // of two of them (PyTorch's order of the products).
         y.par_chunks_mut(h * w)
             .zip(x.par_chunks(ih * iw))
-            .for_each(|(yp, xp)| {
-                let mut rows = vec![0f32; ih * w];
-                for (r, xr) in rows.chunks_exact_mut(w).zip(xp.chunks_exact(iw)) {
-                    for (v, &(j0, j1, s)) in r.iter_mut().zip(&tw) {
-                        *v = (1.0 - s) * xr[j0] + s * xr[j1];
+            .for_each_init(
+                || vec![0f32; ih * w],
+                |rows, (yp, xp)| {
+                    for (r, xr) in rows.chunks_exact_mut(w).zip(xp.chunks_exact(iw)) {
+                        for (v, &(j0, j1, s)) in r.iter_mut().zip(&tw) {
+                            *v = (1.0 - s) * xr[j0] + s * xr[j1];
+                        }
                     }
-                }
-                for (yr, &(i0, i1, t)) in yp.chunks_exact_mut(w).zip(&th) {
-                    let (r0, r1) = (&rows[i0 * w..][..w], &rows[i1 * w..][..w]);
-                    for ((v, a), b) in yr.iter_mut().zip(r0).zip(r1) {
-                        *v = (1.0 - t) * a + t * b;
+                    for (yr, &(i0, i1, t)) in yp.chunks_exact_mut(w).zip(&th) {
+                        let (r0, r1) = (&rows[i0 * w..][..w], &rows[i1 * w..][..w]);
+                        for ((v, a), b) in yr.iter_mut().zip(r0).zip(r1) {
+                            *v = (1.0 - t) * a + t * b;
+                        }
                     }
-                }
-            });
+                },
+            );
         let shape = Shape::from_dims(&[dims[0], dims[1], h, w]);
         Ok((CpuStorage::F32(y), shape))
     }
@@ -99,27 +101,32 @@ impl CustomOp1 for Bilinear {
         let (th, tw) = self.taps(x.dims())?;
         let (ih, iw) = (x.dim(2)?, x.dim(3)?);
         let (h, w) = (self.h, self.w);
-        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let grad = grad.contiguous()?;
         let mut gx = vec![0f32; x.elem_count()];
         // The adjoint: each output row's gradient back onto its two rows, then each row's
         // along W onto its two columns.
-        gx.par_chunks_mut(ih * iw)
-            .zip(g.par_chunks(h * w))
-            .for_each(|(gp, yp)| {
-                let mut rows = vec![0f32; ih * w];
-                for (yr, &(i0, i1, t)) in yp.chunks_exact(w).zip(&th) {
-                    for (j, v) in yr.iter().enumerate() {
-                        rows[i0 * w + j] += (1.0 - t) * v;
-                        rows[i1 * w + j] += t * v;
-                    }
-                }
-                for (gr, r) in gp.chunks_exact_mut(iw).zip(rows.chunks_exact(w)) {
-                    for (v, &(j0, j1, s)) in r.iter().zip(&tw) {
-                        gr[j0] += (1.0 - s) * v;
-                        gr[j1] += s * v;
-                    }
-                }
-            });
+        super::with_slice(&grad, "resize_bilinear: the gradient", |g| {
+            gx.par_chunks_mut(ih * iw)
+                .zip(g.par_chunks(h * w))
+                .for_each_init(
+                    || vec![0f32; ih * w],
+                    |rows, (gp, yp)| {
+                        rows.fill(0.0);
+                        for (yr, &(i0, i1, t)) in yp.chunks_exact(w).zip(&th) {
+                            for (j, v) in yr.iter().enumerate() {
+                                rows[i0 * w + j] += (1.0 - t) * v;
+                                rows[i1 * w + j] += t * v;
+                            }
+                        }
+                        for (gr, r) in gp.chunks_exact_mut(iw).zip(rows.chunks_exact(w)) {
+                            for (v, &(j0, j1, s)) in r.iter().zip(&tw) {
+                                gr[j0] += (1.0 - s) * v;
+                                gr[j1] += s * v;
+                            }
+                        }
+                    },
+                )
+        })?;
         Tensor::from_vec(gx, x.shape(), x.device()).map(Some)
     }
 }

@@ -177,35 +177,34 @@ pub(super) unsafe fn outer_tile<V: F32x, const M: usize, const N: usize>(
     }
 }
 
-/// `out[k][at + j] = sum_e c[k][e] * inp[e][j]` for `j < n`: `c.len()` linear combinations of
+/// `out[k][j] = sum_e c[k][e] * inp[e][j]` for `j < n`: `c.len()` linear combinations of
 /// `E` rows (the Winograd transforms), in vectors of `isa`, one lane at a time for the rest.
 ///
 /// # Panics
 /// If a row of `inp` is shorter than `n`, `out` has fewer rows than `c`, or one is shorter
-/// than `at + n` (callers size them from the same geometry).
+/// than `n` (callers size them from the same geometry).
 pub(super) fn combine<const E: usize>(
     isa: Isa,
     inp: [&[f32]; E],
     c: &[[f32; E]],
     out: &mut [&mut [f32]],
-    at: usize,
     n: usize,
 ) {
     assert!(
         inp.iter().all(|r| r.len() >= n)
             && out.len() >= c.len()
-            && out.iter().all(|r| r.len() >= at + n)
+            && out.iter().all(|r| r.len() >= n)
     );
     // SAFETY: the rows were checked above; each path runs only where the CPU has it.
     unsafe {
         let done = match isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => combine_avx512(&inp, c, out, at, n),
+            Isa::Avx512 => combine_avx512(&inp, c, out, n),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => combine_avx2(&inp, c, out, at, n),
+            Isa::Avx2 => combine_avx2(&inp, c, out, n),
             _ => 0,
         };
-        combine_lanes::<f32, E>(&inp, c, out, at, done, n);
+        combine_lanes::<f32, E>(&inp, c, out, done, n);
     }
 }
 
@@ -215,11 +214,10 @@ unsafe fn combine_avx512<const E: usize>(
     inp: &[&[f32]; E],
     c: &[[f32; E]],
     out: &mut [&mut [f32]],
-    at: usize,
     n: usize,
 ) -> usize {
     // SAFETY: the caller's contract.
-    unsafe { combine_lanes::<__m512, E>(inp, c, out, at, 0, n) }
+    unsafe { combine_lanes::<__m512, E>(inp, c, out, 0, n) }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -228,11 +226,10 @@ unsafe fn combine_avx2<const E: usize>(
     inp: &[&[f32]; E],
     c: &[[f32; E]],
     out: &mut [&mut [f32]],
-    at: usize,
     n: usize,
 ) -> usize {
     // SAFETY: the caller's contract.
-    unsafe { combine_lanes::<__m256, E>(inp, c, out, at, 0, n) }
+    unsafe { combine_lanes::<__m256, E>(inp, c, out, 0, n) }
 }
 
 /// [`combine`] for the whole vectors of `V` in `from..to`; returns where it stopped.
@@ -244,7 +241,6 @@ unsafe fn combine_lanes<V: F32x, const E: usize>(
     inp: &[&[f32]; E],
     c: &[[f32; E]],
     out: &mut [&mut [f32]],
-    at: usize,
     from: usize,
     to: usize,
 ) -> usize {
@@ -258,7 +254,7 @@ unsafe fn combine_lanes<V: F32x, const E: usize>(
                 for (&ce, &xe) in ck.iter().zip(&x) {
                     acc = acc.fmadd(V::splat(ce), xe);
                 }
-                acc.store(o.as_mut_ptr().add(at + j));
+                acc.store(o.as_mut_ptr().add(j));
             }
             j += V::LANES;
         }

@@ -361,7 +361,7 @@ fn transform_grad<const K: usize>(
                     tile_inputs::<M>(line, d, tiles, tin, n, oh * t);
                 }
                 let inp: [&[f32]; M] = std::array::from_fn(|e| &tin[e * n..(e + 1) * n]);
-                simd::combine(isa, inp, &coef, &mut dst, 0, n);
+                simd::combine(isa, inp, &coef, &mut dst, n);
             },
         );
     out
@@ -425,7 +425,7 @@ fn transform_input<const K: usize>(
                 tile_inputs::<ALPHA>(line, d, tiles, tin, n, b * t);
             }
             let inp: [&[f32]; ALPHA] = std::array::from_fn(|e| &tin[e * n..(e + 1) * n]);
-            simd::combine(isa, inp, &coef, &mut dst, 0, n);
+            simd::combine(isa, inp, &coef, &mut dst, n);
         },
     );
     u
@@ -495,20 +495,14 @@ fn transform_output(
                 let mut chunks = buf.chunks_exact_mut(n);
                 let mut rows: [&mut [f32]; M] =
                     std::array::from_fn(|_| chunks.next().unwrap_or_default());
-                simd::combine(isa, inp, &AT, &mut rows, 0, n);
+                simd::combine(isa, inp, &AT, &mut rows, n);
                 let step = d * se;
                 for oh in 0..o1 {
                     for (r, &(t0, count)) in tiles.classes.iter().enumerate() {
                         for j in 0..count.div_ceil(M) {
                             let (at, p) = (oh * t + t0 + j, oh * sb + (r + d * M * j) * se);
-                            if count - M * j >= M {
-                                for (jj, row) in rows.iter().enumerate() {
-                                    plane[p + jj * step] = row[at];
-                                }
-                            } else {
-                                for (jj, row) in rows.iter().enumerate().take(count - M * j) {
-                                    plane[p + jj * step] = row[at];
-                                }
+                            for (jj, row) in rows.iter().enumerate().take(count - M * j) {
+                                plane[p + jj * step] = row[at];
                             }
                         }
                     }
