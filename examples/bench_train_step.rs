@@ -6,10 +6,13 @@
 //!   NYUv2 640x480 rooms, or feature 64 on the SemanticKITTI sample of the fixtures
 //!   (`$MONOSCENE_FIXTURES/samples/semantic_kitti`, 1220x370), batch 1, CRP and every loss on.
 //! * `--preset nyu|kitti` (default nyu; kitti needs `--size full`).
-//! * `--checkpointing off|blocks|all` (default off); `--steps N` timed steps (default 3 for
-//!   the demo, 1 at full size); `--memory-report` prints the saved activations by block.
+//! * `--checkpointing off|blocks|all` (default off); `--bf16` for bf16 products in the
+//!   convolutions (f32 where the CPU lacks AVX512-BF16); `--steps N` timed steps (default 3
+//!   for the demo, 1 at full size); `--memory-report` prints the saved activations by block.
 //! * `DOWNSCALE` (default 4 for the demo, 1 at full size) sets the image downscaling of the
 //!   NYUv2 rooms, `LOSSES=ce` keeps only the cross-entropy.
+//! * `--caller-thread` runs the step on the main thread instead of a thread of the compute
+//!   pool (`monoscene_model::ops::on_compute_pool`, as `monoscene` does).
 //! * `--dump F` also writes the batch (image, projection, masks, targets, frustum data,
 //!   relation matrices, class weights) so that `benches/torch_train_step.py` times the
 //!   PyTorch reference on the very same inputs.
@@ -23,6 +26,7 @@ use monoscene::data::synthetic;
 use monoscene::dataset::{SampleOptions, SceneDataset};
 use monoscene::fit::peak_memory;
 use monoscene::losses::Losses;
+use monoscene::model::ops::{bf16_available, Precision};
 use monoscene::model::recompute::Checkpointing;
 use monoscene::model::{Backbone, Config, Dataset};
 use monoscene::optim::AdamWConfig;
@@ -57,6 +61,14 @@ fn gib(b: u64) -> f64 {
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
+    // As `monoscene` runs its commands (`--caller-thread`: on the main thread, for comparison).
+    match args.iter().any(|a| a == "--caller-thread") {
+        true => run(args),
+        false => monoscene::model::ops::on_compute_pool(|| run(args)),
+    }
+}
+
+fn run(args: Vec<String>) -> anyhow::Result<()> {
     let full = match flag(&args, "--size").as_deref() {
         None | Some("demo") => false,
         Some("full") => true,
@@ -72,6 +84,11 @@ fn main() -> anyhow::Result<()> {
         .unwrap_or("off")
         .parse()
         .map_err(anyhow::Error::msg)?;
+    let precision = match args.iter().any(|a| a == "--bf16") {
+        true if bf16_available() => Precision::Bf16,
+        true => anyhow::bail!("--bf16: this CPU (or MONOSCENE_ISA) has no AVX512-BF16"),
+        false => Precision::F32,
+    };
     let steps: usize = match flag(&args, "--steps") {
         Some(n) => n.parse()?,
         None if full => 1,
@@ -131,6 +148,7 @@ fn main() -> anyhow::Result<()> {
         class_weights: classes(dataset).weights,
         seed: 0,
         checkpointing,
+        precision,
     };
     let dev = Device::Cpu;
     let mut trainer = Trainer::new(&cfg, to, None, &dev)?;
@@ -177,7 +195,7 @@ fn main() -> anyhow::Result<()> {
         t.elapsed().as_secs_f64() * 1e3
     );
     println!(
-        "{{\"setting\": {{\"size\": \"{}\", \"preset\": \"{}\", \"checkpointing\": \"{checkpointing}\", \"backbone\": \"{}\", \"feature\": {}, \"image\": [{}, {}]}}}}",
+        "{{\"setting\": {{\"size\": \"{}\", \"preset\": \"{}\", \"checkpointing\": \"{checkpointing}\", \"precision\": \"{precision:?}\", \"backbone\": \"{}\", \"feature\": {}, \"image\": [{}, {}]}}}}",
         if full { "full" } else { "demo" },
         format!("{dataset:?}").to_lowercase(),
         cfg.backbone,

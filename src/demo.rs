@@ -23,6 +23,7 @@ use candle_core::Device;
 use monoscene_data::rng::Rng;
 use monoscene_data::{synthetic, DataError, Sample};
 use monoscene_losses::{Losses, SscMetrics};
+use monoscene_model::ops::Precision;
 use monoscene_model::recompute::Checkpointing;
 use monoscene_model::{Backbone, Config, Dataset, MonoScene};
 use std::path::{Path, PathBuf};
@@ -113,6 +114,36 @@ pub fn demo_config() -> Config {
         backbone: Backbone::B0,
         feature: 16,
         ..Config::nyu()
+    }
+}
+
+/// How the demo samples its training rooms, at image downscaling `downscale`.
+pub fn sample_options(downscale: usize) -> SampleOptions {
+    SampleOptions {
+        train: true,
+        frustum_size: 8,
+        n_relations: demo_config().n_relations,
+        downscale,
+    }
+}
+
+/// How the demo trains (f32; every loss; seeded by `seed`).
+pub fn train_options(seed: u64) -> TrainOptions {
+    TrainOptions {
+        adamw: AdamWConfig {
+            lr: 2e-3,
+            ..Default::default()
+        },
+        // A high rate for the first epoch, then a tenth of it (a constant 2e-3 degrades after
+        // the first epoch on these rooms).
+        milestones: vec![1],
+        gamma: 0.1,
+        losses: Losses::ALL,
+        class_weights: classes(Dataset::Nyu).weights,
+        seed,
+        // The demo's network is small: every activation fits.
+        checkpointing: Checkpointing::Off,
+        precision: Precision::F32,
     }
 }
 
@@ -236,12 +267,7 @@ pub fn run(
 
     let cfg = demo_config();
     let info = classes(Dataset::Nyu);
-    let sample_opts = SampleOptions {
-        train: true,
-        frustum_size: 8,
-        n_relations: cfg.n_relations,
-        downscale: opts.downscale,
-    };
+    let sample_opts = sample_options(opts.downscale);
     let eval_opts = SampleOptions {
         train: false,
         ..sample_opts
@@ -253,21 +279,7 @@ pub fn run(
     let train = Arc::new(open(&data_root, "train", &cache, sample_opts)?);
     let test = open(&data_root, "test", &cache, eval_opts)?;
     let val = open(&val_root, "test", &out.join("cache-val"), eval_opts)?;
-    let options = TrainOptions {
-        adamw: AdamWConfig {
-            lr: 2e-3,
-            ..Default::default()
-        },
-        // A high rate for the first epoch, then a tenth of it (a constant 2e-3 degrades after
-        // the first epoch on these rooms).
-        milestones: vec![1],
-        gamma: 0.1,
-        losses: Losses::ALL,
-        class_weights: info.weights.clone(),
-        seed: opts.seed,
-        // The demo's network is small: every activation fits.
-        checkpointing: Checkpointing::Off,
-    };
+    let options = train_options(opts.seed);
     let mut trainer = Trainer::new(&cfg, options, None, &device)?;
     let run = RunDir::create(&out.join("run"))?;
     let fit_opts = FitOptions {

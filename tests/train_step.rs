@@ -4,6 +4,7 @@
 use candle_core::{DType, Device, Tensor};
 use monoscene::data::Batch;
 use monoscene::losses::Losses;
+use monoscene::model::ops::Precision;
 use monoscene::model::recompute::Checkpointing;
 use monoscene::model::{Backbone, Config};
 use monoscene::optim::AdamWConfig;
@@ -82,6 +83,7 @@ fn options() -> TrainOptions {
         class_weights: vec![0.05, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
         seed: 3,
         checkpointing: Checkpointing::Off,
+        precision: Precision::F32,
     }
 }
 
@@ -220,6 +222,44 @@ fn checkpointing_changes_memory_not_the_training() {
             assert!(d <= 1e-2 * plain[i], "{mode}: {got:?} / {plain:?}");
         }
     }
+}
+
+/// Mixed precision: bf16 products in the convolutions' forward and backward maps move a few
+/// steps' losses by rounding only; without AVX512-BF16 `Precision::Bf16` runs f32, to the bit.
+#[test]
+fn bf16_training_follows_f32() {
+    let dev = Device::Cpu;
+    let cfg = small_config();
+    let b = batch(&cfg, &dev);
+    let run = |precision| {
+        let options = TrainOptions {
+            precision,
+            ..options()
+        };
+        let mut t = Trainer::new(&cfg, options, None, &dev).unwrap();
+        (0..3)
+            .map(|_| t.step(&b).unwrap().total)
+            .collect::<Vec<_>>()
+    };
+    let f32 = run(Precision::F32);
+    let bf16 = run(Precision::Bf16);
+    if !monoscene::model::ops::bf16_available() {
+        eprintln!("no AVX512-BF16 on this CPU: bf16 runs as f32");
+        assert_eq!(bf16, f32);
+        return;
+    }
+    assert_ne!(bf16, f32, "bf16 gave f32's losses to the bit");
+    // The first loss is the forward's rounding alone. AdamW's first updates move each weight
+    // by about lr * sign(g), so gradients that differ by rounding flip some of them and the
+    // next losses drift further (measured: 0.3 % at the first step, 2.4 % at the third); the
+    // demo's curve over 100 steps is compared in `tests/bf16_curve.rs`.
+    let rel = |i: usize| (bf16[i] - f32[i]).abs() / f32[i];
+    assert!(rel(0) <= 1e-2, "bf16 {bf16:?} against f32 {f32:?}");
+    assert!(
+        (1..3).all(|i| rel(i) <= 5e-2),
+        "bf16 {bf16:?} against f32 {f32:?}"
+    );
+    assert!(bf16[2] < bf16[0], "bf16 training lowers the loss: {bf16:?}");
 }
 
 #[test]

@@ -97,7 +97,9 @@ fn main() -> ExitCode {
         eprintln!("error: {e}");
         return ExitCode::from(2);
     }
-    let result = match cli.command {
+    // On a thread of the compute pool: its serial parts then share the cores with the
+    // pool's other workers instead of running beside all of them.
+    let result = monoscene::model::ops::on_compute_pool(|| match cli.command {
         Command::Predict(a) => predict::run(a, &ui),
         Command::Eval(a) => eval::run(a, &ui),
         Command::Train(a) => train::run(*a, &ui),
@@ -106,7 +108,7 @@ fn main() -> ExitCode {
         Command::Export(a) => export::run(a, &ui),
         Command::Preprocess(a) => preprocess::run(a, &ui),
         Command::Demo(a) => demo::run(a, &ui),
-    };
+    });
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

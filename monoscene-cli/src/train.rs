@@ -54,6 +54,11 @@ pub struct Args {
     /// by block (the largest first).
     #[arg(long)]
     memory_report: bool,
+    /// Mixed precision: bf16 products with f32 sums in the convolutions of the forward and
+    /// backward passes, f32 weights, gradients and optimizer state (on CPUs with AVX512-BF16;
+    /// elsewhere it says so and runs f32).
+    #[arg(long)]
+    bf16: bool,
     /// Learning rate (AdamW).
     #[arg(long)]
     lr: Option<f64>,
@@ -123,6 +128,7 @@ fn given_flags(a: &Args) -> Vec<&'static str> {
         ("--batch-size", a.batch_size.is_some()),
         ("--accumulate", a.accumulate.is_some()),
         ("--checkpointing", a.checkpointing.is_some()),
+        ("--bf16", a.bf16),
         ("--lr", a.lr.is_some()),
         ("--weight-decay", a.weight_decay.is_some()),
         ("--milestones", a.milestones.is_some()),
@@ -231,6 +237,7 @@ fn resolve(a: &Args) -> Result<TrainConfig> {
     set(&mut c.downscale, &a.downscale);
     set(&mut c.checkpoint_every, &a.checkpoint_every);
     set_some(&mut c.max_val_scenes, &a.max_val_scenes);
+    c.bf16 |= a.bf16;
     c.no_ce_loss |= a.no_ce_loss;
     c.no_sem_scal_loss |= a.no_sem_scal_loss;
     c.no_geo_scal_loss |= a.no_geo_scal_loss;
@@ -281,7 +288,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let root = c.data_root.clone().context("--data-root is required")?;
     let cfg = c.model()?;
     let info = classes(dataset);
-    let options = c.train_options(info.weights.clone())?;
+    let options = monoscene::train::TrainOptions {
+        precision: common::precision(c.bf16),
+        ..c.train_options(info.weights.clone())?
+    };
     let fit_opts = FitOptions {
         memory_report: a.memory_report,
         ..c.fit_options()?

@@ -772,6 +772,31 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
         .unwrap();
     assert_success(&st);
     assert_eq!(step_losses(&e).len(), 2);
+
+    // Mixed precision: recorded in train.json; bf16 products move the losses by rounding
+    // only, and where the CPU has none the run says so in one line and is f32's to the bit.
+    let f = tmp.path().join("f");
+    let st = args(&f, "2").arg("--bf16").output().unwrap();
+    assert_success(&st);
+    let settings = std::fs::read_to_string(f.join("train.json")).unwrap();
+    assert!(settings.contains("\"bf16\": true"), "{settings}");
+    let lf = step_losses(&f);
+    let note = String::from_utf8_lossy(&st.stderr);
+    if monoscene::model::ops::bf16_available() {
+        assert!(!note.contains("note: --bf16"), "{note}");
+        assert_ne!(lf, la[..2], "--bf16 gave f32's losses to the bit");
+        // The first loss differs by the forward's rounding; the second also by AdamW's first
+        // update, whose signs rounding may flip (`tests/train_step.rs`).
+        for ((b, f), tol) in lf.iter().zip(&la).zip([0.01, 0.05]) {
+            assert!(
+                (b.1 - f.1).abs() <= tol * f.1,
+                "bf16 {lf:?} against f32 {la:?}"
+            );
+        }
+    } else {
+        assert_eq!(note.matches("note: --bf16").count(), 1, "{note}");
+        assert_eq!(lf, la[..2]);
+    }
 }
 
 #[test]

@@ -6,7 +6,7 @@ use crate::rng::Rng;
 use crate::sample::{Batch, Sample};
 use candle_core::Device;
 use rayon::prelude::*;
-use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::mpsc::{sync_channel, Receiver, RecvError, TryRecvError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 
@@ -203,7 +203,7 @@ impl Iterator for Epoch {
 
     fn next(&mut self) -> Option<Self::Item> {
         let rx = self.rx.as_ref()?;
-        match rx.recv() {
+        match receive(rx) {
             Ok(b) => {
                 self.remaining = self.remaining.saturating_sub(1);
                 if b.is_err() {
@@ -235,7 +235,35 @@ impl Drop for Epoch {
         // Closing the queue makes the producer's next send fail, so it stops.
         self.rx.take();
         if let Some(h) = self.handle.take() {
+            // On the pool the producer may need this thread to finish its batch.
+            while rayon::current_thread_index().is_some() && !h.is_finished() {
+                wait_on_pool();
+            }
             let _ = h.join();
         }
+    }
+}
+
+/// The next message of `rx`. The producer prepares its batches with rayon: a consumer that is
+/// itself a thread of the pool (a program run on it, as `monoscene` runs its commands) runs the
+/// pool's jobs while it waits instead of blocking, or a pool of one thread would wait forever.
+fn receive<T>(rx: &Receiver<T>) -> std::result::Result<T, RecvError> {
+    if rayon::current_thread_index().is_none() {
+        return rx.recv();
+    }
+    loop {
+        match rx.try_recv() {
+            Ok(v) => return Ok(v),
+            Err(TryRecvError::Disconnected) => return Err(RecvError),
+            Err(TryRecvError::Empty) => wait_on_pool(),
+        }
+    }
+}
+
+/// One wait of a polling loop: a pending job of the pool, where the caller is one of its
+/// threads and there is one, else a short sleep.
+fn wait_on_pool() {
+    if rayon::yield_now() != Some(rayon::Yield::Executed) {
+        std::thread::sleep(std::time::Duration::from_micros(200));
     }
 }

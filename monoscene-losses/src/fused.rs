@@ -88,7 +88,31 @@ fn exp_f32(x: f32) -> f32 {
     y * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
+/// `x <- exp(x)` over a slice: compiled for AVX2 + FMA where the CPU has them. Without the
+/// target feature `mul_add` is a library call per element (the portable build's baseline has
+/// no FMA) and the loop does not vectorize; both builds fuse the same products, so the values
+/// are the same bit for bit.
 fn exp_in_place_f32(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA.
+        return unsafe { exp_in_place_f32_fma(xs) };
+    }
+    exp_in_place_f32_any(xs)
+}
+
+/// [`exp_in_place_f32_any`] compiled for AVX2 + FMA.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_in_place_f32_fma(xs: &mut [f32]) {
+    exp_in_place_f32_any(xs)
+}
+
+#[inline(always)]
+fn exp_in_place_f32_any(xs: &mut [f32]) {
     let mut low = false;
     for x in xs.iter() {
         low |= *x < -87.0;
@@ -570,4 +594,19 @@ pub(crate) fn relation_bce(p_logits: &Tensor, plan: RelationPlan) -> Result<Tens
 #[cfg(test)]
 pub(crate) fn exp_f32_for_tests(x: f32) -> f32 {
     exp_f32(x)
+}
+
+/// `exp` of `xs` through the portable build and, where the CPU has AVX2 and FMA, the FMA one.
+#[cfg(test)]
+pub(crate) fn exp_builds_for_tests(xs: &[f32]) -> (Vec<f32>, Option<Vec<f32>>) {
+    let mut any = xs.to_vec();
+    exp_in_place_f32_any(&mut any);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        let mut fma = xs.to_vec();
+        // SAFETY: the CPU has AVX2 and FMA.
+        unsafe { exp_in_place_f32_fma(&mut fma) };
+        return (any, Some(fma));
+    }
+    (any, None)
 }

@@ -296,6 +296,19 @@ fn gradients_match_finite_differences() {
     FORCE_COMPOSED.with(|f| f.set(false));
 }
 
+/// The FMA build of the slice exponential gives the portable build's values bit for bit.
+#[test]
+fn fast_exp_builds_agree_bit_for_bit() {
+    let xs: Vec<f32> = (0..20_000).map(|i| -87.0 + i as f32 * 4.4e-3).collect();
+    let (any, fma) = crate::fused::exp_builds_for_tests(&xs);
+    let Some(fma) = fma else {
+        eprintln!("no AVX2 + FMA on this CPU: the portable build alone is tested");
+        return;
+    };
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&any), bits(&fma));
+}
+
 #[test]
 fn fast_exp_is_within_two_ulp() {
     let mut worst = 0u32;

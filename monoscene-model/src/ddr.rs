@@ -164,13 +164,13 @@ impl ModuleT for Bottleneck3d {
         // not needed again run in the same pass (in place in eval mode).
         let out1 = self.bn1.after_act(&self.conv1, x, train, Act::Relu)?;
         let mut out2 = self.bn2.after(&self.conv2, &out1, train)?;
-        let out2_relu = out2.relu()?;
+        let out2_relu = Act::Relu.tensor(&out2)?;
         let mut out3 = self.bn3.after(&self.conv3, &out2_relu, train)?;
         if self.stride != 1 {
             out2 = self.downsample2.forward_t(&out2, train)?;
         }
         out3 = add_act(out3, &[&out2], Act::Identity)?;
-        let out3_relu = out3.relu()?;
+        let out3_relu = Act::Relu.tensor(&out3)?;
         let out4 = self.bn4.after(&self.conv4, &out3_relu, train)?;
         if self.stride != 1 {
             out2 = self.downsample3.forward_t(&out2, train)?;

@@ -246,8 +246,8 @@ impl SqueezeExcite {
         let (r, _, _, _) = self.reduce_w.dims4()?;
         let s = s
             .matmul(&self.reduce_w.reshape((r, c))?.t()?)?
-            .broadcast_add(&self.reduce_b)?
-            .silu()?;
+            .broadcast_add(&self.reduce_b)?;
+        let s = Act::Silu.tensor(&s)?;
         let s = s
             .matmul(&self.expand_w.reshape((c, r))?.t()?)?
             .broadcast_add(&self.expand_b)?;
@@ -516,7 +516,7 @@ impl EfficientNet {
             &[&x],
             move |xs| {
                 let stem = conv.forward(&xs[0])?;
-                let act = bn.forward_t(&stem, train)?.silu()?;
+                let act = Act::Silu.tensor(&bn.forward_t(&stem, train)?)?;
                 Ok(vec![stem, act])
             },
         )?;
@@ -545,7 +545,7 @@ impl EfficientNet {
         })?;
         // Outside the region: the decoder uses `head`, not `act2`, and a region's backward
         // would give bn2 (zero) gradients that the plain graph does not.
-        let act2 = self.bn2.forward_t(&head, train)?.silu()?;
+        let act2 = Act::Silu.tensor(&self.bn2.forward_t(&head, train)?)?;
         feats.push(head);
         feats.push(act2.clone());
         feats.push(act2);

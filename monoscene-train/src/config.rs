@@ -8,6 +8,7 @@ use crate::optim::AdamWConfig;
 use crate::train::TrainOptions;
 use monoscene_data::SampleOptions;
 use monoscene_losses::Losses;
+use monoscene_model::ops::Precision;
 use monoscene_model::recompute::Checkpointing;
 use monoscene_model::{Backbone, Config, Dataset};
 use serde::{Deserialize, Serialize};
@@ -96,6 +97,9 @@ pub struct TrainConfig {
     /// NYUv2 step in half the memory for about 1.3x the time, and the SemanticKITTI step at
     /// all on a 24 GB machine.
     pub checkpointing: Checkpointing,
+    /// bf16 products (f32 sums) in the convolutions' forward and backward maps; the weights,
+    /// gradients and optimizer state stay f32. Runs f32 on CPUs without AVX512-BF16.
+    pub bf16: bool,
     /// AdamW learning rate.
     pub lr: f64,
     /// AdamW weight decay.
@@ -146,6 +150,7 @@ impl Default for TrainConfig {
             batch_size: 1,
             accumulate: 1,
             checkpointing: Checkpointing::Blocks,
+            bf16: false,
             lr: 1e-4,
             weight_decay: 1e-4,
             // The reference's MultiStepLR(milestones=[20], gamma=0.1).
@@ -294,6 +299,11 @@ impl TrainConfig {
             class_weights,
             seed: self.seed,
             checkpointing: self.checkpointing,
+            precision: if self.bf16 {
+                Precision::Bf16
+            } else {
+                Precision::F32
+            },
         })
     }
 

@@ -2,7 +2,9 @@
 //! moments) and `MultiStepLR`, with state that saves and restores so that a resumed run
 //! continues step for step.
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{CpuStorage, DType, Device, InplaceOp2, InplaceOp3, Layout, Tensor, Var};
+use monoscene_model::ops::{cpu_f32, cpu_f32_mut};
+use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -88,12 +90,14 @@ impl AdamW {
         let slots = vars
             .into_iter()
             .map(|(name, var)| {
-                let z = var.as_tensor().zeros_like()?;
+                // Two tensors of their own: the update changes them in place.
+                let (exp_avg, exp_avg_sq) =
+                    (var.as_tensor().zeros_like()?, var.as_tensor().zeros_like()?);
                 Ok(Slot {
                     name,
                     var,
-                    exp_avg: z.clone(),
-                    exp_avg_sq: z,
+                    exp_avg,
+                    exp_avg_sq,
                 })
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
@@ -126,9 +130,7 @@ impl AdamW {
             if theta.dtype() == DType::F32 && theta.device().is_cpu() {
                 // One pass over the four arrays in place of a dozen tensor ops.
                 let k = Coefficients::new(&c, bc1, bc2);
-                let (th, m, v) = fused_update(&theta, &slot.exp_avg, &slot.exp_avg_sq, &g, k)?;
-                (slot.exp_avg, slot.exp_avg_sq) = (m, v);
-                slot.var.set(&th)?;
+                fused_update(&theta, &slot.exp_avg, &slot.exp_avg_sq, &g, k)?;
                 continue;
             }
             let decayed = (&theta * (1.0 - c.lr * c.weight_decay))?;
@@ -248,41 +250,114 @@ impl Coefficients {
     }
 }
 
-/// One AdamW step of an f32 parameter on the CPU: the new parameter and moments.
+/// Elements per parallel task of the update.
+const CHUNK: usize = 1 << 14;
+
+/// A moment in place: `m <- beta m + (1 - beta) g` (of `g * g` when `squared`).
+struct Moment {
+    beta: f32,
+    one_minus_beta: f32,
+    squared: bool,
+}
+
+impl InplaceOp2 for Moment {
+    fn name(&self) -> &'static str {
+        "adamw-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let m = cpu_f32_mut(s1, l1, "adamw: the moment")?;
+        let g = cpu_f32(s2, l2, "adamw: the gradient")?;
+        if m.len() != g.len() {
+            candle_core::bail!(
+                "adamw: a moment of {} elements, its gradient {}",
+                m.len(),
+                g.len()
+            )
+        }
+        let (b, k, sq) = (self.beta, self.one_minus_beta, self.squared);
+        m.par_chunks_mut(CHUNK)
+            .zip(g.par_chunks(CHUNK))
+            .for_each(|(m, g)| {
+                for (m, &g) in m.iter_mut().zip(g) {
+                    *m = if sq {
+                        *m * b + g * g * k
+                    } else {
+                        *m * b + g * k
+                    };
+                }
+            });
+        Ok(())
+    }
+}
+
+/// The parameter in place from its updated moments: `theta <- theta (1 - lr wd) - m /
+/// (sqrt(v) / sqrt(bc2) + eps) * lr / bc1`.
+struct Update(Coefficients);
+
+impl InplaceOp3 for Update {
+    fn name(&self) -> &'static str {
+        "adamw-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<()> {
+        let th = cpu_f32_mut(s1, l1, "adamw: the parameter")?;
+        let m = cpu_f32(s2, l2, "adamw: the first moment")?;
+        let v = cpu_f32(s3, l3, "adamw: the second moment")?;
+        if [m.len(), v.len()] != [th.len(); 2] {
+            candle_core::bail!(
+                "adamw: a moment of a {}-element parameter has another size",
+                th.len()
+            )
+        }
+        let k = self.0;
+        th.par_chunks_mut(CHUNK)
+            .zip(m.par_chunks(CHUNK))
+            .zip(v.par_chunks(CHUNK))
+            .for_each(|((th, m), v)| {
+                for ((t, &m), &v) in th.iter_mut().zip(m).zip(v) {
+                    let decayed = *t * k.decay;
+                    let denom = v.sqrt() * k.inv_sqrt_bc2 + k.eps;
+                    *t = decayed - m / denom * k.step;
+                }
+            });
+        Ok(())
+    }
+}
+
+/// One AdamW step of an f32 parameter on the CPU, in place: the moments, then the parameter
+/// (three passes over memory and no copy, where moving the four arrays out to vectors and
+/// back cost five copies of them and fresh memory each step).
 fn fused_update(
     theta: &Tensor,
     exp_avg: &Tensor,
     exp_avg_sq: &Tensor,
     g: &Tensor,
     k: Coefficients,
-) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
-    use rayon::prelude::*;
-    let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
-    let (mut th, mut m, mut v, g) = (flat(theta)?, flat(exp_avg)?, flat(exp_avg_sq)?, flat(g)?);
-    if [m.len(), v.len(), g.len()] != [th.len(); 3] {
-        candle_core::bail!(
-            "adamw: a gradient or moment of {:?} has another size",
-            theta.dims()
-        );
-    }
-    th.par_iter_mut()
-        .zip(m.par_iter_mut())
-        .zip(v.par_iter_mut())
-        .zip(g.par_iter())
-        .with_min_len(1 << 14)
-        .for_each(|(((t, m), v), &g)| {
-            let decayed = *t * k.decay;
-            *m = *m * k.beta1 + g * k.one_minus_beta1;
-            *v = *v * k.beta2 + g * g * k.one_minus_beta2;
-            let denom = v.sqrt() * k.inv_sqrt_bc2 + k.eps;
-            *t = decayed - *m / denom * k.step;
-        });
-    let (shape, dev) = (theta.shape(), theta.device());
-    Ok((
-        Tensor::from_vec(th, shape, dev)?,
-        Tensor::from_vec(m, shape, dev)?,
-        Tensor::from_vec(v, shape, dev)?,
-    ))
+) -> candle_core::Result<()> {
+    let g = g.contiguous()?;
+    let moment = |beta: f32, one_minus_beta: f32, squared| Moment {
+        beta,
+        one_minus_beta,
+        squared,
+    };
+    exp_avg.inplace_op2(&g, &moment(k.beta1, k.one_minus_beta1, false))?;
+    exp_avg_sq.inplace_op2(&g, &moment(k.beta2, k.one_minus_beta2, true))?;
+    theta.inplace_op3(exp_avg, exp_avg_sq, &Update(k))
 }
 
 #[cfg(test)]

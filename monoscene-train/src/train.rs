@@ -7,6 +7,7 @@ use candle_nn::{VarBuilder, VarMap};
 use monoscene_data::rng::Rng;
 use monoscene_data::Batch;
 use monoscene_losses::{LossInputs, Losses};
+use monoscene_model::ops::{with_precision, Precision};
 use monoscene_model::recompute::{self, Checkpointing, Saved};
 use monoscene_model::weights::{all_finite, trainable_vars, WeightFile, CONFIG_METADATA_KEY};
 use monoscene_model::{Config, MonoScene};
@@ -71,6 +72,10 @@ pub struct TrainOptions {
     /// Which regions the training forward recomputes in the backward pass (activation
     /// checkpointing: less memory, more time; the gradients are the same).
     pub checkpointing: Checkpointing,
+    /// The precision of the convolutions in the training step's forward and backward passes
+    /// (bf16 products with f32 sums, or f32); the weights, their gradients and the optimizer
+    /// state are f32 either way.
+    pub precision: Precision,
 }
 
 /// The loss terms of one step, as plain numbers.
@@ -358,7 +363,7 @@ impl Trainer {
         };
         let mut last = None;
         for batch in batches {
-            let (terms, losses) = self.losses(batch)?;
+            let (terms, losses) = with_precision(self.options.precision, || self.losses(batch))?;
             // A diverged run stops here, before its weights reach a checkpoint (the last one
             // written stays the last good one).
             if !losses.total.is_finite() {
@@ -373,7 +378,8 @@ impl Trainer {
             } else {
                 (terms.total / k as f64)?
             };
-            let grads = recompute::backward(&total)?;
+            // The recomputed regions' forwards run inside the backward pass, so in its scope.
+            let grads = with_precision(self.options.precision, || recompute::backward(&total))?;
             if k > 1 {
                 for (sum, v) in sums.iter_mut().zip(&vars) {
                     if let Some(g) = grads.get(v.as_tensor()) {

@@ -886,14 +886,18 @@ pub fn flipped(w: &[f32], g: &Geometry) -> Vec<f32> {
 }
 
 /// The weight gradient of `g` with this kernel: `x` (n, cin, i...), `gy` (n, cout, o...) ->
-/// (cout, cin, k...). Requires [`applicable`].
+/// (cout, cin, k...), with bf16 products and f32 sums when `bf16` and the CPU has AVX512-BF16.
+/// Requires [`applicable`].
 ///
 /// It runs as the forward kernel does with the roles turned: the output gradient, transposed to
 /// (wide position, channel), gives the vectors (48 output channels), the shifted padded input the
 /// broadcast scalars (8 taps), and the sum runs along the wide positions. Tasks own disjoint
-/// tap ranges of one (tap, channel) accumulator.
-pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+/// tap ranges of one (tap, channel) accumulator. In bf16 a row of the transposed gradient holds
+/// two wide positions (a bf16 pair per channel, as `vdpbf16ps` reads them) and the padded input
+/// is bf16, so that each broadcast pair is the tap's input at those two positions.
+pub(super) fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry, bf16: bool) -> Vec<f32> {
     let isa = isa();
+    let bf16 = bf16 && super::isa::bf16_available();
     let wd = Wide::new(g);
     let kdim = g.cin * g.ksize();
     let isz = g.isize();
@@ -902,7 +906,11 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
     // Channels padded to whole vectors, taps to whole tiles (the extra taps repeat the last one
     // and land in rows that are dropped).
     let cv = g.cout.div_ceil(16) * 16;
-    let wt = if isa == Isa::Avx2 { WT_AVX2 } else { WT };
+    let wt = if isa == Isa::Avx2 && !bf16 {
+        WT_AVX2
+    } else {
+        WT
+    };
     let ktiles = kdim.div_ceil(wt);
     let offs = offsets(g, &wd);
     let tap_off = |r: usize| offs[r.min(kdim - 1)];
@@ -910,22 +918,39 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
     let tranges = (4 * rayon::current_num_threads()).clamp(1, ktiles);
     let per_range = ktiles.div_ceil(tranges);
     let tranges = ktiles.div_ceil(per_range);
+    // Wide positions per row of the transposed gradient, and its rows per plane.
+    let step = if bf16 { 2 } else { 1 };
+    let rows = wd.q.div_ceil(step);
     let mut acc = vec![0f32; ktiles * wt * cv];
     let out = Shared(acc.as_mut_ptr());
     for b in 0..g.n {
         let xp = pad_input(&x[b * g.cin * isz..(b + 1) * g.cin * isz], g, &wd);
+        let xh: Vec<u16> = if bf16 {
+            let mut h = vec![0u16; xp.len()];
+            h.par_chunks_mut(1 << 14)
+                .zip(xp.par_chunks(1 << 14))
+                .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, s)| *d = to_bf16(*s)));
+            h
+        } else {
+            Vec::new()
+        };
         let gyb = &gy[b * g.cout * osz..(b + 1) * g.cout * osz];
-        // The output gradient on wide positions, transposed: (plane, position, channel), zero
-        // where no output is and past cout.
-        let mut gt = vec![0f32; g.o[0] * wd.q * cv];
-        gt.par_chunks_mut(wd.q * cv)
+        // The output gradient on wide positions, transposed: (plane, row, channel) as f32 bits
+        // or bf16 pairs, zero where no output is and past cout.
+        let mut gt = vec![0u32; g.o[0] * rows * cv];
+        gt.par_chunks_mut(rows * cv)
             .enumerate()
             .for_each(|(od, dst)| {
                 for co in 0..g.cout {
                     let src = &gyb[co * osz + od * psz..co * osz + (od + 1) * psz];
                     for_each_segment(g, &wd, 0, wd.q, |s, d, n| {
                         for j in 0..n {
-                            dst[(s + j) * cv + co] = src[d + j];
+                            let (q, v) = (s + j, src[d + j]);
+                            if bf16 {
+                                dst[q / 2 * cv + co] |= (to_bf16(v) as u32) << (16 * (q % 2));
+                            } else {
+                                dst[q * cv + co] = v.to_bits();
+                            }
                         }
                     });
                 }
@@ -936,8 +961,8 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
             let tiles = tr * per_range..((tr + 1) * per_range).min(ktiles);
             for od in 0..g.o[0] {
                 let base = od * wd.plane;
-                for q0 in (0..wd.q).step_by(WQ) {
-                    let nq = WQ.min(wd.q - q0);
+                for r0 in (0..rows).step_by(WQ) {
+                    let nq = WQ.min(rows - r0);
                     for (t, cb) in tiles
                         .clone()
                         .flat_map(|t| (0..cblocks).map(move |c| (t, c)))
@@ -945,22 +970,21 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
                         let c0 = cb * NR;
                         let nv = ((cv - c0) / 16).min(NV);
                         let xs: [usize; WT] =
-                            std::array::from_fn(|j| base + q0 + tap_off(t * wt + j));
-                        // SAFETY: gt holds nq rows of cv floats from (od, q0), c0 + 16 nv <= cv;
-                        // every offset plus a wide position below q stays inside the padded
-                        // input; tasks own disjoint (tile, channel block) parts of acc, which
-                        // has wt rows of cv floats per tile.
+                            std::array::from_fn(|j| base + step * r0 + tap_off(t * wt + j));
+                        let gtp = gt[(od * rows + r0) * cv + c0..].as_ptr();
+                        let accp = out.get().wrapping_add(t * wt * cv + c0);
+                        // SAFETY: gt holds nq rows of cv elements from (od, r0), c0 + 16 nv <=
+                        // cv; every offset plus a wide position below step * rows <= q + 1
+                        // stays inside the padded input and its slack; tasks own disjoint
+                        // (tile, channel block) parts of acc, which has wt rows of cv floats
+                        // per tile; bf16 is checked above.
                         unsafe {
-                            wgrad_tile(
-                                isa,
-                                nv,
-                                nq,
-                                gt.as_ptr().add((od * wd.q + q0) * cv + c0),
-                                cv,
-                                xp.as_ptr(),
-                                &xs,
-                                out.get().add(t * wt * cv + c0),
-                            )
+                            if bf16 {
+                                wgrad_tile_bf16(nv, nq, gtp, cv, xh.as_ptr(), &xs, accp)
+                            } else {
+                                let (gtp, xpp) = (gtp.cast::<f32>(), xp.as_ptr());
+                                wgrad_tile(isa, nv, nq, gtp, cv, xpp, &xs, accp)
+                            }
                         }
                     }
                 }
@@ -977,6 +1001,79 @@ pub(super) fn backward_weight_f32(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f3
             }
         });
     gw
+}
+
+/// [`wgrad_tile`] on bf16 pairs: `acc[t][c..c + 16 nv] += sum_j (xp[xs[t] + 2 j],
+/// xp[xs[t] + 2 j + 1]) . gt[j * ld + c..]` for `nq` rows of position pairs and `WT` taps.
+///
+/// # Safety
+/// `gt` has `nq` rows of `16 * nv` readable pairs at stride `ld`; `xp + xs[t]` has `2 nq`
+/// readable values; `acc` as for [`wgrad_tile`]; the CPU has AVX512-BF16.
+#[inline(always)]
+unsafe fn wgrad_tile_bf16(
+    nv: usize,
+    nq: usize,
+    gt: *const u32,
+    ld: usize,
+    xp: *const u16,
+    xs: &[usize; WT],
+    acc: *mut f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the caller's contract.
+    unsafe {
+        match nv {
+            1 => wgrad_tile_bf16_avx512::<1>(nq, gt, ld, xp, xs, acc),
+            2 => wgrad_tile_bf16_avx512::<2>(nq, gt, ld, xp, xs, acc),
+            _ => wgrad_tile_bf16_avx512::<NV>(nq, gt, ld, xp, xs, acc),
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (nv, nq, gt, ld, xp, xs, acc);
+        unreachable!("bf16 kernels require x86-64 with AVX512-BF16 (checked by the caller)")
+    }
+}
+
+/// The bf16 weight-gradient register tile: 8 taps x V vectors of 16 channels (24 sums).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn wgrad_tile_bf16_avx512<const V: usize>(
+    nq: usize,
+    gt: *const u32,
+    ld: usize,
+    xp: *const u16,
+    xs: &[usize; WT],
+    acc: *mut f32,
+) {
+    use std::arch::x86_64::*;
+    let mut sum = [[_mm512_setzero_ps(); V]; WT];
+    for j in 0..nq {
+        // SAFETY: the caller's contract.
+        unsafe {
+            let row = gt.add(j * ld);
+            let mut gv = [_mm512_setzero_si512(); V];
+            for (v, g) in gv.iter_mut().enumerate() {
+                *g = _mm512_loadu_si512(row.add(16 * v).cast());
+            }
+            for (t, s) in sum.iter_mut().enumerate() {
+                let pair = xp.add(xs[t] + 2 * j).cast::<u32>().read_unaligned();
+                let xv: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair as i32));
+                for (s, g) in s.iter_mut().zip(&gv) {
+                    *s = _mm512_dpbf16_ps(*s, std::mem::transmute::<__m512i, __m512bh>(*g), xv);
+                }
+            }
+        }
+    }
+    for (t, s) in sum.iter().enumerate() {
+        for (v, s) in s.iter().enumerate() {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let p = acc.add(t * ld + 16 * v);
+                _mm512_storeu_ps(p, _mm512_add_ps(_mm512_loadu_ps(p), *s));
+            }
+        }
+    }
 }
 
 /// `acc[t][c..c + 16 nv] += sum_q xp[xs[t] + q] * gt[q * ld..][c..c + 16 nv]` for `nq`
@@ -1215,15 +1312,23 @@ mod tests {
                     &format!("forward {what}"),
                 );
                 close(
-                    &backward_weight_f32(&x, &gy, &g),
+                    &backward_weight(&x, &gy, &g, false),
                     &im2col::backward_weight(&x, &gy, &g),
                     &format!("weight {what}"),
                 );
-                if super::super::isa::bf16_available() && plain(&g) {
+                if super::super::isa::bf16_available() {
+                    if plain(&g) {
+                        bf16_close(
+                            &plan::forward(&x, &w, &g, true),
+                            &forward_f32(&x, &w, &g),
+                            &what,
+                        );
+                    }
+                    // Any stride: the weight gradient reads the residue classes in bf16.
                     bf16_close(
-                        &plan::forward(&x, &w, &g, true),
-                        &forward_f32(&x, &w, &g),
-                        &what,
+                        &backward_weight(&x, &gy, &g, true),
+                        &im2col::backward_weight(&x, &gy, &g),
+                        &format!("weight {what}"),
                     );
                 }
                 if let Some(t) = adjoint(&g) {

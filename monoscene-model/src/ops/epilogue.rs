@@ -10,7 +10,10 @@
 //! tensor; otherwise these are the ordinary differentiable ops. The caller hands over a tensor
 //! it alone holds (a fresh layer output), which is then reused.
 
-use candle_core::{bail, CpuStorage, DType, InplaceOp1, InplaceOp2, Layout, Result, Tensor};
+use candle_core::{
+    bail, CpuStorage, CustomOp1, CustomOp2, DType, InplaceOp1, InplaceOp2, Layout, Result, Shape,
+    Tensor,
+};
 use rayon::prelude::*;
 
 /// Elements per parallel chunk of an in-place pass.
@@ -51,8 +54,48 @@ impl Act {
         }
     }
 
-    /// On a tensor, differentiably (out of place).
+    /// The derivative's product with `g` at `x`, as PyTorch's backward computes it (ReLU's is
+    /// 0 at 0, where it passes nothing).
+    #[inline(always)]
+    fn backward(self, x: f32, g: f32) -> f32 {
+        match self {
+            Act::Identity => g,
+            Act::Relu => {
+                if x > 0.0 {
+                    g
+                } else {
+                    0.0
+                }
+            }
+            Act::Silu => {
+                let s = 1.0 / (1.0 + (-x).exp());
+                g * (s * (1.0 + x * (1.0 - s)))
+            }
+            Act::LeakyRelu => {
+                if x > 0.0 {
+                    g
+                } else {
+                    g * LEAKY_SLOPE
+                }
+            }
+        }
+    }
+
+    /// On a tensor, differentiably (out of place). On f32 CPU tensors one parallel pass each
+    /// way ([`ActOp`]); candle's composed backward passes (for ReLU a zeros tensor, a
+    /// comparison, a cast and a product) cost several.
     pub fn tensor(self, x: &Tensor) -> Result<Tensor> {
+        if self == Act::Identity {
+            return Ok(x.clone());
+        }
+        if x.device().is_cpu() && x.dtype() == DType::F32 {
+            return x.apply_op1(ActOp(self));
+        }
+        self.composed(x)
+    }
+
+    /// [`Act::tensor`] composed of candle's ops.
+    fn composed(self, x: &Tensor) -> Result<Tensor> {
         match self {
             Act::Identity => Ok(x.clone()),
             Act::Relu => x.relu(),
@@ -62,20 +105,68 @@ impl Act {
     }
 }
 
+/// An activation as a custom op: `act(x)` forward, `g * act'(x)` backward ([`ActGrad`]).
+struct ActOp(Act);
+
+impl CustomOp1 for ActOp {
+    fn name(&self) -> &'static str {
+        "act"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = super::cpu_f32(s, l, "act: the input")?;
+        let act = self.0;
+        // Collected in place: no zeroing of a buffer that is overwritten.
+        let mut y = Vec::new();
+        x.par_iter()
+            .with_min_len(CHUNK)
+            .map(|&x| act.value(x))
+            .collect_into_vec(&mut y);
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let gx = arg
+            .contiguous()?
+            .apply_op2_no_bwd(&grad.contiguous()?, &ActGrad(self.0))?;
+        Ok(Some(gx))
+    }
+}
+
+/// The backward map of [`ActOp`]: `(x, g) -> g * act'(x)`.
+struct ActGrad(Act);
+
+impl CustomOp2 for ActGrad {
+    fn name(&self) -> &'static str {
+        "act-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = super::cpu_f32(s1, l1, "act-backward: the input")?;
+        let g = super::cpu_f32(s2, l2, "act-backward: the gradient")?;
+        if x.len() != g.len() {
+            bail!("act-backward: {} inputs, {} gradients", x.len(), g.len())
+        }
+        let act = self.0;
+        let mut gx = Vec::new();
+        x.par_iter()
+            .zip(g)
+            .with_min_len(CHUNK)
+            .map(|(&x, &g)| act.backward(x, g))
+            .collect_into_vec(&mut gx);
+        Ok((CpuStorage::F32(gx), l1.shape().clone()))
+    }
+}
+
 /// Whether `t` may be changed in place: untracked, contiguous f32 on the CPU.
 fn in_place(t: &Tensor) -> bool {
     !t.track_op() && t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous()
-}
-
-fn slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> Result<&'a mut [f32]> {
-    let (a, b) = match l.contiguous_offsets() {
-        Some(o) => o,
-        None => bail!("{what}: the tensor is not contiguous"),
-    };
-    match s {
-        CpuStorage::F32(v) => Ok(&mut v[a..b]),
-        _ => bail!("{what}: f32 only"),
-    }
 }
 
 /// `act(y + bias)` per channel (dim 1), on contiguous `(n, c, ...)` data.
@@ -91,7 +182,7 @@ impl InplaceOp1 for BiasAct<'_> {
     }
 
     fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> Result<()> {
-        let v = slice_mut(s, l, "bias-act")?;
+        let v = super::cpu_f32_mut(s, l, "bias-act: the output")?;
         let dims = l.dims();
         let plane: usize = dims.iter().skip(2).product();
         let (act, c) = (self.act, self.channels.max(1));
@@ -132,11 +223,8 @@ impl InplaceOp2 for AddAct {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
-        let a = slice_mut(s1, l1, "add-act")?;
-        let b = match (s2, l2.contiguous_offsets()) {
-            (CpuStorage::F32(v), Some((i, j))) => &v[i..j],
-            _ => bail!("add-act: the term is not a contiguous f32 tensor"),
-        };
+        let a = super::cpu_f32_mut(s1, l1, "add-act: the sum")?;
+        let b = super::cpu_f32(s2, l2, "add-act: the term")?;
         if a.len() != b.len() {
             bail!("add-act: {} and {} elements", a.len(), b.len())
         }
@@ -253,6 +341,34 @@ mod tests {
             let want = act.tensor(&((&a + &b).unwrap() + &c).unwrap()).unwrap();
             let got = add_act(a.copy().unwrap(), &[&b, &c], act).unwrap();
             assert_eq!(bits(&got), bits(&want), "{act:?}");
+        }
+    }
+
+    /// The custom activation op against candle's composed ops: the same values bit for bit,
+    /// and the same gradients (1e-6; ReLU's at 0 is PyTorch's 0, kept off the samples).
+    #[test]
+    fn activation_op_matches_candle_s_ops() {
+        for act in [Act::Relu, Act::Silu, Act::LeakyRelu] {
+            let x = Var::from_tensor(&sample(6, (2, 3, 5, 7))).unwrap();
+            let w = sample(7, (2, 3, 5, 7));
+            let y = act.tensor(x.as_tensor()).unwrap();
+            let want = act.composed(x.as_tensor()).unwrap();
+            assert_eq!(bits(&y), bits(&want), "{act:?}");
+            let grad = |y: &Tensor| {
+                let g = (y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+                g.get(x.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            };
+            let (got, want) = (grad(&y), grad(&want));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(err <= 1e-6, "{act:?}: gradient error {err}");
         }
     }
 

@@ -19,7 +19,8 @@
 //! The vector kernels are written once over the vector width (`simd.rs`) and compiled for
 //! AVX-512 and for AVX2 + FMA; [`isa`] picks one at run time (the best the CPU has,
 //! `MONOSCENE_ISA`, or a [`with_isa`] scope), so one binary runs on any x86-64 CPU.
-//! [`with_precision`] runs a scope's forward convolutions with bf16 products and f32 sums.
+//! [`with_precision`] runs a scope's convolutions (forward and backward maps) with bf16 products and
+//! f32 sums.
 //! Everything else is a composition of differentiable candle ops.
 //!
 //! ```
@@ -57,7 +58,7 @@ pub use batch_norm::BatchNorm;
 
 /// The elements of a contiguous f32 CPU storage (custom ops' arguments); `what` names it in the
 /// error.
-pub(crate) fn cpu_f32<'a>(
+pub fn cpu_f32<'a>(
     s: &'a candle_core::CpuStorage,
     l: &candle_core::Layout,
     what: &str,
@@ -66,6 +67,25 @@ pub(crate) fn cpu_f32<'a>(
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&data[a..b]),
         None => candle_core::bail!("{what} must be contiguous"),
+    }
+}
+
+/// [`cpu_f32`], writable (the destination of an in-place op).
+pub fn cpu_f32_mut<'a>(
+    s: &'a mut candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    what: &str,
+) -> candle_core::Result<&'a mut [f32]> {
+    let (a, b) = match l.contiguous_offsets() {
+        Some(o) => o,
+        None => candle_core::bail!("{what} must be contiguous"),
+    };
+    match s {
+        candle_core::CpuStorage::F32(v) => Ok(&mut v[a..b]),
+        _ => candle_core::bail!(
+            "{what} must be f32, got {:?}",
+            candle_core::backend::BackendStorage::dtype(s)
+        ),
     }
 }
 /// Runs `f` on the elements of a contiguous f32 CPU tensor (`what` names it in the error).
@@ -80,6 +100,31 @@ pub(crate) fn with_slice<R>(
     };
     cpu_f32(cpu, layout, what).map(f)
 }
+
+/// Stack size of the compute pool's threads: [`on_compute_pool`] runs whole programs on one,
+/// and candle's backward pass walks the autograd graph recursively.
+const POOL_STACK: usize = 256 << 20;
+
+/// Runs `f` on a thread of rayon's global pool (built here, with [`POOL_STACK`]-sized stacks,
+/// unless it exists already), the calling thread asleep meanwhile.
+///
+/// Called from outside the pool, every parallel kernel hands its work to the pool's workers
+/// (as many as cores) while the caller waits; back in the caller's serial work (candle's
+/// element-wise ops, the autograd bookkeeping) the workers spin and yield beside it, one thread
+/// more than there are cores. Run on the pool, the program's thread is one of the workers.
+///
+/// ```
+/// let sum: u64 = monoscene_model::ops::on_compute_pool(|| (1..=10u64).sum());
+/// assert_eq!(sum, 55);
+/// ```
+pub fn on_compute_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    // An error means that a global pool exists: it is used as it is.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .stack_size(POOL_STACK)
+        .build_global();
+    rayon::scope(|_| f())
+}
+
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};
 pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
 pub use isa::{bf16_available, isa, with_isa, Isa, IsaError, ISA_ENV};

@@ -61,7 +61,8 @@ pub(crate) fn forward_path(g: &Geometry, bf16: bool) -> Path {
     }
 }
 
-/// The kernel of the weight gradient of `g`: the forward's, in f32.
+/// The kernel of the weight gradient of `g`: the forward's f32 one (which takes bf16 products
+/// itself, at any stride).
 pub(crate) fn backward_weight_path(g: &Geometry) -> Path {
     match forward_path(g, false) {
         Path::DirectBf16 => Path::Direct,
@@ -98,23 +99,28 @@ pub fn conv_forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     forward(x, w, g, precision::bf16())
 }
 
-/// Adjoint of the forward convolution in its input: `gy` (n, cout, o...) -> `gx` (n, cin, i...).
+/// Adjoint of the forward convolution in its input: `gy` (n, cout, o...) -> `gx` (n, cin, i...),
+/// in the precision of the scope.
 pub fn conv_backward_data(gy: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let bf16 = precision::bf16();
     match backward_data_path(g) {
-        AdjointPath::Flipped(t) => forward(gy, &direct::flipped(w, g), &t, false),
+        AdjointPath::Flipped(t) => forward(gy, &direct::flipped(w, g), &t, bf16),
         AdjointPath::SubPixel(classes) => {
-            subpixel::backward_data(gy, w, g, &classes, |gy, v, t| forward(gy, v, t, false))
+            subpixel::backward_data(gy, w, g, &classes, |gy, v, t| forward(gy, v, t, bf16))
         }
         AdjointPath::Im2col => im2col::backward_data(gy, w, g),
     }
 }
 
-/// Weight gradient: `x` (n, cin, i...), `gy` (n, cout, o...) -> `gw` (cout, cin/groups, k...).
+/// Weight gradient: `x` (n, cin, i...), `gy` (n, cout, o...) -> `gw` (cout, cin/groups, k...),
+/// in the precision of the scope (bf16 products on the Winograd and direct paths where the CPU
+/// has them).
 pub fn conv_backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
+    let bf16 = precision::bf16() && isa::bf16_available();
     match backward_weight_path(g) {
-        Path::Winograd(o, _) => winograd::backward_weight(x, gy, &o),
+        Path::Winograd(o, _) => winograd::backward_weight(x, gy, &o, bf16),
         Path::Boxes => boxes::backward_weight(x, gy, g),
-        Path::Direct | Path::DirectBf16 => direct::backward_weight_f32(x, gy, g),
+        Path::Direct | Path::DirectBf16 => direct::backward_weight(x, gy, g, bf16),
         Path::Im2col => im2col::backward_weight(x, gy, g),
     }
 }

@@ -1,19 +1,24 @@
 //! Compute precision of the convolutions: f32 (the default, PyTorch's results to rounding) or
 //! bf16 products with f32 accumulation, as PyTorch's bf16 autocast does for convolutions, about
 //! twice as fast on CPUs with AVX512-BF16. The setting is per thread and scoped, so that one
-//! part of a program (say, inference) can run in bf16 while another (training) keeps f32.
+//! part of a program (say, inference) can run in bf16 while another keeps f32; a training step
+//! run in a bf16 scope takes bf16 products in the forward and in both maps of the backward pass
+//! (the adjoint in the input and the weight gradient), while its weights, gradients and
+//! optimizer state stay f32.
 
 use std::cell::Cell;
 
-/// The precision of the forward convolutions run through the direct kernels.
+/// The precision of the convolutions run through the direct and Winograd kernels.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Precision {
     /// f32 products and sums.
     #[default]
     F32,
-    /// Inputs and weights rounded to bf16 (nearest even), products summed in f32. Where the CPU
-    /// lacks AVX512-BF16 this runs as [`Precision::F32`]. Meant for inference: gradients keep
-    /// f32.
+    /// Operands rounded to bf16 (nearest even), products summed in f32: the forward map, the
+    /// adjoint in the input (the transposed convolution's forward) and the weight gradient.
+    /// Where the CPU lacks AVX512-BF16 this runs as [`Precision::F32`], and so do the
+    /// depthwise, box (the CRP's small grids) and im2col kernels, which are bound by memory
+    /// rather than by products.
     Bf16,
 }
 
@@ -26,8 +31,9 @@ pub fn precision() -> Precision {
     CURRENT.with(Cell::get)
 }
 
-/// Runs `f` with the forward convolutions of this thread at precision `p`; the previous setting
-/// comes back afterwards, also when `f` panics.
+/// Runs `f` with the convolutions of this thread (their forward and, for a backward pass run
+/// inside `f`, their backward maps) at precision `p`; the previous setting comes back
+/// afterwards, also when `f` panics.
 ///
 /// ```
 /// use candle_core::{Device, Tensor};
@@ -52,7 +58,7 @@ pub fn with_precision<R>(p: Precision, f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// Whether this thread's forward convolutions use bf16 products.
+/// Whether this thread's convolutions use bf16 products.
 pub(crate) fn bf16() -> bool {
     precision() == Precision::Bf16
 }

@@ -210,10 +210,13 @@ pub fn forward(x: &[f32], w: &[f32], o: &Oriented, bf16: bool) -> Vec<f32> {
 /// on 60x36x60 gains a sixth; 64 channels on 128x128x16 lose (the second transforms cost more
 /// than the products they save: 1.6x slower at dilation 3); the 2-D decoder's 2784 -> 1280 on
 /// 30x40 would stream 36 sets of transformed weights for 100 positions each (1.7x slower).
-fn nested(ig: &Geometry) -> Option<Oriented> {
+/// Never with bf16 products: the second transforms amplify their rounding, to 6 % of the
+/// output's scale on the test's 128-channel case (one transform stays within 2 %).
+fn nested(ig: &Geometry, bf16: bool) -> Option<Oriented> {
     let weights = ig.cout * ig.cin * ig.ksize();
     let activations = ig.cin * ig.isize() + ig.cout * ig.osize();
-    orient(ig).filter(|_| ig.cin.min(ig.cout) >= NESTED_MIN_CHANNELS && weights <= activations)
+    orient(ig)
+        .filter(|_| !bf16 && ig.cin.min(ig.cout) >= NESTED_MIN_CHANNELS && weights <= activations)
 }
 
 /// Fewest channels (in and out) of a component that runs Winograd in turn ([`nested`]).
@@ -243,16 +246,17 @@ fn component_forward(
 }
 
 /// The weight gradient of component geometry `ig`: Winograd again in `nest` (from [`nested`])
-/// or direct.
+/// or direct, with bf16 products when `bf16`.
 fn component_backward_weight(
     u: &[f32],
     gy: &[f32],
     ig: &Geometry,
     nest: Option<&Oriented>,
+    bf16: bool,
 ) -> Vec<f32> {
     match nest {
-        Some(o) => backward_weight(u, gy, o),
-        None => direct::backward_weight_f32(u, gy, ig),
+        Some(o) => backward_weight(u, gy, o, bf16),
+        None => direct::backward_weight(u, gy, ig, bf16),
     }
 }
 
@@ -274,7 +278,7 @@ fn forward_in_slabs(x: &[f32], w: &[f32], o: &Oriented, bf16: bool, budget: usiz
     {
         for od0 in (0..g.o[0]).step_by(slab) {
             let ig = inner(g, tiles.total, slab.min(g.o[0] - od0));
-            let nest = nested(&ig);
+            let nest = nested(&ig, bf16);
             // All six components in one pass over the input (per slab).
             let mut m: Vec<Vec<f32>> = Vec::with_capacity(ALPHA);
             for (k, u) in transform_input::<ALPHA>(xb, o, &tiles, &ig, od0, 0)
@@ -290,16 +294,17 @@ fn forward_in_slabs(x: &[f32], w: &[f32], o: &Oriented, bf16: bool, budget: usiz
 }
 
 /// Weight gradient of the convolution in the orientation `o` (from [`orient`]): `x`
-/// (n, cin, i...), `gy` (n, cout, o...) -> (cout, cin, k...).
+/// (n, cin, i...), `gy` (n, cout, o...) -> (cout, cin, k...), with the components' products in
+/// bf16 (f32 sums and transforms) when `bf16` (which the caller has checked the CPU for).
 ///
 /// As `y = A^T [(G w) ⊙ (B^T x)]` per tile, `dL/dw = G^T sum over tiles [(A gy) ⊙ (B^T x)]`:
 /// component ξ is the weight gradient of a (k0, k1, 1) convolution of the transformed input
 /// with the transformed output gradient.
-pub fn backward_weight(x: &[f32], gy: &[f32], o: &Oriented) -> Vec<f32> {
+pub fn backward_weight(x: &[f32], gy: &[f32], o: &Oriented, bf16: bool) -> Vec<f32> {
     let g = &o.g;
     let tiles = Tiles::new(g);
     let ig = inner(g, tiles.total, g.o[0]);
-    let nest = nested(&ig);
+    let nest = nested(&ig, bf16);
     let (isz, osz) = (g.isize(), g.osize());
     let per_tap = g.cout * g.cin * g.k[0] * g.k[1];
     let mut gv = vec![vec![0f32; per_tap]; ALPHA];
@@ -312,7 +317,7 @@ pub fn backward_weight(x: &[f32], gy: &[f32], o: &Oriented) -> Vec<f32> {
             let u = transform_input::<3>(xb, o, &tiles, &ig, 0, first);
             let gt = transform_grad::<3>(gyb, o, &tiles, first);
             for (k, (u, gk)) in u.iter().zip(&gt).enumerate() {
-                let part = component_backward_weight(u, gk, &ig, nest.as_ref());
+                let part = component_backward_weight(u, gk, &ig, nest.as_ref(), bf16);
                 for (acc, p) in gv[first + k].iter_mut().zip(&part) {
                     *acc += p;
                 }
@@ -655,7 +660,9 @@ mod tests {
         // (The last: the weights outweigh the activations.)
         let last = cases[cases.len() - 1];
         let t = Tiles::new(&last).total;
-        assert!(orient(&inner(&last, t, 1)).is_some() && nested(&inner(&last, t, 1)).is_none());
+        assert!(
+            orient(&inner(&last, t, 1)).is_some() && nested(&inner(&last, t, 1), false).is_none()
+        );
         for (case, g) in cases.iter().enumerate() {
             let g = *g;
             // Along H where W's rows are short next to their dilation.
@@ -667,7 +674,11 @@ mod tests {
             let gy = rand(g.n * g.cout * g.osize(), 200 + case as u64);
             // Whether the components run Winograd along H in turn (else the direct kernel).
             let ig = inner(&o.g, Tiles::new(&o.g).total, o.g.o[0]);
-            assert_eq!(nested(&ig).is_some(), nests[case], "case {case}: nested");
+            assert_eq!(
+                nested(&ig, false).is_some(),
+                nests[case],
+                "case {case}: nested"
+            );
             // Two transforms (F(4x4, 3x3)) round more than one: 1.4e-5 of the scale measured
             // on the adjoint of case 8, 1e-6 for the direct kernel.
             let tol = if nests[case] { 3e-5 } else { 1e-5 };
@@ -679,6 +690,11 @@ mod tests {
                     &forward(&x, &w, &o, true),
                     &forward(&x, &w, &o, false),
                     &what,
+                );
+                bf16_close(
+                    &backward_weight(&x, &gy, &o, true),
+                    &backward_weight(&x, &gy, &o, false),
+                    &format!("weight {what}"),
                 );
             }
             close(
@@ -698,7 +714,7 @@ mod tests {
                 );
             }
             close(
-                &backward_weight(&x, &gy, &o),
+                &backward_weight(&x, &gy, &o, false),
                 &im2col::backward_weight(&x, &gy, &g),
                 &format!("weight case {case} {g:?}"),
             );
