@@ -436,3 +436,41 @@ fn non_finite_weights_are_refused() {
     }
     std::fs::remove_file(&p).unwrap();
 }
+
+/// With several bad tensors, the one reported is the first in key order on every load,
+/// whichever thread of the parallel read met it first.
+#[test]
+fn the_first_bad_tensor_in_key_order_is_reported() {
+    let ck = Checkpoint::open(local(CKPT)).unwrap();
+    let hp = HyperParameters::from_value(ck.hyper_parameters().unwrap(), Some(&ck)).unwrap();
+    let dev = Device::Cpu;
+    let expected = expected_shapes(unet(&hp)).unwrap();
+    let mut tensors: std::collections::HashMap<String, Tensor> = ck
+        .keys()
+        .map(|k| (k.to_string(), ck.tensor(k, &dev).unwrap()))
+        .collect();
+    let weights: Vec<&String> = expected.keys().filter(|k| k.ends_with(".weight")).collect();
+    assert!(weights.len() > 2);
+    let (first, last) = (weights[0], weights[weights.len() - 1]);
+    for key in [first, last] {
+        let t = &tensors[key.as_str()];
+        let v = vec![f32::NAN; t.elem_count()];
+        let bad = Tensor::from_vec(v, t.shape(), &dev).unwrap();
+        tensors.insert(key.clone(), bad);
+    }
+    let p = scratch("two_bad.safetensors");
+    candle_core::safetensors::save(&tensors, &p).unwrap();
+    for _ in 0..4 {
+        let msg = WeightFile::open(&p)
+            .unwrap()
+            .load_checked(DType::F32, &dev, unet(&hp))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            msg.contains(first.as_str()) && !msg.contains(last.as_str()),
+            "{msg}"
+        );
+    }
+    std::fs::remove_file(&p).unwrap();
+}

@@ -19,6 +19,7 @@ use candle_core::{DType, Device, Shape, Tensor, Var};
 use candle_nn::{var_builder::SimpleBackend, VarBuilder, VarMap};
 use memmap2::Mmap;
 use pickle::Value;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
@@ -275,6 +276,50 @@ pub(crate) fn shape_checked(
         )
     }
     Ok(t)
+}
+
+/// Tensors read, converted and checked by [`WeightFile::load_checked`], handed to the build
+/// by name.
+struct Loaded {
+    path: PathBuf,
+    tensors: HashMap<String, Tensor>,
+}
+
+impl SimpleBackend for Loaded {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let t = self.get_unchecked(name, dtype, dev)?;
+        if t.shape() != &s {
+            candle_core::bail!(
+                "{}: tensor {name} has shape {:?}, the model expects {:?}",
+                self.path.display(),
+                t.dims(),
+                s.dims()
+            )
+        }
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, _: &Device) -> candle_core::Result<Tensor> {
+        match self.tensors.get(name) {
+            Some(t) => t.to_dtype(dtype),
+            None => candle_core::bail!(
+                "{}: tensor {} is not one the model's shapes named",
+                self.path.display(),
+                crate::error::prefix(name)
+            ),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
 }
 
 /// Whether every value of the float tensor `t` is finite (integer tensors always are).
@@ -612,12 +657,28 @@ impl WeightFile {
     ) -> Result<T> {
         let expected = expected_shapes(&build)?;
         check_shapes(self.path(), &expected, &self.shapes())?;
+        let path = self.path().to_path_buf();
         let backend: Box<dyn SimpleBackend> = match self {
             WeightFile::Safetensors(s) => Box::new(s),
             WeightFile::Checkpoint(c) => Box::new(c),
         };
+        // Every tensor is copied out of the map, converted and checked before the build, on
+        // all threads: the copies' fresh pages are most of the loading time (a second on a
+        // NYUv2 checkpoint, one thread), and the threads fault them in side by side.
+        // The first bad tensor in key order is the one reported, whichever thread read it.
+        let read: Vec<candle_core::Result<Tensor>> = expected
+            .par_iter()
+            .map(|(name, dims)| {
+                let s = Shape::from_dims(dims);
+                backend.get(s, name, candle_nn::Init::Const(0.0), dtype, device)
+            })
+            .collect();
+        let mut tensors = HashMap::with_capacity(read.len());
+        for (name, t) in expected.keys().zip(read) {
+            tensors.insert(name.clone(), t?);
+        }
         Ok(build(VarBuilder::from_backend(
-            backend,
+            Box::new(Loaded { path, tensors }),
             dtype,
             device.clone(),
         ))?)
