@@ -168,16 +168,20 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let plan = Plan::new(g);
     let (isz, osz, ks, cin) = (g.isize(), g.osize(), g.ksize(), g.cin);
     let cblocks = g.cout.div_ceil(nrb);
-    // Weights as [channel block][tap][input channel][nrb output channels], zeros past cout.
+    // Weights as [channel block][tap][input channel][nrb output channels], zeros past cout;
+    // written a whole row of nrb at a time (a block is larger than L2: written one float at a
+    // time, each row would be fetched nrb times).
     let mut wp = vec![0f32; cblocks * ks * cin * nrb];
     wp.par_chunks_mut(ks * cin * nrb)
         .enumerate()
         .for_each(|(cb, dst)| {
-            for j in 0..nrb.min(g.cout - cb * nrb) {
-                let co = cb * nrb + j;
-                for ci in 0..cin {
-                    for kk in 0..ks {
-                        dst[(kk * cin + ci) * nrb + j] = w[(co * cin + ci) * ks + kk];
+            let n = nrb.min(g.cout - cb * nrb);
+            let src = &w[cb * nrb * cin * ks..][..n * cin * ks];
+            for ci in 0..cin {
+                for kk in 0..ks {
+                    let row = &mut dst[(kk * cin + ci) * nrb..][..n];
+                    for (j, v) in row.iter_mut().enumerate() {
+                        *v = src[(j * cin + ci) * ks + kk];
                     }
                 }
             }
