@@ -3,13 +3,15 @@
 //!
 //! On such grids the direct kernel's layout costs twice: every padded row carries `d (k - 1)`
 //! positions that are not outputs, and a third of the taps of the border positions read
-//! padding (at 15x9x15, dilation 2: 57 % of its products are useful). Here the output is cut
-//! into boxes within which every position has the same valid taps (along each axis the valid
-//! taps of output `o` are a range that changes only near the borders), and each box runs only
-//! its own taps: the sum over (tap, input channel) of input rows times weight rows, with the
-//! input transposed to (position, channel) so that any positions of a box, in any row, form a
-//! register tile. Register tiles: positions (broadcasts) x output channels (vectors); the
-//! weight gradient runs the same tiles with the sum along a box's positions.
+//! padding (at 15x9x15, dilation 2: 57 % of its products are useful). Along each axis the
+//! outputs a tap reads inside the input form a range, so every tap is valid over a box of
+//! outputs, and the products are those of the taps over their boxes: the sum over (tap, input
+//! channel) of input rows times weight rows, with the input transposed to (position, channel)
+//! so that any positions of a box, in any row, form a register tile. Register tiles: positions
+//! (broadcasts) x output channels (vectors). The forward runs tap by tap (a tap's weight block
+//! serves its whole box); the weight gradient runs the same tiles with the sum along the
+//! positions, over the boxes of outputs that share their valid taps (the valid taps of output
+//! `o` are a range that changes only near the borders).
 
 use super::geometry::Geometry;
 use super::isa::{isa, Isa};
@@ -19,10 +21,17 @@ use rayon::prelude::*;
 use std::arch::x86_64::{__m256, __m512};
 use std::ops::Range;
 
-/// Input channels per pass over a box's tiles (their weight block stays in L1).
-const KC: usize = 256;
-/// Positions per slab (their KC input channels stay in L2).
-const MC: usize = 192;
+/// The forward's blocking on `isa`: (most input channels per pass over a slab's tiles,
+/// positions per slab). On AVX2 a pass takes up to a thousand channels (split evenly): its
+/// weight block (KC x 16 floats) streams from L2, and the sums of a slab's 48 positions are
+/// loaded and stored a quarter as often as with 256 (the 800-channel convolution: 386-486
+/// -> 312-455 ms, alternating, Zen 3). The AVX-512 figures are those it was measured with.
+fn blocking(isa: Isa) -> (usize, usize) {
+    match isa {
+        Isa::Avx2 => (1024, 48),
+        _ => (256, 192),
+    }
+}
 /// Fewest input and output channels: below, the direct kernel's layout costs little.
 const MIN_CHANNELS: usize = 64;
 
@@ -165,8 +174,11 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let isa = isa();
     let (mt, nv, lanes) = tile_shape(isa);
     let nrb = nv * lanes;
-    let plan = Plan::new(g);
+    let taps = tap_boxes(g);
     let (isz, osz, ks, cin) = (g.isize(), g.osize(), g.ksize(), g.cin);
+    let (kc_most, mc) = blocking(isa);
+    let kc_max = cin.div_ceil(cin.div_ceil(kc_most));
+    let [_, i1, i2] = g.i;
     let cblocks = g.cout.div_ceil(nrb);
     // Weights as [channel block][tap][input channel][nrb output channels], zeros past cout;
     // written a whole row of nrb at a time (a block is larger than L2: written one float at a
@@ -187,7 +199,6 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             }
         });
     let mut y = vec![0f32; g.n * g.cout * osz];
-    let npos = plan.pos.len();
     for (xb, yb) in x
         .chunks_exact(cin * isz)
         .zip(y.chunks_exact_mut(g.cout * osz))
@@ -204,91 +215,127 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
                     }
                 }
             });
-        // Tasks own ranges of channel blocks. Per (tap, KC channels) a box's positions go in
-        // slabs of MC, whose input rows (MC x KC floats) stay in L2 across the task's channel
-        // blocks; each block's weights (KC x nrb) stay in L1 across the slab's tiles.
+        // Tasks own ranges of channel blocks, and sum into rows indexed by output position
+        // (plus one scratch row for the positions past a slab's end). Each tap's box goes in
+        // slabs of `mc` positions; per slab and pass of `kc` channels, the slab's input rows
+        // stay in L2 across the task's channel blocks, and each block's weights across the
+        // slab's tiles.
         let tasks = rayon::current_num_threads().clamp(1, cblocks);
         let per_task = cblocks.div_ceil(tasks);
-        let slab = (npos + mt) * nrb;
-        let blocks: Vec<Vec<f32>> =
-            (0..cblocks.div_ceil(per_task))
-                .into_par_iter()
-                .map(|task| {
-                    let cbs = task * per_task..((task + 1) * per_task).min(cblocks);
-                    let mut acc = vec![0f32; cbs.len() * slab];
-                    let mut xpack = vec![0f32; MC.div_ceil(mt) * mt * KC];
-                    for r in &plan.regions {
-                        for &(kk, off) in &r.taps {
-                            for ci0 in (0..cin).step_by(KC) {
-                                let kc = KC.min(cin - ci0);
-                                for m0 in r.pos.clone().step_by(MC) {
-                                    let m1 = (m0 + MC).min(r.pos.end);
-                                    // The slab's input, tile by tile as [channel][position of the
-                                    // tile] (one stream of broadcasts); rows past the slab repeat
-                                    // its last position.
-                                    let tiles = (m1 - m0).div_ceil(mt);
-                                    for (t, dst) in
-                                        xpack.chunks_exact_mut(mt * kc).take(tiles).enumerate()
-                                    {
-                                        for m in 0..mt {
-                                            let q = (m0 + t * mt + m).min(m1 - 1);
-                                            let src = (plan.pos[q].1 + off) as usize * cin + ci0;
-                                            for (c, v) in xt[src..src + kc].iter().enumerate() {
-                                                dst[c * mt + m] = *v;
-                                            }
-                                        }
+        let slab = (osz + 1) * nrb;
+        let blocks: Vec<Vec<f32>> = (0..cblocks.div_ceil(per_task))
+            .into_par_iter()
+            .map(|task| {
+                let cbs = task * per_task..((task + 1) * per_task).min(cblocks);
+                let mut acc = vec![0f32; cbs.len() * slab];
+                let mut xpack = vec![0f32; mc.div_ceil(mt) * mt * kc_max];
+                // A slab's (output row, input position) pairs.
+                let mut pos: Vec<(usize, usize)> = Vec::with_capacity(mc);
+                for (kk, r, shift) in &taps {
+                    let dims = r.clone().map(|r| r.len());
+                    let n = dims[0] * dims[1] * dims[2];
+                    for m0 in (0..n).step_by(mc) {
+                        let m1 = (m0 + mc).min(n);
+                        pos.clear();
+                        pos.extend((m0..m1).map(|q| {
+                            let o = [
+                                r[0].start + q / (dims[1] * dims[2]),
+                                r[1].start + (q / dims[2]) % dims[1],
+                                r[2].start + q % dims[2],
+                            ];
+                            let iv: [usize; 3] = std::array::from_fn(|e| o[e] + shift[e] - g.p[e]);
+                            (
+                                (o[0] * g.o[1] + o[1]) * g.o[2] + o[2],
+                                (iv[0] * i1 + iv[1]) * i2 + iv[2],
+                            )
+                        }));
+                        let tiles = (m1 - m0).div_ceil(mt);
+                        for ci0 in (0..cin).step_by(kc_max) {
+                            let kc = kc_max.min(cin - ci0);
+                            // The slab's input, tile by tile as [channel][position of the tile]
+                            // (one stream of broadcasts); rows past the slab repeat its last
+                            // position.
+                            for (t, dst) in xpack.chunks_exact_mut(mt * kc).take(tiles).enumerate()
+                            {
+                                for m in 0..mt {
+                                    let q = (t * mt + m).min(pos.len() - 1);
+                                    let src = pos[q].1 * cin + ci0;
+                                    for (c, v) in xt[src..src + kc].iter().enumerate() {
+                                        dst[c * mt + m] = *v;
                                     }
-                                    for (bi, cb) in cbs.clone().enumerate() {
-                                        let wk = &wp[((cb * ks + kk) * cin + ci0) * nrb..];
-                                        let ab = &mut acc[bi * slab..(bi + 1) * slab];
-                                        for t in 0..tiles {
-                                            let t0 = m0 + t * mt;
-                                            let n = mt.min(m1 - t0);
-                                            let xs: [usize; 8] =
-                                                std::array::from_fn(|m| t * mt * kc + m);
-                                            // Rows past the slab sum into the scratch rows after
-                                            // the positions.
-                                            let rows: [usize; 8] = std::array::from_fn(|m| {
-                                                if m < n {
-                                                    t0 + m
-                                                } else {
-                                                    npos
-                                                }
-                                            });
-                                            // SAFETY: xpack holds `tiles` tiles of kc x mt floats;
-                                            // wk holds kc rows of nrb; ab has npos + mt rows of
-                                            // nrb; the path is the caller's, which the CPU runs.
-                                            unsafe {
-                                                box_tile(
-                                                    isa,
-                                                    kc,
-                                                    xpack.as_ptr(),
-                                                    &xs,
-                                                    mt,
-                                                    wk.as_ptr(),
-                                                    nrb,
-                                                    ab.as_mut_ptr(),
-                                                    &rows,
-                                                )
-                                            }
-                                        }
+                                }
+                            }
+                            for (bi, cb) in cbs.clone().enumerate() {
+                                let wk = &wp[((cb * ks + kk) * cin + ci0) * nrb..];
+                                let ab = &mut acc[bi * slab..(bi + 1) * slab];
+                                for t in 0..tiles {
+                                    let xs: [usize; 8] = std::array::from_fn(|m| t * mt * kc + m);
+                                    // Rows past the slab sum into the scratch row.
+                                    let rows: [usize; 8] = std::array::from_fn(|m| {
+                                        pos.get(t * mt + m).map_or(osz, |p| p.0)
+                                    });
+                                    // SAFETY: xpack holds `tiles` tiles of kc x mt floats; wk
+                                    // holds kc rows of nrb; ab has osz + 1 rows of nrb; the
+                                    // path is the caller's, which the CPU runs.
+                                    unsafe {
+                                        box_tile(
+                                            isa,
+                                            kc,
+                                            xpack.as_ptr(),
+                                            &xs,
+                                            mt,
+                                            wk.as_ptr(),
+                                            nrb,
+                                            ab.as_mut_ptr(),
+                                            &rows,
+                                        )
                                     }
                                 }
                             }
                         }
                     }
-                    acc
-                })
-                .collect();
+                }
+                acc
+            })
+            .collect();
         yb.par_chunks_mut(osz).enumerate().for_each(|(co, plane)| {
             let (cb, j) = (co / nrb, co % nrb);
             let acc = &blocks[cb / per_task][(cb % per_task) * slab..];
-            for (q, &(opos, _)) in plan.pos.iter().enumerate() {
-                plane[opos] = acc[q * nrb + j];
+            for (q, v) in plane.iter_mut().enumerate() {
+                *v = acc[q * nrb + j];
             }
         });
     }
     y
+}
+
+/// The box of outputs over which tap `t` of axis `a` reads inside the input.
+fn tap_range(g: &Geometry, a: usize, t: usize) -> Range<usize> {
+    // Output x reads input x + t d - p, inside when p <= x + t d < p + i.
+    let reach = t * g.d[a];
+    let lo = g.p[a].saturating_sub(reach);
+    let hi = (g.p[a] + g.i[a]).saturating_sub(reach).min(g.o[a]);
+    lo.min(hi)..hi
+}
+
+/// The taps of `g` with the box of outputs each is valid over: (flat tap index, the box's
+/// ranges along the three axes, the input offset of the tap from an output's base).
+fn tap_boxes(g: &Geometry) -> Vec<(usize, [Range<usize>; 3], [usize; 3])> {
+    let mut out = Vec::new();
+    for a in 0..g.k[0] {
+        for b in 0..g.k[1] {
+            for c in 0..g.k[2] {
+                let r = [tap_range(g, 0, a), tap_range(g, 1, b), tap_range(g, 2, c)];
+                if r.iter().all(|r| !r.is_empty()) {
+                    let t = [a, b, c];
+                    // The input index of output x along axis e is x + t d - p (>= 0 in the box).
+                    let shift = std::array::from_fn(|e| t[e] * g.d[e]);
+                    out.push(((a * g.k[1] + b) * g.k[2] + c, r, shift));
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Weight gradient over the valid taps: `x` (n, cin, i...), `gy` (n, cout, o...) -> (cout,
@@ -504,7 +551,8 @@ mod tests {
     }
 
     /// Against im2col on every vector path: the CRP's shapes at dilations 1-3 (scaled down in
-    /// channels), anisotropic kernels, asymmetric and oversized padding, partial tiles, batches.
+    /// channels), anisotropic kernels, asymmetric and oversized padding, partial tiles, batches,
+    /// several passes over the input channels.
     #[test]
     fn matches_im2col() {
         let g = |n, cin, cout, i, k, d, lo, hi| geometry(n, cin, cout, i, k, [1; 3], d, lo, hi);
@@ -523,6 +571,8 @@ mod tests {
                 [0, 1, 2],
             ),
             g(1, 300, 64, [3, 3, 3], [3; 3], [1; 3], [2; 3], [2; 3]),
+            // More input channels than one pass takes on any path.
+            g(1, 1030, 64, [3, 2, 3], [3; 3], [1; 3], [1; 3], [1; 3]),
         ];
         for_each_isa(|isa| {
             if isa == Isa::Generic {
