@@ -324,7 +324,6 @@ impl SimpleBackend for Loaded {
 
 /// Whether every value of the float tensor `t` is finite (integer tensors always are).
 pub fn all_finite(t: &Tensor) -> candle_core::Result<bool> {
-    use rayon::prelude::*;
     if !t.dtype().is_float() {
         return Ok(true);
     }
