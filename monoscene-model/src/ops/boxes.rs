@@ -46,105 +46,13 @@ fn tile_shape(isa: Isa) -> (usize, usize, usize) {
     }
 }
 
-/// Along one axis: runs of outputs sharing a valid tap range, `(outputs, taps)`; outputs with
-/// no valid tap are left out (their sum is zero).
-fn runs(o: usize, i: usize, k: usize, d: usize, p: usize) -> Vec<(Range<usize>, Range<usize>)> {
-    let taps = |x: usize| {
-        // Tap t is valid when p <= x + t d < p + i.
-        let lo = p.saturating_sub(x).div_ceil(d);
-        let hi = (p + i).saturating_sub(x).div_ceil(d).min(k);
-        lo.min(hi)..hi
-    };
-    let mut out: Vec<(Range<usize>, Range<usize>)> = Vec::new();
-    for x in 0..o {
-        let t = taps(x);
-        if t.is_empty() {
-            continue;
-        }
-        match out.last_mut() {
-            Some((xs, ts)) if *ts == t && xs.end == x => xs.end = x + 1,
-            _ => out.push((x..x + 1, t)),
-        }
-    }
-    out
-}
-
-/// A box of outputs with the same valid taps.
-struct Region {
-    /// Its positions in the plan's position list.
-    pos: Range<usize>,
-    /// Its taps: (flat tap index, offset of the tap's input position from the output's base).
-    taps: Vec<(usize, isize)>,
-}
-
-/// The boxes of one geometry.
-struct Plan {
-    regions: Vec<Region>,
-    /// Every output position with a valid tap, box by box: (flat output index, input index of
-    /// its tap (0, 0, 0), which may lie before the input).
-    pos: Vec<(usize, isize)>,
-}
-
-/// The runs of [`runs`] along each axis of `g`.
-fn axes(g: &Geometry) -> [Vec<(Range<usize>, Range<usize>)>; 3] {
-    std::array::from_fn(|a| runs(g.o[a], g.i[a], g.k[a], g.d[a], g.p[a]))
-}
-
-/// Products per (input, output channel) pair over the boxes of `g`: valid taps, partial tiles
-/// of `mt` positions rounded up (from the runs alone, without listing the positions).
+/// Products per (input, output channel) pair of this kernel on `g`: each tap over its box,
+/// partial tiles of `mt` positions rounded up.
 fn cost(g: &Geometry, mt: usize) -> usize {
-    let ax = axes(g);
-    let mut total = 0;
-    for (x0, t0) in &ax[0] {
-        for (x1, t1) in &ax[1] {
-            for (x2, t2) in &ax[2] {
-                let n = x0.len() * x1.len() * x2.len();
-                total += n.div_ceil(mt) * mt * t0.len() * t1.len() * t2.len();
-            }
-        }
-    }
-    total
-}
-
-impl Plan {
-    fn new(g: &Geometry) -> Self {
-        let ax = axes(g);
-        let [_, i1, i2] = g.i.map(|v| v as isize);
-        let (mut regions, mut pos) = (Vec::new(), Vec::new());
-        for (x0, t0) in &ax[0] {
-            for (x1, t1) in &ax[1] {
-                for (x2, t2) in &ax[2] {
-                    let start = pos.len();
-                    for od in x0.clone() {
-                        for oh in x1.clone() {
-                            for ow in x2.clone() {
-                                let base = ((od as isize - g.p[0] as isize) * i1
-                                    + (oh as isize - g.p[1] as isize))
-                                    * i2
-                                    + (ow as isize - g.p[2] as isize);
-                                pos.push(((od * g.o[1] + oh) * g.o[2] + ow, base));
-                            }
-                        }
-                    }
-                    let mut taps = Vec::new();
-                    for a in t0.clone() {
-                        for b in t1.clone() {
-                            for c in t2.clone() {
-                                let off = ((a * g.d[0]) as isize * i1 + (b * g.d[1]) as isize) * i2
-                                    + (c * g.d[2]) as isize;
-                                taps.push(((a * g.k[1] + b) * g.k[2] + c, off));
-                            }
-                        }
-                    }
-                    regions.push(Region {
-                        pos: start..pos.len(),
-                        taps,
-                    });
-                }
-            }
-        }
-        Self { regions, pos }
-    }
+    tap_boxes(g)
+        .iter()
+        .map(|(_, r, _)| r.iter().map(|r| r.len()).product::<usize>().div_ceil(mt) * mt)
+        .sum()
 }
 
 /// Whether this kernel runs `g` faster than the direct one whose products per channel pair
@@ -160,7 +68,7 @@ pub fn worth(g: &Geometry, direct_cost: usize) -> bool {
     {
         return false;
     }
-    // Small grids only: the plan lists every output position.
+    // Small grids only: the sums hold a row per output position and channel block.
     if g.osize() > 1 << 16 {
         return false;
     }
@@ -178,7 +86,6 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let (isz, osz, ks, cin) = (g.isize(), g.osize(), g.ksize(), g.cin);
     let (kc_most, mc) = blocking(isa);
     let kc_max = cin.div_ceil(cin.div_ceil(kc_most));
-    let [_, i1, i2] = g.i;
     let cblocks = g.cout.div_ceil(nrb);
     // Weights as [channel block][tap][input channel][nrb output channels], zeros past cout;
     // written a whole row of nrb at a time (a block is larger than L2: written one float at a
@@ -237,18 +144,7 @@ pub fn forward(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
                     for m0 in (0..n).step_by(mc) {
                         let m1 = (m0 + mc).min(n);
                         pos.clear();
-                        pos.extend((m0..m1).map(|q| {
-                            let o = [
-                                r[0].start + q / (dims[1] * dims[2]),
-                                r[1].start + (q / dims[2]) % dims[1],
-                                r[2].start + q % dims[2],
-                            ];
-                            let iv: [usize; 3] = std::array::from_fn(|e| o[e] + shift[e] - g.p[e]);
-                            (
-                                (o[0] * g.o[1] + o[1]) * g.o[2] + o[2],
-                                (iv[0] * i1 + iv[1]) * i2 + iv[2],
-                            )
-                        }));
+                        pos.extend(box_positions(g, r, shift, m0..m1));
                         let tiles = (m1 - m0).div_ceil(mt);
                         for ci0 in (0..cin).step_by(kc_max) {
                             let kc = kc_max.min(cin - ci0);
@@ -338,75 +234,97 @@ fn tap_boxes(g: &Geometry) -> Vec<(usize, [Range<usize>; 3], [usize; 3])> {
     out
 }
 
+/// (flat output index, flat input index) of the positions `qs` of a tap's box `r` (in its
+/// row-major order), the tap reading `shift` past each output along each axis.
+fn box_positions<'a>(
+    g: &'a Geometry,
+    r: &'a [Range<usize>; 3],
+    shift: &'a [usize; 3],
+    qs: Range<usize>,
+) -> impl Iterator<Item = (usize, usize)> + 'a {
+    let [d1, d2] = [r[1].len(), r[2].len()];
+    let [_, i1, i2] = g.i;
+    qs.map(move |q| {
+        let o = [
+            r[0].start + q / (d1 * d2),
+            r[1].start + (q / d2) % d1,
+            r[2].start + q % d2,
+        ];
+        // Inside the input by the box's construction: o + shift >= p.
+        let iv: [usize; 3] = std::array::from_fn(|e| o[e] + shift[e] - g.p[e]);
+        (
+            (o[0] * g.o[1] + o[1]) * g.o[2] + o[2],
+            (iv[0] * i1 + iv[1]) * i2 + iv[2],
+        )
+    })
+}
+
 /// Weight gradient over the valid taps: `x` (n, cin, i...), `gy` (n, cout, o...) -> (cout,
 /// cin, k...). Requires [`worth`].
 ///
-/// Per box and tap it is the box tile with the roles turned: the sum runs along the box's
-/// positions, the broadcasts are input channels (the tap's shifted input, gathered in the
-/// box's position order) and the vectors output channels of the output gradient (transposed
-/// to position order).
+/// Per tap it is the box tile with the roles turned: the sum runs along the tap's box of
+/// outputs, the broadcasts are input channels (the tap's shifted input, gathered in the box's
+/// order) and the vectors output channels of the output gradient (gathered in the same order).
 pub fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry) -> Vec<f32> {
     let isa = isa();
     let (mt, nv, lanes) = tile_shape(isa);
     let nrb = nv * lanes;
-    let plan = Plan::new(g);
+    let taps = tap_boxes(g);
     let (isz, osz, ks, cin, cout) = (g.isize(), g.osize(), g.ksize(), g.cin, g.cout);
     let cblocks = cout.div_ceil(nrb);
-    let npos = plan.pos.len();
     // Per channel block, (tap, input channel + mt scratch rows, nrb output channels).
     let per_tap = cin + mt;
     let mut accs = vec![vec![0f32; ks * per_tap * nrb]; cblocks];
     for (xb, gyb) in x.chunks_exact(cin * isz).zip(gy.chunks_exact(cout * osz)) {
-        // The output gradient as [channel block][box position][nrb], zeros past cout.
-        let mut gyt = vec![0f32; cblocks * npos * nrb];
-        gyt.par_chunks_mut(npos * nrb)
-            .enumerate()
-            .for_each(|(cb, dst)| {
-                for j in 0..nrb.min(cout - cb * nrb) {
-                    let src = &gyb[(cb * nrb + j) * osz..][..osz];
-                    for (q, &(opos, _)) in plan.pos.iter().enumerate() {
-                        dst[q * nrb + j] = src[opos];
-                    }
+        for (kk, r, shift) in &taps {
+            let n = r.iter().map(|r| r.len()).product();
+            let pos: Vec<(usize, usize)> = box_positions(g, r, shift, 0..n).collect();
+            let len = pos.len();
+            // The tap's input at its box, (channel, position).
+            let mut xg = vec![0f32; cin * len];
+            xg.par_chunks_mut(len).enumerate().for_each(|(ci, dst)| {
+                let src = &xb[ci * isz..][..isz];
+                for (d, &(_, ip)) in dst.iter_mut().zip(&pos) {
+                    *d = src[ip];
                 }
             });
-        for r in &plan.regions {
-            let len = r.pos.len();
-            let mut xg = vec![0f32; cin * len];
-            for &(kk, off) in &r.taps {
-                // The tap's input at the box's positions, (channel, position).
-                xg.par_chunks_mut(len).enumerate().for_each(|(ci, dst)| {
-                    let src = &xb[ci * isz..][..isz];
-                    for (d, &(_, base)) in dst.iter_mut().zip(&plan.pos[r.pos.clone()]) {
-                        *d = src[(base + off) as usize];
-                    }
-                });
-                accs.par_iter_mut().enumerate().for_each(|(cb, acc)| {
-                    let w = &gyt[(cb * npos + r.pos.start) * nrb..];
-                    for ci0 in (0..cin).step_by(mt) {
-                        let n = mt.min(cin - ci0);
-                        let xs: [usize; 8] = std::array::from_fn(|m| (ci0 + m.min(n - 1)) * len);
-                        let rows: [usize; 8] = std::array::from_fn(|m| {
-                            kk * per_tap + if m < n { ci0 + m } else { cin }
-                        });
-                        // SAFETY: xg holds len floats per channel; w len rows of nrb (the
-                        // box's positions of this channel block); acc has ks * per_tap rows
-                        // of nrb; the path is the caller's, which the CPU runs.
-                        unsafe {
-                            box_tile(
-                                isa,
-                                len,
-                                xg.as_ptr(),
-                                &xs,
-                                1,
-                                w.as_ptr(),
-                                nrb,
-                                acc.as_mut_ptr(),
-                                &rows,
-                            )
+            // The output gradient at the box, [channel block][position][nrb], zeros past cout.
+            let mut gyt = vec![0f32; cblocks * len * nrb];
+            gyt.par_chunks_mut(len * nrb)
+                .enumerate()
+                .for_each(|(cb, dst)| {
+                    for j in 0..nrb.min(cout - cb * nrb) {
+                        let src = &gyb[(cb * nrb + j) * osz..][..osz];
+                        for (q, &(op, _)) in pos.iter().enumerate() {
+                            dst[q * nrb + j] = src[op];
                         }
                     }
                 });
-            }
+            accs.par_iter_mut().enumerate().for_each(|(cb, acc)| {
+                let w = &gyt[cb * len * nrb..];
+                for ci0 in (0..cin).step_by(mt) {
+                    let n = mt.min(cin - ci0);
+                    let xs: [usize; 8] = std::array::from_fn(|m| (ci0 + m.min(n - 1)) * len);
+                    let rows: [usize; 8] =
+                        std::array::from_fn(|m| kk * per_tap + if m < n { ci0 + m } else { cin });
+                    // SAFETY: xg holds len floats per channel; w len rows of nrb (the box's
+                    // positions of this channel block); acc has ks * per_tap rows of nrb; the
+                    // path is the caller's, which the CPU runs.
+                    unsafe {
+                        box_tile(
+                            isa,
+                            len,
+                            xg.as_ptr(),
+                            &xs,
+                            1,
+                            w.as_ptr(),
+                            nrb,
+                            acc.as_mut_ptr(),
+                            &rows,
+                        )
+                    }
+                }
+            });
         }
     }
     let mut gw = vec![0f32; cout * cin * ks];
@@ -518,19 +436,27 @@ mod tests {
     use crate::ops::im2col;
     use crate::ops::testutil::{close, for_each_isa, geometry, rand};
 
-    /// Runs of valid taps: the CRP's 15 outputs at dilation 2 split 2 + 11 + 2; a padding
-    /// larger than the kernel's reach leaves outputs without taps.
+    /// The box of each tap: the CRP's 15 (and 9) outputs at dilation 2 lose two outputs at
+    /// one end for each outer tap; a padding larger than the kernel's reach leaves outputs out.
     #[test]
-    fn runs_of_valid_taps() {
-        assert_eq!(
-            runs(15, 15, 3, 2, 2),
-            vec![(0..2, 1..3), (2..13, 0..3), (13..15, 0..2)]
+    fn tap_ranges() {
+        let g = geometry(
+            1,
+            64,
+            64,
+            [15, 9, 15],
+            [3; 3],
+            [1; 3],
+            [2; 3],
+            [2; 3],
+            [2; 3],
         );
-        assert_eq!(runs(4, 2, 1, 1, 1), vec![(1..3, 0..1)]);
-        assert_eq!(
-            runs(5, 5, 3, 1, 0),
-            vec![(0..3, 0..3), (3..4, 0..2), (4..5, 0..1)]
-        );
+        let along = |a| (0..3).map(|t| tap_range(&g, a, t)).collect::<Vec<_>>();
+        assert_eq!(along(0), vec![2..15, 0..15, 0..13]);
+        assert_eq!(along(1), vec![2..9, 0..9, 0..7]);
+        let g = geometry(1, 64, 64, [2, 2, 2], [1; 3], [1; 3], [1; 3], [1; 3], [1; 3]);
+        assert_eq!(tap_range(&g, 2, 0), 1..3);
+        assert_eq!(tap_boxes(&g).len(), 1);
     }
 
     /// The CRP's ASPP convolutions take this kernel on the vector paths; a large grid (the
