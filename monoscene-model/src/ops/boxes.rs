@@ -8,10 +8,9 @@
 //! outputs, and the products are those of the taps over their boxes: the sum over (tap, input
 //! channel) of input rows times weight rows, with the input transposed to (position, channel)
 //! so that any positions of a box, in any row, form a register tile. Register tiles: positions
-//! (broadcasts) x output channels (vectors). The forward runs tap by tap (a tap's weight block
-//! serves its whole box); the weight gradient runs the same tiles with the sum along the
-//! positions, over the boxes of outputs that share their valid taps (the valid taps of output
-//! `o` are a range that changes only near the borders).
+//! (broadcasts) x output channels (vectors). Both passes run tap by tap, so that a tap's
+//! weights (or its weight gradient's sums) serve its whole box; the weight gradient runs the
+//! same tiles with the sum along the box's positions.
 
 use super::geometry::Geometry;
 use super::isa::{isa, Isa};
@@ -23,15 +22,17 @@ use std::ops::Range;
 
 /// The forward's blocking on `isa`: (most input channels per pass over a slab's tiles,
 /// positions per slab). On AVX2 a pass takes up to a thousand channels (split evenly): its
-/// weight block (KC x 16 floats) streams from L2, and the sums of a slab's 48 positions are
-/// loaded and stored a quarter as often as with 256 (the 800-channel convolution: 386-486
-/// -> 312-455 ms, alternating, Zen 3). The AVX-512 figures are those it was measured with.
+/// weight block (up to 1024 x 16 floats) streams from L2, and the sums of a slab's 48
+/// positions are loaded and stored a quarter as often as with 256 (the 800-channel
+/// convolution: 386-486 -> 312-455 ms, alternating, Zen 3). The AVX-512 figures are those it
+/// was measured with.
 fn blocking(isa: Isa) -> (usize, usize) {
     match isa {
         Isa::Avx2 => (1024, 48),
         _ => (256, 192),
     }
 }
+
 /// Fewest input and output channels: below, the direct kernel's layout costs little.
 const MIN_CHANNELS: usize = 64;
 
