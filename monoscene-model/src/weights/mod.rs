@@ -260,14 +260,7 @@ pub(crate) fn shape_checked(
     s: &Shape,
     dtype: DType,
 ) -> candle_core::Result<Tensor> {
-    if t.shape() != s {
-        candle_core::bail!(
-            "{}: tensor {name} has shape {:?}, the model expects {:?}",
-            path.display(),
-            t.dims(),
-            s.dims()
-        )
-    }
+    check_shape(path, name, &t, s)?;
     let t = t.to_dtype(dtype)?;
     if !all_finite(&t)? {
         candle_core::bail!(
@@ -276,6 +269,19 @@ pub(crate) fn shape_checked(
         )
     }
     Ok(t)
+}
+
+/// Refuses tensor `name` of `path` when its shape is not the model's `s`.
+fn check_shape(path: &Path, name: &str, t: &Tensor, s: &Shape) -> candle_core::Result<()> {
+    if t.shape() != s {
+        candle_core::bail!(
+            "{}: tensor {name} has shape {:?}, the model expects {:?}",
+            path.display(),
+            t.dims(),
+            s.dims()
+        )
+    }
+    Ok(())
 }
 
 /// Tensors read, converted and checked by [`WeightFile::load_checked`], handed to the build
@@ -295,14 +301,7 @@ impl SimpleBackend for Loaded {
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
         let t = self.get_unchecked(name, dtype, dev)?;
-        if t.shape() != &s {
-            candle_core::bail!(
-                "{}: tensor {name} has shape {:?}, the model expects {:?}",
-                self.path.display(),
-                t.dims(),
-                s.dims()
-            )
-        }
+        check_shape(&self.path, name, &t, &s)?;
         Ok(t)
     }
 
