@@ -516,7 +516,7 @@ impl EfficientNet {
             &[&x],
             move |xs| {
                 let stem = conv.forward(&xs[0])?;
-                let act = Act::Silu.tensor(&bn.forward_t(&stem, train)?)?;
+                let act = bn.forward_act_t(&stem, train, Act::Silu)?;
                 Ok(vec![stem, act])
             },
         )?;
@@ -545,7 +545,7 @@ impl EfficientNet {
         })?;
         // Outside the region: the decoder uses `head`, not `act2`, and a region's backward
         // would give bn2 (zero) gradients that the plain graph does not.
-        let act2 = Act::Silu.tensor(&self.bn2.forward_t(&head, train)?)?;
+        let act2 = self.bn2.forward_act_t(&head, train, Act::Silu)?;
         feats.push(head);
         feats.push(act2.clone());
         feats.push(act2);

@@ -523,10 +523,20 @@ impl Norm {
         act: Act,
     ) -> Result<Tensor> {
         if train || conv.weight_elems() > x.elem_count() {
-            return bias_act(self.forward_t(&conv.forward(x)?, train)?, None, act);
+            return self.forward_act_t(&conv.forward(x)?, train, act);
         }
         let (scale, shift) = self.eval_affine()?;
         conv.forward_folded(&x.detach(), &scale, &shift, act)
+    }
+}
+
+impl Norm {
+    /// `act(self(x))`; in training one op ([`BatchNorm::forward_act_t`]).
+    pub fn forward_act_t(&self, x: &Tensor, train: bool, act: Act) -> Result<Tensor> {
+        match train {
+            true => self.0.forward_act_t(x, true, act),
+            false => bias_act(self.forward_t(x, false)?, None, act),
+        }
     }
 }
 

@@ -2,6 +2,7 @@
 //! PyTorch's train-mode semantics: batch statistics in the output, running statistics updated
 //! in place with `momentum` and the unbiased batch variance.
 
+use super::epilogue::{bias_act, Act};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
 use candle_nn::{ModuleT, VarBuilder};
 use rayon::prelude::*;
@@ -113,10 +114,34 @@ impl BatchNorm {
             .set(&rv.to_dtype(self.running_var.dtype())?)
     }
 
-    /// Train mode on a contiguous f32 CPU tensor: the batch statistics summed in f64 (as
-    /// PyTorch's CPU kernel), the running statistics updated, then one fused op with an
+    /// `act(self(x))`. Training an f32 CPU tensor, the activation is part of the normalising
+    /// op, forward and backward: no normalised tensor is kept for the activation's backward, and
+    /// its gradient passes no separate op (the values and gradients of the two ops, bit for bit).
+    pub fn forward_act_t(&self, x: &Tensor, train: bool, act: Act) -> Result<Tensor> {
+        if train && act != Act::Identity && x.device().is_cpu() && x.dtype() == DType::F32 {
+            let count = self.train_count(x)?;
+            return self.train_fused(&x.contiguous()?, count, act);
+        }
+        bias_act(self.forward_t(x, train)?, None, act)
+    }
+
+    /// The values per channel that train mode normalises over, checked to be at least two.
+    fn train_count(&self, x: &Tensor) -> Result<usize> {
+        let c = self.channel_shape(x)?[1];
+        let count = x.elem_count() / c;
+        if count < 2 {
+            bail!(
+                "batch_norm: training needs more than one value per channel, got input {:?}",
+                x.dims()
+            )
+        }
+        Ok(count)
+    }
+
+    /// Train mode, then `act`, on a contiguous f32 CPU tensor: the batch statistics summed in
+    /// f64 (as PyTorch's CPU kernel), the running statistics updated, then one fused op with an
     /// analytic backward.
-    fn train_fused(&self, x: &Tensor, count: usize) -> Result<Tensor> {
+    fn train_fused(&self, x: &Tensor, count: usize, act: Act) -> Result<Tensor> {
         let (n, c) = (x.dim(0)?, x.dim(1)?);
         let inner = count / n;
         let (mean, var) =
@@ -131,7 +156,7 @@ impl BatchNorm {
         let invstd = var.iter().map(|v| (v + eps).sqrt().recip()).collect();
         let w = self.weight.to_dtype(DType::F32)?.contiguous()?;
         let b = self.bias.to_dtype(DType::F32)?.contiguous()?;
-        x.apply_op3(&w, &b, TrainNorm { mean, invstd })
+        x.apply_op3(&w, &b, TrainNorm { mean, invstd, act })
     }
 }
 
@@ -158,16 +183,10 @@ impl ModuleT for BatchNorm {
             return y.to_dtype(dtype);
         }
         let c = shape[1];
-        let count = x.elem_count() / c;
-        if count < 2 {
-            bail!(
-                "batch_norm: training needs more than one value per channel, got input {:?}",
-                x.dims()
-            )
-        }
+        let count = self.train_count(x)?;
         if x.device().is_cpu() {
             return self
-                .train_fused(&xf.contiguous()?, count)
+                .train_fused(&xf.contiguous()?, count, Act::Identity)
                 .and_then(|y| y.to_dtype(dtype));
         }
         // Channels first, everything else flattened: (C, count). Free for a batch of one;
@@ -213,14 +232,15 @@ impl ModuleT for BatchNorm {
 /// affine parameters).
 struct ChannelAffine;
 
-/// `y = (x - mu[c]) * scale[c] + shift[c]` over the channels (dimension 1) of a contiguous f32
-/// input, with the per-channel `(mu, scale, shift)` of `coef(c)`: the forward of both fused
+/// `y = act((x - mu[c]) * scale[c] + shift[c])` over the channels (dimension 1) of a contiguous
+/// f32 input, with the per-channel `(mu, scale, shift)` of `coef(c)`: the forward of both fused
 /// batch-norm ops.
 fn per_channel_affine(
     s1: &CpuStorage,
     l1: &Layout,
     channels: usize,
     coef: impl Fn(usize) -> (f32, f32, f32) + Sync,
+    act: Act,
 ) -> Result<(CpuStorage, Shape)> {
     let x = super::cpu_f32(s1, l1, "batch_norm: the input")?;
     let dims = l1.dims();
@@ -228,18 +248,16 @@ fn per_channel_affine(
         bail!("batch_norm: {channels} channels of parameters for input {dims:?}")
     }
     let inner: usize = dims[2..].iter().product();
-    let mut y = vec![0f32; x.len()];
-    if inner > 0 {
-        y.par_chunks_mut(inner)
-            .zip(x.par_chunks(inner))
-            .enumerate()
-            .for_each(|(i, (yo, xi))| {
-                let (mu, scale, shift) = coef(i % channels);
-                for (o, v) in yo.iter_mut().zip(xi) {
-                    *o = (v - mu) * scale + shift;
-                }
-            });
-    }
+    // SAFETY: chunk i (of `inner` floats) is written from the input's chunk i, as long.
+    let y = unsafe {
+        super::par_uninit(x.len(), inner, |i, yo| {
+            let (mu, scale, shift) = coef(i % channels);
+            let xi = &x[i * inner..][..yo.len()];
+            for (o, v) in yo.iter_mut().zip(xi) {
+                o.write(act.value((v - mu) * scale + shift));
+            }
+        })
+    };
     Ok((CpuStorage::F32(y), l1.shape().clone()))
 }
 
@@ -269,7 +287,13 @@ impl CustomOp3 for ChannelAffine {
             )
         }
         // mu = 0: (v - 0) * a + b is v * a + b exactly.
-        per_channel_affine(s1, l1, scale.len(), |c| (0.0, scale[c], shift[c]))
+        per_channel_affine(
+            s1,
+            l1,
+            scale.len(),
+            |c| (0.0, scale[c], shift[c]),
+            Act::Identity,
+        )
     }
 
     fn bwd(
@@ -299,13 +323,14 @@ fn batch_stats(x: &[f32], n: usize, c: usize, inner: usize) -> (Vec<f32>, Vec<f3
     (0..c)
         .into_par_iter()
         .map(|ch| {
-            let sum: f64 = rows(ch).flatten().map(|&v| v as f64).sum();
+            let sum: f64 = rows(ch).map(|r| lane_sum(r, |v| v as f64)).sum();
             let mean = (sum / count) as f32;
             let sq: f64 = rows(ch)
-                .flatten()
-                .map(|&v| {
-                    let d = v - mean;
-                    (d * d) as f64
+                .map(|r| {
+                    lane_sum(r, |v| {
+                        let d = v - mean;
+                        (d * d) as f64
+                    })
                 })
                 .sum();
             (mean, (sq / count) as f32)
@@ -313,15 +338,60 @@ fn batch_stats(x: &[f32], n: usize, c: usize, inner: usize) -> (Vec<f32>, Vec<f3
         .unzip()
 }
 
-/// Train-mode batch norm of `x` (n, c, ..) with weight and bias (c): `(x - mean) * invstd * w
-/// + b` with the batch statistics fixed at construction; its backward differentiates through
-/// them (the usual `w invstd (g - mean(g) - xhat mean(g xhat))`).
+/// Independent running sums of [`lane_sum`]: one sum's chain of dependent adds, not the adds
+/// themselves, bounds a sequential sum (four cycles an element).
+const LANES: usize = 8;
+
+/// The sum of `f(v)` over `xs` in f64, in [`LANES`] interleaved partial sums (vectorised; the
+/// f64 partial sums of f32 terms round to the same f32 statistics as one sequential sum but
+/// for ties far below f32's precision).
+fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+    let mut acc = [0f64; LANES];
+    let chunks = xs.chunks_exact(LANES);
+    let tail: f64 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v);
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
+/// Train-mode batch norm of `x` (n, c, ..) with weight and bias (c), then `act`:
+/// `act((x - mean) * invstd * w + b)` with the batch statistics fixed at construction; its
+/// backward differentiates through them (the usual `w invstd (g' - mean(g') - xhat mean(g'
+/// xhat))`, where `g' = g act'(z)` at the normalised value `z`, computed again from `x`).
 struct TrainNorm {
     mean: Vec<f32>,
     invstd: Vec<f32>,
+    act: Act,
 }
 
 impl TrainNorm {
+    /// `g act'(z)` per element, `z` the forward's normalised value (the same expression).
+    fn act_grad(
+        &self,
+        act: Act,
+        x: &[f32],
+        g: &[f32],
+        w: &[f32],
+        b: &[f32],
+        inner: usize,
+    ) -> Vec<f32> {
+        let c = self.mean.len();
+        // SAFETY: chunk i is written from the chunks i of `x` and `g`, as long.
+        unsafe {
+            super::par_uninit(x.len(), inner, |i, o| {
+                let ch = i % c;
+                let (mu, k, shift) = (self.mean[ch], self.invstd[ch] * w[ch], b[ch]);
+                let (xi, gi) = (&x[i * inner..][..o.len()], &g[i * inner..][..o.len()]);
+                for ((o, xv), gv) in o.iter_mut().zip(xi).zip(gi) {
+                    o.write(act.backward((xv - mu) * k + shift, *gv));
+                }
+            })
+        }
+    }
+
     /// Per-channel sums of `g` and `g * xhat` over (n, inner).
     fn grad_sums(&self, x: &[f32], g: &[f32], n: usize, inner: usize) -> (Vec<f32>, Vec<f32>) {
         let c = self.mean.len();
@@ -378,16 +448,20 @@ impl CustomOp3 for TrainNorm {
                 b.len()
             )
         }
-        per_channel_affine(s1, l1, c, |ch| {
-            (self.mean[ch], self.invstd[ch] * w[ch], b[ch])
-        })
+        per_channel_affine(
+            s1,
+            l1,
+            c,
+            |ch| (self.mean[ch], self.invstd[ch] * w[ch], b[ch]),
+            self.act,
+        )
     }
 
     fn bwd(
         &self,
         x: &Tensor,
         w: &Tensor,
-        _b: &Tensor,
+        b: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
@@ -396,24 +470,33 @@ impl CustomOp3 for TrainNorm {
         let count = (n * inner) as f32;
         let grad = grad.contiguous()?;
         let w: Vec<f32> = w.to_vec1()?;
+        let b: Vec<f32> = b.to_vec1()?;
         let gx = super::with_slice(x, "batch_norm: the input", |xs| {
             super::with_slice(&grad, "batch_norm: the gradient", |gs| {
+                // The gradient at the normalised values, through the activation.
+                let through;
+                let gs = match self.act {
+                    Act::Identity => gs,
+                    act => {
+                        through = self.act_grad(act, xs, gs, &w, &b, inner);
+                        &through
+                    }
+                };
                 let (sg, sgx) = self.grad_sums(xs, gs, n, inner);
-                let mut gx = vec![0f32; xs.len()];
-                if inner > 0 {
-                    gx.par_chunks_mut(inner)
-                        .zip(xs.par_chunks(inner).zip(gs.par_chunks(inner)))
-                        .enumerate()
-                        .for_each(|(i, (out, (xi, gi)))| {
-                            let ch = i % c;
-                            let (mu, is) = (self.mean[ch], self.invstd[ch]);
-                            let (mg, mgx) = (sg[ch] / count, sgx[ch] / count);
-                            let k = w[ch] * is;
-                            for ((o, xv), gv) in out.iter_mut().zip(xi).zip(gi) {
-                                *o = k * (gv - mg - (xv - mu) * is * mgx);
-                            }
-                        });
-                }
+                // SAFETY: chunk i is written from the chunks i of `xs` and `gs`, as long.
+                let gx = unsafe {
+                    super::par_uninit(xs.len(), inner, |i, out| {
+                        let ch = i % c;
+                        let (mu, is) = (self.mean[ch], self.invstd[ch]);
+                        let (mg, mgx) = (sg[ch] / count, sgx[ch] / count);
+                        let k = w[ch] * is;
+                        let (xi, gi) =
+                            (&xs[i * inner..][..out.len()], &gs[i * inner..][..out.len()]);
+                        for ((o, xv), gv) in out.iter_mut().zip(xi).zip(gi) {
+                            o.write(k * (gv - mg - (xv - mu) * is * mgx));
+                        }
+                    })
+                };
                 (gx, sg, sgx)
             })
         })??;
@@ -461,6 +544,43 @@ mod tests {
                     gp.get(v).expect("a gradient"),
                 );
                 assert!(diff(a, b)? < 1e-4, "{dims:?} grad {what}");
+            }
+        }
+        Ok(())
+    }
+
+    /// Train mode with the activation in the normalising op gives the values and the gradients
+    /// (input, weight, bias) of the norm followed by the activation op, exactly (ranks 5 and 2).
+    #[test]
+    fn activation_inside_the_train_norm_equals_the_two_ops() -> Result<()> {
+        let dev = Device::Cpu;
+        for dims in [vec![2, 3, 4, 5, 6], vec![7, 3]] {
+            for act in [Act::Relu, Act::Silu, Act::LeakyRelu] {
+                let varmap = candle_nn::VarMap::new();
+                let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+                let bn = BatchNorm::new(3, 1e-5, 0.1, vb.pp("bn"))?;
+                for (name, var) in varmap.data().lock().expect("the variables").iter() {
+                    if name.ends_with("weight") || name.ends_with("bias") {
+                        var.set(&Tensor::randn(0f32, 1.0, 3, &dev)?)?;
+                    }
+                }
+                let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, dims.as_slice(), &dev)?)?;
+                let r = Tensor::randn(0f32, 1.0, dims.as_slice(), &dev)?;
+                let fused = bn.forward_act_t(x.as_tensor(), true, act)?;
+                let plain = act.tensor(&bn.forward_t(x.as_tensor(), true)?)?;
+                let values = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+                assert_eq!(values(&fused)?, values(&plain)?, "{dims:?} {act:?}");
+                let (gf, gp) = (
+                    (&fused * &r)?.sum_all()?.backward()?,
+                    (&plain * &r)?.sum_all()?.backward()?,
+                );
+                for (v, what) in [(x.as_tensor(), "x"), (bn.weight(), "w"), (bn.bias(), "b")] {
+                    let (a, b) = (
+                        gf.get(v).expect("a gradient"),
+                        gp.get(v).expect("a gradient"),
+                    );
+                    assert_eq!(values(a)?, values(b)?, "{dims:?} {act:?} grad {what}");
+                }
             }
         }
         Ok(())

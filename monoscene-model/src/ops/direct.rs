@@ -194,6 +194,19 @@ impl Shared {
     }
 }
 
+/// The uninitialised output (n, cout, o...) of a convolution of `x` (n, cin, i...), its
+/// capacity exactly that, and where each image's output starts.
+fn outputs(x: &[f32], g: &Geometry) -> (Vec<f32>, impl Iterator<Item = Shared>) {
+    assert_eq!(x.len(), g.n * g.cin * g.isize(), "the input of {g:?}");
+    let per = g.cout * g.osize();
+    let mut y = Vec::with_capacity(g.n * per);
+    let base = Shared(y.as_mut_ptr());
+    (
+        y,
+        (0..g.n).map(move |b| Shared(base.get().wrapping_add(b * per))),
+    )
+}
+
 /// One image `x` (cin, i...) as the padded residue classes of [`Wide`], plus [`SLACK`] zeros.
 fn pad_input(x: &[f32], g: &Geometry, w: &Wide) -> Vec<f32> {
     let mut xp = vec![0f32; g.cin * w.chan + SLACK];
@@ -323,14 +336,15 @@ impl Plan {
     /// input) into `panel` (`panel` floats per task), once for all channel blocks; then
     /// `tile(len, k0, kn, cb, pos, panel, c)` accumulates the register tile of channel block
     /// `cb` (global) over those rows and positions into the tile at `c` (row stride nc;
-    /// overwrite when k0 == 0); then the tiles are copied into `y` (cout, o...).
+    /// overwrite when k0 == 0); then the tiles are copied into the image's output at `out`
+    /// (cout, o...), every element of which is written (it need not be initialised).
     #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         g: &Geometry,
         rows: usize,
         kc: usize,
-        y: &mut [f32],
+        out: Shared,
         panel: usize,
         pack: impl Fn(usize, usize, usize, usize, &mut [f32]) + Sync,
         tile: impl Fn(usize, usize, usize, usize, usize, &[f32], *mut f32) + Sync,
@@ -338,7 +352,6 @@ impl Plan {
         let (wd, nc, gsize) = (self.wd, self.nc, self.gsize);
         let psz = g.o[1] * g.o[2];
         let osz = g.o[0] * psz;
-        let out = Shared(y.as_mut_ptr());
         let per_group = g.o[0] * self.chunks;
         (0..self.groups * per_group).into_par_iter().for_each_init(
             || (vec![0f32; gsize * nc], vec![0f32; panel]),
@@ -413,15 +426,12 @@ pub(super) fn forward_f32_with(
             }
         });
     let offs = offsets(g, &plan.wd);
-    let mut y = vec![0f32; g.n * g.cout * osz];
+    let (mut y, outs) = outputs(x, g);
     // An input that needs no padding (a pointwise convolution, a Winograd component) is read as
     // it is: the last wide position plus the last offset is its last float, and the kernel masks
     // its loads at the end of each block.
     let in_place = g.s == [1; 3] && g.p == [0; 3] && plan.wd.ext == g.i;
-    for (xb, yb) in x
-        .chunks_exact(g.cin * isz)
-        .zip(y.chunks_exact_mut(g.cout * osz))
-    {
+    for (xb, yb) in x.chunks_exact(g.cin * isz).zip(outs) {
         let padded;
         let xp: &[f32] = if in_place {
             xb
@@ -473,6 +483,8 @@ pub(super) fn forward_f32_with(
             },
         );
     }
+    // SAFETY: `run` has written every element of each image's output.
+    unsafe { y.set_len(g.n * g.cout * osz) };
     y
 }
 
@@ -518,11 +530,8 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let offs: Vec<usize> = (0..rows)
         .map(|r| 2 * ((r / ks) * wd.chan + taps[r % ks]))
         .collect();
-    let mut y = vec![0f32; g.n * g.cout * osz];
-    for (xb, yb) in x
-        .chunks_exact(g.cin * isz)
-        .zip(y.chunks_exact_mut(g.cout * osz))
-    {
+    let (mut y, outs) = outputs(x, g);
+    for (xb, yb) in x.chunks_exact(g.cin * isz).zip(outs) {
         // The padded input as (pair, padded position, 2) bf16, plus slack.
         let mut x2 = vec![0u16; 2 * (pairs * wd.chan + SLACK)];
         let [i0, i1, i2] = g.i;
@@ -570,6 +579,8 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
             },
         );
     }
+    // SAFETY: `run` has written every element of each image's output.
+    unsafe { y.set_len(g.n * g.cout * osz) };
     y
 }
 

@@ -38,7 +38,7 @@ pub enum Act {
 impl Act {
     /// On one value: the expressions of candle's CPU ops (`relu`, `silu`, `maximum`).
     #[inline(always)]
-    fn value(self, v: f32) -> f32 {
+    pub(crate) fn value(self, v: f32) -> f32 {
         match self {
             Act::Identity => v,
             Act::Relu => v.max(0f32),
@@ -57,7 +57,7 @@ impl Act {
     /// The derivative's product with `g` at `x`, as PyTorch's backward computes it (ReLU's is
     /// 0 at 0, where it passes nothing).
     #[inline(always)]
-    fn backward(self, x: f32, g: f32) -> f32 {
+    pub(crate) fn backward(self, x: f32, g: f32) -> f32 {
         match self {
             Act::Identity => g,
             Act::Relu => {

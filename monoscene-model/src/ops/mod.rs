@@ -88,6 +88,29 @@ pub fn cpu_f32_mut<'a>(
         ),
     }
 }
+
+/// `len` floats written in parallel chunks of `chunk` (the last may be shorter) by
+/// `f(chunk index, chunk)`, without first zeroing memory that is overwritten anyway: outputs
+/// of layers zeroed before being filled cost the demo's training step a tenth of its time.
+///
+/// # Safety
+/// `f` must write every element of each chunk it is given.
+pub(crate) unsafe fn par_uninit(
+    len: usize,
+    chunk: usize,
+    f: impl Fn(usize, &mut [std::mem::MaybeUninit<f32>]) + Sync,
+) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut v = Vec::with_capacity(len);
+    v.spare_capacity_mut()[..len]
+        .par_chunks_mut(chunk.max(1))
+        .enumerate()
+        .for_each(|(i, dst)| f(i, dst));
+    // SAFETY: the caller's `f` has written each of the first `len` elements.
+    unsafe { v.set_len(len) };
+    v
+}
+
 /// Runs `f` on the elements of a contiguous f32 CPU tensor (`what` names it in the error).
 pub(crate) fn with_slice<R>(
     t: &candle_core::Tensor,
