@@ -250,16 +250,27 @@ impl Batch {
             return Ok(None);
         };
         let f = self.n_frustums;
-        let dev = ids.device();
-        let range = Tensor::arange(0u32, f as u32, dev)?
-            .to_dtype(DType::U8)?
-            .reshape((1, f, 1, 1, 1))?;
         let (b, x, y, z) = ids.dims4()?;
-        let masks = ids
-            .unsqueeze(1)?
-            .broadcast_as((b, f, x, y, z))?
-            .eq(&range.broadcast_as((b, f, x, y, z))?)?;
-        Ok(Some(masks.to_dtype(DType::U8)?))
+        let voxels = x * y * z;
+        // One pass over the ids, each voxel setting its frustum's mask (a comparison per
+        // frustum and voxel, on the broadcast ids, took a hundred times longer).
+        let values = ids.flatten_all()?.to_dtype(DType::U8)?.to_vec1::<u8>()?;
+        let mut masks = vec![0u8; b * f * voxels];
+        if voxels > 0 {
+            for (item, chunk) in values.chunks_exact(voxels).enumerate() {
+                for (v, &id) in chunk.iter().enumerate() {
+                    let id = id as usize;
+                    if id < f {
+                        masks[(item * f + id) * voxels + v] = 1;
+                    }
+                }
+            }
+        }
+        Ok(Some(Tensor::from_vec(
+            masks,
+            (b, f, x, y, z),
+            ids.device(),
+        )?))
     }
 }
 

@@ -882,18 +882,20 @@ unsafe fn gemm_tile_bf16_avx512<const V: usize>(
 /// flipped.
 pub fn flipped(w: &[f32], g: &Geometry) -> Vec<f32> {
     let ks = g.ksize();
+    assert_eq!(w.len(), g.cout * g.cin * ks, "the weights of {g:?}");
     // wt[ci][co][ks - 1 - kk] = w[co][ci][kk]: flipping all three axes reverses the flat tap.
-    let mut wt = vec![0f32; g.cin * g.cout * ks];
-    for co in 0..g.cout {
-        for ci in 0..g.cin {
-            let src = &w[(co * g.cin + ci) * ks..(co * g.cin + ci + 1) * ks];
-            let dst = &mut wt[(ci * g.cout + co) * ks..(ci * g.cout + co + 1) * ks];
-            for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
-                *d = *s;
+    // In parallel over ci: the 2-D decoder's adjoint flips 10.7 M weights.
+    // SAFETY: chunk ci holds cout runs of ks floats, each written from a run of `w` as long.
+    unsafe {
+        super::par_uninit(g.cin * g.cout * ks, g.cout * ks, |ci, dst| {
+            for (co, run) in dst.chunks_mut(ks).enumerate() {
+                let src = &w[(co * g.cin + ci) * ks..][..ks];
+                for (d, s) in run.iter_mut().zip(src.iter().rev()) {
+                    d.write(*s);
+                }
             }
-        }
+        })
     }
-    wt
 }
 
 /// The weight gradient of `g` with this kernel: `x` (n, cin, i...), `gy` (n, cout, o...) ->
