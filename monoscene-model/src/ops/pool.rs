@@ -200,10 +200,9 @@ mod tests {
                 .zip(&b)
                 .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
             assert!(err < 1e-6, "{dims:?} {k:?}: gradients differ by {err}");
-            assert!(
-                a.iter().any(|&v| v == 0.0)
-                    == (dims[2] % k[0] + dims[3] % k[1] + dims[4] % k[2] > 0)
-            );
+            // Zeros exactly where a remainder lies past the last window.
+            let remainder = dims[2] % k[0] + dims[3] % k[1] + dims[4] % k[2] > 0;
+            assert_eq!(a.contains(&0.0), remainder, "{dims:?} {k:?}");
         }
         Ok(())
     }
