@@ -92,7 +92,8 @@ fn no_library_backtraces() {
 /// * Training parks them at once (0): its backward runs thousands of small element-wise ops
 ///   (candle adds each gradient into its store) between our kernels, and a worker spinning for
 ///   candle's default 25 000 rounds after each takes a core from the compute pool's kernels
-///   (the demo step 8-13 % faster with 0 than with the default: Zen 3, 2 cores).
+///   (the demo step 3-14 % faster with 0 than with the default in six runs each: Zen 3,
+///   2 cores).
 /// * Inference keeps candle's default: it has few such ops and measured no faster with 0.
 fn candle_spin_limit(command: &Command) -> Option<&'static str> {
     match command {
