@@ -47,15 +47,6 @@ fn set_purge_delay(ms: i64) {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, ms as _) }
 }
 
-/// Parks candle's pool workers right after each element-wise op, as `monoscene train` does
-/// (`candle_spin_limit` in the CLI), unless `CANDLE_BARRIER_POOL_SPIN_LIMIT` is set; before any
-/// thread starts.
-fn set_candle_spin_limit() {
-    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
-        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
-    }
-}
-
 /// The value after `--name`, if given.
 fn flag(args: &[String], name: &str) -> Option<String> {
     args.iter()
@@ -69,7 +60,8 @@ fn gib(b: u64) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    set_candle_spin_limit();
+    // As `monoscene train` does.
+    monoscene::train::park_candle_workers();
     let args: Vec<String> = std::env::args().collect();
     // As `monoscene` runs its commands (`--caller-thread`: on the main thread, for comparison).
     match args.iter().any(|a| a == "--caller-thread") {

@@ -87,36 +87,20 @@ fn no_library_backtraces() {
     }
 }
 
-/// How long candle's own pool (its element-wise ops) spins after each op before its workers
-/// sleep, by command, unless `CANDLE_BARRIER_POOL_SPIN_LIMIT` is set.
-/// * Training parks them at once (0): its backward runs thousands of small element-wise ops
-///   (candle adds each gradient into its store) between our kernels, and a worker spinning for
-///   candle's default 25 000 rounds after each takes a core from the compute pool's kernels
-///   (the demo step 3-14 % faster with 0 than with the default in six runs each: Zen 3,
-///   2 cores).
-/// * Inference keeps candle's default: it has few such ops and measured no faster with 0.
-fn candle_spin_limit(command: &Command) -> Option<&'static str> {
-    match command {
-        Command::Train(_) | Command::Demo(_) => Some("0"),
-        _ => None,
-    }
-}
-
-/// Sets candle's pool spin limit (see [`candle_spin_limit`]); before any thread starts, as
-/// candle reads it once, when its pool starts.
-fn set_candle_spin_limit(limit: Option<&str>) {
-    if let Some(limit) = limit {
-        if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
-            std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", limit);
-        }
-    }
+/// Whether `command` trains, and so has candle's pool park its workers after each op
+/// ([`monoscene::train::park_candle_workers`]). Inference keeps candle's default: it runs few
+/// such ops and measured no faster with them parked.
+fn trains(command: &Command) -> bool {
+    matches!(command, Command::Train(_) | Command::Demo(_))
 }
 
 fn main() -> ExitCode {
     no_library_backtraces();
     let cli = Cli::parse();
     set_purge_delay(purge_delay_ms(&cli.command));
-    set_candle_spin_limit(candle_spin_limit(&cli.command));
+    if trains(&cli.command) {
+        monoscene::train::park_candle_workers();
+    }
     let ui = common::Ui { quiet: cli.quiet };
     // A forced kernel path the CPU cannot run is refused before any work.
     if let Err(e) = monoscene::model::ops::Isa::from_env() {

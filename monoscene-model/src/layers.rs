@@ -528,9 +528,7 @@ impl Norm {
         let (scale, shift) = self.eval_affine()?;
         conv.forward_folded(&x.detach(), &scale, &shift, act)
     }
-}
 
-impl Norm {
     /// `act(self(x))`; in training one op ([`BatchNorm::forward_act_t`]).
     pub fn forward_act_t(&self, x: &Tensor, train: bool, act: Act) -> Result<Tensor> {
         match train {

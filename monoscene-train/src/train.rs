@@ -191,6 +191,19 @@ pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()>
     Ok(monoscene_model::weights::write_atomic(path, &bytes)?)
 }
 
+/// Makes candle's own pool (its element-wise ops) park its workers right after each op,
+/// unless `CANDLE_BARRIER_POOL_SPIN_LIMIT` is set: a training step's backward runs thousands
+/// of small element-wise ops between the convolution kernels (candle adds each gradient into
+/// its store), and a worker spinning candle's default 25 000 rounds after each takes a core
+/// from those kernels (the demo step 3-14 % faster, six runs each: Zen 3, 2 cores). Call it
+/// at the start of `main`, before any thread starts: candle reads the limit once, when its
+/// pool starts.
+pub fn park_candle_workers() {
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", "0");
+    }
+}
+
 /// A model being trained: its variables, optimizer and schedule.
 pub struct Trainer {
     model: MonoScene,

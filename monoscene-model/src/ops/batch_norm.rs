@@ -368,22 +368,19 @@ struct TrainNorm {
 }
 
 impl TrainNorm {
-    /// `g act'(z)` per element, `z` the forward's normalised value (the same expression).
-    fn act_grad(
-        &self,
-        act: Act,
-        x: &[f32],
-        g: &[f32],
-        w: &[f32],
-        b: &[f32],
-        inner: usize,
-    ) -> Vec<f32> {
-        let c = self.mean.len();
+    /// Channel `ch`'s `(mean, scale, shift)` of the normalisation `z = (x - mean) * scale +
+    /// shift`, with weights `w` and biases `b`: the forward's and the backward's `z` alike.
+    fn coef(&self, w: &[f32], b: &[f32], ch: usize) -> (f32, f32, f32) {
+        (self.mean[ch], self.invstd[ch] * w[ch], b[ch])
+    }
+
+    /// `g act'(z)` per element, `z` the forward's normalised value.
+    fn act_grad(&self, x: &[f32], g: &[f32], w: &[f32], b: &[f32], inner: usize) -> Vec<f32> {
+        let (c, act) = (self.mean.len(), self.act);
         // SAFETY: chunk i is written from the chunks i of `x` and `g`, as long.
         unsafe {
             super::par_uninit(x.len(), inner, |i, o| {
-                let ch = i % c;
-                let (mu, k, shift) = (self.mean[ch], self.invstd[ch] * w[ch], b[ch]);
+                let (mu, k, shift) = self.coef(w, b, i % c);
                 let (xi, gi) = (&x[i * inner..][..o.len()], &g[i * inner..][..o.len()]);
                 for ((o, xv), gv) in o.iter_mut().zip(xi).zip(gi) {
                     o.write(act.backward((xv - mu) * k + shift, *gv));
@@ -448,13 +445,7 @@ impl CustomOp3 for TrainNorm {
                 b.len()
             )
         }
-        per_channel_affine(
-            s1,
-            l1,
-            c,
-            |ch| (self.mean[ch], self.invstd[ch] * w[ch], b[ch]),
-            self.act,
-        )
+        per_channel_affine(s1, l1, c, |ch| self.coef(w, b, ch), self.act)
     }
 
     fn bwd(
@@ -477,8 +468,8 @@ impl CustomOp3 for TrainNorm {
                 let through;
                 let gs = match self.act {
                     Act::Identity => gs,
-                    act => {
-                        through = self.act_grad(act, xs, gs, &w, &b, inner);
+                    _ => {
+                        through = self.act_grad(xs, gs, &w, &b, inner);
                         &through
                     }
                 };

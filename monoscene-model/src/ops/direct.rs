@@ -194,17 +194,23 @@ impl Shared {
     }
 }
 
-/// The uninitialised output (n, cout, o...) of a convolution of `x` (n, cin, i...), its
-/// capacity exactly that, and where each image's output starts.
-fn outputs(x: &[f32], g: &Geometry) -> (Vec<f32>, impl Iterator<Item = Shared>) {
+/// The output (n, cout, o...) of a convolution of `x` (n, cin, i...), image by image:
+/// `fill(image's input, image's output)` writes the image's output through the pointer, which
+/// points at memory that is not initialised.
+///
+/// # Safety
+/// `fill` must write every element of the image's output (cout * osize floats).
+unsafe fn per_image(x: &[f32], g: &Geometry, mut fill: impl FnMut(&[f32], Shared)) -> Vec<f32> {
     assert_eq!(x.len(), g.n * g.cin * g.isize(), "the input of {g:?}");
     let per = g.cout * g.osize();
     let mut y = Vec::with_capacity(g.n * per);
     let base = Shared(y.as_mut_ptr());
-    (
-        y,
-        (0..g.n).map(move |b| Shared(base.get().wrapping_add(b * per))),
-    )
+    for (b, xb) in x.chunks_exact(g.cin * g.isize()).enumerate() {
+        fill(xb, Shared(base.get().wrapping_add(b * per)));
+    }
+    // SAFETY: the caller's `fill` has written each image's output.
+    unsafe { y.set_len(g.n * per) };
+    y
 }
 
 /// One image `x` (cin, i...) as the padded residue classes of [`Wide`], plus [`SLACK`] zeros.
@@ -410,8 +416,6 @@ pub(super) fn forward_f32_with(
     let mr = pack_width(isa);
     let plan = Plan::new(g, mr);
     let kdim = g.cin * g.ksize();
-    let isz = g.isize();
-    let osz = g.osize();
     // Weights packed as [channel block][row][mr], zero rows past cout.
     // (In parallel: the 2-D decoder's Winograd components pack 10.7 M weights each.)
     let mut a = vec![0f32; plan.cpad * kdim];
@@ -426,12 +430,11 @@ pub(super) fn forward_f32_with(
             }
         });
     let offs = offsets(g, &plan.wd);
-    let (mut y, outs) = outputs(x, g);
     // An input that needs no padding (a pointwise convolution, a Winograd component) is read as
     // it is: the last wide position plus the last offset is its last float, and the kernel masks
     // its loads at the end of each block.
     let in_place = g.s == [1; 3] && g.p == [0; 3] && plan.wd.ext == g.i;
-    for (xb, yb) in x.chunks_exact(g.cin * isz).zip(outs) {
+    let fill = |xb: &[f32], yb: Shared| {
         let padded;
         let xp: &[f32] = if in_place {
             xb
@@ -482,10 +485,9 @@ pub(super) fn forward_f32_with(
                 }
             },
         );
-    }
-    // SAFETY: `run` has written every element of each image's output.
-    unsafe { y.set_len(g.n * g.cout * osz) };
-    y
+    };
+    // SAFETY: `Plan::run` writes every element of the image's output.
+    unsafe { per_image(x, g, fill) }
 }
 
 /// bf16 bits of `v`, rounded to nearest even (NaN stays NaN).
@@ -506,7 +508,6 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let pairs = g.cin.div_ceil(2);
     let rows = pairs * ks;
     let isz = g.isize();
-    let osz = g.osize();
     // GEMM rows are (channel pair, tap); weights packed as [channel block][row][MR] pairs.
     let mut a = vec![0u32; plan.cpad * rows];
     let wv = |co: usize, ci: usize, kk: usize| {
@@ -530,8 +531,7 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
     let offs: Vec<usize> = (0..rows)
         .map(|r| 2 * ((r / ks) * wd.chan + taps[r % ks]))
         .collect();
-    let (mut y, outs) = outputs(x, g);
-    for (xb, yb) in x.chunks_exact(g.cin * isz).zip(outs) {
+    let fill = |xb: &[f32], yb: Shared| {
         // The padded input as (pair, padded position, 2) bf16, plus slack.
         let mut x2 = vec![0u16; 2 * (pairs * wd.chan + SLACK)];
         let [i0, i1, i2] = g.i;
@@ -578,10 +578,9 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
                 }
             },
         );
-    }
-    // SAFETY: `run` has written every element of each image's output.
-    unsafe { y.set_len(g.n * g.cout * osz) };
-    y
+    };
+    // SAFETY: `Plan::run` writes every element of the image's output.
+    unsafe { per_image(x, g, fill) }
 }
 
 /// `dst[2 i] = bf16(r0[i])`, `dst[2 i + 1] = bf16(r1[i])` (0 without `r1`).

@@ -32,8 +32,14 @@ pub fn avg_pool3d(x: &Tensor, kernel: [usize; 3], stride: [usize; 3]) -> Result<
         }
         o[a] = (i[a] - kernel[a]) / stride[a] + 1;
     }
+    let scale = 1.0 / (kernel.iter().product::<usize>() as f64);
     if kernel == stride && x.device().is_cpu() && x.dtype() == DType::F32 {
-        return x.contiguous()?.apply_op1(TiledAvgPool { k: kernel });
+        let op = TiledAvgPool {
+            k: kernel,
+            o,
+            scale: scale as f32,
+        };
+        return x.contiguous()?.apply_op1(op);
     }
     if kernel == stride {
         let x = x
@@ -42,7 +48,6 @@ pub fn avg_pool3d(x: &Tensor, kernel: [usize; 3], stride: [usize; 3]) -> Result<
             .narrow(4, 0, o[2] * kernel[2])?;
         let x = x.reshape(&[n * c * o[0], kernel[0], o[1], kernel[1], o[2], kernel[2]][..])?;
         let x = x.sum_keepdim(5)?.sum_keepdim(3)?.sum_keepdim(1)?;
-        let scale = 1.0 / (kernel.iter().product::<usize>() as f64);
         return (x.reshape((n, c, o[0], o[1], o[2]))? * scale)?.contiguous();
     }
     let mut acc: Option<Tensor> = None;
@@ -59,32 +64,20 @@ pub fn avg_pool3d(x: &Tensor, kernel: [usize; 3], stride: [usize; 3]) -> Result<
             }
         }
     }
-    let scale = 1.0 / (kernel.iter().product::<usize>() as f64);
     match acc {
         Some(s) => s * scale,
         None => bail!("avg_pool3d: empty kernel"),
     }
 }
 
-/// The mean over windows of `k` that tile (n, c, d, h, w), a remainder past the last whole
-/// window left out: the sums in the order of the composed ops (along w, then h, then d),
-/// times `1 / |k|` in f32, so that both give the same values.
+/// The mean over windows of `k` that tile (n, c, d, h, w) into `o` windows per axis, a
+/// remainder past the last whole window left out: the sums in the order of the composed ops
+/// (along w, then h, then d), times `scale` (`1 / |k|`, in f32 as the composed ops multiply),
+/// so that both give the same values.
 struct TiledAvgPool {
     k: [usize; 3],
-}
-
-impl TiledAvgPool {
-    fn scale(&self) -> f32 {
-        (1.0 / (self.k.iter().product::<usize>() as f64)) as f32
-    }
-
-    /// The output extents of input (n, c, d, h, w).
-    fn out(&self, dims: &[usize]) -> Result<(usize, [usize; 3])> {
-        let [n, c, d, h, w] = dims else {
-            bail!("avg_pool3d: input {dims:?} is not (n, c, d, h, w)")
-        };
-        Ok((n * c, [d / self.k[0], h / self.k[1], w / self.k[2]]))
-    }
+    o: [usize; 3],
+    scale: f32,
 }
 
 impl CustomOp1 for TiledAvgPool {
@@ -94,12 +87,10 @@ impl CustomOp1 for TiledAvgPool {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = super::cpu_f32(s, l, "avg_pool3d: the input")?;
-        let dims = l.dims();
-        let (nc, o) = self.out(dims)?;
-        let (ih, iw) = (dims[3], dims[4]);
-        let plane = dims[2] * ih * iw;
+        let (n, c, d, ih, iw) = l.shape().dims5()?;
+        let (nc, o, scale) = (n * c, self.o, self.scale);
+        let plane = d * ih * iw;
         let [k0, k1, k2] = self.k;
-        let scale = self.scale();
         // SAFETY: each output plane (o1 * o2 floats) is written whole, one value per window.
         let y = unsafe {
             super::par_uninit(nc * o[0] * o[1] * o[2], o[1] * o[2], |p, out| {
@@ -124,16 +115,14 @@ impl CustomOp1 for TiledAvgPool {
                 }
             })
         };
-        let shape = Shape::from(vec![dims[0], dims[1], o[0], o[1], o[2]]);
+        let shape = Shape::from(vec![n, c, o[0], o[1], o[2]]);
         Ok((CpuStorage::F32(y), shape))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let dims = arg.dims().to_vec();
-        let (nc, o) = self.out(&dims)?;
-        let (d, ih, iw) = (dims[2], dims[3], dims[4]);
+        let (n, c, d, ih, iw) = arg.dims5()?;
+        let (nc, o, scale) = (n * c, self.o, self.scale);
         let [k0, k1, k2] = self.k;
-        let scale = self.scale();
         let grad = grad.contiguous()?;
         let gx = super::with_slice(&grad, "avg_pool3d: the gradient", |gy| {
             if gy.len() != nc * o[0] * o[1] * o[2] {
@@ -158,7 +147,7 @@ impl CustomOp1 for TiledAvgPool {
                 })
             })
         })??;
-        Ok(Some(Tensor::from_vec(gx, dims, arg.device())?))
+        Ok(Some(Tensor::from_vec(gx, arg.shape(), arg.device())?))
     }
 }
 
