@@ -121,14 +121,14 @@ impl Conv2d {
 }
 
 impl Conv2d {
-    /// The convolution with weights `w` and no bias.
-    fn conv(&self, x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    /// The convolution with weights `w` and bias `b`.
+    fn conv(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
         match self.padding {
-            Padding2d::Same => conv2d_same(x, w, None, self.stride, self.dilation, self.groups),
+            Padding2d::Same => conv2d_same(x, w, b, self.stride, self.dilation, self.groups),
             Padding2d::Symmetric(padding) => conv2d(
                 x,
                 w,
-                None,
+                b,
                 Conv2dConfig {
                     stride: [self.stride; 2],
                     padding,
@@ -141,7 +141,26 @@ impl Conv2d {
 
     /// `act(self(x))`, the bias and activation in one pass where no gradient is tracked.
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
-        bias_act(self.conv(x, &self.weight)?, self.bias.as_ref(), act)
+        conv_bias_act(x, &self.weight, self.bias.as_ref(), act, |b| {
+            self.conv(x, &self.weight, b)
+        })
+    }
+}
+
+/// `act(conv(bias))` of a layer with weight `w` on `x`, where `conv` runs the layer's
+/// convolution with the bias given to it: in training the bias goes into the convolution's op
+/// (the graph keeps its output only, not also the operand of a separate sum); where nothing
+/// is tracked, bias and activation are one pass in place after it.
+fn conv_bias_act(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    act: Act,
+    conv: impl Fn(Option<&Tensor>) -> Result<Tensor>,
+) -> Result<Tensor> {
+    match bias {
+        Some(b) if x.track_op() || w.track_op() || b.track_op() => act.tensor(&conv(bias)?),
+        _ => bias_act(conv(None)?, bias, act),
     }
 }
 
@@ -213,11 +232,9 @@ impl Conv3d {
 impl Conv3d {
     /// `act(self(x))`, the bias and activation in one pass where no gradient is tracked.
     pub fn forward_act(&self, x: &Tensor, act: Act) -> Result<Tensor> {
-        bias_act(
-            conv3d(x, &self.weight, None, self.cfg)?,
-            self.bias.as_ref(),
-            act,
-        )
+        conv_bias_act(x, &self.weight, self.bias.as_ref(), act, |b| {
+            conv3d(x, &self.weight, b, self.cfg)
+        })
     }
 }
 
@@ -319,7 +336,7 @@ impl FoldAffine for Conv2d {
         act: Act,
     ) -> Result<Tensor> {
         let (w, b) = fold(&self.weight, self.bias.as_ref(), 0, scale, shift)?;
-        bias_act(self.conv(x, &w)?, Some(&b), act)
+        bias_act(self.conv(x, &w, None)?, Some(&b), act)
     }
     fn weight_elems(&self) -> usize {
         self.weight.elem_count()

@@ -3,6 +3,7 @@
 //! in place with `momentum` and the unbiased batch variance.
 
 use super::epilogue::{bias_act, Act};
+use super::lane_sum;
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
 use candle_nn::{ModuleT, VarBuilder};
 use rayon::prelude::*;
@@ -336,25 +337,6 @@ fn batch_stats(x: &[f32], n: usize, c: usize, inner: usize) -> (Vec<f32>, Vec<f3
             (mean, (sq / count) as f32)
         })
         .unzip()
-}
-
-/// Independent running sums of [`lane_sum`]: one sum's chain of dependent adds, not the adds
-/// themselves, bounds a sequential sum (four cycles an element).
-const LANES: usize = 8;
-
-/// The sum of `f(v)` over `xs` in f64, in [`LANES`] interleaved partial sums (vectorised; the
-/// f64 partial sums of f32 terms round to the same f32 statistics as one sequential sum but
-/// for ties far below f32's precision).
-fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
-    let mut acc = [0f64; LANES];
-    let chunks = xs.chunks_exact(LANES);
-    let tail: f64 = chunks.remainder().iter().map(|&v| f(v)).sum();
-    for c in chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += f(v);
-        }
-    }
-    acc.iter().sum::<f64>() + tail
 }
 
 /// Train-mode batch norm of `x` (n, c, ..) with weight and bias (c), then `act`:

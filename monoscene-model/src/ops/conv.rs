@@ -1,9 +1,13 @@
 //! 3-D convolution and transposed convolution (and 2-D ones as depth-1 3-D ones) as candle
 //! custom ops with hand-written backward passes.
 
+use super::epilogue::{Act, BiasAct, ChannelSum};
 use super::geometry::Geometry;
 use super::{depthwise, plan};
-use candle_core::{bail, CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
+use candle_core::{
+    bail, CpuStorage, CustomOp2, CustomOp3, DType, Device, InplaceOp1, Layout, Result, Shape,
+    Tensor,
+};
 
 /// Configuration of [`conv3d`]; fields follow `torch.nn.functional.conv3d`, per axis (D, H, W).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -250,12 +254,69 @@ fn f32c(t: &Tensor) -> Result<Tensor> {
         .contiguous()
 }
 
-/// Back to the input's dtype and device, plus the bias.
-fn add_bias(y: Tensor, bias: Option<&Tensor>, like: &Tensor) -> Result<Tensor> {
-    let dtype = like.dtype();
-    let y = y.to_device(like.device())?.to_dtype(dtype)?;
-    // In place where no gradient is tracked (eval mode).
-    super::epilogue::bias_act(y, bias, super::epilogue::Act::Identity)
+/// A forward map (a convolution, or a transposed one) with its bias added to the output
+/// inside the op: a differentiable convolution with a bias then leaves one tensor in the
+/// graph, not also the sum's operand (the decoder's 1:1 output map alone kept 234 MB twice).
+struct BiasedConv(ConvOp);
+
+impl CustomOp3 for BiasedConv {
+    fn name(&self) -> &'static str {
+        "conv3d-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (mut y, shape) = self.0.cpu_fwd(s1, l1, s2, l2)?;
+        let bias = super::cpu_f32(s3, l3, "conv: the bias")?;
+        let channels = shape.dims()[1];
+        if bias.len() != channels {
+            bail!(
+                "conv: bias of {} values for {channels} channels",
+                bias.len()
+            )
+        }
+        let add = BiasAct {
+            bias: Some(bias),
+            channels,
+            act: Act::Identity,
+        };
+        add.cpu_fwd(&mut y, &Layout::contiguous(&shape))?;
+        Ok((y, shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (gx, gw) = self.0.bwd(x, w, res, grad)?;
+        let gb = grad.contiguous()?.apply_op1_no_bwd(&ChannelSum)?;
+        Ok((gx, gw, Some(gb)))
+    }
+}
+
+/// The forward map `op` of `x` and `w` (any dtype and device: the kernels run on f32 CPU
+/// copies), back in the input's dtype and device, plus the bias: inside the op where a
+/// gradient is tracked, in place after it where none is.
+fn apply_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> Result<Tensor> {
+    let (xc, wc) = (f32c(x)?, f32c(w)?);
+    let back = |y: Tensor| y.to_device(x.device())?.to_dtype(x.dtype());
+    match bias {
+        Some(b) if xc.track_op() || wc.track_op() || b.track_op() => {
+            back(xc.apply_op3(&wc, &f32c(b)?, BiasedConv(op))?)
+        }
+        _ => super::epilogue::bias_act(back(xc.apply_op2(&wc, op)?)?, bias, Act::Identity),
+    }
 }
 
 /// A forward convolution with explicit per-axis padding before (`lo`) and after (`hi`).
@@ -303,8 +364,7 @@ pub(crate) fn conv3d_padded(
         p: lo,
         groups,
     };
-    let y = f32c(x)?.apply_op2(&f32c(w)?, op)?;
-    add_bias(y, bias, x)
+    apply_forward(x, w, bias, op)
 }
 
 /// 3-D convolution of `x` (N, Cin, D, H, W) with `w` (Cout, Cin / groups, kD, kH, kW), as
@@ -376,6 +436,101 @@ pub fn conv_transpose3d(
         p: cfg.padding,
         groups: g,
     };
-    let y = f32c(x)?.apply_op2(&f32c(w)?, op)?;
-    add_bias(y, bias, x)
+    apply_forward(x, w, bias, op)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::testutil::{close_within, rand};
+    use super::*;
+    use candle_core::Var;
+
+    fn var(shape: &[usize], seed: u64) -> Var {
+        let n = shape.iter().product();
+        Var::from_tensor(&Tensor::from_vec(rand(n, seed), shape, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// A tracked convolution with a bias gives the values and gradients of the convolution
+    /// followed by a broadcast sum, and its graph holds the output only.
+    #[test]
+    fn bias_inside_the_op_equals_the_separate_sum() {
+        type Conv = fn(&Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor>;
+        let cases: [(&str, Vec<usize>, Vec<usize>, Conv); 3] = [
+            (
+                "conv3d",
+                vec![2, 3, 5, 4, 6],
+                vec![4, 3, 3, 3, 3],
+                |x, w, b| {
+                    conv3d(
+                        x,
+                        w,
+                        b,
+                        Conv3dConfig {
+                            padding: [1; 3],
+                            ..Default::default()
+                        },
+                    )
+                },
+            ),
+            ("conv2d", vec![2, 3, 7, 5], vec![4, 3, 1, 1], |x, w, b| {
+                super::super::conv2d(x, w, b, Default::default())
+            }),
+            (
+                "conv_transpose3d",
+                vec![1, 3, 3, 4, 2],
+                vec![3, 4, 2, 2, 2],
+                |x, w, b| {
+                    let cfg = ConvTranspose3dConfig {
+                        stride: [2; 3],
+                        ..Default::default()
+                    };
+                    conv_transpose3d(x, w, b, cfg)
+                },
+            ),
+        ];
+        for (name, xs, ws, conv) in cases {
+            let cout = if name == "conv_transpose3d" {
+                ws[1]
+            } else {
+                ws[0]
+            };
+            let (x, w, b) = (var(&xs, 1), var(&ws, 2), var(&[cout], 3));
+            let fused = conv(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+            let mut shape = vec![1; xs.len()];
+            shape[1] = cout;
+            let sum = conv(x.as_tensor(), w.as_tensor(), None)
+                .unwrap()
+                .broadcast_add(&b.as_tensor().reshape(shape).unwrap())
+                .unwrap();
+            assert_eq!(values(&fused), values(&sum), "{name}: values");
+            let inner: Vec<_> = fused
+                .sorted_nodes()
+                .into_iter()
+                .filter(|n| !n.is_variable())
+                .collect();
+            assert_eq!(inner.len(), 1, "{name}: the graph keeps one tensor");
+            // Weighted so that every output's gradient differs.
+            let weights =
+                Tensor::from_vec(rand(fused.elem_count(), 4), fused.shape(), &Device::Cpu).unwrap();
+            let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
+            let (gf, gs) = (
+                loss(&fused).backward().unwrap(),
+                loss(&sum).backward().unwrap(),
+            );
+            for (what, v) in [("x", &x), ("w", &w), ("bias", &b)] {
+                let (a, e) = (
+                    values(gf.get(v.as_tensor()).unwrap()),
+                    values(gs.get(v.as_tensor()).unwrap()),
+                );
+                close_within(&a, &e, 1e-6, &format!("{name}: gradient of {what}"));
+                if what != "bias" {
+                    assert_eq!(a, e, "{name}: gradient of {what}");
+                }
+            }
+        }
+    }
 }

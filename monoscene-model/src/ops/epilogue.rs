@@ -170,10 +170,10 @@ fn in_place(t: &Tensor) -> bool {
 }
 
 /// `act(y + bias)` per channel (dim 1), on contiguous `(n, c, ...)` data.
-struct BiasAct<'a> {
-    bias: Option<&'a [f32]>,
-    channels: usize,
-    act: Act,
+pub(crate) struct BiasAct<'a> {
+    pub bias: Option<&'a [f32]>,
+    pub channels: usize,
+    pub act: Act,
 }
 
 impl InplaceOp1 for BiasAct<'_> {
@@ -205,6 +205,35 @@ impl InplaceOp1 for BiasAct<'_> {
                 .for_each(|p| p.iter_mut().for_each(|x| *x = act.value(*x))),
         }
         Ok(())
+    }
+}
+
+/// The gradient of a per-channel bias: the sum of a contiguous `(n, c, ...)` gradient over
+/// everything but dim 1, in f64 per channel, in parallel over the channels.
+pub(crate) struct ChannelSum;
+
+impl CustomOp1 for ChannelSum {
+    fn name(&self) -> &'static str {
+        "channel-sum"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = super::cpu_f32(s, l, "channel-sum: the gradient")?;
+        let dims = l.dims();
+        let (n, c) = match dims {
+            [n, c, ..] => (*n, *c),
+            _ => bail!("channel-sum: expected (n, c, ...), got {dims:?}"),
+        };
+        let plane: usize = dims[2..].iter().product();
+        let sums: Vec<f32> = (0..c)
+            .into_par_iter()
+            .map(|ch| {
+                (0..n)
+                    .map(|b| super::lane_sum(&g[(b * c + ch) * plane..][..plane], f64::from))
+                    .sum::<f64>() as f32
+            })
+            .collect();
+        Ok((CpuStorage::F32(sums), Shape::from(c)))
     }
 }
 

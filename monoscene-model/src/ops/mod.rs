@@ -111,6 +111,25 @@ pub(crate) unsafe fn par_uninit(
     v
 }
 
+/// Independent running sums of [`lane_sum`]: one sum's chain of dependent adds, not the adds
+/// themselves, bounds a sequential sum (four cycles an element).
+const LANES: usize = 8;
+
+/// The sum of `f(v)` over `xs` in f64, in [`LANES`] interleaved partial sums (vectorised; the
+/// f64 partial sums of f32 terms round to the same f32 statistics as one sequential sum but
+/// for ties far below f32's precision).
+pub(crate) fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+    let mut acc = [0f64; LANES];
+    let chunks = xs.chunks_exact(LANES);
+    let tail: f64 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v);
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// Runs `f` on the elements of a contiguous f32 CPU tensor (`what` names it in the error).
 pub(crate) fn with_slice<R>(
     t: &candle_core::Tensor,
