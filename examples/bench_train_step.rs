@@ -7,8 +7,11 @@
 //!   (`$MONOSCENE_FIXTURES/samples/semantic_kitti`, 1220x370), batch 1, CRP and every loss on.
 //! * `--preset nyu|kitti` (default nyu; kitti needs `--size full`).
 //! * `--checkpointing off|blocks|all` (default off); `--bf16` for bf16 products in the
-//!   convolutions (f32 where the CPU lacks AVX512-BF16); `--steps N` timed steps (default 3
-//!   for the demo, 1 at full size); `--memory-report` prints the saved activations by block.
+//!   convolutions and the checkpointed boundaries kept in bf16, as `monoscene train --bf16`
+//!   (refused where the CPU lacks AVX512-BF16); `--saved f32|bf16` sets the boundaries'
+//!   precision alone, on any CPU; `--steps N` timed steps (default 3 for the demo, 1 at full
+//!   size); `--memory-report` prints the saved activations by block and what the graph of
+//!   a training forward keeps in the setting.
 //! * `DOWNSCALE` (default 4 for the demo, 1 at full size) sets the image downscaling of the
 //!   NYUv2 rooms, `LOSSES=ce` keeps only the cross-entropy.
 //! * `--caller-thread` runs the step on the main thread instead of a thread of the compute
@@ -27,7 +30,7 @@ use monoscene::dataset::{SampleOptions, SceneDataset};
 use monoscene::fit::peak_memory;
 use monoscene::losses::Losses;
 use monoscene::model::ops::{bf16_available, Precision};
-use monoscene::model::recompute::Checkpointing;
+use monoscene::model::recompute::{Checkpointing, SavedActivations};
 use monoscene::model::{Backbone, Config, Dataset};
 use monoscene::optim::AdamWConfig;
 use monoscene::train::{TrainOptions, Trainer};
@@ -91,6 +94,12 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
         true => anyhow::bail!("--bf16: this CPU (or MONOSCENE_ISA) has no AVX512-BF16"),
         false => Precision::F32,
     };
+    let saved = match flag(&args, "--saved").as_deref() {
+        None if precision == Precision::Bf16 => SavedActivations::Bf16,
+        None | Some("f32") => SavedActivations::F32,
+        Some("bf16") => SavedActivations::Bf16,
+        Some(other) => anyhow::bail!("--saved {other}: f32 or bf16"),
+    };
     let steps: usize = match flag(&args, "--steps") {
         Some(n) => n.parse()?,
         None if full => 1,
@@ -151,6 +160,7 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
         seed: 0,
         checkpointing,
         precision,
+        saved,
     };
     let dev = Device::Cpu;
     let mut trainer = Trainer::new(&cfg, to, None, &dev)?;
@@ -197,7 +207,7 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
         t.elapsed().as_secs_f64() * 1e3
     );
     println!(
-        "{{\"setting\": {{\"size\": \"{}\", \"preset\": \"{}\", \"checkpointing\": \"{checkpointing}\", \"precision\": \"{precision:?}\", \"backbone\": \"{}\", \"feature\": {}, \"image\": [{}, {}]}}}}",
+        "{{\"setting\": {{\"size\": \"{}\", \"preset\": \"{}\", \"checkpointing\": \"{checkpointing}\", \"precision\": \"{precision:?}\", \"saved\": \"{saved:?}\", \"backbone\": \"{}\", \"feature\": {}, \"image\": [{}, {}]}}}}",
         if full { "full" } else { "demo" },
         format!("{dataset:?}").to_lowercase(),
         cfg.backbone,
@@ -216,6 +226,11 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
                 gib(s.bytes)
             );
         }
+        // What a training forward's graph keeps for the backward pass in this setting (one
+        // more forward, its graph dropped unused).
+        let (terms, _) = trainer.losses(&batch)?;
+        let kept = monoscene::model::recompute::kept_bytes(&terms.total);
+        println!("{{\"graph_kept_gib\": {:.3}}}", gib(kept));
     }
     let mut step_ms = Vec::new();
     for _ in 0..steps {

@@ -24,7 +24,7 @@ use monoscene_data::rng::Rng;
 use monoscene_data::{synthetic, DataError, Sample};
 use monoscene_losses::{Losses, SscMetrics};
 use monoscene_model::ops::Precision;
-use monoscene_model::recompute::Checkpointing;
+use monoscene_model::recompute::{Checkpointing, SavedActivations};
 use monoscene_model::{Backbone, Config, Dataset, MonoScene};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -144,6 +144,7 @@ pub fn train_options(seed: u64) -> TrainOptions {
         // The demo's network is small: every activation fits.
         checkpointing: Checkpointing::Off,
         precision: Precision::F32,
+        saved: SavedActivations::F32,
     }
 }
 

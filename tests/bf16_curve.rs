@@ -1,18 +1,19 @@
 //! Mixed-precision training against f32 on the demo: the first 100 steps of the demo's training
-//! (its 48 synthetic rooms, its model, options and data order), once with f32 convolutions and
-//! once with bf16 products (`TrainOptions::precision`), and the two loss curves compared (with,
-//! for scale, f32 once more with recomputation, whose gradients differ by rounding only).
+//! (its 48 synthetic rooms, its model, options and data order) in f32, then with bf16 products
+//! in the convolutions (`TrainOptions::precision`, `train --bf16`, where the CPU has
+//! AVX512-BF16) and with the checkpointed boundaries kept in bf16 (`TrainOptions::saved`, on
+//! every CPU), and the loss curves compared as means over windows of steps (with, for scale,
+//! f32 once more with recomputation, whose gradients differ by rounding only).
 //!
 //! Minutes of work, so ignored by default:
 //! `cargo test --release --test bf16_curve -- --ignored --nocapture`
-//! (on a CPU without AVX512-BF16 it says so and passes: bf16 runs as f32 there).
 
 use candle_core::Device;
 use monoscene::dataset::SceneDataset;
 use monoscene::demo::{demo_config, sample_options, train_options};
 use monoscene::fit::{fit, FitOptions, Observer, RunDir, RunState};
 use monoscene::model::ops::{bf16_available, Precision};
-use monoscene::model::recompute::Checkpointing;
+use monoscene::model::recompute::{Checkpointing, SavedActivations};
 use monoscene::model::Dataset;
 use monoscene::train::{StepLosses, Trainer};
 use std::sync::Arc;
@@ -38,10 +39,12 @@ fn curve(
     run: &RunDir,
     p: Precision,
     checkpointing: Checkpointing,
+    saved: SavedActivations,
 ) -> Vec<f64> {
     let options = monoscene::train::TrainOptions {
         precision: p,
         checkpointing,
+        saved,
         ..train_options(0)
     };
     let mut trainer = Trainer::new(&demo_config(), options, None, &Device::Cpu).unwrap();
@@ -70,17 +73,15 @@ fn curve(
     )
     .unwrap();
     let secs = t.elapsed().as_secs_f64();
-    eprintln!("{p:?}, checkpointing {checkpointing}: {STEPS} steps in {secs:.1} s");
+    eprintln!(
+        "{p:?}, checkpointing {checkpointing}, boundaries {saved:?}: {STEPS} steps in {secs:.1} s"
+    );
     rec.0
 }
 
 #[test]
-#[ignore = "minutes: 3 x 100 demo training steps; see the file's docs"]
+#[ignore = "minutes: 3 to 5 x 100 demo training steps; see the file's docs"]
 fn bf16_training_follows_the_f32_loss_curve() {
-    if !bf16_available() {
-        eprintln!("SKIPPED: this CPU (or MONOSCENE_ISA) has no AVX512-BF16; bf16 runs as f32");
-        return;
-    }
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("data");
     // The demo's training rooms (`monoscene demo`'s defaults: 48 rooms, seed 0, downscale 4).
@@ -96,49 +97,89 @@ fn bf16_training_follows_the_f32_loss_curve() {
         .unwrap(),
     );
     let names = monoscene::classes::classes(Dataset::Nyu).names;
-    let run = |name: &str| RunDir::create(&tmp.path().join(name)).unwrap();
-    let off = Checkpointing::Off;
-    let f32 = curve(&train, &names, &run("f32"), Precision::F32, off);
-    let bf16 = curve(&train, &names, &run("bf16"), Precision::Bf16, off);
+    let run = |p, checkpointing, saved| {
+        let dir = format!("{p:?}-{checkpointing}-{saved:?}");
+        let dir = RunDir::create(&tmp.path().join(dir)).unwrap();
+        curve(&train, &names, &dir, p, checkpointing, saved)
+    };
+    let (off, blocks) = (Checkpointing::Off, Checkpointing::Blocks);
+    let f32 = run(Precision::F32, off, SavedActivations::F32);
     // A reference for the spread: f32 again, its gradients changed by rounding only.
-    let again = curve(
-        &train,
-        &names,
-        &run("again"),
-        Precision::F32,
-        Checkpointing::Blocks,
-    );
-    assert_eq!((f32.len(), bf16.len()), (STEPS, STEPS));
-    assert_ne!(f32, bf16, "bf16 gave f32's losses to the bit");
-    for (i, ((a, b), c)) in f32.iter().zip(&bf16).zip(&again).enumerate() {
+    let again = run(Precision::F32, blocks, SavedActivations::F32);
+    // (name, curve, the largest difference of its window means from f32's allowed).
+    let mut variants = vec![(
+        "bf16 boundaries",
+        run(Precision::F32, blocks, SavedActivations::Bf16),
+        // Measured (Zen 3): +3.5, +9.8, +5.5 and +4.9 % in the four windows, every one above
+        // f32's; rounding the boundaries alone, gradients f32, gave +2.6 to +4.5 %. Not within
+        // the 2 % of bf16 products: `train --bf16` leaves the boundaries f32.
+        0.12,
+    )];
+    if bf16_available() {
+        let products = run(Precision::Bf16, off, SavedActivations::F32);
+        variants.push(("bf16 products", products, 0.02));
+    } else {
+        eprintln!("this CPU (or MONOSCENE_ISA) has no AVX512-BF16: bf16 products not tested");
+    }
+    assert_eq!(f32.len(), STEPS);
+    for (name, v, _) in &variants {
+        assert_eq!(v.len(), STEPS, "{name}");
+        assert_ne!(&f32, v, "{name} gave f32's losses to the bit");
+    }
+    for i in 0..STEPS {
+        let others: Vec<String> = variants
+            .iter()
+            .map(|(name, v, _)| format!("{name} {:.4}", v[i]))
+            .collect();
         eprintln!(
-            "step {:3}: f32 {a:.4}  bf16 {b:.4}  f32 recomputed {c:.4}",
-            i + 1
+            "step {:3}: f32 {:.4}  f32 recomputed {:.4}  {}",
+            i + 1,
+            f32[i],
+            again[i],
+            others.join("  ")
         );
     }
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (mut worst, mut spread) = (0f64, 0f64);
-    for (i, a) in f32.chunks(WINDOW).enumerate() {
-        let at = |v: &[f64]| mean(&v[i * WINDOW..(i * WINDOW + WINDOW).min(v.len())]);
-        let (a, b, c) = (mean(a), at(&bf16), at(&again));
-        worst = worst.max((b - a).abs() / a);
-        spread = spread.max((c - a).abs() / a);
+    let mean = |v: &[f64], i: usize| {
+        let w = &v[i * WINDOW..(i * WINDOW + WINDOW).min(v.len())];
+        w.iter().sum::<f64>() / w.len() as f64
+    };
+    let worst = |v: &[f64]| {
+        (0..STEPS.div_ceil(WINDOW))
+            .map(|i| (mean(v, i) - mean(&f32, i)).abs() / mean(&f32, i))
+            .fold(0f64, f64::max)
+    };
+    for i in 0..STEPS.div_ceil(WINDOW) {
+        let pct = |v: &[f64]| 100.0 * (mean(v, i) - mean(&f32, i)) / mean(&f32, i);
+        let others: Vec<String> = variants
+            .iter()
+            .map(|(name, v, _)| format!("{name} {:.4} ({:+.2} %)", mean(v, i), pct(v)))
+            .collect();
         eprintln!(
-            "steps {:3}-{:3}: f32 {a:.4}  bf16 {b:.4} ({:+.2} %)  f32 recomputed {c:.4} ({:+.2} %)",
+            "steps {:3}-{:3}: f32 {:.4}  f32 recomputed {:.4} ({:+.2} %)  {}",
             i * WINDOW + 1,
             (i + 1) * WINDOW,
-            100.0 * (b - a) / a,
-            100.0 * (c - a) / a
+            mean(&f32, i),
+            mean(&again, i),
+            pct(&again),
+            others.join("  ")
         );
     }
     eprintln!(
-        "largest difference of the {WINDOW}-step means: bf16 {:.2} %, f32 recomputed {:.2} %",
-        100.0 * worst,
-        100.0 * spread
+        "largest difference of the {WINDOW}-step means from f32's: f32 recomputed {:.2} %",
+        100.0 * worst(&again)
     );
-    assert!(
-        worst <= 0.02,
-        "the bf16 loss curve leaves f32's by {:.2} %",
-        100.0 * worst
-    );
+    for (name, v, limit) in &variants {
+        let w = worst(v);
+        eprintln!("  {name}: {:.2} %", 100.0 * w);
+        assert!(
+            w <= *limit,
+            "the {name} loss curve leaves f32's by {:.2} %",
+            100.0 * w
+        );
+        let last = STEPS.div_ceil(WINDOW) - 1;
+        assert!(
+            mean(v, last) < mean(v, 0),
+            "{name}: the loss did not go down"
+        );
+    }
 }

@@ -5,7 +5,7 @@ use candle_core::{DType, Device, Tensor};
 use monoscene::data::Batch;
 use monoscene::losses::Losses;
 use monoscene::model::ops::Precision;
-use monoscene::model::recompute::Checkpointing;
+use monoscene::model::recompute::{Checkpointing, SavedActivations};
 use monoscene::model::{Backbone, Config};
 use monoscene::optim::AdamWConfig;
 use monoscene::train::{TrainOptions, Trainer};
@@ -84,6 +84,7 @@ fn options() -> TrainOptions {
         seed: 3,
         checkpointing: Checkpointing::Off,
         precision: Precision::F32,
+        saved: SavedActivations::F32,
     }
 }
 
@@ -194,11 +195,12 @@ fn checkpointing_changes_memory_not_the_training() {
     let dev = Device::Cpu;
     let cfg = small_config();
     let b = batch(&cfg, &dev);
-    let run = |checkpointing| {
+    let run = |checkpointing, saved| {
         let mut t = Trainer::new(
             &cfg,
             TrainOptions {
                 checkpointing,
+                saved,
                 ..options()
             },
             None,
@@ -209,9 +211,25 @@ fn checkpointing_changes_memory_not_the_training() {
             .map(|_| t.step(&b).unwrap().total)
             .collect::<Vec<_>>()
     };
-    let plain = run(Checkpointing::Off);
+    let plain = run(Checkpointing::Off, SavedActivations::F32);
+    // Without checkpointing there are no boundaries to keep in bf16.
+    assert_eq!(run(Checkpointing::Off, SavedActivations::Bf16), plain);
+    let bf16 = run(Checkpointing::Blocks, SavedActivations::Bf16);
+    eprintln!("bf16 boundaries {bf16:?}, f32 {plain:?}");
+    assert_ne!(
+        bf16[0], plain[0],
+        "bf16 boundaries gave f32's first loss to the bit"
+    );
+    assert!(
+        (bf16[0] - plain[0]).abs() <= 1e-2 * plain[0],
+        "{bf16:?} / {plain:?}"
+    );
+    assert!(
+        bf16[2] < bf16[0],
+        "bf16 boundaries: the loss did not go down: {bf16:?}"
+    );
     for mode in [Checkpointing::Blocks, Checkpointing::All] {
-        let got = run(mode);
+        let got = run(mode, SavedActivations::F32);
         // The first forward is the same computation. The gradients differ by rounding only
         // (1e-5, `monoscene-model/tests/recompute.rs`), but AdamW's first updates move each
         // weight by about lr * sign(g), so a gradient of rounding size (a bias ahead of a

@@ -134,8 +134,8 @@ impl SegmentationHead {
 }
 
 impl ModuleT for SegmentationHead {
-    /// `conv0` and each ASPP branch are checkpointing regions (`conv_classes` keeps only its
-    /// input, which the last branch's region keeps anyway).
+    /// `conv0`, each ASPP branch and `conv_classes` are checkpointing regions; the logits,
+    /// which the losses read, are kept in f32.
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let conv0 = self.conv0.clone();
         let name = format!("{}.conv0", self.name);
@@ -143,7 +143,13 @@ impl ModuleT for SegmentationHead {
             conv0.forward_act(&xs[0], Act::Relu)
         })?;
         let x = self.aspp.forward_t(&x, train)?;
-        self.conv_classes.forward(&x)
+        let conv_classes = self.conv_classes.clone();
+        let name = format!("{}.conv_classes", self.name);
+        recompute::outputs_in_f32(|| {
+            recompute::region1(Level::Both, &name, train, &[&x], move |xs| {
+                conv_classes.forward(&xs[0])
+            })
+        })
     }
 }
 

@@ -472,10 +472,10 @@ impl MonoScene {
                 .project_res
                 .iter()
                 .map(|&s| {
-                    x_rgb
+                    let x = x_rgb
                         .scale(s)
-                        .ok_or_else(|| input_err(format!("no 2D output at scale 1:{s}")))?
-                        .get(i)
+                        .ok_or_else(|| input_err(format!("no 2D output at scale 1:{s}")))?;
+                    recompute::between(&[x], |x| x[0].get(i))
                 })
                 .collect::<candle_core::Result<Vec<_>>>()?;
             // Checkpointing regions of at most three features each (candle's custom ops take
@@ -518,7 +518,7 @@ impl MonoScene {
             }
             x3ds.push(x3d.ok_or_else(|| input_err("project_res is empty"))?);
         }
-        let x3d = Tensor::stack(&x3ds, 0)?;
+        let x3d = recompute::between(&x3ds.iter().collect::<Vec<_>>(), |x| Tensor::stack(x, 0))?;
         self.net_3d_decoder.forward_t(&x3d, train)
     }
 }

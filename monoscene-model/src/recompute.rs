@@ -17,6 +17,11 @@
 //! its running statistics alone (the first forward updated them), and drop-connect replays the
 //! masks it drew the first time.
 //!
+//! [`with_saved`] keeps the boundaries in bf16 instead, for half their bytes: the regions'
+//! outputs are rounded (in the forward too) and their gradients are bf16, so training follows
+//! f32's less closely (see [`SavedActivations::Bf16`]). [`kept_bytes`] measures what a
+//! forward's graph keeps either way.
+//!
 //! ```
 //! use candle_core::{DType, Device, Tensor};
 //! use candle_nn::{VarBuilder, VarMap};
@@ -113,6 +118,24 @@ impl Level {
     }
 }
 
+/// The precision in which checkpointed regions keep their outputs, the activations saved at
+/// the regions' boundaries for the backward pass.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SavedActivations {
+    /// As computed (f32).
+    #[default]
+    F32,
+    /// Rounded to bf16 (to nearest even): half the bytes. The forward's consumers see the
+    /// rounded values too, so that a region's recomputation starts from what its first forward
+    /// saw, and the gradients at the boundaries are bf16 (as the activations' gradients of
+    /// PyTorch's bf16 autocast). A boundary read by a convolution loses little under
+    /// [`crate::ops::Precision::Bf16`], whose products round their operands to bf16 anyway.
+    /// Over the demo's first 100 training steps the loss ran 3.5-9.8 % above f32's (means of
+    /// 25 steps; `tests/bf16_curve.rs`), so it is an explicit choice of memory over accuracy.
+    Bf16,
+}
+
 /// Copies of `inputs` for a region's local graph: each tracked one becomes a fresh variable
 /// (its gradient is the region's input gradient), the others are used as they are.
 fn local_inputs(inputs: &[Tensor]) -> Result<(Vec<Tensor>, Vec<Option<Var>>)> {
@@ -164,6 +187,10 @@ thread_local! {
     static SINK: RefCell<Option<HashMap<TensorId, Tensor>>> = const { RefCell::new(None) };
     /// The running [`report`]'s findings.
     static REPORT: RefCell<Option<Vec<Saved>>> = const { RefCell::new(None) };
+    static SAVED: Cell<SavedActivations> = const { Cell::new(SavedActivations::F32) };
+    /// The bf16 boundaries of the running [`with_saved`], by the id of their f32 copy: a
+    /// region given the copy keeps the bf16 tensor instead.
+    static SOURCES: RefCell<HashMap<TensorId, Tensor>> = RefCell::new(HashMap::new());
 }
 
 /// Sets a thread-local flag for the life of the guard, restoring the old value after.
@@ -202,6 +229,71 @@ pub fn with_mode<R>(mode: Checkpointing, f: impl FnOnce() -> R) -> R {
 /// The mode of this thread (set by [`with_mode`]).
 pub fn mode() -> Checkpointing {
     MODE.with(|m| m.get())
+}
+
+/// Sets this thread's [`SavedActivations`] for the life of the guard.
+struct SavedGuard(SavedActivations);
+
+impl SavedGuard {
+    fn set(saved: SavedActivations) -> Self {
+        Self(SAVED.with(|s| s.replace(saved)))
+    }
+}
+
+impl Drop for SavedGuard {
+    fn drop(&mut self) {
+        SAVED.with(|s| s.set(self.0));
+    }
+}
+
+/// Runs `f` (a training forward) with the outputs of its checkpointed regions kept in
+/// `saved`, restoring the previous setting after. It changes what [`with_mode`]'s regions
+/// keep; without checkpointing it has no effect.
+pub fn with_saved<R>(saved: SavedActivations, f: impl FnOnce() -> R) -> R {
+    struct Sources(HashMap<TensorId, Tensor>);
+    impl Drop for Sources {
+        fn drop(&mut self) {
+            let outer = std::mem::take(&mut self.0);
+            SOURCES.with(|m| *m.borrow_mut() = outer);
+        }
+    }
+    let _sources = Sources(SOURCES.with(|m| std::mem::take(&mut *m.borrow_mut())));
+    let _saved = SavedGuard::set(saved);
+    f()
+}
+
+/// Runs `f` with the regions it creates keeping their outputs in f32 whatever [`with_saved`]
+/// says: for outputs that the losses read (their inputs may still be bf16 boundaries).
+pub(crate) fn outputs_in_f32<R>(f: impl FnOnce() -> R) -> R {
+    let _saved = SavedGuard::set(SavedActivations::F32);
+    f()
+}
+
+/// The bf16 tensor that `t` is the f32 copy of, if `t` is a boundary saved in bf16.
+fn source(t: &Tensor) -> Option<Tensor> {
+    SOURCES.with(|m| m.borrow().get(&t.id()).cloned())
+}
+
+/// The f32 copy of the bf16 boundary `b`, for the forward's consumers; a region given it
+/// keeps `b` instead.
+fn widen(b: Tensor) -> Result<Tensor> {
+    let t = b.to_dtype(DType::F32)?;
+    SOURCES.with(|m| m.borrow_mut().insert(t.id(), b));
+    Ok(t)
+}
+
+/// `f` of boundaries between regions (a view, a stack), so that a boundary saved in bf16
+/// stays so: where every input is one, `f` runs on their bf16 sources and its result is
+/// saved the same way; otherwise on the inputs as they are.
+pub(crate) fn between<F>(inputs: &[&Tensor], f: F) -> Result<Tensor>
+where
+    F: Fn(&[Tensor]) -> Result<Tensor>,
+{
+    let sources: Option<Vec<Tensor>> = inputs.iter().map(|t| source(t)).collect();
+    match sources {
+        Some(b) if !b.is_empty() => widen(f(&b)?),
+        _ => f(&inputs.iter().map(|t| (*t).clone()).collect::<Vec<_>>()),
+    }
 }
 
 /// Whether a layer may change state (batch norm's running statistics): false while a region is
@@ -249,6 +341,24 @@ pub fn backward(loss: &Tensor) -> Result<GradStore> {
     Ok(store)
 }
 
+/// The bytes of the distinct CPU storages that the graph of `t` holds for its backward pass
+/// (variables aside): with checkpointing, the regions' boundaries and what runs between them.
+pub fn kept_bytes(t: &Tensor) -> u64 {
+    kept_by(std::slice::from_ref(t))
+}
+
+/// [`kept_bytes`] of the graphs of `ts` together (a storage they share counted once).
+fn kept_by(ts: &[Tensor]) -> u64 {
+    let mut seen = HashSet::new();
+    ts.iter()
+        .flat_map(|t| t.sorted_nodes())
+        .filter(|n| !n.is_variable())
+        .filter_map(storage_extent)
+        .filter(|(addr, _)| seen.insert(*addr))
+        .map(|(_, len)| len)
+        .sum()
+}
+
 /// Runs `f` (a training forward) and lists what each region keeps for the backward pass, the
 /// largest first, as the `Blocks` mode divides the network. Nothing changes state (batch norm's
 /// running statistics stay), and the outputs carry no graph.
@@ -294,7 +404,17 @@ where
         };
         (outs?, tape)
     };
-    let mut args: Vec<Tensor> = owned.iter().filter(|t| t.track_op()).cloned().collect();
+    // Inputs saved in bf16 by earlier regions: the op keeps their bf16 sources, and the
+    // recomputation widens them again (the first forward had their f32 copies, equal values).
+    let (kept, widened): (Vec<Tensor>, Vec<bool>) = owned
+        .iter()
+        .map(|t| match source(t) {
+            Some(b) => (b, true),
+            None => (t.clone(), false),
+        })
+        .unzip();
+    drop(owned);
+    let mut args: Vec<Tensor> = kept.iter().filter(|t| t.track_op()).cloned().collect();
     if args.is_empty() {
         // Nothing upstream needs a gradient; a weight of the region puts it on the graph.
         let Some(anchor) = outs.iter().find_map(|o| {
@@ -319,9 +439,12 @@ where
     let shapes: Vec<Shape> = outs.iter().map(|o| o.shape().clone()).collect();
     let pending: Vec<Tensor> = outs.iter().map(|o| o.detach()).collect();
     drop(outs);
+    let narrow = dtype == Some(DType::F32) && SAVED.with(|s| s.get()) == SavedActivations::Bf16;
     let op = Recompute {
         f: Arc::new(f),
-        inputs: owned,
+        inputs: kept,
+        widened,
+        narrow,
         tape,
         shapes: shapes.clone(),
         pending: Mutex::new(Some(pending)),
@@ -336,7 +459,8 @@ where
     let mut out = Vec::with_capacity(shapes.len());
     for shape in shapes {
         let n = shape.elem_count();
-        out.push(flat.narrow(0, offset, n)?.reshape(shape)?);
+        let part = flat.narrow(0, offset, n)?.reshape(shape)?;
+        out.push(if narrow { widen(part)? } else { part });
         offset += n;
     }
     Ok(out)
@@ -375,20 +499,7 @@ fn measure(level: Level, name: &str, inputs: &[Tensor], f: &RegionFn) -> Result<
         .map(|t| Ok(Var::from_tensor(&t.detach())?.as_tensor().clone()))
         .collect::<Result<_>>()?;
     let outs = f(&local)?;
-    let mut seen = HashSet::new();
-    let mut bytes = 0u64;
-    for o in &outs {
-        for node in o.sorted_nodes() {
-            if node.is_variable() {
-                continue;
-            }
-            if let Some((addr, len)) = storage_extent(node) {
-                if seen.insert(addr) {
-                    bytes += len;
-                }
-            }
-        }
-    }
+    let bytes = kept_by(&outs);
     REPORT.with(|r| {
         if let Some(v) = r.borrow_mut().as_mut() {
             v.push(Saved {
@@ -427,8 +538,13 @@ fn storage_extent(t: &Tensor) -> Option<(usize, u64)> {
 /// backward that recomputes the region.
 struct Recompute {
     f: Arc<RegionFn>,
-    /// Every input (the tracked ones are also the op's arguments).
+    /// Every input (the tracked ones are also the op's arguments), boundaries saved in bf16
+    /// as their bf16 sources.
     inputs: Vec<Tensor>,
+    /// Which inputs are bf16 sources, widened to f32 for the recomputation.
+    widened: Vec<bool>,
+    /// Whether the outputs are kept in bf16.
+    narrow: bool,
     /// The drop-connect masks of the first forward.
     tape: Vec<Tensor>,
     shapes: Vec<Shape>,
@@ -454,6 +570,10 @@ impl Recompute {
         let flat = match flat.as_slice() {
             [one] => one.clone(),
             many => Tensor::cat(many, 0)?,
+        };
+        let flat = match self.narrow {
+            true => flat.to_dtype(DType::BF16)?,
+            false => flat,
         };
         let n = flat.elem_count();
         // A view of part of a larger storage is copied out first (cat already gives one block).
@@ -491,6 +611,11 @@ impl Recompute {
         }
         let _tape = RestoreTape(Some(old));
         let (local, vars) = local_inputs(&self.inputs)?;
+        let local: Vec<Tensor> = local
+            .into_iter()
+            .zip(&self.widened)
+            .map(|(t, &w)| if w { t.to_dtype(DType::F32) } else { Ok(t) })
+            .collect::<Result<_>>()?;
         let outs = (self.f)(&local)?;
         if outs.len() != self.shapes.len() {
             bail!("recompute: the region gave a different number of outputs the second time")
@@ -758,6 +883,123 @@ mod tests {
             ]
         );
         assert!(side_effects_allowed());
+    }
+
+    #[test]
+    fn bf16_boundaries_round_the_outputs_and_halve_what_the_graph_keeps() {
+        let x = var(&(0..256)
+            .map(|i| (i as f32 * 0.37).sin() * 3.0)
+            .collect::<Vec<_>>());
+        let run = |mode, saved| {
+            with_saved(saved, || {
+                with_mode(mode, || -> Result<_> {
+                    let h = region1(Level::Both, "first", true, &[x.as_tensor()], |xs| {
+                        (&xs[0] * 0.7)?.sin()
+                    })?;
+                    // A view between regions keeps its input's precision.
+                    let v = between(&[&h], |t| t[0].reshape((16, 16)))?;
+                    let y = region1(Level::Both, "second", true, &[&v], |xs| xs[0].sqr())?;
+                    let p = outputs_in_f32(|| {
+                        region1(Level::Both, "last", true, &[&y], |xs| &xs[0] * 2.0)
+                    })?;
+                    Ok((values(&h), p))
+                })
+            })
+            .unwrap()
+        };
+        let grad = |p: &Tensor| values(backward(&p.sum_all().unwrap()).unwrap().get(&x).unwrap());
+        let (h_plain, p_plain) = run(Checkpointing::Off, SavedActivations::F32);
+        let (h32, p32) = run(Checkpointing::Blocks, SavedActivations::F32);
+        let (h16, p16) = run(Checkpointing::Blocks, SavedActivations::Bf16);
+        // Without checkpointing the setting changes nothing.
+        let (h_off16, p_off16) = run(Checkpointing::Off, SavedActivations::Bf16);
+        assert_eq!((&h_off16, values(&p_off16)), (&h_plain, values(&p_plain)));
+        assert_eq!(grad(&p_off16), grad(&p_plain));
+        // The boundaries are rounded in the forward, the logits-like last output is not.
+        let rounded = Tensor::new(h_plain.as_slice(), &Device::Cpu)
+            .and_then(|t| t.to_dtype(DType::BF16)?.to_dtype(DType::F32))
+            .map(|t| values(&t))
+            .unwrap();
+        assert_eq!(h32, h_plain);
+        assert_eq!(h16, rounded);
+        assert_ne!(h16, h_plain);
+        assert_eq!(p16.dtype(), DType::F32);
+        // Two boundaries of 256 values in bf16 instead of f32; the last output stays f32.
+        assert_eq!(kept_bytes(&p32), 3 * 1024);
+        assert_eq!(kept_bytes(&p16), 2 * 512 + 1024);
+        // The gradients move by bf16 rounding.
+        let (g_plain, g16) = (grad(&p_plain), grad(&p16));
+        assert_eq!(grad(&p32), g_plain);
+        let scale = g_plain.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let err = g16
+            .iter()
+            .zip(&g_plain)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(err > 0.0 && err <= 1e-2 * scale, "{err} of {scale}");
+    }
+
+    /// Boundaries read twice (a skip): the forward is that of rounding each region's output
+    /// to bf16 in a plain graph, to the bit; the gradients, whose contributions at a boundary
+    /// are summed in bf16, agree with that graph's to bf16 rounding.
+    #[test]
+    fn bf16_boundaries_are_rounded_outputs_in_a_plain_graph() {
+        let x = var(&(0..512)
+            .map(|i| (i as f32 * 0.11).cos() * 2.0)
+            .collect::<Vec<_>>());
+        let w = Tensor::new(
+            (0..512)
+                .map(|i| (i as f32 * 0.3).sin())
+                .collect::<Vec<_>>()
+                .as_slice(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let round = |t: Tensor| t.to_dtype(DType::BF16)?.to_dtype(DType::F32);
+        let h = |t: &Tensor| (t * 0.7)?.sin();
+        let a = |t: &Tensor| t * 1.3;
+        let p = |a: &Tensor, h: &Tensor| (a * h)? + h;
+        let plain = {
+            let h = round(h(x.as_tensor()).unwrap()).unwrap();
+            let a = round(a(&h).unwrap()).unwrap();
+            p(&a, &h).unwrap()
+        };
+        let checkpointed = with_saved(SavedActivations::Bf16, || {
+            with_mode(Checkpointing::Blocks, || -> Result<Tensor> {
+                let hh = region1(
+                    Level::Both,
+                    "h",
+                    true,
+                    &[x.as_tensor()],
+                    move |xs| h(&xs[0]),
+                )?;
+                let aa = region1(Level::Both, "a", true, &[&hh], move |xs| a(&xs[0]))?;
+                outputs_in_f32(|| {
+                    region1(Level::Both, "p", true, &[&aa, &hh], move |xs| {
+                        p(&xs[0], &xs[1])
+                    })
+                })
+            })
+        })
+        .unwrap();
+        assert_eq!(values(&checkpointed), values(&plain));
+        let grad = |t: &Tensor, b: fn(&Tensor) -> Result<GradStore>| {
+            values(
+                b(&(t * &w).unwrap().sum_all().unwrap())
+                    .unwrap()
+                    .get(&x)
+                    .unwrap(),
+            )
+        };
+        let (g, g_plain) = (
+            grad(&checkpointed, backward),
+            grad(&plain, |l| l.backward()),
+        );
+        let scale = g_plain.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let err = g
+            .iter()
+            .zip(&g_plain)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(err <= 1e-2 * scale, "{err} of {scale}");
     }
 
     #[test]

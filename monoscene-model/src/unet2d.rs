@@ -51,9 +51,21 @@ impl UpSampleBn {
         })
     }
 
-    /// One decoder step: two checkpointing regions, one per convolution (the first region
-    /// of the SemanticKITTI network's last step keeps 1.5 GB for the backward pass).
-    fn forward_t(&self, x: &Tensor, concat_with: &Tensor, train: bool) -> Result<Tensor> {
+    /// One decoder step and its output map `resize`: two checkpointing regions, one per
+    /// convolution (the first region of the SemanticKITTI network's last step keeps 1.5 GB for
+    /// the backward pass). The `last` step's map runs inside the second region, which returns
+    /// only the map (nothing else reads the step's output, 80 channels at full resolution for
+    /// the B7 decoder); there it returns (the map, None), elsewhere (the map, the output).
+    /// Elsewhere the map runs after the region: a map that FLoSP does not read (1:16 always)
+    /// must stay out of the graph, not be an output of a region that another output puts on it.
+    fn forward_t(
+        &self,
+        x: &Tensor,
+        concat_with: &Tensor,
+        resize: &Conv2d,
+        last: bool,
+        train: bool,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let (conv1, bn1) = (self.conv1.clone(), self.bn1.clone());
         let name = format!("{}._net.0", self.name);
         let f = recompute::region1(Level::Both, &name, train, &[x, concat_with], move |xs| {
@@ -64,9 +76,17 @@ impl UpSampleBn {
         })?;
         let (conv2, bn2) = (self.conv2.clone(), self.bn2.clone());
         let name = format!("{}._net.3", self.name);
-        recompute::region1(Level::Both, &name, train, &[&f], move |xs| {
-            bn2.after_act(&conv2, &xs[0], train, Act::LeakyRelu)
-        })
+        if !last {
+            let h = recompute::region1(Level::Both, &name, train, &[&f], move |xs| {
+                bn2.after_act(&conv2, &xs[0], train, Act::LeakyRelu)
+            })?;
+            return Ok((resize.forward(&h)?, Some(h)));
+        }
+        let resize = resize.clone();
+        let mapped = recompute::region1(Level::Both, &name, train, &[&f], move |xs| {
+            resize.forward(&bn2.after_act(&conv2, &xs[0], train, Act::LeakyRelu)?)
+        })?;
+        Ok((mapped, None))
     }
 
     /// The step in eval mode as ONNX nodes (no resize where the sizes already agree: an
@@ -182,9 +202,14 @@ impl DecoderBn {
         }
         let mut x = self.conv2.forward(&features[HEAD])?;
         let mut outs = Vec::with_capacity(STEPS.len());
-        for ((up, resize), (_, skip)) in self.ups.iter().zip(&self.resize).zip(STEPS) {
-            x = up.forward_t(&x, &features[skip], train)?;
-            outs.push(resize.forward(&x)?);
+        let steps = self.ups.iter().zip(&self.resize).zip(STEPS);
+        for (i, ((up, resize), (_, skip))) in steps.enumerate() {
+            let last = i + 1 == STEPS.len();
+            let (mapped, next) = up.forward_t(&x, &features[skip], resize, last, train)?;
+            outs.push(mapped);
+            if let Some(next) = next {
+                x = next;
+            }
         }
         let [x_1_16, x_1_8, x_1_4, x_1_2, x_1_1] = <[Tensor; 5]>::try_from(outs)
             .map_err(|_| candle_core::Error::Msg("decoder: outputs".into()))?;

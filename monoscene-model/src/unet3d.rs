@@ -101,11 +101,14 @@ fn crp_forward(
 ) -> Result<(Tensor, Option<Tensor>)> {
     match crp {
         Some(crp) => {
-            // A checkpointing region with two outputs.
+            // A checkpointing region with two outputs, kept in f32: the relation loss reads
+            // `p_logits`.
             let c = crp.clone();
-            let out = recompute::region(Level::Both, crp.name(), train, &[&x], move |xs| {
-                let out = c.forward_t(&xs[0], train)?;
-                Ok(vec![out.x, out.p_logits])
+            let out = recompute::outputs_in_f32(|| {
+                recompute::region(Level::Both, crp.name(), train, &[&x], move |xs| {
+                    let out = c.forward_t(&xs[0], train)?;
+                    Ok(vec![out.x, out.p_logits])
+                })
             })?;
             let [x, p_logits] = <[Tensor; 2]>::try_from(out)
                 .map_err(|_| candle_core::Error::Msg("crp: outputs".into()))?;

@@ -8,7 +8,7 @@ mod common;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use common::{diff, weighted_sum};
-use monoscene_model::recompute::{self, Checkpointing};
+use monoscene_model::recompute::{self, Checkpointing, SavedActivations};
 use monoscene_model::{Backbone, Config, MonoScene};
 use std::collections::BTreeMap;
 
@@ -128,19 +128,27 @@ fn restore(vm: &VarMap, values: &BTreeMap<String, Tensor>) {
     }
 }
 
-/// One training step in `mode` from the weights `start`: (gradients, variables after).
+/// What a training step gave: the gradients, the variables after it and the bytes its graph
+/// kept for the backward pass.
+type Step = (BTreeMap<String, Tensor>, BTreeMap<String, Tensor>, u64);
+
+/// One training step in `mode`, boundaries kept in `saved`, from the weights `start`.
 fn step(
     c: &Case,
     start: &BTreeMap<String, Tensor>,
     mode: Checkpointing,
-) -> (BTreeMap<String, Tensor>, BTreeMap<String, Tensor>) {
+    saved: SavedActivations,
+) -> Step {
     restore(&c.varmap, start);
-    let out =
-        recompute::with_mode(mode, || c.model.forward_t(&c.img, &c.pix, &c.fov, true)).unwrap();
+    let out = recompute::with_saved(saved, || {
+        recompute::with_mode(mode, || c.model.forward_t(&c.img, &c.pix, &c.fov, true))
+    })
+    .unwrap();
     let loss = weighted_sum(&[
         (&out.ssc_logit, &c.w.0),
         (out.p_logits.as_ref().unwrap(), &c.w.1),
     ]);
+    let kept = recompute::kept_bytes(&loss);
     let grads = recompute::backward(&loss).unwrap();
     let mut g = BTreeMap::new();
     for (k, v) in c.varmap.data().lock().unwrap().iter() {
@@ -153,78 +161,128 @@ fn step(
             g.insert(k.clone(), gv.clone());
         }
     }
-    (g, snapshot(&c.varmap))
+    (g, snapshot(&c.varmap), kept)
+}
+
+/// Per tensor, the relative differences of the gradients `g` from `g_off`, ||a - b|| / ||b||
+/// (L2) and max|a - b| / max|b|: the worst of each, and the tensors past `limits` (L2, max).
+/// A convolution bias ahead of a training-mode batch norm has an exact gradient of zero: both
+/// computations give rounding noise of a sum of terms the size of the weight's gradient,
+/// which sets its scale.
+fn differences(
+    label: &str,
+    g: &BTreeMap<String, Tensor>,
+    g_off: &BTreeMap<String, Tensor>,
+    limits: (f64, f64),
+) -> (f64, f64, Vec<String>) {
+    let only = |a: &BTreeMap<String, Tensor>, b: &BTreeMap<String, Tensor>| {
+        a.keys()
+            .filter(|k| !b.contains_key(*k))
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    assert!(
+        only(g, g_off).is_empty() && only(g_off, g).is_empty(),
+        "{label}: gradients only with checkpointing {:?}, only without {:?}",
+        only(g, g_off),
+        only(g_off, g)
+    );
+    assert!(g.len() > 100, "{label}: only {} gradients", g.len());
+    let (mut worst_l2, mut worst_max) = (0f64, 0f64);
+    let mut bad = Vec::new();
+    for (k, a) in g {
+        let b = &g_off[k];
+        let sibling = k
+            .strip_suffix(".bias")
+            .and_then(|p| g_off.get(&format!("{p}.weight")));
+        let (mut n_b, mut m_b) = (l2(b), max_abs(b));
+        if let Some(w) = sibling {
+            n_b = n_b.max(l2(w));
+            m_b = m_b.max(max_abs(w));
+        }
+        let d = (a - b).unwrap();
+        let (rel_l2, rel_max) = (l2(&d) / n_b.max(1e-30), max_abs(&d) / m_b.max(1e-30));
+        if rel_l2 > limits.0 || rel_max > limits.1 {
+            bad.push(format!("{k}: {rel_l2:.1e} (L2), {rel_max:.1e} (max)"));
+        }
+        worst_l2 = worst_l2.max(rel_l2);
+        worst_max = worst_max.max(rel_max);
+    }
+    (worst_l2, worst_max, bad)
+}
+
+/// The worst relative difference of the variables `after` a step from `after_off`.
+fn worst_after(after: &BTreeMap<String, Tensor>, after_off: &BTreeMap<String, Tensor>) -> f64 {
+    after
+        .iter()
+        .map(|(k, a)| {
+            let (d, scale) = diff(a, &after_off[k]);
+            f64::from(d / scale.max(1e-30))
+        })
+        .fold(0f64, f64::max)
 }
 
 fn check(label: &str, c: Case) {
     let start = snapshot(&c.varmap);
-    let (g_off, after_off) = step(&c, &start, Checkpointing::Off);
+    let (g_off, after_off, kept_off) = step(&c, &start, Checkpointing::Off, SavedActivations::F32);
+    let moved = start
+        .keys()
+        .filter(|k| k.ends_with("running_mean"))
+        .any(|k| diff(&after_off[k], &start[k]).0 > 0.0);
+    assert!(
+        moved,
+        "{label}: the step did not move the running statistics"
+    );
+    let mut kept_blocks = 0;
     for mode in [Checkpointing::Blocks, Checkpointing::All] {
-        let (g, after) = step(&c, &start, mode);
-        let only = |a: &BTreeMap<String, Tensor>, b: &BTreeMap<String, Tensor>| {
-            a.keys()
-                .filter(|k| !b.contains_key(*k))
-                .cloned()
-                .collect::<Vec<_>>()
-        };
-        assert!(
-            only(&g, &g_off).is_empty() && only(&g_off, &g).is_empty(),
-            "{label} {mode}: gradients only with checkpointing {:?}, only without {:?}",
-            only(&g, &g_off),
-            only(&g_off, &g)
-        );
-        assert!(g.len() > 100, "{label}: only {} gradients", g.len());
-        // Relative error per tensor, ||a - b|| / ||b|| (L2), and max|a - b| / max|b|. A
-        // convolution bias ahead of a training-mode batch norm has an exact gradient of zero:
-        // both computations give rounding noise of a sum of terms the size of the weight's
-        // gradient, which sets its scale.
-        let (mut worst_l2, mut worst_max) = (0f64, 0f64);
-        let mut bad = Vec::new();
-        for (k, a) in &g {
-            let b = &g_off[k];
-            let sibling = k
-                .strip_suffix(".bias")
-                .and_then(|p| g_off.get(&format!("{p}.weight")));
-            let (mut n_b, mut m_b) = (l2(b), max_abs(b));
-            if let Some(w) = sibling {
-                n_b = n_b.max(l2(w));
-                m_b = m_b.max(max_abs(w));
-            }
-            let d = (a - b).unwrap();
-            let (rel_l2, rel_max) = (l2(&d) / n_b.max(1e-30), max_abs(&d) / m_b.max(1e-30));
-            if rel_l2 > 1e-5 || rel_max > 1e-4 {
-                bad.push(format!("{k}: {rel_l2:.1e} (L2), {rel_max:.1e} (max)"));
-            }
-            worst_l2 = worst_l2.max(rel_l2);
-            worst_max = worst_max.max(rel_max);
+        let (g, after, kept) = step(&c, &start, mode, SavedActivations::F32);
+        if mode == Checkpointing::Blocks {
+            kept_blocks = kept;
         }
+        assert!(
+            kept < kept_off,
+            "{label} {mode}: kept {kept} of {kept_off} bytes"
+        );
+        let (worst_l2, worst_max, bad) = differences(label, &g, &g_off, (1e-5, 1e-4));
         assert!(
             bad.is_empty(),
             "{label} {mode}: {} gradients differ: {bad:?}",
             bad.len()
         );
         // Batch norm's running statistics were updated once, by the first forward.
-        for (k, a) in &after {
-            let (d, scale) = diff(a, &after_off[k]);
-            assert!(
-                d <= 1e-6 * scale,
-                "{label} {mode}: {k} after the step: {d:e}"
-            );
-        }
-        let moved = start
-            .keys()
-            .filter(|k| k.ends_with("running_mean"))
-            .any(|k| diff(&after_off[k], &start[k]).0 > 0.0);
+        let worst = worst_after(&after, &after_off);
         assert!(
-            moved,
-            "{label}: the step did not move the running statistics"
+            worst <= 1e-6,
+            "{label} {mode}: the variables after the step: {worst:e}"
         );
         eprintln!(
             "{label} {mode}: {} gradients, worst relative difference {worst_l2:.1e} (L2), \
-             {worst_max:.1e} (max)",
+             {worst_max:.1e} (max); the graph kept {kept} of {kept_off} bytes",
             g.len()
         );
     }
+    // Boundaries in bf16. On these random networks, whose batch norms see a few values each,
+    // rounding the image alone to bf16 moves the outputs by a tenth and more: the gradients
+    // are compared with those of the same roundings in a plain graph in the unit tests of
+    // `recompute.rs`, the training with f32's in `tests/bf16_curve.rs`. Here: the same weights
+    // get gradients, all finite, and the graph keeps the bf16 boundaries, the f32 logits and
+    // the context prior's f32 outputs (which the losses read).
+    let (g, _, kept) = step(&c, &start, Checkpointing::Blocks, SavedActivations::Bf16);
+    differences(label, &g, &g_off, (f64::INFINITY, f64::INFINITY));
+    for (k, v) in &g {
+        let finite = v
+            .to_dtype(DType::F64)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>();
+        assert!(finite.unwrap().is_finite(), "{label}: {k} is not finite");
+    }
+    eprintln!("{label} blocks, bf16 boundaries: the graph kept {kept} of {kept_blocks} bytes");
+    assert!(
+        (kept as f64) < 0.8 * kept_blocks as f64,
+        "{label}: bf16 boundaries kept {kept} of {kept_blocks} bytes"
+    );
 }
 
 #[test]

@@ -9,7 +9,7 @@ use crate::train::TrainOptions;
 use monoscene_data::SampleOptions;
 use monoscene_losses::Losses;
 use monoscene_model::ops::Precision;
-use monoscene_model::recompute::Checkpointing;
+use monoscene_model::recompute::{Checkpointing, SavedActivations};
 use monoscene_model::{Backbone, Config, Dataset};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -304,6 +304,9 @@ impl TrainConfig {
             } else {
                 Precision::F32
             },
+            // Not with `bf16`: the demo's loss curve leaves f32's by up to a tenth with the
+            // boundaries in bf16 (`tests/bf16_curve.rs`), where bf16 products stay within 2 %.
+            saved: SavedActivations::F32,
         })
     }
 

@@ -8,7 +8,7 @@ use monoscene_data::rng::Rng;
 use monoscene_data::Batch;
 use monoscene_losses::{LossInputs, Losses};
 use monoscene_model::ops::{with_precision, Precision};
-use monoscene_model::recompute::{self, Checkpointing, Saved};
+use monoscene_model::recompute::{self, Checkpointing, Saved, SavedActivations};
 use monoscene_model::weights::{all_finite, trainable_vars, WeightFile, CONFIG_METADATA_KEY};
 use monoscene_model::{Config, MonoScene};
 use std::collections::{BTreeMap, HashMap};
@@ -76,6 +76,10 @@ pub struct TrainOptions {
     /// (bf16 products with f32 sums, or f32); the weights, their gradients and the optimizer
     /// state are f32 either way.
     pub precision: Precision,
+    /// The precision of the activations that checkpointing keeps at its regions' boundaries
+    /// (bf16: half their memory, rounding them and their gradients; see
+    /// [`SavedActivations`]). Without checkpointing it changes nothing.
+    pub saved: SavedActivations,
 }
 
 /// The loss terms of one step, as plain numbers.
@@ -285,8 +289,10 @@ impl Trainer {
     /// The enabled loss terms of the model's training-mode forward on `batch`.
     pub fn losses(&self, batch: &Batch) -> Result<(monoscene_losses::LossTerms, StepLosses)> {
         let (pix, fov) = self.projection(batch)?;
-        let out = recompute::with_mode(self.options.checkpointing, || {
-            self.model.forward_t(&batch.img, pix, fov, true)
+        let out = recompute::with_saved(self.options.saved, || {
+            recompute::with_mode(self.options.checkpointing, || {
+                self.model.forward_t(&batch.img, pix, fov, true)
+            })
         })?;
         let target = batch
             .target
