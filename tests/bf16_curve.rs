@@ -110,10 +110,11 @@ fn bf16_training_follows_the_f32_loss_curve() {
     let mut variants = vec![(
         "bf16 boundaries",
         run(Precision::F32, blocks, SavedActivations::Bf16),
-        // Measured (Zen 3): +3.5, +9.8, +5.5 and +4.9 % in the four windows, every one above
-        // f32's; rounding the boundaries alone, gradients f32, gave +2.6 to +4.5 %. Not within
-        // the 2 % of bf16 products: `train --bf16` leaves the boundaries f32.
-        0.12,
+        // Measured (Zen 3): +3.1, +3.2, +3.3 and +1.3 % in the four windows, every one above
+        // f32's (f32 recomputed: +0.3 to +2.8 %); with the decoder's 1:2 to 1:8 maps in bf16
+        // as well, +3.5 to +9.8 %. Not within the 2 % of bf16 products: `train --bf16` leaves
+        // the boundaries f32.
+        0.06,
     )];
     if bf16_available() {
         let products = run(Precision::Bf16, off, SavedActivations::F32);

@@ -131,8 +131,9 @@ pub enum SavedActivations {
     /// saw, and the gradients at the boundaries are bf16 (as the activations' gradients of
     /// PyTorch's bf16 autocast). A boundary read by a convolution loses little under
     /// [`crate::ops::Precision::Bf16`], whose products round their operands to bf16 anyway.
-    /// Over the demo's first 100 training steps the loss ran 3.5-9.8 % above f32's (means of
-    /// 25 steps; `tests/bf16_curve.rs`), so it is an explicit choice of memory over accuracy.
+    /// Over the demo's first 100 training steps the loss ran 1.3-3.3 % above f32's (means of
+    /// 25 steps, `tests/bf16_curve.rs`; f32 recomputed: 0.3-2.8 %), so it is an explicit
+    /// choice of memory over accuracy.
     Bf16,
 }
 

@@ -304,7 +304,7 @@ impl TrainConfig {
             } else {
                 Precision::F32
             },
-            // Not with `bf16`: the demo's loss curve leaves f32's by up to a tenth with the
+            // Not with `bf16`: the demo's loss curve leaves f32's by up to 3.3 % with the
             // boundaries in bf16 (`tests/bf16_curve.rs`), where bf16 products stay within 2 %.
             saved: SavedActivations::F32,
         })
