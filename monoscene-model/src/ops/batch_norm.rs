@@ -2,8 +2,8 @@
 //! PyTorch's train-mode semantics: batch statistics in the output, running statistics updated
 //! in place with `momentum` and the unbiased batch variance.
 
-use super::epilogue::{bias_act, Act};
-use super::lane_sum;
+use super::channel_sum;
+use super::epilogue::{bias_act, Act, ChannelSum};
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
 use candle_nn::{ModuleT, VarBuilder};
 use rayon::prelude::*;
@@ -305,11 +305,10 @@ impl CustomOp3 for ChannelAffine {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (n, c) = (x.dim(0)?, x.dim(1)?);
         let mut shape = vec![1; x.rank()];
-        shape[1] = c;
+        shape[1] = x.dim(1)?;
         let gx = grad.broadcast_mul(&scale.reshape(shape)?)?;
-        let per_channel = |t: &Tensor| t.reshape((n, c, ()))?.sum(2)?.sum(0);
+        let per_channel = |t: &Tensor| t.contiguous()?.apply_op1_no_bwd(&ChannelSum);
         let gscale = per_channel(&(grad * x)?)?;
         let gshift = per_channel(grad)?;
         Ok((Some(gx), Some(gscale), Some(gshift)))
@@ -320,20 +319,15 @@ impl CustomOp3 for ChannelAffine {
 /// the f32 deviations from the f32 mean, as PyTorch's CPU kernel.
 fn batch_stats(x: &[f32], n: usize, c: usize, inner: usize) -> (Vec<f32>, Vec<f32>) {
     let count = (n * inner) as f64;
-    let rows = |ch: usize| (0..n).map(move |b| &x[(b * c + ch) * inner..][..inner]);
     (0..c)
         .into_par_iter()
         .map(|ch| {
-            let sum: f64 = rows(ch).map(|r| lane_sum(r, |v| v as f64)).sum();
+            let sum = channel_sum(x, (n, c, inner), ch, f64::from);
             let mean = (sum / count) as f32;
-            let sq: f64 = rows(ch)
-                .map(|r| {
-                    lane_sum(r, |v| {
-                        let d = v - mean;
-                        (d * d) as f64
-                    })
-                })
-                .sum();
+            let sq = channel_sum(x, (n, c, inner), ch, |v| {
+                let d = v - mean;
+                (d * d) as f64
+            });
             (mean, (sq / count) as f32)
         })
         .unzip()

@@ -227,11 +227,7 @@ impl CustomOp1 for ChannelSum {
         let plane: usize = dims[2..].iter().product();
         let sums: Vec<f32> = (0..c)
             .into_par_iter()
-            .map(|ch| {
-                (0..n)
-                    .map(|b| super::lane_sum(&g[(b * c + ch) * plane..][..plane], f64::from))
-                    .sum::<f64>() as f32
-            })
+            .map(|ch| super::channel_sum(g, (n, c, plane), ch, f64::from) as f32)
             .collect();
         Ok((CpuStorage::F32(sums), Shape::from(c)))
     }

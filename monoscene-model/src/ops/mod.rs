@@ -118,7 +118,7 @@ const LANES: usize = 8;
 /// The sum of `f(v)` over `xs` in f64, in [`LANES`] interleaved partial sums (vectorised; the
 /// f64 partial sums of f32 terms round to the same f32 statistics as one sequential sum but
 /// for ties far below f32's precision).
-pub(crate) fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
     let mut acc = [0f64; LANES];
     let chunks = xs.chunks_exact(LANES);
     let tail: f64 = chunks.remainder().iter().map(|&v| f(v)).sum();
@@ -128,6 +128,19 @@ pub(crate) fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
         }
     }
     acc.iter().sum::<f64>() + tail
+}
+
+/// The sum of `f(v)` over channel `ch` of contiguous `(n, c, inner)` data, in f64 ([`lane_sum`]
+/// per row): batch-norm statistics and per-channel gradients.
+pub(crate) fn channel_sum(
+    x: &[f32],
+    (n, c, inner): (usize, usize, usize),
+    ch: usize,
+    f: impl Fn(f32) -> f64,
+) -> f64 {
+    (0..n)
+        .map(|b| lane_sum(&x[(b * c + ch) * inner..][..inner], &f))
+        .sum()
 }
 
 /// Runs `f` on the elements of a contiguous f32 CPU tensor (`what` names it in the error).
