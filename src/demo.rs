@@ -98,10 +98,10 @@ impl DemoOptions {
         if self.train_scenes == 0 || self.test_scenes == 0 {
             return bad("--train-scenes and --test-scenes must be at least 1".into());
         }
-        if self.downscale == 0 {
-            return bad("--downscale must be 1 (full resolution) or more, got 0".into());
-        }
-        Ok(())
+        // The rooms are NYUv2 images: the network needs 32 pixels a side at least.
+        sample_options(self.downscale)
+            .validate(Dataset::Nyu)
+            .map_err(|e| DemoError::Invalid(format!("--downscale {}: {e}", self.downscale)))
     }
 }
 

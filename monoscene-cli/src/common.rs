@@ -121,7 +121,8 @@ pub fn open_checkpoint(
     if !path.exists() {
         bail!("{}: no such checkpoint", path.display());
     }
-    let file = WeightFile::open(path).with_context(|| format!("opening {}", path.display()))?;
+    // The library's errors name the file.
+    let file = WeightFile::open(path)?;
     if !file.foreign_calls().is_empty() {
         ui.info(format!(
             "note: {}: its pickle asks to call {}; nothing was run (read as inert data)",
@@ -143,6 +144,21 @@ pub fn open_checkpoint(
         }
     }
     Ok((file, cfg))
+}
+
+/// Refuses a network (read from `path`) whose scene is not its dataset's: `predict` and
+/// `eval` build their cameras and grids from the dataset's geometry (`export` takes any).
+pub fn check_dataset_scene(path: &Path, cfg: &Config) -> Result<()> {
+    let scene = Config::preset(cfg.dataset).full_scene_size;
+    if cfg.full_scene_size != scene {
+        bail!(
+            "{}: its configuration's scene is {:?} voxels, but {} scenes are {scene:?}",
+            path.display(),
+            cfg.full_scene_size,
+            cfg.dataset.name()
+        );
+    }
+    Ok(())
 }
 
 /// Refuses a network whose parameters alone, at `bytes_per_parameter` each (4 to run it, 16

@@ -1,6 +1,7 @@
 //! `monoscene convert`: an official Lightning checkpoint to safetensors.
 
 use crate::common::Ui;
+use crate::output::{check_not_input, Inputs, OutDir};
 use anyhow::{Context, Result};
 use monoscene::model::weights::WeightFile;
 use monoscene::model::MonoScene;
@@ -19,6 +20,7 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    check_not_input(&a.out, &Inputs::new([a.checkpoint.as_path()]))?;
     crate::output::check_destination(&a.out)?;
     let (file, cfg) = crate::common::open_checkpoint(&a.checkpoint, None, ui)?;
     // Check every key and shape against the network before writing anything.
@@ -29,11 +31,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             .with_context(|| format!("checking {}", a.checkpoint.display()))?;
         file
     };
-    if let Some(dir) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    let out_dir = OutDir::create(crate::output::parent(&a.out), &[&a.out])?;
     file.save_safetensors(&a.out, Some(&cfg))
         .with_context(|| format!("writing {}", a.out.display()))?;
+    out_dir.keep();
     ui.info(format!(
         "wrote {} ({} tensors, {} preset, {:?} backbone, feature {})",
         a.out.display(),

@@ -2,7 +2,7 @@
 
 use crate::charts;
 use crate::common::{self, Preset, Ui};
-use crate::output::{check_destination, OutputSet};
+use crate::output::{self, check_not_input, Inputs, OutDir, OutputSet};
 use crate::render;
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
@@ -115,19 +115,24 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     if a.max_scenes == Some(0) {
         bail!("--max-scenes must be at least 1");
     }
-    if let Some(p) = &a.json {
-        // Checked before the evaluation, not after it.
-        if p.is_dir() {
-            bail!("--json {}: is a folder, not a file", p.display());
+    // The outputs are checked before the evaluation, not after it.
+    let out_dir = match &a.json {
+        Some(p) => {
+            if p.is_dir() {
+                bail!("--json {}: is a folder, not a file", p.display());
+            }
+            let chart = chart_path(p);
+            let read = Inputs::new([a.checkpoint.as_path()]);
+            check_not_input(p, &read)?;
+            check_not_input(&chart, &read)?;
+            Some(OutDir::create(output::parent(p), &[p, &chart])?)
         }
-        check_destination(&chart_path(p))?;
-        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-            common::out_dir(dir)?;
-        }
-    }
+        None => None,
+    };
     let device = common::device()?;
     // The dataset is opened and checked before the weights are loaded.
     let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
+    common::check_dataset_scene(&a.checkpoint, &cfg)?;
     let opts = SampleOptions {
         train: false,
         frustum_size: 8,
@@ -175,6 +180,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         for f in set.commit()? {
             ui.info(format!("wrote {}", f.display()));
         }
+    }
+    if let Some(d) = out_dir {
+        d.keep();
     }
     Ok(())
 }

@@ -2,9 +2,10 @@
 //! TensorRT or OpenVINO.
 
 use crate::common::{self, Preset, Ui};
+use crate::output::{check_not_input, Inputs, OutDir};
 use anyhow::{bail, Context, Result};
 use monoscene::export::{export_weight_file, ExportOptions};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Arguments of `monoscene export`.
 #[derive(clap::Args)]
@@ -34,8 +35,18 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    let sidecar = a.out.with_extension("json");
+    if a.out.as_os_str().to_string_lossy().ends_with('/') || a.out.is_dir() {
+        bail!(
+            "--out {}: a folder; name the .onnx file to write",
+            a.out.display()
+        );
+    }
+    let read = Inputs::new([a.checkpoint.as_path()]);
+    check_not_input(&a.out, &read)?;
+    check_not_input(&sidecar, &read)?;
     crate::output::check_destination(&a.out)?;
-    crate::output::check_destination(&a.out.with_extension("json"))?;
+    crate::output::check_destination(&sidecar)?;
     // The exporter opens the file again itself; this reads and checks its configuration.
     let (_, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
     let mut opts = ExportOptions::for_dataset(cfg.dataset);
@@ -47,31 +58,21 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             bail!("--image-size takes H,W, got {s:?}");
         }
         // As predict: the network's deepest features are 1:32.
-        if s[0] < 32 || s[1] < 32 {
-            bail!("--image-size {},{}: at least 32 pixels a side", s[0], s[1]);
+        let max = monoscene::data::image::MAX_IMAGE_SIDE as usize;
+        if s[0] < 32 || s[1] < 32 || s[0] > max || s[1] > max {
+            bail!(
+                "--image-size {},{}: at least 32 and at most {max} pixels a side",
+                s[0],
+                s[1]
+            );
         }
         opts.image_size = [s[0], s[1]];
     }
     // The folders created for the output go again if the export fails.
-    let mut created = None;
-    if let Some(dir) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        created = dir
-            .ancestors()
-            .filter(|d| !d.as_os_str().is_empty())
-            .take_while(|d| !d.exists())
-            .last()
-            .map(Path::to_path_buf);
-        common::out_dir(dir)?;
-    }
-    let report = match export_weight_file(&a.checkpoint, Some(&cfg), &opts, &a.out) {
-        Ok(r) => r,
-        Err(e) => {
-            if let Some(d) = &created {
-                let _ = std::fs::remove_dir_all(d);
-            }
-            return Err(e).with_context(|| format!("exporting {}", a.checkpoint.display()));
-        }
-    };
+    let out_dir = OutDir::create(crate::output::parent(&a.out), &[&a.out, &sidecar])?;
+    let report = export_weight_file(&a.checkpoint, Some(&cfg), &opts, &a.out)
+        .with_context(|| format!("exporting {}", a.checkpoint.display()))?;
+    out_dir.keep();
     ui.info(format!(
         "wrote {} ({} nodes, {} parameters, opset {}, IR {}{})",
         report.model_path.display(),

@@ -39,6 +39,8 @@ enum Command {
     /// Evaluate a checkpoint on a dataset split (SC / SSC metrics).
     Eval(eval::Args),
     /// Train on a dataset (validates every epoch, resumable).
+    // A negative number is a value (`--lr -1` gets the range's message, not clap's).
+    #[command(allow_negative_numbers = true)]
     Train(Box<train::Args>),
     /// Convert an official Lightning checkpoint to safetensors (config in the metadata).
     Convert(convert::Args),
@@ -48,6 +50,7 @@ enum Command {
     /// Cache the downsampled labels of a dataset.
     Preprocess(preprocess::Args),
     /// Train a small model on generated rooms for a few minutes and compare it with baselines.
+    #[command(allow_negative_numbers = true)]
     Demo(demo::Args),
 }
 

@@ -35,6 +35,84 @@ pub fn check_destination(path: &Path) -> Result<()> {
     }
 }
 
+/// Refuses an output that is one of the command's inputs (the same file through any links,
+/// [`Inputs`]): writing it would replace what the command reads.
+pub fn check_not_input(path: &Path, inputs: &Inputs) -> Result<()> {
+    if path
+        .canonicalize()
+        .is_ok_and(|c| inputs.0.binary_search(&c).is_ok())
+    {
+        bail!(
+            "{}: is an input of this command, and writing it would replace it; choose another \
+             output",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// The files a command reads, as [`check_not_input`] compares them (canonical, sorted).
+pub struct Inputs(Vec<PathBuf>);
+
+impl Inputs {
+    /// The existing files among `paths`.
+    pub fn new<'a>(paths: impl IntoIterator<Item = &'a Path>) -> Self {
+        let mut v: Vec<PathBuf> = paths
+            .into_iter()
+            .filter_map(|p| p.canonicalize().ok())
+            .collect();
+        v.sort();
+        Self(v)
+    }
+}
+
+/// The folder of a command's outputs, created with its missing parents, and removed again (the
+/// top-most folder it created, with what is in it) unless [`OutDir::keep`] is called: a failed
+/// command leaves no empty folders behind. Each of `files` (outputs to go in it) is checked to
+/// be writable before the work that fills it: a temporary sibling of each is made and removed.
+pub struct OutDir {
+    created: Option<PathBuf>,
+}
+
+impl OutDir {
+    /// Creates `dir` (a file's parent; the working directory when empty) and checks `files`.
+    pub fn create(dir: &Path, files: &[&Path]) -> Result<Self> {
+        let created = dir
+            .ancestors()
+            .filter(|d| !d.as_os_str().is_empty())
+            .take_while(|d| !d.exists())
+            .last()
+            .map(Path::to_path_buf);
+        if !dir.as_os_str().is_empty() {
+            crate::common::out_dir(dir)?;
+        }
+        let guard = Self { created };
+        for f in files {
+            check_destination(f)?;
+            AtomicWriteFile::open(f).with_context(|| format!("writing {}", f.display()))?;
+        }
+        Ok(guard)
+    }
+
+    /// The command succeeded: its folders stay.
+    pub fn keep(mut self) {
+        self.created = None;
+    }
+}
+
+impl Drop for OutDir {
+    fn drop(&mut self) {
+        if let Some(d) = self.created.take() {
+            let _ = std::fs::remove_dir_all(d);
+        }
+    }
+}
+
+/// The folder `path` is written in (empty for the working directory).
+pub fn parent(path: &Path) -> &Path {
+    path.parent().unwrap_or(Path::new(""))
+}
+
 impl OutputSet {
     /// An empty set.
     pub fn new() -> Self {

@@ -76,14 +76,9 @@ pub struct Args {
 
 fn read_pose(path: &Path) -> Result<[[f64; 4]; 4]> {
     // Sixteen numbers: a file of more than 64 KiB is no pose.
-    let len = std::fs::metadata(path)
-        .with_context(|| format!("reading {}", path.display()))?
-        .len();
-    if len > 64 << 10 {
-        bail!("{}: {len} bytes is no 4x4 pose", path.display());
-    }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = monoscene::data::error::read_bounded(path, 64 << 10)?;
+    let text = String::from_utf8(bytes)
+        .map_err(|_| anyhow::anyhow!("{}: not text, so no 4x4 pose", path.display()))?;
     let v: Vec<f64> = text
         .split(|c: char| c.is_whitespace() || c == ',')
         .filter(|s| !s.is_empty())
@@ -323,25 +318,16 @@ fn inputs(a: &Args, dataset: Dataset) -> Result<Vec<Input>> {
         }
     };
     // No output may replace an input (`--out` the image's folder, a PNG image).
-    let mut read: Vec<PathBuf> = inputs
-        .iter()
-        .flat_map(|i| i.files())
-        .chain([a.checkpoint.as_path()])
-        .chain(a.calib.as_deref())
-        .filter_map(|p| p.canonicalize().ok())
-        .collect();
-    read.sort();
+    let read = crate::output::Inputs::new(
+        inputs
+            .iter()
+            .flat_map(|i| i.files())
+            .chain([a.checkpoint.as_path()])
+            .chain(a.calib.as_deref()),
+    );
     for i in &inputs {
         for ext in OUTPUTS {
-            let p = a.out.join(format!("{}.{ext}", i.stem));
-            if p.canonicalize()
-                .is_ok_and(|c| read.binary_search(&c).is_ok())
-            {
-                bail!(
-                    "{}: an output of predict would replace this input; choose another --out",
-                    p.display()
-                );
-            }
+            crate::output::check_not_input(&a.out.join(format!("{}.{ext}", i.stem)), &read)?;
         }
     }
     Ok(inputs)
@@ -371,6 +357,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         bail!("--out {}: exists and is not a folder", a.out.display());
     }
     let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
+    common::check_dataset_scene(&a.checkpoint, &cfg)?;
     stages.mark("checkpoint header");
     let dataset = cfg.dataset;
     let inputs = inputs(&a, dataset)?;

@@ -283,7 +283,13 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         }
     };
     // Every option is checked before anything is written (the run folder, train.json).
-    c.validate()?;
+    if resuming {
+        let file = out.join("train.json");
+        c.validate()
+            .with_context(|| format!("{}: not the settings of a run", file.display()))?;
+    } else {
+        c.validate()?;
+    }
     let dataset = c.dataset()?;
     let root = c.data_root.clone().context("--data-root is required")?;
     let cfg = c.model()?;
@@ -314,6 +320,14 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         },
     )
     .with_context(|| format!("opening the validation split of {}", root.display()))?;
+    if train.len() < fit_opts.batch_size {
+        bail!(
+            "{}: the training split has {} scenes, fewer than one batch of {}",
+            root.display(),
+            train.len(),
+            fit_opts.batch_size
+        );
+    }
     let device = common::device()?;
     let mut trainer = Trainer::new(&cfg, options, c.init.as_deref(), &device)?;
     let run = RunDir::create(&out)?;

@@ -863,6 +863,22 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
         .output()
         .unwrap();
     assert_one_line_error(&small, "at least 32");
+    let huge = bin()
+        .args(["export", "--image-size", "100000,100000", "--checkpoint"])
+        .arg(&ck)
+        .arg("--out")
+        .arg(tmp.path().join("huge.onnx"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&huge, "at most 16384");
+    let folder = bin()
+        .args(["export", "--checkpoint"])
+        .arg(&ck)
+        .arg("--out")
+        .arg(format!("{}/", tmp.path().join("dir_out").display()))
+        .output()
+        .unwrap();
+    assert_one_line_error(&folder, "a folder; name the .onnx file");
     let bad = bin()
         .current_dir(tmp.path())
         .args(["export", "--checkpoint"])

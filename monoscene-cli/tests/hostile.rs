@@ -95,10 +95,24 @@ fn hostile_checkpoints_give_one_line_and_leave_nothing() {
     cfg["feature"] = serde_json::json!(4_000_000_000u64);
     meta.insert(key.to_string(), cfg.to_string());
     let wide = tmp.path().join("wide.safetensors");
-    safetensors::serialize_to_file(st.tensors(), Some(meta), &wide).unwrap();
+    let st_tensors = st.tensors();
+    safetensors::serialize_to_file(st_tensors.clone(), Some(meta.clone()), &wide).unwrap();
     let st = predict(&wide, &out, &[]);
     assert_one_line_error(&st, "wide.safetensors");
     assert_one_line_error(&st, "feature 4000000000");
+    assert!(entries(&out).is_empty());
+    // A scene of its own, which NYUv2's cameras and grids do not make: refused before the
+    // weights are read.
+    cfg["feature"] = serde_json::json!(8);
+    cfg["full_scene_size"] = serde_json::json!([64, 36, 60]);
+    meta.insert(key.to_string(), cfg.to_string());
+    let odd = tmp.path().join("odd.safetensors");
+    safetensors::serialize_to_file(st_tensors, Some(meta), &odd).unwrap();
+    let st = predict(&odd, &out, &[]);
+    assert_one_line_error(
+        &st,
+        "odd.safetensors: its configuration's scene is [64, 36, 60]",
+    );
     assert!(entries(&out).is_empty());
 }
 
@@ -374,4 +388,193 @@ fn training_a_network_beyond_the_memory_is_refused_up_front() {
     let st = train(&data, &run, &["--feature", "4096", "--downscale", "8"]);
     assert_one_line_error(&st, "needs at least");
     assert!(!run.exists());
+}
+
+/// Runs `cmd`, failing the test if it has not ended after `secs` (it is killed then).
+fn bounded_run(mut cmd: std::process::Command, secs: u64) -> std::process::Output {
+    use std::process::Stdio;
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t.elapsed() > Duration::from_secs(secs) {
+            let _ = child.kill();
+            panic!("{cmd:?} still ran after {secs} s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.wait_with_output().unwrap()
+}
+
+/// An output that is one of the command's inputs (here through a link) is refused before
+/// anything is read or written, and the input stays as it was.
+#[cfg(unix)]
+#[test]
+fn no_command_writes_over_its_own_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let before = std::fs::read(&ck).unwrap();
+    let link = tmp.path().join("link.safetensors");
+    std::os::unix::fs::symlink(&ck, &link).unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
+    let (ck, link, data) = (
+        ck.to_str().unwrap(),
+        link.to_str().unwrap(),
+        data.to_str().unwrap(),
+    );
+    let json = link.replace(".safetensors", ".iou.png");
+    std::fs::copy(ck, &json).unwrap();
+    for args in [
+        vec!["convert", "--checkpoint", ck, "--out", link],
+        vec![
+            "eval",
+            "--checkpoint",
+            ck,
+            "--data-root",
+            data,
+            "--json",
+            link,
+        ],
+        vec!["export", "--checkpoint", ck, "--out", link],
+        vec!["export", "--checkpoint", link, "--out", ck],
+    ] {
+        let st = bin().arg("--quiet").args(&args).output().unwrap();
+        assert_one_line_error(&st, "is an input of this command");
+    }
+    assert_eq!(std::fs::read(ck).unwrap(), before);
+}
+
+/// A FIFO (or a device) given as an input file is refused at once: opening one for reading
+/// would wait for a writer, forever.
+#[cfg(unix)]
+#[test]
+fn fifos_given_as_inputs_are_refused_not_waited_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let fifo = tmp.path().join("fifo.safetensors");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+    assert!(made.unwrap().success());
+    let image = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
+    let out = tmp.path().join("out");
+    let predict = |checkpoint: &Path, extra: &[&std::ffi::OsStr]| {
+        let mut c = bin();
+        c.args([
+            "--quiet",
+            "predict",
+            "--preset",
+            "nyu",
+            "--intrinsics",
+            "518,519,320,240",
+        ])
+        .arg("--checkpoint")
+        .arg(checkpoint)
+        .arg("--out")
+        .arg(&out)
+        .args(extra);
+        bounded_run(c, 60)
+    };
+    let st = predict(&fifo, &["--image".as_ref(), image.as_os_str()]);
+    assert_one_line_error(&st, "fifo.safetensors: not a regular file");
+    let st = predict(&ck, &["--image".as_ref(), fifo.as_os_str()]);
+    assert_one_line_error(&st, "not a regular file");
+    let st = predict(
+        &ck,
+        &[
+            "--image".as_ref(),
+            image.as_os_str(),
+            "--pose".as_ref(),
+            fifo.as_os_str(),
+        ],
+    );
+    assert_one_line_error(&st, "not a regular file");
+    let mut c = bin();
+    c.args([
+        "--quiet",
+        "train",
+        "--preset",
+        "nyu",
+        "--data-root",
+        "x",
+        "--config",
+    ])
+    .arg(&fifo)
+    .arg("--out")
+    .arg(tmp.path().join("run"));
+    assert_one_line_error(&bounded_run(c, 60), "not a regular file");
+    assert!(entries(&out).is_empty());
+}
+
+/// A command that fails leaves no folder it made: the demo with a downscaling no image
+/// survives, an evaluation whose scene is broken.
+#[test]
+fn failed_commands_leave_no_folders_behind() {
+    let tmp = tempfile::tempdir().unwrap();
+    let demo = tmp.path().join("demo");
+    let st = bin()
+        .args(["--quiet", "demo", "--downscale", "1000", "--out"])
+        .arg(&demo)
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "--downscale 1000");
+    assert!(!demo.exists(), "{:?}", entries(&demo));
+    let ck = small_checkpoint(tmp.path());
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
+    for bin_file in entries(&data.join("NYUtest")) {
+        if bin_file.extension().is_some_and(|e| e == "bin") {
+            std::fs::write(&bin_file, b"short").unwrap();
+        }
+    }
+    let json = tmp.path().join("o/sub/m.json");
+    let st = bin()
+        .args(["--quiet", "eval", "--checkpoint"])
+        .arg(&ck)
+        .arg("--data-root")
+        .arg(&data)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "truncated");
+    assert!(!tmp.path().join("o").exists());
+}
+
+/// A run folder comes from strangers too: `--resume` refuses a state whose counts no run
+/// reaches (a skip of 10^18 batches would run for years) before training a step.
+#[test]
+fn resume_refuses_states_no_run_reaches() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "train", 1, 5).unwrap();
+    monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
+    let run = tmp.path().join("run");
+    // One scene, two batches of it: fewer scenes than a batch is refused before writing.
+    let st = train(&data, &run, &["--feature", "8", "--batch-size", "2"]);
+    assert_one_line_error(&st, "fewer than one batch of 2");
+    assert!(!run.exists(), "{:?}", entries(&run));
+    let st = train(&data, &run, &["--feature", "8", "--downscale", "4"]);
+    assert_success(&st);
+    let state = |step: &str, batch: &str, miou: &str| {
+        format!(
+            r#"{{"step":{step},"epoch":0,"batch_in_epoch":{batch},"best_miou":{miou},"train_seconds":1.0}}"#
+        )
+    };
+    for (text, needle) in [
+        (state("1", "1000000000000000000", "0.1"), "not a run state"),
+        (state("18446744073709551615", "0", "0.1"), "not a run state"),
+        (state("1", "0", "7"), "not a run state"),
+        (state("1", "5", "0.1"), "batch 5 of an epoch of 1 batches"),
+    ] {
+        std::fs::write(run.join("state.json"), &text).unwrap();
+        let mut c = bin();
+        c.args(["--quiet", "train", "--max-steps", "3", "--resume"])
+            .arg(&run);
+        let st = bounded_run(c, 120);
+        assert_one_line_error(&st, "state.json");
+        assert_one_line_error(&st, needle);
+    }
 }

@@ -2,7 +2,7 @@
 //! training does not decode the NYUv2 run-length files or remap SemanticKITTI labels every
 //! epoch; plus a reader for the reference's own `.npy` label files.
 
-use crate::error::{write_atomic, DataError, Result};
+use crate::error::{prefix, write_atomic, DataError, Result};
 use crate::grid::Grid;
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
@@ -52,7 +52,9 @@ pub(crate) fn save(path: &Path, tensors: HashMap<String, Tensor>) -> Result<()> 
 }
 
 pub(crate) fn load(path: &Path) -> Result<HashMap<String, Tensor>> {
-    candle_core::safetensors::load(path, &Device::Cpu)
+    // A cache holds a scene's downsampled labels and frustum ids: a few MiB.
+    let bytes = crate::error::read_bounded(path, 1 << 28)?;
+    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
         .map_err(|e| DataError::format(path, format!("cannot read cache file: {e}")))
 }
 
@@ -119,7 +121,8 @@ pub(crate) fn f32s(
 /// Reads a label grid from a `.npy` file (the reference's preprocessed SemanticKITTI labels:
 /// `float32` for 1:1, `uint8` for 1:8). Values must be whole numbers in `0..=255`.
 pub fn read_npy_labels(path: &Path) -> Result<Grid<u8>> {
-    let bytes = crate::error::read_file(path)?;
+    // The reference's largest label grid is 256x256x32 float32 (8 MiB).
+    let bytes = crate::error::read_bounded(path, 1 << 28)?;
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(DataError::format(path, "not a .npy file (bad magic)"));
     }
@@ -165,14 +168,17 @@ pub fn read_npy_labels(path: &Path) -> Result<Grid<u8>> {
         .filter(|s| !s.is_empty())
         .map(|s| s.parse::<usize>())
         .collect::<std::result::Result<_, _>>()
-        .map_err(|_| DataError::format(path, format!("bad shape ({shape_txt}) in .npy header")))?;
+        .map_err(|_| {
+            let shape = prefix(shape_txt);
+            DataError::format(path, format!("bad shape ({shape}) in .npy header"))
+        })?;
     if shape.len() != 3 {
         return Err(DataError::format(
             path,
             format!("expected a 3D label grid, the .npy has shape {shape:?}"),
         ));
     }
-    let n: usize = shape.iter().product();
+    let n = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
     let data = &bytes[start + hlen..];
     let to_u8 = |v: f64, i: usize| -> Result<u8> {
         if v.fract() == 0.0 && (0.0..=255.0).contains(&v) {
@@ -191,17 +197,17 @@ pub fn read_npy_labels(path: &Path) -> Result<Grid<u8>> {
         other => {
             return Err(DataError::format(
                 path,
-                format!("unsupported .npy dtype {other:?} for labels"),
+                format!("unsupported .npy dtype {:?} for labels", prefix(other)),
             ))
         }
     };
-    if data.len() != n * size {
+    // A dimension of 0 would leave the others unbounded by the data.
+    if shape.contains(&0) || n.and_then(|n| n.checked_mul(size)) != Some(data.len()) {
         return Err(DataError::format(
             path,
             format!(
-                "{} data bytes, shape {shape:?} of {descr} needs {}",
-                data.len(),
-                n * size
+                "{} data bytes, not what shape {shape:?} of {descr} needs",
+                data.len()
             ),
         ));
     }

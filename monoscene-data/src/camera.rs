@@ -279,7 +279,8 @@ impl Projection {
     pub fn flip_horizontal(&mut self) {
         let w = self.img_w as i64;
         for p in &mut self.pix {
-            p[0] = w - 1 - p[0];
+            // Saturating: a voxel on the camera plane projects to i64's end.
+            p[0] = (w - 1).saturating_sub(p[0]);
         }
     }
 

@@ -80,9 +80,93 @@ impl DataError {
     }
 }
 
-/// Reads a whole file, mapping failures to [`DataError::Io`].
-pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| DataError::io(path, e))
+/// The longest [`brief`], in bytes (and three dots).
+pub const BRIEF_LEN: usize = 80;
+
+/// `v`'s `Debug` form, cut after [`BRIEF_LEN`] bytes (formatting stops there, so a huge value
+/// costs nothing): what an error may quote of a file's contents.
+pub fn brief(v: &dyn std::fmt::Debug) -> String {
+    capped(format_args!("{v:?}"))
+}
+
+/// A text read from a file (a key name, a message quoting one) as an error quotes it: at most
+/// [`BRIEF_LEN`] bytes of it, control characters as `?` (a terminal would act on them).
+pub fn prefix(k: &str) -> String {
+    capped(format_args!("{k}"))
+}
+
+/// `args` formatted up to [`BRIEF_LEN`] bytes (and three dots when cut), control characters
+/// replaced.
+fn capped(args: std::fmt::Arguments) -> String {
+    struct Capped {
+        text: String,
+        cut: bool,
+    }
+    impl std::fmt::Write for Capped {
+        fn write_str(&mut self, s: &str) -> std::fmt::Result {
+            for c in s.chars() {
+                let c = if c.is_control() { '?' } else { c };
+                if self.text.len() + c.len_utf8() > BRIEF_LEN {
+                    self.cut = true;
+                    return Err(std::fmt::Error);
+                }
+                self.text.push(c);
+            }
+            Ok(())
+        }
+    }
+    let mut c = Capped {
+        text: String::new(),
+        cut: false,
+    };
+    let _ = std::fmt::write(&mut c, args);
+    if c.cut {
+        c.text.push_str("...");
+    }
+    c.text
+}
+
+/// Opens `path` for reading when it is a regular file (followed through links): a FIFO
+/// would block the open until something writes to it, and a device may never end.
+pub fn open_regular(path: &Path) -> Result<std::fs::File> {
+    let meta = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?;
+    if !meta.is_file() {
+        let what = if meta.is_dir() {
+            "a folder"
+        } else {
+            "not a regular file"
+        };
+        return Err(DataError::format(
+            path,
+            format!("{what}, a file was expected"),
+        ));
+    }
+    std::fs::File::open(path).map_err(|e| DataError::io(path, e))
+}
+
+/// Reads the whole of the regular file `path`, refusing one of more than `max` bytes before
+/// reading it (and reading at most `max + 1` bytes, should it grow meanwhile).
+pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let file = open_regular(path)?;
+    let too_large = |n: u64| {
+        DataError::format(
+            path,
+            format!("{n} bytes, more than such a file can hold ({max} at most)"),
+        )
+    };
+    let len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
+    if len > max {
+        return Err(too_large(len));
+    }
+    let mut bytes = Vec::with_capacity(len as usize);
+    file.take(max.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| DataError::io(path, e))?;
+    if bytes.len() as u64 > max {
+        return Err(too_large(bytes.len() as u64));
+    }
+    Ok(bytes)
 }
 
 /// Writes `bytes` to `path` atomically (all of it or nothing: the `atomic-write-file`

@@ -21,10 +21,12 @@ impl<T: Copy> Grid<T> {
 
     /// Wraps `data` (row-major) as a grid of `dims`; fails when the length does not match.
     pub fn from_vec(dims: [usize; 3], data: Vec<T>) -> Result<Self> {
-        let n = dims[0] * dims[1] * dims[2];
-        if data.len() != n {
+        let n = dims[0]
+            .checked_mul(dims[1])
+            .and_then(|n| n.checked_mul(dims[2]));
+        if n != Some(data.len()) {
             return Err(DataError::Invalid(format!(
-                "grid of {}x{}x{} needs {n} values, got {}",
+                "grid of {}x{}x{} does not hold {} values",
                 dims[0],
                 dims[1],
                 dims[2],

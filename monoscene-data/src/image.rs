@@ -57,14 +57,15 @@ impl RgbImage {
 
     /// Decodes a PNG or JPEG file to 8-bit RGB (like PIL's `convert("RGB")`).
     pub fn open(path: &Path) -> Result<Self> {
-        let bytes = match std::fs::read(path) {
+        // The largest file an accepted image can need: 16-bit RGBA, uncompressed.
+        let bytes = match crate::error::read_bounded(path, MAX_IMAGE_PIXELS * 8) {
             Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Err(DataError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
                 return Err(DataError::MissingImage {
                     path: path.to_path_buf(),
                 })
             }
-            Err(e) => return Err(DataError::io(path, e)),
+            Err(e) => return Err(e),
         };
         Self::decode(&bytes, path)
     }

@@ -3,7 +3,7 @@
 
 use crate::cache;
 use crate::camera::{vox2pix, Extrinsics, Intrinsics, VoxelVolume};
-use crate::error::{read_file, DataError, Result};
+use crate::error::{read_bounded, DataError, Result};
 use crate::grid::Grid;
 use crate::image::{ColorJitter, RgbImage};
 use crate::labels::{downsample_labels, kitti_remap_lut, unpackbits, UNKNOWN};
@@ -74,7 +74,8 @@ pub struct KittiCalib {
 impl KittiCalib {
     /// Reads a `calib.txt`.
     pub fn read(path: &Path) -> Result<Self> {
-        let bytes = read_file(path)?;
+        // A calib.txt is five lines of twelve numbers.
+        let bytes = read_bounded(path, 1 << 16)?;
         Self::parse(&bytes, path)
     }
 
@@ -146,10 +147,12 @@ impl KittiCalib {
             for (i, v) in nums.iter().enumerate() {
                 m[i / 4][i % 4] = *v;
             }
-            if key == "P2" {
-                p2 = Some(m);
-            } else {
-                tr = Some(m);
+            let slot = if key == "P2" { &mut p2 } else { &mut tr };
+            if slot.replace(m).is_some() {
+                return Err(DataError::format(
+                    path,
+                    format!("line {}: a second {key} entry", lineno + 1),
+                ));
             }
         }
         let p2 = p2.ok_or_else(|| {
@@ -190,11 +193,10 @@ impl KittiCalib {
                 format!("Tr holds {big}, beyond any rigid transform's"),
             ));
         }
-        let det = crate::camera::rotation_det(&tr);
-        if det.abs() < 1e-6 {
+        if let Some(why) = crate::camera::rigid_pose_error(&tr) {
             return Err(DataError::format(
                 path,
-                format!("Tr is not a rigid transform: its rotation part is singular (determinant {det})"),
+                format!("Tr is not a rigid transform: {why}"),
             ));
         }
         Ok(KittiCalib { p2, tr })
@@ -224,7 +226,7 @@ impl KittiCalib {
 /// Reads a voxel `.label` file: one little-endian `u16` raw SemanticKITTI id per voxel of the
 /// 256x256x32 grid.
 pub fn read_label(path: &Path) -> Result<Vec<u16>> {
-    let bytes = read_file(path)?;
+    let bytes = read_bounded(path, N_VOXELS as u64 * 2)?;
     if bytes.len() != N_VOXELS * 2 {
         return Err(DataError::format(
             path,
@@ -246,7 +248,7 @@ pub fn read_label(path: &Path) -> Result<Vec<u16>> {
 /// Reads a bit-packed voxel mask (`.invalid`, `.occluded`, `.bin` occupancy): one bit per
 /// voxel, most significant bit first.
 pub fn read_bits(path: &Path) -> Result<Vec<bool>> {
-    let bytes = read_file(path)?;
+    let bytes = read_bounded(path, N_VOXELS as u64 / 8)?;
     if bytes.len() != N_VOXELS / 8 {
         return Err(DataError::format(
             path,

@@ -4,7 +4,7 @@
 
 use crate::cache;
 use crate::camera::{vox2pix, Extrinsics, Intrinsics, VoxelVolume};
-use crate::error::{read_file, DataError, Result};
+use crate::error::{read_bounded, DataError, Result};
 use crate::grid::Grid;
 use crate::image::{ColorJitter, RgbImage};
 use crate::labels::{downsample_labels, NYU_37_TO_12, UNKNOWN};
@@ -72,7 +72,9 @@ pub struct NyuScan {
 impl NyuScan {
     /// Reads and decodes a `.bin` file.
     pub fn read(path: &Path) -> Result<Self> {
-        let bytes = read_file(path)?;
+        // The longest encoding: the header and one (value, count) pair of u32 per voxel.
+        let voxels = (FULL_DIMS[0] * FULL_DIMS[1] * FULL_DIMS[2]) as u64;
+        let bytes = read_bounded(path, HEADER_BYTES as u64 + 8 * voxels)?;
         Self::parse(&bytes, path)
     }
 

@@ -172,7 +172,8 @@ fn calib_without_p2() {
         format!("P2: {twelve}\nTr: {twelve}\n\ngarbage\n").as_bytes(),
     );
     assert!(KittiCalib::read(&p).is_ok());
-    // A projection without positive focal lengths, a singular lidar-to-camera rotation.
+    // A projection without positive focal lengths; lidar-to-camera transforms that are not
+    // rigid (singular, scaled, mirrored); an entry given twice.
     for (name, p2, tr, what) in [
         ("c7.txt", "0 0 600 0 0 700 180 0 0 0 1 0", twelve, "fx 0"),
         (
@@ -181,7 +182,25 @@ fn calib_without_p2() {
             twelve,
             "must be positive",
         ),
-        ("c9.txt", twelve, "0 0 0 0 0 0 0 0 0 0 0 0", "singular"),
+        (
+            "c9.txt",
+            twelve,
+            "0 0 0 0 0 0 0 0 0 0 0 0",
+            "not orthonormal",
+        ),
+        (
+            "c10.txt",
+            twelve,
+            "2 0 0 0 0 1 0 0 0 0 1 0",
+            "not orthonormal",
+        ),
+        ("c11.txt", twelve, "-1 0 0 0 0 1 0 0 0 0 1 0", "reflection"),
+        (
+            "c12.txt",
+            twelve,
+            &format!("{twelve}\nP2: {twelve}"),
+            "line 3: a second P2",
+        ),
     ] {
         let p = write(dir.path(), name, format!("P2: {p2}\nTr: {tr}\n").as_bytes());
         check(KittiCalib::read(&p).unwrap_err(), &p, what);
@@ -368,4 +387,110 @@ fn tampered_cache_files() {
     for (p, what) in cases {
         check(KittiTargets::read_cache(&p).unwrap_err(), &p, what);
     }
+}
+
+/// Inputs that are not regular files, or larger than any such file can be, are refused before
+/// they are read: a FIFO would block the open until something writes to it, `/dev/zero`
+/// never ends, and a sparse file of a gigabyte costs a gigabyte to read.
+#[cfg(unix)]
+#[test]
+fn fifos_devices_folders_and_oversized_files_are_refused_unread() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("calib.txt");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+    assert!(made.unwrap().success());
+    let zero = dir.path().join("zero.bin");
+    std::os::unix::fs::symlink("/dev/zero", &zero).unwrap();
+    for p in [&fifo, &zero] {
+        check(KittiCalib::read(p).unwrap_err(), p, "not a regular file");
+        check(NyuScan::read(p).unwrap_err(), p, "not a regular file");
+        check(RgbImage::open(p).unwrap_err(), p, "not a regular file");
+        check(kitti::read_label(p).unwrap_err(), p, "not a regular file");
+    }
+    check(
+        NyuScan::read(dir.path()).unwrap_err(),
+        dir.path(),
+        "a folder",
+    );
+    let big = dir.path().join("big.bin");
+    std::fs::File::create(&big)
+        .unwrap()
+        .set_len(1 << 30)
+        .unwrap();
+    for e in [
+        NyuScan::read(&big).unwrap_err(),
+        KittiCalib::read(&big).unwrap_err(),
+        kitti::read_label(&big).unwrap_err(),
+        kitti::read_bits(&big).unwrap_err(),
+        monoscene_data::cache::read_npy_labels(&big).unwrap_err(),
+    ] {
+        check(e, &big, "more than such a file can hold");
+    }
+}
+
+/// A `.npy` file of version 1.0 with `header` (padded as numpy pads it) and `data`.
+fn npy(header: &str, data: &[u8]) -> Vec<u8> {
+    let mut h = header.to_string();
+    while !(10 + h.len() + 1).is_multiple_of(64) {
+        h.push(' ');
+    }
+    h.push('\n');
+    let mut b = b"\x93NUMPY\x01\x00".to_vec();
+    b.extend((h.len() as u16).to_le_bytes());
+    b.extend(h.as_bytes());
+    b.extend(data);
+    b
+}
+
+/// Shapes whose products wrap, shapes with an empty axis and long header fields.
+#[test]
+fn npy_headers_that_lie_are_refused_and_quoted_short() {
+    let dir = tempfile::tempdir().unwrap();
+    let read = |name: &str, bytes: Vec<u8>| {
+        let p = write(dir.path(), name, &bytes);
+        let e = monoscene_data::cache::read_npy_labels(&p).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.len() < 300, "{msg}");
+        (p, e)
+    };
+    let fields =
+        |shape: &str| format!("{{'descr': '|u1', 'fortran_order': False, 'shape': {shape}, }}");
+    for (name, shape, data) in [
+        ("wrap.npy", "(4294967296, 4294967296, 8)", &[][..]),
+        ("wrap_one.npy", "(4294967296, 4294967296, 1)", &[0u8][..]),
+        (
+            "empty_axis.npy",
+            "(0, 1000000000000, 1000000000000)",
+            &[][..],
+        ),
+        ("short.npy", "(2, 2, 2)", &[0u8; 7][..]),
+    ] {
+        let (p, e) = read(name, npy(&fields(shape), data));
+        check(e, &p, "data bytes");
+    }
+    let long = "x".repeat(20_000);
+    let (p, e) = read(
+        "dtype.npy",
+        npy(
+            &format!("{{'descr': '{long}', 'fortran_order': False, 'shape': (1, 1, 1), }}"),
+            &[0],
+        ),
+    );
+    check(e, &p, "unsupported .npy dtype");
+    let (p, e) = read(
+        "shape.npy",
+        npy(
+            &format!("{{'descr': '|u1', 'fortran_order': False, 'shape': ({long}), }}"),
+            &[0],
+        ),
+    );
+    check(e, &p, "bad shape");
+    let ok = write(
+        dir.path(),
+        "ok.npy",
+        &npy(&fields("(1, 2, 3)"), &[1, 2, 3, 4, 5, 6]),
+    );
+    let g = monoscene_data::cache::read_npy_labels(&ok).unwrap();
+    assert_eq!(g.dims(), [1, 2, 3]);
+    assert_eq!(g.as_slice(), &[1, 2, 3, 4, 5, 6]);
 }

@@ -80,18 +80,28 @@ proptest! {
     }
 
     #[test]
-    fn calib_round_trips(p2 in proptest::array::uniform12(-1e3f64..1e3), tr in proptest::array::uniform12(-10f64..10.0)) {
-        // A camera projection (positive focal lengths, non-zero scale) and an invertible
-        // rotation: the parser refuses the others.
+    fn calib_round_trips(
+        p2 in proptest::array::uniform12(-1e3f64..1e3),
+        angles in proptest::array::uniform3(-3.2f64..3.2),
+        t in proptest::array::uniform3(-10f64..10.0),
+    ) {
+        // A camera projection (positive focal lengths, non-zero scale) and a rigid transform
+        // (a rotation about z, y and x, and a translation): the parser refuses the others.
         let mut p2 = p2;
         p2[0] = p2[0].abs() + 1.0;
         p2[5] = p2[5].abs() + 1.0;
         p2[10] = p2[10].abs() + 1.0;
-        let mut m = [[0.0; 4]; 4];
-        for i in 0..12 {
-            m[i / 4][i % 4] = tr[i];
+        let [(sa, ca), (sb, cb), (sc, cc)] = angles.map(f64::sin_cos);
+        let r = [
+            [ca * cb, ca * sb * sc - sa * cc, ca * sb * cc + sa * sc],
+            [sa * cb, sa * sb * sc + ca * cc, sa * sb * cc - ca * sc],
+            [-sb, cb * sc, cb * cc],
+        ];
+        let mut tr = [0.0; 12];
+        for i in 0..3 {
+            tr[4 * i..4 * i + 3].copy_from_slice(&r[i]);
+            tr[4 * i + 3] = t[i];
         }
-        prop_assume!(monoscene_data::camera::rotation_det(&m).abs() > 1e-3);
         let fmt = |v: &[f64; 12]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
         let text = format!("P0: {}\nP2: {}\nTr: {}\n", fmt(&p2), fmt(&p2), fmt(&tr));
         let c = KittiCalib::parse(text.as_bytes(), Path::new("calib.txt")).unwrap();

@@ -76,53 +76,8 @@ impl Error {
     }
 }
 
-/// The longest [`brief`], in bytes (and three dots).
-pub const BRIEF_LEN: usize = 80;
-
-/// `v`'s `Debug` form, cut after [`BRIEF_LEN`] bytes (formatting stops there, so a huge value
-/// costs nothing): what an error may quote of a file's contents.
-pub fn brief(v: &dyn std::fmt::Debug) -> String {
-    capped(format_args!("{v:?}"))
-}
-
-/// A text read from a file (a key name, a message quoting one) as an error quotes it: at most
-/// [`BRIEF_LEN`] bytes of it.
-pub(crate) fn prefix(k: &str) -> String {
-    capped(format_args!("{k}"))
-}
-
-/// `args` formatted up to [`BRIEF_LEN`] bytes (and three dots when cut).
-fn capped(args: std::fmt::Arguments) -> String {
-    struct Capped {
-        text: String,
-        cut: bool,
-    }
-    impl std::fmt::Write for Capped {
-        fn write_str(&mut self, s: &str) -> std::fmt::Result {
-            let room = BRIEF_LEN - self.text.len();
-            if s.len() <= room {
-                self.text.push_str(s);
-                return Ok(());
-            }
-            let mut end = room;
-            while !s.is_char_boundary(end) {
-                end -= 1;
-            }
-            self.text.push_str(&s[..end]);
-            self.cut = true;
-            Err(std::fmt::Error)
-        }
-    }
-    let mut c = Capped {
-        text: String::new(),
-        cut: false,
-    };
-    let _ = std::fmt::write(&mut c, args);
-    if c.cut {
-        c.text.push_str("...");
-    }
-    c.text
-}
+pub(crate) use monoscene_data::error::prefix;
+pub use monoscene_data::error::{brief, BRIEF_LEN};
 
 /// Wraps an input error as a candle error (for the `Module`-style forward functions).
 pub(crate) fn input_err(msg: impl Into<String>) -> candle_core::Error {

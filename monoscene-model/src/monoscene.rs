@@ -175,10 +175,11 @@ impl Config {
         }
         let elements = |dims: &[usize]| dims.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
         let scene = self.full_scene_size;
-        let proj = grid.iter().product::<usize>();
+        // Each bounded above, but their products are the file's numbers too.
+        let proj = elements(&grid).unwrap_or(usize::MAX);
         // The largest tensors: the 3D features, the class logits and the CRP relation maps
         // (relations x supervoxels x voxels of the 1:4 grid).
-        let crp = grid.iter().map(|g| g / 4).product::<usize>();
+        let crp = elements(&grid.map(|g| g / 4)).unwrap_or(usize::MAX);
         let largest = [
             elements(&scene),
             elements(&[self.feature, proj]),

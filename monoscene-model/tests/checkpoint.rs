@@ -189,7 +189,8 @@ fn mismatched_keys_are_all_listed_in_one_error() {
         "{msg}"
     );
 
-    // With the CRP off every CRP key of the file is unexpected.
+    // With the CRP off every CRP key of the file is unexpected (its batch-norm counters too:
+    // they belong to layers the network does not have).
     hp.n_classes = Some(12);
     hp.context_prior = Some(false);
     let err = WeightFile::open(local(CKPT))
@@ -207,7 +208,7 @@ fn mismatched_keys_are_all_listed_in_one_error() {
     };
     let crp = ck
         .keys()
-        .filter(|k| k.starts_with("CP_mega_voxels.") && !k.ends_with("num_batches_tracked"))
+        .filter(|k| k.starts_with("CP_mega_voxels."))
         .count();
     assert!(crp > 50);
     assert_eq!(unexpected.len(), crp);
@@ -226,12 +227,7 @@ fn mismatched_keys_are_all_listed_in_one_error() {
     else {
         panic!("expected a key mismatch")
     };
-    assert_eq!(
-        unexpected.len(),
-        ck.keys()
-            .filter(|k| !k.ends_with("num_batches_tracked"))
-            .count()
-    );
+    assert_eq!(unexpected.len(), ck.keys().count());
     assert!(missing.len() > 1000, "{}", missing.len());
 }
 

@@ -167,6 +167,63 @@ fn the_stack_marks_and_memo_are_within_the_budget() {
 }
 
 #[test]
+fn batch_counters_are_checked_like_every_other_key() {
+    use monoscene_model::weights::{check_shapes, ShapeMap};
+    let src = Path::new("counters.ckpt");
+    let shapes = |v: &[(&str, &[usize])]| -> ShapeMap {
+        v.iter().map(|(k, s)| (k.to_string(), s.to_vec())).collect()
+    };
+    let expected = shapes(&[("bn.running_mean", &[4]), ("bn.weight", &[4])]);
+    for ok in [&[][..], &[1]] {
+        let found = shapes(&[
+            ("bn.running_mean", &[4]),
+            ("bn.weight", &[4]),
+            ("bn.num_batches_tracked", ok),
+        ]);
+        check_shapes(src, &expected, &found).unwrap();
+    }
+    check_shapes(src, &expected, &expected).unwrap();
+    for (key, shape) in [
+        ("bn.num_batches_tracked", &[1 << 26][..]),
+        ("bn.num_batches_tracked", &[1, 1]),
+        ("zz.num_batches_tracked", &[]),
+    ] {
+        let mut found = expected.clone();
+        found.insert(key.to_string(), shape.to_vec());
+        let e = check_shapes(src, &expected, &found)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(key), "{key} {shape:?}: {e}");
+    }
+}
+
+#[test]
+fn saving_a_checkpoint_whose_tensors_share_a_storage_is_bounded() {
+    // 64 tensors, each repeating one float 2^22 times (16 MiB apiece, each within the bound
+    // on one expanded copy): a 1 GiB output from a file of a few kilobytes.
+    let dir = scratch();
+    let mut p = Pickle(vec![0x80, 2, b'}', b'(']);
+    for i in 0..64 {
+        p.str(&format!("zz{i}.num_batches_tracked"));
+        p.tensor_at("0", "FloatStorage", &[1 << 22], &[0], 0);
+    }
+    p.0.extend([b'u', b'.']);
+    let path = ckpt(
+        dir.path(),
+        "shared.ckpt",
+        &p.0,
+        &[("0".to_string(), vec![0u8; 4])],
+    );
+    let file = WeightFile::open(&path).unwrap();
+    let out = dir.path().join("out.safetensors");
+    let e = bounded("save", 10, 32, || file.save_safetensors(&out, None))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("shared.ckpt") && e.contains("to save"), "{e}");
+    assert!(!out.exists());
+}
+
+#[test]
 fn huge_length_fields_are_refused() {
     let dir = scratch();
     // BINUNICODE8, BINBYTES8, BYTEARRAY8 with a length of 2^64 - 1.
@@ -516,4 +573,41 @@ fn resizing_a_tall_image_stays_small() {
         monoscene_model::ops::resize_bilinear(&x, 8192, 32, true).unwrap()
     });
     assert_eq!(y.dims(), &[1, 40, 8192, 32]);
+}
+
+/// What is not a weight file is told apart from one before it is mapped: a FIFO (whose open
+/// would block), an empty file, torch's format before 1.6 (a bare pickle) and an empty zip.
+#[cfg(unix)]
+#[test]
+fn files_that_are_no_weight_file_are_named_for_what_they_are() {
+    let dir = scratch();
+    let fifo = dir.path().join("fifo.safetensors");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+    assert!(made.unwrap().success());
+    let t = Instant::now();
+    refused(&fifo, "not a regular file");
+    assert!(t.elapsed() < Duration::from_secs(5));
+    refused(dir.path(), "a folder");
+    for (name, bytes, needle) in [
+        ("empty.ckpt", &b""[..], "an empty file"),
+        ("legacy.pth", &b"\x80\x02}q\x00.\x80\x02"[..], "torch < 1.6"),
+        (
+            "stub.ckpt",
+            &b"PK\x05\x06\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0"[..],
+            "no data.pkl in the archive",
+        ),
+    ] {
+        let p = dir.path().join(name);
+        std::fs::write(&p, bytes).unwrap();
+        refused(&p, needle);
+    }
+    // A safetensors header of 640 bytes starts as a pickle does: it is still read as one.
+    let mut st = 640u64.to_le_bytes().to_vec();
+    let mut header = br#"{"__metadata__":{"format":"pt"}}"#.to_vec();
+    header.resize(640, b' ');
+    st.extend(header);
+    let p = dir.path().join("st640.safetensors");
+    std::fs::write(&p, st).unwrap();
+    let file = WeightFile::open(&p).unwrap();
+    assert!(file.shapes().is_empty());
 }

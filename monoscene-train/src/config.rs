@@ -182,14 +182,17 @@ fn read_text(path: &Path) -> Result<String, ConfigError> {
         path: path.to_path_buf(),
         source,
     };
-    let len = std::fs::metadata(path).map_err(io)?.len();
-    if len > MAX_FILE_BYTES {
-        return Err(ConfigError::Parse {
+    let bytes = monoscene_data::error::read_bounded(path, MAX_FILE_BYTES).map_err(|e| match e {
+        monoscene_data::DataError::Io { source, .. } => io(source),
+        e => ConfigError::Parse {
             path: path.to_path_buf(),
-            why: format!("{len} bytes is no training configuration"),
-        });
-    }
-    std::fs::read_to_string(path).map_err(io)
+            why: e.to_string(),
+        },
+    })?;
+    String::from_utf8(bytes).map_err(|_| ConfigError::Parse {
+        path: path.to_path_buf(),
+        why: "not UTF-8 text".into(),
+    })
 }
 
 /// A parser's message on one line, cut to a short prefix (it may quote the file).

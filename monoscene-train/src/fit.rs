@@ -68,6 +68,10 @@ impl FitOptions {
     }
 }
 
+/// The largest step, epoch or batch count a `state.json` may hold (the optimiser's steps are
+/// counted in an i32 as well).
+const MAX_COUNT: u64 = i32::MAX as u64;
+
 /// Where a run is; saved as `state.json` with every checkpoint.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RunState {
@@ -100,13 +104,23 @@ impl RunState {
         json!({"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
                "best_miou": self.best_miou, "train_seconds": self.train_seconds})
     }
+    /// The state a file holds, with every number in the range a run can reach.
     fn from_json(v: &Value) -> Option<Self> {
+        let count = |k: &str| {
+            v[k].as_u64()
+                .filter(|&n| n <= MAX_COUNT)
+                .and_then(|n| usize::try_from(n).ok())
+        };
         Some(Self {
-            step: v["step"].as_u64()? as usize,
-            epoch: v["epoch"].as_u64()? as usize,
-            batch_in_epoch: v["batch_in_epoch"].as_u64()? as usize,
-            best_miou: v["best_miou"].as_f64()?,
-            train_seconds: v["train_seconds"].as_f64()?,
+            step: count("step")?,
+            epoch: count("epoch")?,
+            batch_in_epoch: count("batch_in_epoch")?,
+            best_miou: v["best_miou"]
+                .as_f64()
+                .filter(|m| (-1.0..=1.0).contains(m))?,
+            train_seconds: v["train_seconds"]
+                .as_f64()
+                .filter(|t| *t >= 0.0 && t.is_finite())?,
         })
     }
 }
@@ -304,6 +318,14 @@ pub fn fit(
         trainer.start_epoch(state.epoch);
         let mut batches = loader.epoch(state.epoch as u64);
         // A resumed epoch skips the batches it already trained on (same order, same augmentation).
+        if state.batch_in_epoch > loader.len() {
+            return Err(TrainError::Invalid(format!(
+                "{}: batch {} of an epoch of {} batches",
+                run.state().display(),
+                state.batch_in_epoch,
+                loader.len()
+            )));
+        }
         for _ in 0..state.batch_in_epoch {
             batches.next();
         }

@@ -125,8 +125,10 @@ impl AdamW {
             *t += 1;
             let theta = slot.var.as_tensor().detach();
             let g = g.to_dtype(theta.dtype())?;
-            let bc1 = 1.0 - c.beta1.powi(*t as i32);
-            let bc2 = 1.0 - c.beta2.powi(*t as i32);
+            // Past i32::MAX steps the powers are 0 to the last bit anyway.
+            let n = i32::try_from(*t).unwrap_or(i32::MAX);
+            let bc1 = 1.0 - c.beta1.powi(n);
+            let bc2 = 1.0 - c.beta2.powi(n);
             if theta.dtype() == DType::F32 && theta.device().is_cpu() {
                 // One pass over the four arrays in place of a dozen tensor ops.
                 let k = Coefficients::new(&c, bc1, bc2);
@@ -167,36 +169,75 @@ impl AdamW {
             .first()
             .map(|s| s.var.device().clone())
             .unwrap_or(Device::Cpu);
-        let map =
-            candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| OptimError::State {
+        // Two moments per parameter: bounded by the network, and the file is read whole.
+        let bytes =
+            monoscene_data::error::read_bounded(path, 1 << 36).map_err(|e| OptimError::State {
                 path: p.clone(),
-                msg: format!("not a readable safetensors file: {e}"),
+                msg: e.to_string(),
             })?;
-        let get = |k: &str| {
-            map.get(k).ok_or_else(|| OptimError::State {
+        let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| {
+            OptimError::State {
                 path: p.clone(),
-                msg: format!("missing tensor {k}"),
-            })
+                msg: format!(
+                    "not a readable safetensors file: {}",
+                    monoscene_data::error::prefix(&e.to_string())
+                ),
+            }
+        })?;
+        let bad = |msg: String| OptimError::State {
+            path: p.clone(),
+            msg,
+        };
+        let get = |k: &str| map.get(k).ok_or_else(|| bad(format!("missing tensor {k}")));
+        // A step count or the learning rate: exactly one value of `dtype`.
+        let scalar = |k: &str, dtype: DType| -> Result<Tensor, OptimError> {
+            let t = get(k)?;
+            if t.dtype() != dtype || t.elem_count() != 1 || t.rank() > 1 {
+                return Err(bad(format!(
+                    "{k}: one {dtype:?} value expected, found {:?} of shape {:?}",
+                    t.dtype(),
+                    t.dims()
+                )));
+            }
+            Ok(t.flatten_all()?)
         };
         for (slot, t) in self.slots.iter_mut().zip(self.steps.iter_mut()) {
             let m = get(&format!("{}.exp_avg", slot.name))?;
             let v = get(&format!("{}.exp_avg_sq", slot.name))?;
-            if m.dims() != slot.var.dims() || v.dims() != slot.var.dims() {
-                return Err(OptimError::State {
-                    path: p.clone(),
-                    msg: format!(
-                        "{}: state shape {:?}, parameter {:?}",
+            for (what, x) in [("exp_avg", m), ("exp_avg_sq", v)] {
+                if x.dims() != slot.var.dims() || x.dtype() != slot.var.dtype() {
+                    return Err(bad(format!(
+                        "{}.{what}: {:?} of shape {:?}, the parameter is {:?} of {:?}",
                         slot.name,
-                        m.dims(),
+                        x.dtype(),
+                        x.dims(),
+                        slot.var.dtype(),
                         slot.var.dims()
-                    ),
-                });
+                    )));
+                }
+                if !monoscene_model::weights::all_finite(x)? {
+                    return Err(bad(format!("{}.{what}: values not finite", slot.name)));
+                }
             }
             slot.exp_avg = m.to_device(&dev)?;
             slot.exp_avg_sq = v.to_device(&dev)?;
-            *t = get(&format!("{}.step", slot.name))?.to_vec1::<i64>()?[0].max(0) as u64;
+            let k = format!("{}.step", slot.name);
+            let step = scalar(&k, DType::I64)?.to_vec1::<i64>()?;
+            // The bias corrections raise the betas to the step (an i32 power).
+            *t = match step.first().map(|&s| u64::try_from(s)) {
+                Some(Ok(s)) if s <= MAX_STEP => s,
+                _ => {
+                    return Err(bad(format!(
+                        "{k}: {step:?} is not a step count 0..={MAX_STEP}"
+                    )))
+                }
+            };
         }
-        self.cfg.lr = get("lr")?.to_vec1::<f64>()?[0];
+        let lr = scalar("lr", DType::F64)?.to_vec1::<f64>()?;
+        self.cfg.lr = match lr.first() {
+            Some(&lr) if lr.is_finite() && lr >= 0.0 => lr,
+            _ => return Err(bad(format!("lr: {lr:?} is not a learning rate"))),
+        };
         Ok(())
     }
 }
@@ -252,6 +293,9 @@ impl Coefficients {
 
 /// Elements per parallel task of the update.
 const CHUNK: usize = 1 << 14;
+
+/// The largest step count a saved state may hold.
+const MAX_STEP: u64 = i32::MAX as u64;
 
 /// A moment in place: `m <- beta m + (1 - beta) g` (of `g * g` when `squared`).
 struct Moment {
@@ -478,6 +522,53 @@ mod tests {
         .unwrap();
         let err = b.load(&dir.join("s.safetensors")).unwrap_err().to_string();
         assert!(err.contains("missing tensor b.exp_avg"), "{err}");
+        // Every tensor of a saved state, with one replaced.
+        let one = |k: &str, t: Tensor| {
+            let mut m: HashMap<String, Tensor> = HashMap::new();
+            m.insert("a.exp_avg".into(), Tensor::new(&[0f32], &dev).unwrap());
+            m.insert("a.exp_avg_sq".into(), Tensor::new(&[0f32], &dev).unwrap());
+            m.insert("a.step".into(), Tensor::new(&[3i64], &dev).unwrap());
+            m.insert("lr".into(), Tensor::new(&[1e-4f64], &dev).unwrap());
+            m.insert(k.into(), t);
+            let path = dir.join("t.safetensors");
+            candle_core::safetensors::save(&m, &path).unwrap();
+            let mut a = AdamW::new(
+                vec![("a".into(), Var::new(&[1f32], &dev).unwrap())],
+                AdamWConfig::default(),
+            )
+            .unwrap();
+            a.load(&path).map(|_| a.steps[0]).map_err(|e| e.to_string())
+        };
+        assert_eq!(one("a.step", Tensor::new(&[7i64], &dev).unwrap()), Ok(7));
+        for (k, t, needle) in [
+            (
+                "a.step",
+                Tensor::zeros(0, DType::I64, &dev),
+                "one I64 value",
+            ),
+            ("a.step", Tensor::new(&[3f32], &dev), "one I64 value"),
+            (
+                "a.step",
+                Tensor::new(&[1i64 << 32], &dev),
+                "not a step count",
+            ),
+            ("a.step", Tensor::new(&[-1i64], &dev), "not a step count"),
+            ("lr", Tensor::zeros(0, DType::F64, &dev), "one F64 value"),
+            ("lr", Tensor::new(&[f64::NAN], &dev), "not a learning rate"),
+            (
+                "a.exp_avg",
+                Tensor::new(&[0f64], &dev),
+                "the parameter is F32",
+            ),
+            (
+                "a.exp_avg_sq",
+                Tensor::new(&[f32::INFINITY], &dev),
+                "not finite",
+            ),
+        ] {
+            let err = one(k, t.unwrap()).unwrap_err();
+            assert!(err.contains(needle), "{k}: {err}");
+        }
         std::fs::write(dir.join("junk.safetensors"), b"not a file").unwrap();
         assert!(b.load(&dir.join("junk.safetensors")).is_err());
         std::fs::remove_dir_all(&dir).unwrap();

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 /// The largest copy an expanded tensor (overlapping strides) may ask for: MonoScene's
 /// largest weight is a few MiB, and no MonoScene tensor is stored expanded.
-const MAX_GATHER_BYTES: usize = 1 << 28;
+pub(super) const MAX_GATHER_BYTES: usize = 1 << 28;
 
 /// How many foreign callables [`Checkpoint::foreign_calls`] names.
 const FOREIGN_SHOWN: usize = 8;
@@ -41,30 +41,28 @@ impl std::fmt::Debug for Checkpoint {
     }
 }
 
-/// Whether the file starts like a zip archive (torch >= 1.6 checkpoints do).
-pub fn is_zip(path: &Path) -> Result<bool> {
-    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut magic = [0u8; 4];
-    match f.read_exact(&mut magic) {
-        Ok(()) => Ok(&magic == b"PK\x03\x04"),
-        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => Ok(false),
-        Err(e) => Err(Error::io(path, e)),
-    }
+/// The first (up to) nine bytes of the regular file `path`, which tell the formats apart.
+pub(super) fn magic(path: &Path) -> Result<Vec<u8>> {
+    let f = monoscene_data::error::open_regular(path)?;
+    let mut magic = Vec::with_capacity(9);
+    f.take(9)
+        .read_to_end(&mut magic)
+        .map_err(|e| Error::io(path, e))?;
+    Ok(magic)
 }
 
 impl Checkpoint {
     /// Opens `path` and reads its pickle (tensor data stays in the memory map).
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
-        let file = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
+        let file = monoscene_data::error::open_regular(&path)?;
         // SAFETY: the map is read-only; like every memory-mapped reader we rely on the file
         // not being truncated while it is open.
         let mmap = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(&path, e))?;
-        if !mmap.starts_with(b"PK\x03\x04") {
+        if !mmap.starts_with(b"PK") {
             return Err(Error::format(
                 &path,
-                "not a torch zip checkpoint (no zip header; checkpoints of torch < 1.6 must be \
-                 re-saved with a newer torch)",
+                "not a torch zip checkpoint (no zip header)",
             ));
         }
         let fmt = |m: String| Error::format(&path, m);
@@ -80,6 +78,8 @@ impl Checkpoint {
                 .name()
                 .map_err(|e| fmt(format!("bad zip entry name: {e}")))?;
             let name = name.into_owned();
+            // The archive's names are the file's words: quoted short and printable.
+            let shown = prefix(&name);
             if name.ends_with("data.pkl") && !name.contains("/data/") {
                 pkl_name = Some(name.clone());
             }
@@ -87,20 +87,20 @@ impl Checkpoint {
                 // torch stores every entry uncompressed; compressed ones cannot be mapped.
                 if name.contains("/data/") {
                     return Err(fmt(format!(
-                        "entry {name} is compressed (torch writes them stored)"
+                        "entry {shown} is compressed (torch writes them stored)"
                     )));
                 }
                 continue;
             }
             let start = entry
                 .data_start()
-                .ok_or_else(|| fmt(format!("entry {name} has no data offset")))?;
+                .ok_or_else(|| fmt(format!("entry {shown} has no data offset")))?;
             // The central directory is the file's word only: its entries must lie inside it.
             let (size, stored) = (entry.size(), entry.compressed_size());
             let end = start.checked_add(size);
             if size != stored || end.is_none_or(|e| e > mmap.len() as u64) {
                 return Err(fmt(format!(
-                    "entry {name} declares {size} bytes at offset {start}, beyond the file's {} bytes",
+                    "entry {shown} declares {size} bytes at offset {start}, beyond the file's {} bytes",
                     mmap.len()
                 )));
             }
@@ -108,16 +108,17 @@ impl Checkpoint {
         }
         drop(archive);
         let pkl_name = pkl_name.ok_or_else(|| fmt("no data.pkl in the archive".into()))?;
-        let prefix = pkl_name.trim_end_matches("data.pkl").to_string();
+        let pkl_shown = prefix(&pkl_name);
+        let archive_dir = pkl_name.trim_end_matches("data.pkl").to_string();
         let &(pkl_start, pkl_len) = entries
             .get(&pkl_name)
-            .ok_or_else(|| fmt(format!("{pkl_name} is compressed")))?;
+            .ok_or_else(|| fmt(format!("{pkl_shown} is compressed")))?;
         let pkl = &mmap[pkl_start..pkl_start + pkl_len];
-        let root = unpickle(pkl).map_err(|e| fmt(format!("{pkl_name}: {e}")))?;
+        let root = unpickle(pkl).map_err(|e| fmt(format!("{pkl_shown}: {e}")))?;
         let storages: HashMap<String, (usize, usize)> = entries
             .iter()
             .filter_map(|(name, &loc)| {
-                name.strip_prefix(&prefix)
+                name.strip_prefix(&archive_dir)
                     .and_then(|n| n.strip_prefix("data/"))
                     .map(|k| (k.to_string(), loc))
             })
@@ -158,6 +159,19 @@ impl Checkpoint {
             ckpt.byte_range(k, t)?;
         }
         Ok(ckpt)
+    }
+
+    /// The file's length in bytes.
+    pub(super) fn file_len(&self) -> usize {
+        self.mmap.len()
+    }
+
+    /// The bytes of every tensor's row-major copy, `None` past `usize`.
+    pub(super) fn saved_bytes(&self) -> Option<usize> {
+        self.tensors.iter().try_fold(0usize, |total, (_, t)| {
+            let numel = t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d))?;
+            total.checked_add(numel.checked_mul(t.dtype.size_in_bytes())?)
+        })
     }
 
     /// The file.

@@ -73,24 +73,32 @@ pub fn expected_shapes<T>(
 }
 
 /// Compares the model's `expected` keys and shapes with those `found` in `source`; lists
-/// every missing, unexpected and mis-shaped key in one [`Error::KeyMismatch`]. Keys ending in
-/// `num_batches_tracked` are ignored on both sides.
+/// every missing, unexpected and mis-shaped key in one [`Error::KeyMismatch`]. BatchNorm's
+/// `num_batches_tracked` (which the model does not read) may be present or not, but only
+/// beside a BatchNorm's `running_mean` and as a single value (`[]` or `[1]`): a file's every
+/// key is then one the architecture can mean, of a size it can mean.
 pub fn check_shapes(source: &Path, expected: &ShapeMap, found: &ShapeMap) -> Result<()> {
-    let skip = |k: &str| k.ends_with("num_batches_tracked");
+    const COUNTER: &str = "num_batches_tracked";
     let mut missing = Vec::new();
     let mut mismatched = Vec::new();
-    for (k, e) in expected.iter().filter(|(k, _)| !skip(k)) {
+    for (k, e) in expected.iter().filter(|(k, _)| !k.ends_with(COUNTER)) {
         match found.get(k) {
             None => missing.push((k.clone(), e.clone())),
             Some(f) if f != e => mismatched.push((k.clone(), e.clone(), f.clone())),
             Some(_) => {}
         }
     }
-    let unexpected: Vec<String> = found
-        .keys()
-        .filter(|k| !skip(k) && !expected.contains_key(*k))
-        .cloned()
-        .collect();
+    let mut unexpected = Vec::new();
+    for (k, f) in found {
+        let counter = k
+            .strip_suffix(COUNTER)
+            .is_some_and(|layer| expected.contains_key(&format!("{layer}running_mean")));
+        if counter && (f.len() > 1 || f.iter().any(|&d| d != 1)) {
+            mismatched.push((k.clone(), Vec::new(), f.clone()));
+        } else if !counter && !expected.contains_key(k) {
+            unexpected.push(k.clone());
+        }
+    }
     if missing.is_empty() && unexpected.is_empty() && mismatched.is_empty() {
         Ok(())
     } else {
@@ -172,7 +180,7 @@ impl SafetensorsFile {
     /// Maps `path` and reads its header.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
-        let file = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
+        let file = monoscene_data::error::open_regular(&path)?;
         // SAFETY: read-only map; the file must not be truncated while it is open.
         let mmap = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(&path, e))?;
         let (n, meta) = safetensors::SafeTensors::read_metadata(&mmap).map_err(|e| {
@@ -564,13 +572,20 @@ pub enum WeightFile {
 }
 
 impl WeightFile {
-    /// Opens `path`, telling the formats apart by content (zip or safetensors header).
+    /// Opens `path`, telling the formats apart by content (a zip archive, torch's format
+    /// since 1.6; else a safetensors header).
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        if ckpt::is_zip(path)? {
-            Ok(WeightFile::Checkpoint(Checkpoint::open(path)?))
-        } else {
-            Ok(WeightFile::Safetensors(SafetensorsFile::open(path)?))
+        match ckpt::magic(path)?.as_slice() {
+            [] => Err(Error::format(path, "an empty file, not a weight file")),
+            [b'P', b'K', ..] => Ok(WeightFile::Checkpoint(Checkpoint::open(path)?)),
+            // A bare pickle, what torch.save wrote before torch 1.6 (a safetensors file of
+            // that start has its JSON header's brace after the 8-byte length).
+            [0x80, 2..=5, rest @ ..] if rest.get(6) != Some(&b'{') => Err(Error::format(
+                path,
+                "a checkpoint of torch < 1.6 (a bare pickle): re-save it with a newer torch",
+            )),
+            _ => Ok(WeightFile::Safetensors(SafetensorsFile::open(path)?)),
         }
     }
 
@@ -711,6 +726,22 @@ impl WeightFile {
                 format!("tensor {k}: dtype {d:?} cannot be saved"),
             )
         };
+        // A checkpoint's tensors may share their storage, and the output holds a copy of each:
+        // bounded, before anything is read, by what the file holds plus one expanded tensor's
+        // copy (a safetensors file's tensors are disjoint extents of the file).
+        if let WeightFile::Checkpoint(c) = self {
+            let budget = c.file_len().saturating_add(ckpt::MAX_GATHER_BYTES);
+            if c.saved_bytes().is_none_or(|n| n > budget) {
+                return Err(Error::format(
+                    self.path(),
+                    format!(
+                        "its tensors would take more than {} MiB to save, the file holds {} MiB",
+                        budget >> 20,
+                        c.file_len() >> 20
+                    ),
+                ));
+            }
+        }
         let mut views: Vec<(String, Raw)> = Vec::new();
         for key in self.shapes().keys() {
             let (data, dtype, shape): (Cow<[u8]>, DType, Vec<usize>) = match self {
