@@ -269,14 +269,43 @@ pub fn one_line(e: &anyhow::Error) -> String {
     // Each cause once (contexts often repeat their source's text), each cut to a printable
     // prefix: a message can quote what a stranger's file holds.
     let mut seen = String::new();
-    let mut parts = Vec::new();
+    let mut parts: Vec<String> = Vec::new();
     for cause in e.chain() {
         let msg = cause.to_string();
         if seen.contains(&msg) {
             continue;
         }
         seen.push_str(&msg);
+        // "reading F" then "F: what is wrong" reads "reading F: what is wrong".
+        let msg = match (parts.last(), msg.split_once(": ")) {
+            (Some(prev), Some((named, rest))) if !named.is_empty() && prev.ends_with(named) => {
+                rest.to_string()
+            }
+            _ => msg,
+        };
         parts.push(printable(&msg, 400));
     }
     printable(&parts.join(": "), 1200)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::one_line;
+    use anyhow::Context;
+
+    #[test]
+    fn one_line_names_a_file_once() {
+        let e = Err::<(), _>(anyhow::anyhow!("run1: a folder, a file was expected"))
+            .context("opening run1")
+            .context("resuming")
+            .unwrap_err();
+        assert_eq!(
+            one_line(&e),
+            "resuming: opening run1: a folder, a file was expected"
+        );
+        let e = Err::<(), _>(anyhow::anyhow!("x.bin: truncated"))
+            .context("scene y")
+            .unwrap_err();
+        assert_eq!(one_line(&e), "scene y: x.bin: truncated");
+    }
 }
