@@ -278,7 +278,12 @@ pub fn one_line(e: &anyhow::Error) -> String {
         seen.push_str(&msg);
         // "reading F" then "F: what is wrong" reads "reading F: what is wrong".
         let msg = match (parts.last(), msg.split_once(": ")) {
-            (Some(prev), Some((named, rest))) if !named.is_empty() && prev.ends_with(named) => {
+            (Some(prev), Some((named, rest)))
+                if !named.is_empty()
+                    && prev
+                        .strip_suffix(named)
+                        .is_some_and(|head| head.is_empty() || head.ends_with([' ', '/'])) =>
+            {
                 rest.to_string()
             }
             _ => msg,
@@ -307,5 +312,9 @@ mod tests {
             .context("scene y")
             .unwrap_err();
         assert_eq!(one_line(&e), "scene y: x.bin: truncated");
+        let e = Err::<(), _>(anyhow::anyhow!("run1: a folder"))
+            .context("opening my_run1")
+            .unwrap_err();
+        assert_eq!(one_line(&e), "opening my_run1: run1: a folder");
     }
 }

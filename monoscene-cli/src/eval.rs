@@ -122,7 +122,12 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                 bail!("--json {}: is a folder, not a file", p.display());
             }
             let chart = chart_path(p);
-            let read = Inputs::new([a.checkpoint.as_path()]);
+            // The dataset's files are inputs too (a new file among them is not).
+            let read = Inputs::new([a.checkpoint.as_path()]).with_folders(
+                [a.data_root.as_path()]
+                    .into_iter()
+                    .chain(a.preprocess_root.as_deref()),
+            );
             check_not_input(p, &read)?;
             check_not_input(&chart, &read)?;
             Some(OutDir::create(output::parent(p), &[p, &chart])?)

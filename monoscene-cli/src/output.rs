@@ -38,10 +38,10 @@ pub fn check_destination(path: &Path) -> Result<()> {
 /// Refuses an output that is one of the command's inputs (the same file through any links,
 /// [`Inputs`]): writing it would replace what the command reads.
 pub fn check_not_input(path: &Path, inputs: &Inputs) -> Result<()> {
-    if path
-        .canonicalize()
-        .is_ok_and(|c| inputs.0.binary_search(&c).is_ok())
-    {
+    let Ok(c) = path.canonicalize() else {
+        return Ok(());
+    };
+    if inputs.files.binary_search(&c).is_ok() || inputs.folders.iter().any(|d| c.starts_with(d)) {
         bail!(
             "{}: is an input of this command, and writing it would replace it; choose another \
              output",
@@ -51,18 +51,34 @@ pub fn check_not_input(path: &Path, inputs: &Inputs) -> Result<()> {
     Ok(())
 }
 
-/// The files a command reads, as [`check_not_input`] compares them (canonical, sorted).
-pub struct Inputs(Vec<PathBuf>);
+/// The files a command reads, as [`check_not_input`] compares them (canonical, sorted), and
+/// the folders whose every file it may read (a dataset).
+pub struct Inputs {
+    files: Vec<PathBuf>,
+    folders: Vec<PathBuf>,
+}
 
 impl Inputs {
     /// The existing files among `paths`.
     pub fn new<'a>(paths: impl IntoIterator<Item = &'a Path>) -> Self {
-        let mut v: Vec<PathBuf> = paths
+        let mut files: Vec<PathBuf> = paths
             .into_iter()
             .filter_map(|p| p.canonicalize().ok())
             .collect();
-        v.sort();
-        Self(v)
+        files.sort();
+        Self {
+            files,
+            folders: Vec::new(),
+        }
+    }
+
+    /// These and every file already in the existing `folders`.
+    pub fn with_folders<'a>(mut self, folders: impl IntoIterator<Item = &'a Path>) -> Self {
+        self.folders = folders
+            .into_iter()
+            .filter_map(|p| p.canonicalize().ok())
+            .collect();
+        self
     }
 }
 

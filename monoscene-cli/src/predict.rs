@@ -323,7 +323,8 @@ fn inputs(a: &Args, dataset: Dataset) -> Result<Vec<Input>> {
             .iter()
             .flat_map(|i| i.files())
             .chain([a.checkpoint.as_path()])
-            .chain(a.calib.as_deref()),
+            .chain(a.calib.as_deref())
+            .chain(a.pose.as_deref()),
     );
     for i in &inputs {
         for ext in OUTPUTS {

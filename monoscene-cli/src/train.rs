@@ -259,7 +259,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let (c, out, resuming) = match &a.resume {
         Some(dir) => {
             check_resume_flags(&a)?;
-            let mut c = TrainConfig::from_json_file(&dir.join("train.json"))?;
+            let file = dir.join("train.json");
+            let mut c = TrainConfig::from_json_file(&file)?;
+            c.validate()
+                .with_context(|| format!("{}: not the settings of a run", file.display()))?;
             // A resumed run may be given a new budget.
             if let Some(n) = a.max_steps {
                 c.max_steps = Some(n);
@@ -283,13 +286,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         }
     };
     // Every option is checked before anything is written (the run folder, train.json).
-    if resuming {
-        let file = out.join("train.json");
-        c.validate()
-            .with_context(|| format!("{}: not the settings of a run", file.display()))?;
-    } else {
-        c.validate()?;
-    }
+    c.validate()?;
     let dataset = c.dataset()?;
     let root = c.data_root.clone().context("--data-root is required")?;
     let cfg = c.model()?;

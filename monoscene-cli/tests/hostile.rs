@@ -428,7 +428,22 @@ fn no_command_writes_over_its_own_input() {
     );
     let json = link.replace(".safetensors", ".iou.png");
     std::fs::copy(ck, &json).unwrap();
+    let scene = entries(&Path::new(data).join("NYUtest"))
+        .into_iter()
+        .find(|p| p.extension().is_some_and(|e| e == "bin"))
+        .unwrap();
+    let scene_before = std::fs::read(&scene).unwrap();
+    let scene = scene.to_str().unwrap();
     for args in [
+        vec![
+            "eval",
+            "--checkpoint",
+            ck,
+            "--data-root",
+            data,
+            "--json",
+            scene,
+        ],
         vec!["convert", "--checkpoint", ck, "--out", link],
         vec![
             "eval",
@@ -446,6 +461,7 @@ fn no_command_writes_over_its_own_input() {
         assert_one_line_error(&st, "is an input of this command");
     }
     assert_eq!(std::fs::read(ck).unwrap(), before);
+    assert_eq!(std::fs::read(scene).unwrap(), scene_before);
 }
 
 /// A FIFO (or a device) given as an input file is refused at once: opening one for reading
@@ -576,5 +592,21 @@ fn resume_refuses_states_no_run_reaches() {
         let st = bounded_run(c, 120);
         assert_one_line_error(&st, "state.json");
         assert_one_line_error(&st, needle);
+    }
+    // The run's files as FIFOs: refused, not waited on.
+    #[cfg(unix)]
+    for name in ["state.json", "metrics.jsonl"] {
+        std::fs::write(run.join("state.json"), state("1", "0", "0.1")).unwrap();
+        let f = run.join(name);
+        std::fs::remove_file(&f).unwrap();
+        let made = std::process::Command::new("mkfifo").arg(&f).status();
+        assert!(made.unwrap().success());
+        let mut c = bin();
+        c.args(["--quiet", "train", "--max-steps", "3", "--resume"])
+            .arg(&run);
+        let st = bounded_run(c, 120);
+        assert_one_line_error(&st, &format!("{name}: not a regular file"));
+        std::fs::remove_file(&f).unwrap();
+        std::fs::write(&f, "").unwrap();
     }
 }

@@ -2,7 +2,7 @@
 //! training does not decode the NYUv2 run-length files or remap SemanticKITTI labels every
 //! epoch; plus a reader for the reference's own `.npy` label files.
 
-use crate::error::{prefix, write_atomic, DataError, Result};
+use crate::error::{brief, prefix, write_atomic, DataError, Result};
 use crate::grid::Grid;
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
@@ -175,7 +175,10 @@ pub fn read_npy_labels(path: &Path) -> Result<Grid<u8>> {
     if shape.len() != 3 {
         return Err(DataError::format(
             path,
-            format!("expected a 3D label grid, the .npy has shape {shape:?}"),
+            format!(
+                "expected a 3D label grid, the .npy has shape {}",
+                brief(&shape)
+            ),
         ));
     }
     let n = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
@@ -206,8 +209,10 @@ pub fn read_npy_labels(path: &Path) -> Result<Grid<u8>> {
         return Err(DataError::format(
             path,
             format!(
-                "{} data bytes, not what shape {shape:?} of {descr} needs",
-                data.len()
+                "{} data bytes, but shape {shape:?} of {descr} needs {}",
+                data.len(),
+                n.and_then(|n| n.checked_mul(size))
+                    .map_or("more than memory holds".to_string(), |b| b.to_string())
             ),
         ));
     }

@@ -159,7 +159,10 @@ pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>> {
     if len > max {
         return Err(too_large(len));
     }
-    let mut bytes = Vec::with_capacity(len as usize);
+    let mut bytes = Vec::new();
+    bytes
+        .try_reserve_exact(len as usize)
+        .map_err(|_| DataError::format(path, format!("{len} bytes do not fit in memory")))?;
     file.take(max.saturating_add(1))
         .read_to_end(&mut bytes)
         .map_err(|e| DataError::io(path, e))?;

@@ -57,8 +57,10 @@ impl RgbImage {
 
     /// Decodes a PNG or JPEG file to 8-bit RGB (like PIL's `convert("RGB")`).
     pub fn open(path: &Path) -> Result<Self> {
-        // The largest file an accepted image can need: 16-bit RGBA, uncompressed.
-        let bytes = match crate::error::read_bounded(path, MAX_IMAGE_PIXELS * 8) {
+        // More than an accepted image needs: 16-bit RGBA stored uncompressed (8 bytes a pixel,
+        // plus each row's filter byte and the chunks' headers), with room for metadata.
+        let most = MAX_IMAGE_PIXELS * 8 + MAX_IMAGE_PIXELS / 4 + (64 << 20);
+        let bytes = match crate::error::read_bounded(path, most) {
             Ok(b) => b,
             Err(DataError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
                 return Err(DataError::MissingImage {

@@ -601,13 +601,17 @@ fn files_that_are_no_weight_file_are_named_for_what_they_are() {
         std::fs::write(&p, bytes).unwrap();
         refused(&p, needle);
     }
-    // A safetensors header of 640 bytes starts as a pickle does: it is still read as one.
-    let mut st = 640u64.to_le_bytes().to_vec();
-    let mut header = br#"{"__metadata__":{"format":"pt"}}"#.to_vec();
-    header.resize(640, b' ');
-    st.extend(header);
-    let p = dir.path().join("st640.safetensors");
-    std::fs::write(&p, st).unwrap();
-    let file = WeightFile::open(&p).unwrap();
-    assert!(file.shapes().is_empty());
+    // Safetensors headers of 640 and 0x04034b50 bytes start as a pickle and a zip do: they
+    // are still read as safetensors.
+    for len in [640usize, 0x0403_4b50] {
+        let mut st = (len as u64).to_le_bytes().to_vec();
+        let mut header = br#"{"__metadata__":{"format":"pt"}}"#.to_vec();
+        header.resize(len, b' ');
+        st.extend(header);
+        let p = dir.path().join(format!("st{len}.safetensors"));
+        std::fs::write(&p, st).unwrap();
+        let file = WeightFile::open(&p).unwrap();
+        assert!(file.shapes().is_empty());
+        std::fs::remove_file(&p).unwrap();
+    }
 }

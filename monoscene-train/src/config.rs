@@ -184,6 +184,10 @@ fn read_text(path: &Path) -> Result<String, ConfigError> {
     };
     let bytes = monoscene_data::error::read_bounded(path, MAX_FILE_BYTES).map_err(|e| match e {
         monoscene_data::DataError::Io { source, .. } => io(source),
+        monoscene_data::DataError::Format { reason, .. } => ConfigError::Parse {
+            path: path.to_path_buf(),
+            why: reason,
+        },
         e => ConfigError::Parse {
             path: path.to_path_buf(),
             why: e.to_string(),

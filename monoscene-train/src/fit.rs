@@ -185,6 +185,10 @@ impl RunDir {
 
     fn append(&self, record: &Value) -> Result<()> {
         let p = self.metrics();
+        // Opening a FIFO to write would wait for a reader.
+        if std::fs::metadata(&p).is_ok_and(|m| !m.is_file()) {
+            return Err(monoscene_data::DataError::format(&p, "not a regular file").into());
+        }
         let mut f = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -207,14 +211,25 @@ impl RunDir {
     /// the records of the steps the checkpoint includes.
     pub fn resume(&self, trainer: &mut Trainer) -> Result<RunState> {
         let p = self.state();
-        let text = std::fs::read_to_string(&p).map_err(self.io(&p))?;
-        let state = serde_json::from_str::<Value>(&text)
+        // Five numbers.
+        let bytes = monoscene_data::error::read_bounded(&p, 64 << 10)?;
+        let state = serde_json::from_slice::<Value>(&bytes)
             .ok()
             .and_then(|v| RunState::from_json(&v))
             .ok_or_else(|| TrainError::Invalid(format!("{}: not a run state", p.display())))?;
         trainer.restore(&self.last(), &self.optimizer())?;
         let m = self.metrics();
-        if let Ok(text) = std::fs::read_to_string(&m) {
+        // A record of a few hundred bytes a step.
+        let text = match monoscene_data::error::read_bounded(&m, 1 << 32) {
+            Ok(bytes) => Some(String::from_utf8_lossy(&bytes).into_owned()),
+            Err(monoscene_data::DataError::Io { source, .. })
+                if source.kind() == std::io::ErrorKind::NotFound =>
+            {
+                None
+            }
+            Err(e) => return Err(e.into()),
+        };
+        if let Some(text) = text {
             let kept: Vec<&str> = text
                 .lines()
                 .filter(|l| {

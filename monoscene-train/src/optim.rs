@@ -169,11 +169,21 @@ impl AdamW {
             .first()
             .map(|s| s.var.device().clone())
             .unwrap_or(Device::Cpu);
-        // Two moments per parameter: bounded by the network, and the file is read whole.
+        // What `save` writes for these parameters: two moments each, a step count each and
+        // the rate, with a header of at most a kilobyte a tensor.
+        let most = self.slots.iter().fold(1u64 << 20, |n, s| {
+            let moments = 2 * s.var.elem_count() as u64 * s.var.dtype().size_in_bytes() as u64;
+            n.saturating_add(moments).saturating_add(8 + 3 * 1024)
+        });
         let bytes =
-            monoscene_data::error::read_bounded(path, 1 << 36).map_err(|e| OptimError::State {
+            monoscene_data::error::read_bounded(path, most).map_err(|e| OptimError::State {
                 path: p.clone(),
-                msg: e.to_string(),
+                // What is wrong: the error names the file itself.
+                msg: match e {
+                    monoscene_data::DataError::Format { reason, .. } => reason,
+                    monoscene_data::DataError::Io { source, .. } => source.to_string(),
+                    e => e.to_string(),
+                },
             })?;
         let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| {
             OptimError::State {
@@ -571,6 +581,14 @@ mod tests {
         }
         std::fs::write(dir.join("junk.safetensors"), b"not a file").unwrap();
         assert!(b.load(&dir.join("junk.safetensors")).is_err());
+        // Larger than any state of these parameters: refused before it is read.
+        let big = dir.join("big.safetensors");
+        std::fs::File::create(&big)
+            .unwrap()
+            .set_len(1 << 30)
+            .unwrap();
+        let err = b.load(&big).unwrap_err().to_string();
+        assert!(err.contains("more than such a file can hold"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

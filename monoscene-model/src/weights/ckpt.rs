@@ -59,7 +59,7 @@ impl Checkpoint {
         // SAFETY: the map is read-only; like every memory-mapped reader we rely on the file
         // not being truncated while it is open.
         let mmap = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(&path, e))?;
-        if !mmap.starts_with(b"PK") {
+        if !mmap.starts_with(b"PK\x03\x04") && !mmap.starts_with(b"PK\x05\x06") {
             return Err(Error::format(
                 &path,
                 "not a torch zip checkpoint (no zip header)",

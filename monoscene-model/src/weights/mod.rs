@@ -94,7 +94,14 @@ pub fn check_shapes(source: &Path, expected: &ShapeMap, found: &ShapeMap) -> Res
             .strip_suffix(COUNTER)
             .is_some_and(|layer| expected.contains_key(&format!("{layer}running_mean")));
         if counter && (f.len() > 1 || f.iter().any(|&d| d != 1)) {
-            mismatched.push((k.clone(), Vec::new(), f.clone()));
+            return Err(Error::format(
+                source,
+                format!(
+                    "{}: a batch-norm counter is one value, this one has shape {}",
+                    crate::error::prefix(k),
+                    crate::error::brief(f)
+                ),
+            ));
         } else if !counter && !expected.contains_key(k) {
             unexpected.push(k.clone());
         }
@@ -578,7 +585,11 @@ impl WeightFile {
         let path = path.as_ref();
         match ckpt::magic(path)?.as_slice() {
             [] => Err(Error::format(path, "an empty file, not a weight file")),
-            [b'P', b'K', ..] => Ok(WeightFile::Checkpoint(Checkpoint::open(path)?)),
+            // A zip's first record, or an empty zip's only one (a safetensors file of that
+            // start has its header's brace after the 8-byte length).
+            [b'P', b'K', 3 | 5, 4 | 6, rest @ ..] if rest.get(4) != Some(&b'{') => {
+                Ok(WeightFile::Checkpoint(Checkpoint::open(path)?))
+            }
             // A bare pickle, what torch.save wrote before torch 1.6 (a safetensors file of
             // that start has its JSON header's brace after the 8-byte length).
             [0x80, 2..=5, rest @ ..] if rest.get(6) != Some(&b'{') => Err(Error::format(
