@@ -72,7 +72,7 @@ impl Inputs {
         }
     }
 
-    /// These and every file already in the existing `folders`.
+    /// These files, and every file already in one of the existing `folders` (a dataset's).
     pub fn with_folders<'a>(mut self, folders: impl IntoIterator<Item = &'a Path>) -> Self {
         self.folders = folders
             .into_iter()
@@ -99,10 +99,11 @@ impl OutDir {
             .take_while(|d| !d.exists())
             .last()
             .map(Path::to_path_buf);
+        // The guard first: a creation that fails half-way is undone too.
+        let guard = Self { created };
         if !dir.as_os_str().is_empty() {
             crate::common::out_dir(dir)?;
         }
-        let guard = Self { created };
         for f in files {
             check_destination(f)?;
             AtomicWriteFile::open(f).with_context(|| format!("writing {}", f.display()))?;

@@ -557,6 +557,22 @@ fn failed_commands_leave_no_folders_behind() {
         .unwrap();
     assert_one_line_error(&st, "truncated");
     assert!(!tmp.path().join("o").exists());
+    // A folder chain that fails half-way (its last name is too long for any file system) is
+    // undone too: `half` was made before the long name failed.
+    let long = tmp
+        .path()
+        .join("half")
+        .join("n".repeat(300))
+        .join("w.safetensors");
+    let st = bin()
+        .args(["--quiet", "convert", "--checkpoint"])
+        .arg(&ck)
+        .arg("--out")
+        .arg(&long)
+        .output()
+        .unwrap();
+    assert_eq!(st.status.code(), Some(2), "{st:?}");
+    assert!(!tmp.path().join("half").exists());
 }
 
 /// A run folder comes from strangers too: `--resume` refuses a state whose counts no run
