@@ -3,6 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use atomic_write_file::AtomicWriteFile;
+use monoscene::data::error::open_atomic;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -106,7 +107,7 @@ impl OutDir {
         }
         for f in files {
             check_destination(f)?;
-            AtomicWriteFile::open(f).with_context(|| format!("writing {}", f.display()))?;
+            open_atomic(f).with_context(|| format!("writing {}", f.display()))?;
         }
         Ok(guard)
     }
@@ -139,8 +140,7 @@ impl OutputSet {
     /// Writes `bytes` to the temporary file that will become `path`.
     pub fn stage_bytes(&mut self, path: &Path, bytes: &[u8]) -> Result<()> {
         check_destination(path)?;
-        let mut f =
-            AtomicWriteFile::open(path).with_context(|| format!("writing {}", path.display()))?;
+        let mut f = open_atomic(path).with_context(|| format!("writing {}", path.display()))?;
         f.write_all(bytes)
             .with_context(|| format!("writing {}", path.display()))?;
         self.staged.push((f, path.to_path_buf()));
@@ -170,6 +170,105 @@ impl OutputSet {
         }
         Ok(done)
     }
+}
+
+/// A command's many outputs (a batch of images, a dataset's caches) written into a hidden
+/// folder inside the folder they go to, laid out as there, and moved into place together by
+/// [`Staging::commit`]: the command leaves all of them or none, without holding a file open
+/// per output as an [`OutputSet`] does. Dropped uncommitted, the folder goes with its files.
+pub struct Staging {
+    dir: tempfile::TempDir,
+    root: PathBuf,
+}
+
+/// Folders deeper than this inside a staging folder are none of ours.
+const STAGING_DEPTH: usize = 8;
+
+impl Staging {
+    /// A staging folder in `root` (an existing folder; the working directory when empty).
+    pub fn new(root: &Path) -> Result<Self> {
+        let at = if root.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            root
+        };
+        let dir = tempfile::Builder::new()
+            .prefix(".monoscene-staging-")
+            .tempdir_in(at)
+            .with_context(|| format!("writing in {}", root.display()))?;
+        Ok(Self {
+            dir,
+            root: root.to_path_buf(),
+        })
+    }
+
+    /// Where to write the outputs: a path under it goes to the same path under the root.
+    pub fn dir(&self) -> &Path {
+        self.dir.path()
+    }
+
+    /// Moves every file written under [`Staging::dir`] to its place under the root and
+    /// returns the destinations, sorted. Every destination is checked before the first one
+    /// moves; should a move still fail, the files already moved are removed again.
+    pub fn commit(self) -> Result<Vec<PathBuf>> {
+        let mut files = Vec::new();
+        staged_files(self.dir.path(), Path::new(""), 0, &mut files)?;
+        files.sort();
+        for rel in &files {
+            check_destination(&self.root.join(rel))?;
+        }
+        let mut done: Vec<PathBuf> = Vec::with_capacity(files.len());
+        let mut folders: Vec<PathBuf> = Vec::new();
+        for rel in &files {
+            let dst = self.root.join(rel);
+            let folder = parent(&dst).to_path_buf();
+            let moved = std::fs::create_dir_all(&folder)
+                .and_then(|()| std::fs::rename(self.dir.path().join(rel), &dst));
+            if let Err(e) = moved {
+                for d in &done {
+                    let _ = std::fs::remove_file(d);
+                }
+                return Err(e).with_context(|| format!("writing {}", dst.display()));
+            }
+            if folders.last() != Some(&folder) {
+                folders.push(folder);
+            }
+            done.push(dst);
+        }
+        // The staged files were synced when written; the renames are made durable here.
+        #[cfg(unix)]
+        for f in &folders {
+            let at = if f.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                f
+            };
+            std::fs::File::open(at)
+                .and_then(|d| d.sync_all())
+                .with_context(|| format!("writing in {}", f.display()))?;
+        }
+        Ok(done)
+    }
+}
+
+/// The files under `dir` (a staging folder, `rel` inside it), as paths relative to it.
+fn staged_files(dir: &Path, rel: &Path, depth: usize, out: &mut Vec<PathBuf>) -> Result<()> {
+    let here = dir.join(rel);
+    let read = |e| anyhow::Error::from(e).context(format!("reading {}", here.display()));
+    for entry in std::fs::read_dir(&here).map_err(read)? {
+        let entry = entry.map_err(read)?;
+        let kind = entry.file_type().map_err(read)?;
+        let name = rel.join(entry.file_name());
+        if kind.is_dir() {
+            if depth >= STAGING_DEPTH {
+                bail!("{}: folders too deep to be outputs", here.display());
+            }
+            staged_files(dir, &name, depth + 1, out)?;
+        } else if kind.is_file() {
+            out.push(name);
+        }
+    }
+    Ok(())
 }
 
 /// Writes one file atomically (an [`OutputSet`] of one).
@@ -246,6 +345,34 @@ mod tests {
         write_atomic(&f, &npy_f32(&[3], &[1.5, -2.0, 0.25])).unwrap();
         let t = candle_core::Tensor::read_npy(&f).unwrap();
         assert_eq!(t.to_vec1::<f32>().unwrap(), [1.5, -2.0, 0.25]);
+    }
+
+    #[test]
+    fn a_staging_folder_moves_all_its_files_or_none() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let stage = |files: &[&str]| {
+            let s = Staging::new(root).unwrap();
+            for f in files {
+                let p = s.dir().join(f);
+                std::fs::create_dir_all(parent(&p)).unwrap();
+                std::fs::write(&p, f.as_bytes()).unwrap();
+            }
+            s
+        };
+        // Dropped uncommitted: nothing stays, not even the staging folder.
+        drop(stage(&["a/x"]));
+        assert_eq!(std::fs::read_dir(root).unwrap().count(), 0);
+        // A destination in the way stops the commit before the first move.
+        std::fs::create_dir_all(root.join("b/y")).unwrap();
+        assert!(stage(&["a/x", "b/y"]).commit().is_err());
+        assert!(!root.join("a").exists());
+        assert_eq!(std::fs::read_dir(root).unwrap().count(), 1, "only b");
+        std::fs::remove_dir(root.join("b/y")).unwrap();
+        let done = stage(&["b/y", "a/x", "z"]).commit().unwrap();
+        assert_eq!(done, [root.join("a/x"), root.join("b/y"), root.join("z")]);
+        assert_eq!(std::fs::read(root.join("b/y")).unwrap(), b"b/y");
+        assert_eq!(std::fs::read_dir(root).unwrap().count(), 3, "a, b and z");
     }
 
     #[test]

@@ -3,7 +3,7 @@
 
 use crate::common::{self, Preset, Stages, Ui};
 use crate::inputs::{self, Camera, Cameras, Input};
-use crate::output::{npy_f32, npy_u8, OutputSet};
+use crate::output::{npy_f32, npy_u8, OutDir, OutputSet, Staging};
 use crate::render::{png, Frustum, VoxelScene};
 use crate::viewer::{self, class_counts, input_image, Panel};
 use anyhow::{bail, Context, Result};
@@ -60,8 +60,9 @@ pub struct Args {
     /// Do not write the interactive 3D view (`STEM.html`).
     #[arg(long)]
     no_html: bool,
-    /// Stop at the first image that cannot be predicted. Without it such an image is reported
-    /// and skipped, the others are predicted, and the exit code is 2.
+    /// Check every image and camera before the first forward, stop at the first image that
+    /// cannot be predicted, and write the outputs of all images or of none. Without it such an
+    /// image is reported and skipped, the others are predicted, and the exit code is 2.
     #[arg(long)]
     strict: bool,
     /// Run the convolutions with bf16 products and f32 sums (about 1.5x faster on CPUs with
@@ -348,6 +349,13 @@ fn voxel_line(dataset: Dataset, labels: &[u8]) -> String {
     format!("predicted voxels: {}", occupied.join(", "))
 }
 
+/// Prints the paths of the files written, one per line (the command's standard output).
+fn print_paths(files: &[PathBuf]) {
+    for f in files {
+        println!("{}", f.display());
+    }
+}
+
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let started = std::time::Instant::now();
@@ -367,6 +375,18 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         html: !a.no_html,
     };
     let many = inputs.len() > 1;
+    // --strict over many images: every image and camera is checked before the first forward,
+    // and the outputs are staged until the last image is done: all of them or none.
+    let staged = if many && a.strict {
+        for input in &inputs {
+            prepare(input, dataset, &Ui { quiet: true })?;
+        }
+        let created = OutDir::create(&a.out, &[])?;
+        Some((created, Staging::new(&a.out)?))
+    } else {
+        None
+    };
+    let out = staged.as_ref().map_or(a.out.as_path(), |(_, s)| s.dir());
     let bar = if many {
         ui.bar(inputs.len(), "predict")
     } else {
@@ -399,7 +419,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                 &sample,
                 origin,
                 &pred,
-                &a.out,
+                out,
                 &input.stem,
                 extras,
                 &mut stages,
@@ -412,11 +432,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                     ui.info(format!("forward: {:.2} s", stages.seconds("forward")));
                     ui.info(voxel_line(dataset, &pred.labels));
                 }
-                bar.suspend(|| {
-                    for f in files {
-                        println!("{}", f.display());
-                    }
-                });
+                if staged.is_none() {
+                    bar.suspend(|| print_paths(&files));
+                }
             }
             Err(e) if many && !a.strict => {
                 let mut why = common::one_line(&e);
@@ -441,6 +459,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
+    if let Some((created, staging)) = staged {
+        print_paths(&staging.commit()?);
+        created.keep();
+    }
     if many {
         let n = inputs.len();
         let done = n - skipped.len();

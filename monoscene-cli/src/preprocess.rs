@@ -1,6 +1,8 @@
-//! `monoscene preprocess`: caches the downsampled labels of every scene of a dataset.
+//! `monoscene preprocess`: caches the downsampled labels of every scene of a dataset, all of
+//! them or (should one scene fail) none.
 
-use crate::common::{self, Preset, Ui};
+use crate::common::{Preset, Ui};
+use crate::output::{OutDir, Staging};
 use anyhow::{bail, Context, Result};
 use monoscene::data::cache::{kitti_cache_path, nyu_cache_path};
 use monoscene::data::kitti::{KittiDataset, KittiOptions, KittiTargets};
@@ -26,7 +28,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     if !a.data_root.is_dir() {
         bail!("--data-root {}: no such folder", a.data_root.display());
     }
-    common::out_dir(&a.out)?;
+    let out_dir = OutDir::create(&a.out, &[])?;
+    // Written under the staging folder as under --out, and moved there once all are written.
+    let staging = Staging::new(&a.out)?;
+    let to = staging.dir();
     let mut written = 0usize;
     match a.preset {
         Preset::Nyu => {
@@ -44,7 +49,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                     let t = NyuScan::read(bin)
                         .with_context(|| format!("reading {}", bin.display()))?
                         .targets();
-                    t.write_cache(&nyu_cache_path(&a.out, split, name))?;
+                    t.write_cache(&nyu_cache_path(to, split, name))?;
                     written += 1;
                     pb.inc(1);
                 }
@@ -83,11 +88,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             for f in &d.frames {
                 if let (Some(l), Some(inv)) = (&f.label, &f.invalid) {
                     let t = KittiTargets::read(l, inv)?;
-                    let p = kitti_cache_path(&a.out, &f.sequence, &f.frame_id);
-                    if let Some(dir) = p.parent() {
-                        common::out_dir(dir)?;
-                    }
-                    t.write_cache(&p)?;
+                    t.write_cache(&kitti_cache_path(to, &f.sequence, &f.frame_id))?;
                     written += 1;
                 }
                 pb.inc(1);
@@ -95,6 +96,8 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             pb.finish_and_clear();
         }
     }
+    staging.commit()?;
+    out_dir.keep();
     ui.info(format!(
         "cached the labels of {written} scenes in {}",
         a.out.display()

@@ -464,6 +464,38 @@ fn no_command_writes_over_its_own_input() {
     assert_eq!(std::fs::read(scene).unwrap(), scene_before);
 }
 
+/// An output that is a symbolic link is replaced by a file of the default permissions (not
+/// the link's own 0777); what it pointed to stays as it was.
+#[cfg(unix)]
+#[test]
+fn an_output_that_is_a_link_becomes_an_ordinary_file() {
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let target = tmp.path().join("elsewhere.txt");
+    std::fs::write(&target, b"keep").unwrap();
+    let link = tmp.path().join("out.safetensors");
+    std::os::unix::fs::symlink(&target, &link).unwrap();
+    let plain = tmp.path().join("plain.safetensors");
+    for out in [&link, &plain] {
+        let st = bin()
+            .args(["--quiet", "convert", "--checkpoint"])
+            .arg(&ck)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap();
+        assert_success(&st);
+    }
+    let meta = std::fs::symlink_metadata(&link).unwrap();
+    assert!(meta.is_file());
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o7777;
+    assert_eq!(mode(&link), mode(&plain), "the default permissions");
+    assert_ne!(mode(&link), 0o777);
+    assert_eq!(std::fs::read(&target).unwrap(), b"keep");
+    assert!(meta.len() > 0);
+}
+
 /// A FIFO (or a device) given as an input file is refused at once: opening one for reading
 /// would wait for a writer, forever.
 #[cfg(unix)]
@@ -573,6 +605,56 @@ fn failed_commands_leave_no_folders_behind() {
         .unwrap();
     assert_eq!(st.status.code(), Some(2), "{st:?}");
     assert!(!tmp.path().join("half").exists());
+}
+
+/// `preprocess` caches every scene or none: a scene that cannot be read after others were
+/// cached leaves the cache folder as it was (absent, or with only what it held).
+#[test]
+fn preprocess_caches_all_scenes_or_none() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "test", 3, 6).unwrap();
+    let mut bins: Vec<_> = entries(&data.join("NYUtest"))
+        .into_iter()
+        .filter(|f| f.extension().is_some_and(|e| e == "bin"))
+        .collect();
+    bins.sort();
+    let last = bins.last().unwrap().clone();
+    let whole = std::fs::read(&last).unwrap();
+    std::fs::write(&last, &whole[..whole.len() / 2]).unwrap();
+    let preprocess = |out: &Path| {
+        bin()
+            .args(["--quiet", "preprocess", "--preset", "nyu", "--data-root"])
+            .arg(&data)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let fresh = tmp.path().join("new/cache");
+    let st = preprocess(&fresh);
+    assert_one_line_error(&st, &last.file_name().unwrap().to_string_lossy());
+    assert!(!tmp.path().join("new").exists());
+    let kept = tmp.path().join("kept");
+    std::fs::create_dir_all(&kept).unwrap();
+    std::fs::write(kept.join("mine.txt"), b"x").unwrap();
+    assert_eq!(preprocess(&kept).status.code(), Some(2));
+    assert_eq!(entries(&kept), [kept.join("mine.txt")]);
+    std::fs::write(&last, &whole).unwrap();
+    assert_success(&preprocess(&kept));
+    let mut cached = entries(&kept.join("NYUtest"));
+    cached.sort();
+    assert_eq!(cached.len(), 3, "{cached:?}");
+    assert!(cached
+        .iter()
+        .all(|f| f.extension().is_some_and(|e| e == "safetensors")));
+    let mut top = entries(&kept);
+    top.sort();
+    assert_eq!(
+        top,
+        [kept.join("NYUtest"), kept.join("mine.txt")],
+        "no staging folder left"
+    );
 }
 
 /// A run folder comes from strangers too: `--resume` refuses a state whose counts no run

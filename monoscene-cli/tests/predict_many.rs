@@ -206,23 +206,43 @@ fn a_folder_of_nyu_images_is_predicted_with_one_model_load() {
         read_npy_u8(&single.join("NYU0001_0000_color.labels.npy"))
     );
 
-    // --strict stops at the unreadable image: a is written, c is not.
+    // --strict finds the unreadable image before the first forward and writes nothing: the
+    // outputs of all images or of none.
     let strict = tmp.path().join("strict");
-    let st = run_predict(
-        &ck,
-        &[
-            "--quiet".as_ref(),
-            "--strict".as_ref(),
-            "--image".as_ref(),
-            dir.as_os_str(),
-            "--out".as_ref(),
-            strict.as_os_str(),
-        ],
-    );
+    let run_strict = |images: &Path, out: &Path| {
+        run_predict(
+            &ck,
+            &[
+                "--quiet".as_ref(),
+                "--strict".as_ref(),
+                "--image".as_ref(),
+                images.as_os_str(),
+                "--out".as_ref(),
+                out.as_os_str(),
+            ],
+        )
+    };
+    let st = run_strict(&dir, &strict);
     assert_one_line_error(&st, "b_color.jpg");
-    let mut want = sets("a_color").to_vec();
-    want.sort();
-    assert_eq!(files_in(&strict), want);
+    assert!(!strict.exists(), "{:?}", files_in(&strict));
+    let good = tmp.path().join("good");
+    std::fs::create_dir_all(&good).unwrap();
+    for name in ["a", "c"] {
+        for f in [format!("{name}.bin"), format!("{name}_color.jpg")] {
+            std::fs::copy(dir.join(&f), good.join(&f)).unwrap();
+        }
+    }
+    // A failure after the first image's forward (c's point cloud cannot replace a folder)
+    // leaves a's outputs unwritten too, and no staging folder behind.
+    std::fs::create_dir_all(strict.join("c_color.ply")).unwrap();
+    let st = run_strict(&good, &strict);
+    assert_one_line_error(&st, "c_color.ply");
+    assert_eq!(files_in(&strict), ["c_color.ply"]);
+    std::fs::remove_dir(strict.join("c_color.ply")).unwrap();
+    let st = run_strict(&good, &strict);
+    assert_success(&st);
+    assert_eq!(files_in(&strict), want, "both sets, nothing else");
+    assert_eq!(String::from_utf8_lossy(&st.stdout).lines().count(), 8);
 
     // With a camera of its own (--intrinsics), a folder's every PNG and JPEG is an input.
     let custom = tmp.path().join("custom");

@@ -172,6 +172,19 @@ pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
+/// Opens the temporary sibling that will atomically replace `path` (`atomic-write-file`). It
+/// takes the permissions of the file it replaces; a symbolic link's own (0777) are not a
+/// file's, so a link is replaced by a file of the default permissions.
+pub fn open_atomic(path: &Path) -> std::io::Result<atomic_write_file::AtomicWriteFile> {
+    let mut options = atomic_write_file::OpenOptions::new();
+    #[cfg(unix)]
+    if std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) {
+        use atomic_write_file::unix::OpenOptionsExt;
+        options.preserve_mode(false);
+    }
+    options.open(path)
+}
+
 /// Writes `bytes` to `path` atomically (all of it or nothing: the `atomic-write-file`
 /// crate's temporary sibling, fsync and rename), creating its folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -179,8 +192,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     }
-    let mut f =
-        atomic_write_file::AtomicWriteFile::open(path).map_err(|e| DataError::io(path, e))?;
+    let mut f = open_atomic(path).map_err(|e| DataError::io(path, e))?;
     f.write_all(bytes).map_err(|e| DataError::io(path, e))?;
     f.commit().map_err(|e| DataError::io(path, e))
 }
