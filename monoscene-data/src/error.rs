@@ -127,9 +127,19 @@ fn capped(args: std::fmt::Arguments) -> String {
 }
 
 /// Opens `path` for reading when it is a regular file (followed through links): a FIFO
-/// would block the open until something writes to it, and a device may never end.
+/// would block the open until something writes to it, and a device may never end. What is
+/// checked is the file opened, so a file swapped in after a check cannot slip through; on
+/// Unix it is opened without waiting (`O_NONBLOCK`, which reads of a regular file ignore).
 pub fn open_regular(path: &Path) -> Result<std::fs::File> {
-    let meta = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?;
+    let mut options = std::fs::OpenOptions::new();
+    options.read(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.custom_flags(libc::O_NONBLOCK);
+    }
+    let file = options.open(path).map_err(|e| DataError::io(path, e))?;
+    let meta = file.metadata().map_err(|e| DataError::io(path, e))?;
     if !meta.is_file() {
         let what = if meta.is_dir() {
             "a folder"
@@ -141,7 +151,7 @@ pub fn open_regular(path: &Path) -> Result<std::fs::File> {
             format!("{what}, a file was expected"),
         ));
     }
-    std::fs::File::open(path).map_err(|e| DataError::io(path, e))
+    Ok(file)
 }
 
 /// Reads the whole of the regular file `path`, refusing one of more than `max` bytes before
