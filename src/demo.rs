@@ -89,14 +89,21 @@ impl DemoOptions {
     /// Refuses settings the demo cannot run, before anything is written.
     pub fn validate(&self) -> Result<(), DemoError> {
         let bad = |m: String| Err(DemoError::Invalid(m));
-        if !(self.minutes.is_finite() && self.minutes > 0.0) {
+        // A demo is minutes on a laptop: a day of training and NYUv2's own size of rooms (about
+        // 1 MB each on disk) are beyond any.
+        if !(self.minutes.is_finite() && self.minutes > 0.0 && self.minutes <= MAX_MINUTES) {
             return bad(format!(
-                "--minutes must be a positive number, got {}",
+                "--minutes must be a number above 0 and at most {MAX_MINUTES} (a day), got {:.3e}",
                 self.minutes
             ));
         }
-        if self.train_scenes == 0 || self.test_scenes == 0 {
-            return bad("--train-scenes and --test-scenes must be at least 1".into());
+        for (flag, n) in [
+            ("--train-scenes", self.train_scenes),
+            ("--test-scenes", self.test_scenes),
+        ] {
+            if !(1..=MAX_SCENES).contains(&n) {
+                return bad(format!("{flag} must be 1 to {MAX_SCENES}, got {n}"));
+            }
         }
         // The rooms are NYUv2 images: the network needs 32 pixels a side at least.
         sample_options(self.downscale)
@@ -104,6 +111,11 @@ impl DemoOptions {
             .map_err(|e| DemoError::Invalid(format!("--downscale {}: {e}", self.downscale)))
     }
 }
+
+/// The longest demo, in minutes.
+pub const MAX_MINUTES: f64 = 1440.0;
+/// The most rooms of a split the demo generates (NYUv2's training split has 795).
+pub const MAX_SCENES: usize = 1000;
 
 /// Synthetic validation rooms (checkpoint selection).
 pub const VAL_SCENES: usize = 2;
@@ -216,7 +228,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DemoError + '_ {
 fn fresh_folders(out: &Path) -> Result<(), DemoError> {
     std::fs::create_dir_all(out).map_err(io(out))?;
     let marker = out.join(".monoscene-demo");
-    let generated = ["data", "data-val", "cache", "cache-val"].map(|d| out.join(d));
+    let generated = ["data", "data-val", "cache", "cache-val", "run"].map(|d| out.join(d));
     if !marker.exists() {
         if let Some(p) = generated.iter().find(|p| p.exists()) {
             return Err(DemoError::Invalid(format!(

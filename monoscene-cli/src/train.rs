@@ -3,7 +3,7 @@
 
 use crate::common::{self, Preset, Ui};
 use crate::curves::Curves;
-use crate::output::write_atomic;
+use crate::output::{check_not_input, write_atomic, Inputs, OutDir};
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
 use monoscene::config::TrainConfig;
@@ -325,12 +325,64 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             fit_opts.batch_size
         );
     }
+    // The run's files, checked before the work: none may be an input (`--init`, `--config`),
+    // a folder or a device. A new run that fails before its first checkpoint leaves nothing.
+    let run = RunDir::at(&out);
+    let mut outputs: Vec<PathBuf> = run.files().to_vec();
+    outputs.extend([out.join("train.json"), out.join("curves.png")]);
+    let inputs = Inputs::new(c.init.iter().chain(&a.config).map(PathBuf::as_path));
+    for f in &outputs {
+        check_not_input(f, &inputs)?;
+    }
+    let new_files: Vec<PathBuf> = outputs
+        .iter()
+        .filter(|f| std::fs::symlink_metadata(f).is_err())
+        .cloned()
+        .collect();
+    let created = OutDir::create(
+        &out,
+        &outputs.iter().map(PathBuf::as_path).collect::<Vec<_>>(),
+    )?;
+    let trained = train_in(&c, ui, resuming, &run, train, &val, fit_opts, options);
+    if trained.is_ok() || run.state().exists() {
+        // A checkpoint was written: the run can be resumed from it.
+        created.keep();
+    } else if !resuming {
+        for f in &new_files {
+            let _ = std::fs::remove_file(f);
+        }
+    }
+    let state = trained?;
+    ui.info(format!(
+        "the run is at step {} ({:.0} s of training); best validation mIoU {:.2} %; files in {}",
+        state.step,
+        state.train_seconds,
+        100.0 * state.best_miou.max(0.0),
+        out.display()
+    ));
+    Ok(())
+}
+
+/// Trains `run` (a new run, or the resumed one) to the end of its budget.
+#[allow(clippy::too_many_arguments)]
+fn train_in(
+    c: &TrainConfig,
+    ui: &Ui,
+    resuming: bool,
+    run: &RunDir,
+    train: Arc<SceneDataset>,
+    val: &SceneDataset,
+    fit_opts: FitOptions,
+    options: monoscene::train::TrainOptions,
+) -> Result<RunState> {
+    let out = &run.dir;
+    let cfg = c.model()?;
+    let info = classes(c.dataset()?);
     let device = common::device()?;
     let mut trainer = Trainer::new(&cfg, options, c.init.as_deref(), &device)?;
-    let run = RunDir::create(&out)?;
     let state = if resuming {
         let s = run
-            .resume(&mut trainer)
+            .resume(&mut trainer, train.len() / fit_opts.batch_size.max(1))
             .with_context(|| format!("resuming {}", out.display()))?;
         ui.info(format!(
             "resuming {} at step {} (epoch {})",
@@ -353,20 +405,13 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let state = fit(
         &mut trainer,
         train,
-        Some(&val),
+        Some(val),
         &info.names,
         &fit_opts,
-        &run,
+        run,
         state,
         &mut curves,
     )?;
     curves.bar().finish_and_clear();
-    ui.info(format!(
-        "the run is at step {} ({:.0} s of training); best validation mIoU {:.2} %; files in {}",
-        state.step,
-        state.train_seconds,
-        100.0 * state.best_miou.max(0.0),
-        out.display()
-    ));
-    Ok(())
+    Ok(state)
 }

@@ -734,6 +734,35 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
     assert_success(&st);
     assert_eq!(step_losses(&d), lc, "an accumulating run resumes exactly");
 
+    // A run stopped inside an epoch validates where it stops; resumed, that validation stays
+    // in the log, and the best mIoU is the best of the validations the log holds.
+    let g = tmp.path().join("g");
+    assert_success(&args(&g, "3").output().unwrap());
+    let st = bin()
+        .args(["--quiet", "train", "--max-steps", "4", "--resume"])
+        .arg(&g)
+        .output()
+        .unwrap();
+    assert_success(&st);
+    let log = std::fs::read_to_string(g.join("metrics.jsonl")).unwrap();
+    let vals: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["kind"] == "validation")
+        .collect();
+    let at: Vec<u64> = vals.iter().map(|v| v["step"].as_u64().unwrap()).collect();
+    assert_eq!(at, [2, 3, 4], "{log}");
+    let best = vals
+        .iter()
+        .map(|v| v["miou"].as_f64().unwrap())
+        .fold(f64::MIN, f64::max);
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(g.join("state.json")).unwrap()).unwrap();
+    assert!(
+        (state["best_miou"].as_f64().unwrap() - best).abs() < 1e-12,
+        "{state}"
+    );
+
     // Without activation checkpointing (the default is `blocks`): the same first step, the
     // saved activations reported by block on stdout (asked for, so even with --quiet), and a
     // resumed run may change the mode.
@@ -1060,6 +1089,17 @@ fn demo_writes_its_summary() {
         );
     }
     assert!(v["steps"].as_u64().unwrap() >= 1 && v["train_seconds"].is_number());
+    // The run's log holds this run's steps alone: a demo run again starts a fresh run.
+    let steps = |text: &str| {
+        text.lines()
+            .filter(|l| l.contains("\"loss\""))
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["step"].clone())
+            .collect::<Vec<_>>()
+    };
+    let log = std::fs::read_to_string(out.join("run/metrics.jsonl")).unwrap();
+    let n = steps(&log).len();
+    let want: Vec<serde_json::Value> = (1..=n).map(|i| i.into()).collect();
+    assert_eq!(steps(&log), want, "{log}");
     let files = v["files"].as_array().unwrap();
     assert!(
         files
@@ -1113,7 +1153,9 @@ fn demo_writes_its_summary() {
     for (flag, value, what) in [
         ("--minutes", "NaN", "--minutes"),
         ("--minutes", "0", "--minutes"),
+        ("--minutes", "1e308", "--minutes"),
         ("--test-scenes", "0", "--test-scenes"),
+        ("--train-scenes", "18446744073709551615", "--train-scenes"),
         ("--downscale", "0", "--downscale"),
     ] {
         let st = bin()
@@ -1133,6 +1175,25 @@ fn demo_writes_its_summary() {
         .unwrap();
     assert_one_line_error(&st, "not made by a demo");
     assert!(proj.join("data/mine").exists());
+    // Run again in its folder, a demo replaces its run.
+    let st = bin()
+        .args([
+            "--quiet",
+            "demo",
+            "--minutes",
+            "0.02",
+            "--train-scenes",
+            "2",
+        ])
+        .args(["--test-scenes", "1", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_success(&st);
+    let log = std::fs::read_to_string(out.join("run/metrics.jsonl")).unwrap();
+    let n = steps(&log).len();
+    let want: Vec<serde_json::Value> = (1..=n).map(|i| i.into()).collect();
+    assert_eq!(steps(&log), want, "{log}");
 }
 
 /// `monoscene train` at full size, end to end: the official NYUv2 network (B7, feature 200)

@@ -269,6 +269,34 @@ fn train_checks_every_option_before_writing_and_stops_when_it_diverges() {
             }
         }
     }
+    // A run that fails before its first checkpoint leaves no folder behind.
+    let fresh = tmp.path().join("fresh");
+    let st = train(&data, &fresh, &["--feature", "8", "--lr", "1e308"]);
+    assert_one_line_error(&st, "diverged");
+    assert!(!fresh.exists(), "{:?}", entries(&fresh));
+    // Its files are checked before the work: a folder where state.json goes is refused
+    // before a step is trained, and nothing is written beside it.
+    let rx = tmp.path().join("rx");
+    std::fs::create_dir_all(rx.join("state.json")).unwrap();
+    assert_one_line_error(&train(&data, &rx, &["--feature", "8"]), "state.json");
+    assert_eq!(entries(&rx), [rx.join("state.json")]);
+    // Nor does a run write over its own --init (or --config).
+    let own = tmp.path().join("own");
+    std::fs::create_dir_all(&own).unwrap();
+    let init = own.join("best.safetensors");
+    std::fs::copy(small_checkpoint(tmp.path()), &init).unwrap();
+    let before = std::fs::read(&init).unwrap();
+    let config = own.join("metrics.jsonl");
+    std::fs::write(&config, "feature = 8\n").unwrap();
+    for extra in [
+        &["--feature", "8", "--init", init.to_str().unwrap()][..],
+        &["--config", config.to_str().unwrap()],
+    ] {
+        let st = train(&data, &own, extra);
+        assert_one_line_error(&st, "is an input of this command");
+    }
+    assert_eq!(std::fs::read(&init).unwrap(), before);
+    assert_eq!(entries(&own).len(), 2, "{:?}", entries(&own));
 }
 
 #[test]
@@ -684,12 +712,15 @@ fn resume_refuses_states_no_run_reaches() {
         (state("1", "5", "0.1"), "batch 5 of an epoch of 1 batches"),
     ] {
         std::fs::write(run.join("state.json"), &text).unwrap();
+        let log = std::fs::read(run.join("metrics.jsonl")).unwrap();
         let mut c = bin();
         c.args(["--quiet", "train", "--max-steps", "3", "--resume"])
             .arg(&run);
         let st = bounded_run(c, 120);
         assert_one_line_error(&st, "state.json");
         assert_one_line_error(&st, needle);
+        // Refused, the run is as it was: its log is not cut back.
+        assert_eq!(std::fs::read(run.join("metrics.jsonl")).unwrap(), log);
     }
     // The run's files as FIFOs: refused, not waited on.
     #[cfg(unix)]
@@ -703,7 +734,7 @@ fn resume_refuses_states_no_run_reaches() {
         c.args(["--quiet", "train", "--max-steps", "3", "--resume"])
             .arg(&run);
         let st = bounded_run(c, 120);
-        assert_one_line_error(&st, &format!("{name}: not a regular file"));
+        assert_one_line_error(&st, &format!("{name}: exists and is not a regular file"));
         std::fs::remove_file(&f).unwrap();
         std::fs::write(&f, "").unwrap();
     }

@@ -153,9 +153,23 @@ impl RunDir {
             path: dir.display().to_string(),
             source,
         })?;
-        Ok(Self {
+        Ok(Self::at(dir))
+    }
+    /// The run folder `dir`, as it is (nothing created).
+    pub fn at(dir: &Path) -> Self {
+        Self {
             dir: dir.to_path_buf(),
-        })
+        }
+    }
+    /// Every file the run writes here (its checkpoint and its log).
+    pub fn files(&self) -> [PathBuf; 5] {
+        [
+            self.last(),
+            self.best(),
+            self.optimizer(),
+            self.state(),
+            self.metrics(),
+        ]
     }
     /// `last.safetensors`.
     pub fn last(&self) -> PathBuf {
@@ -207,21 +221,26 @@ impl RunDir {
         )?)
     }
 
-    /// Restores a killed run: weights, optimizer, loop state; `metrics.jsonl` is cut back to
-    /// the records of the steps the checkpoint includes.
-    pub fn resume(&self, trainer: &mut Trainer) -> Result<RunState> {
+    /// Restores a killed run of `batches_per_epoch` batches an epoch: weights, optimizer, loop
+    /// state; `metrics.jsonl` is cut back to the records of the steps the checkpoint includes,
+    /// once everything else is checked.
+    pub fn resume(&self, trainer: &mut Trainer, batches_per_epoch: usize) -> Result<RunState> {
         let p = self.state();
         // Five numbers.
         let bytes = monoscene_data::error::read_bounded(&p, 64 << 10)?;
-        let state = serde_json::from_slice::<Value>(&bytes)
+        let mut state = serde_json::from_slice::<Value>(&bytes)
             .ok()
             .and_then(|v| RunState::from_json(&v))
             .ok_or_else(|| TrainError::Invalid(format!("{}: not a run state", p.display())))?;
+        check_position(&state, batches_per_epoch, &p)?;
         trainer.restore(&self.last(), &self.optimizer())?;
         let m = self.metrics();
-        // A record of a few hundred bytes a step.
-        let text = match monoscene_data::error::read_bounded(&m, 1 << 32) {
-            Ok(bytes) => Some(String::from_utf8_lossy(&bytes).into_owned()),
+        // A record of a few hundred bytes a step: a million steps and more.
+        let text = match monoscene_data::error::read_bounded(&m, 1 << 28) {
+            Ok(bytes) => Some(match String::from_utf8(bytes) {
+                Ok(text) => text,
+                Err(e) => String::from_utf8_lossy(e.as_bytes()).into_owned(),
+            }),
             Err(monoscene_data::DataError::Io { source, .. })
                 if source.kind() == std::io::ErrorKind::NotFound =>
             {
@@ -230,24 +249,33 @@ impl RunDir {
             Err(e) => return Err(e.into()),
         };
         if let Some(text) = text {
-            let kept: Vec<&str> = text
-                .lines()
-                .filter(|l| {
-                    let Ok(v) = serde_json::from_str::<Value>(l) else {
-                        return false;
-                    };
-                    let step = v["step"].as_u64().map_or(usize::MAX, |s| s as usize);
-                    if v["kind"] == "validation" {
-                        // Validations after the checkpoint will run again.
-                        step < state.step
-                            || (step == state.step
-                                && state.batch_in_epoch == 0
-                                && v["epoch"].as_u64() == Some(state.epoch as u64))
-                    } else {
-                        step <= state.step
+            let mut kept: Vec<&str> = Vec::new();
+            for l in text.lines() {
+                let Ok(v) = serde_json::from_str::<Value>(l) else {
+                    continue;
+                };
+                let step = v["step"].as_u64().map_or(usize::MAX, |s| s as usize);
+                if v["kind"] != "validation" {
+                    if step <= state.step {
+                        kept.push(l);
                     }
-                })
-                .collect();
+                    continue;
+                }
+                // A validation ran where the state stands (at an epoch's end or where the
+                // budget stopped the run) when it names the state's step and epoch; one after
+                // the checkpoint will run again. A kept one counts for the best mIoU even if
+                // the process ended before the state that followed it was written.
+                let epoch = v["epoch"].as_u64().map_or(usize::MAX, |e| e as usize);
+                if step < state.step || (step == state.step && epoch == state.epoch) {
+                    kept.push(l);
+                    if let Some(m) = v["miou"]
+                        .as_f64()
+                        .filter(|m| m.is_finite() && m.abs() <= 1.0)
+                    {
+                        state.best_miou = state.best_miou.max(m);
+                    }
+                }
+            }
             let mut body = kept.join("\n");
             if !body.is_empty() {
                 body.push('\n');
@@ -299,6 +327,18 @@ fn step_record(state: &RunState, lr: f64, l: &StepLosses) -> Value {
     v
 }
 
+/// Refuses a state (read from `path`) past the end of an epoch of `batches` batches.
+fn check_position(state: &RunState, batches: usize, path: &Path) -> Result<()> {
+    if state.batch_in_epoch > batches {
+        return Err(TrainError::Invalid(format!(
+            "{}: batch {} of an epoch of {batches} batches",
+            path.display(),
+            state.batch_in_epoch,
+        )));
+    }
+    Ok(())
+}
+
 /// Trains from `state` on: epochs of `train`, validation on `val` after each epoch, the
 /// run's files in `run`. Returns the final state.
 #[allow(clippy::too_many_arguments)]
@@ -333,14 +373,7 @@ pub fn fit(
         trainer.start_epoch(state.epoch);
         let mut batches = loader.epoch(state.epoch as u64);
         // A resumed epoch skips the batches it already trained on (same order, same augmentation).
-        if state.batch_in_epoch > loader.len() {
-            return Err(TrainError::Invalid(format!(
-                "{}: batch {} of an epoch of {} batches",
-                run.state().display(),
-                state.batch_in_epoch,
-                loader.len()
-            )));
-        }
+        check_position(&state, loader.len(), &run.state())?;
         for _ in 0..state.batch_in_epoch {
             batches.next();
         }
@@ -387,11 +420,13 @@ pub fn fit(
                         rec[key] = json!({"iou": x.iou, "miou": x.miou});
                     }
                 }
-                run.append(&rec)?;
+                // The best weights before the record that names them: a record in the log
+                // is a validation whose weights were kept.
                 if s.miou > state.best_miou {
                     state.best_miou = s.miou;
                     crate::train::save_weights_of(trainer, &run.best())?;
                 }
+                run.append(&rec)?;
             }
             observer.validated(&state, &m, trainer);
         }

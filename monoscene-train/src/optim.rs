@@ -229,6 +229,18 @@ impl AdamW {
                     return Err(bad(format!("{}.{what}: values not finite", slot.name)));
                 }
             }
+            // A mean of squares: a negative one would make the update's root NaN.
+            if v.flatten_all()?
+                .min(0)?
+                .to_dtype(DType::F64)?
+                .to_scalar::<f64>()?
+                < 0.0
+            {
+                return Err(bad(format!(
+                    "{}.exp_avg_sq: negative values, not a mean of squares",
+                    slot.name
+                )));
+            }
             slot.exp_avg = m.to_device(&dev)?;
             slot.exp_avg_sq = v.to_device(&dev)?;
             let k = format!("{}.step", slot.name);
@@ -574,6 +586,11 @@ mod tests {
                 "a.exp_avg_sq",
                 Tensor::new(&[f32::INFINITY], &dev),
                 "not finite",
+            ),
+            (
+                "a.exp_avg_sq",
+                Tensor::new(&[-1e30f32], &dev),
+                "negative values",
             ),
         ] {
             let err = one(k, t.unwrap()).unwrap_err();
