@@ -90,11 +90,11 @@ pub fn prepare(dataset: Dataset, image: &Path, camera: &Camera) -> Result<Prepar
                         .into(),
                 ));
             }
-            if !scan.is_file() {
+            if !scan.exists() {
                 return Err(InferError::Invalid(format!(
-                    "{}: no NYUv2 scan {}",
-                    image.display(),
-                    scan.display()
+                    "{}: no such NYUv2 scan, the camera of {} (--scan names another;                      --intrinsics gives a camera of your own)",
+                    scan.display(),
+                    image.display()
                 )));
             }
             let targets = NyuScan::read(scan)?.targets();

@@ -34,7 +34,8 @@ impl Ui {
     /// Prints a line unless quiet.
     pub fn info(&self, msg: impl AsRef<str>) {
         if !self.quiet {
-            eprintln!("{}", msg.as_ref());
+            // A line may name a stranger's file, whose name a terminal could act on.
+            eprintln!("{}", printable(msg.as_ref(), 2000));
         }
     }
 }

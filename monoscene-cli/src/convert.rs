@@ -20,6 +20,7 @@ pub struct Args {
 
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    crate::output::check_file_arg("--out", &a.out)?;
     check_not_input(&a.out, &Inputs::new([a.checkpoint.as_path()]))?;
     crate::output::check_destination(&a.out)?;
     let (file, cfg) = crate::common::open_checkpoint(&a.checkpoint, None, ui)?;

@@ -118,20 +118,22 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     // The outputs are checked before the evaluation, not after it.
     let out_dir = match &a.json {
         Some(p) => {
-            if p.is_dir() {
-                bail!("--json {}: is a folder, not a file", p.display());
-            }
+            output::check_file_arg("--json", p)?;
             let chart = chart_path(p);
-            // The dataset's files are inputs too (a new file among them is not).
-            let read = Inputs::new([a.checkpoint.as_path()]).with_folders(
-                [a.data_root.as_path()]
-                    .into_iter()
-                    .chain(a.preprocess_root.as_deref()),
-            );
+            // The dataset's files are inputs too (a new file among them is not), and so is
+            // the cache, which the evaluation fills.
+            let read = Inputs::new([a.checkpoint.as_path()])
+                .with_folders([a.data_root.as_path()])
+                .with_cache(a.preprocess_root.as_deref());
             check_not_input(p, &read)?;
             check_not_input(&chart, &read)?;
             Some(OutDir::create(output::parent(p), &[p, &chart])?)
         }
+        None => None,
+    };
+    // A cache folder this evaluation makes goes again should it fail.
+    let cache_dir = match &a.preprocess_root {
+        Some(d) => Some(OutDir::create(d, &[])?),
         None => None,
     };
     let device = common::device()?;
@@ -186,7 +188,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             ui.info(format!("wrote {}", f.display()));
         }
     }
-    if let Some(d) = out_dir {
+    for d in [out_dir, cache_dir].into_iter().flatten() {
         d.keep();
     }
     Ok(())

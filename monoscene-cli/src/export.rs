@@ -36,12 +36,7 @@ pub struct Args {
 /// Runs the command.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let sidecar = a.out.with_extension("json");
-    if a.out.as_os_str().to_string_lossy().ends_with('/') || a.out.is_dir() {
-        bail!(
-            "--out {}: a folder; name the .onnx file to write",
-            a.out.display()
-        );
-    }
+    crate::output::check_file_arg("--out", &a.out)?;
     let read = Inputs::new([a.checkpoint.as_path()]);
     check_not_input(&a.out, &read)?;
     check_not_input(&sidecar, &read)?;

@@ -66,9 +66,21 @@ fn images_in(dir: &Path, nyu_colour: bool) -> Result<Vec<PathBuf>> {
 /// The NYUv2 scan beside an image: `NAME.bin` for `NAME_color.jpg` (whether it exists is the
 /// input's own matter: one image without its scan is skipped, not the whole folder).
 fn scan_beside(image: &Path) -> PathBuf {
-    let stem = crate::common::stem(image);
-    let name = stem.strip_suffix("_color").unwrap_or(&stem);
-    image.with_file_name(format!("{name}.bin"))
+    // From the name's bytes, not its text: a name that is not UTF-8 finds its scan too.
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::{OsStrExt, OsStringExt};
+        let stem = image.file_stem().unwrap_or_default().as_bytes();
+        let mut name = stem.strip_suffix(b"_color").unwrap_or(stem).to_vec();
+        name.extend_from_slice(b".bin");
+        image.with_file_name(std::ffi::OsString::from_vec(name))
+    }
+    #[cfg(not(unix))]
+    {
+        let stem = crate::common::stem(image);
+        let name = stem.strip_suffix("_color").unwrap_or(&stem);
+        image.with_file_name(format!("{name}.bin"))
+    }
 }
 
 /// The cameras given on the command line.

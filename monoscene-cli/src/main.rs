@@ -35,8 +35,11 @@ struct Cli {
 enum Command {
     /// Predict the voxel grids of images (labels .npy, rendering .png, point cloud .ply, 3D view
     /// .html).
+    // A negative number is a value (`--intrinsics -500,...` gets the camera's message).
+    #[command(allow_negative_numbers = true)]
     Predict(predict::Args),
     /// Evaluate a checkpoint on a dataset split (SC / SSC metrics).
+    #[command(allow_negative_numbers = true)]
     Eval(eval::Args),
     /// Train on a dataset (validates every epoch, resumable).
     // A negative number is a value (`--lr -1` gets the range's message, not clap's).
@@ -46,6 +49,7 @@ enum Command {
     Convert(convert::Args),
     #[cfg(feature = "onnx")]
     /// Export the network to ONNX (verified against onnxruntime in the tests).
+    #[command(allow_negative_numbers = true)]
     Export(export::Args),
     /// Cache the downsampled labels of a dataset.
     Preprocess(preprocess::Args),

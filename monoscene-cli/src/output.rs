@@ -36,13 +36,29 @@ pub fn check_destination(path: &Path) -> Result<()> {
     }
 }
 
+/// Refuses `path`, given to `flag` as a file to write, when it names a folder: one that exists,
+/// or any path ending in `/` (which would otherwise become a file of the folder's name).
+pub fn check_file_arg(flag: &str, path: &Path) -> Result<()> {
+    if path.as_os_str().to_string_lossy().ends_with('/') || path.is_dir() {
+        bail!(
+            "{flag} {}: a folder; name the file to write",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 /// Refuses an output that is one of the command's inputs (the same file through any links,
 /// [`Inputs`]): writing it would replace what the command reads.
 pub fn check_not_input(path: &Path, inputs: &Inputs) -> Result<()> {
-    let Ok(c) = path.canonicalize() else {
+    let Some(c) = resolve(path) else {
         return Ok(());
     };
-    if inputs.files.binary_search(&c).is_ok() || inputs.folders.iter().any(|d| c.starts_with(d)) {
+    let exists = std::fs::symlink_metadata(path).is_ok();
+    if inputs.files.binary_search(&c).is_ok()
+        || (exists && inputs.folders.iter().any(|d| c.starts_with(d)))
+        || inputs.filled.iter().any(|d| c.starts_with(d))
+    {
         bail!(
             "{}: is an input of this command, and writing it would replace it; choose another \
              output",
@@ -52,11 +68,28 @@ pub fn check_not_input(path: &Path, inputs: &Inputs) -> Result<()> {
     Ok(())
 }
 
+/// `path` made canonical as far as it exists (links followed), the rest of it appended: where
+/// a file not yet written will be.
+fn resolve(path: &Path) -> Option<PathBuf> {
+    let abs = std::path::absolute(path).ok()?;
+    let mut rest = Vec::new();
+    let mut at = abs.as_path();
+    loop {
+        if let Ok(mut c) = at.canonicalize() {
+            c.extend(rest.iter().rev());
+            return Some(c);
+        }
+        rest.push(at.file_name()?);
+        at = at.parent()?;
+    }
+}
+
 /// The files a command reads, as [`check_not_input`] compares them (canonical, sorted), and
 /// the folders whose every file it may read (a dataset).
 pub struct Inputs {
     files: Vec<PathBuf>,
     folders: Vec<PathBuf>,
+    filled: Vec<PathBuf>,
 }
 
 impl Inputs {
@@ -70,15 +103,22 @@ impl Inputs {
         Self {
             files,
             folders: Vec::new(),
+            filled: Vec::new(),
         }
     }
 
-    /// These files, and every file already in one of the existing `folders` (a dataset's).
+    /// These files, and every file already in one of `folders` (a dataset's).
     pub fn with_folders<'a>(mut self, folders: impl IntoIterator<Item = &'a Path>) -> Self {
         self.folders = folders
             .into_iter()
             .filter_map(|p| p.canonicalize().ok())
             .collect();
+        self
+    }
+
+    /// And every file in `folder`, now or later: a cache the command fills as it reads.
+    pub fn with_cache(mut self, folder: Option<&Path>) -> Self {
+        self.filled = folder.and_then(resolve).into_iter().collect();
         self
     }
 }

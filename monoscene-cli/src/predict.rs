@@ -44,7 +44,7 @@ pub struct Args {
     /// A custom pinhole camera `fx,fy,cx,cy`, shared by the images; the scene volume is
     /// placed in front of it. Images of more than 4x the dataset's pixels are scaled down with
     /// their intrinsics.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     intrinsics: Option<Vec<f64>>,
     /// Camera-to-scene pose for `--intrinsics`: a text file of 16 numbers (row-major 4x4, a
     /// rigid transform; scene z is up, the camera looks along its own z, image y down). The
@@ -438,7 +438,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             }
             Err(e) if many && !a.strict => {
                 let mut why = common::one_line(&e);
-                let name = input.image.display().to_string();
+                let name = common::printable(&input.image.display().to_string(), 400);
                 if !why.contains(&name) {
                     why = format!("{name}: {why}");
                 }
@@ -451,7 +451,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         if a.verbose {
             let line = stages.line("forward");
             match many {
-                true => bar.suspend(|| eprintln!("{}: {line}", input.image.display())),
+                true => bar.suspend(|| {
+                    let name = common::printable(&input.image.display().to_string(), 400);
+                    eprintln!("{name}: {line}")
+                }),
                 false => eprintln!("{line}"),
             }
         }

@@ -324,8 +324,8 @@ fn arguments_are_checked_before_the_weights_load() {
         .arg(tmp.path().join("out"))
         .output()
         .unwrap();
-    assert_one_line_error(&st, "no NYUv2 scan");
-    assert_one_line_error(&st, "alone.bin");
+    assert_one_line_error(&st, "alone.bin: no such NYUv2 scan");
+    assert_one_line_error(&st, "--intrinsics");
     assert_one_line_error(&predict(&[]), &key);
     let file = tmp.path().join("a-file");
     std::fs::write(&file, b"x").unwrap();
@@ -883,7 +883,7 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
         .output()
         .unwrap();
     assert_one_line_error(&bad, "x.json");
-    assert!(!tmp.path().join("new").exists());
+    assert!(!tmp.path().join("fresh").exists());
     let small = bin()
         .args(["export", "--image-size", "16,16", "--checkpoint"])
         .arg(&ck)
@@ -907,7 +907,7 @@ fn export_writes_an_onnx_model_and_its_sidecar() {
         .arg(format!("{}/", tmp.path().join("dir_out").display()))
         .output()
         .unwrap();
-    assert_one_line_error(&folder, "a folder; name the .onnx file");
+    assert_one_line_error(&folder, "a folder; name the file to write");
     let bad = bin()
         .current_dir(tmp.path())
         .args(["export", "--checkpoint"])
@@ -1057,7 +1057,20 @@ fn preprocess_caches_labels_that_eval_then_uses() {
     assert_one_line_error(&eval(&["--max-scenes", "0"]), "--max-scenes");
     assert_one_line_error(&eval(&["--split", "bogus"]), "unknown NYUv2 split");
     let folder = tmp.path().to_str().unwrap();
-    assert_one_line_error(&eval(&["--json", folder]), "is a folder");
+    assert_one_line_error(&eval(&["--json", folder]), "a folder; name the file");
+    // A path ending in '/' names a folder, existing or not.
+    let slash = format!("{folder}/fresh/");
+    assert_one_line_error(&eval(&["--json", &slash]), "a folder; name the file");
+    assert!(!tmp.path().join("fresh").exists());
+    // The cache the evaluation fills is an input: no output may go in it, new or not.
+    let cache = tmp.path().join("cache2");
+    let cache_s = cache.to_str().unwrap();
+    let json = format!("{cache_s}/NYUtest/NYU0001_0000.safetensors");
+    assert_one_line_error(
+        &eval(&["--preprocess-root", cache_s, "--json", &json]),
+        "is an input of this command",
+    );
+    assert!(!cache.exists());
 }
 
 #[test]

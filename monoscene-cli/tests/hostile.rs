@@ -316,10 +316,9 @@ fn camera_values_beyond_single_precision_are_refused() {
             .output()
             .unwrap()
     };
-    assert_one_line_error(
-        &custom(&["--intrinsics", "1e308,500,320,240"]),
-        "--intrinsics",
-    );
+    for bad in ["1e308,500,320,240", "-500,500,320,240"] {
+        assert_one_line_error(&custom(&["--intrinsics", bad]), "--intrinsics");
+    }
     // A pose file far larger than sixteen numbers.
     let pose = tmp.path().join("pose.txt");
     std::fs::write(&pose, "1 ".repeat(1 << 20)).unwrap();
@@ -524,6 +523,74 @@ fn an_output_that_is_a_link_becomes_an_ordinary_file() {
     assert!(meta.len() > 0);
 }
 
+/// A file name is a stranger's too: one holding a newline and terminal escapes is reported on
+/// one line, its control characters replaced, in the warnings and in the progress lines.
+#[cfg(unix)]
+#[test]
+fn control_characters_in_file_names_never_reach_the_terminal() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let dir = tmp.path().join("cc");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(
+        nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"),
+        dir.join("good.jpg"),
+    )
+    .unwrap();
+    std::fs::write(dir.join("bad\nline2\x1b[31mRED_x.png"), b"not a PNG").unwrap();
+    let st = bin()
+        .args([
+            "predict",
+            "--no-html",
+            "--intrinsics",
+            "518.9,519.5,320,240",
+            "--checkpoint",
+        ])
+        .arg(&ck)
+        .arg("--image")
+        .arg(&dir)
+        .arg("--out")
+        .arg(tmp.path().join("out"))
+        .output()
+        .unwrap();
+    assert_eq!(st.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(!err.contains('\x1b'), "{err:?}");
+    let skipped: Vec<&str> = err.lines().filter(|l| l.contains("bad")).collect();
+    assert!(
+        skipped.iter().all(|l| l.contains("line2")) && skipped.len() >= 2,
+        "{err:?}"
+    );
+    assert!(!err.lines().any(|l| l.starts_with("line2")), "{err:?}");
+}
+
+/// A NYUv2 image whose name is not UTF-8 finds the scan beside it by the name's bytes.
+#[cfg(unix)]
+#[test]
+fn an_image_named_in_no_encoding_finds_its_scan() {
+    use std::os::unix::ffi::OsStrExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    let dir = tmp.path().join("nu");
+    std::fs::create_dir_all(&dir).unwrap();
+    let src = nyu_dir().join("NYUtest");
+    let name = |tail: &[u8]| dir.join(std::ffi::OsStr::from_bytes(&[b"a\xff\xfe", tail].concat()));
+    std::fs::copy(src.join("NYU0001_0000_color.jpg"), name(b"_color.jpg")).unwrap();
+    std::fs::copy(src.join("NYU0001_0000.bin"), name(b".bin")).unwrap();
+    let out = tmp.path().join("out");
+    let st = bin()
+        .args(["--quiet", "predict", "--no-html", "--checkpoint"])
+        .arg(&ck)
+        .arg("--image")
+        .arg(&dir)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_success(&st);
+    assert_eq!(entries(&out).len(), 3, "{:?}", entries(&out));
+}
+
 /// A FIFO (or a device) given as an input file is refused at once: opening one for reading
 /// would wait for a writer, forever.
 #[cfg(unix)]
@@ -613,10 +680,13 @@ fn failed_commands_leave_no_folders_behind() {
         .arg(&data)
         .arg("--json")
         .arg(&json)
+        .arg("--preprocess-root")
+        .arg(tmp.path().join("pc/cache"))
         .output()
         .unwrap();
     assert_one_line_error(&st, "truncated");
     assert!(!tmp.path().join("o").exists());
+    assert!(!tmp.path().join("pc").exists(), "the cache folder it made");
     // A folder chain that fails half-way (its last name is too long for any file system) is
     // undone too: `half` was made before the long name failed.
     let long = tmp

@@ -176,6 +176,13 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<([f32; 3], [[f32; 4]; 4])> 
             *v = f(3 + r * 4 + c);
         }
     }
+    check_placement(path, origin, &pose)?;
+    Ok((origin, pose))
+}
+
+/// Refuses a scan's placement (read from `path`, a `.bin` or its cache) that places no scene:
+/// an origin not finite or farther than any scene, a camera pose that is no rigid motion.
+fn check_placement(path: &Path, origin: [f32; 3], pose: &[[f32; 4]; 4]) -> Result<()> {
     if origin.iter().any(|v| !v.is_finite()) {
         return Err(DataError::format(
             path,
@@ -198,7 +205,7 @@ fn parse_header(bytes: &[u8], path: &Path) -> Result<([f32; 3], [[f32; 4]; 4])> 
             ),
         ));
     }
-    Ok((origin, pose))
+    Ok(())
 }
 
 /// Encodes a `.bin` file: header, then (value, count) runs of `labels37` (37 class ids or
@@ -519,11 +526,10 @@ impl NyuTargets {
         for (i, v) in p.iter().enumerate() {
             cam_pose[i / 4][i % 4] = *v;
         }
-        if let Some(why) = crate::camera::rigid_pose_error(&cam_pose.map(|r| r.map(f64::from))) {
-            return Err(DataError::format(path, format!("camera pose: {why}")));
-        }
+        let voxel_origin = [o[0], o[1], o[2]];
+        check_placement(path, voxel_origin, &cam_pose)?;
         Ok(NyuTargets {
-            voxel_origin: [o[0], o[1], o[2]],
+            voxel_origin,
             cam_pose,
             target_1_4: cache::grid_from(&m, "target_1_4", [60, 36, 60], N_CLASSES, path)?,
             target_1_16: cache::grid_from(&m, "target_1_16", [15, 9, 15], N_CLASSES, path)?,

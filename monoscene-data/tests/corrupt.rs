@@ -389,6 +389,60 @@ fn tampered_cache_files() {
     }
 }
 
+/// A NYUv2 cache file whose placement places no scene (an origin not finite or beyond any
+/// scene, a pose that is no rigid motion) is refused as its `.bin` would be, naming the file.
+#[test]
+fn nyu_cache_placements_are_checked_like_the_scans() {
+    use candle_core::{Device, Tensor};
+    let dir = tempfile::tempdir().unwrap();
+    monoscene_data::synthetic::write_split(dir.path(), "test", 1, 3).unwrap();
+    let bin = std::fs::read_dir(dir.path().join("NYUtest"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "bin"))
+        .unwrap();
+    let good = dir.path().join("good.safetensors");
+    NyuScan::read(&bin)
+        .unwrap()
+        .targets()
+        .write_cache(&good)
+        .unwrap();
+    monoscene_data::nyu::NyuTargets::read_cache(&good).unwrap();
+    let tensors = candle_core::safetensors::load(&good, &Device::Cpu).unwrap();
+    let with = |name: &str, key: &str, v: Vec<f32>| {
+        let mut m = tensors.clone();
+        let shape = m[key].dims().to_vec();
+        m.insert(
+            key.to_string(),
+            Tensor::from_vec(v, shape, &Device::Cpu).unwrap(),
+        );
+        let p = dir.path().join(name);
+        candle_core::safetensors::save(&m, &p).unwrap();
+        p
+    };
+    let mut scaled: Vec<f32> = vec![0.0; 16];
+    for i in 0..4 {
+        scaled[i * 5] = 2.0;
+    }
+    for (p, what) in [
+        (
+            with("nan.safetensors", "voxel_origin", vec![f32::NAN, 0.0, 0.0]),
+            "not finite",
+        ),
+        (
+            with("far.safetensors", "voxel_origin", vec![1e7, 0.0, 0.0]),
+            "beyond",
+        ),
+        (with("pose.safetensors", "cam_pose", scaled), "camera pose"),
+    ] {
+        check(
+            monoscene_data::nyu::NyuTargets::read_cache(&p).unwrap_err(),
+            &p,
+            what,
+        );
+    }
+}
+
 /// Inputs that are not regular files, or larger than any such file can be, are refused before
 /// they are read: a FIFO would block the open until something writes to it, `/dev/zero`
 /// never ends, and a sparse file of a gigabyte costs a gigabyte to read.
