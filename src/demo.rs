@@ -278,7 +278,10 @@ pub fn run(
         seconds: t.elapsed().as_secs_f64(),
     });
 
-    let cfg = demo_config();
+    let cfg = Config {
+        image_downscale: opts.downscale,
+        ..demo_config()
+    };
     let info = classes(Dataset::Nyu);
     let sample_opts = sample_options(opts.downscale);
     let eval_opts = SampleOptions {

@@ -44,6 +44,10 @@ pub struct Args {
     /// Run the convolutions with bf16 products and f32 sums (see `predict --bf16`).
     #[arg(long)]
     bf16: bool,
+    /// Scale the images down by this factor; by default the checkpoint's training scale
+    /// (`train --downscale`, the demo's 4), 1 for official checkpoints.
+    #[arg(long)]
+    downscale: Option<usize>,
 }
 
 /// The per-class IoU chart beside the JSON report: `NAME.iou.png` for `NAME.json`.
@@ -144,8 +148,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         train: false,
         frustum_size: 8,
         n_relations: cfg.n_relations.max(2),
-        downscale: 1,
+        downscale: a.downscale.unwrap_or(cfg.image_downscale),
     };
+    opts.validate(cfg.dataset)
+        .with_context(|| format!("--downscale {}", opts.downscale))?;
     let data = SceneDataset::open(
         cfg.dataset,
         &a.data_root,

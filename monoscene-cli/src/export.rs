@@ -19,7 +19,7 @@ pub struct Args {
     /// The `.onnx` file to write.
     #[arg(long)]
     out: PathBuf,
-    /// ONNX opset.
+    /// ONNX opset, 13 to 21.
     #[arg(long, default_value_t = 17)]
     opset: i64,
     /// Float16 weights and activations (inputs and outputs stay float32).
@@ -28,7 +28,8 @@ pub struct Args {
     /// Also output the CRP relation logits `p_logits`.
     #[arg(long)]
     with_relations: bool,
-    /// Image size `H,W` the model takes (default: the preset's, 480,640 or 370,1220).
+    /// Image size `H,W` the model takes (default: the preset's, 480,640 or 370,1220, divided
+    /// by the checkpoint's training downscale).
     #[arg(long, value_delimiter = ',')]
     image_size: Option<Vec<usize>>,
 }
@@ -48,6 +49,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     opts.opset = a.opset;
     opts.fp16 = a.fp16;
     opts.with_relations = a.with_relations;
+    // A network trained on scaled-down images is exported at that scale unless told otherwise.
+    if cfg.image_downscale > 1 {
+        opts.image_size = opts.image_size.map(|s| s / cfg.image_downscale);
+    }
     if let Some(s) = &a.image_size {
         if s.len() != 2 {
             bail!("--image-size takes H,W, got {s:?}");

@@ -69,6 +69,10 @@ pub struct Args {
     /// AVX512-BF16; on the official NYUv2 network 99.6 % of the labels stay the same).
     #[arg(long)]
     bf16: bool,
+    /// Scale the images down by this factor after reading them; by default the checkpoint's
+    /// training scale (`train --downscale`, the demo's 4), 1 for official checkpoints.
+    #[arg(long)]
+    downscale: Option<usize>,
     /// Print the seconds of each stage (checkpoint, image and camera, weights, forward,
     /// rendering, each output file) of each image.
     #[arg(long)]
@@ -127,7 +131,7 @@ fn custom_camera(a: &Args, dataset: Dataset) -> Result<Option<(Intrinsics, [[f64
 }
 
 /// The prepared sample of one input, the grid's scene-frame origin.
-fn prepare(input: &Input, dataset: Dataset, ui: &Ui) -> Result<(Sample, [f64; 3])> {
+fn prepare(input: &Input, dataset: Dataset, factor: usize, ui: &Ui) -> Result<(Sample, [f64; 3])> {
     let path = &input.image;
     let p = infer::prepare(dataset, path, &input.camera).with_context(|| match &input.camera {
         Camera::NyuScan(scan) => format!(
@@ -146,7 +150,19 @@ fn prepare(input: &Input, dataset: Dataset, ui: &Ui) -> Result<(Sample, [f64; 3]
             s.img_h
         ));
     }
-    Ok((p.sample, p.origin))
+    let mut sample = p.sample;
+    if factor > 1 {
+        let (w, h) = (sample.img_w, sample.img_h);
+        let min = monoscene::data::dataset::MIN_IMAGE_SIDE;
+        if w / factor < min || h / factor < min {
+            bail!(
+                "{}: {w}x{h} pixels, which --downscale {factor} would leave under {min} a side",
+                path.display()
+            );
+        }
+        monoscene::data::dataset::downscale(&mut sample, factor);
+    }
+    Ok((sample, p.origin))
 }
 
 /// Classes the renderings leave out: NYUv2's ceiling (it would cover the room, as in the
@@ -369,6 +385,12 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     common::check_dataset_scene(&a.checkpoint, &cfg)?;
     stages.mark("checkpoint header");
     let dataset = cfg.dataset;
+    // The scale the network was trained at, unless told otherwise.
+    let factor = a.downscale.unwrap_or(cfg.image_downscale);
+    let max = monoscene::model::MAX_IMAGE_DOWNSCALE;
+    if !(1..=max).contains(&factor) {
+        bail!("--downscale {factor}: the factor is 1 to {max}");
+    }
     let inputs = inputs(&a, dataset)?;
     let extras = Extras {
         logits: a.save_logits,
@@ -379,7 +401,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     // and the outputs are staged until the last image is done: all of them or none.
     let staged = if many && a.strict {
         for input in &inputs {
-            prepare(input, dataset, &Ui { quiet: true })?;
+            prepare(input, dataset, factor, &Ui { quiet: true })?;
         }
         let created = OutDir::create(&a.out, &[])?;
         Some((created, Staging::new(&a.out)?))
@@ -398,7 +420,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     for input in &inputs {
         // An input's own failure skips it (or, with --strict or alone, ends the command);
         // the model's loading is everyone's and ends it.
-        let prepared = match prepare(input, dataset, ui) {
+        let prepared = match prepare(input, dataset, factor, ui) {
             Err(e) if !many || a.strict => return Err(e),
             p => p,
         };

@@ -1120,6 +1120,48 @@ fn demo_writes_its_summary() {
             .all(|f| Path::new(f.as_str().unwrap()).exists()),
         "{files:?}"
     );
+    // eval and predict run the checkpoint at the scale it was trained at (the demo's 1:4,
+    // recorded in it): they reproduce the demo's metrics and its prediction.
+    let best = out.join("run/best.safetensors");
+    let json = tmp.path().join("m.json");
+    let st = bin()
+        .args(["--quiet", "eval", "--checkpoint"])
+        .arg(&best)
+        .arg("--data-root")
+        .arg(out.join("data"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert_success(&st);
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    for k in ["iou", "miou"] {
+        assert_eq!(m[k], v["model"][k], "{k}: eval {m} against the demo's {v}");
+    }
+    let labels = files
+        .iter()
+        .map(|f| PathBuf::from(f.as_str().unwrap()))
+        .find(|f| f.to_string_lossy().ends_with(".labels.npy"))
+        .unwrap();
+    let stem = labels
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .replace(".labels.npy", "");
+    let st = bin()
+        .args(["--quiet", "predict", "--no-html", "--checkpoint"])
+        .arg(&best)
+        .arg("--image")
+        .arg(out.join(format!("data/NYUtest/{stem}_color.jpg")))
+        .arg("--out")
+        .arg(tmp.path().join("p"))
+        .output()
+        .unwrap();
+    assert_success(&st);
+    assert_eq!(
+        read_npy_u8(&tmp.path().join(format!("p/{stem}_color.labels.npy"))),
+        read_npy_u8(&labels)
+    );
     assert!(files
         .iter()
         .any(|f| f.as_str().unwrap().ends_with("prediction_vs_truth.png")));

@@ -45,7 +45,19 @@ pub struct Config {
     /// Drop-connect rate of the backbone (training only; the reference uses 0).
     #[serde(default)]
     pub drop_connect_rate: f64,
+    /// The factor the training images were scaled down by (1: the dataset's own size). The
+    /// network is evaluated and run at that scale unless told otherwise: a small model
+    /// trained on 160x120 images sees other features at 640x480.
+    #[serde(default = "one")]
+    pub image_downscale: usize,
 }
+
+fn one() -> usize {
+    1
+}
+
+/// The largest [`Config::image_downscale`] (a 32-pixel side of a 1024-pixel image).
+pub const MAX_IMAGE_DOWNSCALE: usize = 32;
 
 impl Config {
     /// The official NYUv2 model: B7, feature 200, projection scale 1, 60x36x60, 12 classes,
@@ -62,6 +74,7 @@ impl Config {
             n_relations: 4,
             context_prior: true,
             drop_connect_rate: 0.0,
+            image_downscale: 1,
         }
     }
 
@@ -79,6 +92,7 @@ impl Config {
             n_relations: 4,
             context_prior: true,
             drop_connect_rate: 0.0,
+            image_downscale: 1,
         }
     }
 
@@ -127,6 +141,12 @@ impl Config {
         }
         if self.project_scale == 0 {
             return bad("project_scale is 0".into());
+        }
+        if !(1..=MAX_IMAGE_DOWNSCALE).contains(&self.image_downscale) {
+            return bad(format!(
+                "image_downscale {} is not in 1..={MAX_IMAGE_DOWNSCALE}",
+                self.image_downscale
+            ));
         }
         // The DDR bottlenecks squeeze to feature / 4 channels and expand back.
         if self.feature < 4 || !self.feature.is_multiple_of(4) {
@@ -647,6 +667,15 @@ mod tests {
             },
             "CRP",
         );
+        for image_downscale in [0, MAX_IMAGE_DOWNSCALE + 1] {
+            bad(
+                Config {
+                    image_downscale,
+                    ..Config::nyu()
+                },
+                "image_downscale",
+            );
+        }
         // Without the CRP the 1:16 grid may be a single voxel.
         Config {
             full_scene_size: [4, 4, 4],
@@ -663,6 +692,13 @@ mod tests {
         assert!(j.contains("\"kitti\"") && j.contains("\"B7\""), "{j}");
         let back: Config = serde_json::from_str(&j).unwrap();
         assert_eq!(back, Config::kitti());
+        // Written before the training scale was recorded: scale 1.
+        let old = j.replace(",\"image_downscale\":1", "");
+        assert_ne!(old, j);
+        assert_eq!(
+            serde_json::from_str::<Config>(&old).unwrap(),
+            Config::kitti()
+        );
         assert_eq!("NYU".parse::<Dataset>().unwrap(), Dataset::Nyu);
         assert_eq!("semantic_kitti".parse::<Dataset>().unwrap(), Dataset::Kitti);
         assert!("scannet".parse::<Dataset>().is_err());

@@ -293,6 +293,7 @@ fn checkpointed_gradients_equal_the_plain_ones_nyu() {
         full_scene_size: [16, 8, 16],
         project_res: vec![1, 2, 4, 8],
         drop_connect_rate: 0.0,
+        image_downscale: 1,
         ..Config::nyu()
     };
     check("nyu", case(cfg, (64, 96)));

@@ -264,6 +264,7 @@ impl TrainConfig {
             cfg.feature = f;
         }
         cfg.context_prior = !self.no_context_prior;
+        cfg.image_downscale = self.downscale;
         cfg.validate()
             .map_err(|e| ConfigError::Invalid(e.to_string()))?;
         Ok(cfg)
