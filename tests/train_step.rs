@@ -291,7 +291,8 @@ fn the_memory_report_names_the_blocks_and_changes_nothing() {
     for want in [
         "net_rgb.encoder.original_model.blocks.1",
         "net_rgb.decoder.up1._net.0",
-        "flosp",
+        "flosp.scales_1_2_4",
+        "flosp.scales_8",
         "net_3d_decoder.process_1_4.0.main.0",
         "net_3d_decoder.process_1_4.1",
         "net_3d_decoder.CP_mega_voxels",

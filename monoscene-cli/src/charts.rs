@@ -74,6 +74,20 @@ fn significant(v: f64) -> String {
     }
 }
 
+/// How many step ticks an axis up to `xmax` gets: one a step for short runs, else ten.
+fn step_labels(xmax: f64) -> usize {
+    (xmax.floor() as usize + 1).clamp(2, 10)
+}
+
+/// A step tick's label: steps are whole numbers, so a tick between two is left blank.
+fn step_label(v: &f64) -> String {
+    if (v - v.round()).abs() < 1e-6 {
+        format!("{v:.0}")
+    } else {
+        String::new()
+    }
+}
+
 /// An exponential moving average (0.9), so that a trend reads through per-step noise.
 fn smoothed(points: &[(usize, f64)]) -> Vec<(f64, f64)> {
     let mut ema: Option<f64> = None;
@@ -133,11 +147,16 @@ pub fn draw_curves<DB: DrawingBackend>(
         .label_style((FONT, 16))
         .axis_desc_style((FONT, 18))
         .y_label_formatter(&|v| significant(*v))
-        .x_label_formatter(&|v| format!("{v:.0}"))
+        .x_labels(step_labels(xmax))
+        .x_label_formatter(&step_label)
         .light_line_style(TRANSPARENT)
         .draw()?;
     for (i, (name, points)) in names.iter().zip(series).enumerate() {
         let color = PALETTE[i % PALETTE.len()];
+        // A single step draws no line: its point is marked.
+        if points.len() == 1 {
+            chart.draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled())))?;
+        }
         chart
             .draw_series(LineSeries::new(points, color.stroke_width(2)))?
             .label(name.as_str())
@@ -173,7 +192,8 @@ pub fn draw_curves<DB: DrawingBackend>(
         .y_desc("%")
         .label_style((FONT, 16))
         .axis_desc_style((FONT, 18))
-        .x_label_formatter(&|v| format!("{v:.0}"))
+        .x_labels(step_labels(xmax))
+        .x_label_formatter(&step_label)
         .y_label_formatter(&|v| format!("{v:.0}"))
         .light_line_style(TRANSPARENT)
         .draw()?;
@@ -306,6 +326,7 @@ mod tests {
         texts: Vec<String>,
         paths: Vec<((u8, u8, u8), Vec<BackendCoord>)>,
         bars: Vec<((u8, u8, u8), BackendCoord, BackendCoord)>,
+        circles: usize,
     }
 
     /// A backend that records what is drawn (the drawing area owns its backend, so the
@@ -348,6 +369,16 @@ mod tests {
             if fill {
                 self.0.borrow_mut().bars.push((style.color().rgb, a, b));
             }
+            Ok(())
+        }
+        fn draw_circle<S: BackendStyle>(
+            &mut self,
+            _: BackendCoord,
+            _: u32,
+            _: &S,
+            _: bool,
+        ) -> Result<(), Failed> {
+            self.0.borrow_mut().circles += 1;
             Ok(())
         }
         fn draw_text<T: BackendTextStyle>(
@@ -439,6 +470,31 @@ mod tests {
             .paths
             .iter()
             .any(|(c, p)| *c == rgb(PALETTE[2]) && p.len() == 2));
+    }
+
+    #[test]
+    fn a_short_run_has_whole_step_ticks_and_its_one_step_marked() {
+        font();
+        let mut losses = BTreeMap::new();
+        losses.insert("total".to_string(), vec![(1, 2.0), (2, 1.5)]);
+        let (area, rec) = recorder();
+        draw_curves(&area, &losses, &[]).unwrap();
+        let rec = rec.borrow();
+        // The step ticks, drawn after the axis title: each whole step once (not "0 0 0 1 1").
+        let t = &rec.texts;
+        let at = t.iter().position(|s| s == "step").unwrap();
+        let ticks: Vec<&str> = t[at + 1..]
+            .iter()
+            .take_while(|s| s.parse::<f64>().is_ok())
+            .map(String::as_str)
+            .collect();
+        assert_eq!(ticks, ["0", "1", "2"], "{t:?}");
+        // One step: no line, a marked point.
+        let mut one = BTreeMap::new();
+        one.insert("total".to_string(), vec![(1, 2.0)]);
+        let (area, rec) = recorder();
+        draw_curves(&area, &one, &[]).unwrap();
+        assert_eq!(rec.borrow().circles, 1);
     }
 
     #[test]

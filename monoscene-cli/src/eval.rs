@@ -178,8 +178,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             Some(s) => {
                 let info = classes(cfg.dataset);
                 let title = format!(
-                    "SSC IoU per class: mIoU {:.1} %, {n} scenes",
-                    100.0 * s.miou
+                    "SSC IoU per class: mIoU {:.1} %, {n} scene{}",
+                    100.0 * s.miou,
+                    if n == 1 { "" } else { "s" }
                 );
                 charts::class_iou_png(&title, &info.names, &s.iou_per_class, &info.colors)?
             }

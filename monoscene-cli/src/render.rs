@@ -264,7 +264,8 @@ impl VoxelScene<'_> {
         let (ca, sa) = (35f64.to_radians().cos(), 35f64.to_radians().sin());
         let back = norm(add(scale(ground, -ca), scale(side, sa)));
         let dir = norm(add(scale(back, 1.0), scale(up, 0.85)));
-        let eye = add(center, scale(dir, radius * 2.3));
+        let distance = radius * 2.3;
+        let eye = add(center, scale(dir, distance));
         let fwd = norm(sub(center, eye));
         let right = norm(cross(fwd, up));
         let down = cross(fwd, right);
@@ -273,7 +274,9 @@ impl VoxelScene<'_> {
             right,
             down,
             fwd,
-            f: w.min(h) as f64 * 1.25,
+            // The grid's bounding sphere fits the image's shorter side, with a margin: a
+            // sphere of radius r seen from d spans f r / sqrt(d^2 - r^2) pixels each way.
+            f: 0.47 * w.min(h) as f64 * (distance * distance - radius * radius).sqrt() / radius,
             w,
             h,
         }

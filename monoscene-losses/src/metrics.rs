@@ -353,7 +353,8 @@ impl fmt::Display for SscMetrics {
             .max()
             .unwrap_or(0)
             .max("IoU (completion)".len());
-        writeln!(f, "SSC metrics over {} batch(es), in %", self.batches)?;
+        let plural = if self.batches == 1 { "" } else { "es" };
+        writeln!(f, "SSC metrics over {} batch{plural}, in %", self.batches)?;
         write!(f, "{:<name_w$}", "")?;
         for (s, _) in &scopes {
             write!(f, " {:>9}", s.label())?;

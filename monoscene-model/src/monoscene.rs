@@ -283,10 +283,20 @@ impl Config {
     pub fn infer_from_shapes(shapes: &ShapeMap) -> Result<Self> {
         let p = "net_3d_decoder.";
         let dataset = Self::infer_dataset(shapes, p).ok_or_else(|| {
-            Error::Config(
-                "the weights hold no MonoScene 3D decoder (no net_3d_decoder.ssc_head*.conv_classes.weight)"
-                    .into(),
-            )
+            // Say what the file holds instead: often no MonoScene weights at all.
+            let first = shapes.keys().min().map_or(String::new(), |k| {
+                format!(", the first {}", crate::error::prefix(k))
+            });
+            let mine = shapes
+                .keys()
+                .filter(|k| k.starts_with("net_rgb.") || k.starts_with(p))
+                .count();
+            Error::Config(format!(
+                "the weights hold no MonoScene 3D decoder (no \
+                 net_3d_decoder.ssc_head*.conv_classes.weight): {} tensors, {mine} of them \
+                 MonoScene's{first}",
+                shapes.len()
+            ))
         })?;
         let mut cfg = Self::preset(dataset);
         let (head, first) = match dataset {
@@ -511,9 +521,13 @@ impl MonoScene {
                 inputs.extend(&feats[done..done + take]);
                 inputs.extend([&pix_i, &mask_i]);
                 let (flosp, has_acc) = (self.flosp, x3d.is_some());
+                // Named by its scales, so that a memory report tells the regions apart.
+                let name = scales
+                    .iter()
+                    .fold("flosp.scales".to_string(), |n, s| format!("{n}_{s}"));
                 x3d = Some(recompute::region1(
                     Level::Both,
-                    "flosp",
+                    &name,
                     train,
                     &inputs,
                     move |xs| {
@@ -702,6 +716,18 @@ mod tests {
         assert_eq!("NYU".parse::<Dataset>().unwrap(), Dataset::Nyu);
         assert_eq!("semantic_kitti".parse::<Dataset>().unwrap(), Dataset::Kitti);
         assert!("scannet".parse::<Dataset>().is_err());
+    }
+
+    #[test]
+    fn weights_of_no_monoscene_are_named_for_what_they_hold() {
+        let mut shapes = ShapeMap::new();
+        shapes.insert("eval.P_logits".into(), vec![1]);
+        shapes.insert("net_rgb.encoder.x".into(), vec![2]);
+        let e = Config::infer_from_shapes(&shapes).unwrap_err().to_string();
+        assert!(
+            e.contains("2 tensors, 1 of them MonoScene's, the first eval.P_logits"),
+            "{e}"
+        );
     }
 
     #[test]
