@@ -22,7 +22,8 @@ impl Ui {
         let pb = ProgressBar::new(n as u64);
         pb.set_style(
             ProgressStyle::with_template(
-                "{msg:>10} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {per_sec}",
+                // The bar takes what the terminal's width leaves, so that a line never wraps.
+                "{msg:>10} [{wide_bar}] {pos}/{len} {elapsed_precise} eta {eta}",
             )
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> "),

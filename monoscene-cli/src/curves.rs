@@ -21,7 +21,14 @@ pub struct Curves {
     bar: ProgressBar,
     losses: BTreeMap<String, Vec<(usize, f64)>>,
     val: Vec<(usize, f64, f64)>,
+    /// Where no terminal shows the bar (a log file, a CI job): a line now and then instead,
+    /// and when the last one was.
+    log: Option<std::time::Instant>,
+    total: Option<usize>,
 }
+
+/// Seconds between the progress lines written where no terminal shows the bar.
+const LOG_SECONDS: u64 = 30;
 
 impl Curves {
     /// Observes a run writing into `dir`; `total` steps for the bar when known.
@@ -31,11 +38,16 @@ impl Curves {
             None if ui.quiet => ProgressBar::hidden(),
             None => ProgressBar::new_spinner(),
         };
+        use std::io::IsTerminal;
+        let log = (!ui.quiet && !std::io::stderr().is_terminal())
+            .then(|| std::time::Instant::now() - std::time::Duration::from_secs(LOG_SECONDS));
         Self {
             dir,
             bar,
             losses: BTreeMap::new(),
             val: Vec::new(),
+            log,
+            total,
         }
     }
 
@@ -51,10 +63,16 @@ impl Observer for Curves {
         let peak = monoscene::fit::peak_memory()
             .map(|b| format!(" peak {:.1} GiB", b as f64 / (1u64 << 30) as f64))
             .unwrap_or_default();
-        self.bar.set_message(format!(
-            "epoch {} step {} loss {:.4} lr {lr:.1e}{peak}",
-            s.epoch, s.step, l.total
-        ));
+        let line = format!("epoch {} loss {:.4} lr {lr:.1e}{peak}", s.epoch, l.total);
+        if self
+            .log
+            .is_some_and(|t| t.elapsed().as_secs() >= LOG_SECONDS)
+        {
+            let of = self.total.map(|n| format!("/{n}")).unwrap_or_default();
+            eprintln!("step {}{of} {line}", s.step);
+            self.log = Some(std::time::Instant::now());
+        }
+        self.bar.set_message(line);
         self.bar.tick();
         self.losses
             .entry("total".into())

@@ -269,6 +269,29 @@ fn train_checks_every_option_before_writing_and_stops_when_it_diverges() {
             }
         }
     }
+    // Where no terminal shows the progress bar (here a pipe), a line says how far it is.
+    let st = bin()
+        .args([
+            "train",
+            "--preset",
+            "nyu",
+            "--backbone",
+            "b0",
+            "--feature",
+            "8",
+        ])
+        .args(["--downscale", "4", "--max-steps", "1", "--data-root"])
+        .arg(&data)
+        .arg("--out")
+        .arg(tmp.path().join("logged"))
+        .output()
+        .unwrap();
+    assert_success(&st);
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(
+        err.lines().any(|l| l.starts_with("step 1/1 epoch 0 loss")),
+        "{err}"
+    );
     // A run that fails before its first checkpoint leaves no folder behind.
     let fresh = tmp.path().join("fresh");
     let st = train(&data, &fresh, &["--feature", "8", "--lr", "1e308"]);

@@ -264,6 +264,8 @@ impl TrainConfig {
             cfg.feature = f;
         }
         cfg.context_prior = !self.no_context_prior;
+        // The training scale, checked as the samples' before the network records it.
+        self.sample_options(&cfg)?;
         cfg.image_downscale = self.downscale;
         cfg.validate()
             .map_err(|e| ConfigError::Invalid(e.to_string()))?;
