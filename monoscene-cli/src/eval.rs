@@ -11,7 +11,7 @@ use monoscene::dataset::{SampleOptions, SceneDataset};
 use monoscene::infer::{predict, score};
 use monoscene::losses::{Scope, SscMetrics, SscStats};
 use monoscene::model::ops::{with_precision, Precision};
-use monoscene::model::MonoScene;
+use monoscene::model::{Dataset, MonoScene};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
@@ -31,9 +31,10 @@ pub struct Args {
     /// Preprocess cache folder (`monoscene preprocess`); used when given, filled on first use.
     #[arg(long)]
     preprocess_root: Option<PathBuf>,
-    /// Split: train, val or test.
-    #[arg(long, default_value = "test")]
-    split: String,
+    /// Split: train, val or test (default: NYUv2's test, SemanticKITTI's val: its test
+    /// sequences have no public labels).
+    #[arg(long)]
+    split: Option<String>,
     /// Write the metrics as JSON here, and a bar chart of the per-class IoU beside it
     /// (`NAME.iou.png` for `NAME.json`).
     #[arg(long)]
@@ -152,16 +153,25 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     };
     opts.validate(cfg.dataset)
         .with_context(|| format!("--downscale {}", opts.downscale))?;
+    let split = match (cfg.dataset, a.split.as_deref()) {
+        (Dataset::Kitti, Some("test")) => bail!(
+            "--split test: SemanticKITTI's test sequences (11-21) have no public labels to score; \
+             the reference evaluates on val (sequence 08)"
+        ),
+        (_, Some(s)) => s,
+        (Dataset::Kitti, None) => "val",
+        (Dataset::Nyu, None) => "test",
+    };
     let data = SceneDataset::open(
         cfg.dataset,
         &a.data_root,
-        &a.split,
+        split,
         a.preprocess_root.as_deref(),
         opts,
     )
-    .with_context(|| format!("opening {} split {}", a.data_root.display(), a.split))?;
+    .with_context(|| format!("opening {} split {split}", a.data_root.display()))?;
     if data.is_empty() {
-        bail!("{}: split {} has no scenes", a.data_root.display(), a.split);
+        bail!("{}: split {split} has no scenes", a.data_root.display());
     }
     let model = common::load_weights(file, &cfg, &device)?;
     let (metrics, n) = evaluate(

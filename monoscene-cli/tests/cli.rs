@@ -972,6 +972,25 @@ fn predict_on_the_semantic_kitti_sample() {
     .unwrap();
     assert_eq!(labels, predict(&model, &sample, &dev).unwrap().labels);
     assert!(out.join("000000.png").exists() && out.join("000000.ply").exists());
+    // eval scores SemanticKITTI's val split by default (sequence 08, the sample's frame);
+    // its test sequences have no labels, which is said before anything loads.
+    let eval = |extra: &[&str]| {
+        bin()
+            .args(["--quiet", "eval", "--checkpoint"])
+            .arg(&ck)
+            .arg("--data-root")
+            .arg(fx.join("samples/semantic_kitti"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let st = eval(&[]);
+    assert_success(&st);
+    assert!(
+        String::from_utf8_lossy(&st.stdout).contains("over 1 batch,"),
+        "{st:?}"
+    );
+    assert_one_line_error(&eval(&["--split", "test"]), "no public labels");
     // calib.txt without P2: a one-line error naming it.
     let bad = tmp.path().join("calib.txt");
     std::fs::write(

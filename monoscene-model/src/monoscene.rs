@@ -222,7 +222,7 @@ impl Config {
         if !(0.0..1.0).contains(&self.drop_connect_rate) {
             return bad(format!(
                 "drop_connect_rate {} is not in [0, 1)",
-                self.drop_connect_rate
+                crate::error::brief(&self.drop_connect_rate)
             ));
         }
         Ok(())
