@@ -66,7 +66,14 @@ pub struct Prepared {
 /// Reads `image` and prepares it with `camera` for a model of `dataset`. Needs no model: a
 /// program can check its inputs before it loads one.
 pub fn prepare(dataset: Dataset, image: &Path, camera: &Camera) -> Result<Prepared, InferError> {
-    let rgb = RgbImage::open(image)?;
+    // A NYUv2 scan's camera is the dataset's 640x480 one: another size is refused from the
+    // image's header, before it is decoded.
+    let rgb = match camera {
+        Camera::NyuScan(_) if dataset == Dataset::Nyu => {
+            RgbImage::open_exact(image, nyu::IMG_W, nyu::IMG_H)?
+        }
+        _ => RgbImage::open(image)?,
+    };
     let name = image
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())

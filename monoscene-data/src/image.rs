@@ -57,6 +57,12 @@ impl RgbImage {
 
     /// Decodes a PNG or JPEG file to 8-bit RGB (like PIL's `convert("RGB")`).
     pub fn open(path: &Path) -> Result<Self> {
+        Self::open_if(path, |_, _| None)
+    }
+
+    /// [`RgbImage::open`], refusing before a pixel is decoded the sizes for which `refuse`
+    /// says what was expected instead.
+    fn open_if(path: &Path, refuse: impl Fn(u32, u32) -> Option<String>) -> Result<Self> {
         // More than an accepted image needs: 16-bit RGBA stored uncompressed (8 bytes a pixel,
         // plus each row's filter byte and the chunks' headers), with room for metadata.
         let most = MAX_IMAGE_PIXELS * 8 + MAX_IMAGE_PIXELS / 4 + (64 << 20);
@@ -69,12 +75,20 @@ impl RgbImage {
             }
             Err(e) => return Err(e),
         };
-        Self::decode(&bytes, path)
+        Self::decode_if(&bytes, path, refuse)
     }
 
     /// Decodes PNG or JPEG bytes; `path` only names the source in errors. A JPEG must be
     /// whole: its decoder fills the missing rows of a truncated file without an error.
     pub fn decode(bytes: &[u8], path: &Path) -> Result<Self> {
+        Self::decode_if(bytes, path, |_, _| None)
+    }
+
+    fn decode_if(
+        bytes: &[u8],
+        path: &Path,
+        refuse: impl Fn(u32, u32) -> Option<String>,
+    ) -> Result<Self> {
         if bytes.starts_with(&[0xFF, 0xD8]) && !jpeg_complete(bytes) {
             return Err(DataError::ImageDecode {
                 path: path.to_path_buf(),
@@ -101,6 +115,14 @@ impl RgbImage {
                  megapixels are read",
                 MAX_IMAGE_PIXELS >> 20
             )));
+        }
+        if let Some(expected) = refuse(w, h) {
+            return Err(DataError::ImageSize {
+                path: path.to_path_buf(),
+                width: w,
+                height: h,
+                expected,
+            });
         }
         let mut limits = image::Limits::default();
         limits.max_image_width = Some(MAX_IMAGE_SIDE);
@@ -147,30 +169,18 @@ impl RgbImage {
 
     /// Decodes `path` and checks that it is exactly `width x height`.
     pub fn open_exact(path: &Path, width: usize, height: usize) -> Result<Self> {
-        let img = Self::open(path)?;
-        if img.width != width || img.height != height {
-            return Err(DataError::ImageSize {
-                path: path.to_path_buf(),
-                width: img.width as u32,
-                height: img.height as u32,
-                expected: format!("{width}x{height}"),
-            });
-        }
-        Ok(img)
+        Self::open_if(path, |w, h| {
+            (w as usize != width || h as usize != height).then(|| format!("{width}x{height}"))
+        })
     }
 
     /// Decodes `path` and crops its top-left `width x height` (SemanticKITTI's 1220x370 crop);
     /// fails when the image is smaller.
     pub fn open_cropped(path: &Path, width: usize, height: usize) -> Result<Self> {
-        let img = Self::open(path)?;
-        if img.width < width || img.height < height {
-            return Err(DataError::ImageSize {
-                path: path.to_path_buf(),
-                width: img.width as u32,
-                height: img.height as u32,
-                expected: format!("at least {width}x{height}"),
-            });
-        }
+        let img = Self::open_if(path, |w, h| {
+            ((w as usize) < width || (h as usize) < height)
+                .then(|| format!("at least {width}x{height}"))
+        })?;
         img.crop(width, height)
     }
 

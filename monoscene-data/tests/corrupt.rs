@@ -389,6 +389,32 @@ fn tampered_cache_files() {
     }
 }
 
+/// An image of the wrong size for its camera is refused from its header, before a pixel is
+/// decoded: here a PNG cut inside its pixel data, which decoding would call truncated.
+#[test]
+fn a_wrong_size_is_refused_before_decoding() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("small.png");
+    image::RgbImage::new(64, 48).save(&p).unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    // Without its end chunk (12 bytes) and the last bytes of its data.
+    std::fs::write(&p, &bytes[..bytes.len() - 20]).unwrap();
+    assert!(matches!(
+        RgbImage::open(&p).unwrap_err(),
+        DataError::ImageDecode { .. }
+    ));
+    check(
+        RgbImage::open_exact(&p, 640, 480).unwrap_err(),
+        &p,
+        "640x480",
+    );
+    check(
+        RgbImage::open_cropped(&p, 1220, 370).unwrap_err(),
+        &p,
+        "at least 1220x370",
+    );
+}
+
 /// A NYUv2 cache file whose placement places no scene (an origin not finite or beyond any
 /// scene, a pose that is no rigid motion) is refused as its `.bin` would be, naming the file.
 #[test]
