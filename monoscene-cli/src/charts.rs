@@ -298,6 +298,28 @@ pub fn draw_class_iou<DB: DrawingBackend>(
     Ok(())
 }
 
+/// Height of the strip [`titled`] adds above an image.
+const TITLE_STRIP: u32 = 40;
+
+/// `img` below a strip holding `title` (the renderings side by side say which is which).
+pub fn titled(img: &RgbImage, title: &str) -> Result<RgbImage> {
+    let strip = bitmap(img.width(), TITLE_STRIP, |root| {
+        root.draw(&Text::new(
+            title.to_string(),
+            (img.width() as i32 / 2, TITLE_STRIP as i32 / 2),
+            TextStyle::from((FONT, 24).into_font()).pos(Pos::new(HPos::Center, VPos::Center)),
+        ))
+    })?;
+    let mut out = RgbImage::from_pixel(
+        img.width(),
+        img.height() + TITLE_STRIP,
+        image::Rgb([255; 3]),
+    );
+    image::imageops::overlay(&mut out, &strip, 0, 0);
+    image::imageops::overlay(&mut out, img, 0, i64::from(TITLE_STRIP));
+    Ok(out)
+}
+
 /// The per-class IoU chart as a bitmap: [`draw_class_iou`], 900 wide, 34 pixels a class.
 pub fn class_iou_png(
     title: &str,
@@ -495,6 +517,20 @@ mod tests {
         let (area, rec) = recorder();
         draw_curves(&area, &one, &[]).unwrap();
         assert_eq!(rec.borrow().circles, 1);
+    }
+
+    #[test]
+    fn a_title_is_drawn_above_the_image() {
+        let img = RgbImage::from_pixel(300, 100, image::Rgb([0, 0, 255]));
+        let out = titled(&img, "prediction").unwrap();
+        assert_eq!(out.dimensions(), (300, 100 + TITLE_STRIP));
+        // The image below, untouched; dark text in the strip above.
+        assert!((0..100).all(|y| out.get_pixel(150, y + TITLE_STRIP).0 == [0, 0, 255]));
+        let dark = (0..TITLE_STRIP)
+            .flat_map(|y| (0..300).map(move |x| (x, y)))
+            .filter(|&(x, y)| out.get_pixel(x, y).0[0] < 128)
+            .count();
+        assert!(dark > 50, "{dark} dark pixels in the title strip");
     }
 
     #[test]

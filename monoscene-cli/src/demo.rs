@@ -3,6 +3,7 @@
 //! baselines), with its progress, the held-out room's rendering and interactive view beside
 //! its ground truth, and `summary.json`.
 
+use crate::charts::titled;
 use crate::common::{self, Ui};
 use crate::curves::Curves;
 use crate::output::{write_atomic, write_json};
@@ -123,7 +124,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             let view = GridView::new(Dataset::Nyu, sample, h.origin, pred.dims)?;
             let both = a.out.join(format!("{stem}.prediction_vs_truth.png"));
             save_png(
-                &side_by_side(&view.render(&pred.labels)?, &view.render(gt.as_slice())?),
+                &side_by_side(
+                    &titled(&view.render(&pred.labels)?, "prediction")?,
+                    &titled(&view.render(gt.as_slice())?, "ground truth")?,
+                ),
                 &both,
             )?;
             files.push(both);
