@@ -99,7 +99,8 @@ pub fn prepare(dataset: Dataset, image: &Path, camera: &Camera) -> Result<Prepar
             }
             if !scan.exists() {
                 return Err(InferError::Invalid(format!(
-                    "{}: no such NYUv2 scan, the camera of {} (--scan names another;                      --intrinsics gives a camera of your own)",
+                    "{}: no such NYUv2 scan, the camera of {} (--scan names another; \
+                     --intrinsics gives a camera of your own)",
                     scan.display(),
                     image.display()
                 )));
@@ -166,6 +167,31 @@ pub fn prepare(dataset: Dataset, image: &Path, camera: &Camera) -> Result<Prepar
     }
 }
 
+/// [`prepare`], then the image scaled down `factor` times (with its intrinsics and projected
+/// pixels: [`downscale`](monoscene_data::dataset::downscale)): the scale a network was
+/// trained at, [`Config::image_downscale`](monoscene_model::Config::image_downscale).
+pub fn prepare_at(
+    dataset: Dataset,
+    image: &Path,
+    camera: &Camera,
+    factor: usize,
+) -> Result<Prepared, InferError> {
+    let mut p = prepare(dataset, image, camera)?;
+    if factor > 1 {
+        let (w, h) = (p.sample.img_w, p.sample.img_h);
+        let min = monoscene_data::dataset::MIN_IMAGE_SIDE;
+        if w / factor < min || h / factor < min {
+            return Err(InferError::Invalid(format!(
+                "{}: {w}x{h} pixels, which a downscaling by {factor} would leave under {min} a \
+                 side",
+                image.display()
+            )));
+        }
+        monoscene_data::dataset::downscale(&mut p.sample, factor);
+    }
+    Ok(p)
+}
+
 /// The front door: a loaded network and its device, from image file and camera to labels.
 ///
 /// ```no_run
@@ -205,13 +231,14 @@ impl Predictor {
         self.model.config().dataset
     }
 
-    /// [`prepare`] for this network.
+    /// [`prepare_at`] for this network, at the image scale it was trained at.
     pub fn prepare(
         &self,
         image: impl AsRef<Path>,
         camera: &Camera,
     ) -> Result<Prepared, InferError> {
-        prepare(self.dataset(), image.as_ref(), camera)
+        let cfg = self.model.config();
+        prepare_at(self.dataset(), image.as_ref(), camera, cfg.image_downscale)
     }
 
     /// The eval-mode prediction of a prepared sample.

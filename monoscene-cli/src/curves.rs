@@ -22,7 +22,7 @@ pub struct Curves {
     losses: BTreeMap<String, Vec<(usize, f64)>>,
     val: Vec<(usize, f64, f64)>,
     /// Where no terminal shows the bar (a log file, a CI job): a line now and then instead,
-    /// and when the last one was.
+    /// and when the next one is due.
     log: Option<std::time::Instant>,
     total: Option<usize>,
 }
@@ -39,8 +39,7 @@ impl Curves {
             None => ProgressBar::new_spinner(),
         };
         use std::io::IsTerminal;
-        let log = (!ui.quiet && !std::io::stderr().is_terminal())
-            .then(|| std::time::Instant::now() - std::time::Duration::from_secs(LOG_SECONDS));
+        let log = (!ui.quiet && !std::io::stderr().is_terminal()).then(std::time::Instant::now);
         Self {
             dir,
             bar,
@@ -64,13 +63,11 @@ impl Observer for Curves {
             .map(|b| format!(" peak {:.1} GiB", b as f64 / (1u64 << 30) as f64))
             .unwrap_or_default();
         let line = format!("epoch {} loss {:.4} lr {lr:.1e}{peak}", s.epoch, l.total);
-        if self
-            .log
-            .is_some_and(|t| t.elapsed().as_secs() >= LOG_SECONDS)
-        {
+        let now = std::time::Instant::now();
+        if self.log.is_some_and(|due| now >= due) {
             let of = self.total.map(|n| format!("/{n}")).unwrap_or_default();
             eprintln!("step {}{of} {line}", s.step);
-            self.log = Some(std::time::Instant::now());
+            self.log = Some(now + std::time::Duration::from_secs(LOG_SECONDS));
         }
         self.bar.set_message(line);
         self.bar.tick();

@@ -68,20 +68,36 @@ pub fn check_not_input(path: &Path, inputs: &Inputs) -> Result<()> {
     Ok(())
 }
 
-/// `path` made canonical as far as it exists (links followed), the rest of it appended: where
-/// a file not yet written will be.
+/// `path` made canonical as far as it exists (links followed), the rest of it appended with
+/// its `..` taken lexically (what does not exist holds no links): where a file not yet
+/// written will be.
 fn resolve(path: &Path) -> Option<PathBuf> {
-    let abs = std::path::absolute(path).ok()?;
-    let mut rest = Vec::new();
-    let mut at = abs.as_path();
-    loop {
-        if let Ok(mut c) = at.canonicalize() {
-            c.extend(rest.iter().rev());
-            return Some(c);
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    // How many of the last components of `out` do not exist.
+    let mut missing = 0usize;
+    for c in std::path::absolute(path).ok()?.components() {
+        match c {
+            Component::Prefix(_) | Component::RootDir => out.push(c.as_os_str()),
+            Component::CurDir => {}
+            Component::ParentDir => {
+                out.pop();
+                missing = missing.saturating_sub(1);
+            }
+            Component::Normal(name) => {
+                out.push(name);
+                if missing > 0 {
+                    missing += 1;
+                } else {
+                    match out.canonicalize() {
+                        Ok(c) => out = c,
+                        Err(_) => missing = 1,
+                    }
+                }
+            }
         }
-        rest.push(at.file_name()?);
-        at = at.parent()?;
     }
+    Some(out)
 }
 
 /// The files a command reads, as [`check_not_input`] compares them (canonical, sorted), and
@@ -134,10 +150,14 @@ pub struct OutDir {
 impl OutDir {
     /// Creates `dir` (a file's parent; the working directory when empty) and checks `files`.
     pub fn create(dir: &Path, files: &[&Path]) -> Result<Self> {
+        // `new/..` names the folder it is in: nothing is made for it.
+        let resolved = resolve(dir);
+        let dir = resolved.as_deref().unwrap_or(dir);
         let created = dir
             .ancestors()
             .filter(|d| !d.as_os_str().is_empty())
-            .take_while(|d| !d.exists())
+            // Missing, not merely dangling: a link to an unmounted drive is the user's.
+            .take_while(|d| std::fs::symlink_metadata(d).is_err())
             .last()
             .map(Path::to_path_buf);
         // The guard first: a creation that fails half-way is undone too.
@@ -255,29 +275,38 @@ impl Staging {
         staged_files(self.dir.path(), Path::new(""), 0, &mut files)?;
         files.sort();
         for rel in &files {
-            check_destination(&self.root.join(rel))?;
-        }
-        let mut done: Vec<PathBuf> = Vec::with_capacity(files.len());
-        let mut folders: Vec<PathBuf> = Vec::new();
-        for rel in &files {
             let dst = self.root.join(rel);
-            let folder = parent(&dst).to_path_buf();
-            let moved = std::fs::create_dir_all(&folder)
-                .and_then(|()| std::fs::rename(self.dir.path().join(rel), &dst));
-            if let Err(e) = moved {
-                for d in &done {
-                    let _ = std::fs::remove_file(d);
+            check_destination(&dst)?;
+            // Every folder on the way is one, or missing (then made).
+            for d in parent(rel)
+                .ancestors()
+                .filter(|d| !d.as_os_str().is_empty())
+            {
+                let d = self.root.join(d);
+                if std::fs::symlink_metadata(&d).is_ok() && !d.is_dir() {
+                    bail!(
+                        "{}: not a folder, so {} cannot be written",
+                        d.display(),
+                        dst.display()
+                    );
                 }
+            }
+        }
+        // Files replaced are kept here until every move is done, to be put back otherwise.
+        let replaced = self.dir.path().join(".replaced");
+        let mut moves = Moves::default();
+        for (i, rel) in files.iter().enumerate() {
+            let dst = self.root.join(rel);
+            if let Err(e) = moves.replace(&self.dir.path().join(rel), &dst, &replaced, i) {
+                moves.undo();
                 return Err(e).with_context(|| format!("writing {}", dst.display()));
             }
-            if folders.last() != Some(&folder) {
-                folders.push(folder);
-            }
-            done.push(dst);
         }
         // The staged files were synced when written; the renames are made durable here.
+        let mut folders: Vec<&Path> = moves.done.iter().map(|(d, _)| parent(d)).collect();
+        folders.dedup();
         #[cfg(unix)]
-        for f in &folders {
+        for f in folders {
             let at = if f.as_os_str().is_empty() {
                 Path::new(".")
             } else {
@@ -287,7 +316,60 @@ impl Staging {
                 .and_then(|d| d.sync_all())
                 .with_context(|| format!("writing in {}", f.display()))?;
         }
-        Ok(done)
+        Ok(moves.done.into_iter().map(|(d, _)| d).collect())
+    }
+}
+
+/// The moves of a [`Staging::commit`] so far, to be undone should one fail: the files moved
+/// in (and the ones they replaced, kept aside), and the folders made for them.
+#[derive(Default)]
+struct Moves {
+    done: Vec<(PathBuf, Option<PathBuf>)>,
+    made: Vec<PathBuf>,
+}
+
+impl Moves {
+    /// Moves `from` to `to`, keeping a file it replaces as `aside/i`.
+    fn replace(&mut self, from: &Path, to: &Path, aside: &Path, i: usize) -> std::io::Result<()> {
+        let folder = parent(to);
+        let missing: Vec<PathBuf> = folder
+            .ancestors()
+            .filter(|d| !d.as_os_str().is_empty())
+            .take_while(|d| std::fs::symlink_metadata(d).is_err())
+            .map(Path::to_path_buf)
+            .collect();
+        std::fs::create_dir_all(folder)?;
+        self.made.extend(missing.into_iter().rev());
+        let kept = match std::fs::symlink_metadata(to) {
+            Ok(_) => {
+                std::fs::create_dir_all(aside)?;
+                let k = aside.join(i.to_string());
+                std::fs::rename(to, &k)?;
+                Some(k)
+            }
+            Err(_) => None,
+        };
+        if let Err(e) = std::fs::rename(from, to) {
+            if let Some(k) = &kept {
+                let _ = std::fs::rename(k, to);
+            }
+            return Err(e);
+        }
+        self.done.push((to.to_path_buf(), kept));
+        Ok(())
+    }
+
+    /// Puts everything back as it was.
+    fn undo(&mut self) {
+        for (to, kept) in self.done.drain(..).rev() {
+            let _ = std::fs::remove_file(&to);
+            if let Some(k) = kept {
+                let _ = std::fs::rename(k, &to);
+            }
+        }
+        for d in self.made.drain(..).rev() {
+            let _ = std::fs::remove_dir(d);
+        }
     }
 }
 
@@ -413,6 +495,51 @@ mod tests {
         assert_eq!(done, [root.join("a/x"), root.join("b/y"), root.join("z")]);
         assert_eq!(std::fs::read(root.join("b/y")).unwrap(), b"b/y");
         assert_eq!(std::fs::read_dir(root).unwrap().count(), 3, "a, b and z");
+    }
+
+    #[test]
+    fn a_path_through_a_missing_folder_and_back_is_the_input_it_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let input = dir.path().join("m.safetensors");
+        std::fs::write(&input, b"x").unwrap();
+        let inputs = Inputs::new([input.as_path()]);
+        let sneaky = dir.path().join("nope/../m.safetensors");
+        assert!(check_not_input(&sneaky, &inputs).is_err());
+        assert!(check_not_input(&dir.path().join("nope/a/../../m.safetensors"), &inputs).is_err());
+        assert!(check_not_input(&dir.path().join("nope/m.safetensors"), &inputs).is_ok());
+        // Nothing is made for `nope/..`, and a dangling link is never removed as made.
+        drop(OutDir::create(&dir.path().join("nope/.."), &[]).unwrap());
+        assert!(!dir.path().join("nope").exists());
+        #[cfg(unix)]
+        {
+            let link = dir.path().join("usb");
+            std::os::unix::fs::symlink(dir.path().join("unmounted"), &link).unwrap();
+            assert!(OutDir::create(&link, &[]).is_err());
+            assert!(std::fs::symlink_metadata(&link).is_ok(), "the link stays");
+        }
+    }
+
+    #[test]
+    fn moves_undone_put_back_what_they_replaced() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        std::fs::create_dir_all(root.join("a")).unwrap();
+        std::fs::write(root.join("a/x"), b"old").unwrap();
+        std::fs::write(root.join("new"), b"new").unwrap();
+        let aside = root.join("aside");
+        let mut moves = Moves::default();
+        moves
+            .replace(&root.join("new"), &root.join("a/x"), &aside, 0)
+            .unwrap();
+        assert_eq!(std::fs::read(root.join("a/x")).unwrap(), b"new");
+        // The next move fails (nothing to move) after making its folders: all is undone.
+        let missing = root.join("gone");
+        assert!(moves
+            .replace(&missing, &root.join("c/d/y"), &aside, 1)
+            .is_err());
+        moves.undo();
+        assert_eq!(std::fs::read(root.join("a/x")).unwrap(), b"old");
+        assert!(!root.join("c").exists());
     }
 
     #[test]

@@ -133,14 +133,17 @@ fn custom_camera(a: &Args, dataset: Dataset) -> Result<Option<(Intrinsics, [[f64
 /// The prepared sample of one input, the grid's scene-frame origin.
 fn prepare(input: &Input, dataset: Dataset, factor: usize, ui: &Ui) -> Result<(Sample, [f64; 3])> {
     let path = &input.image;
-    let p = infer::prepare(dataset, path, &input.camera).with_context(|| match &input.camera {
-        Camera::NyuScan(scan) => format!(
-            "preparing {} with the camera of {}",
-            path.display(),
-            scan.display()
-        ),
-        _ => format!("preparing {}", path.display()),
-    })?;
+    let p =
+        infer::prepare_at(dataset, path, &input.camera, factor).with_context(|| {
+            match &input.camera {
+                Camera::NyuScan(scan) => format!(
+                    "preparing {} with the camera of {}",
+                    path.display(),
+                    scan.display()
+                ),
+                _ => format!("preparing {}", path.display()),
+            }
+        })?;
     if let Some((w, h)) = p.scaled_from {
         let s = &p.sample;
         ui.info(format!(
@@ -150,19 +153,7 @@ fn prepare(input: &Input, dataset: Dataset, factor: usize, ui: &Ui) -> Result<(S
             s.img_h
         ));
     }
-    let mut sample = p.sample;
-    if factor > 1 {
-        let (w, h) = (sample.img_w, sample.img_h);
-        let min = monoscene::data::dataset::MIN_IMAGE_SIDE;
-        if w / factor < min || h / factor < min {
-            bail!(
-                "{}: {w}x{h} pixels, which --downscale {factor} would leave under {min} a side",
-                path.display()
-            );
-        }
-        monoscene::data::dataset::downscale(&mut sample, factor);
-    }
-    Ok((sample, p.origin))
+    Ok((p.sample, p.origin))
 }
 
 /// Classes the renderings leave out: NYUv2's ceiling (it would cover the room, as in the
@@ -387,7 +378,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let dataset = cfg.dataset;
     // The scale the network was trained at, unless told otherwise.
     let factor = a.downscale.unwrap_or(cfg.image_downscale);
-    let max = monoscene::model::MAX_IMAGE_DOWNSCALE;
+    let max = monoscene::data::dataset::max_downscale(dataset);
     if !(1..=max).contains(&factor) {
         bail!("--downscale {factor}: the factor is 1 to {max}");
     }

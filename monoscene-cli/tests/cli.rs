@@ -762,6 +762,24 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
         (state["best_miou"].as_f64().unwrap() - best).abs() < 1e-12,
         "{state}"
     );
+    // Stopped on an epoch's last batch, the epoch is complete: resumed, it is not validated
+    // a second time.
+    let h = tmp.path().join("h");
+    assert_success(&args(&h, "2").output().unwrap());
+    let st = bin()
+        .args(["--quiet", "train", "--max-steps", "4", "--resume"])
+        .arg(&h)
+        .output()
+        .unwrap();
+    assert_success(&st);
+    let log = std::fs::read_to_string(h.join("metrics.jsonl")).unwrap();
+    let at: Vec<u64> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["kind"] == "validation")
+        .map(|v| v["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(at, [2, 4], "{log}");
 
     // Without activation checkpointing (the default is `blocks`): the same first step, the
     // saved activations reported by block on stdout (asked for, so even with --quiet), and a
@@ -1130,6 +1148,7 @@ fn demo_writes_its_summary() {
     };
     let log = std::fs::read_to_string(out.join("run/metrics.jsonl")).unwrap();
     let n = steps(&log).len();
+    assert!(n >= 1, "{log}");
     let want: Vec<serde_json::Value> = (1..=n).map(|i| i.into()).collect();
     assert_eq!(steps(&log), want, "{log}");
     let files = v["files"].as_array().unwrap();
@@ -1181,6 +1200,13 @@ fn demo_writes_its_summary() {
         read_npy_u8(&tmp.path().join(format!("p/{stem}_color.labels.npy"))),
         read_npy_u8(&labels)
     );
+    // So does the library's front door.
+    let predictor = monoscene::infer::Predictor::load(&best, &Device::Cpu).unwrap();
+    let scan = monoscene::infer::Camera::NyuScan(out.join(format!("data/NYUtest/{stem}.bin")));
+    let pred = predictor
+        .predict_image(out.join(format!("data/NYUtest/{stem}_color.jpg")), &scan)
+        .unwrap();
+    assert_eq!(pred.labels, read_npy_u8(&labels));
     assert!(files
         .iter()
         .any(|f| f.as_str().unwrap().ends_with("prediction_vs_truth.png")));
@@ -1266,6 +1292,7 @@ fn demo_writes_its_summary() {
     assert_success(&st);
     let log = std::fs::read_to_string(out.join("run/metrics.jsonl")).unwrap();
     let n = steps(&log).len();
+    assert!(n >= 1, "{log}");
     let want: Vec<serde_json::Value> = (1..=n).map(|i| i.into()).collect();
     assert_eq!(steps(&log), want, "{log}");
 }

@@ -95,11 +95,8 @@ impl SampleOptions {
                 self.n_relations
             ));
         }
-        let (w, h) = match dataset {
-            Dataset::Nyu => (crate::nyu::IMG_W, crate::nyu::IMG_H),
-            Dataset::Kitti => (crate::kitti::IMG_W, crate::kitti::IMG_H),
-        };
-        let max = w.min(h) / MIN_IMAGE_SIDE;
+        let (w, h) = image_size(dataset);
+        let max = max_downscale(dataset);
         if !(1..=max).contains(&self.downscale) {
             return bad(format!(
                 "image downscaling factor {} is not in 1..={max} ({w}x{h} images, at least \
@@ -109,6 +106,21 @@ impl SampleOptions {
         }
         Ok(())
     }
+}
+
+/// The size (width, height) of `dataset`'s images as the network takes them.
+pub fn image_size(dataset: Dataset) -> (usize, usize) {
+    match dataset {
+        Dataset::Nyu => (crate::nyu::IMG_W, crate::nyu::IMG_H),
+        Dataset::Kitti => (crate::kitti::IMG_W, crate::kitti::IMG_H),
+    }
+}
+
+/// The largest image downscaling of `dataset`: one that leaves [`MIN_IMAGE_SIDE`] pixels a
+/// side (15 for NYUv2's 640x480, 11 for SemanticKITTI's 1220x370).
+pub fn max_downscale(dataset: Dataset) -> usize {
+    let (w, h) = image_size(dataset);
+    w.min(h) / MIN_IMAGE_SIDE
 }
 
 /// A sample seen by a camera with `factor` times fewer pixels per side: the normalized image

@@ -127,30 +127,36 @@ fn capped(args: std::fmt::Arguments) -> String {
 }
 
 /// Opens `path` for reading when it is a regular file (followed through links): a FIFO
-/// would block the open until something writes to it, and a device may never end. What is
-/// checked is the file opened, so a file swapped in after a check cannot slip through; on
-/// Unix it is opened without waiting (`O_NONBLOCK`, which reads of a regular file ignore).
+/// would block the open until something writes to it, and a device may never end. The path
+/// is checked before the open, so that no device is opened at all (a tape rewinds, a
+/// terminal would become the controlling one), and the file opened is checked again, so that
+/// one swapped in between cannot slip through; on Unix it is opened without waiting
+/// (`O_NONBLOCK`, which reads of a regular file ignore) and never as a terminal.
 pub fn open_regular(path: &Path) -> Result<std::fs::File> {
-    let mut options = std::fs::OpenOptions::new();
-    options.read(true);
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::OpenOptionsExt;
-        options.custom_flags(libc::O_NONBLOCK);
-    }
-    let file = options.open(path).map_err(|e| DataError::io(path, e))?;
-    let meta = file.metadata().map_err(|e| DataError::io(path, e))?;
-    if !meta.is_file() {
+    let refuse = |meta: &std::fs::Metadata| -> Result<()> {
+        if meta.is_file() {
+            return Ok(());
+        }
         let what = if meta.is_dir() {
             "a folder"
         } else {
             "not a regular file"
         };
-        return Err(DataError::format(
+        Err(DataError::format(
             path,
             format!("{what}, a file was expected"),
-        ));
+        ))
+    };
+    refuse(&std::fs::metadata(path).map_err(|e| DataError::io(path, e))?)?;
+    let mut options = std::fs::OpenOptions::new();
+    options.read(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY);
     }
+    let file = options.open(path).map_err(|e| DataError::io(path, e))?;
+    refuse(&file.metadata().map_err(|e| DataError::io(path, e))?)?;
     Ok(file)
 }
 

@@ -60,6 +60,6 @@ pub mod weights;
 
 pub use efficientnet::Backbone;
 pub use error::{Error, Result};
-pub use monoscene::{Config, MonoScene, Output, MAX_IMAGE_DOWNSCALE};
+pub use monoscene::{Config, MonoScene, Output};
 /// The dataset a network is built for (defined beside the data it names).
 pub use monoscene_data::Dataset;

@@ -56,9 +56,6 @@ fn one() -> usize {
     1
 }
 
-/// The largest [`Config::image_downscale`] (a 32-pixel side of a 1024-pixel image).
-pub const MAX_IMAGE_DOWNSCALE: usize = 32;
-
 impl Config {
     /// The official NYUv2 model: B7, feature 200, projection scale 1, 60x36x60, 12 classes,
     /// scales 1, 2, 4, 8, 4 relations, CRP on.
@@ -142,10 +139,13 @@ impl Config {
         if self.project_scale == 0 {
             return bad("project_scale is 0".into());
         }
-        if !(1..=MAX_IMAGE_DOWNSCALE).contains(&self.image_downscale) {
+        // The images' scale: at least 32 pixels a side, as the samples' downscaling.
+        let max = monoscene_data::dataset::max_downscale(self.dataset);
+        if !(1..=max).contains(&self.image_downscale) {
             return bad(format!(
-                "image_downscale {} is not in 1..={MAX_IMAGE_DOWNSCALE}",
-                self.image_downscale
+                "image_downscale {} is not in 1..={max} (a {} image of at least 32 pixels a side)",
+                self.image_downscale,
+                self.dataset.name()
             ));
         }
         // The DDR bottlenecks squeeze to feature / 4 channels and expand back.
@@ -681,7 +681,7 @@ mod tests {
             },
             "CRP",
         );
-        for image_downscale in [0, MAX_IMAGE_DOWNSCALE + 1] {
+        for image_downscale in [0, 16] {
             bad(
                 Config {
                     image_downscale,

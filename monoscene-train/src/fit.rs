@@ -402,7 +402,8 @@ pub fn fit(
                 run.checkpoint(trainer, &state)?;
             }
             if out_of_budget(&state) {
-                stopped = true;
+                // Out of budget on an epoch's last batch, the epoch is complete all the same.
+                stopped = batches.peek().is_some();
                 break;
             }
         }
