@@ -153,13 +153,7 @@ impl OutDir {
         // `new/..` names the folder it is in: nothing is made for it.
         let resolved = resolve(dir);
         let dir = resolved.as_deref().unwrap_or(dir);
-        let created = dir
-            .ancestors()
-            .filter(|d| !d.as_os_str().is_empty())
-            // Missing, not merely dangling: a link to an unmounted drive is the user's.
-            .take_while(|d| std::fs::symlink_metadata(d).is_err())
-            .last()
-            .map(Path::to_path_buf);
+        let created = missing_folders(dir).pop();
         // The guard first: a creation that fails half-way is undone too.
         let guard = Self { created };
         if !dir.as_os_str().is_empty() {
@@ -184,6 +178,16 @@ impl Drop for OutDir {
             let _ = std::fs::remove_dir_all(d);
         }
     }
+}
+
+/// The folders `create_dir_all(dir)` would make: `dir` and its missing parents, the deepest
+/// first. Missing, not merely dangling: a link to an unmounted drive is the user's.
+fn missing_folders(dir: &Path) -> Vec<PathBuf> {
+    dir.ancestors()
+        .filter(|d| !d.as_os_str().is_empty())
+        .take_while(|d| std::fs::symlink_metadata(d).is_err())
+        .map(Path::to_path_buf)
+        .collect()
 }
 
 /// The folder `path` is written in (empty for the working directory).
@@ -332,12 +336,7 @@ impl Moves {
     /// Moves `from` to `to`, keeping a file it replaces as `aside/i`.
     fn replace(&mut self, from: &Path, to: &Path, aside: &Path, i: usize) -> std::io::Result<()> {
         let folder = parent(to);
-        let missing: Vec<PathBuf> = folder
-            .ancestors()
-            .filter(|d| !d.as_os_str().is_empty())
-            .take_while(|d| std::fs::symlink_metadata(d).is_err())
-            .map(Path::to_path_buf)
-            .collect();
+        let missing = missing_folders(folder);
         std::fs::create_dir_all(folder)?;
         self.made.extend(missing.into_iter().rev());
         let kept = match std::fs::symlink_metadata(to) {

@@ -7,8 +7,10 @@ use crate::output::{check_not_input, write_atomic, Inputs, OutDir};
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
 use monoscene::config::TrainConfig;
+use monoscene::data::loader::LoaderConfig;
 use monoscene::dataset::{SampleOptions, SceneDataset};
 use monoscene::fit::{fit, FitOptions, RunDir, RunState};
+use monoscene::model::Config;
 use monoscene::train::Trainer;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -343,7 +345,17 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         &out,
         &outputs.iter().map(PathBuf::as_path).collect::<Vec<_>>(),
     )?;
-    let trained = train_in(&c, ui, resuming, &run, train, &val, fit_opts, options);
+    let trained = train_in(
+        &c,
+        (&cfg, &info.names),
+        ui,
+        resuming,
+        &run,
+        train,
+        &val,
+        fit_opts,
+        options,
+    );
     if trained.is_ok() || run.state().exists() {
         // A checkpoint was written: the run can be resumed from it.
         created.keep();
@@ -367,6 +379,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
 #[allow(clippy::too_many_arguments)]
 fn train_in(
     c: &TrainConfig,
+    (cfg, class_names): (&Config, &[String]),
     ui: &Ui,
     resuming: bool,
     run: &RunDir,
@@ -376,13 +389,12 @@ fn train_in(
     options: monoscene::train::TrainOptions,
 ) -> Result<RunState> {
     let out = &run.dir;
-    let cfg = c.model()?;
-    let info = classes(c.dataset()?);
     let device = common::device()?;
-    let mut trainer = Trainer::new(&cfg, options, c.init.as_deref(), &device)?;
+    let mut trainer = Trainer::new(cfg, options, c.init.as_deref(), &device)?;
+    let batches = LoaderConfig::train(fit_opts.batch_size, fit_opts.seed).batches_in(train.len());
     let state = if resuming {
         let s = run
-            .resume(&mut trainer, train.len() / fit_opts.batch_size.max(1))
+            .resume(&mut trainer, batches)
             .with_context(|| format!("resuming {}", out.display()))?;
         ui.info(format!(
             "resuming {} at step {} (epoch {})",
@@ -395,18 +407,17 @@ fn train_in(
         write_atomic(&out.join("train.json"), c.to_json().as_bytes())?;
         RunState::default()
     };
-    let total = fit_opts
-        .max_steps
-        .unwrap_or(usize::MAX)
-        .min(fit_opts.epochs.saturating_mul(
-            (train.len() / fit_opts.batch_size.max(1)).div_ceil(fit_opts.accumulate.max(1)),
-        ));
+    let total = fit_opts.max_steps.unwrap_or(usize::MAX).min(
+        fit_opts
+            .epochs
+            .saturating_mul(batches.div_ceil(fit_opts.accumulate.max(1))),
+    );
     let mut curves = Curves::new(out.clone(), ui, Some(total));
     let state = fit(
         &mut trainer,
         train,
         Some(val),
-        &info.names,
+        class_names,
         &fit_opts,
         run,
         state,

@@ -79,6 +79,16 @@ impl LoaderConfig {
         }
     }
 
+    /// The batches an epoch of `n` samples makes.
+    pub fn batches_in(&self, n: usize) -> usize {
+        let bs = self.batch_size.max(1);
+        if self.drop_last {
+            n / bs
+        } else {
+            n.div_ceil(bs)
+        }
+    }
+
     /// Evaluation: in order, every sample.
     pub fn eval(batch_size: usize) -> Self {
         LoaderConfig {
@@ -138,7 +148,7 @@ impl<D: SampleSource + 'static> Loader<D> {
 
     /// Number of batches per epoch.
     pub fn len(&self) -> usize {
-        self.batches(0).len()
+        self.config.batches_in(self.dataset.len())
     }
 
     /// True when an epoch has no batch.
