@@ -109,15 +109,12 @@ fn training_lowers_the_loss_and_resumes_exactly() {
     // Save after 2 steps, restore into a fresh trainer, continue: equal to an uninterrupted run.
     let dir = std::env::temp_dir().join(format!("monoscene-train-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let (w, o) = (
-        dir.join("last.safetensors"),
-        dir.join("optimizer.safetensors"),
-    );
+    let w = dir.join("checkpoint.safetensors");
     let mut a = Trainer::new(&cfg, options(), None, &dev).unwrap();
     let mut straight = Vec::new();
     for i in 0..4 {
         if i == 2 {
-            a.save(&w, &o).unwrap();
+            a.save_checkpoint(&w, &[("position", "2".into())]).unwrap();
         }
         straight.push(a.step(&b).unwrap().total);
     }
@@ -131,10 +128,12 @@ fn training_lowers_the_loss_and_resumes_exactly() {
         &dev,
     )
     .unwrap();
-    r.restore(&w, &o).unwrap();
+    let file = monoscene::model::weights::SafetensorsFile::open(&w).unwrap();
+    assert_eq!(file.metadata()["position"], "2");
+    r.restore_checkpoint(&file).unwrap();
     let resumed: Vec<f64> = (0..2).map(|_| r.step(&b).unwrap().total).collect();
     assert_eq!(&straight[2..], resumed.as_slice());
-    // The saved file loads as a model on its own (config in its metadata).
+    // The checkpoint loads as a model on its own too (config in its metadata).
     let m = monoscene::model::MonoScene::load(&w, &dev).unwrap();
     assert_eq!(m.config(), &cfg);
     std::fs::remove_dir_all(&dir).unwrap();

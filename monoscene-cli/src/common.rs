@@ -42,11 +42,12 @@ impl Ui {
 }
 
 /// `text` as one printable line of at most `max` bytes (and three dots): control characters
-/// (newlines, terminal escapes) become spaces.
+/// (newlines, terminal escapes) and Unicode format characters (bidirectional overrides,
+/// zero-width marks) become spaces.
 pub fn printable(text: &str, max: usize) -> String {
     let mut out: String = text
         .chars()
-        .map(|c| if c.is_control() { ' ' } else { c })
+        .map(|c| if hidden(c) { ' ' } else { c })
         .collect();
     if out.len() > max {
         let mut end = max;
@@ -58,6 +59,32 @@ pub fn printable(text: &str, max: usize) -> String {
     }
     out
 }
+
+/// Whether `c` is a control character, a Unicode format character (general categories Cc
+/// and Cf) or a line or paragraph separator: what a terminal acts on, or shows as something
+/// else than itself.
+fn hidden(c: char) -> bool {
+    c.is_control()
+        || matches!(c,
+            '\u{ad}' | '\u{600}'..='\u{605}' | '\u{61c}' | '\u{6dd}' | '\u{70f}'
+            | '\u{890}'..='\u{891}' | '\u{8e2}' | '\u{180e}' | '\u{200b}'..='\u{200f}'
+            | '\u{202a}'..='\u{202e}' | '\u{2060}'..='\u{2064}' | '\u{2066}'..='\u{206f}'
+            | '\u{2028}'..='\u{2029}' | '\u{feff}' | '\u{fff9}'..='\u{fffb}' | '\u{110bd}' | '\u{110cd}'
+            | '\u{13430}'..='\u{1343f}' | '\u{1bca0}'..='\u{1bca3}'
+            | '\u{1d173}'..='\u{1d17a}' | '\u{e0001}' | '\u{e0020}'..='\u{e007f}')
+}
+
+/// Prints the path of a file written as a line of standard output, cleaned as [`printable`]
+/// cleans a message: a file name cannot act on the terminal or print a second line.
+pub fn print_path(path: &Path) {
+    println!(
+        "{}",
+        printable(&path.display().to_string(), MAX_PRINTED_PATH)
+    );
+}
+
+/// A path is printed whole up to this many bytes (Linux's PATH_MAX).
+const MAX_PRINTED_PATH: usize = 4096;
 
 /// The dataset preset of the command line.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -297,7 +324,7 @@ pub fn one_line(e: &anyhow::Error) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::one_line;
+    use super::{one_line, printable};
     use anyhow::Context;
 
     #[test]
@@ -318,5 +345,13 @@ mod tests {
             .context("opening my_run1")
             .unwrap_err();
         assert_eq!(one_line(&e), "opening my_run1: run1: a folder");
+    }
+
+    #[test]
+    fn printable_hides_what_a_terminal_acts_on() {
+        let name = "a\u{1b}]0;title\u{7}b\nc\u{202e}d\u{200b}e\u{2066}f\u{feff}g\u{2028}h";
+        assert_eq!(printable(name, 100), "a ]0;title b c d e f g h");
+        assert_eq!(printable("ñandú 🦤 ü", 100), "ñandú 🦤 ü");
+        assert_eq!(printable("ééé", 3), "é...");
     }
 }

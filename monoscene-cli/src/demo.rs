@@ -165,9 +165,12 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         state.step,
         state.train_seconds
     );
-    println!("summary: {}", sp.display());
+    println!(
+        "summary: {}",
+        common::printable(&sp.display().to_string(), 4096)
+    );
     for f in &files {
-        println!("{}", f.display());
+        common::print_path(f);
     }
     Ok(())
 }

@@ -82,12 +82,12 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         report.ir_version,
         if report.fp16 { ", fp16" } else { "" }
     ));
-    println!("{}", report.model_path.display());
+    common::print_path(&report.model_path);
     if let Some((p, _)) = &report.external_data {
-        println!("{}", p.display());
+        common::print_path(p);
     }
     if let Some(p) = &report.sidecar_path {
-        println!("{}", p.display());
+        common::print_path(p);
     }
     Ok(())
 }

@@ -359,7 +359,7 @@ fn voxel_line(dataset: Dataset, labels: &[u8]) -> String {
 /// Prints the paths of the files written, one per line (the command's standard output).
 fn print_paths(files: &[PathBuf]) {
     for f in files {
-        println!("{}", f.display());
+        common::print_path(f);
     }
 }
 
@@ -390,16 +390,18 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let many = inputs.len() > 1;
     // --strict over many images: every image and camera is checked before the first forward,
     // and the outputs are staged until the last image is done: all of them or none.
-    let staged = if many && a.strict {
+    if many && a.strict {
         for input in &inputs {
             prepare(input, dataset, factor, &Ui { quiet: true })?;
         }
-        let created = OutDir::create(&a.out, &[])?;
-        Some((created, Staging::new(&a.out)?))
-    } else {
-        None
+    }
+    // A folder made here goes again unless a file is written into it.
+    let mut created = Some(OutDir::create(&a.out, &[])?);
+    let staged = match many && a.strict {
+        true => Some(Staging::new(&a.out)?),
+        false => None,
     };
-    let out = staged.as_ref().map_or(a.out.as_path(), |(_, s)| s.dir());
+    let out = staged.as_ref().map_or(a.out.as_path(), Staging::dir);
     let bar = if many {
         ui.bar(inputs.len(), "predict")
     } else {
@@ -441,6 +443,10 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         });
         match result {
             Ok((pred, files)) => {
+                if staged.is_none() {
+                    // Written: the folder is the user's now.
+                    created.take().into_iter().for_each(OutDir::keep);
+                }
                 if !many {
                     ui.info(format!("forward: {:.2} s", stages.seconds("forward")));
                     ui.info(voxel_line(dataset, &pred.labels));
@@ -475,9 +481,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    if let Some((created, staging)) = staged {
+    if let Some(staging) = staged {
         print_paths(&staging.commit()?);
-        created.keep();
+        created.take().into_iter().for_each(OutDir::keep);
     }
     if many {
         let n = inputs.len();

@@ -278,12 +278,6 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         None => {
             let c = resolve(&a)?;
             let out = c.out.clone().context("--out RUN is required")?;
-            if out.join("train.json").exists() {
-                bail!(
-                    "{} already holds a run; continue it with --resume {0} or choose another --out",
-                    out.display()
-                );
-            }
             (c, out, false)
         }
     };
@@ -331,7 +325,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     // a folder or a device. A new run that fails before its first checkpoint leaves nothing.
     let run = RunDir::at(&out);
     let mut outputs: Vec<PathBuf> = run.files().to_vec();
-    outputs.extend([out.join("train.json"), out.join("curves.png")]);
+    outputs.extend(FRONT_END_FILES.iter().map(|f| out.join(f)));
     let inputs = Inputs::new(c.init.iter().chain(&a.config).map(PathBuf::as_path));
     for f in &outputs {
         check_not_input(f, &inputs)?;
@@ -345,6 +339,14 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         &out,
         &outputs.iter().map(PathBuf::as_path).collect::<Vec<_>>(),
     )?;
+    // The folder is this process's from here on; nothing of it was written before.
+    let lock = run.lock()?;
+    if !resuming && run.has_checkpoint() {
+        bail!(
+            "{} already holds a run; continue it with --resume {0} or choose another --out",
+            out.display()
+        );
+    }
     let trained = train_in(
         &c,
         (&cfg, &info.names),
@@ -356,7 +358,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         fit_opts,
         options,
     );
-    if trained.is_ok() || run.state().exists() {
+    if trained.is_ok() || run.has_checkpoint() {
         // A checkpoint was written: the run can be resumed from it.
         created.keep();
     } else if !resuming {
@@ -364,6 +366,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             let _ = std::fs::remove_file(f);
         }
     }
+    drop(lock);
     let state = trained?;
     ui.info(format!(
         "the run is at step {} ({:.0} s of training); best validation mIoU {:.2} %; files in {}",
@@ -374,6 +377,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     ));
     Ok(())
 }
+
+/// The files of a run folder that the command writes beside the library's ([`RunDir::files`]).
+const FRONT_END_FILES: [&str; 2] = ["train.json", "curves.png"];
 
 /// Trains `run` (a new run, or the resumed one) to the end of its budget.
 #[allow(clippy::too_many_arguments)]
@@ -394,16 +400,23 @@ fn train_in(
     let batches = LoaderConfig::train(fit_opts.batch_size, fit_opts.seed).batches_in(train.len());
     let state = if resuming {
         let s = run
-            .resume(&mut trainer, batches)
+            .resume(&mut trainer, batches, &FRONT_END_FILES)
             .with_context(|| format!("resuming {}", out.display()))?;
-        ui.info(format!(
-            "resuming {} at step {} (epoch {})",
-            out.display(),
-            s.step,
-            s.epoch
-        ));
+        match s.step {
+            0 => ui.info(format!(
+                "{} was stopped before its first checkpoint: training from step 0",
+                out.display()
+            )),
+            n => ui.info(format!(
+                "resuming {} at step {n} (epoch {})",
+                out.display(),
+                s.epoch
+            )),
+        }
         s
     } else {
+        // A folder of a run stopped before its first checkpoint is started again.
+        run.start(&FRONT_END_FILES)?;
         write_atomic(&out.join("train.json"), c.to_json().as_bytes())?;
         RunState::default()
     };

@@ -159,9 +159,14 @@ pub fn page(
     // `<` occurs in JSON only inside strings, where `\u003c` means the same: no text from a
     // file name can close the script element.
     let data = serde_json::to_string(&data)?.replace('<', "\\u003c");
-    Ok(TEMPLATE
-        .replacen("__TITLE__", &escape(title), 1)
-        .replacen("__DATA__", &data, 1))
+    // One pass over the template: a placeholder's name inside the title is only text.
+    let (head, rest) = TEMPLATE
+        .split_once("__TITLE__")
+        .context("viewer: the page template has no title")?;
+    let (middle, tail) = rest
+        .split_once("__DATA__")
+        .context("viewer: the page template has no data")?;
+    Ok([head, &escape(title), middle, &data, tail].concat())
 }
 
 /// The network's input image back in bytes, from the sample's normalized `(3, H, W)` floats.
@@ -220,22 +225,27 @@ mod tests {
         assert!(rle([]).is_empty());
     }
 
-    #[test]
-    fn a_page_holds_its_data_and_no_address() {
-        let labels = vec![0u8, 1, 1, 2, 0, 0, 2, 1];
-        let colors = [[0, 0, 0], [200, 10, 10], [10, 200, 10]];
-        let scene = VoxelScene {
-            labels: &labels,
+    /// A 2x2x2 scene of `labels`.
+    fn cube<'a>(labels: &'a [u8], colors: &'a [[u8; 3]]) -> VoxelScene<'a> {
+        VoxelScene {
+            labels,
             dims: [2, 2, 2],
             axes: [0, 1, 2],
             origin: [0.0; 3],
             voxel_size: 0.1,
             up: [0.0, 0.0, 1.0],
-            colors: &colors,
+            colors,
             fov: None,
             frustum: None,
             hidden: &[],
-        };
+        }
+    }
+
+    #[test]
+    fn a_page_holds_its_data_and_no_address() {
+        let labels = vec![0u8, 1, 1, 2, 0, 0, 2, 1];
+        let colors = [[0, 0, 0], [200, 10, 10], [10, 200, 10]];
+        let scene = cube(&labels, &colors);
         let names: Vec<String> = ["empty", "a", "b"].map(String::from).into();
         let html = page(
             "x</script><b>",
@@ -264,5 +274,25 @@ mod tests {
             .unwrap();
         assert_eq!(unrle(&code), labels);
         assert_eq!(data["classes"][1]["color"], json!([200, 10, 10]));
+    }
+
+    #[test]
+    fn a_title_naming_the_placeholders_is_only_text() {
+        let labels = vec![1u8; 8];
+        let colors = [[0, 0, 0], [200, 10, 10]];
+        let scene = cube(&labels, &colors);
+        let names: Vec<String> = ["empty", "a"].map(String::from).into();
+        let title = "room__DATA__x__TITLE__";
+        let panel = Panel {
+            name: "prediction",
+            scene: &scene,
+        };
+        let html = page(title, &names, &[panel], None).unwrap();
+        assert!(html.contains(&format!("<title>{title}</title>")));
+        let start = html.find("id=\"data\">").unwrap() + 10;
+        let end = start + html[start..].find("</script>").unwrap();
+        let data: Value = serde_json::from_str(&html[start..end]).unwrap();
+        assert_eq!(data["title"], json!(title));
+        assert_eq!(data["scenes"][0]["counts"], json!([0, 8]));
     }
 }

@@ -458,6 +458,8 @@ fn train_refuses_bad_settings() {
     assert!(!run.join("train.json").exists(), "nothing written");
     std::fs::create_dir_all(&run).unwrap();
     std::fs::write(run.join("train.json"), "{}").unwrap();
+    // A folder with a checkpoint holds a run to resume (one without is started again).
+    std::fs::write(run.join("checkpoint.safetensors"), "x").unwrap();
     assert_one_line_error(&train(&["--out", run_s]), "--resume");
     let resume = bin()
         .args(["--quiet", "train", "--resume", run_s, "--feature", "16"])
@@ -588,15 +590,6 @@ fn predict_with_a_custom_camera() {
     assert_one_line_error(&st, "in view");
 }
 
-fn step_losses(run: &Path) -> Vec<(u64, f64)> {
-    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    text.lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter(|v| v.get("kind").is_none())
-        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
-        .collect()
-}
-
 #[test]
 fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
     let tmp = tempfile::tempdir().unwrap();
@@ -661,12 +654,28 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
     assert!(text
         .lines()
         .any(|l| l.contains("\"validation\"") && l.contains("miou")));
+    // The run folder holds its files and nothing else: no temporary file, no lock.
+    let mut names: Vec<String> = std::fs::read_dir(&a)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "best.safetensors",
+            "checkpoint.safetensors",
+            "curves.png",
+            "last.safetensors",
+            "metrics.jsonl",
+            "train.json"
+        ]
+    );
     for f in [
+        "checkpoint.safetensors",
         "last.safetensors",
         "best.safetensors",
-        "optimizer.safetensors",
         "curves.png",
-        "state.json",
     ] {
         assert!(a.join(f).exists(), "{f}");
         // Readable like every output (safetensors writes 0600 temporary files).
@@ -756,8 +765,7 @@ fn train_lowers_the_loss_logs_every_field_and_resumes_after_a_kill() {
         .iter()
         .map(|v| v["miou"].as_f64().unwrap())
         .fold(f64::MIN, f64::max);
-    let state: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(g.join("state.json")).unwrap()).unwrap();
+    let state = run_state(&g);
     assert!(
         (state["best_miou"].as_f64().unwrap() - best).abs() < 1e-12,
         "{state}"

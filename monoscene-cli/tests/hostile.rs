@@ -297,12 +297,13 @@ fn train_checks_every_option_before_writing_and_stops_when_it_diverges() {
     let st = train(&data, &fresh, &["--feature", "8", "--lr", "1e308"]);
     assert_one_line_error(&st, "diverged");
     assert!(!fresh.exists(), "{:?}", entries(&fresh));
-    // Its files are checked before the work: a folder where state.json goes is refused
+    // Its files are checked before the work: a folder where the checkpoint goes is refused
     // before a step is trained, and nothing is written beside it.
     let rx = tmp.path().join("rx");
-    std::fs::create_dir_all(rx.join("state.json")).unwrap();
-    assert_one_line_error(&train(&data, &rx, &["--feature", "8"]), "state.json");
-    assert_eq!(entries(&rx), [rx.join("state.json")]);
+    std::fs::create_dir_all(rx.join("checkpoint.safetensors")).unwrap();
+    let st = train(&data, &rx, &["--feature", "8"]);
+    assert_one_line_error(&st, "checkpoint.safetensors");
+    assert_eq!(entries(&rx), [rx.join("checkpoint.safetensors")]);
     // Nor does a run write over its own --init (or --config).
     let own = tmp.path().join("own");
     std::fs::create_dir_all(&own).unwrap();
@@ -798,28 +799,35 @@ fn resume_refuses_states_no_run_reaches() {
             r#"{{"step":{step},"epoch":0,"batch_in_epoch":{batch},"best_miou":{miou},"train_seconds":1.0}}"#
         )
     };
+    let checkpoint = run.join("checkpoint.safetensors");
     for (text, needle) in [
         (state("1", "1000000000000000000", "0.1"), "not a run state"),
         (state("18446744073709551615", "0", "0.1"), "not a run state"),
         (state("1", "0", "7"), "not a run state"),
+        (
+            format!("{:9000}", state("1", "0", "0.1")),
+            "not a run state",
+        ),
         (state("1", "5", "0.1"), "batch 5 of an epoch of 1 batches"),
     ] {
-        std::fs::write(run.join("state.json"), &text).unwrap();
+        forge_run_state(&checkpoint, &text);
         let log = std::fs::read(run.join("metrics.jsonl")).unwrap();
         let mut c = bin();
         c.args(["--quiet", "train", "--max-steps", "3", "--resume"])
             .arg(&run);
         let st = bounded_run(c, 120);
-        assert_one_line_error(&st, "state.json");
+        assert_one_line_error(&st, "checkpoint.safetensors");
         assert_one_line_error(&st, needle);
         // Refused, the run is as it was: its log is not cut back.
         assert_eq!(std::fs::read(run.join("metrics.jsonl")).unwrap(), log);
     }
+    forge_run_state(&checkpoint, &state("1", "0", "0.1"));
+    let whole = std::fs::read(&checkpoint).unwrap();
     // The run's files as FIFOs: refused, not waited on.
     #[cfg(unix)]
-    for name in ["state.json", "metrics.jsonl"] {
-        std::fs::write(run.join("state.json"), state("1", "0", "0.1")).unwrap();
+    for name in ["checkpoint.safetensors", "metrics.jsonl"] {
         let f = run.join(name);
+        let kept = std::fs::read(&f).unwrap();
         std::fs::remove_file(&f).unwrap();
         let made = std::process::Command::new("mkfifo").arg(&f).status();
         assert!(made.unwrap().success());
@@ -829,6 +837,142 @@ fn resume_refuses_states_no_run_reaches() {
         let st = bounded_run(c, 120);
         assert_one_line_error(&st, &format!("{name}: exists and is not a regular file"));
         std::fs::remove_file(&f).unwrap();
-        std::fs::write(&f, "").unwrap();
+        std::fs::write(&f, kept).unwrap();
     }
+    // A checkpoint cut short (a copy that stopped) is refused as such.
+    std::fs::write(&checkpoint, &whole[..whole.len() - 100]).unwrap();
+    let mut c = bin();
+    c.args(["--quiet", "train", "--max-steps", "3", "--resume"])
+        .arg(&run);
+    assert_one_line_error(&bounded_run(c, 120), "checkpoint.safetensors");
+    // The checkpoint of a network other than the one train.json describes.
+    std::fs::write(&checkpoint, &whole).unwrap();
+    let other = tmp.path().join("other");
+    let st = train(&data, &other, &["--feature", "16", "--downscale", "4"]);
+    assert_success(&st);
+    std::fs::copy(other.join("checkpoint.safetensors"), &checkpoint).unwrap();
+    let mut c = bin();
+    c.args(["--quiet", "train", "--max-steps", "3", "--resume"])
+        .arg(&run);
+    assert_one_line_error(&bounded_run(c, 120), "not a checkpoint of the network");
+    // A run folder of the layout before checkpoints were one file says what to do.
+    std::fs::remove_file(&checkpoint).unwrap();
+    std::fs::write(run.join("state.json"), state("1", "0", "0.1")).unwrap();
+    let mut c = bin();
+    c.args(["--quiet", "train", "--max-steps", "3", "--resume"])
+        .arg(&run);
+    assert_one_line_error(&bounded_run(c, 120), "--init");
+}
+
+/// Writes `state` as the run state of the checkpoint at `path` (its header's metadata),
+/// as a stranger editing a run folder would.
+fn forge_run_state(path: &Path, state: &str) {
+    let bytes = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    header["__metadata__"]["monoscene_run_state"] = state.into();
+    let mut text = serde_json::to_vec(&header).unwrap();
+    while !text.len().is_multiple_of(8) {
+        text.push(b' ');
+    }
+    let mut out = (text.len() as u64).to_le_bytes().to_vec();
+    out.extend(text);
+    out.extend(&bytes[8 + n..]);
+    std::fs::write(path, out).unwrap();
+}
+
+/// `predict` of one NYUv2 image, the sample's pixels under the name `name`, into `out`.
+fn predict_named(dir: &Path, name: &str, out: &Path, extra: &[&str]) -> std::process::Output {
+    let img = dir.join(name);
+    std::fs::copy(nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"), &img).unwrap();
+    let ck = small_checkpoint(dir);
+    bin()
+        .args([
+            "predict",
+            "--intrinsics",
+            "518.9,519.5,320,240",
+            "--checkpoint",
+        ])
+        .arg(&ck)
+        .arg("--image")
+        .arg(&img)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+/// The paths `predict` prints on stdout are cleaned as its messages are: an escape sequence,
+/// a bell, a newline or a bidirectional override in a name reaches neither stream.
+#[test]
+fn file_names_reach_stdout_printable() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let name = "a\x1b]0;pwned\x07\nfake\u{202e}gpj.x\u{200b}y\u{2066}.jpg";
+    let st = predict_named(tmp.path(), name, &out, &["--quiet"]);
+    assert_success(&st);
+    let stdout = String::from_utf8(st.stdout).unwrap();
+    let stderr = String::from_utf8(st.stderr).unwrap();
+    for text in [&stdout, &stderr] {
+        for c in ['\x1b', '\x07', '\u{202e}', '\u{200b}', '\u{2066}'] {
+            assert!(!text.contains(c), "{c:?} in {text:?}");
+        }
+    }
+    // One line per file written, each naming it.
+    let written = entries(&out).len();
+    assert_eq!(stdout.lines().count(), written, "{stdout:?}");
+    assert!(stdout
+        .lines()
+        .all(|l| l.contains("fake") && l.contains("pwned")));
+}
+
+/// A name holding the viewer's placeholders is only text in its page: the grid stays in its
+/// data element and the title in `<title>`.
+#[test]
+fn a_name_holding_the_page_s_placeholders_draws_its_page() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let stem = "room__DATA__x__TITLE__";
+    let st = predict_named(tmp.path(), &format!("{stem}.jpg"), &out, &["--quiet"]);
+    assert_success(&st);
+    let html = std::fs::read_to_string(out.join(format!("{stem}.html"))).unwrap();
+    assert!(html.contains(&format!("<title>{stem}")), "{:.400}", html);
+    let data = page_data(&html);
+    assert!(data["title"].as_str().unwrap().contains(stem));
+    assert_eq!(page_labels(&data["scenes"][0]).len(), 60 * 36 * 60);
+}
+
+/// A single-image `predict` that fails while writing (a name too long for the file system)
+/// leaves no `--out` folder it made.
+#[test]
+fn a_single_prediction_that_cannot_be_written_leaves_no_folder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("new/out");
+    // 250 bytes is a name; with `.labels.npy` after it, it is none.
+    let name = format!("{}.jpg", "n".repeat(246));
+    let st = predict_named(tmp.path(), &name, &out, &["--quiet"]);
+    assert_one_line_error(&st, "name");
+    assert!(!tmp.path().join("new").exists(), "{:?}", entries(&out));
+}
+
+/// Settings `train` accepts always make a run it can resume: a config whose `train.json`
+/// would be more than a resume reads is refused before anything is written.
+#[test]
+fn settings_beyond_what_a_resume_reads_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "train", 1, 5).unwrap();
+    let config = tmp.path().join("big.toml");
+    // A 400 KB file, within what a settings file may be; pretty-printed, 1.4 MB.
+    let milestones = vec!["1"; 200_000].join(",");
+    std::fs::write(&config, format!("milestones = [{milestones}]\n")).unwrap();
+    let run = tmp.path().join("run");
+    let st = train(
+        &data,
+        &run,
+        &["--feature", "8", "--config", config.to_str().unwrap()],
+    );
+    assert_one_line_error(&st, "train.json");
+    assert!(!run.exists(), "{:?}", entries(&run));
 }

@@ -351,8 +351,17 @@ impl TrainConfig {
         Ok(s)
     }
 
-    /// Checks every setting, before a run writes anything.
+    /// Checks every setting, before a run writes anything; among them, that the run's saved
+    /// settings ([`TrainConfig::to_json`]) stay within what a resume reads.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        let saved = self.to_json().len();
+        if saved as u64 > MAX_FILE_BYTES {
+            return Err(ConfigError::Invalid(format!(
+                "these settings take {saved} bytes as a run's train.json, more than a resume \
+                 reads ({MAX_FILE_BYTES} at most); {} milestones are too many",
+                self.milestones.len()
+            )));
+        }
         let model = self.model()?;
         self.train_options(Vec::new())?;
         self.fit_options()?;
@@ -445,6 +454,14 @@ mod tests {
                     ..base.clone()
                 },
                 "batch",
+            ),
+            (
+                // A 1.4 MB train.json: a run that could not be resumed.
+                TrainConfig {
+                    milestones: (1..=200_000).collect(),
+                    ..base.clone()
+                },
+                "train.json",
             ),
             (
                 TrainConfig {

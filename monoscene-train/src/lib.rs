@@ -1,7 +1,8 @@
 //! Training MonoScene: [`optim`] (AdamW as PyTorch's, MultiStepLR), [`train`] (the step:
 //! the switchable losses, backward with activation checkpointing, gradient accumulation;
 //! PyTorch-style initialisation; weights with their configuration), [`fit`] (the loop:
-//! epochs, validation, checkpoints written atomically, `metrics.jsonl`, exact resumption),
+//! epochs, validation, checkpoints, `metrics.jsonl`), [`rundir`] (a run folder: its checkpoint
+//! as one unit, its lock, exact resumption),
 //! [`eval`] (the SSC metrics of predictions over labelled samples) and [`config`] (every
 //! setting of a run as one typed struct).
 //!
@@ -33,4 +34,5 @@ pub mod config;
 pub mod eval;
 pub mod fit;
 pub mod optim;
+pub mod rundir;
 pub mod train;

@@ -4,8 +4,8 @@
 
 use candle_core::{CpuStorage, DType, Device, InplaceOp2, InplaceOp3, Layout, Tensor, Var};
 use monoscene_model::ops::{cpu_f32, cpu_f32_mut};
+use monoscene_model::weights::SafetensorsFile;
 use rayon::prelude::*;
-use std::collections::HashMap;
 use std::path::Path;
 
 /// Errors of the optimizer state files.
@@ -145,60 +145,83 @@ impl AdamW {
         Ok(())
     }
 
-    /// Writes the moments and step counts to a safetensors file (atomically).
-    pub fn save(&self, path: &Path) -> Result<(), OptimError> {
-        let mut map = HashMap::new();
+    /// The moments, step counts and learning rate as named tensors (what [`AdamW::save`]
+    /// writes; a training checkpoint stores them beside the weights under a prefix).
+    pub fn state_tensors(&self) -> Result<Vec<(String, Tensor)>, OptimError> {
+        let mut out = Vec::with_capacity(3 * self.slots.len() + 1);
         for (slot, t) in self.slots.iter().zip(&self.steps) {
-            map.insert(format!("{}.exp_avg", slot.name), slot.exp_avg.clone());
-            map.insert(format!("{}.exp_avg_sq", slot.name), slot.exp_avg_sq.clone());
-            map.insert(
+            out.push((format!("{}.exp_avg", slot.name), slot.exp_avg.clone()));
+            out.push((format!("{}.exp_avg_sq", slot.name), slot.exp_avg_sq.clone()));
+            out.push((
                 format!("{}.step", slot.name),
                 Tensor::new(&[*t as i64], &Device::Cpu)?,
-            );
+            ));
         }
-        map.insert("lr".into(), Tensor::new(&[self.cfg.lr], &Device::Cpu)?);
-        let bytes = safetensors::serialize(map.iter(), None)?;
+        out.push(("lr".into(), Tensor::new(&[self.cfg.lr], &Device::Cpu)?));
+        Ok(out)
+    }
+
+    /// Writes [`AdamW::state_tensors`] to a safetensors file (atomically).
+    pub fn save(&self, path: &Path) -> Result<(), OptimError> {
+        let bytes = safetensors::serialize(self.state_tensors()?, None)?;
         Ok(monoscene_model::weights::write_atomic(path, &bytes)?)
     }
 
     /// Restores the state written by [`AdamW::save`]; every parameter must be present with its shape.
     pub fn load(&mut self, path: &Path) -> Result<(), OptimError> {
         let p = path.display().to_string();
-        let dev = self
-            .slots
-            .first()
-            .map(|s| s.var.device().clone())
-            .unwrap_or(Device::Cpu);
         // What `save` writes for these parameters: two moments each, a step count each and
         // the rate, with a header of at most a kilobyte a tensor.
         let most = self.slots.iter().fold(1u64 << 20, |n, s| {
             let moments = 2 * s.var.elem_count() as u64 * s.var.dtype().size_in_bytes() as u64;
             n.saturating_add(moments).saturating_add(8 + 3 * 1024)
         });
-        let bytes =
-            monoscene_data::error::read_bounded(path, most).map_err(|e| OptimError::State {
-                path: p.clone(),
-                // What is wrong: the error names the file itself.
-                msg: match e {
-                    monoscene_data::DataError::Format { reason, .. } => reason,
-                    monoscene_data::DataError::Io { source, .. } => source.to_string(),
-                    e => e.to_string(),
-                },
-            })?;
-        let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| {
-            OptimError::State {
-                path: p.clone(),
-                msg: format!(
-                    "not a readable safetensors file: {}",
-                    monoscene_data::error::prefix(&e.to_string())
-                ),
-            }
-        })?;
         let bad = |msg: String| OptimError::State {
             path: p.clone(),
             msg,
         };
-        let get = |k: &str| map.get(k).ok_or_else(|| bad(format!("missing tensor {k}")));
+        let len = std::fs::metadata(path)
+            .map_err(|source| OptimError::Io {
+                path: p.clone(),
+                source,
+            })?
+            .len();
+        if len > most {
+            return Err(bad(format!(
+                "{len} bytes, more than such a file can hold ({most} at most)"
+            )));
+        }
+        let file = SafetensorsFile::open(path).map_err(|e| {
+            bad(match e {
+                monoscene_model::Error::Format { msg, .. } => msg,
+                e => monoscene_data::error::prefix(&e.to_string()),
+            })
+        })?;
+        self.restore_from(&file, "")
+    }
+
+    /// Restores the state stored in `file` under `prefix` (`""` for a file of
+    /// [`AdamW::save`]); every parameter must be present with its shape, and the moments
+    /// finite, the second ones not negative.
+    pub fn restore_from(&mut self, file: &SafetensorsFile, prefix: &str) -> Result<(), OptimError> {
+        let p = file.path().display().to_string();
+        let dev = self
+            .slots
+            .first()
+            .map(|s| s.var.device().clone())
+            .unwrap_or(Device::Cpu);
+        let shapes = file.shapes();
+        let bad = |msg: String| OptimError::State {
+            path: p.clone(),
+            msg,
+        };
+        let get = |k: &str| -> Result<Tensor, OptimError> {
+            let key = format!("{prefix}{k}");
+            if !shapes.contains_key(&key) {
+                return Err(bad(format!("missing tensor {key}")));
+            }
+            Ok(file.tensor(&key, &Device::Cpu)?)
+        };
         // A step count or the learning rate: exactly one value of `dtype`.
         let scalar = |k: &str, dtype: DType| -> Result<Tensor, OptimError> {
             let t = get(k)?;
@@ -214,7 +237,7 @@ impl AdamW {
         for (slot, t) in self.slots.iter_mut().zip(self.steps.iter_mut()) {
             let m = get(&format!("{}.exp_avg", slot.name))?;
             let v = get(&format!("{}.exp_avg_sq", slot.name))?;
-            for (what, x) in [("exp_avg", m), ("exp_avg_sq", v)] {
+            for (what, x) in [("exp_avg", &m), ("exp_avg_sq", &v)] {
                 if x.dims() != slot.var.dims() || x.dtype() != slot.var.dtype() {
                     return Err(bad(format!(
                         "{}.{what}: {:?} of shape {:?}, the parameter is {:?} of {:?}",
@@ -429,6 +452,7 @@ fn fused_update(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::collections::HashMap;
 
     #[test]
     fn adamw_matches_the_pytorch_update() {

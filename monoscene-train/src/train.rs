@@ -9,7 +9,10 @@ use monoscene_data::Batch;
 use monoscene_losses::{LossInputs, Losses};
 use monoscene_model::ops::{with_precision, Precision};
 use monoscene_model::recompute::{self, Checkpointing, Saved, SavedActivations};
-use monoscene_model::weights::{all_finite, trainable_vars, WeightFile, CONFIG_METADATA_KEY};
+use monoscene_model::weights::{
+    all_finite, trainable_vars, SafetensorsFile, ShapeMap, WeightFile, CONFIG_METADATA_KEY,
+    TRAINING_STATE_PREFIX,
+};
 use monoscene_model::{Config, MonoScene};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -141,22 +144,35 @@ pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<()> {
 /// Copies the weights of `file` (same state-dict keys) into `varmap`; every variable must be
 /// present with its shape (extra keys such as `num_batches_tracked` are ignored).
 pub fn load_into(varmap: &VarMap, file: &WeightFile) -> Result<()> {
+    load_vars(varmap, file.path(), &file.shapes(), |name, dev| {
+        file.tensor(name, dev)
+    })
+}
+
+/// Sets every variable of `varmap` to the tensor `get` reads from `path`, whose keys and shapes
+/// are `shapes`: all of them checked first, then each value for finiteness.
+fn load_vars(
+    varmap: &VarMap,
+    path: &Path,
+    shapes: &ShapeMap,
+    get: impl Fn(&str, &Device) -> monoscene_model::Result<Tensor>,
+) -> Result<()> {
     let data = varmap
         .data()
         .lock()
         .map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?;
     // The same check as loading for inference: every missing, unexpected and mis-shaped key.
-    let expected: monoscene_model::weights::ShapeMap = data
+    let expected: ShapeMap = data
         .iter()
         .map(|(k, v)| (k.clone(), v.dims().to_vec()))
         .collect();
-    monoscene_model::weights::check_shapes(file.path(), &expected, &file.shapes())?;
+    monoscene_model::weights::check_shapes(path, &expected, shapes)?;
     for (name, var) in data.iter() {
-        let t = file.tensor(name, var.device())?.to_dtype(var.dtype())?;
+        let t = get(name, var.device())?.to_dtype(var.dtype())?;
         if !all_finite(&t)? {
             return Err(TrainError::NonFinite(format!(
                 "{}: tensor {name} has non-finite values (NaN or infinity)",
-                file.path().display()
+                path.display()
             )));
         }
         var.set(&t)?;
@@ -164,9 +180,8 @@ pub fn load_into(varmap: &VarMap, file: &WeightFile) -> Result<()> {
     Ok(())
 }
 
-/// Writes the variables of `varmap` to a safetensors file with `config` in its metadata,
-/// atomically (temporary file, then rename).
-pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()> {
+/// The variables of `varmap` by name, refused (for `path`) if any is NaN or infinite.
+fn finite_tensors(varmap: &VarMap, path: &Path) -> Result<Vec<(String, Tensor)>> {
     let data = varmap
         .data()
         .lock()
@@ -184,15 +199,35 @@ pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()>
             )));
         }
     }
+    Ok(tensors)
+}
+
+/// Serialises `tensors` with `config` and `extra` in the metadata and writes them to `path`
+/// atomically (an unnamed temporary file where the file system has them, then a rename).
+fn write_safetensors(
+    tensors: Vec<(String, Tensor)>,
+    config: &Config,
+    extra: &[(&str, String)],
+    path: &Path,
+) -> Result<()> {
     let mut meta = HashMap::new();
     meta.insert(
         CONFIG_METADATA_KEY.to_string(),
         serde_json::to_string(config)?,
     );
     meta.insert("format".into(), "pt".into());
+    for (k, v) in extra {
+        meta.insert(k.to_string(), v.clone());
+    }
     let bytes = safetensors::serialize(tensors, Some(meta))
         .map_err(|e| TrainError::Invalid(format!("{}: cannot write: {e}", path.display())))?;
     Ok(monoscene_model::weights::write_atomic(path, &bytes)?)
+}
+
+/// Writes the variables of `varmap` to a safetensors file with `config` in its metadata,
+/// atomically (temporary file, then rename).
+pub fn save_weights(varmap: &VarMap, config: &Config, path: &Path) -> Result<()> {
+    write_safetensors(finite_tensors(varmap, path)?, config, &[], path)
 }
 
 /// Makes candle's own pool (its element-wise ops) park its workers right after each op,
@@ -438,17 +473,45 @@ impl Trainer {
         Ok(mean)
     }
 
-    /// Writes the weights (with the config) to `weights` and the optimizer state to `optimizer`.
-    pub fn save(&self, weights: &Path, optimizer: &Path) -> Result<()> {
-        save_weights(&self.varmap, self.model.config(), weights)?;
-        self.optimizer.save(optimizer)?;
-        Ok(())
+    /// Writes everything a resumed run needs into the one file `path`, atomically: the
+    /// weights under their names with the network's configuration, the optimizer's state
+    /// under [`TRAINING_STATE_PREFIX`], and `extra` metadata (the loop's position). One file
+    /// is one unit: after a kill or a full disk at any instant, `path` is the previous
+    /// checkpoint or this one, never a mix.
+    pub fn save_checkpoint(&self, path: &Path, extra: &[(&str, String)]) -> Result<()> {
+        let mut tensors = finite_tensors(&self.varmap, path)?;
+        tensors.extend(
+            self.optimizer
+                .state_tensors()?
+                .into_iter()
+                .map(|(k, t)| (format!("{TRAINING_STATE_PREFIX}{k}"), t)),
+        );
+        write_safetensors(tensors, self.model.config(), extra, path)
     }
 
-    /// Restores the weights and optimizer state written by [`Trainer::save`].
-    pub fn restore(&mut self, weights: &Path, optimizer: &Path) -> Result<()> {
-        load_into(&self.varmap, &WeightFile::open(weights)?)?;
-        self.optimizer.load(optimizer)?;
+    /// Restores the weights and optimizer state of a checkpoint written by
+    /// [`Trainer::save_checkpoint`]; one written for another network is refused.
+    pub fn restore_checkpoint(&mut self, file: &SafetensorsFile) -> Result<()> {
+        let path = file.path();
+        let stored = match file.metadata().get(CONFIG_METADATA_KEY) {
+            Some(j) => serde_json::from_str::<Config>(j).ok(),
+            None => None,
+        };
+        if stored.as_ref() != Some(self.model.config()) {
+            return Err(TrainError::Invalid(format!(
+                "{}: not a checkpoint of the network the run's settings describe",
+                path.display()
+            )));
+        }
+        let weights: ShapeMap = file
+            .shapes()
+            .into_iter()
+            .filter(|(k, _)| !k.starts_with(TRAINING_STATE_PREFIX))
+            .collect();
+        load_vars(&self.varmap, path, &weights, |name, dev| {
+            file.tensor(name, dev)
+        })?;
+        self.optimizer.restore_from(file, TRAINING_STATE_PREFIX)?;
         Ok(())
     }
 

@@ -219,3 +219,20 @@ pub fn check_in_browser(browser: &Path, page: &Path, colors: &[[u8; 3]], dir: &P
     let moved = a.pixels().zip(b.pixels()).filter(|(p, q)| p != q).count();
     assert!(moved * 100 > canvas, "a drag changed {moved} pixels");
 }
+
+/// The (step, loss) of every training record in a run folder's `metrics.jsonl`.
+pub fn step_losses(run: &Path) -> Vec<(u64, f64)> {
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    text.lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v.get("kind").is_none())
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+/// The run state a run folder's checkpoint holds.
+pub fn run_state(run: &Path) -> serde_json::Value {
+    let file = monoscene::model::weights::SafetensorsFile::open(run.join("checkpoint.safetensors"))
+        .unwrap();
+    serde_json::from_str(&file.metadata()["monoscene_run_state"]).unwrap()
+}

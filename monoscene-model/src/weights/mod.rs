@@ -569,6 +569,11 @@ pub const CONFIG_METADATA_KEY: &str = "monoscene_config";
 /// The `__metadata__` key under which converted files store the [`HyperParameters`].
 pub const HPARAMS_METADATA_KEY: &str = "monoscene_hyper_parameters";
 
+/// The prefix under which a training checkpoint stores its optimizer's state beside the
+/// weights (no key of the network starts with it): a model read from such a file leaves
+/// those tensors out, so that a run's checkpoint is a model file too.
+pub const TRAINING_STATE_PREFIX: &str = "optimizer.";
+
 /// A weight file of either format.
 #[derive(Debug)]
 pub enum WeightFile {
@@ -617,10 +622,14 @@ impl WeightFile {
         }
     }
 
-    /// Keys and shapes of the state dict.
+    /// Keys and shapes of the state dict (a training checkpoint's optimizer state left out).
     pub fn shapes(&self) -> ShapeMap {
         match self {
-            WeightFile::Safetensors(s) => s.shapes(),
+            WeightFile::Safetensors(s) => s
+                .shapes()
+                .into_iter()
+                .filter(|(k, _)| !k.starts_with(TRAINING_STATE_PREFIX))
+                .collect(),
             WeightFile::Checkpoint(c) => c.shapes(),
         }
     }
