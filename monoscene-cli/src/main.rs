@@ -134,3 +134,97 @@ fn main() -> ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::Parser;
+    use std::path::Path;
+
+    /// The command lines of a page: its lines indented as code that run `monoscene` (after
+    /// any `VAR=value` words) or the CLI through cargo, a trailing `\` joining the next line
+    /// and a `#` comment cut.
+    fn command_lines(page: &str) -> Vec<Vec<String>> {
+        let mut out = Vec::new();
+        let mut pending = String::new();
+        for line in page.lines() {
+            let Some(code) = line.strip_prefix("    ") else {
+                pending.clear();
+                continue;
+            };
+            pending.push_str(code.split(" #").next().unwrap_or(""));
+            if let Some(head) = pending.strip_suffix('\\') {
+                pending = head.to_string();
+                continue;
+            }
+            let words: Vec<String> = std::mem::take(&mut pending)
+                .split_whitespace()
+                .skip_while(|w| w.contains('=') && !w.starts_with('-'))
+                .map(|w| w.trim_matches(|c| c == '"' || c == '\'').to_string())
+                .collect();
+            let args = match words.first().map(String::as_str) {
+                Some("monoscene") => words[1..].to_vec(),
+                Some("cargo") if words.get(1).is_some_and(|w| w == "run") => {
+                    match words.iter().position(|w| w == "--") {
+                        Some(i) if words.join(" ").contains("-p monoscene-cli") => {
+                            words[i + 1..].to_vec()
+                        }
+                        _ => continue,
+                    }
+                }
+                _ => continue,
+            };
+            out.push(args);
+        }
+        out
+    }
+
+    /// Every command line the README and the guides show parses with the current CLI, and
+    /// the README stays a front page.
+    #[test]
+    fn every_command_line_in_the_docs_parses() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut pages = vec![root.join("README.md")];
+        let mut docs: Vec<_> = std::fs::read_dir(root.join("docs"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "md"))
+            .collect();
+        docs.sort();
+        pages.extend(docs);
+        let mut total = 0;
+        for page in &pages {
+            let text = std::fs::read_to_string(page).unwrap();
+            for args in command_lines(&text) {
+                let line = args.join(" ");
+                if let Err(e) = Cli::try_parse_from(std::iter::once("monoscene".into()).chain(args))
+                {
+                    // `--help` and `--version` end the parse as errors of their own kind.
+                    use clap::error::ErrorKind::{DisplayHelp, DisplayVersion};
+                    assert!(
+                        matches!(e.kind(), DisplayHelp | DisplayVersion),
+                        "{}: `monoscene {line}` does not parse: {e}",
+                        page.display()
+                    );
+                }
+                total += 1;
+            }
+        }
+        assert!(total >= 10, "only {total} command lines found in {pages:?}");
+        let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+        let n = readme.lines().count();
+        assert!(
+            n < 200,
+            "README.md has {n} lines: a front page has fewer than 200"
+        );
+    }
+
+    #[test]
+    fn command_lines_are_found_joined_and_cut() {
+        let page = "text monoscene x\n    MONOSCENE_ISA=avx2 monoscene predict \\\n    --out o  # a comment\n\n    cargo run --release -p monoscene-cli -- demo\n    cargo test -p monoscene-cli -- --ignored\n";
+        assert_eq!(
+            command_lines(page),
+            [vec!["predict", "--out", "o"], vec!["demo"]]
+        );
+    }
+}
