@@ -1,6 +1,7 @@
 //! Writes the official NYUv2 or SemanticKITTI network (B7) with the reference's synthetic
 //! weights as a safetensors checkpoint, e.g. to time `monoscene predict` end to end:
 //! `cargo run --release --example synthetic_checkpoint -- nyu /tmp/nyu_synth.safetensors`.
+//! `nyu-small` is the NYUv2 network on B0 with 8 features, for quick tests.
 
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
@@ -13,7 +14,12 @@ fn main() -> anyhow::Result<()> {
     let cfg = match args.get(1).map(String::as_str) {
         Some("nyu") => Config::nyu(),
         Some("kitti") => Config::kitti(),
-        _ => anyhow::bail!("usage: synthetic_checkpoint nyu|kitti OUT.safetensors"),
+        Some("nyu-small") => Config {
+            backbone: monoscene::model::Backbone::B0,
+            feature: 8,
+            ..Config::nyu()
+        },
+        _ => anyhow::bail!("usage: synthetic_checkpoint nyu|kitti|nyu-small OUT.safetensors"),
     };
     let out = args
         .get(2)

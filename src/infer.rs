@@ -74,6 +74,30 @@ pub fn prepare(dataset: Dataset, image: &Path, camera: &Camera) -> Result<Prepar
         }
         _ => RgbImage::open(image)?,
     };
+    prepare_rgb(dataset, rgb, image, camera)
+}
+
+/// [`prepare`] of an image already in memory; `image` names it in messages and its stem
+/// names the sample.
+pub fn prepare_rgb(
+    dataset: Dataset,
+    rgb: RgbImage,
+    image: &Path,
+    camera: &Camera,
+) -> Result<Prepared, InferError> {
+    if matches!(camera, Camera::NyuScan(_))
+        && dataset == Dataset::Nyu
+        && (rgb.width, rgb.height) != (nyu::IMG_W, nyu::IMG_H)
+    {
+        return Err(InferError::Invalid(format!(
+            "{}: {}x{} pixels, and a NYUv2 scan's camera takes {}x{}",
+            image.display(),
+            rgb.width,
+            rgb.height,
+            nyu::IMG_W,
+            nyu::IMG_H
+        )));
+    }
     let name = image
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
@@ -176,7 +200,11 @@ pub fn prepare_at(
     camera: &Camera,
     factor: usize,
 ) -> Result<Prepared, InferError> {
-    let mut p = prepare(dataset, image, camera)?;
+    downscaled(prepare(dataset, image, camera)?, image, factor)
+}
+
+/// `p` scaled down `factor` times (see [`prepare_at`]); `image` names it in messages.
+fn downscaled(mut p: Prepared, image: &Path, factor: usize) -> Result<Prepared, InferError> {
     if factor > 1 {
         let (w, h) = (p.sample.img_w, p.sample.img_h);
         let min = monoscene_data::dataset::MIN_IMAGE_SIDE;
@@ -239,6 +267,17 @@ impl Predictor {
     ) -> Result<Prepared, InferError> {
         let cfg = self.model.config();
         prepare_at(self.dataset(), image.as_ref(), camera, cfg.image_downscale)
+    }
+
+    /// [`prepare_rgb`] for this network, at the image scale it was trained at.
+    pub fn prepare_rgb(
+        &self,
+        rgb: RgbImage,
+        image: &Path,
+        camera: &Camera,
+    ) -> Result<Prepared, InferError> {
+        let p = prepare_rgb(self.dataset(), rgb, image, camera)?;
+        downscaled(p, image, self.model.config().image_downscale)
     }
 
     /// The eval-mode prediction of a prepared sample.

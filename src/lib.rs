@@ -67,3 +67,4 @@ pub use monoscene_data::scene;
 pub mod classes;
 pub mod demo;
 pub mod infer;
+pub mod view;

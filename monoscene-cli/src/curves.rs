@@ -3,7 +3,7 @@
 
 use crate::charts;
 use crate::common::Ui;
-use crate::render::save_png;
+use crate::output::save_png;
 use indicatif::ProgressBar;
 use monoscene::fit::{Observer, RunState};
 use monoscene::losses::{Scope, SscMetrics};

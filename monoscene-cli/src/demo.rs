@@ -6,14 +6,15 @@
 use crate::charts::titled;
 use crate::common::{self, Ui};
 use crate::curves::Curves;
+use crate::output::save_png;
 use crate::output::{write_atomic, write_json};
-use crate::predict::{write_outputs, Extras, GridView};
-use crate::render::{save_png, side_by_side};
+use crate::predict::{write_outputs, Extras};
 use anyhow::Result;
 use indicatif::ProgressBar;
 use monoscene::demo::{self, DemoOptions, Event, VAL_SCENES};
 use monoscene::losses::{Scope, SscMetrics};
 use monoscene::model::Dataset;
+use monoscene::view::{side_by_side, GridView};
 use serde_json::json;
 use std::path::PathBuf;
 

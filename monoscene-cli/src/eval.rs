@@ -3,7 +3,6 @@
 use crate::charts;
 use crate::common::{self, Preset, Ui};
 use crate::output::{self, check_not_input, Inputs, OutDir, OutputSet};
-use crate::render;
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
 use monoscene::data::rng::Rng;
@@ -200,7 +199,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         let mut set = OutputSet::new();
         let text = serde_json::to_string_pretty(&metrics_json(&metrics, n))?;
         set.stage_bytes(p, text.as_bytes())?;
-        set.stage_bytes(&chart, &render::png(&png)?)?;
+        set.stage_bytes(&chart, &monoscene::view::png(&png)?)?;
         for f in set.commit()? {
             ui.info(format!("wrote {}", f.display()));
         }

@@ -13,9 +13,7 @@ mod inputs;
 mod output;
 mod predict;
 mod preprocess;
-mod render;
 mod train;
-mod viewer;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;

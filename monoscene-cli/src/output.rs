@@ -399,6 +399,11 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     set.commit().map(|_| ())
 }
 
+/// Saves an image as PNG atomically.
+pub fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
+    write_atomic(path, &monoscene::view::png(img)?)
+}
+
 /// A C-order `.npy` array of `dtype` (`|u1` or `<f4`) with raw little-endian `data`, as bytes:
 /// candle's `Tensor::write_npy` writes only to a path, and an output set stages bytes so that
 /// all of a command's files appear together (the tests read ours back with candle's reader).

@@ -4,16 +4,15 @@
 use crate::common::{self, Preset, Stages, Ui};
 use crate::inputs::{self, Camera, Cameras, Input};
 use crate::output::{npy_f32, npy_u8, OutDir, OutputSet, Staging};
-use crate::render::{png, Frustum, VoxelScene};
-use crate::viewer::{self, class_counts, input_image, Panel};
 use anyhow::{bail, Context, Result};
-use monoscene::classes::{classes, ClassInfo};
+use monoscene::classes::classes;
 use monoscene::data::camera::Intrinsics;
 use monoscene::data::Sample;
-use monoscene::infer::{self, output_fov, predict, Prediction};
+use monoscene::infer::{self, predict, Prediction};
 use monoscene::model::ops::with_precision;
 use monoscene::model::Dataset;
-use monoscene::scene::{check_intrinsics, check_pose, default_pose, GridPlacement};
+use monoscene::scene::{check_intrinsics, check_pose, default_pose};
+use monoscene::view::{class_counts, png, GridView, VoxelScene};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `monoscene predict`.
@@ -154,96 +153,6 @@ fn prepare(input: &Input, dataset: Dataset, factor: usize, ui: &Ui) -> Result<(S
         ));
     }
     Ok((p.sample, p.origin))
-}
-
-/// Classes the renderings leave out: NYUv2's ceiling (it would cover the room, as in the
-/// paper's figures).
-fn hidden_classes(dataset: Dataset) -> &'static [u8] {
-    match dataset {
-        Dataset::Nyu => &[1],
-        Dataset::Kitti => &[],
-    }
-}
-
-/// The output grid of a sample in the scene: where it lies, what of it the camera sees, the
-/// camera, and the dataset's classes; every picture of a grid of that sample is drawn in it.
-pub struct GridView {
-    dataset: Dataset,
-    dims: [usize; 3],
-    place: GridPlacement,
-    fov: Option<Vec<bool>>,
-    frustum: Frustum,
-    classes: ClassInfo,
-}
-
-impl GridView {
-    /// The view of the `dims` output grid of `sample`, whose volume starts at `origin`.
-    pub fn new(
-        dataset: Dataset,
-        sample: &Sample,
-        origin: [f64; 3],
-        dims: [usize; 3],
-    ) -> Result<Self> {
-        let place = GridPlacement::of(dataset, sample, origin)
-            .context("the camera pose is not invertible")?;
-        let fov = output_fov(sample, dims)?.map(|f| f.into_iter().map(|v| v != 0).collect());
-        let k = &sample.intrinsics;
-        let far = match dataset {
-            Dataset::Nyu => 4.0,
-            Dataset::Kitti => 35.0,
-        };
-        let frustum = Frustum::pinhole(
-            [k.fx, k.fy, k.cx, k.cy],
-            (sample.img_w as u32, sample.img_h as u32),
-            &place.cam_pose,
-            far,
-        );
-        Ok(Self {
-            dataset,
-            dims,
-            place,
-            fov,
-            frustum,
-            classes: classes(dataset),
-        })
-    }
-
-    /// `labels` (over this grid) with the dataset's colours, the FOV mask and the camera.
-    pub fn scene<'a>(&'a self, labels: &'a [u8]) -> VoxelScene<'a> {
-        VoxelScene {
-            labels,
-            dims: self.dims,
-            axes: self.place.axes,
-            origin: self.place.origin,
-            voxel_size: self.place.voxel_size,
-            up: self.place.up,
-            colors: &self.classes.colors,
-            fov: self.fov.as_deref(),
-            frustum: Some(self.frustum),
-            hidden: hidden_classes(self.dataset),
-        }
-    }
-
-    /// The oblique rendering of `labels`.
-    pub fn render(&self, labels: &[u8]) -> Result<image::RgbImage> {
-        self.scene(labels).render(960, 720)
-    }
-
-    /// The interactive page of the named grids side by side, the input image beside them.
-    pub fn page(&self, title: &str, grids: &[(&str, &[u8])], sample: &Sample) -> Result<String> {
-        let scenes: Vec<VoxelScene> = grids.iter().map(|(_, l)| self.scene(l)).collect();
-        let panels: Vec<Panel> = grids
-            .iter()
-            .zip(&scenes)
-            .map(|((name, _), scene)| Panel { name, scene })
-            .collect();
-        viewer::page(
-            title,
-            &self.classes.names,
-            &panels,
-            input_image(sample).as_ref(),
-        )
-    }
 }
 
 /// Which optional files `predict` writes.

@@ -180,6 +180,15 @@ pub fn on_compute_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     rayon::scope(|_| f())
 }
 
+/// A pool of its own with `threads` workers and the stacks the kernels need, for a program
+/// that sets the thread count per model: the kernels run on it inside `pool.install(..)`.
+pub fn compute_pool(threads: usize) -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .stack_size(POOL_STACK)
+        .build()
+}
+
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};
 pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
 pub use isa::{bf16_available, isa, with_isa, Isa, IsaError, ISA_ENV};

@@ -2,9 +2,7 @@
 //! cubes (z-buffered, outlined, outside-FOV voxels darker, the camera frustum drawn), and a PLY
 //! point cloud of the voxel centres for MeshLab / CloudCompare.
 
-use crate::output::write_atomic;
-use anyhow::{bail, Context, Result};
-use std::path::Path;
+use super::{bail, Result, ViewError};
 
 /// A labelled voxel grid placed in a right-handed world frame.
 pub struct VoxelScene<'a> {
@@ -437,14 +435,8 @@ impl VoxelScene<'_> {
 pub fn png(img: &image::RgbImage) -> Result<Vec<u8>> {
     let mut buf = std::io::Cursor::new(Vec::new());
     img.write_to(&mut buf, image::ImageFormat::Png)
-        .context("encoding a PNG")?;
+        .map_err(|e| ViewError::Encode("a PNG", e))?;
     Ok(buf.into_inner())
-}
-
-/// Saves an image as PNG atomically.
-pub fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
-    let bytes = png(img)?;
-    write_atomic(path, &bytes)
 }
 
 /// Places two images side by side (with a white gutter), e.g. prediction and ground truth.

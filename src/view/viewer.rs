@@ -5,8 +5,7 @@
 //! content security policy forbids every load from outside the file. Several grids (a
 //! prediction and its ground truth) are shown side by side under one camera.
 
-use crate::render::VoxelScene;
-use anyhow::{bail, Context, Result};
+use super::{bail, Result, ViewError, VoxelScene};
 use base64::Engine;
 use serde_json::{json, Value};
 
@@ -109,7 +108,7 @@ fn image_url(image: &image::RgbImage) -> Result<String> {
     let mut jpeg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 85)
         .encode_image(&small)
-        .context("encoding the input image")?;
+        .map_err(|e| ViewError::Encode("the input image as JPEG", e))?;
     Ok(format!("data:image/jpeg;base64,{}", b64(&jpeg)))
 }
 
@@ -162,16 +161,16 @@ pub fn page(
     // One pass over the template: a placeholder's name inside the title is only text.
     let (head, rest) = TEMPLATE
         .split_once("__TITLE__")
-        .context("viewer: the page template has no title")?;
+        .ok_or_else(|| ViewError::Invalid("viewer: the page template has no title".into()))?;
     let (middle, tail) = rest
         .split_once("__DATA__")
-        .context("viewer: the page template has no data")?;
+        .ok_or_else(|| ViewError::Invalid("viewer: the page template has no data".into()))?;
     Ok([head, &escape(title), middle, &data, tail].concat())
 }
 
 /// The network's input image back in bytes, from the sample's normalized `(3, H, W)` floats.
-pub fn input_image(sample: &monoscene::data::Sample) -> Option<image::RgbImage> {
-    use monoscene::data::image::{IMAGENET_MEAN, IMAGENET_STD};
+pub fn input_image(sample: &monoscene_data::Sample) -> Option<image::RgbImage> {
+    use monoscene_data::image::{IMAGENET_MEAN, IMAGENET_STD};
     let (w, h) = (sample.img_w, sample.img_h);
     let n = w.checked_mul(h)?;
     if sample.image.len() != 3 * n {

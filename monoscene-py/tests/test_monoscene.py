@@ -1,0 +1,311 @@
+"""The Python package through its public interface: labels and logits equal to the CLI's,
+checkpoints equal to torch.load's, metrics equal to the reference's, hostile files and bad
+arrays refused with exceptions."""
+
+import hashlib
+import json
+import pathlib
+import re
+import subprocess
+import threading
+import warnings
+import zipfile
+
+import numpy as np
+import pytest
+
+import monoscene
+from conftest import IMAGE, ROOT, SCAN, built, need_fixtures
+
+
+def cli_predict(ckpt, out):
+    subprocess.run(
+        [str(built("monoscene")), "--quiet", "predict", "--save-logits", "--checkpoint", str(ckpt),
+         "--image", str(IMAGE), "--scan", str(SCAN), "--out", str(out)],
+        check=True, stdout=subprocess.DEVNULL)
+    stem = IMAGE.stem
+    return np.load(out / f"{stem}.labels.npy"), np.load(out / f"{stem}.logits.npy")
+
+
+def test_labels_and_logits_equal_the_cli_bit_for_bit(full_ckpt, tmp_path):
+    cli_labels, cli_logits = cli_predict(full_ckpt, tmp_path / "pred")
+    p = monoscene.Predictor.load(full_ckpt)
+    assert (p.dataset, p.grid_shape, len(p.class_names)) == ("NYU", (60, 36, 60), 12)
+    labels, logits = p.predict(IMAGE, monoscene.Camera.nyu_scan(SCAN), logits=True)
+    assert labels.dtype == np.uint8 and labels.shape == (60, 36, 60)
+    assert logits.dtype == np.float32 and logits.shape == (12, 60, 36, 60)
+    assert np.array_equal(labels, cli_labels.reshape(labels.shape))
+    assert np.array_equal(logits, cli_logits.reshape(logits.shape))
+    # Not a constant grid: the comparison can fail.
+    assert len(np.unique(labels)) > 1
+
+
+def test_an_array_image_predicts_as_its_file(small_ckpt, tmp_path):
+    from PIL import Image as pil
+    pixels = np.asarray(pil.open(IMAGE).convert("RGB"))
+    png = tmp_path / "room.png"
+    pil.fromarray(pixels).save(png)
+    p = monoscene.Predictor.load(small_ckpt)
+    cam = monoscene.Camera.nyu_scan(SCAN)
+    from_file = p.predict(png, cam)
+    assert np.array_equal(p.predict(pixels, cam), from_file)
+    assert np.array_equal(p.predict(str(png), cam), from_file)
+
+
+def test_two_threads_predicting_at_once_get_the_labels_of_one_at_a_time(small_ckpt):
+    p = monoscene.Predictor.load(small_ckpt)
+    cam = monoscene.Camera.nyu_scan(SCAN)
+    alone = p.predict(IMAGE, cam)
+    results = [None, None]
+
+    def run(i):
+        results[i] = p.predict(IMAGE, cam)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for r in results:
+        assert np.array_equal(r, alone)
+
+
+def test_a_pool_of_its_own_gives_the_same_labels(small_ckpt):
+    cam = monoscene.Camera.nyu_scan(SCAN)
+    shared = monoscene.Predictor.load(small_ckpt).predict(IMAGE, cam)
+    one = monoscene.Predictor.load(small_ckpt, threads=1).predict(IMAGE, cam)
+    assert np.array_equal(shared, one)
+    with pytest.raises(ValueError, match="threads"):
+        monoscene.Predictor.load(small_ckpt, threads=0)
+
+
+def test_a_pinhole_camera_of_numpy_arrays(small_ckpt):
+    p = monoscene.Predictor.load(small_ckpt)
+    k = np.array([[518.86, 0, 320], [0, 518.86, 240], [0, 0, 1]])
+    labels = p.predict(IMAGE, monoscene.Camera.pinhole(k))
+    assert labels.shape == (60, 36, 60)
+    with pytest.raises(ValueError, match=r"intrinsics: expected a numpy array of shape \[3, 3\]"):
+        monoscene.Camera.pinhole(np.eye(4))
+    with pytest.raises(ValueError, match="pose"):
+        monoscene.Camera.pinhole(k, np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="a SemanticKITTI model"):
+        p.predict(IMAGE, monoscene.Camera.kitti360())
+
+
+@pytest.mark.parametrize("bad, expected", [
+    (np.zeros((480, 640, 3), np.float32), "dtype float32"),
+    (np.zeros((480, 640, 4), np.uint8), r"shape \[480, 640, 4\]"),
+    (np.zeros((480, 1280, 3), np.uint8)[:, ::2], "not C-contiguous"),
+    (np.zeros((480, 640), np.uint8), r"shape \[480, 640\]"),
+    ([[1, 2, 3]], "a list"),
+])
+def test_a_bad_image_array_is_refused_naming_what_was_expected(small_ckpt, bad, expected):
+    p = monoscene.Predictor.load(small_ckpt)
+    with pytest.raises(ValueError, match=r"image: expected a path, or a C-contiguous numpy array "
+                                         r"of dtype uint8 and shape \(H, W, 3\), got .*" + expected):
+        p.predict(bad, monoscene.Camera.nyu_scan(SCAN))
+
+
+def test_an_image_of_the_wrong_size_for_its_scan(small_ckpt):
+    p = monoscene.Predictor.load(small_ckpt)
+    with pytest.raises(ValueError, match="640x480"):
+        p.predict(np.zeros((240, 320, 3), np.uint8), monoscene.Camera.nyu_scan(SCAN))
+
+
+def as_fixture(v):
+    """A value from load_checkpoint as make_torch_fixture.py records torch.load's."""
+    if isinstance(v, np.ndarray):
+        return {"tensor": record(v, values=True)}
+    if isinstance(v, dict):
+        return {str(k): as_fixture(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [as_fixture(x) for x in v]
+    return v
+
+
+def record(a, values=False):
+    rec = {"dtype": str(a.dtype), "shape": list(a.shape),
+           "sha256": hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()}
+    if values:
+        rec["values"] = a.tolist()
+    return rec
+
+
+def test_load_checkpoint_equals_torch_load():
+    ckpt = need_fixtures() / "ckpt_layout_unet3d_nyu_f16.ckpt"
+    expected = json.loads((pathlib.Path(__file__).parent / "fixtures" / "torch_load.json").read_text())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the official layout asks for nothing but data
+        weights, hparams = monoscene.load_checkpoint(ckpt)
+    assert {k: record(v) for k, v in weights.items()} == expected["weights"]
+    assert as_fixture(hparams) == expected["hyper_parameters"]
+
+
+def test_load_checkpoint_of_ours_holds_what_the_predictor_loads(small_ckpt):
+    weights, config = monoscene.load_checkpoint(small_ckpt)
+    assert config["backbone"] == "B0" and config["feature"] == 8
+    assert all(isinstance(v, np.ndarray) for v in weights.values())
+    assert any(k.startswith("net_rgb.") for k in weights)
+    assert list(weights) == sorted(weights)
+
+
+def test_ssc_metrics_equal_the_reference():
+    import safetensors.numpy as st
+    f = st.load_file(str(need_fixtures() / "losses.safetensors"))
+    for case, dataset in [("nyu_like", "NYU"), ("kitti_like", "kitti")]:
+        logits, target = f[f"{case}.logits"], f[f"{case}.target"]
+        iou_ssc, sc = f[f"{case}.metrics.iou_ssc"], f[f"{case}.metrics.sc"]
+        for pred in [logits, logits.argmax(1).astype(np.int64)]:
+            m = monoscene.ssc_metrics(pred, target, dataset=dataset)
+            np.testing.assert_allclose(m["iou_per_class"], iou_ssc, rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose([m["precision"], m["recall"], m["iou"], m["miou"]], sc,
+                                       rtol=1e-6, atol=1e-7)
+    m = monoscene.ssc_metrics(np.zeros((1, 2, 2, 2), np.uint8), np.zeros((1, 2, 2, 2), np.uint8),
+                              n_classes=3, fov_mask=np.ones((1, 2, 2, 2), np.uint8))
+    assert set(m) >= {"in_fov", "out_fov", "class_names"}
+    with pytest.raises(ValueError, match="prediction"):
+        monoscene.ssc_metrics(np.zeros((1, 2, 2), np.uint8), np.zeros((1, 2, 2, 2), np.uint8),
+                              n_classes=3)
+    with pytest.raises(ValueError, match="target"):
+        monoscene.ssc_metrics(np.zeros((1, 2, 2, 2), np.uint8), np.full((1, 2, 2, 2), 7, np.uint8),
+                              n_classes=3)
+
+
+def test_export_onnx_writes_a_model_onnxruntime_runs(small_ckpt, tmp_path):
+    out = tmp_path / "small.onnx"
+    report = monoscene.export_onnx(small_ckpt, out, image_size=(120, 160))
+    assert out.exists() and (tmp_path / "small.json").exists()
+    assert report["opset"] == 17 and report["parameter_count"] > 0
+    import onnxruntime as ort
+    sess = ort.InferenceSession(str(out))
+    assert sess.get_inputs()
+    with pytest.raises(ValueError, match="opset"):
+        monoscene.export_onnx(small_ckpt, tmp_path / "x.onnx", opset=3)
+    assert not (tmp_path / "x.onnx").exists()
+
+
+def test_write_html_writes_a_self_contained_page(small_ckpt, tmp_path):
+    p = monoscene.Predictor.load(small_ckpt)
+    cam = monoscene.Camera.nyu_scan(SCAN)
+    labels = p.predict(IMAGE, cam)
+    page = tmp_path / "view.html"
+    monoscene.write_html(page, labels, IMAGE, cam, truth=labels, title="a <b>room</b>")
+    html = page.read_text()
+    assert "a &lt;b&gt;room&lt;/b&gt;" in html and "<b>room" not in html
+    assert '"prediction"' in html and '"truth"' in html
+    assert not re.search(r"(src|href)=[\"']https?:", html)
+    with pytest.raises(ValueError, match=r"labels: expected a C-contiguous uint8 numpy array of shape \[60, 36, 60\]"):
+        monoscene.write_html(tmp_path / "no.html", labels[:10], IMAGE, cam)
+    assert not (tmp_path / "no.html").exists()
+
+
+def test_the_readme_example_runs(small_ckpt, tmp_path, monkeypatch):
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert blocks, "README.md has no Python example"
+    for name, src in [("monoscene_nyu.ckpt", small_ckpt), (IMAGE.name, IMAGE), (SCAN.name, SCAN)]:
+        (tmp_path / name).symlink_to(src)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(blocks[0], "README.md", "exec"), {})
+
+
+# Hostile files: each is refused with an exception naming the file, never a crash.
+
+def write(path, data):
+    path.write_bytes(data)
+    return path
+
+
+def safetensors_bytes(header, body=b""):
+    h = json.dumps(header).encode()
+    return len(h).to_bytes(8, "little") + h + body
+
+
+def torch_zip(path, pickle_bytes, extra=()):
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("archive/data.pkl", pickle_bytes)
+        z.writestr("archive/version", "3\n")
+        for name, data in extra:
+            z.writestr(name, data)
+    return path
+
+
+class Evil:
+    def __reduce__(self):
+        import os
+        return (os.system, ("touch PWNED",))
+
+
+def hostile_files(d):
+    import pickle
+    big = {"w": {"dtype": "F32", "shape": [1 << 40, 1 << 40], "data_offsets": [0, 4]}}
+    yield write(d / "empty.safetensors", b"")
+    yield write(d / "garbage.ckpt", b"\x00" * 100)
+    yield write(d / "short_header.safetensors", (1 << 60).to_bytes(8, "little") + b"{}")
+    yield write(d / "huge_shape.safetensors", safetensors_bytes(big, b"\0" * 4))
+    yield write(d / "offsets_past_end.safetensors",
+                safetensors_bytes({"w": {"dtype": "F32", "shape": [4], "data_offsets": [0, 16]}}, b"\0" * 4))
+    yield write(d / "not_json.safetensors", (8).to_bytes(8, "little") + b"{{{{{{{{")
+    yield write(d / "deep.safetensors", safetensors_bytes({}, b"")[:8] + b"[" * 100000)
+    yield torch_zip(d / "evil.ckpt", pickle.dumps({"state_dict": Evil()}, protocol=2))
+    yield torch_zip(d / "no_state_dict.ckpt", pickle.dumps({"epoch": 1}, protocol=2))
+    yield torch_zip(d / "bad_pickle.ckpt", b"\x80\x02}q\x00(X")
+    yield torch_zip(d / "deep_pickle.ckpt", b"\x80\x02" + b"]" * 100000 + b".")
+    yield write(d / "old_torch.pth", pickle.dumps({"a": 1}, protocol=2))
+    yield write(d / "truncated.ckpt", (d / "evil.ckpt").read_bytes()[:60])
+    (d / "a_folder.ckpt").mkdir()
+    yield d / "a_folder.ckpt"
+    yield d / "missing.ckpt"
+
+
+def test_every_hostile_checkpoint_raises_naming_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for path in list(hostile_files(tmp_path)):
+        for load in (monoscene.load_checkpoint, monoscene.Predictor.load):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                with pytest.raises((ValueError, OSError)) as e:
+                    load(path)
+            msg = str(e.value)
+            assert path.name in msg, msg
+            assert "\n" not in msg and len(msg) < 600, msg
+    assert not (tmp_path / "PWNED").exists()
+    with pytest.raises(FileNotFoundError):
+        monoscene.load_checkpoint(tmp_path / "missing.ckpt")
+
+
+def test_a_truncated_copy_of_a_real_checkpoint_raises(small_ckpt, tmp_path):
+    data = pathlib.Path(small_ckpt).read_bytes()
+    for n in (9, 100, len(data) // 2, len(data) - 1):
+        p = write(tmp_path / f"cut{n}.safetensors", data[:n])
+        with pytest.raises(ValueError, match=p.name):
+            monoscene.Predictor.load(p)
+
+
+def pk_str(s):
+    b = s.encode()
+    return b"X" + len(b).to_bytes(4, "little") + b
+
+
+def pk_tensor(storage, n):
+    """torch's pickle of a float32 tensor of `n` elements in storage `storage`, opcode by
+    opcode (the tests run without torch)."""
+    pid = b"(" + pk_str("storage") + b"ctorch\nFloatStorage\n" + pk_str(storage) + pk_str("cpu") \
+        + b"K" + bytes([n]) + b"tQ"
+    args = b"(" + pid + b"K\x00" + b"(K" + bytes([n]) + b"t" + b"(K\x01t" + b"\x89" \
+        + b"ccollections\nOrderedDict\n)R" + b"t"
+    return b"ctorch._utils\n_rebuild_tensor_v2\n" + args + b"R"
+
+
+def test_a_pickle_asking_for_code_is_read_as_data_with_a_warning(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    call = b"cos\nsystem\n(" + pk_str("touch PWNED") + b"tR"
+    data = (b"\x80\x02}(" + pk_str("state_dict") + b"}(" + pk_str("w") + pk_tensor("0", 4) + b"u"
+            + pk_str("hyper_parameters") + b"}(" + pk_str("x") + call + b"u" + b"u.")
+    values = np.arange(4, dtype="<f4")
+    p = torch_zip(tmp_path / "calls.ckpt", data, [("archive/data/0", values.tobytes())])
+    with pytest.warns(UserWarning, match="os.system.*nothing was run"):
+        weights, hparams = monoscene.load_checkpoint(p)
+    assert list(weights) == ["w"] and np.array_equal(weights["w"], values)
+    assert "x" in hparams
+    assert not (tmp_path / "PWNED").exists()
