@@ -85,19 +85,6 @@ pub fn prepare_rgb(
     image: &Path,
     camera: &Camera,
 ) -> Result<Prepared, InferError> {
-    if matches!(camera, Camera::NyuScan(_))
-        && dataset == Dataset::Nyu
-        && (rgb.width, rgb.height) != (nyu::IMG_W, nyu::IMG_H)
-    {
-        return Err(InferError::Invalid(format!(
-            "{}: {}x{} pixels, and a NYUv2 scan's camera takes {}x{}",
-            image.display(),
-            rgb.width,
-            rgb.height,
-            nyu::IMG_W,
-            nyu::IMG_H
-        )));
-    }
     let name = image
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())

@@ -17,6 +17,32 @@ pub const MAX_IMAGE_SIDE: u32 = 16384;
 /// The most pixels [`RgbImage::decode`] accepts (8192 x 8192): the decoded RGB takes 192 MiB.
 pub const MAX_IMAGE_PIXELS: u64 = 1 << 26;
 
+/// The sizes a dataset's camera takes, in pixels (width, height).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SizeRule {
+    /// Exactly this size (a NYUv2 scan's 640x480, KITTI-360's 1408x376).
+    Exact(usize, usize),
+    /// At least this size (SemanticKITTI's images, cropped to 1220x370).
+    AtLeast(usize, usize),
+}
+
+impl SizeRule {
+    /// A [`DataError::ImageSize`] naming `path` when a `width x height` image breaks the rule.
+    pub fn check(self, path: &Path, width: usize, height: usize) -> Result<()> {
+        let expected = match self {
+            SizeRule::Exact(w, h) if (width, height) != (w, h) => format!("{w}x{h}"),
+            SizeRule::AtLeast(w, h) if width < w || height < h => format!("at least {w}x{h}"),
+            _ => return Ok(()),
+        };
+        Err(DataError::ImageSize {
+            path: path.to_path_buf(),
+            width: width.min(u32::MAX as usize) as u32,
+            height: height.min(u32::MAX as usize) as u32,
+            expected,
+        })
+    }
+}
+
 /// An 8-bit RGB image, rows top to bottom, pixels interleaved `R, G, B`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RgbImage {
@@ -57,12 +83,11 @@ impl RgbImage {
 
     /// Decodes a PNG or JPEG file to 8-bit RGB (like PIL's `convert("RGB")`).
     pub fn open(path: &Path) -> Result<Self> {
-        Self::open_if(path, |_, _| None)
+        Self::open_if(path, None)
     }
 
-    /// [`RgbImage::open`], refusing before a pixel is decoded the sizes for which `refuse`
-    /// says what was expected instead.
-    fn open_if(path: &Path, refuse: impl Fn(u32, u32) -> Option<String>) -> Result<Self> {
+    /// [`RgbImage::open`], refusing a size against `rule` before a pixel is decoded.
+    fn open_if(path: &Path, rule: Option<SizeRule>) -> Result<Self> {
         // More than an accepted image needs: 16-bit RGBA stored uncompressed (8 bytes a pixel,
         // plus each row's filter byte and the chunks' headers), with room for metadata.
         let most = MAX_IMAGE_PIXELS * 8 + MAX_IMAGE_PIXELS / 4 + (64 << 20);
@@ -75,20 +100,16 @@ impl RgbImage {
             }
             Err(e) => return Err(e),
         };
-        Self::decode_if(&bytes, path, refuse)
+        Self::decode_if(&bytes, path, rule)
     }
 
     /// Decodes PNG or JPEG bytes; `path` only names the source in errors. A JPEG must be
     /// whole: its decoder fills the missing rows of a truncated file without an error.
     pub fn decode(bytes: &[u8], path: &Path) -> Result<Self> {
-        Self::decode_if(bytes, path, |_, _| None)
+        Self::decode_if(bytes, path, None)
     }
 
-    fn decode_if(
-        bytes: &[u8],
-        path: &Path,
-        refuse: impl Fn(u32, u32) -> Option<String>,
-    ) -> Result<Self> {
+    fn decode_if(bytes: &[u8], path: &Path, rule: Option<SizeRule>) -> Result<Self> {
         if bytes.starts_with(&[0xFF, 0xD8]) && !jpeg_complete(bytes) {
             return Err(DataError::ImageDecode {
                 path: path.to_path_buf(),
@@ -116,13 +137,8 @@ impl RgbImage {
                 MAX_IMAGE_PIXELS >> 20
             )));
         }
-        if let Some(expected) = refuse(w, h) {
-            return Err(DataError::ImageSize {
-                path: path.to_path_buf(),
-                width: w,
-                height: h,
-                expected,
-            });
+        if let Some(rule) = rule {
+            rule.check(path, w as usize, h as usize)?;
         }
         let mut limits = image::Limits::default();
         limits.max_image_width = Some(MAX_IMAGE_SIDE);
@@ -169,19 +185,19 @@ impl RgbImage {
 
     /// Decodes `path` and checks that it is exactly `width x height`.
     pub fn open_exact(path: &Path, width: usize, height: usize) -> Result<Self> {
-        Self::open_if(path, |w, h| {
-            (w as usize != width || h as usize != height).then(|| format!("{width}x{height}"))
-        })
+        Self::open_if(path, Some(SizeRule::Exact(width, height)))
     }
 
     /// Decodes `path` and crops its top-left `width x height` (SemanticKITTI's 1220x370 crop);
     /// fails when the image is smaller.
     pub fn open_cropped(path: &Path, width: usize, height: usize) -> Result<Self> {
-        let img = Self::open_if(path, |w, h| {
-            ((w as usize) < width || (h as usize) < height)
-                .then(|| format!("at least {width}x{height}"))
-        })?;
+        let img = Self::open_if(path, Some(SizeRule::AtLeast(width, height)))?;
         img.crop(width, height)
+    }
+
+    /// Checks the image's size against `rule`; `path` names it in the error.
+    pub fn check_size(&self, path: &Path, rule: SizeRule) -> Result<()> {
+        rule.check(path, self.width, self.height)
     }
 
     /// The top-left `width x height` region (numpy `img[:height, :width]`).

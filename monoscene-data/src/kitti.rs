@@ -5,7 +5,7 @@ use crate::cache;
 use crate::camera::{vox2pix, Extrinsics, Intrinsics, VoxelVolume};
 use crate::error::{read_bounded, DataError, Result};
 use crate::grid::Grid;
-use crate::image::{ColorJitter, RgbImage};
+use crate::image::{ColorJitter, RgbImage, SizeRule};
 use crate::labels::{downsample_labels, kitti_remap_lut, unpackbits, UNKNOWN};
 use crate::rng::Rng;
 use crate::sample::{Sample, ScaledProjection};
@@ -369,14 +369,7 @@ pub fn build_sample(
     options: &KittiOptions,
     rng: &mut Rng,
 ) -> Result<Sample> {
-    if image.width < IMG_W || image.height < IMG_H {
-        return Err(DataError::ImageSize {
-            path: image_path.to_path_buf(),
-            width: image.width as u32,
-            height: image.height as u32,
-            expected: format!("at least {IMG_W}x{IMG_H}"),
-        });
-    }
+    image.check_size(image_path, SizeRule::AtLeast(IMG_W, IMG_H))?;
     if options.project_scale == 0 {
         return Err(DataError::Invalid(
             "project scale must be at least 1".into(),

@@ -4,7 +4,7 @@
 
 use crate::camera::{invert4, vox2pix, Extrinsics, Intrinsics};
 use crate::error::{DataError, Result};
-use crate::image::RgbImage;
+use crate::image::{RgbImage, SizeRule};
 use crate::kitti::{list_stems, volume};
 use crate::sample::{Sample, ScaledProjection};
 use std::path::{Path, PathBuf};
@@ -54,14 +54,7 @@ pub fn extrinsics() -> Extrinsics {
 /// Builds an inference sample (projections at scales 1 and 2) from a KITTI-360 image, which
 /// must be 1408x376.
 pub fn build_sample(name: &str, image: RgbImage, image_path: &Path) -> Result<Sample> {
-    if image.width != IMG_W || image.height != IMG_H {
-        return Err(DataError::ImageSize {
-            path: image_path.to_path_buf(),
-            width: image.width as u32,
-            height: image.height as u32,
-            expected: format!("{IMG_W}x{IMG_H}"),
-        });
-    }
+    image.check_size(image_path, SizeRule::Exact(IMG_W, IMG_H))?;
     let k = intrinsics();
     let e = extrinsics();
     let projections = [1usize, 2]

@@ -6,7 +6,7 @@ use crate::cache;
 use crate::camera::{vox2pix, Extrinsics, Intrinsics, VoxelVolume};
 use crate::error::{read_bounded, DataError, Result};
 use crate::grid::Grid;
-use crate::image::{ColorJitter, RgbImage};
+use crate::image::{ColorJitter, RgbImage, SizeRule};
 use crate::labels::{downsample_labels, NYU_37_TO_12, UNKNOWN};
 use crate::rng::Rng;
 use crate::sample::{Sample, ScaledProjection};
@@ -307,14 +307,7 @@ pub fn build_sample(
     options: &NyuOptions,
     rng: &mut Rng,
 ) -> Result<Sample> {
-    if image.width != IMG_W || image.height != IMG_H {
-        return Err(DataError::ImageSize {
-            path: image_path.to_path_buf(),
-            width: image.width as u32,
-            height: image.height as u32,
-            expected: format!("{IMG_W}x{IMG_H}"),
-        });
-    }
+    image.check_size(image_path, SizeRule::Exact(IMG_W, IMG_H))?;
     let extrinsics = Extrinsics::from_f32_pose(&targets.cam_pose)
         .map_err(|_| DataError::Invalid(format!("{name}: camera pose is singular")))?;
     let k = intrinsics();
@@ -364,14 +357,7 @@ pub fn inference_sample(
     cam_pose: &[[f32; 4]; 4],
     voxel_origin: [f32; 3],
 ) -> Result<Sample> {
-    if image.width != IMG_W || image.height != IMG_H {
-        return Err(DataError::ImageSize {
-            path: image_path.to_path_buf(),
-            width: image.width as u32,
-            height: image.height as u32,
-            expected: format!("{IMG_W}x{IMG_H}"),
-        });
-    }
+    image.check_size(image_path, SizeRule::Exact(IMG_W, IMG_H))?;
     let extrinsics = Extrinsics::from_f32_pose(cam_pose)
         .map_err(|_| DataError::Invalid(format!("{name}: camera pose is singular")))?;
     let k = intrinsics();
