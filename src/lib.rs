@@ -45,6 +45,8 @@
 //! pinhole `Camera::Pinhole { intrinsics, pose }`; [`infer::prepare`] checks an input without
 //! a model, [`infer::Predictor::predict`] runs a prepared one.
 
+#![warn(missing_docs)]
+
 pub use monoscene_data as data;
 #[cfg(feature = "onnx")]
 pub use monoscene_export as export;

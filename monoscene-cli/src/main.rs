@@ -1,6 +1,8 @@
 //! The `monoscene` command line: train, eval, predict, convert, preprocess, demo.
 //! Thin: it parses, reports progress and calls the libraries.
 
+#![warn(missing_docs)]
+
 mod charts;
 mod common;
 mod convert;

@@ -68,6 +68,8 @@
 //! # Ok::<(), monoscene_losses::Error>(())
 //! ```
 
+#![warn(missing_docs)]
+
 mod bce;
 mod ce;
 mod error;

@@ -40,6 +40,8 @@
 //! # Ok::<(), candle_core::Error>(())
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod aspp;
 pub mod crp;
 pub mod ddr;

@@ -8,6 +8,8 @@
 //! `ValueError` for everything wrong with what was given, `RuntimeError` for a failure of
 //! the computation itself.
 
+#![warn(missing_docs)]
+
 mod arrays;
 mod checkpoint;
 mod functions;
