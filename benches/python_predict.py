@@ -5,10 +5,14 @@ its exit, alternating round by round, with its peak RSS (from `wait4`). The chec
 reference side are those of `predict_e2e.py` (the official NYUv2 network in the official
 Lightning layout, written by torch; the NYUv2 sample image and its scan).
 
-Usage (from the workspace root; a venv holding torch, geffnet and the `monoscene` package):
+The reference's own package is also named `monoscene`, so the two sides run in two
+environments: this script and the reference in one with torch and geffnet, ours in the one
+`--ours-python` names (where `pip install ./monoscene-py` put the package).
 
-    pip install ./monoscene-py
-    python benches/python_predict.py --reference REF [--rounds 3] [--threads 2]
+Usage (from the workspace root):
+
+    python benches/python_predict.py --reference REF --ours-python VENV/bin/python \\
+        [--rounds 3] [--threads 2]
 """
 import argparse
 import json
@@ -35,13 +39,15 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reference", required=True, help="a checkout of astra-vision/MonoScene")
     ap.add_argument("--checkpoint", default="/tmp/monoscene_nyu_torch.ckpt")
+    ap.add_argument("--ours-python", default=sys.executable,
+                    help="the Python with the monoscene package installed")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--stage", choices=["ours"], help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.stage == "ours":
         return ours(a.checkpoint, a.threads)
-    me = [sys.executable, os.path.abspath(__file__), "--reference", a.reference,
+    me = [a.ours_python, os.path.abspath(__file__), "--reference", a.reference,
           "--checkpoint", a.checkpoint, "--threads", str(a.threads)]
     theirs_cmd = [sys.executable, os.path.join(here, "predict_e2e.py"), "--reference",
                   a.reference, "--checkpoint", a.checkpoint, "--threads", str(a.threads)]
