@@ -14,7 +14,7 @@
 
 use super::geometry::Geometry;
 use super::isa::{isa, Isa};
-use super::simd::{outer_tile, F32x};
+use super::simd::{outer_tile, F32x, Zmm};
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::{__m256, __m512};
@@ -29,18 +29,21 @@ use std::ops::Range;
 fn blocking(isa: Isa) -> (usize, usize) {
     match isa {
         Isa::Avx2 => (1024, 48),
-        _ => (256, 192),
+        Isa::Avx512 | Isa::Avx512Emulated | Isa::Generic => (256, 192),
     }
 }
 
 /// Fewest input and output channels: below, the direct kernel's layout costs little.
 const MIN_CHANNELS: usize = 64;
 
+/// The AVX-512 register tile: (positions, vectors of output channels).
+const ZMM_TILE: (usize, usize) = (8, 3);
+
 /// The register tile of a path: (positions, vectors of output channels, lanes).
 fn tile_shape(isa: Isa) -> (usize, usize, usize) {
     match isa {
         // 24 of 32 zmm registers hold sums.
-        Isa::Avx512 => (8, 3, 16),
+        Isa::Avx512 | Isa::Avx512Emulated => (ZMM_TILE.0, ZMM_TILE.1, 16),
         // 12 of 16 ymm registers hold sums, 2 the weights, 1 the broadcast input.
         Isa::Avx2 => (6, 2, 8),
         Isa::Generic => (1, 1, 1),
@@ -368,6 +371,9 @@ unsafe fn box_tile(
             Isa::Avx512 => box_tile_avx512(kc, x, xs, xstep, w, nrb, acc, rows),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => box_tile_avx2(kc, x, xs, xstep, w, nrb, acc, rows),
+            Isa::Avx512Emulated => {
+                tile::<Zmm, { ZMM_TILE.0 }, { ZMM_TILE.1 }>(kc, x, xs, xstep, w, nrb, acc, rows)
+            }
             _ => tile::<f32, 1, 1>(kc, x, xs, xstep, w, nrb, acc, rows),
         }
     }
@@ -387,7 +393,7 @@ unsafe fn box_tile_avx512(
     rows: &[usize; 8],
 ) {
     // SAFETY: the caller's contract.
-    unsafe { tile::<__m512, 8, 3>(kc, x, xs, xstep, w, nrb, acc, rows) }
+    unsafe { tile::<__m512, { ZMM_TILE.0 }, { ZMM_TILE.1 }>(kc, x, xs, xstep, w, nrb, acc, rows) }
 }
 
 #[cfg(target_arch = "x86_64")]

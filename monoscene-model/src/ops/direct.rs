@@ -24,7 +24,7 @@
 
 use super::geometry::Geometry;
 use super::isa::{isa, Isa};
-use super::simd::{outer_tile, prefetch_l2, F32x};
+use super::simd::{outer_tile, prefetch_l2, F32x, PairDot, Zmm};
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::{__m256, __m512};
@@ -502,6 +502,7 @@ fn to_bf16(v: f32) -> u16 {
 /// [`forward`] with bf16 products with this kernel. Requires [`applicable`], [`plain`] and
 /// AVX512-BF16.
 pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
+    let isa = isa();
     let plan = Plan::new(g, MR);
     let wd = plan.wd;
     let ks = g.ksize();
@@ -566,6 +567,7 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
                 // block; offsets plus 2 * (a wide position below q + NR) stay inside x2's slack.
                 unsafe {
                     gemm_tile_bf16(
+                        isa,
                         nv,
                         kn,
                         a.as_ptr().add((cb * rows + k0) * MR),
@@ -587,7 +589,7 @@ pub(super) fn forward_bf16(x: &[f32], w: &[f32], g: &Geometry) -> Vec<f32> {
 fn interleave_bf16(r0: &[f32], r1: Option<&[f32]>, dst: &mut [u16]) {
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
-    if super::isa::bf16_available() {
+    if isa() == Isa::Avx512 && super::isa::bf16_available() {
         // SAFETY: AVX512-BF16 is present; the function reads and writes within the slices.
         done = unsafe { interleave_bf16_avx512(r0, r1, dst) };
     }
@@ -653,6 +655,7 @@ unsafe fn gemm_tile(
             Isa::Avx512 => gemm_tile_avx512(len, kn, a, b, ldb, c, ldc, first),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => gemm_tile_avx2(len, kn, a, b, ldb, c, ldc, first),
+            Isa::Avx512Emulated => tiles::<Zmm, MR, NV>(len, kn, a, b, ldb, c, ldc, first),
             // One lane at a time: correct anywhere, only fast where the compiler vectorizes it
             // (`applicable` sends the generic path to im2col + GEMM instead).
             _ => {
@@ -801,10 +804,11 @@ unsafe fn tile<V: F32x, const M: usize, const N: usize>(
 /// `16 * nv` positions of (channel, next channel) pairs.
 ///
 /// # Safety
-/// As [`gemm_tile`], in pairs; the CPU has AVX512-BF16.
+/// As [`gemm_tile`], in pairs; `isa` is AVX-512 with AVX512-BF16, or its emulation.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn gemm_tile_bf16(
+    isa: Isa,
     nv: usize,
     kn: usize,
     a: *const u32,
@@ -814,25 +818,22 @@ unsafe fn gemm_tile_bf16(
     ldc: usize,
     first: bool,
 ) {
-    #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract; `forward` checked AVX512-BF16 support.
     unsafe {
-        match nv {
-            1 => gemm_tile_bf16_avx512::<1>(kn, a, offs, b, c, ldc, first),
-            2 => gemm_tile_bf16_avx512::<2>(kn, a, offs, b, c, ldc, first),
-            _ => gemm_tile_bf16_avx512::<NV>(kn, a, offs, b, c, ldc, first),
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => gemm_tile_bf16_avx512(nv, kn, a, offs, b, c, ldc, first),
+            Isa::Avx512Emulated => gemm_tile_bf16_zmm::<Zmm>(nv, kn, a, offs, b, c, ldc, first),
+            _ => unreachable!("bf16 kernels run on AVX512-BF16 or its emulation (`forward`)"),
         }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (nv, kn, a, offs, b, c, ldc, first);
-        unreachable!("bf16 kernels require x86-64 with AVX512-BF16 (checked by `forward`)")
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn gemm_tile_bf16_avx512<const V: usize>(
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_tile_bf16_avx512(
+    nv: usize,
     kn: usize,
     a: *const u32,
     offs: *const usize,
@@ -841,36 +842,69 @@ unsafe fn gemm_tile_bf16_avx512<const V: usize>(
     ldc: usize,
     first: bool,
 ) {
-    use std::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); V]; MR];
-    for k in 0..kn {
-        // SAFETY: the caller's contract.
-        unsafe {
-            let p = b.add(*offs.add(k));
-            let mut bv = [_mm512_setzero_si512(); V];
-            for (j, v) in bv.iter_mut().enumerate() {
-                *v = _mm512_loadu_si512(p.add(32 * j).cast());
-            }
+    // SAFETY: the caller's contract.
+    unsafe { gemm_tile_bf16_zmm::<__m512>(nv, kn, a, offs, b, c, ldc, first) }
+}
+
+/// [`gemm_tile_bf16`] in vectors `V` of 16 lanes (native or emulated), by tile width.
+///
+/// # Safety
+/// As [`gemm_tile_bf16`], inside a function with `V`'s target features.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_tile_bf16_zmm<V: PairDot>(
+    nv: usize,
+    kn: usize,
+    a: *const u32,
+    offs: *const usize,
+    b: *const u16,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        match nv {
+            1 => bf16_tile::<V, 1>(kn, a, offs, b, c, ldc, first),
+            2 => bf16_tile::<V, 2>(kn, a, offs, b, c, ldc, first),
+            _ => bf16_tile::<V, NV>(kn, a, offs, b, c, ldc, first),
+        }
+    }
+}
+
+/// The bf16 forward register tile: MR channels x N vectors of 16 positions.
+///
+/// # Safety
+/// As [`gemm_tile_bf16`] with `nv = N`, inside a function with `V`'s target features.
+#[inline(always)]
+unsafe fn bf16_tile<V: PairDot, const N: usize>(
+    kn: usize,
+    a: *const u32,
+    offs: *const usize,
+    b: *const u16,
+    c: *mut f32,
+    ldc: usize,
+    first: bool,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut acc = [[V::zero(); N]; MR];
+        for k in 0..kn {
+            let p = b.add(*offs.add(k)).cast::<u32>();
+            let bv: [V::Pairs; N] = std::array::from_fn(|j| V::load_pairs(p.add(16 * j)));
             let ak = a.add(k * MR);
             for (m, row) in acc.iter_mut().enumerate() {
-                let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ak.add(m) as i32));
+                let av = V::splat_pair(*ak.add(m));
                 for (r, v) in row.iter_mut().zip(&bv) {
-                    *r = _mm512_dpbf16_ps(*r, av, std::mem::transmute::<__m512i, __m512bh>(*v));
+                    *r = r.dot_pairs(av, *v);
                 }
             }
         }
-    }
-    for (m, row) in acc.iter().enumerate() {
-        for (j, v) in row.iter().enumerate() {
-            // SAFETY: the caller's contract.
-            unsafe {
+        for (m, row) in acc.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
                 let cp = c.add(m * ldc + 16 * j);
-                let v = if first {
-                    *v
-                } else {
-                    _mm512_add_ps(_mm512_loadu_ps(cp), *v)
-                };
-                _mm512_storeu_ps(cp, v);
+                let v = if first { *v } else { V::load(cp).add(*v) };
+                v.store(cp);
             }
         }
     }
@@ -992,7 +1026,7 @@ pub(super) fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry, bf16: bool) -
                         // per tile; bf16 is checked above.
                         unsafe {
                             if bf16 {
-                                wgrad_tile_bf16(nv, nq, gtp, cv, xh.as_ptr(), &xs, accp)
+                                wgrad_tile_bf16(isa, nv, nq, gtp, cv, xh.as_ptr(), &xs, accp)
                             } else {
                                 let (gtp, xpp) = (gtp.cast::<f32>(), xp.as_ptr());
                                 wgrad_tile(isa, nv, nq, gtp, cv, xpp, &xs, accp)
@@ -1022,7 +1056,9 @@ pub(super) fn backward_weight(x: &[f32], gy: &[f32], g: &Geometry, bf16: bool) -
 /// `gt` has `nq` rows of `16 * nv` readable pairs at stride `ld`; `xp + xs[t]` has `2 nq`
 /// readable values; `acc` as for [`wgrad_tile`]; the CPU has AVX512-BF16.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn wgrad_tile_bf16(
+    isa: Isa,
     nv: usize,
     nq: usize,
     gt: *const u32,
@@ -1031,26 +1067,21 @@ unsafe fn wgrad_tile_bf16(
     xs: &[usize; WT],
     acc: *mut f32,
 ) {
-    #[cfg(target_arch = "x86_64")]
     // SAFETY: the caller's contract.
     unsafe {
-        match nv {
-            1 => wgrad_tile_bf16_avx512::<1>(nq, gt, ld, xp, xs, acc),
-            2 => wgrad_tile_bf16_avx512::<2>(nq, gt, ld, xp, xs, acc),
-            _ => wgrad_tile_bf16_avx512::<NV>(nq, gt, ld, xp, xs, acc),
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => wgrad_tile_bf16_avx512(nv, nq, gt, ld, xp, xs, acc),
+            Isa::Avx512Emulated => wgrad_tile_bf16_zmm::<Zmm>(nv, nq, gt, ld, xp, xs, acc),
+            _ => unreachable!("bf16 kernels run on AVX512-BF16 or its emulation (the caller)"),
         }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (nv, nq, gt, ld, xp, xs, acc);
-        unreachable!("bf16 kernels require x86-64 with AVX512-BF16 (checked by the caller)")
     }
 }
 
-/// The bf16 weight-gradient register tile: 8 taps x V vectors of 16 channels (24 sums).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn wgrad_tile_bf16_avx512<const V: usize>(
+unsafe fn wgrad_tile_bf16_avx512(
+    nv: usize,
     nq: usize,
     gt: *const u32,
     ld: usize,
@@ -1058,31 +1089,65 @@ unsafe fn wgrad_tile_bf16_avx512<const V: usize>(
     xs: &[usize; WT],
     acc: *mut f32,
 ) {
-    use std::arch::x86_64::*;
-    let mut sum = [[_mm512_setzero_ps(); V]; WT];
-    for j in 0..nq {
-        // SAFETY: the caller's contract.
-        unsafe {
+    // SAFETY: the caller's contract.
+    unsafe { wgrad_tile_bf16_zmm::<__m512>(nv, nq, gt, ld, xp, xs, acc) }
+}
+
+/// [`wgrad_tile_bf16`] in vectors `V` of 16 lanes (native or emulated), by tile width.
+///
+/// # Safety
+/// As [`wgrad_tile_bf16`], inside a function with `V`'s target features.
+#[inline(always)]
+unsafe fn wgrad_tile_bf16_zmm<V: PairDot>(
+    nv: usize,
+    nq: usize,
+    gt: *const u32,
+    ld: usize,
+    xp: *const u16,
+    xs: &[usize; WT],
+    acc: *mut f32,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        match nv {
+            1 => wgrad_bf16_tile::<V, 1>(nq, gt, ld, xp, xs, acc),
+            2 => wgrad_bf16_tile::<V, 2>(nq, gt, ld, xp, xs, acc),
+            _ => wgrad_bf16_tile::<V, NV>(nq, gt, ld, xp, xs, acc),
+        }
+    }
+}
+
+/// The bf16 weight-gradient register tile: 8 taps x N vectors of 16 channels (24 sums).
+///
+/// # Safety
+/// As [`wgrad_tile_bf16`] with `nv = N`, inside a function with `V`'s target features.
+#[inline(always)]
+unsafe fn wgrad_bf16_tile<V: PairDot, const N: usize>(
+    nq: usize,
+    gt: *const u32,
+    ld: usize,
+    xp: *const u16,
+    xs: &[usize; WT],
+    acc: *mut f32,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let mut sum = [[V::zero(); N]; WT];
+        for j in 0..nq {
             let row = gt.add(j * ld);
-            let mut gv = [_mm512_setzero_si512(); V];
-            for (v, g) in gv.iter_mut().enumerate() {
-                *g = _mm512_loadu_si512(row.add(16 * v).cast());
-            }
+            let gv: [V::Pairs; N] = std::array::from_fn(|v| V::load_pairs(row.add(16 * v)));
             for (t, s) in sum.iter_mut().enumerate() {
                 let pair = xp.add(xs[t] + 2 * j).cast::<u32>().read_unaligned();
-                let xv: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair as i32));
+                let xv = V::splat_pair(pair);
                 for (s, g) in s.iter_mut().zip(&gv) {
-                    *s = _mm512_dpbf16_ps(*s, std::mem::transmute::<__m512i, __m512bh>(*g), xv);
+                    *s = s.dot_pairs(*g, xv);
                 }
             }
         }
-    }
-    for (t, s) in sum.iter().enumerate() {
-        for (v, s) in s.iter().enumerate() {
-            // SAFETY: the caller's contract.
-            unsafe {
+        for (t, s) in sum.iter().enumerate() {
+            for (v, s) in s.iter().enumerate() {
                 let p = acc.add(t * ld + 16 * v);
-                _mm512_storeu_ps(p, _mm512_add_ps(_mm512_loadu_ps(p), *s));
+                V::load(p).add(*s).store(p);
             }
         }
     }
@@ -1114,6 +1179,7 @@ unsafe fn wgrad_tile(
             Isa::Avx512 => wgrad_tile_avx512(nv, nq, gt, ld, xp, xs, acc),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => wgrad_tile_avx2(nv, nq, gt, ld, xp, xs, acc),
+            Isa::Avx512Emulated => wgrad_tile_zmm::<Zmm>(nv, nq, gt, ld, xp, xs, acc),
             _ => {
                 for c0 in (0..16 * nv).step_by(16) {
                     wtile::<f32, WT, 16>(nq, gt.add(c0), ld, xp, xs, acc.add(c0));
@@ -1136,11 +1202,29 @@ unsafe fn wgrad_tile_avx512(
     acc: *mut f32,
 ) {
     // SAFETY: the caller's contract.
+    unsafe { wgrad_tile_zmm::<__m512>(nv, nq, gt, ld, xp, xs, acc) }
+}
+
+/// [`wgrad_tile_avx512`]'s tile in vectors of 16 lanes `V` (native or emulated).
+///
+/// # Safety
+/// As [`wgrad_tile`], inside a function with `V`'s target features.
+#[inline(always)]
+unsafe fn wgrad_tile_zmm<V: F32x>(
+    nv: usize,
+    nq: usize,
+    gt: *const f32,
+    ld: usize,
+    xp: *const f32,
+    xs: &[usize; WT],
+    acc: *mut f32,
+) {
+    // SAFETY: the caller's contract.
     unsafe {
         match nv {
-            1 => wtile::<__m512, WT, 1>(nq, gt, ld, xp, xs, acc),
-            2 => wtile::<__m512, WT, 2>(nq, gt, ld, xp, xs, acc),
-            _ => wtile::<__m512, WT, NV>(nq, gt, ld, xp, xs, acc),
+            1 => wtile::<V, WT, 1>(nq, gt, ld, xp, xs, acc),
+            2 => wtile::<V, WT, 2>(nq, gt, ld, xp, xs, acc),
+            _ => wtile::<V, WT, NV>(nq, gt, ld, xp, xs, acc),
         }
     }
 }

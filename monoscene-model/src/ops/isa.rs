@@ -9,6 +9,10 @@
 //! - [`Isa::Generic`]: no vector kernels of ours: convolutions through im2col + GEMM (the GEMM
 //!   crate still picks its own vector width), loops as the compiler vectorizes them for the
 //!   baseline. This is the path of every other CPU (aarch64 included).
+//! - [`Isa::Avx512Emulated`]: the AVX-512 path's kernels (their register tiles, 16 lanes, and
+//!   AVX512-BF16's pair-dots) in portable code, on any CPU: slow, never picked by itself; the
+//!   kernel tests run it so that every remainder and edge of the AVX-512 tiles runs on a CPU
+//!   without AVX-512.
 
 use std::cell::Cell;
 use std::sync::OnceLock;
@@ -25,13 +29,15 @@ pub enum Isa {
     Avx2,
     /// AVX-512F (512-bit vectors, 32 registers).
     Avx512,
+    /// The AVX-512 kernels in portable 16-lane code (for tests; any CPU).
+    Avx512Emulated,
 }
 
 /// A value of [`ISA_ENV`] (or of [`with_isa`]) that cannot be used.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum IsaError {
     /// Not one of the names.
-    #[error("{ISA_ENV}={0:?} is not one of avx512, avx2, generic")]
+    #[error("{ISA_ENV}={0:?} is not one of avx512, avx2, generic, avx512-emulated")]
     Unknown(String),
     /// The CPU lacks the instructions.
     #[error("{ISA_ENV}={0}: this CPU cannot run it (it has {1})")]
@@ -39,8 +45,8 @@ pub enum IsaError {
 }
 
 impl Isa {
-    /// All paths, best first.
-    pub const ALL: [Isa; 3] = [Isa::Avx512, Isa::Avx2, Isa::Generic];
+    /// All paths, best first (the emulation last: it is never the best).
+    pub const ALL: [Isa; 4] = [Isa::Avx512, Isa::Avx2, Isa::Generic, Isa::Avx512Emulated];
 
     /// The name `MONOSCENE_ISA` takes.
     pub fn name(self) -> &'static str {
@@ -48,7 +54,14 @@ impl Isa {
             Isa::Generic => "generic",
             Isa::Avx2 => "avx2",
             Isa::Avx512 => "avx512",
+            Isa::Avx512Emulated => "avx512-emulated",
         }
+    }
+
+    /// Whether the path runs the AVX-512 kernels (natively or emulated): their register
+    /// tiles and blocking.
+    pub fn zmm(self) -> bool {
+        matches!(self, Isa::Avx512 | Isa::Avx512Emulated)
     }
 
     /// Whether this CPU can run the path.
@@ -56,7 +69,7 @@ impl Isa {
         #[cfg(target_arch = "x86_64")]
         {
             match self {
-                Isa::Generic => true,
+                Isa::Generic | Isa::Avx512Emulated => true,
                 Isa::Avx2 => {
                     std::arch::is_x86_feature_detected!("avx2")
                         && std::arch::is_x86_feature_detected!("fma")
@@ -74,7 +87,7 @@ impl Isa {
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
-            self == Isa::Generic
+            matches!(self, Isa::Generic | Isa::Avx512Emulated)
         }
     }
 
@@ -163,13 +176,11 @@ pub fn with_isa<R>(isa: Isa, f: impl FnOnce() -> R) -> Result<R, IsaError> {
 /// Whether `--bf16` products run on this thread's path (AVX-512 with AVX512-BF16); elsewhere
 /// the bf16 precision computes in f32.
 pub fn bf16_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        isa() == Isa::Avx512 && std::arch::is_x86_feature_detected!("avx512bf16")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+    match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512bf16"),
+        Isa::Avx512Emulated => true,
+        _ => false,
     }
 }
 

@@ -87,6 +87,112 @@ impl F32x for __m256 {
     }
 }
 
+/// Sixteen lanes in portable code: the AVX-512 kernels' vector on any CPU
+/// ([`Isa::Avx512Emulated`]). `fmadd` rounds once (`f32::mul_add`), as `vfmadd` does, so the
+/// emulated kernels give the AVX-512 kernels' sums bit for bit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) struct Zmm(pub(super) [f32; 16]);
+
+impl F32x for Zmm {
+    const LANES: usize = 16;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        Zmm([0.0; 16])
+    }
+    #[inline(always)]
+    unsafe fn splat(v: f32) -> Self {
+        Zmm([v; 16])
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        // SAFETY: the caller's contract (16 readable floats).
+        Zmm(unsafe { p.cast::<[f32; 16]>().read_unaligned() })
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32) {
+        // SAFETY: the caller's contract (16 writable floats).
+        unsafe { p.cast::<[f32; 16]>().write_unaligned(self.0) }
+    }
+    #[inline(always)]
+    unsafe fn fmadd(self, a: Self, b: Self) -> Self {
+        Zmm(std::array::from_fn(|i| a.0[i].mul_add(b.0[i], self.0[i])))
+    }
+    #[inline(always)]
+    unsafe fn add(self, b: Self) -> Self {
+        Zmm(std::array::from_fn(|i| self.0[i] + b.0[i]))
+    }
+}
+
+/// Sums of bf16 pair products over 16 lanes, as AVX512-BF16's `vdpbf16ps`: each lane holds a
+/// pair (even element in the low 16 bits) and takes `acc + a.odd * b.odd + a.even * b.even`.
+pub(super) trait PairDot: F32x {
+    /// 16 bf16 pairs.
+    type Pairs: Copy;
+    /// 16 pairs from `p` (unaligned).
+    unsafe fn load_pairs(p: *const u32) -> Self::Pairs;
+    /// `pair` in every lane.
+    unsafe fn splat_pair(pair: u32) -> Self::Pairs;
+    /// `self + a.odd * b.odd + a.even * b.even` per lane.
+    unsafe fn dot_pairs(self, a: Self::Pairs, b: Self::Pairs) -> Self;
+}
+
+#[cfg(target_arch = "x86_64")]
+impl PairDot for __m512 {
+    type Pairs = __m512bh;
+    #[inline(always)]
+    unsafe fn load_pairs(p: *const u32) -> Self::Pairs {
+        unsafe { std::mem::transmute::<__m512i, __m512bh>(_mm512_loadu_si512(p.cast())) }
+    }
+    #[inline(always)]
+    unsafe fn splat_pair(pair: u32) -> Self::Pairs {
+        unsafe { std::mem::transmute::<__m512i, __m512bh>(_mm512_set1_epi32(pair as i32)) }
+    }
+    #[inline(always)]
+    unsafe fn dot_pairs(self, a: Self::Pairs, b: Self::Pairs) -> Self {
+        unsafe { _mm512_dpbf16_ps(self, a, b) }
+    }
+}
+
+/// `x`, or zero of its sign when it is subnormal (AVX512-BF16's DAZ and FTZ).
+#[inline(always)]
+fn flush(x: f32) -> f32 {
+    if x.is_subnormal() {
+        0f32.copysign(x)
+    } else {
+        x
+    }
+}
+
+/// As `vdpbf16ps` computes a lane (Intel SDM: DAZ, FTZ, round to nearest even): the odd
+/// product is added first, then the even one, each sum rounded to f32; the products of two
+/// bf16 are f32 multiplications (exact but for overflow and underflow).
+#[inline(always)]
+pub(super) fn dot_pair_lane(acc: f32, a: u32, b: u32) -> f32 {
+    let bf = |h: u32| flush(f32::from_bits(h << 16));
+    let odd = flush(bf(a >> 16) * bf(b >> 16));
+    let even = flush(bf(a & 0xffff) * bf(b & 0xffff));
+    flush(flush(flush(acc) + odd) + even)
+}
+
+impl PairDot for Zmm {
+    type Pairs = [u32; 16];
+    #[inline(always)]
+    unsafe fn load_pairs(p: *const u32) -> Self::Pairs {
+        // SAFETY: the caller's contract (16 readable pairs).
+        unsafe { p.cast::<[u32; 16]>().read_unaligned() }
+    }
+    #[inline(always)]
+    unsafe fn splat_pair(pair: u32) -> Self::Pairs {
+        [pair; 16]
+    }
+    #[inline(always)]
+    unsafe fn dot_pairs(self, a: Self::Pairs, b: Self::Pairs) -> Self {
+        Zmm(std::array::from_fn(|i| {
+            dot_pair_lane(self.0[i], a[i], b[i])
+        }))
+    }
+}
+
 /// Asks for the cache line that holds `p` to be brought into L2 ahead of its use (a hint: it
 /// never faults, so `p` may be any address; a no-op off x86-64).
 #[inline(always)]
@@ -202,7 +308,10 @@ pub(super) fn combine<const E: usize>(
             Isa::Avx512 => combine_avx512(&inp, c, out, n),
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => combine_avx2(&inp, c, out, n),
-            _ => 0,
+            Isa::Avx512Emulated => combine_lanes::<Zmm, E>(&inp, c, out, 0, n),
+            #[cfg(not(target_arch = "x86_64"))]
+            Isa::Avx512 | Isa::Avx2 => 0,
+            Isa::Generic => 0,
         };
         combine_lanes::<f32, E>(&inp, c, out, done, n);
     }
@@ -260,4 +369,99 @@ unsafe fn combine_lanes<V: F32x, const E: usize>(
         }
     }
     j
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bf16 value's bits from an f32 that is one (its low 16 bits zero).
+    fn bf(v: f32) -> u32 {
+        v.to_bits() >> 16
+    }
+
+    #[test]
+    fn the_emulated_pair_dot_adds_the_odd_product_first_and_flushes_denormals() {
+        // 1 + 2^-24 rounds back to 1 (a tie, to even): the order of the two sums shows.
+        let (tiny, one, minus) = (bf(2f32.powi(-12)), bf(1.0), bf(-1.0));
+        // odd = 2^-24 first: 1 + 2^-24 = 1, then 1 - 1 = 0.
+        assert_eq!(
+            dot_pair_lane(1.0, (tiny << 16) | minus, (tiny << 16) | one),
+            0.0
+        );
+        // odd = -1 first: 1 - 1 = 0, then 0 + 2^-24.
+        let r = dot_pair_lane(1.0, (minus << 16) | tiny, (one << 16) | tiny);
+        assert_eq!(r, 2f32.powi(-24));
+        let zero = 0;
+        // Denormal inputs and results are zero.
+        let denormal = f32::from_bits(1 << 20);
+        assert!(denormal.is_subnormal());
+        assert_eq!(dot_pair_lane(denormal, zero, zero), 0.0);
+        let small = bf(2f32.powi(-70));
+        assert_eq!(dot_pair_lane(0.0, small << 16, small << 16), 0.0);
+        // An ordinary pair: exact.
+        assert_eq!(
+            dot_pair_lane(0.5, (bf(3.0) << 16) | bf(-2.0), (bf(0.25) << 16) | bf(4.0)),
+            -6.75
+        );
+    }
+
+    #[test]
+    fn the_emulated_lanes_fuse_as_hardware_fma_does() {
+        // (1 + 2^-23) * (1 - 2^-23) - 1 = -2^-46: lost without fusion.
+        let a = 1.0 + f32::EPSILON;
+        let b = 1.0 - f32::EPSILON;
+        // SAFETY: the emulation has no target features; the arrays hold 16 floats.
+        let r = unsafe { Zmm::splat(-1.0).fmadd(Zmm::splat(a), Zmm::splat(b)) };
+        assert!(r.0.iter().all(|&v| v == -(2f32.powi(-46))), "{r:?}");
+    }
+
+    /// On a CPU with AVX512-BF16 the emulation equals `vdpbf16ps` on seeded pairs (with
+    /// denormals, infinities and cancellations among them); elsewhere it says so and skips.
+    #[test]
+    fn the_emulated_pair_dot_equals_the_instruction() {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512bf16")
+            && std::arch::is_x86_feature_detected!("avx512f")
+        {
+            #[target_feature(enable = "avx512f,avx512bf16")]
+            unsafe fn native(acc: &[f32; 16], a: &[u32; 16], b: &[u32; 16]) -> [f32; 16] {
+                let mut out = [0f32; 16];
+                unsafe {
+                    let r = __m512::load(acc.as_ptr()).dot_pairs(
+                        __m512::load_pairs(a.as_ptr()),
+                        __m512::load_pairs(b.as_ptr()),
+                    );
+                    r.store(out.as_mut_ptr());
+                }
+                out
+            }
+            let mut s = 0x9E37_79B9_7F4A_7C15u64;
+            let mut next = || {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                s
+            };
+            for _ in 0..4096 {
+                let acc: [f32; 16] = std::array::from_fn(|_| f32::from_bits(next() as u32));
+                let a: [u32; 16] = std::array::from_fn(|_| next() as u32);
+                let b: [u32; 16] = std::array::from_fn(|_| next() as u32);
+                // SAFETY: the CPU has the features; the arrays hold 16 lanes.
+                let hw = unsafe { native(&acc, &a, &b) };
+                let em = unsafe { Zmm(acc).dot_pairs(a, b) };
+                for i in 0..16 {
+                    let same = hw[i].to_bits() == em.0[i].to_bits()
+                        || (hw[i].is_nan() && em.0[i].is_nan());
+                    assert!(
+                        same,
+                        "lane {i}: {} {:#x} {:#x}: {} vs {}",
+                        acc[i], a[i], b[i], hw[i], em.0[i]
+                    );
+                }
+            }
+            return;
+        }
+        eprintln!("SKIPPED LOUDLY: no AVX512-BF16 on this CPU; the pair-dot emulation was not compared with vdpbf16ps");
+    }
 }
