@@ -35,7 +35,7 @@ pub(crate) fn to_py_err(e: &(dyn StdError + 'static)) -> PyErr {
                 _ => PyOSError::new_err(msg),
             };
         }
-        if let Some(monoscene::data::DataError::MissingImage { .. }) = c.downcast_ref() {
+        if let Some(monoscene::data::DataError::MissingImage { .. }) = data_error(c) {
             return PyFileNotFoundError::new_err(msg);
         }
         cause = c.source();
@@ -43,6 +43,18 @@ pub(crate) fn to_py_err(e: &(dyn StdError + 'static)) -> PyErr {
     match e.downcast_ref::<monoscene::infer::InferError>() {
         Some(monoscene::infer::InferError::Candle(_)) => PyRuntimeError::new_err(msg),
         _ => PyValueError::new_err(msg),
+    }
+}
+
+/// The data error inside `e`, itself or wrapped: the wrappers are `#[error(transparent)]`,
+/// whose `source()` skips the error they hold.
+fn data_error<'a>(e: &'a (dyn StdError + 'static)) -> Option<&'a monoscene::data::DataError> {
+    use monoscene::infer::InferError;
+    match e.downcast_ref::<InferError>() {
+        Some(InferError::Data(d)) | Some(InferError::Model(monoscene::model::Error::Data(d))) => {
+            Some(d)
+        }
+        _ => e.downcast_ref(),
     }
 }
 

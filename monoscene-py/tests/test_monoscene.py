@@ -253,6 +253,11 @@ def hostile_files(d):
     yield torch_zip(d / "deep_pickle.ckpt", b"\x80\x02" + b"]" * 100000 + b".")
     yield write(d / "old_torch.pth", pickle.dumps({"a": 1}, protocol=2))
     yield write(d / "truncated.ckpt", (d / "evil.ckpt").read_bytes()[:60])
+    # The Rust hostile tests' pickles: 200,000 levels deep, 2^40 list elements asked for in
+    # 322 bytes, a length field of 2^64 - 1.
+    yield torch_zip(d / "deep.ckpt", b"\x80\x02" + b"(" * 200_000 + b"l" * 200_000 + b".")
+    yield torch_zip(d / "dup.ckpt", b"\x80\x02]" + b"2a" * 40 + b".")
+    yield torch_zip(d / "long.ckpt", b"\x80\x04\x8d" + b"\xff" * 8 + b"abc.")
     (d / "a_folder.ckpt").mkdir()
     yield d / "a_folder.ckpt"
     yield d / "missing.ckpt"
@@ -309,3 +314,65 @@ def test_a_pickle_asking_for_code_is_read_as_data_with_a_warning(tmp_path, monke
     assert list(weights) == ["w"] and np.array_equal(weights["w"], values)
     assert "x" in hparams
     assert not (tmp_path / "PWNED").exists()
+
+
+def test_a_converted_file_asking_for_a_network_beyond_reason_raises(small_ckpt, tmp_path):
+    import safetensors.numpy as st
+    from safetensors import safe_open
+    with safe_open(str(small_ckpt), "np") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    cfg = json.loads(meta["monoscene_config"])
+    cfg["feature"] = 4_000_000_000
+    wide = tmp_path / "wide.safetensors"
+    st.save_file(tensors, str(wide), metadata={**meta, "monoscene_config": json.dumps(cfg)})
+    with pytest.raises(ValueError, match=r"wide.safetensors.*feature 4000000000"):
+        monoscene.Predictor.load(wide)
+
+
+def png_declaring(w, h):
+    """A 4x4 PNG whose header says `w` x `h` (its CRC made right)."""
+    import struct
+    import zlib
+    ihdr = b"IHDR" + struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    raw = zlib.compress(b"\0" * (4 * 5))
+    chunk = lambda t, d: struct.pack(">I", len(d) - 4 if t is None else len(d)) + d  # noqa: E731
+    return (b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + ihdr
+            + struct.pack(">I", zlib.crc32(ihdr)) + struct.pack(">I", len(raw)) + b"IDAT" + raw
+            + struct.pack(">I", zlib.crc32(b"IDAT" + raw)) + struct.pack(">I", 0) + b"IEND"
+            + struct.pack(">I", zlib.crc32(b"IEND")))
+
+
+def test_hostile_images_and_cameras_raise_naming_them(small_ckpt, tmp_path):
+    p = monoscene.Predictor.load(small_ckpt)
+    k = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    huge = write(tmp_path / "huge.png", png_declaring(22_000, 22_000))
+    with pytest.raises(ValueError, match=r"huge.png.*22000x22000"):
+        p.predict(huge, monoscene.Camera.pinhole(k))
+    cut = write(tmp_path / "cut.jpg", IMAGE.read_bytes()[: IMAGE.stat().st_size // 2])
+    with pytest.raises(ValueError, match="cut.jpg"):
+        p.predict(cut, monoscene.Camera.nyu_scan(SCAN))
+    with pytest.raises(FileNotFoundError, match="nope.jpg"):
+        p.predict(tmp_path / "nope.jpg", monoscene.Camera.nyu_scan(SCAN))
+    short = write(tmp_path / "short.bin", SCAN.read_bytes()[:100])
+    with pytest.raises(ValueError, match="short.bin"):
+        p.predict(IMAGE, monoscene.Camera.nyu_scan(short))
+    calib = write(tmp_path / "calib.txt", b"P2: 1 2 3\n")
+    with pytest.raises(ValueError, match="calib.txt"):
+        monoscene.Camera.kitti(calib)
+    for bad in (1e308, -500.0, float("nan")):
+        with pytest.raises(ValueError, match="intrinsics"):
+            monoscene.Camera.pinhole(np.array([[bad, 0, 320], [0, 500, 240], [0, 0, 1]]))
+
+
+def test_a_fifo_given_as_a_checkpoint_is_refused_not_waited_on(tmp_path):
+    import os
+    import sys
+    fifo = tmp_path / "pipe.ckpt"
+    os.mkfifo(fifo)
+    code = "import monoscene, sys\ntry:\n    monoscene.load_checkpoint(sys.argv[1])\n" \
+           "except (ValueError, OSError) as e:\n    print(e)\n    sys.exit(3)\n"
+    r = subprocess.run([sys.executable, "-c", code, str(fifo)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 3 and "pipe.ckpt" in r.stdout, (r.returncode, r.stdout, r.stderr)
+
