@@ -190,6 +190,58 @@ pub fn check_dataset_scene(path: &Path, cfg: &Config) -> Result<()> {
     Ok(())
 }
 
+/// The network a command runs (predict, eval, export): `--checkpoint` and the `--preset` it
+/// must be for.
+#[derive(clap::Args)]
+pub struct ModelArgs {
+    /// Checkpoint (`.ckpt` or `.safetensors`).
+    #[arg(long)]
+    pub checkpoint: std::path::PathBuf,
+    /// Dataset; must match the checkpoint's (read from it when omitted).
+    #[arg(long, value_enum)]
+    pub preset: Option<Preset>,
+}
+
+impl ModelArgs {
+    /// [`open_checkpoint`] of these arguments.
+    pub fn open(&self, ui: &Ui) -> Result<(WeightFile, Config)> {
+        open_checkpoint(&self.checkpoint, self.preset, ui)
+    }
+
+    /// [`ModelArgs::open`], for a command that builds the dataset's cameras and grids
+    /// ([`check_dataset_scene`]).
+    pub fn open_for_images(&self, ui: &Ui) -> Result<(WeightFile, Config)> {
+        let (file, cfg) = self.open(ui)?;
+        check_dataset_scene(&self.checkpoint, &cfg)?;
+        Ok((file, cfg))
+    }
+}
+
+/// How a command runs the network on images (predict, eval): `--bf16` and `--downscale`.
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// Run the convolutions with bf16 products and f32 sums (about 1.5x faster on CPUs with
+    /// AVX512-BF16; on the official NYUv2 network 99.6 % of the labels stay the same).
+    #[arg(long)]
+    pub bf16: bool,
+    /// Scale the images down by this factor after reading them; by default the checkpoint's
+    /// training scale (`train --downscale`, the demo's 4), 1 for official checkpoints.
+    #[arg(long)]
+    pub downscale: Option<usize>,
+}
+
+impl RunArgs {
+    /// The image scale: `--downscale`, else the one `cfg` was trained at.
+    pub fn factor(&self, cfg: &Config) -> usize {
+        self.downscale.unwrap_or(cfg.image_downscale)
+    }
+
+    /// The convolution precision of `--bf16` ([`precision`]).
+    pub fn precision(&self) -> monoscene::model::ops::Precision {
+        precision(self.bf16)
+    }
+}
+
 /// Refuses a network whose parameters alone, at `bytes_per_parameter` each (4 to run it, 16
 /// to train it: weights, gradients and two optimizer moments), need more memory than the
 /// machine has available (`MemAvailable`; no check where it cannot be read). A lower bound:

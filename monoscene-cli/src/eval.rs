@@ -1,7 +1,7 @@
 //! `monoscene eval`: SC / SSC metrics of a checkpoint on a dataset split.
 
 use crate::charts;
-use crate::common::{self, Preset, Ui};
+use crate::common::{self, ModelArgs, RunArgs, Ui};
 use crate::output::{self, check_not_input, Inputs, OutDir, OutputSet};
 use anyhow::{bail, Context, Result};
 use monoscene::classes::classes;
@@ -17,12 +17,8 @@ use std::path::{Path, PathBuf};
 /// Arguments of `monoscene eval`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Checkpoint (`.ckpt` or `.safetensors`).
-    #[arg(long)]
-    checkpoint: PathBuf,
-    /// Dataset; must match the checkpoint's (read from it when omitted).
-    #[arg(long, value_enum)]
-    preset: Option<Preset>,
+    #[command(flatten)]
+    model: ModelArgs,
     /// Dataset root (NYUv2: the folder with `NYUtrain/`, `NYUtest/`; SemanticKITTI: the folder
     /// with `dataset/sequences`).
     #[arg(long)]
@@ -41,13 +37,8 @@ pub struct Args {
     /// Evaluate at most this many scenes.
     #[arg(long)]
     max_scenes: Option<usize>,
-    /// Run the convolutions with bf16 products and f32 sums (see `predict --bf16`).
-    #[arg(long)]
-    bf16: bool,
-    /// Scale the images down by this factor; by default the checkpoint's training scale
-    /// (`train --downscale`, the demo's 4), 1 for official checkpoints.
-    #[arg(long)]
-    downscale: Option<usize>,
+    #[command(flatten)]
+    run: RunArgs,
 }
 
 /// The per-class IoU chart beside the JSON report: `NAME.iou.png` for `NAME.json`.
@@ -126,7 +117,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             let chart = chart_path(p);
             // The dataset's files are inputs too (a new file among them is not), and so is
             // the cache, which the evaluation fills.
-            let read = Inputs::new([a.checkpoint.as_path()])
+            let read = Inputs::new([a.model.checkpoint.as_path()])
                 .with_folders([a.data_root.as_path()])
                 .with_cache(a.preprocess_root.as_deref());
             check_not_input(p, &read)?;
@@ -142,13 +133,12 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     };
     let device = common::device()?;
     // The dataset is opened and checked before the weights are loaded.
-    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
-    common::check_dataset_scene(&a.checkpoint, &cfg)?;
+    let (file, cfg) = a.model.open_for_images(ui)?;
     let opts = SampleOptions {
         train: false,
         frustum_size: 8,
         n_relations: cfg.n_relations.max(2),
-        downscale: a.downscale.unwrap_or(cfg.image_downscale),
+        downscale: a.run.factor(&cfg),
     };
     opts.validate(cfg.dataset)
         .with_context(|| format!("--downscale {}", opts.downscale))?;
@@ -177,7 +167,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         &model,
         &data,
         a.max_scenes.unwrap_or(usize::MAX),
-        common::precision(a.bf16),
+        a.run.precision(),
         ui,
     )?;
     println!("{metrics}");

@@ -1,7 +1,7 @@
 //! `monoscene export`: the network as an ONNX model (with a `.json` sidecar) for onnxruntime,
 //! TensorRT or OpenVINO.
 
-use crate::common::{self, Preset, Ui};
+use crate::common::{self, ModelArgs, Ui};
 use crate::output::{check_not_input, Inputs, OutDir};
 use anyhow::{bail, Context, Result};
 use monoscene::export::{export_weight_file, ExportOptions};
@@ -10,12 +10,8 @@ use std::path::PathBuf;
 /// Arguments of `monoscene export`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Checkpoint (`.ckpt` or `.safetensors`).
-    #[arg(long)]
-    checkpoint: PathBuf,
-    /// Dataset; must match the checkpoint's (read from it when omitted).
-    #[arg(long, value_enum)]
-    preset: Option<Preset>,
+    #[command(flatten)]
+    model: ModelArgs,
     /// The `.onnx` file to write.
     #[arg(long)]
     out: PathBuf,
@@ -38,13 +34,13 @@ pub struct Args {
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let sidecar = a.out.with_extension("json");
     crate::output::check_file_arg("--out", &a.out)?;
-    let read = Inputs::new([a.checkpoint.as_path()]);
+    let read = Inputs::new([a.model.checkpoint.as_path()]);
     check_not_input(&a.out, &read)?;
     check_not_input(&sidecar, &read)?;
     crate::output::check_destination(&a.out)?;
     crate::output::check_destination(&sidecar)?;
     // The exporter opens the file again itself; this reads and checks its configuration.
-    let (_, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
+    let (_, cfg) = a.model.open(ui)?;
     let mut opts = ExportOptions::for_dataset(cfg.dataset);
     opts.opset = a.opset;
     opts.fp16 = a.fp16;
@@ -70,8 +66,8 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     }
     // The folders created for the output go again if the export fails.
     let out_dir = OutDir::create(crate::output::parent(&a.out), &[&a.out, &sidecar])?;
-    let report = export_weight_file(&a.checkpoint, Some(&cfg), &opts, &a.out)
-        .with_context(|| format!("exporting {}", a.checkpoint.display()))?;
+    let report = export_weight_file(&a.model.checkpoint, Some(&cfg), &opts, &a.out)
+        .with_context(|| format!("exporting {}", a.model.checkpoint.display()))?;
     out_dir.keep();
     ui.info(format!(
         "wrote {} ({} nodes, {} parameters, opset {}, IR {}{})",

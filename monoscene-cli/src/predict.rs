@@ -1,7 +1,7 @@
 //! `monoscene predict`: images to voxel grids, their renderings, point clouds and
 //! interactive views; the model is loaded once for all the images.
 
-use crate::common::{self, Preset, Stages, Ui};
+use crate::common::{self, ModelArgs, RunArgs, Stages, Ui};
 use crate::inputs::{self, Camera, Cameras, Input};
 use crate::output::{npy_f32, npy_u8, OutDir, OutputSet, Staging};
 use anyhow::{bail, Context, Result};
@@ -18,12 +18,8 @@ use std::path::{Path, PathBuf};
 /// Arguments of `monoscene predict`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Checkpoint (`.ckpt` or `.safetensors`).
-    #[arg(long)]
-    checkpoint: PathBuf,
-    /// Dataset geometry; must match the checkpoint's (read from it when omitted).
-    #[arg(long, value_enum)]
-    preset: Option<Preset>,
+    #[command(flatten)]
+    model: ModelArgs,
     /// RGB images (PNG or JPEG), or folders of them. A NYUv2 image `NAME_color.jpg` takes its
     /// camera from `NAME.bin` beside it unless `--scan` names one; from a folder of a NYUv2
     /// model only the `*_color` images are read. The model is loaded once for all of them.
@@ -64,14 +60,8 @@ pub struct Args {
     /// image is reported and skipped, the others are predicted, and the exit code is 2.
     #[arg(long)]
     strict: bool,
-    /// Run the convolutions with bf16 products and f32 sums (about 1.5x faster on CPUs with
-    /// AVX512-BF16; on the official NYUv2 network 99.6 % of the labels stay the same).
-    #[arg(long)]
-    bf16: bool,
-    /// Scale the images down by this factor after reading them; by default the checkpoint's
-    /// training scale (`train --downscale`, the demo's 4), 1 for official checkpoints.
-    #[arg(long)]
-    downscale: Option<usize>,
+    #[command(flatten)]
+    run: RunArgs,
     /// Print the seconds of each stage (checkpoint, image and camera, weights, forward,
     /// rendering, each output file) of each image.
     #[arg(long)]
@@ -239,7 +229,7 @@ fn inputs(a: &Args, dataset: Dataset) -> Result<Vec<Input>> {
         inputs
             .iter()
             .flat_map(|i| i.files())
-            .chain([a.checkpoint.as_path()])
+            .chain([a.model.checkpoint.as_path()])
             .chain(a.calib.as_deref())
             .chain(a.pose.as_deref()),
     );
@@ -281,12 +271,11 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     if a.out.exists() && !a.out.is_dir() {
         bail!("--out {}: exists and is not a folder", a.out.display());
     }
-    let (file, cfg) = common::open_checkpoint(&a.checkpoint, a.preset, ui)?;
-    common::check_dataset_scene(&a.checkpoint, &cfg)?;
+    let (file, cfg) = a.model.open_for_images(ui)?;
     stages.mark("checkpoint header");
     let dataset = cfg.dataset;
     // The scale the network was trained at, unless told otherwise.
-    let factor = a.downscale.unwrap_or(cfg.image_downscale);
+    let factor = a.run.factor(&cfg);
     let max = monoscene::data::dataset::max_downscale(dataset);
     if !(1..=max).contains(&factor) {
         bail!("--downscale {factor}: the factor is 1 to {max}");
@@ -333,10 +322,8 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         }
         let Some(model) = &model else { break };
         let result = prepared.and_then(|(sample, origin)| {
-            let pred = with_precision(common::precision(a.bf16), || {
-                predict(model, &sample, &device)
-            })
-            .context("running the network")?;
+            let pred = with_precision(a.run.precision(), || predict(model, &sample, &device))
+                .context("running the network")?;
             stages.mark("forward");
             let files = write_outputs(
                 dataset,
