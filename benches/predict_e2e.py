@@ -107,6 +107,24 @@ def cpu():
     return name, isa
 
 
+def summary(a, ours, theirs):
+    """The JSON line of a run: the CPU, the rounds' seconds, medians, ratio and peak RSS of
+    `ours` and `theirs` (lists of (seconds, MiB))."""
+    import torch
+
+    name, isa = cpu()
+    med = lambda xs: statistics.median(x[0] for x in xs)  # noqa: E731
+    return {
+        "cpu": name, "isa": os.environ.get("MONOSCENE_ISA", isa), "threads": a.threads,
+        "torch": torch.__version__, "rounds": a.rounds,
+        "ours_s": [round(x[0], 2) for x in ours], "reference_s": [round(x[0], 2) for x in theirs],
+        "ours_median_s": round(med(ours), 2), "reference_median_s": round(med(theirs), 2),
+        "ratio": round(med(ours) / med(theirs), 3),
+        "ours_peak_rss_mb": round(max(x[1] for x in ours)),
+        "reference_peak_rss_mb": round(max(x[1] for x in theirs)),
+    }
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reference", required=True, help="a checkout of astra-vision/MonoScene")
@@ -137,20 +155,7 @@ def main():
             theirs.append((w, rss))
             print("round %d: reference %.1f s (%.0f MiB)" % (r, w, rss), file=sys.stderr,
                   flush=True)
-    import torch
-
-    name, isa = cpu()
-    med = lambda xs: statistics.median(x[0] for x in xs)  # noqa: E731
-    print(json.dumps({
-        "cpu": name, "isa": os.environ.get("MONOSCENE_ISA", isa), "threads": a.threads,
-        "torch": torch.__version__, "rounds": a.rounds,
-        "ours_s": [round(x[0], 2) for x in ours], "reference_s": [round(x[0], 2) for x in theirs],
-        "ours_median_s": round(med(ours), 2), "reference_median_s": round(med(theirs), 2),
-        "ratio": round(med(ours) / med(theirs), 3),
-        "ours_peak_rss_mb": round(max(x[1] for x in ours)),
-        "reference_peak_rss_mb": round(max(x[1] for x in theirs)),
-        "ours_last_stages": stages,
-    }))
+    print(json.dumps({**summary(a, ours, theirs), "ours_last_stages": stages}))
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ Usage (from the workspace root):
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 
@@ -61,19 +60,7 @@ def main():
         w, rss, _ = e2e.timed(theirs_cmd + ["--stage", "reference"])
         theirs.append((w, rss))
         print("round %d: reference %.1f s (%.0f MiB)" % (r, w, rss), file=sys.stderr, flush=True)
-    import torch
-
-    name, isa = e2e.cpu()
-    med = lambda xs: statistics.median(x[0] for x in xs)  # noqa: E731
-    print(json.dumps({
-        "cpu": name, "isa": os.environ.get("MONOSCENE_ISA", isa), "threads": a.threads,
-        "torch": torch.__version__, "rounds": a.rounds,
-        "ours_s": [round(x[0], 2) for x in mine], "reference_s": [round(x[0], 2) for x in theirs],
-        "ours_median_s": round(med(mine), 2), "reference_median_s": round(med(theirs), 2),
-        "ratio": round(med(mine) / med(theirs), 3),
-        "ours_peak_rss_mb": round(max(x[1] for x in mine)),
-        "reference_peak_rss_mb": round(max(x[1] for x in theirs)),
-    }))
+    print(json.dumps(e2e.summary(a, mine, theirs)))
 
 
 if __name__ == "__main__":
