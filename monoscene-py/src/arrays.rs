@@ -110,66 +110,47 @@ pub fn label_or_score_tensor(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Tens
     let a = untyped(obj, arg, expected)?;
     let shape = a.shape().to_vec();
     let py = obj.py();
-    let dt = a.dtype();
-    let tensor = if dt.is_equiv_to(&dtype::<u8>(py)) {
-        Tensor::from_vec(
-            elements::<u8>(&a, arg, expected)?,
-            shape,
-            &candle_core::Device::Cpu,
-        )
-    } else if dt.is_equiv_to(&dtype::<u32>(py)) {
-        Tensor::from_vec(
-            elements::<u32>(&a, arg, expected)?,
-            shape,
-            &candle_core::Device::Cpu,
-        )
-    } else if dt.is_equiv_to(&dtype::<f32>(py)) {
-        Tensor::from_vec(
-            elements::<f32>(&a, arg, expected)?,
-            shape,
-            &candle_core::Device::Cpu,
-        )
-    } else if dt.is_equiv_to(&dtype::<i64>(py)) {
-        Tensor::from_vec(
-            elements::<i64>(&a, arg, expected)?,
-            shape,
-            &candle_core::Device::Cpu,
-        )
+    let is = |d: Bound<'_, numpy::PyArrayDescr>| a.dtype().is_equiv_to(&d);
+    let cpu = &candle_core::Device::Cpu;
+    // The dtypes candle holds as they are, then those widened to int64.
+    let widened = |v: Vec<i64>| Tensor::from_vec(v, shape.clone(), cpu);
+    let tensor = if is(dtype::<u8>(py)) {
+        Tensor::from_vec(elements::<u8>(&a, arg, expected)?, shape, cpu)
+    } else if is(dtype::<u32>(py)) {
+        Tensor::from_vec(elements::<u32>(&a, arg, expected)?, shape, cpu)
+    } else if is(dtype::<f32>(py)) {
+        Tensor::from_vec(elements::<f32>(&a, arg, expected)?, shape, cpu)
+    } else if is(dtype::<i64>(py)) {
+        Tensor::from_vec(elements::<i64>(&a, arg, expected)?, shape, cpu)
+    } else if is(dtype::<i32>(py)) {
+        widened(wide::<i32>(&a, arg, expected)?)
+    } else if is(dtype::<u16>(py)) {
+        widened(wide::<u16>(&a, arg, expected)?)
+    } else if is(dtype::<i16>(py)) {
+        widened(wide::<i16>(&a, arg, expected)?)
+    } else if is(dtype::<i8>(py)) {
+        widened(wide::<i8>(&a, arg, expected)?)
+    } else if is(dtype::<bool>(py)) {
+        widened(wide::<bool>(&a, arg, expected)?)
     } else {
-        let v: Vec<i64> = if dt.is_equiv_to(&dtype::<i32>(py)) {
-            elements::<i32>(&a, arg, expected)?
-                .into_iter()
-                .map(i64::from)
-                .collect()
-        } else if dt.is_equiv_to(&dtype::<u16>(py)) {
-            elements::<u16>(&a, arg, expected)?
-                .into_iter()
-                .map(i64::from)
-                .collect()
-        } else if dt.is_equiv_to(&dtype::<i16>(py)) {
-            elements::<i16>(&a, arg, expected)?
-                .into_iter()
-                .map(i64::from)
-                .collect()
-        } else if dt.is_equiv_to(&dtype::<i8>(py)) {
-            elements::<i8>(&a, arg, expected)?
-                .into_iter()
-                .map(i64::from)
-                .collect()
-        } else if dt.is_equiv_to(&dtype::<bool>(py)) {
-            elements::<bool>(&a, arg, expected)?
-                .into_iter()
-                .map(i64::from)
-                .collect()
-        } else {
-            return Err(PyValueError::new_err(format!(
-                "{arg}: expected {expected}, got {}",
-                describe(&a)
-            )));
-        };
-        Tensor::from_vec(v, shape, &candle_core::Device::Cpu)
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected {expected}, got {}",
+            describe(&a)
+        )));
     };
     tensor.map_err(|e| PyValueError::new_err(format!("{arg}: {e}")))
+}
+
+/// The elements of an integer (or bool) array, widened to int64.
+fn wide<T: Element + Copy + Into<i64>>(
+    a: &Bound<'_, PyUntypedArray>,
+    arg: &str,
+    expected: &str,
+) -> PyResult<Vec<i64>> {
+    Ok(elements::<T>(a, arg, expected)?
+        .into_iter()
+        .map(Into::into)
+        .collect())
 }
 
 /// A new numpy array of `shape` holding `data`.

@@ -39,7 +39,7 @@ pub fn export_onnx<'py>(
             if let Some((h, w)) = image_size {
                 opts.image_size = [h, w];
             }
-            export_weight_file(&checkpoint, None, &opts, &output)
+            export_weight_file(&checkpoint, Some(&cfg), &opts, &output)
         })
         .or_py()?;
     let d = PyDict::new(py);
@@ -95,11 +95,7 @@ pub fn write_html(
     title: Option<String>,
 ) -> PyResult<()> {
     let dataset = dataset_of(dataset)?;
-    let dims = match dataset {
-        Dataset::Nyu => Config::nyu(),
-        Dataset::Kitti => Config::kitti(),
-    }
-    .full_scene_size;
+    let dims = Config::preset(dataset).full_scene_size;
     let labels = grid_labels(labels, "labels", dims)?;
     let truth = truth.map(|t| grid_labels(t, "truth", dims)).transpose()?;
     let image = ImageArg::extract(image)?;
