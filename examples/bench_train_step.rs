@@ -5,7 +5,8 @@
 //!   the demo's 160x120 images; `--size full`: the official networks, B7 with feature 200 on
 //!   NYUv2 640x480 rooms, or feature 64 on the SemanticKITTI sample of the fixtures
 //!   (`$MONOSCENE_FIXTURES/samples/semantic_kitti`, 1220x370), batch 1, CRP and every loss on.
-//! * `--preset nyu|kitti` (default nyu; kitti needs `--size full`).
+//! * `--preset nyu|kitti|kitti360` (default nyu; kitti and kitti360 need `--size full`; kitti360
+//!   runs on a synthetic SSCBench-KITTI-360 sequence).
 //! * `--checkpointing off|blocks|all` (default off); `--bf16` for bf16 products in the
 //!   convolutions and the checkpointed boundaries kept in bf16, as `monoscene train --bf16`
 //!   (refused where the CPU lacks AVX512-BF16); `--saved f32|bf16` sets the boundaries'
@@ -143,7 +144,15 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
                 .map_err(|e| anyhow::anyhow!("{e} (the SemanticKITTI sample of the fixtures)"))?;
             (data, Config::kitti())
         }
-        (Dataset::Kitti, false) => anyhow::bail!("--preset kitti needs --size full"),
+        (Dataset::Kitti360, true) => {
+            let seq = monoscene::data::kitti360::sequence_name(6);
+            monoscene::data::synthetic::write_street_sequence(&dir, &seq, 2, 0)?;
+            let data = SceneDataset::open(Dataset::Kitti360, &dir, "val", None, opts)?;
+            (data, Config::kitti360())
+        }
+        (Dataset::Kitti | Dataset::Kitti360, false) => {
+            anyhow::bail!("--preset kitti and kitti360 need --size full")
+        }
     };
     let losses = match std::env::var("LOSSES").as_deref() {
         Ok("ce") => Losses {

@@ -1,4 +1,4 @@
-//! Writes the official NYUv2 or SemanticKITTI network (B7) with the reference's synthetic
+//! Writes the official NYUv2, SemanticKITTI or KITTI-360 network (B7) with the reference's synthetic
 //! weights as a safetensors checkpoint, e.g. to time `monoscene predict` end to end:
 //! `cargo run --release --example synthetic_checkpoint -- nyu /tmp/nyu_synth.safetensors`.
 //! `nyu-small` is the NYUv2 network on B0 with 8 features, for quick tests.
@@ -14,12 +14,15 @@ fn main() -> anyhow::Result<()> {
     let cfg = match args.get(1).map(String::as_str) {
         Some("nyu") => Config::nyu(),
         Some("kitti") => Config::kitti(),
+        Some("kitti360") => Config::kitti360(),
         Some("nyu-small") => Config {
             backbone: monoscene::model::Backbone::B0,
             feature: 8,
             ..Config::nyu()
         },
-        _ => anyhow::bail!("usage: synthetic_checkpoint nyu|kitti|nyu-small OUT.safetensors"),
+        _ => anyhow::bail!(
+            "usage: synthetic_checkpoint nyu|kitti|kitti360|nyu-small OUT.safetensors"
+        ),
     };
     let out = args
         .get(2)

@@ -90,11 +90,12 @@ pub fn prepare_rgb(
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "image".into());
     let kitti_only = |what: &str| {
-        if dataset == Dataset::Kitti {
+        if dataset.outdoor() {
             Ok(())
         } else {
             Err(InferError::Invalid(format!(
-                "{what} is a camera for a SemanticKITTI model, and this one is a NYUv2 model"
+                "{what} is a camera for a SemanticKITTI or KITTI-360 model, and this one is a \
+                 NYUv2 model"
             )))
         }
     };
@@ -102,11 +103,10 @@ pub fn prepare_rgb(
     match camera {
         Camera::NyuScan(scan) => {
             if dataset != Dataset::Nyu {
-                return Err(InferError::Invalid(
-                    "a NYUv2 scan is a camera for a NYUv2 model, and this one is a SemanticKITTI \
-                     model"
-                        .into(),
-                ));
+                return Err(InferError::Invalid(format!(
+                    "a NYUv2 scan is a camera for a NYUv2 model, and this one is a {} model",
+                    dataset.title()
+                )));
             }
             if !scan.exists() {
                 return Err(InferError::Invalid(format!(
@@ -129,7 +129,8 @@ pub fn prepare_rgb(
         Camera::Kitti(calib) => {
             kitti_only("a SemanticKITTI calibration")?;
             let opts = KittiOptions::eval();
-            let sample = kitti::build_sample(&name, calib, None, rgb, image, &opts, &mut rng)?;
+            let sample =
+                kitti::build_sample(&name, &calib.spec(), None, rgb, image, &opts, &mut rng)?;
             Ok(Prepared {
                 sample,
                 origin: kitti::VOX_ORIGIN,

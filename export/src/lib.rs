@@ -115,12 +115,11 @@ pub struct ExportOptions {
 
 impl ExportOptions {
     /// The defaults for `dataset`: its image size (NYUv2 480x640, SemanticKITTI's crop
-    /// 370x1220), opset 17, float32, no relations, automatic external data, sidecar on.
+    /// 370x1220, KITTI-360's 376x1408), opset 17, float32, no relations, automatic external
+    /// data, sidecar on.
     pub fn for_dataset(dataset: Dataset) -> Self {
-        let image_size = match dataset {
-            Dataset::Nyu => [480, 640],
-            Dataset::Kitti => [370, 1220],
-        };
+        let (w, h) = monoscene_data::dataset::image_size(dataset);
+        let image_size = [h, w];
         Self {
             image_size,
             opset: DEFAULT_OPSET,

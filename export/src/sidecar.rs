@@ -90,6 +90,7 @@ pub(crate) fn default_class_names(dataset: Dataset, n: usize) -> Vec<String> {
     let names: &[&str] = match dataset {
         Dataset::Nyu => &monoscene_data::labels::NYU_CLASS_NAMES,
         Dataset::Kitti => &monoscene_data::labels::KITTI_CLASS_NAMES,
+        Dataset::Kitti360 => &monoscene_data::labels::KITTI360_CLASS_NAMES,
     };
     if names.len() == n {
         names.iter().map(|s| s.to_string()).collect()
@@ -103,7 +104,7 @@ pub(crate) fn voxel_layout(cfg: &Config, output_grid: [usize; 3]) -> VoxelLayout
     let [gx, gy, gz] = cfg.projected_grid();
     let (shape, axes) = match cfg.dataset {
         Dataset::Nyu => ([gx, gz, gy], ["x", "z", "y"]),
-        Dataset::Kitti => ([gx, gy, gz], ["x", "y", "z"]),
+        Dataset::Kitti | Dataset::Kitti360 => ([gx, gy, gz], ["x", "y", "z"]),
     };
     VoxelLayout {
         projection_grid: [gx, gy, gz],

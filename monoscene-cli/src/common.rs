@@ -93,6 +93,8 @@ pub enum Preset {
     Nyu,
     /// SemanticKITTI (outdoor, 256x256x32, 20 classes).
     Kitti,
+    /// SSCBench-KITTI-360 (outdoor, 256x256x32, 19 classes).
+    Kitti360,
 }
 
 impl Preset {
@@ -101,6 +103,7 @@ impl Preset {
         match self {
             Preset::Nyu => "nyu",
             Preset::Kitti => "kitti",
+            Preset::Kitti360 => "kitti360",
         }
     }
 }
@@ -110,6 +113,7 @@ impl From<Preset> for Dataset {
         match p {
             Preset::Nyu => Dataset::Nyu,
             Preset::Kitti => Dataset::Kitti,
+            Preset::Kitti360 => Dataset::Kitti360,
         }
     }
 }

@@ -132,6 +132,8 @@ pub fn from_images(paths: &[PathBuf], dataset: Dataset, cams: &Cameras) -> Resul
                 }
             } else if let Some(c) = calib {
                 Camera::Kitti(c)
+            } else if dataset == Dataset::Kitti360 {
+                Camera::Kitti360
             } else if let Some(s) = cams.scan {
                 Camera::NyuScan(s.to_path_buf())
             } else {
@@ -152,7 +154,7 @@ pub fn from_images(paths: &[PathBuf], dataset: Dataset, cams: &Cameras) -> Resul
 /// The inputs of a sequence folder: SemanticKITTI's (`image_2/*.png` with `calib.txt`) or
 /// KITTI-360's (`data_2d_raw/SEQ`, holding `image_00/data_rect/*.png`).
 pub fn from_sequence(dir: &Path, dataset: Dataset) -> Result<Vec<Input>> {
-    if dataset != Dataset::Kitti {
+    if !dataset.outdoor() {
         bail!(
             "--sequence {}: sequences are SemanticKITTI's or KITTI-360's, and this checkpoint is \
              a NYUv2 model",

@@ -1,11 +1,13 @@
 //! `monoscene preprocess`: caches the downsampled labels of every scene of a dataset, all of
-//! them or (should one scene fail) none.
+//! them or (should one scene fail) none. For SSCBench-KITTI-360 the cache is the port's
+//! preprocess folder: `labels/SEQ/FRAME_1_1.npy` and `FRAME_1_8.npy`.
 
 use crate::common::{Preset, Ui};
 use crate::output::{OutDir, Staging};
 use anyhow::{bail, Context, Result};
 use monoscene::data::cache::{kitti_cache_path, nyu_cache_path};
 use monoscene::data::kitti::{KittiDataset, KittiOptions, KittiTargets};
+use monoscene::data::kitti360::{self, Kitti360Dataset};
 use monoscene::data::nyu::{NyuDataset, NyuOptions, NyuScan};
 use std::path::PathBuf;
 
@@ -15,10 +17,10 @@ pub struct Args {
     /// Dataset.
     #[arg(long, value_enum)]
     preset: Preset,
-    /// Dataset root.
+    /// Dataset root (KITTI-360: the folder holding `data_2d_raw/`).
     #[arg(long)]
     data_root: PathBuf,
-    /// Cache folder to write.
+    /// Cache folder to write (KITTI-360: the preprocess folder, `labels/` is written in it).
     #[arg(long)]
     out: PathBuf,
 }
@@ -89,6 +91,43 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                 if let (Some(l), Some(inv)) = (&f.label, &f.invalid) {
                     let t = KittiTargets::read(l, inv)?;
                     t.write_cache(&kitti_cache_path(to, &f.sequence, &f.frame_id))?;
+                    written += 1;
+                }
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+        }
+        Preset::Kitti360 => {
+            let mut seqs = Vec::new();
+            for split in ["train", "val", "test"] {
+                seqs.extend(kitti360::split_sequences(split)?);
+            }
+            let root = a.data_root.join("data_2d_raw");
+            let (present, absent): (Vec<&str>, Vec<&str>) = seqs
+                .iter()
+                .map(String::as_str)
+                .partition(|s| root.join(s).is_dir());
+            if present.is_empty() {
+                bail!(
+                    "{}: none of the SSCBench-KITTI-360 sequences ({} ... {}) is there",
+                    root.display(),
+                    seqs.first().map_or("", String::as_str),
+                    seqs.last().map_or("", String::as_str)
+                );
+            }
+            if !absent.is_empty() {
+                ui.info(format!(
+                    "skipping the absent sequences {}",
+                    absent.join(", ")
+                ));
+            }
+            let d = Kitti360Dataset::open(&a.data_root, &present, KittiOptions::eval())
+                .with_context(|| format!("opening {}", a.data_root.display()))?;
+            let pb = ui.bar(d.len(), "kitti360");
+            for f in &d.frames {
+                if let (Some(l), Some(inv)) = (&f.label, &f.invalid) {
+                    let t = kitti360::read_targets(l, inv)?;
+                    kitti360::write_preprocessed(to, &f.sequence, &f.frame_id, &t)?;
                     written += 1;
                 }
                 pb.inc(1);

@@ -122,8 +122,9 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let (file, cfg) = a.model.open_for_images(ui)?;
     if cfg.dataset != Dataset::Kitti {
         bail!(
-            "{}: a NYUv2 model; the submission is SemanticKITTI's",
-            a.model.checkpoint.display()
+            "{}: a {} model; the submission is SemanticKITTI's",
+            a.model.checkpoint.display(),
+            cfg.dataset.title()
         );
     }
     let factor = a.run.factor(&cfg);

@@ -1077,7 +1077,7 @@ fn predict_on_the_semantic_kitti_sample() {
     let image = monoscene::data::image::RgbImage::open(&img).unwrap();
     let sample = monoscene::data::kitti::build_sample(
         "s",
-        &calib,
+        &calib.spec(),
         None,
         image,
         &img,

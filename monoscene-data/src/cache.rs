@@ -118,6 +118,48 @@ pub(crate) fn f32s(
         .map_err(|e| DataError::format(path, e.to_string()))
 }
 
+/// The element type of a label grid written by [`write_npy_labels`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NpyLabelType {
+    /// `<f4`, as the reference writes its 1:1 labels.
+    F32,
+    /// `|u1`, as it writes the downsampled ones.
+    U8,
+}
+
+/// Writes a label grid as a C-ordered `.npy` file (format 1.0) of `dtype`, atomically: what
+/// the reference's preprocessing writes with `np.save`, read back by [`read_npy_labels`].
+pub fn write_npy_labels(path: &Path, grid: &Grid<u8>, dtype: NpyLabelType) -> Result<()> {
+    let [a, b, c] = grid.dims();
+    let descr = match dtype {
+        NpyLabelType::F32 => "<f4",
+        NpyLabelType::U8 => "|u1",
+    };
+    let mut header =
+        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({a}, {b}, {c}), }}");
+    // numpy pads the header with spaces so that the data starts at a multiple of 64 bytes.
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let hlen = u16::try_from(header.len())
+        .map_err(|_| DataError::Invalid("a .npy header over 65535 bytes".into()))?;
+    let values = grid.as_slice();
+    let mut out = Vec::with_capacity(10 + header.len() + 4 * values.len());
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&hlen.to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    match dtype {
+        NpyLabelType::F32 => {
+            for &v in values {
+                out.extend_from_slice(&(v as f32).to_le_bytes());
+            }
+        }
+        NpyLabelType::U8 => out.extend_from_slice(values),
+    }
+    write_atomic(path, &out)
+}
+
 /// Reads a label grid from a `.npy` file (the reference's preprocessed SemanticKITTI labels:
 /// `float32` for 1:1, `uint8` for 1:8). Values must be whole numbers in `0..=255`.
 pub fn read_npy_labels(path: &Path) -> Result<Grid<u8>> {

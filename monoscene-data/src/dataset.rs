@@ -3,6 +3,7 @@
 //! interface, so that training, evaluation and preprocessing do not care which one they read.
 
 use crate::kitti::{KittiDataset, KittiOptions};
+use crate::kitti360::Kitti360Dataset;
 use crate::loader::SampleSource;
 use crate::nyu::{NyuDataset, NyuOptions};
 use crate::rng::Rng;
@@ -19,15 +20,35 @@ pub enum Dataset {
     /// SemanticKITTI (outdoor, 256x256x32 output at 1:1).
     #[serde(rename = "kitti")]
     Kitti,
+    /// SSCBench-KITTI-360: SemanticKITTI's network and grid with 19 classes, its own camera,
+    /// layout and splits (the reference's port in SSCBench, `method/MonoScene`).
+    #[serde(rename = "kitti_360")]
+    Kitti360,
 }
 
 impl Dataset {
-    /// The reference's name (`"NYU"`, `"kitti"`).
+    /// The reference's name (`"NYU"`, `"kitti"`, the port's `"kitti_360"`).
     pub fn name(self) -> &'static str {
         match self {
             Dataset::Nyu => "NYU",
             Dataset::Kitti => "kitti",
+            Dataset::Kitti360 => "kitti_360",
         }
+    }
+
+    /// The dataset's name in messages: `NYUv2`, `SemanticKITTI`, `SSCBench-KITTI-360`.
+    pub fn title(self) -> &'static str {
+        match self {
+            Dataset::Nyu => "NYUv2",
+            Dataset::Kitti => "SemanticKITTI",
+            Dataset::Kitti360 => "SSCBench-KITTI-360",
+        }
+    }
+
+    /// Whether the network is SemanticKITTI's (its 3D UNet, FLoSP at 1:2, the x-y-z voxel
+    /// order): SemanticKITTI and KITTI-360.
+    pub fn outdoor(self) -> bool {
+        !matches!(self, Dataset::Nyu)
     }
 }
 
@@ -36,9 +57,8 @@ impl std::str::FromStr for Dataset {
     fn from_str(s: &str) -> Result<Self, DataError> {
         match s.to_ascii_lowercase().as_str() {
             "nyu" | "nyuv2" => Ok(Dataset::Nyu),
-            "kitti" | "semantic_kitti" | "semantickitti" | "kitti360" | "kitti-360" => {
-                Ok(Dataset::Kitti)
-            }
+            "kitti" | "semantic_kitti" | "semantickitti" => Ok(Dataset::Kitti),
+            "kitti360" | "kitti-360" | "kitti_360" | "sscbench-kitti360" => Ok(Dataset::Kitti360),
             _ => Err(DataError::UnknownDataset(
                 s.chars().take(40).collect::<String>(),
             )),
@@ -46,7 +66,7 @@ impl std::str::FromStr for Dataset {
     }
 }
 
-/// A split of NYUv2 or SemanticKITTI on disk.
+/// A split of NYUv2, SemanticKITTI or SSCBench-KITTI-360 on disk.
 #[derive(Debug, Clone)]
 pub struct SceneDataset {
     inner: Inner,
@@ -57,6 +77,7 @@ pub struct SceneDataset {
 enum Inner {
     Nyu(NyuDataset),
     Kitti(KittiDataset),
+    Kitti360(Kitti360Dataset),
 }
 
 /// How samples are made.
@@ -113,11 +134,12 @@ pub fn image_size(dataset: Dataset) -> (usize, usize) {
     match dataset {
         Dataset::Nyu => (crate::nyu::IMG_W, crate::nyu::IMG_H),
         Dataset::Kitti => (crate::kitti::IMG_W, crate::kitti::IMG_H),
+        Dataset::Kitti360 => (crate::kitti360::IMG_W, crate::kitti360::IMG_H),
     }
 }
 
 /// The largest image downscaling of `dataset`: one that leaves [`MIN_IMAGE_SIDE`] pixels a
-/// side (15 for NYUv2's 640x480, 11 for SemanticKITTI's 1220x370).
+/// side (15 for NYUv2's 640x480, 11 for SemanticKITTI's 1220x370 and KITTI-360's 1408x376).
 pub fn max_downscale(dataset: Dataset) -> usize {
     let (w, h) = image_size(dataset);
     w.min(h) / MIN_IMAGE_SIDE
@@ -215,6 +237,20 @@ impl SceneDataset {
                     None => d,
                 })
             }
+            Dataset::Kitti360 => {
+                let mut o = if opts.train {
+                    KittiOptions::train()
+                } else {
+                    KittiOptions::eval()
+                };
+                o.frustum_size = opts.frustum_size;
+                o.n_relations = opts.n_relations;
+                let d = Kitti360Dataset::open_split(root, split, o)?;
+                Inner::Kitti360(match cache {
+                    Some(c) => d.with_preprocess(c),
+                    None => d,
+                })
+            }
         };
         Ok(Self {
             inner,
@@ -226,7 +262,7 @@ impl SceneDataset {
     pub fn nyu(&self) -> Option<&NyuDataset> {
         match &self.inner {
             Inner::Nyu(d) => Some(d),
-            Inner::Kitti(_) => None,
+            Inner::Kitti(_) | Inner::Kitti360(_) => None,
         }
     }
 
@@ -235,6 +271,7 @@ impl SceneDataset {
         match &self.inner {
             Inner::Nyu(d) => d.len(),
             Inner::Kitti(d) => d.len(),
+            Inner::Kitti360(d) => d.len(),
         }
     }
 
@@ -252,6 +289,11 @@ impl SceneDataset {
                 .get(i)
                 .map(|f| format!("{}_{}", f.sequence, f.frame_id))
                 .unwrap_or_default(),
+            Inner::Kitti360(d) => d
+                .frames
+                .get(i)
+                .map(|f| format!("{}_{}", f.sequence, f.frame_id))
+                .unwrap_or_default(),
         }
     }
 
@@ -260,6 +302,7 @@ impl SceneDataset {
         let mut s = match &self.inner {
             Inner::Nyu(d) => d.sample(i, rng)?,
             Inner::Kitti(d) => d.sample(i, rng)?,
+            Inner::Kitti360(d) => d.sample(i, rng)?,
         };
         downscale(&mut s, self.downscale);
         Ok(s)
@@ -272,7 +315,7 @@ impl SceneDataset {
                 let o = d.targets(i)?.voxel_origin;
                 Ok([o[0] as f64, o[1] as f64, o[2] as f64])
             }
-            Inner::Kitti(_) => Ok(crate::kitti::VOX_ORIGIN),
+            Inner::Kitti(_) | Inner::Kitti360(_) => Ok(crate::kitti::VOX_ORIGIN),
         }
     }
 }

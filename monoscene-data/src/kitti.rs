@@ -223,6 +223,35 @@ impl KittiCalib {
     pub fn extrinsics(&self) -> Extrinsics {
         Extrinsics::F64(self.tr)
     }
+
+    /// The frames of this sequence as SemanticKITTI's samples see them.
+    pub fn spec(&self) -> FrameSpec {
+        FrameSpec {
+            intrinsics: self.intrinsics(),
+            extrinsics: self.extrinsics(),
+            img_w: IMG_W,
+            img_h: IMG_H,
+            n_classes: N_CLASSES,
+        }
+    }
+}
+
+/// What a sample of a frame in the SemanticKITTI voxel format depends on besides its image and
+/// labels: the camera, the top-left image crop the network sees, and the class count of the
+/// frustum supervision. SemanticKITTI's comes from a sequence's `calib.txt`
+/// ([`KittiCalib::spec`]), KITTI-360's is fixed ([`crate::kitti360::spec`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameSpec {
+    /// The camera's intrinsics.
+    pub intrinsics: Intrinsics,
+    /// Lidar -> camera.
+    pub extrinsics: Extrinsics,
+    /// Width of the crop.
+    pub img_w: usize,
+    /// Height of the crop.
+    pub img_h: usize,
+    /// Classes of the labels (empty included).
+    pub n_classes: usize,
 }
 
 /// Reads a voxel `.label` file: one little-endian `u16` raw SemanticKITTI id per voxel of the
@@ -313,6 +342,17 @@ pub fn read_bits(path: &Path) -> Result<Vec<bool>> {
 /// ([`kitti_remap_lut`]), then invalid voxels set to 255 (the reference's preprocessing).
 /// `label_path` names the `.label` file in errors.
 pub fn remap_labels(raw: &[u16], invalid: &[bool], label_path: &Path) -> Result<Grid<u8>> {
+    remap_labels_with(&kitti_remap_lut(), raw, invalid, label_path)
+}
+
+/// [`remap_labels`] through the remap table `lut` of a dataset's learning map
+/// ([`crate::labels::remap_lut`]).
+pub fn remap_labels_with(
+    lut: &[u8],
+    raw: &[u16],
+    invalid: &[bool],
+    label_path: &Path,
+) -> Result<Grid<u8>> {
     if raw.len() != N_VOXELS || invalid.len() != N_VOXELS {
         return Err(DataError::Invalid(format!(
             "SemanticKITTI grids need {N_VOXELS} voxels, got {} labels and {} invalid flags",
@@ -320,15 +360,13 @@ pub fn remap_labels(raw: &[u16], invalid: &[bool], label_path: &Path) -> Result<
             invalid.len()
         )));
     }
-    let lut = kitti_remap_lut();
     let mut out = Vec::with_capacity(N_VOXELS);
     for (i, (&r, &inv)) in raw.iter().zip(invalid).enumerate() {
         let class = *lut.get(r as usize).ok_or_else(|| {
             DataError::format(
                 label_path,
                 format!(
-                    "raw label id {r} at voxel {i} is beyond the SemanticKITTI label ids \
-                     (0..{})",
+                    "raw label id {r} at voxel {i} is beyond the dataset's label ids (0..{})",
                     lut.len()
                 ),
             )
@@ -403,26 +441,27 @@ impl KittiOptions {
     }
 }
 
-/// Builds a sample as the reference's `KittiDataset.__getitem__`: projections at scale 1 and
-/// `project_scale`, and, with targets, relation matrices from the 1:8 labels and local
-/// frustums of the 1:1 labels. `image` is the uncropped camera-2 image.
+/// Builds a sample as the reference's `KittiDataset.__getitem__` (and the KITTI-360 port's):
+/// projections at scale 1 and `project_scale`, and, with targets, relation matrices from the
+/// 1:8 labels and local frustums of the 1:1 labels. `image` is the uncropped camera image.
 pub fn build_sample(
     name: &str,
-    calib: &KittiCalib,
+    spec: &FrameSpec,
     targets: Option<&KittiTargets>,
     image: RgbImage,
     image_path: &Path,
     options: &KittiOptions,
     rng: &mut Rng,
 ) -> Result<Sample> {
-    image.check_size(image_path, SizeRule::AtLeast(IMG_W, IMG_H))?;
+    let (w, h) = (spec.img_w, spec.img_h);
+    image.check_size(image_path, SizeRule::AtLeast(w, h))?;
     if options.project_scale == 0 {
         return Err(DataError::Invalid(
             "project scale must be at least 1".into(),
         ));
     }
-    let k = calib.intrinsics();
-    let e = calib.extrinsics();
+    let k = spec.intrinsics;
+    let e = spec.extrinsics;
     let mut scales = vec![1usize];
     if options.project_scale != 1 {
         scales.push(options.project_scale);
@@ -431,7 +470,7 @@ pub fn build_sample(
         .iter()
         .map(|&scale| ScaledProjection {
             scale,
-            projection: vox2pix(&e, &k, &volume(scale), IMG_W, IMG_H),
+            projection: vox2pix(&e, &k, &volume(scale), w, h),
         })
         .collect();
     let (target, relations, frustums) = match targets {
@@ -441,7 +480,7 @@ pub fn build_sample(
                 &projections[0].projection,
                 &t.target_1_1,
                 [0, 1, 2],
-                N_CLASSES,
+                spec.n_classes,
                 options.frustum_size,
             )?;
             (Some(t.target_1_1.clone()), Some(relations), Some(frustums))
@@ -452,7 +491,7 @@ pub fn build_sample(
     if let Some(j) = options.color_jitter {
         j.apply(&mut image, rng);
     }
-    let mut image = image.crop(IMG_W, IMG_H)?;
+    let mut image = image.crop(w, h)?;
     let flipped = options.fliplr > 0.0 && rng.chance(options.fliplr);
     if flipped {
         image.flip_horizontal();
@@ -476,14 +515,14 @@ pub fn build_sample(
     })
 }
 
-/// One frame of a sequence on disk.
+/// One frame of a sequence on disk (SemanticKITTI or KITTI-360).
 #[derive(Debug, Clone, PartialEq)]
 pub struct KittiFrame {
     /// Sequence, e.g. `"08"`.
     pub sequence: String,
     /// Frame id, e.g. `"000000"`.
     pub frame_id: String,
-    /// `image_2/FRAME.png`.
+    /// `image_2/FRAME.png` (KITTI-360: `image_00/data_rect/FRAME.png`).
     pub image: PathBuf,
     /// `voxels/FRAME.label`, when the sequence has labels.
     pub label: Option<PathBuf>,
@@ -601,7 +640,7 @@ impl KittiDataset {
         let image = RgbImage::open(&f.image)?;
         build_sample(
             &format!("{}/{}", f.sequence, f.frame_id),
-            calib,
+            &calib.spec(),
             targets.as_ref(),
             image,
             &f.image,

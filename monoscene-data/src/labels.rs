@@ -1,5 +1,6 @@
-//! Label maps and label-grid operations: the NYUv2 37 -> 12 class map, the SemanticKITTI
-//! learning map, block downsampling of label grids, and numpy-style bit packing.
+//! Label maps and label-grid operations: the NYUv2 37 -> 12 class map, the SemanticKITTI and
+//! SSCBench-KITTI-360 learning maps, block downsampling of label grids, and numpy-style bit
+//! packing.
 
 use crate::grid::Grid;
 
@@ -90,18 +91,87 @@ pub const KITTI_LEARNING_MAP_INV: [u16; 20] = [
     0, 10, 11, 15, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 70, 71, 72, 80, 81,
 ];
 
-/// The completion remap table of the reference (`get_remap_lut`): raw id -> class, where
-/// every raw id that maps to 0 except 0 itself (unlabeled, outlier, other-structure,
-/// other-object, and ids not in the map) becomes [`UNKNOWN`], and only 0 stays empty. Its
-/// length is the largest raw id + 100, as in the reference; raw ids beyond it are not labels.
+/// SSCBench-KITTI-360's 19 completion classes, in class-id order (the port's `params.py`).
+pub const KITTI360_CLASS_NAMES: [&str; 19] = [
+    "empty",
+    "car",
+    "bicycle",
+    "motorcycle",
+    "truck",
+    "other-vehicle",
+    "person",
+    "road",
+    "parking",
+    "sidewalk",
+    "other-ground",
+    "building",
+    "fence",
+    "vegetation",
+    "terrain",
+    "pole",
+    "traffic-sign",
+    "other-structure",
+    "other-object",
+];
+
+/// The `learning_map` of SSCBench's `kitti360.yaml` (raw SemanticKITTI-style ids, as in
+/// [`KITTI_LEARNING_MAP`], to KITTI-360's 19 classes).
+pub const KITTI360_LEARNING_MAP: [(u16, u8); 34] = [
+    (0, 0),
+    (1, 0),
+    (10, 1),
+    (11, 2),
+    (13, 5),
+    (15, 3),
+    (16, 5),
+    (18, 4),
+    (20, 5),
+    (30, 6),
+    (31, 0),
+    (32, 0),
+    (40, 7),
+    (44, 8),
+    (48, 9),
+    (49, 10),
+    (50, 11),
+    (51, 12),
+    (52, 17),
+    (60, 7),
+    (70, 13),
+    (71, 0),
+    (72, 14),
+    (80, 15),
+    (81, 16),
+    (99, 18),
+    (252, 1),
+    (253, 0),
+    (254, 6),
+    (255, 0),
+    (256, 5),
+    (257, 5),
+    (258, 4),
+    (259, 5),
+];
+
+/// The inverse of [`KITTI360_LEARNING_MAP`] (`learning_map_inv`: class -> raw id).
+pub const KITTI360_LEARNING_MAP_INV: [u16; 19] = [
+    0, 10, 11, 15, 18, 20, 30, 40, 44, 48, 49, 50, 51, 70, 72, 80, 81, 52, 99,
+];
+
+/// SemanticKITTI's completion remap table: [`remap_lut`] of [`KITTI_LEARNING_MAP`].
 pub fn kitti_remap_lut() -> Vec<u8> {
-    let max_key = KITTI_LEARNING_MAP
-        .iter()
-        .map(|&(k, _)| k as usize)
-        .max()
-        .unwrap_or(0);
+    remap_lut(&KITTI_LEARNING_MAP)
+}
+
+/// The completion remap table of the reference (`get_remap_lut`) for a learning map: raw id ->
+/// class, where every raw id that maps to 0 except 0 itself (for SemanticKITTI: unlabeled,
+/// outlier, other-structure, other-object, and ids not in the map) becomes [`UNKNOWN`], and
+/// only 0 stays empty. Its length is the largest raw id + 100, as in the reference; raw ids
+/// beyond it are not labels.
+pub fn remap_lut(map: &[(u16, u8)]) -> Vec<u8> {
+    let max_key = map.iter().map(|&(k, _)| k as usize).max().unwrap_or(0);
     let mut lut = vec![0u8; max_key + 100];
-    for &(k, v) in &KITTI_LEARNING_MAP {
+    for &(k, v) in map {
         lut[k as usize] = v;
     }
     for v in lut.iter_mut() {

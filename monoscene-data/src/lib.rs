@@ -7,7 +7,7 @@
 //!   labels ([`labels::downsample_labels`]).
 //! * [`kitti`]: `calib.txt` (P2, Tr), voxel `.label` / `.invalid` / `.bin` / `.occluded`,
 //!   the learning map, 1:8 labels, the 1220x370 crop, the official splits.
-//! * [`kitti360`]: inference on KITTI-360's perspective camera.
+//! * [`kitti360`]: SSCBench-KITTI-360 (its layout, camera, classes and preprocessed labels).
 //! * [`camera`]: [`camera::vox2pix`], the projection of voxel centroids to pixels with the
 //!   reference's rounding, in the voxel order FLoSP expects (the meshgrid order of the
 //!   projected volume: NYUv2 60x60x36 in x, y, z; the labels are 60x36x60 and

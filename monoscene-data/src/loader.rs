@@ -45,10 +45,10 @@ impl SampleSource for crate::kitti::KittiDataset {
 
 impl SampleSource for crate::kitti360::Kitti360Dataset {
     fn len(&self) -> usize {
-        self.images.len()
+        self.frames.len()
     }
-    fn sample(&self, index: usize, _rng: &mut Rng) -> Result<Sample> {
-        crate::kitti360::Kitti360Dataset::sample(self, index)
+    fn sample(&self, index: usize, rng: &mut Rng) -> Result<Sample> {
+        crate::kitti360::Kitti360Dataset::sample(self, index, rng)
     }
 }
 

@@ -27,7 +27,7 @@ impl GridPlacement {
     pub fn of(dataset: Dataset, sample: &Sample, origin: [f64; 3]) -> Option<Self> {
         let voxel_size = match dataset {
             Dataset::Nyu => nyu::VOXEL_SIZE,
-            Dataset::Kitti => kitti::VOXEL_SIZE,
+            Dataset::Kitti | Dataset::Kitti360 => kitti::VOXEL_SIZE,
         };
         Some(Self {
             origin,
@@ -51,7 +51,7 @@ pub fn default_pose(dataset: Dataset) -> [[f64; 4]; 4] {
             [0.0, 0.0, 0.0, 1.0],
         ],
         // camera x -> -y, camera y -> -z, camera z -> +x (the lidar frame)
-        Dataset::Kitti => [
+        Dataset::Kitti | Dataset::Kitti360 => [
             [0.0, 0.0, 1.0, 0.0],
             [-1.0, 0.0, 0.0, 0.0],
             [0.0, -1.0, 0.0, 0.0],
@@ -98,7 +98,7 @@ pub fn volume_in_front(dataset: Dataset, pose: &[[f64; 4]; 4]) -> VoxelVolume {
             0.3 + nyu::SCENE_SIZE[1] / 2.0,
             1.4,
         ),
-        Dataset::Kitti => (
+        Dataset::Kitti | Dataset::Kitti360 => (
             kitti::SCENE_SIZE,
             kitti::VOXEL_SIZE,
             kitti::SCENE_SIZE[0] / 2.0,
@@ -107,7 +107,7 @@ pub fn volume_in_front(dataset: Dataset, pose: &[[f64; 4]; 4]) -> VoxelVolume {
     };
     let f = forward(pose).unwrap_or(match dataset {
         Dataset::Nyu => [0.0, 1.0],
-        Dataset::Kitti => [1.0, 0.0],
+        Dataset::Kitti | Dataset::Kitti360 => [1.0, 0.0],
     });
     VoxelVolume {
         origin: [
@@ -135,7 +135,7 @@ pub fn custom_sample(
     let e = Extrinsics::F64(extrinsics);
     let scales: &[usize] = match dataset {
         Dataset::Nyu => &[1],
-        Dataset::Kitti => &[1, 2],
+        Dataset::Kitti | Dataset::Kitti360 => &[1, 2],
     };
     let projections = scales
         .iter()
@@ -146,7 +146,7 @@ pub fn custom_sample(
         .collect();
     let target_axes = match dataset {
         Dataset::Nyu => nyu::TARGET_AXES,
-        Dataset::Kitti => [0, 1, 2],
+        Dataset::Kitti | Dataset::Kitti360 => [0, 1, 2],
     };
     Some((
         Sample {
@@ -173,10 +173,8 @@ pub const MIN_SIDE: usize = 32;
 /// Most pixels of a custom camera's image: 4x the dataset's own image (the network's memory
 /// grows with the image; larger ones are scaled down by [`fit_image`]).
 pub fn max_pixels(dataset: Dataset) -> usize {
-    4 * match dataset {
-        Dataset::Nyu => nyu::IMG_W * nyu::IMG_H,
-        Dataset::Kitti => kitti::IMG_W * kitti::IMG_H,
-    }
+    let (w, h) = crate::dataset::image_size(dataset);
+    4 * w * h
 }
 
 /// Checks a custom pinhole camera: finite, focal lengths of at least one pixel, no value

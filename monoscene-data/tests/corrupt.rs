@@ -574,3 +574,40 @@ fn npy_headers_that_lie_are_refused_and_quoted_short() {
     assert_eq!(g.dims(), [1, 2, 3]);
     assert_eq!(g.as_slice(), &[1, 2, 3, 4, 5, 6]);
 }
+
+/// SSCBench-KITTI-360's preprocessed labels from a stranger: a wrong shape, a class beyond
+/// its 19, a file that is no `.npy`; each named, never read past its end.
+#[test]
+fn kitti360_preprocessed_labels_are_checked() {
+    use monoscene_data::cache::{write_npy_labels, NpyLabelType};
+    use monoscene_data::kitti::KittiTargets;
+    use monoscene_data::kitti360::{preprocessed_paths, read_preprocessed, write_preprocessed};
+    use monoscene_data::Grid;
+    let dir = tempfile::tempdir().unwrap();
+    let (seq, frame) = ("2013_05_28_drive_0006_sync", "000000");
+    let t = KittiTargets::from_1_1(Grid::filled([256, 256, 32], 7u8));
+    write_preprocessed(dir.path(), seq, frame, &t).unwrap();
+    assert_eq!(read_preprocessed(dir.path(), seq, frame).unwrap(), t);
+    let [p11, p18] = preprocessed_paths(dir.path(), seq, frame);
+    write_npy_labels(&p18, &Grid::filled([32, 32, 8], 1u8), NpyLabelType::U8).unwrap();
+    let e = read_preprocessed(dir.path(), seq, frame)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("000000_1_8.npy") && e.contains("[32, 32, 8]"),
+        "{e}"
+    );
+    write_npy_labels(&p18, &Grid::filled([32, 32, 4], 19u8), NpyLabelType::U8).unwrap();
+    let e = read_preprocessed(dir.path(), seq, frame)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("000000_1_8.npy") && e.contains("label 19"),
+        "{e}"
+    );
+    std::fs::write(&p11, b"\x93NUMPY\x01\x00\xff\xff{'descr'").unwrap();
+    let e = read_preprocessed(dir.path(), seq, frame)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("000000_1_1.npy"), "{e}");
+}

@@ -35,9 +35,9 @@ fn kitti360_camera_and_samples() {
     png(&imgs.join("0000000001.png"), 1408, 376);
     png(&imgs.join("0000000000.png"), 1408, 376);
     png(&imgs.join("0000000002.png"), 1241, 376);
-    let ds = Kitti360Dataset::open(dir.path(), &[seq], Some(3)).unwrap();
-    assert_eq!(ds.len(), 3);
-    let s = ds.sample(0).unwrap();
+    let open = |p: &std::path::Path| monoscene_data::image::RgbImage::open(p).unwrap();
+    let p0 = imgs.join("0000000000.png");
+    let s = kitti360::build_sample(&format!("{seq}/0000000000"), open(&p0), &p0).unwrap();
     assert_eq!(s.name, format!("{seq}/0000000000"));
     assert_eq!(s.projection(1).unwrap().dims, [256, 256, 32]);
     assert_eq!(s.projection(2).unwrap().dims, [128, 128, 16]);
@@ -47,12 +47,24 @@ fn kitti360_camera_and_samples() {
     assert!(visible > 20_000 && visible < p.len(), "{visible}");
     let b = Batch::collate(&[s], &candle_core::Device::Cpu).unwrap();
     assert_eq!(b.img.dims(), &[1, 3, 376, 1408]);
-    let e = ds.sample(2).unwrap_err().to_string();
+    let p2 = imgs.join("0000000002.png");
+    let e = kitti360::build_sample("x", open(&p2), &p2)
+        .unwrap_err()
+        .to_string();
     assert!(
-        e.contains("0000000002.png") && e.contains("1241x376, expected 1408x376"),
+        e.contains("0000000002.png") && e.contains("1241x376, expected at least 1408x376"),
         "{e}"
     );
-    assert!(Kitti360Dataset::open(dir.path(), &["missing_seq"], None).is_err());
+    // Training and evaluation need labelled sequences: images alone are refused, by name.
+    let opts = KittiOptions::eval();
+    let e = Kitti360Dataset::open(dir.path(), &[seq], opts)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("voxels") && e.contains("no voxel grids"), "{e}");
+    let e = Kitti360Dataset::open(dir.path(), &["missing_seq"], opts)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("missing_seq"), "{e}");
 }
 
 #[test]

@@ -131,7 +131,7 @@ fn flip_mirrors_both_projection_scales() {
     let p = std::path::Path::new("x.png");
     let a = kitti::build_sample(
         "a",
-        &calib,
+        &calib.spec(),
         None,
         img.clone(),
         p,
@@ -139,7 +139,7 @@ fn flip_mirrors_both_projection_scales() {
         &mut Rng::new(0),
     )
     .unwrap();
-    let b = kitti::build_sample("b", &calib, None, img, p, &opts, &mut Rng::new(0)).unwrap();
+    let b = kitti::build_sample("b", &calib.spec(), None, img, p, &opts, &mut Rng::new(0)).unwrap();
     for scale in [1, 2] {
         let (pa, pb) = (a.projection(scale).unwrap(), b.projection(scale).unwrap());
         assert!(pa

@@ -127,7 +127,7 @@ impl FLoSP {
         let s = pixel_scale as i64;
         // Source position (in the projection's voxel order) of output voxel (x, y, z).
         let src_pos = |x: usize, y: usize, z: usize| match self.dataset {
-            Dataset::Kitti => (x * gy + y) * gz + z,
+            Dataset::Kitti | Dataset::Kitti360 => (x * gy + y) * gz + z,
             Dataset::Nyu => (x * gz + z) * gy + y,
         };
         let mut idx = Vec::with_capacity(n);
@@ -179,7 +179,7 @@ impl FLoSP {
         }
         // The projection's voxel order to the output's (X, Y, Z): NYUv2 projects (X, Z, Y).
         let (pix, fov) = match self.dataset {
-            Dataset::Kitti => (pix.clone(), fov.clone()),
+            Dataset::Kitti | Dataset::Kitti360 => (pix.clone(), fov.clone()),
             Dataset::Nyu => {
                 let p = g.reshape(pix, &[gx, gz, gy, 2], "flosp.pix")?;
                 let p = g.transpose(&p, &[0, 2, 1, 3], "flosp.pix");

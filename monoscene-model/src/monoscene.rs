@@ -93,11 +93,22 @@ impl Config {
         }
     }
 
+    /// The SSCBench-KITTI-360 model of the reference's port (SSCBench `method/MonoScene`):
+    /// SemanticKITTI's network with 19 classes.
+    pub fn kitti360() -> Self {
+        Self {
+            dataset: Dataset::Kitti360,
+            n_classes: 19,
+            ..Self::kitti()
+        }
+    }
+
     /// The preset of `dataset`.
     pub fn preset(dataset: Dataset) -> Self {
         match dataset {
             Dataset::Nyu => Self::nyu(),
             Dataset::Kitti => Self::kitti(),
+            Dataset::Kitti360 => Self::kitti360(),
         }
     }
 
@@ -162,7 +173,7 @@ impl Config {
                 self.full_scene_size, self.project_scale
             ));
         }
-        if self.dataset == Dataset::Kitti
+        if self.dataset.outdoor()
             && self
                 .full_scene_size
                 .iter()
@@ -301,10 +312,14 @@ impl Config {
         let mut cfg = Self::preset(dataset);
         let (head, first) = match dataset {
             Dataset::Nyu => ("ssc_head_1_4", "process_1_4"),
-            Dataset::Kitti => ("ssc_head", "process_l1"),
+            Dataset::Kitti | Dataset::Kitti360 => ("ssc_head", "process_l1"),
         };
         if let Some(s) = shapes.get(&format!("{p}{head}.conv_classes.weight")) {
             cfg.n_classes = s[0];
+            // Weights alone do not name the street dataset: 19 classes are KITTI-360's.
+            if dataset == Dataset::Kitti && cfg.n_classes == Config::kitti360().n_classes {
+                cfg.dataset = Dataset::Kitti360;
+            }
         }
         if let Some(s) = shapes.get(&format!("{p}{first}.0.main.0.conv1.weight")) {
             cfg.feature = s[1];
@@ -361,7 +376,7 @@ impl MonoScene {
                 cfg.context_prior,
                 vb3,
             )?),
-            Dataset::Kitti => UNet3d::Kitti(UNet3dKitti::new(
+            Dataset::Kitti | Dataset::Kitti360 => UNet3d::Kitti(UNet3dKitti::new(
                 cfg.n_classes,
                 cfg.feature,
                 cfg.full_scene_size,
@@ -715,7 +730,37 @@ mod tests {
         );
         assert_eq!("NYU".parse::<Dataset>().unwrap(), Dataset::Nyu);
         assert_eq!("semantic_kitti".parse::<Dataset>().unwrap(), Dataset::Kitti);
+        // The port's hyper-parameter and the command line's preset.
+        for name in ["kitti_360", "kitti360", "KITTI-360"] {
+            assert_eq!(
+                name.parse::<Dataset>().unwrap(),
+                Dataset::Kitti360,
+                "{name}"
+            );
+        }
         assert!("scannet".parse::<Dataset>().is_err());
+        let k = Config::kitti360();
+        assert_eq!((k.n_classes, k.dataset.name()), (19, "kitti_360"));
+        assert_eq!(
+            Config {
+                n_classes: 20,
+                dataset: Dataset::Kitti,
+                ..k
+            },
+            Config::kitti()
+        );
+    }
+
+    #[test]
+    fn a_street_head_of_19_classes_is_kitti_360() {
+        let mut shapes = ShapeMap::new();
+        let head = "net_3d_decoder.ssc_head.conv_classes.weight";
+        shapes.insert(head.into(), vec![19, 64, 1, 1, 1]);
+        let cfg = Config::infer_from_shapes(&shapes).unwrap();
+        assert_eq!((cfg.dataset, cfg.n_classes), (Dataset::Kitti360, 19));
+        shapes.insert(head.into(), vec![20, 64, 1, 1, 1]);
+        let cfg = Config::infer_from_shapes(&shapes).unwrap();
+        assert_eq!((cfg.dataset, cfg.n_classes), (Dataset::Kitti, 20));
     }
 
     #[test]

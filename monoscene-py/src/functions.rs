@@ -142,12 +142,15 @@ pub fn ssc_metrics<'py>(
         (Some(d), None) => match dataset_of(d)? {
             Dataset::Nyu => SscMetrics::nyu(),
             Dataset::Kitti => SscMetrics::kitti(),
+            Dataset::Kitti360 => {
+                SscMetrics::with_class_names(monoscene::data::labels::KITTI360_CLASS_NAMES)
+            }
         },
         (None, Some(0)) => return Err(PyValueError::new_err("n_classes: at least 1")),
         (None, Some(n)) => SscMetrics::new(n),
         (None, None) => {
             return Err(PyValueError::new_err(
-                "give dataset (\"NYU\" or \"kitti\") or n_classes",
+                "give dataset (\"NYU\", \"kitti\" or \"kitti_360\") or n_classes",
             ))
         }
     };

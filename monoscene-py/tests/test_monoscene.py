@@ -99,7 +99,7 @@ def test_a_pinhole_camera_of_numpy_arrays(small_ckpt):
         monoscene.Camera.pinhole(np.eye(4))
     with pytest.raises(ValueError, match="pose"):
         monoscene.Camera.pinhole(k, np.zeros((4, 4)))
-    with pytest.raises(ValueError, match="a SemanticKITTI model"):
+    with pytest.raises(ValueError, match="a SemanticKITTI or KITTI-360 model"):
         p.predict(IMAGE, monoscene.Camera.kitti360())
 
 

@@ -38,7 +38,7 @@ pub enum ConfigError {
     },
 }
 
-/// A dataset by the name users type (`nyu`, `kitti`; any case), written lowercase.
+/// A dataset by the name users type (`nyu`, `kitti`, `kitti360`; any case), written lowercase.
 mod preset {
     use monoscene_model::Dataset;
     use serde::{Deserialize, Deserializer, Serializer};
@@ -253,7 +253,7 @@ impl TrainConfig {
     /// The dataset, which a run must name.
     pub fn dataset(&self) -> Result<Dataset, ConfigError> {
         self.preset
-            .ok_or_else(|| ConfigError::Invalid("--preset nyu|kitti is required".into()))
+            .ok_or_else(|| ConfigError::Invalid("--preset nyu|kitti|kitti360 is required".into()))
     }
 
     /// The network: the preset's, with this backbone, feature size and context prior.

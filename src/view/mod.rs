@@ -47,7 +47,7 @@ use bail;
 pub fn hidden_classes(dataset: Dataset) -> &'static [u8] {
     match dataset {
         Dataset::Nyu => &[1],
-        Dataset::Kitti => &[],
+        Dataset::Kitti | Dataset::Kitti360 => &[],
     }
 }
 
@@ -76,7 +76,7 @@ impl GridView {
         let k = &sample.intrinsics;
         let far = match dataset {
             Dataset::Nyu => 4.0,
-            Dataset::Kitti => 35.0,
+            Dataset::Kitti | Dataset::Kitti360 => 35.0,
         };
         let frustum = Frustum::pinhole(
             [k.fx, k.fy, k.cx, k.cy],

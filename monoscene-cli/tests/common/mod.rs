@@ -43,15 +43,21 @@ pub fn small_checkpoint(dir: &Path) -> PathBuf {
 
 /// A small SemanticKITTI-geometry model with seeded random weights.
 pub fn kitti_checkpoint(dir: &Path) -> PathBuf {
+    street_checkpoint(dir, Config::kitti())
+}
+
+/// [`kitti_checkpoint`] of another street preset (KITTI-360's: `Config::kitti360()`), written
+/// as `DATASET_small.safetensors`.
+pub fn street_checkpoint(dir: &Path, preset: Config) -> PathBuf {
     let cfg = Config {
         backbone: Backbone::B0,
         feature: 8,
-        ..Config::kitti()
+        ..preset
     };
     let vm = VarMap::new();
     MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     init_weights(&vm, 2).unwrap();
-    let ck = dir.join("kitti_small.safetensors");
+    let ck = dir.join(format!("{}_small.safetensors", cfg.dataset.name()));
     save_weights(&vm, &cfg, &ck).unwrap();
     ck
 }

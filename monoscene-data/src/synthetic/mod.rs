@@ -9,12 +9,16 @@
 //! come from the same geometry. Space inside the room is empty (0) or the class of what fills
 //! it, including the occluded space behind surfaces; space outside the room's walls, floor and
 //! ceiling is unknown (255).
+//!
+//! Synthetic streets ([`write_street_sequence`]) do the same for SSCBench-KITTI-360's layout.
 
 mod render;
 mod rooms;
+mod street;
 
 pub use render::{render, render_classes, render_hits, SurfaceHit};
 pub use rooms::{generate, Material, MaterialKind, Part, RoomStructure, SyntheticScene};
+pub use street::{street_image, street_labels, write_street_frame, write_street_sequence};
 
 use crate::error::{write_atomic, DataError, Result};
 use rayon::prelude::*;
