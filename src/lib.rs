@@ -56,6 +56,9 @@ pub use monoscene_model as model;
 pub use monoscene_train::config;
 /// The training loop (`monoscene-train`).
 pub use monoscene_train::fit;
+/// Data-parallel training over MPI (`monoscene-train`, feature `mpi`).
+#[cfg(feature = "mpi")]
+pub use monoscene_train::mpi;
 /// The optimizer and its schedule (`monoscene-train`).
 pub use monoscene_train::optim;
 /// The training step (`monoscene-train`).

@@ -148,8 +148,8 @@ mod tests {
     use std::path::Path;
 
     /// The command lines of a page: its lines indented as code that run `monoscene` (after
-    /// any `VAR=value` words) or the CLI through cargo, a trailing `\` joining the next line
-    /// and a `#` comment cut.
+    /// any `VAR=value` words, or under an MPI launcher) or the CLI through cargo, a trailing
+    /// `\` joining the next line and a `#` comment cut.
     fn command_lines(page: &str) -> Vec<Vec<String>> {
         let mut out = Vec::new();
         let mut pending = String::new();
@@ -170,6 +170,12 @@ mod tests {
                 .collect();
             let args = match words.first().map(String::as_str) {
                 Some("monoscene") => words[1..].to_vec(),
+                Some("mpirun" | "mpiexec" | "srun") => {
+                    match words.iter().position(|w| w == "monoscene") {
+                        Some(i) => words[i + 1..].to_vec(),
+                        None => continue,
+                    }
+                }
                 Some("cargo") if words.get(1).is_some_and(|w| w == "run") => {
                     match words.iter().position(|w| w == "--") {
                         Some(i) if words.join(" ").contains("-p monoscene-cli") => {
@@ -227,10 +233,14 @@ mod tests {
 
     #[test]
     fn command_lines_are_found_joined_and_cut() {
-        let page = "text monoscene x\n    MONOSCENE_ISA=avx2 monoscene predict \\\n    --out o  # a comment\n\n    cargo run --release -p monoscene-cli -- demo\n    cargo test -p monoscene-cli -- --ignored\n";
+        let page = "text monoscene x\n    MONOSCENE_ISA=avx2 monoscene predict \\\n    --out o  # a comment\n\n    cargo run --release -p monoscene-cli -- demo\n    cargo test -p monoscene-cli -- --ignored\n    mpirun -np 2 --hostfile h monoscene train --out r\n";
         assert_eq!(
             command_lines(page),
-            [vec!["predict", "--out", "o"], vec!["demo"]]
+            [
+                vec!["predict", "--out", "o"],
+                vec!["demo"],
+                vec!["train", "--out", "r"]
+            ]
         );
     }
 }

@@ -9,7 +9,8 @@ use monoscene::classes::classes;
 use monoscene::config::TrainConfig;
 use monoscene::data::loader::LoaderConfig;
 use monoscene::dataset::{SampleOptions, SceneDataset};
-use monoscene::fit::{fit, FitData, FitOptions, RunDir, RunState};
+use monoscene::fit::{fit, FitData, FitOptions, RunDir, RunState, Silent};
+use monoscene::model::dist::Collective;
 use monoscene::model::Config;
 use monoscene::train::Trainer;
 use std::path::PathBuf;
@@ -259,8 +260,74 @@ fn resolve(a: &Args) -> Result<TrainConfig> {
     Ok(c)
 }
 
-/// Runs the command.
+/// Runs the command: in one process, or as one rank of an MPI job (`mpirun -np N monoscene
+/// train ...`; a build with the `mpi` feature), where every rank trains its share of each
+/// batch and rank 0 alone writes the run.
 pub fn run(a: Args, ui: &Ui) -> Result<()> {
+    let Some(group) = launcher_group()? else {
+        return run_ranked(a, ui, None);
+    };
+    let (rank, size) = (group.rank(), group.size());
+    let quiet = Ui {
+        quiet: ui.quiet || rank > 0,
+    };
+    monoscene::model::dist::with_group(group.clone(), || run_ranked(a, &quiet, Some(&*group)))
+        .with_context(|| format!("rank {rank} of {size}"))
+}
+
+/// The MPI job's group when an MPI launcher started this process among more than one rank.
+fn launcher_group() -> Result<Option<std::sync::Arc<dyn Collective>>> {
+    match monoscene::model::dist::launcher_ranks() {
+        None | Some(0 | 1) => Ok(None),
+        #[cfg(feature = "mpi")]
+        Some(_) => {
+            let timeout = match std::env::var("MONOSCENE_DIST_TIMEOUT") {
+                Ok(s) => std::time::Duration::from_secs(s.trim().parse().with_context(|| {
+                    format!(
+                        "MONOSCENE_DIST_TIMEOUT={}: not a number of seconds",
+                        common::printable(&s, 40)
+                    )
+                })?),
+                Err(_) => monoscene::mpi::DEFAULT_TIMEOUT,
+            };
+            let g = monoscene::mpi::MpiGroup::from_launcher(timeout)?;
+            Ok(g.map(|g| std::sync::Arc::new(g) as std::sync::Arc<dyn Collective>))
+        }
+        #[cfg(not(feature = "mpi"))]
+        Some(n) => bail!(
+            "started by an MPI launcher as one of {n} ranks, but this monoscene was built \
+             without data-parallel training: build it with `--features mpi` (docs/training.md)"
+        ),
+    }
+}
+
+/// What must be the same on every rank of a run: the settings, the data and the checkpoint
+/// it starts from. Rank 0's is broadcast and compared before the first step.
+fn check_same_run(group: &dyn Collective, mine: String) -> Result<()> {
+    let mut theirs = mine.clone().into_bytes();
+    group.broadcast(0, &mut theirs)?;
+    if theirs != mine.as_bytes() {
+        let first = String::from_utf8_lossy(&theirs)
+            .lines()
+            .zip(mine.lines())
+            .find(|(a, b)| a != b)
+            .map(|(a, b)| {
+                format!(
+                    ": rank 0 has {}, this rank {}",
+                    common::printable(a, 120),
+                    common::printable(b, 120)
+                )
+            })
+            .unwrap_or_default();
+        bail!(
+            "this rank's settings, data or checkpoint differ from rank 0's{first} (every rank \
+             must see the same --config, dataset and run folder)"
+        );
+    }
+    Ok(())
+}
+
+fn run_ranked(a: Args, ui: &Ui, group: Option<&dyn Collective>) -> Result<()> {
     let (c, out, resuming) = match &a.resume {
         Some(dir) => {
             check_resume_flags(&a)?;
@@ -325,6 +392,46 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             fit_opts.batch_size
         );
     }
+    if let Some(g) = group {
+        let ranks = g.size();
+        if !fit_opts.batch_size.is_multiple_of(ranks) {
+            bail!(
+                "--batch-size {} is the batch of all {ranks} ranks together: a multiple of {ranks}",
+                fit_opts.batch_size
+            );
+        }
+        let file_size = |p: &std::path::Path| std::fs::metadata(p).map_or(0, |m| m.len());
+        let checkpoint = out.join("checkpoint.safetensors");
+        let summary = format!(
+            "{}\nranks {ranks}\ntraining scenes {} ({} .. {})\nvalidation scenes {}\ninit {:?} of {} bytes\ncheckpoint of {} bytes",
+            c.to_json(),
+            train.len(),
+            train.name(0),
+            train.name(train.len() - 1),
+            val.len(),
+            c.init,
+            c.init.as_deref().map_or(0, file_size),
+            if resuming { file_size(&checkpoint) } else { 0 },
+        );
+        check_same_run(g, summary)?;
+        if g.rank() > 0 {
+            let job = Job {
+                c: &c,
+                cfg: &cfg,
+                run: &RunDir::at(&out),
+                resuming,
+                fit_opts,
+                options,
+                device,
+            };
+            let data = FitData {
+                train,
+                val: Some(&val),
+                class_names: &info.names,
+            };
+            return follow(job, data);
+        }
+    }
     // The run's files, checked before the work: none may be an input (`--init`, `--config`),
     // a folder or a device. A new run that fails before its first checkpoint leaves nothing.
     let run = RunDir::at(&out);
@@ -383,6 +490,13 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
         100.0 * state.best_miou.max(0.0),
         out.display()
     ));
+    if let Some((calls, secs)) = group.and_then(|g| g.spent()) {
+        ui.info(format!(
+            "data-parallel: {} ranks, {calls} collective operations, {secs:.1} s in them \
+             (waiting for the other ranks included)",
+            group.map_or(1, |g| g.size())
+        ));
+    }
     Ok(())
 }
 
@@ -401,6 +515,52 @@ struct Job<'a> {
     device: candle_core::Device,
 }
 
+/// Refuses to resume a run on another number of ranks than it trains on, before anything of
+/// the folder changes.
+fn check_ranks(run: &RunDir) -> Result<()> {
+    let ranks = monoscene::model::dist::current().map_or(1, |g| g.size());
+    if let Some(s) = run.saved_state()? {
+        if s.ranks != ranks {
+            bail!(
+                "{}: the run trains on {} rank{}; resume it on as many (this is {ranks})",
+                run.dir.display(),
+                s.ranks,
+                if s.ranks == 1 { "" } else { "s" }
+            );
+        }
+    }
+    Ok(())
+}
+
+/// A rank other than 0 of a data-parallel run: the same training, reading the run folder
+/// (its checkpoint, to resume) and writing nothing of it.
+fn follow(job: Job, data: FitData) -> Result<()> {
+    let Job {
+        c,
+        cfg,
+        run,
+        resuming,
+        fit_opts,
+        options,
+        device,
+    } = job;
+    if resuming {
+        check_ranks(run)?;
+    }
+    let mut trainer = Trainer::new(cfg, options, c.init.as_deref(), &device)?;
+    let batches =
+        LoaderConfig::train(fit_opts.batch_size, fit_opts.seed).batches_in(data.train.len());
+    let state = match resuming {
+        true => run
+            .restore(&mut trainer, batches)
+            .with_context(|| format!("resuming {}", run.dir.display()))?
+            .unwrap_or_default(),
+        false => RunState::default(),
+    };
+    fit(&mut trainer, data, &fit_opts, run, state, &mut Silent)?;
+    Ok(())
+}
+
 /// Trains `job.run` (a new run, or the resumed one) to the end of its budget.
 fn train_in(job: Job, data: FitData, ui: &Ui) -> Result<RunState> {
     let Job {
@@ -413,6 +573,9 @@ fn train_in(job: Job, data: FitData, ui: &Ui) -> Result<RunState> {
         device,
     } = job;
     let out = &run.dir;
+    if resuming {
+        check_ranks(run)?;
+    }
     let mut trainer = Trainer::new(cfg, options, c.init.as_deref(), &device)?;
     let batches =
         LoaderConfig::train(fit_opts.batch_size, fit_opts.seed).batches_in(data.train.len());

@@ -65,6 +65,9 @@ pub struct LoaderConfig {
     pub seed: u64,
     /// Batches prepared ahead of the consumer (at least 1).
     pub prefetch: usize,
+    /// `(rank, ranks)` of data-parallel training: this rank's share of every batch (the
+    /// `rank`-th of `ranks` equal parts of the one seeded order's batches); `(0, 1)` alone.
+    pub share: (usize, usize),
 }
 
 impl LoaderConfig {
@@ -76,6 +79,7 @@ impl LoaderConfig {
             drop_last: true,
             seed,
             prefetch: 2,
+            share: (0, 1),
         }
     }
 
@@ -97,6 +101,7 @@ impl LoaderConfig {
             drop_last: false,
             seed: 0,
             prefetch: 2,
+            share: (0, 1),
         }
     }
 }
@@ -119,6 +124,17 @@ impl<D: SampleSource + 'static> Loader<D> {
         if config.batch_size == 0 {
             return Err(DataError::Invalid("batch size must be at least 1".into()));
         }
+        let (rank, ranks) = config.share;
+        // Every rank takes as many batches, of as many samples: whole batches only.
+        if rank >= ranks
+            || !config.batch_size.is_multiple_of(ranks)
+            || ranks > 1 && !config.drop_last
+        {
+            return Err(DataError::Invalid(format!(
+                "a batch of {} cannot be shared by {ranks} ranks equally (rank {rank})",
+                config.batch_size
+            )));
+        }
         Ok(Loader {
             dataset,
             config,
@@ -131,7 +147,8 @@ impl<D: SampleSource + 'static> Loader<D> {
         &self.dataset
     }
 
-    /// The sample order of `epoch`, cut into batches.
+    /// The sample order of `epoch`, cut into batches; with a [`LoaderConfig::share`], this
+    /// rank's part of each.
     pub fn batches(&self, epoch: u64) -> Vec<Vec<usize>> {
         let n = self.dataset.len();
         let mut order: Vec<usize> = (0..n).collect();
@@ -142,6 +159,13 @@ impl<D: SampleSource + 'static> Loader<D> {
         let mut out: Vec<Vec<usize>> = order.chunks(bs).map(|c| c.to_vec()).collect();
         if self.config.drop_last && out.last().is_some_and(|b| b.len() < bs) {
             out.pop();
+        }
+        let (rank, ranks) = self.config.share;
+        if ranks > 1 {
+            for b in &mut out {
+                let (start, end) = (b.len() * rank / ranks, b.len() * (rank + 1) / ranks);
+                *b = b[start..end].to_vec();
+            }
         }
         out
     }

@@ -180,3 +180,46 @@ fn cache_keeps_splits_apart_and_follows_changed_scans() {
     assert_eq!(train.targets(0).unwrap(), direct(&train));
     assert_ne!(direct(&train), direct(&test));
 }
+
+/// Data-parallel shares: the one seeded order's batches cut into equal parts, rank by rank,
+/// whose union is the single process's batch; a batch that ranks cannot share equally, or a
+/// loader that keeps a last incomplete batch, is refused.
+#[test]
+fn ranks_take_equal_shares_of_the_same_batches() {
+    let (_dir, ds) = dataset(8);
+    let ds = std::sync::Arc::new(ds);
+    let one = Loader::from_arc(ds.clone(), LoaderConfig::train(4, 3), Device::Cpu).unwrap();
+    let share = |rank| {
+        let cfg = LoaderConfig {
+            share: (rank, 2),
+            ..LoaderConfig::train(4, 3)
+        };
+        Loader::from_arc(ds.clone(), cfg, Device::Cpu).unwrap()
+    };
+    let (a, b) = (share(0), share(1));
+    for epoch in 0..3 {
+        let whole = one.batches(epoch);
+        let (x, y) = (a.batches(epoch), b.batches(epoch));
+        assert_eq!((x.len(), y.len()), (whole.len(), whole.len()));
+        for ((w, x), y) in whole.iter().zip(&x).zip(&y) {
+            assert_eq!((x.len(), y.len()), (2, 2));
+            assert_eq!(&[x.as_slice(), y.as_slice()].concat(), w);
+        }
+    }
+    for cfg in [
+        LoaderConfig {
+            share: (0, 3),
+            ..LoaderConfig::train(4, 3)
+        },
+        LoaderConfig {
+            share: (2, 2),
+            ..LoaderConfig::train(4, 3)
+        },
+        LoaderConfig {
+            share: (0, 2),
+            ..LoaderConfig::eval(2)
+        },
+    ] {
+        assert!(Loader::from_arc(ds.clone(), cfg, Device::Cpu).is_err());
+    }
+}

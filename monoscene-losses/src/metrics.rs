@@ -207,6 +207,48 @@ impl SscMetrics {
         self.batches
     }
 
+    /// Every count as one list (the three scopes' confusion counts, whether the view was
+    /// known, the batches), to be summed with other processes' lists of the same classes
+    /// (data-parallel validation) and read back by [`SscMetrics::set_counts`].
+    pub fn counts(&self) -> Vec<u64> {
+        let mut v = Vec::new();
+        for c in [&self.whole, &self.in_fov, &self.out_fov] {
+            v.extend([c.completion_tp, c.completion_fp, c.completion_fn]);
+            v.extend(c.tp.iter().chain(&c.fp).chain(&c.fn_));
+        }
+        v.extend([self.has_fov as u64, self.batches as u64]);
+        v
+    }
+
+    /// Replaces the counts by `counts` (from [`SscMetrics::counts`] of metrics of as many
+    /// classes, or a sum of such lists: a view known to one of them counts as known).
+    pub fn set_counts(&mut self, counts: &[u64]) -> Result<()> {
+        let n = self.n_classes();
+        let per = 3 + 3 * n;
+        if counts.len() != 3 * per + 2 {
+            return Err(crate::Error::Value {
+                arg: "counts",
+                msg: format!(
+                    "{} counts for metrics of {n} classes, expected {}",
+                    counts.len(),
+                    3 * per + 2
+                ),
+            });
+        }
+        for (c, v) in [&mut self.whole, &mut self.in_fov, &mut self.out_fov]
+            .into_iter()
+            .zip(counts.chunks(per))
+        {
+            (c.completion_tp, c.completion_fp, c.completion_fn) = (v[0], v[1], v[2]);
+            c.tp = v[3..3 + n].to_vec();
+            c.fp = v[3 + n..3 + 2 * n].to_vec();
+            c.fn_ = v[3 + 2 * n..].to_vec();
+        }
+        self.has_fov = counts[3 * per] > 0;
+        self.batches = counts[3 * per + 1] as usize;
+        Ok(())
+    }
+
     /// Forgets every added batch.
     pub fn reset(&mut self) {
         let n = self.n_classes();

@@ -112,6 +112,60 @@ impl Losses {
         relation: false,
     };
 
+    /// The mean over the batch's scenes of each scene's [`Losses::total`]: the loss of the
+    /// reference's multi-GPU training (one scene per GPU, the gradients averaged), which a
+    /// batch of any size trains with, in one process or shared by data-parallel ranks. A batch
+    /// of one scene is [`Losses::total`] itself.
+    pub fn mean_over_scenes(&self, inputs: &LossInputs<'_>) -> Result<LossTerms> {
+        let b = inputs.logits.dim(0)?;
+        if b <= 1 {
+            return self.total(inputs);
+        }
+        let one = |t: Option<&Tensor>, i: usize| t.map(|t| t.narrow(0, i, 1)).transpose();
+        let mut parts = Vec::with_capacity(b);
+        for i in 0..b {
+            let (logits, target) = (
+                inputs.logits.narrow(0, i, 1)?,
+                inputs.target.narrow(0, i, 1)?,
+            );
+            let (masks, counts) = (
+                one(inputs.frustum_masks, i)?,
+                one(inputs.frustum_class_counts, i)?,
+            );
+            let (p, cp) = (one(inputs.p_logits, i)?, one(inputs.cp_matrices, i)?);
+            parts.push(self.total(&LossInputs {
+                logits: &logits,
+                target: &target,
+                class_weights: inputs.class_weights,
+                frustum_masks: masks.as_ref(),
+                frustum_class_counts: counts.as_ref(),
+                p_logits: p.as_ref(),
+                cp_matrices: cp.as_ref(),
+            })?);
+        }
+        let mean = |pick: fn(&LossTerms) -> Option<&Tensor>| -> Result<Option<Tensor>> {
+            let mut sum: Option<Tensor> = None;
+            for p in &parts {
+                if let Some(t) = pick(p) {
+                    sum = Some(match sum {
+                        None => t.clone(),
+                        Some(s) => (s + t)?,
+                    });
+                }
+            }
+            Ok(sum.map(|s| s / b as f64).transpose()?)
+        };
+        let total = mean(|p| Some(&p.total))?.ok_or(Error::NoTermEnabled)?;
+        Ok(LossTerms {
+            ce: mean(|p| p.ce.as_ref())?,
+            sem_scal: mean(|p| p.sem_scal.as_ref())?,
+            geo_scal: mean(|p| p.geo_scal.as_ref())?,
+            frustum: mean(|p| p.frustum.as_ref())?,
+            relation: mean(|p| p.relation.as_ref())?,
+            total,
+        })
+    }
+
     /// Computes the enabled terms and their sum. The voxel sums every voxel term needs are
     /// computed once, in one pass over the logits, and shared by the terms.
     ///

@@ -14,6 +14,7 @@
 //! * [`weights`]: safetensors and Lightning `.ckpt` loading, key checks, synthetic weights.
 //! * [`ops`]: the differentiable 3D / TF-"same" / resize operators underneath.
 //! * [`recompute`]: activation checkpointing for memory-lean training.
+//! * [`dist`]: the collective operations of data-parallel training (synchronised batch norm).
 //! * `onnx` (feature `onnx`): the built network as an ONNX graph, each block emitting its
 //!   own nodes.
 //!
@@ -46,6 +47,7 @@ pub mod aspp;
 pub mod crp;
 pub mod ddr;
 pub mod device;
+pub mod dist;
 pub mod efficientnet;
 pub mod error;
 pub mod flosp;

@@ -81,7 +81,9 @@ pub trait Observer {
 pub struct Silent;
 impl Observer for Silent {}
 
-/// Scores `trainer`'s model on at most `max` scenes of `data`.
+/// Scores `trainer`'s model on at most `max` scenes of `data`. In a data-parallel group
+/// ([`monoscene_model::dist`]) each rank scores every `size`-th scene from its rank on, and
+/// the counts of all are summed: the whole set once, every rank with the same metrics.
 pub fn validate(
     trainer: &Trainer,
     data: &SceneDataset,
@@ -90,10 +92,18 @@ pub fn validate(
 ) -> Result<SscMetrics> {
     let mut metrics = SscMetrics::with_class_names(names.to_vec());
     let mut rng = Rng::new(0);
-    for i in 0..data.len().min(max) {
+    let group = monoscene_model::dist::current();
+    let (rank, size) = group.as_ref().map_or((0, 1), |g| (g.rank(), g.size()));
+    for i in (rank..data.len().min(max)).step_by(size) {
         let sample = data.sample(i, &mut rng)?;
         let pred = predict(trainer.model(), &sample, trainer.device())?;
         score(&mut metrics, &pred, &sample)?;
+    }
+    if let Some(g) = group {
+        let mut counts: Vec<f64> = metrics.counts().iter().map(|&c| c as f64).collect();
+        g.all_reduce_f64(&mut counts)?;
+        let counts: Vec<u64> = counts.iter().map(|&c| c as u64).collect();
+        metrics.set_counts(&counts)?;
     }
     Ok(metrics)
 }
@@ -149,9 +159,29 @@ pub fn fit(
         val,
         class_names,
     } = data;
+    // Data parallel: every rank starts from rank 0's weights, takes its share of each batch
+    // of the one seeded order, and only rank 0 writes the run's files.
+    let group = monoscene_model::dist::current();
+    let (rank, ranks) = group.as_ref().map_or((0, 1), |g| (g.rank(), g.size()));
+    let writes = rank == 0;
+    if state.step == 0 {
+        state.ranks = ranks;
+    } else if state.ranks != ranks {
+        // The batches' shares, and with them batch norm's statistics, depend on the count.
+        return Err(TrainError::Invalid(format!(
+            "{}: the run trains on {} rank{}; resume it on as many (this is {ranks})",
+            run.checkpoint_file().display(),
+            state.ranks,
+            if state.ranks == 1 { "" } else { "s" }
+        )));
+    }
+    trainer.broadcast_weights()?;
     let loader = Loader::from_arc(
         train,
-        LoaderConfig::train(opts.batch_size, opts.seed),
+        LoaderConfig {
+            share: (rank, ranks),
+            ..LoaderConfig::train(opts.batch_size, opts.seed)
+        },
         trainer.device().clone(),
     )?;
     if loader.is_empty() {
@@ -192,9 +222,11 @@ pub fn fit(
             state.train_seconds += t.elapsed().as_secs_f64();
             state.step += 1;
             state.batch_in_epoch += group.len();
-            run.append(&step_record(&state, lr, &losses))?;
+            if writes {
+                run.append(&step_record(&state, lr, &losses))?;
+            }
             observer.step(&state, lr, &losses);
-            if state.step.is_multiple_of(opts.checkpoint_every.max(1)) {
+            if writes && state.step.is_multiple_of(opts.checkpoint_every.max(1)) {
                 run.checkpoint(trainer, &state)?;
             }
             if out_of_budget(&state) {
@@ -221,13 +253,19 @@ pub fn fit(
                 // is a validation whose weights were kept.
                 if s.miou > state.best_miou {
                     state.best_miou = s.miou;
-                    crate::train::save_weights_of(trainer, &run.best())?;
+                    if writes {
+                        crate::train::save_weights_of(trainer, &run.best())?;
+                    }
                 }
-                run.append(&rec)?;
+                if writes {
+                    run.append(&rec)?;
+                }
             }
             observer.validated(&state, &m, trainer);
         }
-        run.checkpoint(trainer, &state)?;
+        if writes {
+            run.checkpoint(trainer, &state)?;
+        }
     }
     Ok(state)
 }

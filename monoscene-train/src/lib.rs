@@ -4,7 +4,9 @@
 //! epochs, validation, checkpoints, `metrics.jsonl`), [`rundir`] (a run folder: its checkpoint
 //! as one unit, its lock, exact resumption),
 //! [`eval`] (the SSC metrics of predictions over labelled samples) and [`config`] (every
-//! setting of a run as one typed struct).
+//! setting of a run as one typed struct). Data-parallel training: the step and the loop
+//! average over the ranks of `monoscene_model::dist`'s group; `mpi` (feature `mpi`) is the
+//! group of an MPI job.
 //!
 //! ```
 //! use candle_core::Device;
@@ -35,6 +37,8 @@
 pub mod config;
 pub mod eval;
 pub mod fit;
+#[cfg(feature = "mpi")]
+pub mod mpi;
 pub mod optim;
 pub mod rundir;
 pub mod train;

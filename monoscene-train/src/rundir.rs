@@ -38,6 +38,13 @@ pub struct RunState {
     pub best_miou: f64,
     /// Seconds spent training (steps only).
     pub train_seconds: f64,
+    /// The data-parallel ranks the run trains on (1: one process); a run resumes on as many.
+    #[serde(default = "one_rank")]
+    pub ranks: usize,
+}
+
+fn one_rank() -> usize {
+    1
 }
 
 impl Default for RunState {
@@ -48,6 +55,7 @@ impl Default for RunState {
             batch_in_epoch: 0,
             best_miou: -1.0,
             train_seconds: 0.0,
+            ranks: 1,
         }
     }
 }
@@ -59,7 +67,7 @@ impl RunState {
             return None;
         }
         let s: Self = serde_json::from_str(json).ok()?;
-        let counts_ok = [s.step, s.epoch, s.batch_in_epoch]
+        let counts_ok = [s.step, s.epoch, s.batch_in_epoch, s.ranks]
             .iter()
             .all(|&n| n <= MAX_COUNT);
         let ok = counts_ok
@@ -281,23 +289,9 @@ impl RunDir {
         batches_per_epoch: usize,
         others: &[&str],
     ) -> Result<RunState> {
-        let p = self.checkpoint_file();
-        let found = p.symlink_metadata().is_ok();
-        let state = if found {
-            let file = SafetensorsFile::open(&p)?;
-            let state = file
-                .metadata()
-                .get(RUN_STATE_KEY)
-                .and_then(|j| RunState::parse(j))
-                .ok_or_else(|| {
-                    TrainError::Invalid(format!(
-                        "{}: its metadata holds no run state, or not a run state that a run \
-                         reaches: not a checkpoint of a run",
-                        p.display()
-                    ))
-                })?;
-            check_position(&state, batches_per_epoch, &p)?;
-            trainer.restore_checkpoint(&file)?;
+        let restored = self.restore(trainer, batches_per_epoch)?;
+        let found = restored.is_some();
+        let state = if let Some(state) = restored {
             state
         } else if self.has_checkpoint() {
             return Err(TrainError::Invalid(format!(
@@ -318,6 +312,48 @@ impl RunDir {
             save_weights_of(trainer, &self.last())?;
         }
         Ok(state)
+    }
+
+    /// Restores `trainer` from the run's checkpoint, reading only, and returns the state it
+    /// was written at (`None` without one): what every rank of a data-parallel run does when
+    /// it resumes, rank 0 through [`RunDir::resume`].
+    pub fn restore(
+        &self,
+        trainer: &mut Trainer,
+        batches_per_epoch: usize,
+    ) -> Result<Option<RunState>> {
+        let Some((file, state)) = self.saved()? else {
+            return Ok(None);
+        };
+        check_position(&state, batches_per_epoch, &self.checkpoint_file())?;
+        trainer.restore_checkpoint(&file)?;
+        Ok(Some(state))
+    }
+
+    /// The state the run's checkpoint was written at (`None` without one), reading its
+    /// header only.
+    pub fn saved_state(&self) -> Result<Option<RunState>> {
+        Ok(self.saved()?.map(|(_, s)| s))
+    }
+
+    fn saved(&self) -> Result<Option<(SafetensorsFile, RunState)>> {
+        let p = self.checkpoint_file();
+        if p.symlink_metadata().is_err() {
+            return Ok(None);
+        }
+        let file = SafetensorsFile::open(&p)?;
+        let state = file
+            .metadata()
+            .get(RUN_STATE_KEY)
+            .and_then(|j| RunState::parse(j))
+            .ok_or_else(|| {
+                TrainError::Invalid(format!(
+                    "{}: its metadata holds no run state, or not a run state that a run \
+                     reaches: not a checkpoint of a run",
+                    p.display()
+                ))
+            })?;
+        Ok(Some((file, state)))
     }
 
     /// Keeps the records of `metrics.jsonl` that the checkpoint at `state` includes, and

@@ -44,6 +44,9 @@ pub enum TrainError {
     /// The loss or the weights became NaN or infinite (the weights were not saved).
     #[error("{0}")]
     NonFinite(String),
+    /// A collective operation of data-parallel training failed (another rank, the transport).
+    #[error("data-parallel training: {0}")]
+    Dist(#[from] monoscene_model::dist::DistError),
     /// Reading or writing a file failed.
     #[error("{path}: {source}")]
     Io {
@@ -56,6 +59,39 @@ pub enum TrainError {
 
 /// Result of this module.
 pub type Result<T> = std::result::Result<T, TrainError>;
+
+/// Replaces the gradients of `vars` by their mean over the ranks of `group`, in one
+/// all-reduce. A variable without a gradient keeps none (the optimizer leaves it alone, as in
+/// one process); every rank runs the same network, so the same variables have one, and a
+/// rank whose gradients differ in size is found by the all-reduce.
+fn average_gradients(
+    group: &dyn monoscene_model::dist::Collective,
+    vars: &[Var],
+    grads: &mut candle_core::backprop::GradStore,
+) -> Result<()> {
+    let with: Vec<&Var> = vars
+        .iter()
+        .filter(|v| grads.get(v.as_tensor()).is_some())
+        .collect();
+    let mut flat: Vec<f32> = Vec::new();
+    for v in &with {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            flat.extend(g.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?);
+        }
+    }
+    group.all_reduce_f32(&mut flat)?;
+    let n = group.size() as f32;
+    let mut at = 0;
+    for v in with {
+        let t = v.as_tensor();
+        let k = t.elem_count();
+        let mean: Vec<f32> = flat[at..at + k].iter().map(|g| g / n).collect();
+        at += k;
+        let g = Tensor::from_vec(mean, t.shape(), t.device())?.to_dtype(t.dtype())?;
+        grads.insert(t, g);
+    }
+    Ok(())
+}
 
 /// How to train.
 #[derive(Clone, Debug, PartialEq)]
@@ -352,7 +388,7 @@ impl Trainer {
                 "the relation loss needs the CRP and the batch's relation matrices".into(),
             ));
         }
-        let terms = l.total(&LossInputs {
+        let terms = l.mean_over_scenes(&LossInputs {
             logits: &out.ssc_logit,
             target,
             class_weights: Some(&self.class_weights),
@@ -460,6 +496,19 @@ impl Trainer {
                 grads.insert(v.as_tensor(), g);
             }
         }
+        if let Some(group) = monoscene_model::dist::current() {
+            average_gradients(&*group, &vars, &mut grads)?;
+            // What is logged: the mean over the ranks, as one process would report it.
+            let mut l: Vec<f64> = std::iter::once(mean.total)
+                .chain(mean.terms.values().copied())
+                .collect();
+            group.all_reduce_f64(&mut l)?;
+            let n = group.size() as f64;
+            mean.total = l[0] / n;
+            for (v, s) in mean.terms.values_mut().zip(&l[1..]) {
+                *v = s / n;
+            }
+        }
         self.optimizer.step(&grads)?;
         for v in vars {
             if !all_finite(v.as_tensor())? {
@@ -471,6 +520,53 @@ impl Trainer {
             }
         }
         Ok(mean)
+    }
+
+    /// Makes every rank of this thread's data-parallel group ([`monoscene_model::dist`]) hold
+    /// rank 0's weights (and optimizer state none has yet): the start of a run on many ranks.
+    /// Without a group, nothing to do.
+    pub fn broadcast_weights(&self) -> Result<()> {
+        let Some(group) = monoscene_model::dist::current() else {
+            return Ok(());
+        };
+        let all = {
+            let data = self
+                .varmap
+                .data()
+                .lock()
+                .map_err(|_| TrainError::Invalid("the weights' lock is poisoned".into()))?;
+            let mut all: Vec<(String, Var)> =
+                data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            all.sort_by(|a, b| a.0.cmp(&b.0));
+            all
+        };
+        for (name, v) in all {
+            let t = v.as_tensor();
+            let mut bytes: Vec<u8> = t
+                .to_dtype(DType::F32)?
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect();
+            let len = bytes.len();
+            group.broadcast(0, &mut bytes)?;
+            if bytes.len() != len {
+                return Err(monoscene_model::dist::DistError::Mismatch(format!(
+                    "{name}: rank 0 holds {} values, this rank {}",
+                    bytes.len() / 4,
+                    len / 4
+                ))
+                .into());
+            }
+            let values: Vec<f32> = bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            let w = Tensor::from_vec(values, t.shape(), t.device())?.to_dtype(t.dtype())?;
+            v.set(&w)?;
+        }
+        Ok(())
     }
 
     /// Writes everything a resumed run needs into the one file `path`, atomically: the

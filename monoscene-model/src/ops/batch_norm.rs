@@ -141,12 +141,15 @@ impl BatchNorm {
 
     /// Train mode, then `act`, on a contiguous f32 CPU tensor: the batch statistics summed in
     /// f64 (as PyTorch's CPU kernel), the running statistics updated, then one fused op with an
-    /// analytic backward.
+    /// analytic backward. In a data-parallel group ([`crate::dist::current`]) the statistics
+    /// and the backward's sums are those of all ranks' batches, as `torch.nn.SyncBatchNorm`.
     fn train_fused(&self, x: &Tensor, count: usize, act: Act) -> Result<Tensor> {
         let (n, c) = (x.dim(0)?, x.dim(1)?);
         let inner = count / n;
-        let (mean, var) =
-            super::with_slice(x, "batch_norm: the input", |s| batch_stats(s, n, c, inner))?;
+        let group = crate::dist::current();
+        let (mean, var, count) = super::with_slice(x, "batch_norm: the input", |s| {
+            batch_stats(s, (n, c, inner), group.as_deref())
+        })??;
         let dev = x.device();
         self.update_running(
             &Tensor::new(mean.as_slice(), dev)?,
@@ -157,7 +160,14 @@ impl BatchNorm {
         let invstd = var.iter().map(|v| (v + eps).sqrt().recip()).collect();
         let w = self.weight.to_dtype(DType::F32)?.contiguous()?;
         let b = self.bias.to_dtype(DType::F32)?.contiguous()?;
-        x.apply_op3(&w, &b, TrainNorm { mean, invstd, act })
+        let op = TrainNorm {
+            mean,
+            invstd,
+            act,
+            count: count as f64,
+            group,
+        };
+        x.apply_op3(&w, &b, op)
     }
 }
 
@@ -189,6 +199,13 @@ impl ModuleT for BatchNorm {
             return self
                 .train_fused(&xf.contiguous()?, count, Act::Identity)
                 .and_then(|y| y.to_dtype(dtype));
+        }
+        if crate::dist::current().is_some() {
+            bail!(
+                "batch_norm: synchronised batch norm (data-parallel training) runs on the CPU \
+                 kernels, not on the compositions of candle ops ({:?}, or MONOSCENE_COMPOSED)",
+                x.device()
+            )
         }
         // Channels first, everything else flattened: (C, count). Free for a batch of one;
         // the reductions then run over contiguous rows.
@@ -315,22 +332,44 @@ impl CustomOp3 for ChannelAffine {
     }
 }
 
-/// Per-channel mean and biased variance of `x` (n, c, inner), summed in f64: the variance of
-/// the f32 deviations from the f32 mean, as PyTorch's CPU kernel.
-fn batch_stats(x: &[f32], n: usize, c: usize, inner: usize) -> (Vec<f32>, Vec<f32>) {
-    let count = (n * inner) as f64;
-    (0..c)
+/// Per-channel mean and biased variance of `x` (n, c, inner) and the count they are over,
+/// summed in f64: the variance of the f32 deviations from the f32 mean, as PyTorch's CPU
+/// kernel. With a group, the sums and counts of all its ranks (two all-reduces).
+fn batch_stats(
+    x: &[f32],
+    dims: (usize, usize, usize),
+    group: Option<&dyn crate::dist::Collective>,
+) -> Result<(Vec<f32>, Vec<f32>, usize)> {
+    let (n, c, inner) = dims;
+    let reduce = |buf: &mut [f64]| -> Result<()> {
+        match group {
+            Some(g) => g
+                .all_reduce_f64(buf)
+                .map_err(|e| candle_core::Error::Msg(format!("batch_norm: {e}"))),
+            None => Ok(()),
+        }
+    };
+    let mut sums: Vec<f64> = (0..c)
+        .into_par_iter()
+        .map(|ch| channel_sum(x, dims, ch, f64::from))
+        .collect();
+    sums.push((n * inner) as f64);
+    reduce(&mut sums)?;
+    let count = sums.pop().unwrap_or(0.0);
+    let mean: Vec<f32> = sums.iter().map(|s| (s / count) as f32).collect();
+    let mut sq: Vec<f64> = (0..c)
         .into_par_iter()
         .map(|ch| {
-            let sum = channel_sum(x, (n, c, inner), ch, f64::from);
-            let mean = (sum / count) as f32;
-            let sq = channel_sum(x, (n, c, inner), ch, |v| {
-                let d = v - mean;
+            let m = mean[ch];
+            channel_sum(x, dims, ch, |v| {
+                let d = v - m;
                 (d * d) as f64
-            });
-            (mean, (sq / count) as f32)
+            })
         })
-        .unzip()
+        .collect();
+    reduce(&mut sq)?;
+    let var = sq.iter().map(|s| (s / count) as f32).collect();
+    Ok((mean, var, count as usize))
 }
 
 /// Train-mode batch norm of `x` (n, c, ..) with weight and bias (c), then `act`:
@@ -341,6 +380,10 @@ struct TrainNorm {
     mean: Vec<f32>,
     invstd: Vec<f32>,
     act: Act,
+    /// The values per channel the statistics are over (all ranks').
+    count: f64,
+    /// The data-parallel group whose sums the backward reduces too.
+    group: Option<std::sync::Arc<dyn crate::dist::Collective>>,
 }
 
 impl TrainNorm {
@@ -366,7 +409,7 @@ impl TrainNorm {
     }
 
     /// Per-channel sums of `g` and `g * xhat` over (n, inner).
-    fn grad_sums(&self, x: &[f32], g: &[f32], n: usize, inner: usize) -> (Vec<f32>, Vec<f32>) {
+    fn grad_sums(&self, x: &[f32], g: &[f32], n: usize, inner: usize) -> (Vec<f64>, Vec<f64>) {
         let c = self.mean.len();
         (0..c)
             .into_par_iter()
@@ -389,7 +432,7 @@ impl TrainNorm {
                         sgx += bx as f64;
                     }
                 }
-                (sg as f32, sgx as f32)
+                (sg, sgx)
             })
             .unzip()
     }
@@ -434,7 +477,6 @@ impl CustomOp3 for TrainNorm {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (n, c) = (x.dim(0)?, x.dim(1)?);
         let inner = x.elem_count() / (n * c).max(1);
-        let count = (n * inner) as f32;
         let grad = grad.contiguous()?;
         let w: Vec<f32> = w.to_vec1()?;
         let b: Vec<f32> = b.to_vec1()?;
@@ -450,12 +492,20 @@ impl CustomOp3 for TrainNorm {
                     }
                 };
                 let (sg, sgx) = self.grad_sums(xs, gs, n, inner);
+                // The means over every rank's values; the weight and bias gradients stay this
+                // rank's (the trainer averages parameter gradients over the ranks).
+                let mut all: Vec<f64> = sg.iter().chain(&sgx).copied().collect();
+                if let Some(g) = &self.group {
+                    g.all_reduce_f64(&mut all)
+                        .map_err(|e| candle_core::Error::Msg(format!("batch_norm: {e}")))?;
+                }
+                let mean_of = |s: f64| (s / self.count) as f32;
                 // SAFETY: chunk i is written from the chunks i of `xs` and `gs`, as long.
                 let gx = unsafe {
                     super::par_uninit(xs.len(), inner, |i, out| {
                         let ch = i % c;
                         let (mu, is) = (self.mean[ch], self.invstd[ch]);
-                        let (mg, mgx) = (sg[ch] / count, sgx[ch] / count);
+                        let (mg, mgx) = (mean_of(all[ch]), mean_of(all[c + ch]));
                         let k = w[ch] * is;
                         let (xi, gi) =
                             (&xs[i * inner..][..out.len()], &gs[i * inner..][..out.len()]);
@@ -464,9 +514,10 @@ impl CustomOp3 for TrainNorm {
                         }
                     })
                 };
-                (gx, sg, sgx)
+                let f32s = |v: Vec<f64>| v.into_iter().map(|s| s as f32).collect::<Vec<f32>>();
+                Ok::<_, candle_core::Error>((gx, f32s(sg), f32s(sgx)))
             })
-        })??;
+        })???;
         let (gx, sg, sgx) = gx;
         let dev = x.device();
         Ok((
@@ -481,6 +532,71 @@ impl CustomOp3 for TrainNorm {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    /// Synchronised batch norm: two ranks (threads) with one sample each normalise, update
+    /// their running statistics and differentiate as one batch of both does: the input
+    /// gradient of each sample, the weight and bias gradients as the sum of the ranks'.
+    #[test]
+    fn two_ranks_normalise_as_one_batch() -> Result<()> {
+        use crate::dist::{with_group, Collective, ThreadGroup};
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 40), &dev)?;
+        let r = Tensor::randn(0f32, 1.0, (2, 3, 40), &dev)?;
+        // Gradients of the input, the weight and the bias; the running variance.
+        type Run = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
+        let run = |x: &Tensor, r: &Tensor| -> Result<Run> {
+            let vm = candle_nn::VarMap::new();
+            let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let bn = BatchNorm::new(3, 1e-5, 0.1, vb)?;
+            let w = vm.data().lock().unwrap().get("weight").unwrap().clone();
+            w.set(&Tensor::new(&[0.5f32, 1.5, -1.0], &dev)?)?;
+            let xv = Var::from_tensor(x)?;
+            let y = bn.forward_act_t(xv.as_tensor(), true, Act::Relu)?;
+            let g = (y * r)?.sum_all()?.backward()?;
+            let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+            Ok((
+                flat(g.get(xv.as_tensor()).unwrap())?,
+                flat(g.get(&bn.weight).unwrap())?,
+                flat(g.get(&bn.bias).unwrap())?,
+                flat(bn.running_var.as_tensor())?,
+            ))
+        };
+        let one = run(&x, &r)?;
+        let ranks: Vec<_> = std::thread::scope(|s| {
+            let hs: Vec<_> = ThreadGroup::new(2)
+                .into_iter()
+                .map(|g| {
+                    let (x, r) = (&x, &r);
+                    s.spawn(move || {
+                        let i = g.rank();
+                        let g: std::sync::Arc<dyn Collective> = std::sync::Arc::new(g);
+                        with_group(g, || run(&x.narrow(0, i, 1)?, &r.narrow(0, i, 1)?))
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let close = |a: &[f32], b: &[f32], what: &str| {
+            for (p, q) in a.iter().zip(b) {
+                assert!(
+                    (p - q).abs() <= 1e-5 * q.abs().max(1.0),
+                    "{what}: {p} vs {q}"
+                );
+            }
+        };
+        let (r0, r1) = (ranks[0].as_ref().unwrap(), ranks[1].as_ref().unwrap());
+        close(
+            &[r0.0.clone(), r1.0.clone()].concat(),
+            &one.0,
+            "input gradient",
+        );
+        let sum = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(p, q)| p + q).collect::<Vec<_>>();
+        close(&sum(&r0.1, &r1.1), &one.1, "weight gradient");
+        close(&sum(&r0.2, &r1.2), &one.2, "bias gradient");
+        close(&r0.3, &one.3, "running variance");
+        close(&r1.3, &one.3, "running variance");
+        Ok(())
+    }
 
     /// The fused eval-mode op equals the broadcast formulation, values and the gradients of
     /// all three arguments (ranks 5 and 2).
