@@ -72,7 +72,8 @@ fn train_eval_predict_and_preprocess_kitti360() {
         tmp.path().join("m.csv"),
     );
     let st = bin()
-        .args(["--quiet", "eval", "--downscale", "4", "--checkpoint"])
+        .args(["--quiet", "eval", "--preset", "kitti360", "--downscale", "4"])
+        .arg("--checkpoint")
         .arg(&ck)
         .arg("--data-root")
         .arg(&data)
@@ -120,7 +121,8 @@ fn train_eval_predict_and_preprocess_kitti360() {
     // predict on the sequence folder: KITTI-360's camera, 19 classes.
     let out = tmp.path().join("pred");
     let st = bin()
-        .args(["--quiet", "predict", "--downscale", "4", "--checkpoint"])
+        .args(["--quiet", "predict", "--preset", "kitti360", "--downscale", "4"])
+        .arg("--checkpoint")
         .arg(&ck)
         .arg("--sequence")
         .arg(data.join("data_2d_raw").join(&seq06))
@@ -129,6 +131,17 @@ fn train_eval_predict_and_preprocess_kitti360() {
         .output()
         .unwrap();
     assert_success(&st);
+    // A SemanticKITTI preset is not this checkpoint's.
+    let st = bin()
+        .args(["--quiet", "predict", "--preset", "kitti", "--checkpoint"])
+        .arg(&ck)
+        .arg("--sequence")
+        .arg(data.join("data_2d_raw").join(&seq06))
+        .arg("--out")
+        .arg(tmp.path().join("refused"))
+        .output()
+        .unwrap();
+    assert_one_line_error(&st, "--preset kitti");
     for id in ["000000", "000005"] {
         let labels = read_npy_u8(&out.join(format!("{id}.labels.npy")));
         assert_eq!(labels.len(), 256 * 256 * 32);
