@@ -72,7 +72,14 @@ fn train_eval_predict_and_preprocess_kitti360() {
         tmp.path().join("m.csv"),
     );
     let st = bin()
-        .args(["--quiet", "eval", "--preset", "kitti360", "--downscale", "4"])
+        .args([
+            "--quiet",
+            "eval",
+            "--preset",
+            "kitti360",
+            "--downscale",
+            "4",
+        ])
         .arg("--checkpoint")
         .arg(&ck)
         .arg("--data-root")
@@ -121,7 +128,14 @@ fn train_eval_predict_and_preprocess_kitti360() {
     // predict on the sequence folder: KITTI-360's camera, 19 classes.
     let out = tmp.path().join("pred");
     let st = bin()
-        .args(["--quiet", "predict", "--preset", "kitti360", "--downscale", "4"])
+        .args([
+            "--quiet",
+            "predict",
+            "--preset",
+            "kitti360",
+            "--downscale",
+            "4",
+        ])
         .arg("--checkpoint")
         .arg(&ck)
         .arg("--sequence")
