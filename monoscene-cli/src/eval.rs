@@ -195,21 +195,11 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             bail!("{} is given for two outputs", p.display());
         }
     }
-    let mut out_dirs = Vec::new();
-    for p in &outputs {
-        let siblings: Vec<&Path> = outputs
-            .iter()
-            .filter(|q| output::parent(q) == output::parent(p))
-            .map(PathBuf::as_path)
-            .collect();
-        if !out_dirs
-            .iter()
-            .any(|(d, _): &(PathBuf, OutDir)| d == output::parent(p))
-        {
-            let dir = output::parent(p).to_path_buf();
-            out_dirs.push((dir, OutDir::create(output::parent(p), &siblings)?));
-        }
-    }
+    // Each file's folder, made (and removed on failure) by the first that needs it.
+    let out_dirs = outputs
+        .iter()
+        .map(|p| OutDir::create(output::parent(p), &[p.as_path()]))
+        .collect::<Result<Vec<_>>>()?;
     // A cache folder this evaluation makes goes again should it fail.
     let cache_dir = match &a.preprocess_root {
         Some(d) => Some(OutDir::create(d, &[])?),
@@ -294,7 +284,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             ui.info(format!("wrote {}", f.display()));
         }
     }
-    for (_, d) in out_dirs {
+    for d in out_dirs {
         d.keep();
     }
     if let Some(d) = cache_dir {

@@ -9,7 +9,7 @@ use monoscene::data::cache::{kitti_cache_path, nyu_cache_path};
 use monoscene::data::kitti::{KittiDataset, KittiOptions, KittiTargets};
 use monoscene::data::kitti360::{self, Kitti360Dataset};
 use monoscene::data::nyu::{NyuDataset, NyuOptions, NyuScan};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `monoscene preprocess`.
 #[derive(clap::Args)]
@@ -23,6 +23,27 @@ pub struct Args {
     /// Cache folder to write (KITTI-360: the preprocess folder, `labels/` is written in it).
     #[arg(long)]
     out: PathBuf,
+}
+
+/// The sequences of `seqs` with a folder under `root` (a partial download caches what it
+/// has); the absent ones are named, and none at all is an error.
+fn present_sequences<'a>(root: &Path, seqs: &[&'a str], ui: &Ui) -> Result<Vec<&'a str>> {
+    let (present, absent): (Vec<&str>, Vec<&str>) =
+        seqs.iter().partition(|s| root.join(s).is_dir());
+    if present.is_empty() {
+        bail!(
+            "{}: none of the sequences {} is there",
+            root.display(),
+            seqs.join(", ")
+        );
+    }
+    if !absent.is_empty() {
+        ui.info(format!(
+            "skipping the absent sequences {}",
+            absent.join(", ")
+        ));
+    }
+    Ok(present)
 }
 
 /// Runs the command.
@@ -67,23 +88,8 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
                         .copied(),
                 );
             }
-            // The sequences present (a partial download caches what it has).
             let root = a.data_root.join("dataset").join("sequences");
-            let (present, absent): (Vec<&str>, Vec<&str>) =
-                seqs.iter().partition(|s| root.join(s).is_dir());
-            if present.is_empty() {
-                bail!(
-                    "{}: none of the training and validation sequences {} is there",
-                    root.display(),
-                    seqs.join(", ")
-                );
-            }
-            if !absent.is_empty() {
-                ui.info(format!(
-                    "skipping the absent sequences {}",
-                    absent.join(", ")
-                ));
-            }
+            let present = present_sequences(&root, &seqs, ui)?;
             let d = KittiDataset::open(&a.data_root, &present, KittiOptions::eval())
                 .with_context(|| format!("opening {}", a.data_root.display()))?;
             let pb = ui.bar(d.len(), "kitti");
@@ -102,25 +108,8 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
             for split in ["train", "val", "test"] {
                 seqs.extend(kitti360::split_sequences(split)?);
             }
-            let root = a.data_root.join("data_2d_raw");
-            let (present, absent): (Vec<&str>, Vec<&str>) = seqs
-                .iter()
-                .map(String::as_str)
-                .partition(|s| root.join(s).is_dir());
-            if present.is_empty() {
-                bail!(
-                    "{}: none of the SSCBench-KITTI-360 sequences ({} ... {}) is there",
-                    root.display(),
-                    seqs.first().map_or("", String::as_str),
-                    seqs.last().map_or("", String::as_str)
-                );
-            }
-            if !absent.is_empty() {
-                ui.info(format!(
-                    "skipping the absent sequences {}",
-                    absent.join(", ")
-                ));
-            }
+            let seqs: Vec<&str> = seqs.iter().map(String::as_str).collect();
+            let present = present_sequences(&a.data_root.join("data_2d_raw"), &seqs, ui)?;
             let d = Kitti360Dataset::open(&a.data_root, &present, KittiOptions::eval())
                 .with_context(|| format!("opening {}", a.data_root.display()))?;
             let pb = ui.bar(d.len(), "kitti360");

@@ -414,55 +414,48 @@ fn run_ranked(a: Args, ui: &Ui, group: Option<&dyn Collective>) -> Result<()> {
             if resuming { file_size(&checkpoint) } else { 0 },
         );
         check_same_run(g, summary)?;
-        if g.rank() > 0 {
-            let job = Job {
-                c: &c,
-                cfg: &cfg,
-                run: &RunDir::at(&out),
-                resuming,
-                fit_opts,
-                options,
-                device,
-            };
-            let data = FitData {
-                train,
-                val: Some(&val),
-                class_names: &info.names,
-            };
-            return follow(job, data);
-        }
     }
-    // The run's files, checked before the work: none may be an input (`--init`, `--config`),
-    // a folder or a device. A new run that fails before its first checkpoint leaves nothing.
+    // Rank 0 (or the one process) owns the run folder; the other ranks only read it.
+    let writes = group.is_none_or(|g| g.rank() == 0);
     let run = RunDir::at(&out);
-    let mut outputs: Vec<PathBuf> = run.files().to_vec();
-    outputs.extend(FRONT_END_FILES.iter().map(|f| out.join(f)));
-    let inputs = Inputs::new(c.init.iter().chain(&a.config).map(PathBuf::as_path));
-    for f in &outputs {
-        check_not_input(f, &inputs)?;
-    }
-    let new_files: Vec<PathBuf> = outputs
-        .iter()
-        .filter(|f| std::fs::symlink_metadata(f).is_err())
-        .cloned()
-        .collect();
-    let created = OutDir::create(
-        &out,
-        &outputs.iter().map(PathBuf::as_path).collect::<Vec<_>>(),
-    )?;
-    // The folder is this process's from here on; nothing of it was written before.
-    let lock = run.lock()?;
-    if !resuming && run.has_checkpoint() {
-        bail!(
-            "{} already holds a run; continue it with --resume {0} or choose another --out",
-            out.display()
-        );
-    }
+    let owned = match writes {
+        false => None,
+        true => {
+            // The run's files, checked before the work: none may be an input (`--init`,
+            // `--config`), a folder or a device. A new run that fails before its first
+            // checkpoint leaves nothing.
+            let mut outputs: Vec<PathBuf> = run.files().to_vec();
+            outputs.extend(FRONT_END_FILES.iter().map(|f| out.join(f)));
+            let inputs = Inputs::new(c.init.iter().chain(&a.config).map(PathBuf::as_path));
+            for f in &outputs {
+                check_not_input(f, &inputs)?;
+            }
+            let new_files: Vec<PathBuf> = outputs
+                .iter()
+                .filter(|f| std::fs::symlink_metadata(f).is_err())
+                .cloned()
+                .collect();
+            let created = OutDir::create(
+                &out,
+                &outputs.iter().map(PathBuf::as_path).collect::<Vec<_>>(),
+            )?;
+            // The folder is this process's from here on; nothing of it was written before.
+            let lock = run.lock()?;
+            if !resuming && run.has_checkpoint() {
+                bail!(
+                    "{} already holds a run; continue it with --resume {0} or choose another --out",
+                    out.display()
+                );
+            }
+            Some((created, lock, new_files))
+        }
+    };
     let job = Job {
         c: &c,
         cfg: &cfg,
         run: &run,
         resuming,
+        writes,
         fit_opts,
         options,
         device,
@@ -473,6 +466,9 @@ fn run_ranked(a: Args, ui: &Ui, group: Option<&dyn Collective>) -> Result<()> {
         class_names: &info.names,
     };
     let trained = train_in(job, data, ui);
+    let Some((created, lock, new_files)) = owned else {
+        return trained.map(|_| ());
+    };
     if trained.is_ok() || run.has_checkpoint() {
         // A checkpoint was written: the run can be resumed from it.
         created.keep();
@@ -510,55 +506,12 @@ struct Job<'a> {
     run: &'a RunDir,
     /// The folder holds a run to continue.
     resuming: bool,
+    /// This process writes the run (rank 0 of a data-parallel run, or the one process); the
+    /// other ranks read its checkpoint to resume and write nothing.
+    writes: bool,
     fit_opts: FitOptions,
     options: monoscene::train::TrainOptions,
     device: candle_core::Device,
-}
-
-/// Refuses to resume a run on another number of ranks than it trains on, before anything of
-/// the folder changes.
-fn check_ranks(run: &RunDir) -> Result<()> {
-    let ranks = monoscene::model::dist::current().map_or(1, |g| g.size());
-    if let Some(s) = run.saved_state()? {
-        if s.ranks != ranks {
-            bail!(
-                "{}: the run trains on {} rank{}; resume it on as many (this is {ranks})",
-                run.dir.display(),
-                s.ranks,
-                if s.ranks == 1 { "" } else { "s" }
-            );
-        }
-    }
-    Ok(())
-}
-
-/// A rank other than 0 of a data-parallel run: the same training, reading the run folder
-/// (its checkpoint, to resume) and writing nothing of it.
-fn follow(job: Job, data: FitData) -> Result<()> {
-    let Job {
-        c,
-        cfg,
-        run,
-        resuming,
-        fit_opts,
-        options,
-        device,
-    } = job;
-    if resuming {
-        check_ranks(run)?;
-    }
-    let mut trainer = Trainer::new(cfg, options, c.init.as_deref(), &device)?;
-    let batches =
-        LoaderConfig::train(fit_opts.batch_size, fit_opts.seed).batches_in(data.train.len());
-    let state = match resuming {
-        true => run
-            .restore(&mut trainer, batches)
-            .with_context(|| format!("resuming {}", run.dir.display()))?
-            .unwrap_or_default(),
-        false => RunState::default(),
-    };
-    fit(&mut trainer, data, &fit_opts, run, state, &mut Silent)?;
-    Ok(())
 }
 
 /// Trains `job.run` (a new run, or the resumed one) to the end of its budget.
@@ -568,17 +521,25 @@ fn train_in(job: Job, data: FitData, ui: &Ui) -> Result<RunState> {
         cfg,
         run,
         resuming,
+        writes,
         fit_opts,
         options,
         device,
     } = job;
     let out = &run.dir;
-    if resuming {
-        check_ranks(run)?;
-    }
     let mut trainer = Trainer::new(cfg, options, c.init.as_deref(), &device)?;
     let batches =
         LoaderConfig::train(fit_opts.batch_size, fit_opts.seed).batches_in(data.train.len());
+    if !writes {
+        let state = match resuming {
+            true => run
+                .restore(&mut trainer, batches)
+                .with_context(|| format!("resuming {}", out.display()))?
+                .unwrap_or_default(),
+            false => RunState::default(),
+        };
+        return Ok(fit(&mut trainer, data, &fit_opts, run, state, &mut Silent)?);
+    }
     let state = if resuming {
         let s = run
             .resume(&mut trainer, batches, &FRONT_END_FILES)

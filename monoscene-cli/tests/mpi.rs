@@ -22,7 +22,7 @@ fn mpirun() -> Option<Command> {
     let mut c = Command::new("mpirun");
     // Two ranks on a machine of two cores, as root in CI.
     c.args(["-np", "2", "--oversubscribe"]);
-    if std::env::var("USER").as_deref() == Ok("root") || is_root() {
+    if is_root() {
         c.arg("--allow-run-as-root");
     }
     c.arg(env!("CARGO_BIN_EXE_monoscene"));

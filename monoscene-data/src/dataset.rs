@@ -129,6 +129,19 @@ impl SampleOptions {
     }
 }
 
+/// The reference's street-dataset options (SemanticKITTI's, KITTI-360's) for `opts`.
+fn street_options(opts: &SampleOptions) -> KittiOptions {
+    KittiOptions {
+        frustum_size: opts.frustum_size,
+        n_relations: opts.n_relations,
+        ..if opts.train {
+            KittiOptions::train()
+        } else {
+            KittiOptions::eval()
+        }
+    }
+}
+
 /// The size (width, height) of `dataset`'s images as the network takes them.
 pub fn image_size(dataset: Dataset) -> (usize, usize) {
     match dataset {
@@ -224,28 +237,14 @@ impl SceneDataset {
                 })
             }
             Dataset::Kitti => {
-                let mut o = if opts.train {
-                    KittiOptions::train()
-                } else {
-                    KittiOptions::eval()
-                };
-                o.frustum_size = opts.frustum_size;
-                o.n_relations = opts.n_relations;
-                let d = KittiDataset::open_split(root, split, o)?;
+                let d = KittiDataset::open_split(root, split, street_options(&opts))?;
                 Inner::Kitti(match cache {
                     Some(c) => d.with_cache(c),
                     None => d,
                 })
             }
             Dataset::Kitti360 => {
-                let mut o = if opts.train {
-                    KittiOptions::train()
-                } else {
-                    KittiOptions::eval()
-                };
-                o.frustum_size = opts.frustum_size;
-                o.n_relations = opts.n_relations;
-                let d = Kitti360Dataset::open_split(root, split, o)?;
+                let d = Kitti360Dataset::open_split(root, split, street_options(&opts))?;
                 Inner::Kitti360(match cache {
                     Some(c) => d.with_preprocess(c),
                     None => d,
@@ -284,13 +283,8 @@ impl SceneDataset {
     pub fn name(&self, i: usize) -> String {
         match &self.inner {
             Inner::Nyu(d) => d.scans.get(i).map(|s| s.0.clone()).unwrap_or_default(),
-            Inner::Kitti(d) => d
-                .frames
-                .get(i)
-                .map(|f| format!("{}_{}", f.sequence, f.frame_id))
-                .unwrap_or_default(),
-            Inner::Kitti360(d) => d
-                .frames
+            Inner::Kitti(KittiDataset { frames, .. })
+            | Inner::Kitti360(Kitti360Dataset { frames, .. }) => frames
                 .get(i)
                 .map(|f| format!("{}_{}", f.sequence, f.frame_id))
                 .unwrap_or_default(),

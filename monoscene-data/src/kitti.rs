@@ -600,12 +600,7 @@ impl KittiDataset {
     }
 
     fn frame(&self, index: usize) -> Result<&KittiFrame> {
-        self.frames.get(index).ok_or_else(|| {
-            DataError::Invalid(format!(
-                "frame index {index} out of range ({} frames)",
-                self.frames.len()
-            ))
-        })
+        frame_at(&self.frames, index)
     }
 
     /// The calibration of a sequence.
@@ -648,6 +643,16 @@ impl KittiDataset {
             rng,
         )
     }
+}
+
+/// Frame `index` of `frames`, or an error naming the count.
+pub(crate) fn frame_at(frames: &[KittiFrame], index: usize) -> Result<&KittiFrame> {
+    frames.get(index).ok_or_else(|| {
+        DataError::Invalid(format!(
+            "frame index {index} out of range ({} frames)",
+            frames.len()
+        ))
+    })
 }
 
 /// File stems with extension `ext` in `dir`, sorted (empty when `dir` does not exist).

@@ -11,8 +11,8 @@ use crate::error::{read_bounded, DataError, Result};
 use crate::grid::Grid;
 use crate::image::RgbImage;
 use crate::kitti::{
-    build_sample as build_frame, list_stems, read_label, remap_labels_with, FrameSpec, KittiFrame,
-    KittiOptions, KittiTargets, DIMS, N_VOXELS,
+    build_sample as build_frame, frame_at, list_stems, read_label, remap_labels_with, FrameSpec,
+    KittiFrame, KittiOptions, KittiTargets, DIMS, N_VOXELS,
 };
 use crate::labels::{remap_lut, KITTI360_LEARNING_MAP, UNKNOWN};
 use crate::rng::Rng;
@@ -292,19 +292,10 @@ impl Kitti360Dataset {
         self.frames.is_empty()
     }
 
-    fn frame(&self, index: usize) -> Result<&KittiFrame> {
-        self.frames.get(index).ok_or_else(|| {
-            DataError::Invalid(format!(
-                "frame index {index} out of range ({} frames)",
-                self.frames.len()
-            ))
-        })
-    }
-
     /// The labels of frame `index`: from the preprocess folder when configured and present,
     /// else from `.label` and `.invalid` (and then written to the preprocess folder).
     pub fn targets(&self, index: usize) -> Result<KittiTargets> {
-        let f = self.frame(index)?;
+        let f = frame_at(&self.frames, index)?;
         let (Some(label), Some(invalid)) = (&f.label, &f.invalid) else {
             return Err(DataError::Invalid(format!(
                 "frame {} has no labels",
@@ -327,7 +318,7 @@ impl Kitti360Dataset {
 
     /// The sample of frame `index`, augmented with `rng`.
     pub fn sample(&self, index: usize, rng: &mut Rng) -> Result<Sample> {
-        let f = self.frame(index)?;
+        let f = frame_at(&self.frames, index)?;
         let targets = self.targets(index)?;
         let image = RgbImage::open(&f.image)?;
         build_frame(

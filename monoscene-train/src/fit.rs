@@ -164,16 +164,10 @@ pub fn fit(
     let group = monoscene_model::dist::current();
     let (rank, ranks) = group.as_ref().map_or((0, 1), |g| (g.rank(), g.size()));
     let writes = rank == 0;
+    // A fresh run records its rank count; a resumed one was checked against it
+    // (`RunDir::restore`).
     if state.step == 0 {
         state.ranks = ranks;
-    } else if state.ranks != ranks {
-        // The batches' shares, and with them batch norm's statistics, depend on the count.
-        return Err(TrainError::Invalid(format!(
-            "{}: the run trains on {} rank{}; resume it on as many (this is {ranks})",
-            run.checkpoint_file().display(),
-            state.ranks,
-            if state.ranks == 1 { "" } else { "s" }
-        )));
     }
     trainer.broadcast_weights()?;
     let loader = Loader::from_arc(

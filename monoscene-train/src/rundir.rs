@@ -316,7 +316,8 @@ impl RunDir {
 
     /// Restores `trainer` from the run's checkpoint, reading only, and returns the state it
     /// was written at (`None` without one): what every rank of a data-parallel run does when
-    /// it resumes, rank 0 through [`RunDir::resume`].
+    /// it resumes, rank 0 through [`RunDir::resume`]. A run is resumed on as many ranks as it
+    /// trains on (this thread's [`monoscene_model::dist`] group, else one).
     pub fn restore(
         &self,
         trainer: &mut Trainer,
@@ -325,15 +326,19 @@ impl RunDir {
         let Some((file, state)) = self.saved()? else {
             return Ok(None);
         };
+        // The batches' shares, and with them batch norm's statistics, depend on the count.
+        let ranks = monoscene_model::dist::current().map_or(1, |g| g.size());
+        if state.ranks != ranks {
+            return Err(TrainError::Invalid(format!(
+                "{}: the run trains on {} rank{}; resume it on as many (this is {ranks})",
+                self.dir.display(),
+                state.ranks,
+                if state.ranks == 1 { "" } else { "s" }
+            )));
+        }
         check_position(&state, batches_per_epoch, &self.checkpoint_file())?;
         trainer.restore_checkpoint(&file)?;
         Ok(Some(state))
-    }
-
-    /// The state the run's checkpoint was written at (`None` without one), reading its
-    /// header only.
-    pub fn saved_state(&self) -> Result<Option<RunState>> {
-        Ok(self.saved()?.map(|(_, s)| s))
     }
 
     fn saved(&self) -> Result<Option<(SafetensorsFile, RunState)>> {

@@ -540,31 +540,36 @@ impl Trainer {
             all.sort_by(|a, b| a.0.cmp(&b.0));
             all
         };
-        for (name, v) in all {
-            let t = v.as_tensor();
-            let mut bytes: Vec<u8> = t
+        // One broadcast of every value (little-endian f32), each variable its slice of it.
+        let mut bytes: Vec<u8> = Vec::new();
+        for (_, v) in &all {
+            let values = v
+                .as_tensor()
                 .to_dtype(DType::F32)?
                 .flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .flat_map(|x| x.to_le_bytes())
-                .collect();
-            let len = bytes.len();
-            group.broadcast(0, &mut bytes)?;
-            if bytes.len() != len {
-                return Err(monoscene_model::dist::DistError::Mismatch(format!(
-                    "{name}: rank 0 holds {} values, this rank {}",
-                    bytes.len() / 4,
-                    len / 4
-                ))
-                .into());
-            }
-            let values: Vec<f32> = bytes
+                .to_vec1::<f32>()?;
+            bytes.extend(values.iter().flat_map(|x| x.to_le_bytes()));
+        }
+        let len = bytes.len();
+        group.broadcast(0, &mut bytes)?;
+        if bytes.len() != len {
+            return Err(monoscene_model::dist::DistError::Mismatch(format!(
+                "rank 0 holds {} weight values, this rank {}",
+                bytes.len() / 4,
+                len / 4
+            ))
+            .into());
+        }
+        let mut at = 0;
+        for (_, v) in all {
+            let t = v.as_tensor();
+            let n = 4 * t.elem_count();
+            let values: Vec<f32> = bytes[at..at + n]
                 .chunks_exact(4)
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                 .collect();
-            let w = Tensor::from_vec(values, t.shape(), t.device())?.to_dtype(t.dtype())?;
-            v.set(&w)?;
+            at += n;
+            v.set(&Tensor::from_vec(values, t.shape(), t.device())?.to_dtype(t.dtype())?)?;
         }
         Ok(())
     }
