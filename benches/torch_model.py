@@ -214,7 +214,9 @@ def run_model(name, runs, threads, bf16, device="cpu"):
     extra = {}
     if dev.type == "cuda":
         extra = {"device": torch.cuda.get_device_name(dev),
-                 "peak_gpu_mb": round(torch.cuda.max_memory_allocated(dev) / 2**20)}
+                 "peak_gpu_mb": round(torch.cuda.max_memory_allocated(dev) / 2**20),
+                 # PyTorch's default lets cuDNN's f32 convolutions use TF32 tensor cores.
+                 "cudnn_allow_tf32": torch.backends.cudnn.allow_tf32}
     print(json.dumps({
         "model": name,
         **extra,

@@ -8,7 +8,8 @@
 # - ops_cuda*.jsonl: every bench_ops case on CUDA against the CPU kernels (forward and both
 #   gradients), f32 and bf16, with their times;
 # - networks_cuda*.jsonl: the NYUv2 and SemanticKITTI networks (B7, synthetic weights) on CUDA:
-#   the fraction of labels equal to the CPU kernels', their times, f32 and bf16;
+#   the fraction of labels equal to the CPU kernels', their times, f32 (FMA, and TF32 as
+#   PyTorch's default) and bf16; the convolutions through cuDNN;
 # - train_nyu_full.jsonl: one full-size NYUv2 training step (B7, every loss, checkpointed
 #   blocks) on CUDA and on the CPU kernels from the same weights, both losses of two steps;
 # - torch_*.jsonl: the PyTorch reference on the same GPU (when carry/ holds its sources and
@@ -52,6 +53,8 @@ step ops_cuda "$BIN/bench_ops" --device cuda --runs 3
 step ops_cuda_bf16 "$BIN/bench_ops" --device cuda --runs 3 --bf16
 step networks_cuda "$BIN/bench_model" --device cuda --runs 3
 step networks_cuda_bf16 "$BIN/bench_model" --device cuda --runs 3 --bf16
+# f32 with TF32 tensor cores allowed, as PyTorch's default does for its convolutions.
+step networks_cuda_tf32 env MONOSCENE_TF32=1 "$BIN/bench_model" --device cuda --runs 3
 step train_nyu_full "$BIN/bench_train_step" --size full --checkpointing blocks --device cuda \
   --vs-cpu --steps 2 --dump "$OUT/nyu_full_batch.safetensors"
 if [ -d "$HERE/carry/MonoScene" ]; then

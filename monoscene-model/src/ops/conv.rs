@@ -140,6 +140,42 @@ impl ConvOp {
         Ok(geo)
     }
 
+    /// [`Self::geometry`] of two arguments of one rank.
+    fn check_ranks(&self, l1: &Layout, l2: &Layout) -> Result<Geometry> {
+        let g = self.geometry(l1.dims(), l2.dims())?;
+        if l1.dims().len() != l2.dims().len() {
+            bail!(
+                "conv: arguments {:?} and {:?} differ in rank",
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        Ok(g)
+    }
+
+    /// The result's shape, of the arguments' `rank` (4: depth 1 dropped).
+    fn out_shape(&self, g: &Geometry, rank: usize) -> Shape {
+        let mut shape = match self.kind {
+            Kind::Forward => vec![g.n, g.cout, g.o[0], g.o[1], g.o[2]],
+            Kind::BackwardData => vec![g.n, g.cin, g.i[0], g.i[1], g.i[2]],
+            Kind::BackwardWeight => vec![g.cout, g.cin / g.groups, g.k[0], g.k[1], g.k[2]],
+        };
+        if rank == 4 {
+            shape.remove(2);
+        }
+        Shape::from(shape)
+    }
+
+    /// Whether cuDNN, which pads both ends of an axis alike, describes `g`: the forward map
+    /// from `i` to `o` with `p` zeros at both ends of every axis.
+    fn symmetric(g: &Geometry) -> bool {
+        (0..3).all(|a| {
+            let span = g.d[a] * (g.k[a] - 1) + 1;
+            let padded = g.i[a] + 2 * g.p[a];
+            padded >= span && (padded - span) / g.s[a] + 1 == g.o[a]
+        })
+    }
+
     fn depthwise(g: &Geometry) -> bool {
         g.groups > 1 && g.groups == g.cin && g.groups == g.cout
     }
@@ -161,52 +197,43 @@ impl CustomOp2 for ConvOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let g = self.geometry(l1.dims(), l2.dims())?;
-        if l1.dims().len() != l2.dims().len() {
-            bail!(
-                "conv: arguments {:?} and {:?} differ in rank",
-                l1.dims(),
-                l2.dims()
-            )
-        }
-        let flat = l1.dims().len() == 4;
+        let g = self.check_ranks(l1, l2)?;
         let (a, b) = (
             super::cpu_f32(s1, l1, "conv: the first argument")?,
             super::cpu_f32(s2, l2, "conv: the second argument")?,
         );
         let dw = Self::depthwise(&g);
-        let (out, shape) = match self.kind {
-            Kind::Forward => {
-                let y = if dw {
-                    depthwise::forward(a, b, &g)
-                } else {
-                    plan::conv_forward(a, b, &g)
-                };
-                (y, vec![g.n, g.cout, g.o[0], g.o[1], g.o[2]])
-            }
-            Kind::BackwardData => {
-                let gx = if dw {
-                    depthwise::backward_data(a, b, &g)
-                } else {
-                    plan::conv_backward_data(a, b, &g)
-                };
-                (gx, vec![g.n, g.cin, g.i[0], g.i[1], g.i[2]])
-            }
-            Kind::BackwardWeight => {
-                let gw = if dw {
-                    depthwise::backward_weight(a, b, &g)
-                } else {
-                    plan::conv_backward_weight(a, b, &g)
-                };
-                let cpg = g.cin / g.groups;
-                (gw, vec![g.cout, cpg, g.k[0], g.k[1], g.k[2]])
-            }
+        let out = match (self.kind, dw) {
+            (Kind::Forward, true) => depthwise::forward(a, b, &g),
+            (Kind::Forward, false) => plan::conv_forward(a, b, &g),
+            (Kind::BackwardData, true) => depthwise::backward_data(a, b, &g),
+            (Kind::BackwardData, false) => plan::conv_backward_data(a, b, &g),
+            (Kind::BackwardWeight, true) => depthwise::backward_weight(a, b, &g),
+            (Kind::BackwardWeight, false) => plan::conv_backward_weight(a, b, &g),
         };
-        let mut shape = shape;
-        if flat {
-            shape.remove(2);
+        Ok((CpuStorage::F32(out), self.out_shape(&g, l1.dims().len())))
+    }
+
+    #[cfg(feature = "cudnn")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        use super::cudnn::{run, Map};
+        let g = self.check_ranks(l1, l2)?;
+        if !Self::symmetric(&g) {
+            bail!("conv: cuDNN cannot describe {g:?}: it pads both ends of an axis alike")
         }
-        Ok((CpuStorage::F32(out), Shape::from(shape)))
+        let map = match self.kind {
+            Kind::Forward => Map::Forward,
+            Kind::BackwardData => Map::Data,
+            Kind::BackwardWeight => Map::Filter,
+        };
+        let out = run(map, &g, (s1, l1), (s2, l2))?;
+        Ok((out, self.out_shape(&g, l1.dims().len())))
     }
 
     fn bwd(
@@ -309,6 +336,9 @@ impl CustomOp3 for BiasedConv {
 /// copies), back in the input's dtype and device, plus the bias: inside the op where a
 /// gradient is tracked, in place after it where none is.
 fn apply_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> Result<Tensor> {
+    if super::path::cudnn(x) {
+        return cudnn_forward(x, w, bias, op);
+    }
     if !super::path::kernels(x) {
         return composed_forward(x, w, bias, op);
     }
@@ -319,6 +349,67 @@ fn apply_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> R
             back(xc.apply_op3(&wc, &f32c(b)?, BiasedConv(op))?)
         }
         _ => super::epilogue::bias_act(back(xc.apply_op2(&wc, op)?)?, bias, Act::Identity),
+    }
+}
+
+/// The map `op` (forward or transposed) through cuDNN on `x`'s CUDA device, in its dtype,
+/// plus the bias. cuDNN pads both ends of an axis alike: where a forward map needs more at the
+/// end (TF "same" padding), the input is padded there first; where it needs less, the surplus
+/// outputs are cut. A transposed map whose output size cuDNN cannot describe is composed.
+fn cudnn_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.to_dtype(x.dtype())?.contiguous()?;
+    let (xd, wd) = (dims5(x.dims(), "input")?, dims5(w.dims(), "weight")?);
+    // The tensor axis of spatial axis `a` (a 4-D tensor has no depth axis, nor padding there).
+    let axis = |a: usize| a + x.rank() - 3;
+    let y = match op.kind {
+        Kind::Forward => {
+            let (mut xp, mut natural) = (x.clone(), op.size);
+            for a in 0..3 {
+                let span = op.d[a] * (wd[a + 2] - 1) + 1;
+                let need = (op.size[a] - 1) * op.s[a] + span;
+                let have = xd[a + 2] + 2 * op.p[a];
+                if need > have {
+                    xp = xp.pad_with_zeros(axis(a), 0, need - have)?;
+                } else {
+                    natural[a] = (have - span) / op.s[a] + 1;
+                }
+            }
+            let inner = ConvOp {
+                size: natural,
+                ..op
+            };
+            if !ConvOp::symmetric(&inner.geometry(xp.dims(), w.dims())?) {
+                bail!("conv: no symmetric padding found for {op:?}")
+            }
+            let mut y = xp.apply_op2(&w, inner)?;
+            for (a, (&got, &want)) in natural.iter().zip(&op.size).enumerate() {
+                if got > want {
+                    y = y.narrow(axis(a), 0, want)?;
+                }
+            }
+            y
+        }
+        Kind::BackwardData => {
+            if !ConvOp::symmetric(&op.geometry(x.dims(), w.dims())?) {
+                return composed_forward(&x, &w, bias, op);
+            }
+            x.apply_op2(&w, op)?
+        }
+        Kind::BackwardWeight => bail!("conv: the weight gradient is no forward map"),
+    };
+    add_bias(y, bias)
+}
+
+/// `y` plus a per-channel `bias`.
+fn add_bias(y: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    match bias {
+        Some(b) => {
+            let mut shape = vec![1; y.rank()];
+            shape[1] = y.dim(1)?;
+            y.broadcast_add(&b.to_dtype(y.dtype())?.reshape(shape)?)
+        }
+        None => Ok(y),
     }
 }
 
@@ -347,14 +438,7 @@ fn composed_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -
         Kind::BackwardData => super::composed::conv_transpose(x, w, (s, d, p), size, op.groups)?,
         Kind::BackwardWeight => bail!("conv: the weight gradient is no forward map"),
     };
-    match bias {
-        Some(b) => {
-            let mut shape = vec![1; y.rank()];
-            shape[1] = y.dim(1)?;
-            y.broadcast_add(&b.to_dtype(y.dtype())?.reshape(shape)?)
-        }
-        None => Ok(y),
-    }
+    add_bias(y, bias)
 }
 
 /// A forward convolution with explicit per-axis padding before (`lo`) and after (`hi`).
@@ -374,6 +458,11 @@ pub(crate) fn conv3d_padded(
     bias: Option<&Tensor>,
     spec: Padded,
 ) -> Result<Tensor> {
+    apply_forward(x, w, bias, forward_op(x, w, spec)?)
+}
+
+/// The forward map of `spec` on `x` and `w`, checked.
+fn forward_op(x: &Tensor, w: &Tensor, spec: Padded) -> Result<ConvOp> {
     let Padded {
         stride,
         dilation,
@@ -394,15 +483,14 @@ pub(crate) fn conv3d_padded(
                 ))
             })?;
     }
-    let op = ConvOp {
+    Ok(ConvOp {
         kind: Kind::Forward,
         size: o,
         s: stride,
         d: dilation,
         p: lo,
         groups,
-    };
-    apply_forward(x, w, bias, op)
+    })
 }
 
 /// 3-D convolution of `x` (N, Cin, D, H, W) with `w` (Cout, Cin / groups, kD, kH, kW), as
@@ -434,6 +522,11 @@ pub fn conv_transpose3d(
     bias: Option<&Tensor>,
     cfg: ConvTranspose3dConfig,
 ) -> Result<Tensor> {
+    apply_forward(x, w, bias, transpose_op(x, w, cfg)?)
+}
+
+/// The transposed map of `cfg` on `x` and `w`, checked.
+fn transpose_op(x: &Tensor, w: &Tensor, cfg: ConvTranspose3dConfig) -> Result<ConvOp> {
     if x.rank() != 5 || w.rank() != 5 {
         bail!(
             "conv_transpose3d: expected 5-D input and weight, got {:?} and {:?}",
@@ -466,20 +559,20 @@ pub fn conv_transpose3d(
                 ))
             })?;
     }
-    let op = ConvOp {
+    Ok(ConvOp {
         kind: Kind::BackwardData,
         size,
         s: cfg.stride,
         d: cfg.dilation,
         p: cfg.padding,
         groups: g,
-    };
-    apply_forward(x, w, bias, op)
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::super::testutil::{close_within, rand};
+    use super::super::with_composed;
     use super::*;
     use candle_core::Var;
 
@@ -490,6 +583,143 @@ mod tests {
 
     fn values(t: &Tensor) -> Vec<f32> {
         t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// The route to cuDNN (symmetric padding: the input padded at the end, surplus outputs
+    /// cut) gives the values and gradients of the maps it stands for; run here on the CPU
+    /// kernels, which take both geometries. The maps themselves run in the GPU check.
+    #[test]
+    fn cudnn_route_pads_and_cuts_to_the_same_map() {
+        let fwd = |x: &[usize], w: &[usize], s, d, lo, hi, groups| {
+            let (x, w) = (var(x, 5), var(w, 6));
+            let op = forward_op(
+                x.as_tensor(),
+                w.as_tensor(),
+                Padded {
+                    stride: s,
+                    dilation: d,
+                    lo,
+                    hi,
+                    groups,
+                },
+            )
+            .unwrap();
+            (x, w, op)
+        };
+        let tr = |x: &[usize], w: &[usize], cfg| {
+            let (x, w) = (var(x, 5), var(w, 6));
+            let op = transpose_op(x.as_tensor(), w.as_tensor(), cfg).unwrap();
+            (x, w, op)
+        };
+        let cases = [
+            // TF "same", stride 2 on an even and an odd side (one more zero at the end).
+            (
+                "same s2",
+                fwd(
+                    &[1, 3, 1, 8, 7],
+                    &[4, 3, 1, 3, 3],
+                    [1, 2, 2],
+                    [1; 3],
+                    [0, 0, 0],
+                    [0, 1, 1],
+                    1,
+                ),
+            ),
+            // Depthwise, 5 taps, TF "same" (EfficientNet's).
+            (
+                "depthwise same",
+                fwd(
+                    &[2, 4, 1, 9, 6],
+                    &[4, 1, 1, 5, 5],
+                    [1, 2, 2],
+                    [1; 3],
+                    [0, 1, 1],
+                    [0, 2, 2],
+                    4,
+                ),
+            ),
+            // More zeros before than after: cuDNN's extra outputs are cut.
+            (
+                "lo > hi",
+                fwd(
+                    &[1, 2, 5, 6, 4],
+                    &[3, 2, 3, 3, 3],
+                    [1, 2, 1],
+                    [1; 3],
+                    [2, 2, 1],
+                    [0, 1, 0],
+                    1,
+                ),
+            ),
+            (
+                "dilated",
+                fwd(
+                    &[1, 2, 7, 7, 7],
+                    &[3, 2, 3, 3, 3],
+                    [1; 3],
+                    [2; 3],
+                    [2; 3],
+                    [2; 3],
+                    1,
+                ),
+            ),
+            (
+                "transposed, output padding",
+                tr(
+                    &[1, 3, 3, 4, 2],
+                    &[3, 2, 3, 3, 3],
+                    ConvTranspose3dConfig {
+                        stride: [2; 3],
+                        padding: [1; 3],
+                        output_padding: [1, 0, 1],
+                        ..Default::default()
+                    },
+                ),
+            ),
+            // Output padding past the stride (allowed under a larger dilation): composed.
+            (
+                "transposed, composed",
+                tr(
+                    &[1, 2, 3, 3, 3],
+                    &[2, 2, 2, 2, 2],
+                    ConvTranspose3dConfig {
+                        output_padding: [1, 0, 0],
+                        dilation: [2, 1, 1],
+                        ..Default::default()
+                    },
+                ),
+            ),
+        ];
+        for (name, (x, w, op)) in cases {
+            let cout = match op.kind {
+                Kind::Forward => w.dim(0).unwrap(),
+                _ => w.dim(1).unwrap() * op.groups,
+            };
+            let b = var(&[cout], 7);
+            let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), Some(b.as_tensor()));
+            let direct = with_composed(false, || apply_forward(xt, wt, bt, op)).unwrap();
+            let routed = with_composed(false, || cudnn_forward(xt, wt, bt, op)).unwrap();
+            assert_eq!(direct.dims(), routed.dims(), "{name}: shape");
+            close_within(&values(&routed), &values(&direct), 1e-5, name);
+            let weights =
+                Tensor::from_vec(rand(direct.elem_count(), 8), direct.shape(), &Device::Cpu)
+                    .unwrap();
+            let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
+            let (gd, gr) = with_composed(false, || {
+                (
+                    loss(&direct).backward().unwrap(),
+                    loss(&routed).backward().unwrap(),
+                )
+            });
+            for (what, v) in [("x", &x), ("w", &w), ("bias", &b)] {
+                close_within(
+                    &values(gr.get(v.as_tensor()).unwrap()),
+                    &values(gd.get(v.as_tensor()).unwrap()),
+                    1e-5,
+                    &format!("{name}: gradient of {what}"),
+                );
+            }
+        }
     }
 
     /// A tracked convolution with a bias gives the values and gradients of the convolution

@@ -4,8 +4,8 @@
 //!
 //! Tensors on the CPU take the kernels, unless [`COMPOSED_ENV`] is set (to anything but `0`) or
 //! a [`with_composed`] scope on this thread asks for the compositions: the tests run both on
-//! the CPU and compare them. Tensors on any other device always take the compositions, so no
-//! op copies its operands to the host.
+//! the CPU and compare them. Tensors on any other device take the compositions, so no op
+//! copies its operands to the host; the convolutions of a `cudnn` build take cuDNN there.
 
 use candle_core::{Device, Tensor};
 use std::cell::Cell;
@@ -54,6 +54,19 @@ pub fn with_composed<R>(on: bool, f: impl FnOnce() -> R) -> R {
     }
     let _restore = Restore(FORCED.with(|c| c.replace(Some(on))));
     f()
+}
+
+/// The environment variable that, set to `0`, keeps the convolutions on CUDA devices off
+/// cuDNN (in a `cudnn` build): they run as compositions there too (the GPU check compares both).
+pub const CUDNN_ENV: &str = "MONOSCENE_CUDNN";
+
+/// Whether the convolutions on `t` run through cuDNN: a CUDA tensor in a `cudnn` build, unless
+/// [`CUDNN_ENV`] is `0`.
+pub(crate) fn cudnn(t: &Tensor) -> bool {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    cfg!(feature = "cudnn")
+        && t.device().is_cuda()
+        && !*OFF.get_or_init(|| std::env::var(CUDNN_ENV).is_ok_and(|v| v == "0"))
 }
 
 /// Whether an op on tensors of `device` runs this crate's CPU kernels.

@@ -1,0 +1,188 @@
+//! The convolutions' CUDA method: cuDNN's N-d convolution on 5-D descriptors (2-D
+//! convolutions as depth-1 3-D ones), its three maps (forward, data gradient, filter gradient)
+//! behind the three kinds of `conv::ConvOp`.
+//!
+//! f32 runs with FMA math only (no TF32), so that GPU results equal the CPU kernels' to
+//! rounding; [`TF32_ENV`] allows TF32 tensor cores, as PyTorch's default
+//! `torch.backends.cudnn.allow_tf32 = True` does. bf16 and f16 use tensor cores with f32
+//! accumulation.
+
+use super::geometry::Geometry;
+use candle_core::backend::BackendStorage;
+use candle_core::cuda_backend::cudarc::cudnn::{
+    sys, ConvBackwardData, ConvBackwardFilter, ConvForward, Cudnn, CudnnDataType,
+};
+use candle_core::cuda_backend::cudarc::driver::{CudaSlice, DeviceRepr, ValidAsZeroBits};
+use candle_core::cuda_backend::{CudaDType, CudaDevice, DeviceId};
+use candle_core::{bail, CudaStorage, DType, Layout, Result, WithDType};
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::sync::{Arc, OnceLock};
+
+/// The environment variable that lets f32 convolutions use TF32 tensor cores (`1`).
+pub const TF32_ENV: &str = "MONOSCENE_TF32";
+
+/// Which of a convolution's linear maps runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Map {
+    /// (x, w) -> y.
+    Forward,
+    /// (gy, w) -> gx.
+    Data,
+    /// (x, gy) -> gw.
+    Filter,
+}
+
+thread_local! {
+    // cuDNN handles are neither Send nor Sync: one per thread and device, as candle keeps its own.
+    static HANDLES: RefCell<HashMap<DeviceId, Arc<Cudnn>>> = RefCell::new(HashMap::new());
+}
+
+fn handle(dev: &CudaDevice) -> Result<Arc<Cudnn>> {
+    HANDLES.with(|h| {
+        if let Some(c) = h.borrow().get(&dev.id()) {
+            return Ok(c.clone());
+        }
+        let c = Cudnn::new(dev.cuda_stream()).map_err(candle_core::Error::wrap)?;
+        h.borrow_mut().insert(dev.id(), c.clone());
+        Ok(c)
+    })
+}
+
+fn tf32() -> bool {
+    static ON: OnceLock<bool> = OnceLock::new();
+    *ON.get_or_init(|| std::env::var(TF32_ENV).is_ok_and(|v| v == "1"))
+}
+
+/// Dims as cuDNN's `int`s; cuDNN also bounds every tensor to 2^31 elements.
+fn ints(dims: &[usize]) -> Result<Vec<i32>> {
+    let count = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    if count.is_none_or(|c| c > i32::MAX as usize) {
+        bail!("conv: a tensor of shape {dims:?} is too large for cuDNN")
+    }
+    Ok(dims.iter().map(|&d| d as i32).collect())
+}
+
+/// Row-major strides of packed `dims`.
+fn packed(dims: &[i32]) -> Vec<i32> {
+    let mut s = vec![1; dims.len()];
+    for a in (0..dims.len().saturating_sub(1)).rev() {
+        s[a] = s[a + 1] * dims[a + 1];
+    }
+    s
+}
+
+/// The map `map` of the convolution `g` on the contiguous operands `a` and `b` (as the map's
+/// CPU kernel takes them), in their dtype.
+pub(crate) fn run(
+    map: Map,
+    g: &Geometry,
+    (a, la): (&CudaStorage, &Layout),
+    (b, lb): (&CudaStorage, &Layout),
+) -> Result<CudaStorage> {
+    if !la.is_contiguous() || !lb.is_contiguous() {
+        bail!("conv: cuDNN operands must be contiguous")
+    }
+    if a.dtype() != b.dtype() {
+        bail!("conv: operands of {:?} and {:?}", a.dtype(), b.dtype())
+    }
+    match a.dtype() {
+        DType::F32 => typed::<f32>(map, g, (a, la), (b, lb)),
+        DType::BF16 => typed::<half::bf16>(map, g, (a, la), (b, lb)),
+        DType::F16 => typed::<half::f16>(map, g, (a, la), (b, lb)),
+        d => bail!("conv: cuDNN takes f32, bf16 or f16, not {d:?}"),
+    }
+}
+
+fn typed<T>(
+    map: Map,
+    g: &Geometry,
+    (a, la): (&CudaStorage, &Layout),
+    (b, lb): (&CudaStorage, &Layout),
+) -> Result<CudaStorage>
+where
+    T: CudnnDataType + CudaDType + DeviceRepr + ValidAsZeroBits + WithDType,
+{
+    let dev = a.device();
+    let cudnn = handle(dev)?;
+    let e = candle_core::Error::wrap;
+    let five = |c: usize, sp: [usize; 3]| [g.n, c, sp[0], sp[1], sp[2]];
+    let (xd, yd) = (ints(&five(g.cin, g.i))?, ints(&five(g.cout, g.o))?);
+    let wd = ints(&[g.cout, g.cin / g.groups, g.k[0], g.k[1], g.k[2]])?;
+    let x = cudnn.create_nd_tensor::<T>(&xd, &packed(&xd)).map_err(e)?;
+    let y = cudnn.create_nd_tensor::<T>(&yd, &packed(&yd)).map_err(e)?;
+    let w = cudnn
+        .create_nd_filter::<T>(sys::cudnnTensorFormat_t::CUDNN_TENSOR_NCHW, &wd)
+        .map_err(e)?;
+    let mut conv = cudnn
+        .create_convnd::<f32>(
+            &ints(&g.p)?,
+            &ints(&g.s)?,
+            &ints(&g.d)?,
+            sys::cudnnConvolutionMode_t::CUDNN_CROSS_CORRELATION,
+        )
+        .map_err(e)?;
+    conv.set_group_count(g.groups as i32).map_err(e)?;
+    let math = match T::DTYPE {
+        DType::F32 if !tf32() => sys::cudnnMathType_t::CUDNN_FMA_MATH,
+        DType::F32 => sys::cudnnMathType_t::CUDNN_DEFAULT_MATH,
+        _ => sys::cudnnMathType_t::CUDNN_TENSOR_OP_MATH,
+    };
+    conv.set_math_type(math).map_err(e)?;
+
+    let (sa, sb) = (
+        a.as_cuda_slice::<T>()?.slice(la.start_offset()..),
+        b.as_cuda_slice::<T>()?.slice(lb.start_offset()..),
+    );
+    let out_dims = match map {
+        Map::Forward => &yd,
+        Map::Data => &xd,
+        Map::Filter => &wd,
+    };
+    let count = out_dims.iter().map(|&d| d as usize).product();
+    let mut out: CudaSlice<T> = dev.alloc_zeros(count)?;
+    let scale = (T::from_f64(1.0), T::from_f64(0.0));
+    // SAFETY: the descriptors above describe the packed buffers handed to each launch (the
+    // geometry was checked against the operands' shapes by the op), all of dtype `T`.
+    unsafe {
+        match map {
+            Map::Forward => {
+                let op = ConvForward {
+                    conv: &conv,
+                    x: &x,
+                    w: &w,
+                    y: &y,
+                };
+                let algo = op.pick_algorithm().map_err(e)?;
+                let mut ws = dev.alloc_zeros::<u8>(op.get_workspace_size(algo).map_err(e)?)?;
+                op.launch(algo, Some(&mut ws), scale, &sa, &sb, &mut out)
+                    .map_err(e)?;
+            }
+            Map::Data => {
+                let op = ConvBackwardData {
+                    conv: &conv,
+                    dx: &x,
+                    w: &w,
+                    dy: &y,
+                };
+                let algo = op.pick_algorithm().map_err(e)?;
+                let mut ws = dev.alloc_zeros::<u8>(op.get_workspace_size(algo).map_err(e)?)?;
+                op.launch(algo, Some(&mut ws), scale, &mut out, &sb, &sa)
+                    .map_err(e)?;
+            }
+            Map::Filter => {
+                let op = ConvBackwardFilter {
+                    conv: &conv,
+                    x: &x,
+                    dw: &w,
+                    dy: &y,
+                };
+                let algo = op.pick_algorithm().map_err(e)?;
+                let mut ws = dev.alloc_zeros::<u8>(op.get_workspace_size(algo).map_err(e)?)?;
+                op.launch(algo, Some(&mut ws), scale, &sa, &mut out, &sb)
+                    .map_err(e)?;
+            }
+        }
+    }
+    Ok(CudaStorage::wrap_cuda_slice(out, dev.clone()))
+}
