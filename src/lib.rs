@@ -59,6 +59,9 @@ pub use monoscene_train::fit;
 /// Data-parallel training over MPI (`monoscene-train`, feature `mpi`).
 #[cfg(feature = "mpi")]
 pub use monoscene_train::mpi;
+/// Data-parallel training of GPU ranks through NCCL (`monoscene-train`, feature `nccl`).
+#[cfg(feature = "nccl")]
+pub use monoscene_train::nccl;
 /// The optimizer and its schedule (`monoscene-train`).
 pub use monoscene_train::optim;
 /// The training step (`monoscene-train`).

@@ -13,12 +13,13 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 eval "$(bash .ci/cuda-toolchain)"
 export CARGO_TARGET_DIR="${MONOSCENE_CUDA_TARGET:-$HOME/.cache/monoscene-cuda-target}"
-cargo build --release -p monoscene-cli --features cudnn
+cargo build --release -p monoscene-cli --features cudnn,nccl
+cargo build --release -p monoscene-train --features nccl --example nccl_check
 cargo build --release -p monoscene-model --features cudnn --example bench_ops --example bench_model
 cargo build --release -p monoscene --features cudnn --example bench_train_step
 OUT=benches/gpu/carry
 rm -rf "$OUT" && mkdir -p "$OUT/bin"
-for b in monoscene examples/bench_ops examples/bench_model examples/bench_train_step; do
+for b in monoscene examples/bench_ops examples/bench_model examples/bench_train_step examples/nccl_check; do
   strip -o "$OUT/bin/$(basename "$b")" "$CARGO_TARGET_DIR/release/$b"
   xz -T2 -6 -f "$OUT/bin/$(basename "$b")"
 done

@@ -15,6 +15,8 @@
 # - torch_*.jsonl: the PyTorch reference on the same GPU (when carry/ holds its sources and
 #   geffnet): the forwards in f32 and autocast bf16, and the same training step on the same
 #   batch, with its peak GPU memory;
+# - nccl.jsonl: the NCCL group on this one GPU (its all-reduces, the gradient of a sum over
+#   the ranks, the time of reducing the full network's gradients);
 # - nvidia-smi.txt, and the peak GPU memory of each step (memory_MB.txt, sampled every 100 ms).
 # Needs the machine's Python with PyTorch and its nvidia-* CUDA wheels (cuBLAS, cuDNN, NVRTC).
 set -uo pipefail
@@ -49,6 +51,7 @@ step() { # name, command...
     | tee -a "$OUT/memory_MB.txt"
 }
 
+step nccl "$BIN/nccl_check" cuda:0
 step ops_cuda "$BIN/bench_ops" --device cuda --runs 3
 step ops_cuda_bf16 "$BIN/bench_ops" --device cuda --runs 3 --bf16
 step networks_cuda "$BIN/bench_model" --device cuda --runs 3

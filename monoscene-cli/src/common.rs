@@ -135,9 +135,7 @@ pub fn precision(bf16: bool) -> monoscene::model::ops::Precision {
     }
 }
 
-/// The compute device. Only the CPU: the convolutions and FLoSP's gather have CPU kernels
-/// alone, so no GPU is offered until they have GPU ones (the libraries take the device as an
-/// argument and never assume it).
+/// The compute device of a `--device` name (`cpu`, `cuda`, `cuda:N`).
 pub fn device(spec: &str) -> Result<Device> {
     Ok(monoscene::model::device::parse(spec)?)
 }

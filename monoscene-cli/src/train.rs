@@ -263,16 +263,62 @@ fn resolve(a: &Args) -> Result<TrainConfig> {
 /// Runs the command: in one process, or as one rank of an MPI job (`mpirun -np N monoscene
 /// train ...`; a build with the `mpi` feature), where every rank trains its share of each
 /// batch and rank 0 alone writes the run.
-pub fn run(a: Args, ui: &Ui) -> Result<()> {
-    let Some(group) = launcher_group()? else {
-        return run_ranked(a, ui, None);
+pub fn run(mut a: Args, ui: &Ui) -> Result<()> {
+    let Some(host) = launcher_group()? else {
+        return run_ranked(a, ui, None, None);
     };
-    let (rank, size) = (group.rank(), group.size());
+    let (rank, size) = (host.rank(), host.size());
     let quiet = Ui {
         quiet: ui.quiet || rank > 0,
     };
-    monoscene::model::dist::with_group(group.clone(), || run_ranked(a, &quiet, Some(&*group)))
-        .with_context(|| format!("rank {rank} of {size}"))
+    a.device.device = rank_device(&a.device.device);
+    let device = a.device.open()?;
+    let group = rank_group(host, &device, &quiet)?;
+    monoscene::model::dist::with_group(group.clone(), || {
+        run_ranked(a, &quiet, Some(&*group), Some(device))
+    })
+    .with_context(|| format!("rank {rank} of {size}"))
+}
+
+/// `--device cuda` on a rank of a launcher's job: the GPU of the rank's place among the ranks
+/// of its machine (`cuda:LOCAL_RANK`), so that each GPU trains one share. A numbered device is
+/// taken as given.
+fn rank_device(spec: &str) -> String {
+    match monoscene::model::dist::launcher_local_rank() {
+        Some(local) if ["cuda", "gpu"].contains(&spec.trim().to_ascii_lowercase().as_str()) => {
+            format!("cuda:{local}")
+        }
+        _ => spec.to_string(),
+    }
+}
+
+/// The group a rank trains in: the launcher's, or on a GPU (a build with `nccl`) NCCL's over
+/// it, which reduces the gradients and batch norm's statistics in GPU memory.
+fn rank_group(
+    host: std::sync::Arc<dyn Collective>,
+    device: &candle_core::Device,
+    ui: &Ui,
+) -> Result<std::sync::Arc<dyn Collective>> {
+    if !device.is_cuda() {
+        return Ok(host);
+    }
+    #[cfg(feature = "nccl")]
+    {
+        let _ = ui;
+        Ok(std::sync::Arc::new(monoscene::nccl::NcclGroup::new(
+            host, device,
+        )?))
+    }
+    #[cfg(not(feature = "nccl"))]
+    {
+        if !ui.quiet {
+            eprintln!(
+                "note: this build has no NCCL: the GPU ranks reduce through MPI in host memory \
+                 (build with `--features nccl` to reduce in GPU memory)"
+            );
+        }
+        Ok(host)
+    }
 }
 
 /// The MPI job's group when an MPI launcher started this process among more than one rank.
@@ -327,7 +373,12 @@ fn check_same_run(group: &dyn Collective, mine: String) -> Result<()> {
     Ok(())
 }
 
-fn run_ranked(a: Args, ui: &Ui, group: Option<&dyn Collective>) -> Result<()> {
+fn run_ranked(
+    a: Args,
+    ui: &Ui,
+    group: Option<&dyn Collective>,
+    device: Option<candle_core::Device>,
+) -> Result<()> {
     let (c, out, resuming) = match &a.resume {
         Some(dir) => {
             check_resume_flags(&a)?;
@@ -353,7 +404,10 @@ fn run_ranked(a: Args, ui: &Ui, group: Option<&dyn Collective>) -> Result<()> {
     };
     // Every option is checked before anything is written (the run folder, train.json).
     c.validate()?;
-    let device = a.device.open()?;
+    let device = match device {
+        Some(d) => d,
+        None => a.device.open()?,
+    };
     let dataset = c.dataset()?;
     let root = c.data_root.clone().context("--data-root is required")?;
     let cfg = c.model()?;

@@ -6,6 +6,8 @@
 //! Every reduction sums in rank order and gives every rank the same bits, so that ranks that
 //! start equal stay equal.
 
+use candle_core::backend::{BackendDevice, BackendStorage};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 use std::cell::RefCell;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
@@ -61,6 +63,78 @@ pub trait Collective: Send + Sync {
     fn spent(&self) -> Option<(u64, f64)> {
         None
     }
+    /// The element-wise sum over the ranks of their `t` (f32 or f64, any shape), on `t`'s
+    /// device. This default goes through host buffers ([`Collective::all_reduce_f32`]); a
+    /// transport that reduces device memory (NCCL) overrides it.
+    fn all_reduce_tensor(&self, t: &Tensor) -> candle_core::Result<Tensor> {
+        host_all_reduce(self, t)
+    }
+}
+
+/// [`Collective::all_reduce_tensor`] through host buffers: `t` copied to the host, reduced with
+/// `group`'s [`Collective::all_reduce_f32`] (or f64), and copied back to its device.
+pub fn host_all_reduce<C: Collective + ?Sized>(
+    group: &C,
+    t: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let wrap = candle_core::Error::wrap;
+    let flat = t.flatten_all()?;
+    let summed = match t.dtype() {
+        DType::F32 => {
+            let mut v = flat.to_vec1::<f32>()?;
+            group.all_reduce_f32(&mut v).map_err(wrap)?;
+            Tensor::from_vec(v, t.shape(), t.device())?
+        }
+        DType::F64 => {
+            let mut v = flat.to_vec1::<f64>()?;
+            group.all_reduce_f64(&mut v).map_err(wrap)?;
+            Tensor::from_vec(v, t.shape(), t.device())?
+        }
+        d => candle_core::bail!("all-reduce of {d:?}: f32 or f64 only"),
+    };
+    Ok(summed)
+}
+
+/// `t` itself, whose gradient is the sum over `group`'s ranks of their gradients: the
+/// adjoint of a sum over the ranks (synchronised batch norm's statistics), each rank's loss
+/// depending on every rank's contribution.
+pub fn sum_gradients(group: Arc<dyn Collective>, t: &Tensor) -> candle_core::Result<Tensor> {
+    t.apply_op1(GradientSum(group))
+}
+
+/// The op of [`sum_gradients`]: a copy forward, an all-reduce backward.
+struct GradientSum(Arc<dyn Collective>);
+
+impl GradientSum {
+    fn copy<S>(s: &S, l: &Layout) -> candle_core::Result<(S, Shape)>
+    where
+        S: BackendStorage,
+        S::Device: BackendDevice<Storage = S>,
+    {
+        let mut out = s.device().zeros_impl(l.shape(), s.dtype())?;
+        s.copy_strided_src(&mut out, 0, l)?;
+        Ok((out, l.shape().clone()))
+    }
+}
+
+impl CustomOp1 for GradientSum {
+    fn name(&self) -> &'static str {
+        "gradient-sum-over-ranks"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        Self::copy(s, l)
+    }
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s: &candle_core::CudaStorage,
+        l: &Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, Shape)> {
+        Self::copy(s, l)
+    }
+    fn bwd(&self, _: &Tensor, _: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        self.0.all_reduce_tensor(&grad.contiguous()?).map(Some)
+    }
 }
 
 thread_local! {
@@ -92,6 +166,21 @@ pub const LAUNCHER_SIZE_VARS: [&str; 3] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "
 /// The number of ranks an MPI launcher started this process among, when one did.
 pub fn launcher_ranks() -> Option<usize> {
     LAUNCHER_SIZE_VARS
+        .iter()
+        .find_map(|v| std::env::var(v).ok()?.trim().parse().ok())
+}
+
+/// The environment variables by which MPI launchers give a process its rank among those of
+/// its machine (which GPU it takes).
+pub const LAUNCHER_LOCAL_RANK_VARS: [&str; 3] = [
+    "OMPI_COMM_WORLD_LOCAL_RANK",
+    "SLURM_LOCALID",
+    "MPI_LOCALRANKID",
+];
+
+/// This process's rank among the launcher's processes on this machine, when a launcher says.
+pub fn launcher_local_rank() -> Option<usize> {
+    LAUNCHER_LOCAL_RANK_VARS
         .iter()
         .find_map(|v| std::env::var(v).ok()?.trim().parse().ok())
 }
@@ -377,6 +466,40 @@ mod tests {
             hs.into_iter().map(|h| h.join().unwrap()).collect()
         });
         assert!(errs.iter().all(|e| matches!(e, DistError::Mismatch(_))));
+    }
+
+    /// Tensors reduce through the host buffers; `sum_gradients` passes values and sums the
+    /// ranks' gradients.
+    #[test]
+    fn tensors_reduce_and_gradients_sum_over_ranks() {
+        use candle_core::{Device, Var};
+        let ranks = ThreadGroup::new(2);
+        let out: Vec<(Vec<f64>, Vec<f32>, Vec<f32>)> = std::thread::scope(|s| {
+            let hs: Vec<_> = ranks
+                .into_iter()
+                .map(|g| {
+                    s.spawn(move || {
+                        let g: Arc<dyn Collective> = Arc::new(g);
+                        let r = g.rank() as f64;
+                        let t = Tensor::new(&[r, 2.0 * r + 1.0], &Device::Cpu).unwrap();
+                        let sum = g.all_reduce_tensor(&t).unwrap().to_vec1().unwrap();
+                        let x = Var::new(&[1f32, 2.0, 3.0], &Device::Cpu).unwrap();
+                        let y = sum_gradients(g.clone(), x.as_tensor()).unwrap();
+                        // Rank r's loss weighs the values by r + 1.
+                        let loss = (&y * (r + 1.0)).unwrap().sum_all().unwrap();
+                        let grads = loss.backward().unwrap();
+                        let gx = grads.get(x.as_tensor()).unwrap().to_vec1().unwrap();
+                        (sum, y.to_vec1().unwrap(), gx)
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for (sum, y, gx) in &out {
+            assert_eq!(sum, &[1.0, 4.0]);
+            assert_eq!(y, &[1.0, 2.0, 3.0]);
+            assert_eq!(gx, &[3.0, 3.0, 3.0]);
+        }
     }
 
     #[test]

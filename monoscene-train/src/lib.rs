@@ -6,7 +6,7 @@
 //! [`eval`] (the SSC metrics of predictions over labelled samples) and [`config`] (every
 //! setting of a run as one typed struct). Data-parallel training: the step and the loop
 //! average over the ranks of `monoscene_model::dist`'s group; `mpi` (feature `mpi`) is the
-//! group of an MPI job.
+//! group of an MPI job, `nccl` (feature `nccl`) that of GPU ranks.
 //!
 //! ```
 //! use candle_core::Device;
@@ -39,6 +39,8 @@ pub mod eval;
 pub mod fit;
 #[cfg(feature = "mpi")]
 pub mod mpi;
+#[cfg(feature = "nccl")]
+pub mod nccl;
 pub mod optim;
 pub mod rundir;
 pub mod train;

@@ -73,21 +73,28 @@ fn average_gradients(
         .iter()
         .filter(|v| grads.get(v.as_tensor()).is_some())
         .collect();
-    let mut flat: Vec<f32> = Vec::new();
+    let Some(first) = with.first() else {
+        return Ok(());
+    };
+    let dev = first.as_tensor().device().clone();
+    let mut parts = Vec::with_capacity(with.len());
     for v in &with {
         if let Some(g) = grads.get(v.as_tensor()) {
-            flat.extend(g.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?);
+            parts.push(g.to_dtype(DType::F32)?.flatten_all()?);
         }
     }
-    group.all_reduce_f32(&mut flat)?;
-    let n = group.size() as f32;
+    // One reduction of every gradient, on their device (a transport like NCCL keeps it there).
+    let sum = group.all_reduce_tensor(&Tensor::cat(&parts, 0)?)?;
+    let mean = sum.broadcast_div(&Tensor::new(group.size() as f32, &dev)?)?;
     let mut at = 0;
     for v in with {
         let t = v.as_tensor();
         let k = t.elem_count();
-        let mean: Vec<f32> = flat[at..at + k].iter().map(|g| g / n).collect();
+        let g = mean
+            .narrow(0, at, k)?
+            .reshape(t.shape())?
+            .to_dtype(t.dtype())?;
         at += k;
-        let g = Tensor::from_vec(mean, t.shape(), t.device())?.to_dtype(t.dtype())?;
         grads.insert(t, g);
     }
     Ok(())

@@ -171,6 +171,25 @@ impl BatchNorm {
     }
 }
 
+/// The per-channel mean of `t` (C, count) as PyTorch's CPU kernel takes it (accumulated in
+/// f64): f32 sums for the gradient plus a detached f64 correction. In a `group`, over every
+/// rank's values (`total` of them), the gradient of the sum summed over the ranks, as
+/// `torch.nn.SyncBatchNorm`'s backward reduces its sums.
+fn channel_mean(
+    t: &Tensor,
+    group: Option<&std::sync::Arc<dyn crate::dist::Collective>>,
+    total: f64,
+) -> Result<Tensor> {
+    let mut approx = t.sum_keepdim(1)?;
+    let mut exact = t.detach().to_dtype(DType::F64)?.sum_keepdim(1)?;
+    if let Some(g) = group {
+        exact = g.all_reduce_tensor(&exact)?;
+        approx = crate::dist::sum_gradients(g.clone(), &approx)?;
+    }
+    let (approx, exact) = ((approx / total)?, (exact / total)?);
+    approx.clone() + (exact - approx.detach().to_dtype(DType::F64)?)?.to_dtype(DType::F32)?
+}
+
 impl ModuleT for BatchNorm {
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let shape = self.channel_shape(x)?;
@@ -200,31 +219,27 @@ impl ModuleT for BatchNorm {
                 .train_fused(&xf.contiguous()?, count, Act::Identity)
                 .and_then(|y| y.to_dtype(dtype));
         }
-        if crate::dist::current().is_some() {
-            bail!(
-                "batch_norm: synchronised batch norm (data-parallel training) runs on the CPU \
-                 kernels, not on the compositions of candle ops ({:?}, or MONOSCENE_COMPOSED)",
-                x.device()
-            )
-        }
         // Channels first, everything else flattened: (C, count). Free for a batch of one;
         // the reductions then run over contiguous rows.
         let dims = x.dims().to_vec();
         let xc = xf.transpose(0, 1)?.contiguous()?.reshape((c, count))?;
-        // The batch statistics as PyTorch's CPU kernel computes them (accumulated in f64):
-        // f32 reductions plus a detached f64 correction, so gradients flow as before.
-        let exact = |t: &Tensor, approx: &Tensor| -> Result<Tensor> {
-            let t64 = t.detach().to_dtype(DType::F64)?.mean_keepdim(1)?;
-            approx + (t64 - approx.detach().to_dtype(DType::F64)?)?.to_dtype(DType::F32)?
+        // In a data-parallel group, the statistics of every rank's batch.
+        let group = crate::dist::current();
+        let total = match &group {
+            Some(g) => {
+                let mut n = [count as f64];
+                g.all_reduce_f64(&mut n).map_err(candle_core::Error::wrap)?;
+                n[0]
+            }
+            None => count as f64,
         };
-        let mean = exact(&xc, &xc.mean_keepdim(1)?)?;
+        let mean = channel_mean(&xc, group.as_ref(), total)?;
         let centered = xc.broadcast_sub(&mean)?;
-        let sq = centered.sqr()?;
-        let var = exact(&sq, &sq.mean_keepdim(1)?)?;
+        let var = channel_mean(&centered.sqr()?, group.as_ref(), total)?;
         self.update_running(
             &mean.detach().flatten_all()?,
             &var.detach().flatten_all()?,
-            count,
+            total as usize,
         )?;
         // One per-channel scale and shift: y = centered * (w / sqrt(var + eps)) + b.
         let scale = (var + self.eps)?
@@ -535,9 +550,18 @@ mod tests {
 
     /// Synchronised batch norm: two ranks (threads) with one sample each normalise, update
     /// their running statistics and differentiate as one batch of both does: the input
-    /// gradient of each sample, the weight and bias gradients as the sum of the ranks'.
+    /// gradient of each sample, the weight and bias gradients as the sum of the ranks'. On the
+    /// CPU kernels and on the compositions (the path of CUDA tensors).
     #[test]
     fn two_ranks_normalise_as_one_batch() -> Result<()> {
+        for composed in [false, true] {
+            crate::ops::with_composed(composed, two_ranks_as_one_batch)?;
+        }
+        Ok(())
+    }
+
+    fn two_ranks_as_one_batch() -> Result<()> {
+        let composed = crate::ops::composed_forced();
         use crate::dist::{with_group, Collective, ThreadGroup};
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 1.0, (2, 3, 40), &dev)?;
@@ -570,7 +594,9 @@ mod tests {
                     s.spawn(move || {
                         let i = g.rank();
                         let g: std::sync::Arc<dyn Collective> = std::sync::Arc::new(g);
-                        with_group(g, || run(&x.narrow(0, i, 1)?, &r.narrow(0, i, 1)?))
+                        crate::ops::with_composed(composed, || {
+                            with_group(g, || run(&x.narrow(0, i, 1)?, &r.narrow(0, i, 1)?))
+                        })
                     })
                 })
                 .collect();
@@ -580,7 +606,7 @@ mod tests {
             for (p, q) in a.iter().zip(b) {
                 assert!(
                     (p - q).abs() <= 1e-5 * q.abs().max(1.0),
-                    "{what}: {p} vs {q}"
+                    "{what} (composed: {composed}): {p} vs {q}"
                 );
             }
         };
