@@ -1,7 +1,8 @@
 //! Data-parallel training with ranks as threads ([`ThreadGroup`]) against one process with the
 //! same global batch, on generated rooms: the losses of every step, the validation metrics,
 //! the final weights and batch-norm running statistics; validation sharded over the ranks;
-//! only rank 0 writes.
+//! only rank 0 writes. Drop-connect is on: its masks are keyed by the samples, so the ranks
+//! draw those of one process (unkeyed draws move the first loss by 2e-3).
 //!
 //! Two ranks compute each scene's forward alone and sum in another order than one process
 //! does, so their results differ from it by rounding, which this network amplifies (batch
@@ -43,8 +44,10 @@ fn data(root: &Path) -> Data {
         ..opts
     };
     let val = SceneDataset::open(Dataset::Nyu, root, "test", None, eval).unwrap();
+    // Drop-connect on: its masks are keyed by the samples, so both runs draw the same.
     let cfg = Config {
         image_downscale: DOWNSCALE,
+        drop_connect_rate: 0.3,
         ..demo_config()
     };
     Data {

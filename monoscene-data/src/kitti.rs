@@ -512,6 +512,7 @@ pub fn build_sample(
         intrinsics: k,
         extrinsics: e.matrix_f64(),
         flipped,
+        draw_key: 0,
     })
 }
 

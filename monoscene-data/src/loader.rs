@@ -201,9 +201,12 @@ impl<D: SampleSource + 'static> Loader<D> {
                 let samples: Vec<Result<Sample>> = jobs
                     .par_iter()
                     .map(|&(_, i)| {
-                        let mut rng =
-                            Rng::derive(seed, epoch.wrapping_mul(n).wrapping_add(i as u64));
-                        dataset.sample(i, &mut rng)
+                        let stream = epoch.wrapping_mul(n).wrapping_add(i as u64);
+                        let mut rng = Rng::derive(seed, stream);
+                        let mut sample = dataset.sample(i, &mut rng)?;
+                        // The network's draws for this sample, apart from the data's.
+                        sample.draw_key = Rng::derive(seed ^ DRAW_SALT, stream).next_u64();
+                        Ok(sample)
                     })
                     .collect();
                 let mut it = samples.into_iter();
@@ -224,6 +227,9 @@ impl<D: SampleSource + 'static> Loader<D> {
         }
     }
 }
+
+/// Separates the streams of the network's draws ([`Sample::draw_key`]) from the data's.
+const DRAW_SALT: u64 = 0x6472_6f70_636f_6e6e;
 
 /// The batches of one epoch, in order. Dropping it stops the background preparation.
 pub struct Epoch {

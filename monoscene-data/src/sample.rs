@@ -45,6 +45,10 @@ pub struct Sample {
     pub extrinsics: [[f64; 4]; 4],
     /// Whether the image (and projections) were flipped left-right.
     pub flipped: bool,
+    /// The key of the network's random draws for this sample (drop-connect's masks): set by
+    /// the loader from the run's seed, the epoch and the sample's index, so that whichever
+    /// data-parallel rank trains it draws the same; 0 elsewhere.
+    pub draw_key: u64,
 }
 
 impl Sample {
@@ -67,6 +71,8 @@ impl Sample {
 pub struct Batch {
     /// Sample names.
     pub names: Vec<String>,
+    /// The samples' [`Sample::draw_key`]s.
+    pub draw_keys: Vec<u64>,
     /// `(B, 3, H, W)` f32 normalized images.
     pub img: Tensor,
     /// Per 3D scale: `(B, N, 2)` i64 pixel coordinates `[u, v]`.
@@ -203,6 +209,7 @@ impl Batch {
             .collect();
         Ok(Batch {
             names: samples.iter().map(|s| s.name.clone()).collect(),
+            draw_keys: samples.iter().map(|s| s.draw_key).collect(),
             img,
             projected_pix,
             fov_mask,

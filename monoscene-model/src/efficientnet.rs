@@ -272,8 +272,9 @@ impl SqueezeExcite {
 }
 
 /// geffnet's `drop_connect`: in training, zero whole samples with probability `rate` and
-/// scale the others by `1 / (1 - rate)`.
-fn drop_connect(x: &Tensor, rate: f64, train: bool) -> Result<Tensor> {
+/// scale the others by `1 / (1 - rate)`. The draws of block `name` are keyed by the samples
+/// ([`crate::draws`]) where the trainer gives keys.
+fn drop_connect(x: &Tensor, rate: f64, train: bool, name: &str) -> Result<Tensor> {
     if !train || rate <= 0.0 {
         return Ok(x.clone());
     }
@@ -283,10 +284,11 @@ fn drop_connect(x: &Tensor, rate: f64, train: bool) -> Result<Tensor> {
     shape[0] = n;
     // Replayed when the block is recomputed in the backward pass (activation checkpointing).
     let mask = recompute::replayable(|| {
-        (Tensor::rand(0f32, 1f32, n, x.device())? + keep)?
-            .floor()?
-            .to_dtype(x.dtype())?
-            .reshape(shape)
+        let u = match crate::draws::uniforms(n, crate::draws::site(name)) {
+            Some(u) => Tensor::from_vec(u, n, x.device())?.to_dtype(DType::F32)?,
+            None => Tensor::rand(0f32, 1f32, n, x.device())?,
+        };
+        (u + keep)?.floor()?.to_dtype(x.dtype())?.reshape(shape)
     })?;
     (x / keep)?.broadcast_mul(&mask)
 }
@@ -376,7 +378,7 @@ impl Block {
         h = self.bn_out.after(&self.conv_out, &h, train)?;
         if self.residual {
             h = add_act(
-                drop_connect(&h, self.drop_connect_rate, train)?,
+                drop_connect(&h, self.drop_connect_rate, train, &self.name)?,
                 &[x],
                 Act::Identity,
             )?;
@@ -582,6 +584,36 @@ impl ModuleT for EfficientNet {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Keyed masks: a sample's mask is its own in any batch; about `rate` of the samples
+    /// are dropped, the others scaled by `1 / (1 - rate)`.
+    #[test]
+    fn drop_connect_masks_follow_the_sample_keys() -> Result<()> {
+        use crate::draws::with_sample_keys;
+        let dev = candle_core::Device::Cpu;
+        let x = Tensor::ones((2, 3, 2, 2), DType::F32, &dev)?;
+        let rows = |t: Tensor| -> Result<Vec<f32>> { t.flatten_all()?.to_vec1() };
+        let drop = |keys: &[u64], x: &Tensor| {
+            with_sample_keys(keys, || drop_connect(x, 0.5, true, "blocks.2.1"))
+        };
+        let both = rows(drop(&[5, 6], &x)?)?;
+        let apart = [
+            rows(drop(&[5], &x.narrow(0, 0, 1)?)?)?,
+            rows(drop(&[6], &x.narrow(0, 1, 1)?)?)?,
+        ]
+        .concat();
+        assert_eq!(both, apart);
+        let keys: Vec<u64> = (0..400).collect();
+        let many = rows(drop(&keys, &Tensor::ones((400, 1), DType::F32, &dev)?)?)?;
+        assert!(many.iter().all(|&v| v == 0.0 || v == 2.0));
+        let dropped = many.iter().filter(|&&v| v == 0.0).count();
+        assert!((150..250).contains(&dropped), "{dropped} of 400 dropped");
+        assert_eq!(
+            many,
+            rows(drop(&keys, &Tensor::ones((400, 1), DType::F32, &dev)?)?)?
+        );
+        Ok(())
+    }
 
     #[test]
     fn b7_and_b0_shapes_follow_geffnet() {

@@ -48,6 +48,7 @@ pub mod crp;
 pub mod ddr;
 pub mod device;
 pub mod dist;
+pub mod draws;
 pub mod efficientnet;
 pub mod error;
 pub mod flosp;

@@ -7,6 +7,7 @@ use candle_nn::{VarBuilder, VarMap};
 use monoscene_data::rng::Rng;
 use monoscene_data::Batch;
 use monoscene_losses::{LossInputs, Losses};
+use monoscene_model::draws::with_sample_keys;
 use monoscene_model::ops::{with_precision, Precision};
 use monoscene_model::recompute::{self, Checkpointing, Saved, SavedActivations};
 use monoscene_model::weights::{
@@ -369,7 +370,10 @@ impl Trainer {
         let (pix, fov) = self.projection(batch)?;
         let out = recompute::with_saved(self.options.saved, || {
             recompute::with_mode(self.options.checkpointing, || {
-                self.model.forward_t(&batch.img, pix, fov, true)
+                // Drop-connect's masks keyed by the batch's samples.
+                with_sample_keys(&batch.draw_keys, || {
+                    self.model.forward_t(&batch.img, pix, fov, true)
+                })
             })
         })?;
         let target = batch
@@ -429,7 +433,11 @@ impl Trainer {
     /// largest first; see [`recompute::report`]). Nothing changes: no weight, no statistic.
     pub fn memory_report(&self, batch: &Batch) -> Result<Vec<Saved>> {
         let (pix, fov) = self.projection(batch)?;
-        let (_, saved) = recompute::report(|| self.model.forward_t(&batch.img, pix, fov, true))?;
+        let (_, saved) = recompute::report(|| {
+            with_sample_keys(&batch.draw_keys, || {
+                self.model.forward_t(&batch.img, pix, fov, true)
+            })
+        })?;
         Ok(saved)
     }
 
