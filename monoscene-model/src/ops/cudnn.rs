@@ -10,7 +10,7 @@
 use super::geometry::Geometry;
 use candle_core::backend::BackendStorage;
 use candle_core::cuda_backend::cudarc::cudnn::{
-    sys, ConvBackwardData, ConvBackwardFilter, ConvForward, Cudnn, CudnnDataType,
+    self as cudnn, sys, ConvBackwardData, ConvBackwardFilter, ConvForward, Cudnn, CudnnDataType,
 };
 use candle_core::cuda_backend::cudarc::driver::{CudaSlice, DeviceRepr, ValidAsZeroBits};
 use candle_core::cuda_backend::{CudaDType, CudaDevice, DeviceId};
@@ -21,6 +21,36 @@ use std::sync::{Arc, OnceLock};
 
 /// The environment variable that lets f32 convolutions use TF32 tensor cores (`1`).
 pub const TF32_ENV: &str = "MONOSCENE_TF32";
+
+/// The environment variable bounding one convolution's cuDNN workspace, MiB (default 1024):
+/// an algorithm cuDNN's heuristics prefer that needs more gives way to one that needs little.
+pub const WORKSPACE_ENV: &str = "MONOSCENE_CUDNN_WORKSPACE_MB";
+
+fn workspace_cap() -> usize {
+    static CAP: OnceLock<usize> = OnceLock::new();
+    *CAP.get_or_init(|| {
+        let mb = std::env::var(WORKSPACE_ENV)
+            .ok()
+            .and_then(|v| v.trim().parse::<usize>().ok())
+            .unwrap_or(1024);
+        mb.saturating_mul(1 << 20)
+    })
+}
+
+/// cuDNN's preferred algorithm `best` and its workspace, or `fallback` (an algorithm of every
+/// 3-D geometry that needs little) where `best`'s workspace exceeds [`WORKSPACE_ENV`]'s bound.
+fn choose<A: Copy>(
+    best: A,
+    fallback: A,
+    size: impl Fn(A) -> std::result::Result<usize, cudnn::CudnnError>,
+) -> Result<(A, usize)> {
+    let e = candle_core::Error::wrap;
+    let bytes = size(best).map_err(e)?;
+    if bytes <= workspace_cap() {
+        return Ok((best, bytes));
+    }
+    Ok((fallback, size(fallback).map_err(e)?))
+}
 
 /// Which of a convolution's linear maps runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -140,8 +170,14 @@ where
         Map::Filter => &wd,
     };
     let count = out_dims.iter().map(|&d| d as usize).product();
-    let mut out: CudaSlice<T> = dev.alloc_zeros(count)?;
+    // SAFETY: uninitialised device memory; every launch below writes all of it (beta = 0),
+    // and the workspace is cuDNN's scratch.
+    let alloc = |n: usize| unsafe { dev.alloc::<u8>(n) };
+    let mut out: CudaSlice<T> = unsafe { dev.alloc(count)? };
     let scale = (T::from_f64(1.0), T::from_f64(0.0));
+    use sys::cudnnConvolutionBwdDataAlgo_t as D;
+    use sys::cudnnConvolutionBwdFilterAlgo_t as F;
+    use sys::cudnnConvolutionFwdAlgo_t as Y;
     // SAFETY: the descriptors above describe the packed buffers handed to each launch (the
     // geometry was checked against the operands' shapes by the op), all of dtype `T`.
     unsafe {
@@ -153,9 +189,13 @@ where
                     w: &w,
                     y: &y,
                 };
-                let algo = op.pick_algorithm().map_err(e)?;
-                let mut ws = dev.alloc_zeros::<u8>(op.get_workspace_size(algo).map_err(e)?)?;
-                op.launch(algo, Some(&mut ws), scale, &sa, &sb, &mut out)
+                let best = op.pick_algorithm().map_err(e)?;
+                let (algo, bytes) =
+                    choose(best, Y::CUDNN_CONVOLUTION_FWD_ALGO_IMPLICIT_GEMM, |a| {
+                        op.get_workspace_size(a)
+                    })?;
+                let mut ws = (bytes > 0).then(|| alloc(bytes)).transpose()?;
+                op.launch(algo, ws.as_mut(), scale, &sa, &sb, &mut out)
                     .map_err(e)?;
             }
             Map::Data => {
@@ -165,9 +205,12 @@ where
                     w: &w,
                     dy: &y,
                 };
-                let algo = op.pick_algorithm().map_err(e)?;
-                let mut ws = dev.alloc_zeros::<u8>(op.get_workspace_size(algo).map_err(e)?)?;
-                op.launch(algo, Some(&mut ws), scale, &mut out, &sb, &sa)
+                let best = op.pick_algorithm().map_err(e)?;
+                let (algo, bytes) = choose(best, D::CUDNN_CONVOLUTION_BWD_DATA_ALGO_1, |a| {
+                    op.get_workspace_size(a)
+                })?;
+                let mut ws = (bytes > 0).then(|| alloc(bytes)).transpose()?;
+                op.launch(algo, ws.as_mut(), scale, &mut out, &sb, &sa)
                     .map_err(e)?;
             }
             Map::Filter => {
@@ -177,9 +220,12 @@ where
                     dw: &w,
                     dy: &y,
                 };
-                let algo = op.pick_algorithm().map_err(e)?;
-                let mut ws = dev.alloc_zeros::<u8>(op.get_workspace_size(algo).map_err(e)?)?;
-                op.launch(algo, Some(&mut ws), scale, &sa, &mut out, &sb)
+                let best = op.pick_algorithm().map_err(e)?;
+                let (algo, bytes) = choose(best, F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_1, |a| {
+                    op.get_workspace_size(a)
+                })?;
+                let mut ws = (bytes > 0).then(|| alloc(bytes)).transpose()?;
+                op.launch(algo, ws.as_mut(), scale, &sa, &mut out, &sb)
                     .map_err(e)?;
             }
         }

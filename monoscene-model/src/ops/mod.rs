@@ -213,7 +213,7 @@ pub fn compute_pool(threads: usize) -> Result<rayon::ThreadPool, rayon::ThreadPo
 pub use conv::{conv3d, conv_transpose3d, Conv3dConfig, ConvTranspose3dConfig};
 pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
 #[cfg(feature = "cudnn")]
-pub use cudnn::TF32_ENV;
+pub use cudnn::{TF32_ENV, WORKSPACE_ENV};
 pub use isa::{bf16_available, isa, with_isa, Isa, IsaError, ISA_ENV};
 pub use path::{composed_forced, kernels_on, with_composed, COMPOSED_ENV, CUDNN_ENV};
 pub use pool::avg_pool3d;
