@@ -56,8 +56,6 @@ step ops_cuda "$BIN/bench_ops" --device cuda --runs 3
 step ops_cuda_bf16 "$BIN/bench_ops" --device cuda --runs 3 --bf16
 step networks_cuda "$BIN/bench_model" --device cuda --runs 3
 step networks_cuda_bf16 "$BIN/bench_model" --device cuda --runs 3 --bf16
-# f32 with TF32 tensor cores allowed, as PyTorch's default does for its convolutions.
-step networks_cuda_tf32 env MONOSCENE_TF32=1 "$BIN/bench_model" --device cuda --runs 3
 step train_nyu_full "$BIN/bench_train_step" --size full --checkpointing blocks --device cuda \
   --vs-cpu --steps 2 --dump "$OUT/nyu_full_batch.safetensors"
 if [ -d "$HERE/carry/MonoScene" ]; then
@@ -72,4 +70,7 @@ if [ -d "$HERE/carry/MonoScene" ]; then
   step torch_train_nyu_full "$PY" "$ROOT/benches/torch_train_step.py" --reference "$HERE/carry/MonoScene" \
     --batch "$OUT/nyu_full_batch.safetensors" --size full --device cuda --runs 2
 fi
+# f32 with TF32 tensor cores allowed, as PyTorch's default does for its convolutions (last:
+# the first step lost if the machine's time runs out).
+step networks_cuda_tf32 env MONOSCENE_TF32=1 "$BIN/bench_model" --device cuda --runs 3
 echo "done: $OUT"
