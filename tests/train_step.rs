@@ -53,7 +53,7 @@ fn batch(cfg: &Config, dev: &Device) -> Batch {
     let target = Tensor::from_vec(t, (1, x, y, z), dev).unwrap();
     Batch {
         names: vec!["fixed".into()],
-        draw_keys: vec![0],
+        draw_keys: None,
         img,
         projected_pix: vec![(1, pix)],
         fov_mask: vec![(1, fov)],

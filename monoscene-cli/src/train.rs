@@ -281,12 +281,15 @@ pub fn run(mut a: Args, ui: &Ui) -> Result<()> {
 }
 
 /// `--device cuda` on a rank of a launcher's job: the GPU of the rank's place among the ranks
-/// of its machine (`cuda:LOCAL_RANK`), so that each GPU trains one share. A numbered device is
-/// taken as given.
+/// of its machine (`cuda:LOCAL_RANK`, modulo the GPUs it sees: one when the launcher binds a
+/// GPU per rank), so that each GPU trains one share. A numbered device is taken as given.
 fn rank_device(spec: &str) -> String {
+    let gpus = monoscene::model::device::cuda_count();
     match monoscene::model::dist::launcher_local_rank() {
-        Some(local) if ["cuda", "gpu"].contains(&spec.trim().to_ascii_lowercase().as_str()) => {
-            format!("cuda:{local}")
+        Some(local)
+            if gpus > 0 && ["cuda", "gpu"].contains(&spec.trim().to_ascii_lowercase().as_str()) =>
+        {
+            format!("cuda:{}", local % gpus)
         }
         _ => spec.to_string(),
     }

@@ -512,7 +512,7 @@ pub fn build_sample(
         intrinsics: k,
         extrinsics: e.matrix_f64(),
         flipped,
-        draw_key: 0,
+        draw_key: None,
     })
 }
 

@@ -205,7 +205,7 @@ impl<D: SampleSource + 'static> Loader<D> {
                         let mut rng = Rng::derive(seed, stream);
                         let mut sample = dataset.sample(i, &mut rng)?;
                         // The network's draws for this sample, apart from the data's.
-                        sample.draw_key = Rng::derive(seed ^ DRAW_SALT, stream).next_u64();
+                        sample.draw_key = Some(Rng::derive(seed ^ DRAW_SALT, stream).next_u64());
                         Ok(sample)
                     })
                     .collect();

@@ -344,7 +344,7 @@ pub fn build_sample(
         intrinsics: k,
         extrinsics: extrinsics.matrix_f64(),
         flipped,
-        draw_key: 0,
+        draw_key: None,
     })
 }
 
@@ -379,7 +379,7 @@ pub fn inference_sample(
         intrinsics: k,
         extrinsics: extrinsics.matrix_f64(),
         flipped: false,
-        draw_key: 0,
+        draw_key: None,
     })
 }
 

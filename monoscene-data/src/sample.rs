@@ -47,8 +47,8 @@ pub struct Sample {
     pub flipped: bool,
     /// The key of the network's random draws for this sample (drop-connect's masks): set by
     /// the loader from the run's seed, the epoch and the sample's index, so that whichever
-    /// data-parallel rank trains it draws the same; 0 elsewhere.
-    pub draw_key: u64,
+    /// data-parallel rank trains it draws the same; `None` elsewhere (fresh draws).
+    pub draw_key: Option<u64>,
 }
 
 impl Sample {
@@ -71,8 +71,8 @@ impl Sample {
 pub struct Batch {
     /// Sample names.
     pub names: Vec<String>,
-    /// The samples' [`Sample::draw_key`]s.
-    pub draw_keys: Vec<u64>,
+    /// The samples' [`Sample::draw_key`]s, where every sample has one.
+    pub draw_keys: Option<Vec<u64>>,
     /// `(B, 3, H, W)` f32 normalized images.
     pub img: Tensor,
     /// Per 3D scale: `(B, N, 2)` i64 pixel coordinates `[u, v]`.

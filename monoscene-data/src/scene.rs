@@ -162,7 +162,7 @@ pub fn custom_sample(
             intrinsics: k,
             extrinsics,
             flipped: false,
-            draw_key: 0,
+            draw_key: None,
         },
         volume,
     ))

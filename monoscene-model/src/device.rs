@@ -61,6 +61,17 @@ pub fn parse(spec: &str) -> Result<Device, DeviceError> {
     })
 }
 
+/// The CUDA devices this process sees (0 in a build without CUDA, or with no driver).
+pub fn cuda_count() -> usize {
+    #[cfg(feature = "cuda")]
+    {
+        use candle_core::cuda_backend::cudarc::driver::CudaContext;
+        CudaContext::device_count().map_or(0, |n| n.max(0) as usize)
+    }
+    #[cfg(not(feature = "cuda"))]
+    0
+}
+
 /// The name [`parse`] takes for `device` (`cpu`, `cuda:N`, `metal:N`).
 pub fn name(device: &Device) -> String {
     match device.location() {

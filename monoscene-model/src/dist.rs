@@ -3,8 +3,8 @@
 //! thread belongs to ([`with_group`]), and ranks as threads of one process ([`ThreadGroup`]),
 //! which the tests use and which runs several ranks on one machine without a launcher.
 //!
-//! Every reduction sums in rank order and gives every rank the same bits, so that ranks that
-//! start equal stay equal.
+//! Every reduction gives every rank the same bits, so that ranks that start equal stay equal
+//! (the thread ranks and MPI sum in rank order, NCCL in its ring's).
 
 use candle_core::backend::{BackendDevice, BackendStorage};
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
@@ -59,7 +59,7 @@ pub trait Collective: Send + Sync {
     /// Returns when every rank has called it.
     fn barrier(&self) -> Result<(), DistError>;
     /// The operations run so far and the seconds spent in them (waiting for the other ranks
-    /// included), where the transport counts them.
+    /// included), where the transport counts them; a GPU transport's until they are queued.
     fn spent(&self) -> Option<(u64, f64)> {
         None
     }
@@ -171,11 +171,12 @@ pub fn launcher_ranks() -> Option<usize> {
 }
 
 /// The environment variables by which MPI launchers give a process its rank among those of
-/// its machine (which GPU it takes).
+/// its machine (which GPU it takes). Slurm's last: a launcher started inside an allocation (MPICH's Hydra) leaves its own
+/// proxies' `SLURM_LOCALID` to every rank.
 pub const LAUNCHER_LOCAL_RANK_VARS: [&str; 3] = [
     "OMPI_COMM_WORLD_LOCAL_RANK",
-    "SLURM_LOCALID",
     "MPI_LOCALRANKID",
+    "SLURM_LOCALID",
 ];
 
 /// This process's rank among the launcher's processes on this machine, when a launcher says.

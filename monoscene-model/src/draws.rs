@@ -4,7 +4,8 @@
 //! key and of what it is for. One process and N data-parallel ranks then draw the same masks
 //! for the same scene, whichever rank holds it and whatever else is in its batch.
 //!
-//! Outside a [`with_sample_keys`] scope the draws come from candle's generator, as before.
+//! Outside a [`with_sample_keys`] scope (samples that did not come from the loader) the draws
+//! come from candle's generator.
 
 use monoscene_data::rng::Rng;
 use std::cell::RefCell;

@@ -5,7 +5,8 @@
 //! NCCL's unique id from rank 0 to the others.
 //!
 //! Faults: NCCL itself waits on a dead peer; the launcher (`mpirun`, `srun`) ends the job when
-//! a rank exits, and the host group's watchdog ends a rank that waits too long.
+//! a rank exits, and the host group's watchdog ends a rank whose next MPI call waits too long.
+//! [`Collective::spent`] counts NCCL's operations until they are queued on the stream.
 
 use candle_core::backend::BackendStorage;
 use candle_core::cuda_backend::cudarc::driver::{DeviceRepr, ValidAsZeroBits};
@@ -20,6 +21,7 @@ use std::time::Instant;
 /// NCCL's communicator over the ranks of a host group, one GPU per rank.
 pub struct NcclGroup {
     comm: Mutex<Comm>,
+    device: Device,
     host: Arc<dyn Collective>,
     calls: AtomicU64,
     micros: AtomicU64,
@@ -64,6 +66,11 @@ impl NcclGroup {
         for (d, b) in internal.iter_mut().zip(&bytes) {
             *d = *b as std::ffi::c_char;
         }
+        // NCCL takes the current device: this one's.
+        cuda.cuda_stream()
+            .context()
+            .bind_to_thread()
+            .map_err(|e| nccl_error("device", e))?;
         let comm = Comm::from_rank(
             cuda.cuda_stream(),
             host.rank(),
@@ -73,6 +80,7 @@ impl NcclGroup {
         .map_err(|e| nccl_error("communicator", e.0))?;
         Ok(Self {
             comm: Mutex::new(comm),
+            device: device.clone(),
             host,
             calls: AtomicU64::new(0),
             micros: AtomicU64::new(0),
@@ -155,6 +163,13 @@ impl Collective for NcclGroup {
     fn all_reduce_tensor(&self, t: &Tensor) -> candle_core::Result<Tensor> {
         if !t.device().is_cuda() {
             return monoscene_model::dist::host_all_reduce(self, t);
+        }
+        if !t.device().same_device(&self.device) {
+            bail!(
+                "all-reduce of a tensor on {}: this rank's NCCL communicator is on {}",
+                monoscene_model::device::name(t.device()),
+                monoscene_model::device::name(&self.device)
+            )
         }
         let t0 = Instant::now();
         let out = t.contiguous()?.apply_op1_no_bwd(&NcclSum(self))?;

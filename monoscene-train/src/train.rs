@@ -63,8 +63,9 @@ pub type Result<T> = std::result::Result<T, TrainError>;
 
 /// Replaces the gradients of `vars` by their mean over the ranks of `group`, in one
 /// all-reduce. A variable without a gradient keeps none (the optimizer leaves it alone, as in
-/// one process); every rank runs the same network, so the same variables have one, and a
-/// rank whose gradients differ in size is found by the all-reduce.
+/// one process); every rank runs the same network, so the same variables have one. A rank
+/// whose gradients differ in number is found first, over the host group (NCCL would not).
+/// The host reduction pays for the check since it ships rank 0's count anyway.
 fn average_gradients(
     group: &dyn monoscene_model::dist::Collective,
     vars: &[Var],
@@ -74,6 +75,15 @@ fn average_gradients(
         .iter()
         .filter(|v| grads.get(v.as_tensor()).is_some())
         .collect();
+    let count: usize = with.iter().map(|v| v.as_tensor().elem_count()).sum();
+    let mut theirs = (count as u64).to_le_bytes().to_vec();
+    group.broadcast(0, &mut theirs)?;
+    if theirs != (count as u64).to_le_bytes() {
+        return Err(monoscene_model::dist::DistError::Mismatch(format!(
+            "rank 0 averages another number of gradient values than this rank's {count}"
+        ))
+        .into());
+    }
     let Some(first) = with.first() else {
         return Ok(());
     };
@@ -99,6 +109,15 @@ fn average_gradients(
         grads.insert(t, g);
     }
     Ok(())
+}
+
+/// `f` with drop-connect's masks keyed by `batch`'s samples, where the loader gave them keys
+/// (else fresh draws).
+fn keyed<R>(batch: &Batch, f: impl FnOnce() -> R) -> R {
+    match &batch.draw_keys {
+        Some(keys) => with_sample_keys(keys, f),
+        None => f(),
+    }
 }
 
 /// How to train.
@@ -370,10 +389,7 @@ impl Trainer {
         let (pix, fov) = self.projection(batch)?;
         let out = recompute::with_saved(self.options.saved, || {
             recompute::with_mode(self.options.checkpointing, || {
-                // Drop-connect's masks keyed by the batch's samples.
-                with_sample_keys(&batch.draw_keys, || {
-                    self.model.forward_t(&batch.img, pix, fov, true)
-                })
+                keyed(batch, || self.model.forward_t(&batch.img, pix, fov, true))
             })
         })?;
         let target = batch
@@ -434,9 +450,7 @@ impl Trainer {
     pub fn memory_report(&self, batch: &Batch) -> Result<Vec<Saved>> {
         let (pix, fov) = self.projection(batch)?;
         let (_, saved) = recompute::report(|| {
-            with_sample_keys(&batch.draw_keys, || {
-                self.model.forward_t(&batch.img, pix, fov, true)
-            })
+            keyed(batch, || self.model.forward_t(&batch.img, pix, fov, true))
         })?;
         Ok(saved)
     }

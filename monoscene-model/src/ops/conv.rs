@@ -318,6 +318,33 @@ impl CustomOp3 for BiasedConv {
         Ok((y, shape))
     }
 
+    #[cfg(feature = "cudnn")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+        s3: &candle_core::CudaStorage,
+        l3: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        use candle_core::backend::BackendStorage;
+        let (y, shape) = self.0.cuda_fwd(s1, l1, s2, l2)?;
+        let channels = shape.dims()[1];
+        if l3.dims() != [channels] {
+            bail!(
+                "conv: bias of shape {:?} for {channels} channels",
+                l3.dims()
+            )
+        }
+        // The bias broadcast over the output (stride 0 on every axis but the channels').
+        let mut stride = vec![0; shape.rank()];
+        stride[1] = l3.stride()[0];
+        let bias = Layout::new(shape.clone(), stride, l3.start_offset());
+        let out = y.binary_impl::<candle_core::op::Add>(s3, &Layout::contiguous(&shape), &bias)?;
+        Ok((out, shape))
+    }
+
     fn bwd(
         &self,
         x: &Tensor,
@@ -327,7 +354,15 @@ impl CustomOp3 for BiasedConv {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (gx, gw) = self.0.bwd(x, w, res, grad)?;
-        let gb = grad.contiguous()?.apply_op1_no_bwd(&ChannelSum)?;
+        let grad = grad.contiguous()?;
+        let gb = if super::path::kernels(&grad) {
+            grad.apply_op1_no_bwd(&ChannelSum)?
+        } else {
+            let axes: Vec<usize> = (0..grad.rank()).filter(|&a| a != 1).collect();
+            grad.to_dtype(DType::F32)?
+                .sum(axes)?
+                .to_dtype(grad.dtype())?
+        };
         Ok((gx, gw, Some(gb)))
     }
 }
@@ -359,6 +394,16 @@ fn apply_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> R
 fn cudnn_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> Result<Tensor> {
     let x = x.contiguous()?;
     let w = w.to_dtype(x.dtype())?.contiguous()?;
+    // Where a gradient is tracked, the bias is added inside the op (one tensor in the graph).
+    let tracked = x.track_op() || w.track_op() || bias.is_some_and(|b| b.track_op());
+    let fused = match bias {
+        Some(b) if tracked => Some(b.to_dtype(x.dtype())?.contiguous()?),
+        _ => None,
+    };
+    let run = |xp: &Tensor, op: ConvOp| match &fused {
+        Some(b) => xp.apply_op3(&w, b, BiasedConv(op)),
+        None => xp.apply_op2(&w, op),
+    };
     let (xd, wd) = (dims5(x.dims(), "input")?, dims5(w.dims(), "weight")?);
     // The tensor axis of spatial axis `a` (a 4-D tensor has no depth axis, nor padding there).
     let axis = |a: usize| a + x.rank() - 3;
@@ -382,7 +427,7 @@ fn cudnn_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> R
             if !ConvOp::symmetric(&inner.geometry(xp.dims(), w.dims())?) {
                 bail!("conv: no symmetric padding found for {op:?}")
             }
-            let mut y = xp.apply_op2(&w, inner)?;
+            let mut y = run(&xp, inner)?;
             for (a, (&got, &want)) in natural.iter().zip(&op.size).enumerate() {
                 if got > want {
                     y = y.narrow(axis(a), 0, want)?;
@@ -394,11 +439,14 @@ fn cudnn_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> R
             if !ConvOp::symmetric(&op.geometry(x.dims(), w.dims())?) {
                 return composed_forward(&x, &w, bias, op);
             }
-            x.apply_op2(&w, op)?
+            run(&x, op)?
         }
         Kind::BackwardWeight => bail!("conv: the weight gradient is no forward map"),
     };
-    add_bias(y, bias)
+    match fused {
+        Some(_) => Ok(y),
+        None => add_bias(y, bias),
+    }
 }
 
 /// `y` plus a per-channel `bias`.
@@ -590,6 +638,14 @@ mod tests {
     /// kernels, which take both geometries. The maps themselves run in the GPU check.
     #[test]
     fn cudnn_route_pads_and_cuts_to_the_same_map() {
+        // Composed: the bias gradient of the op as candle sums it, as on a GPU.
+        for composed in [false, true] {
+            with_composed(composed, cudnn_route_cases);
+        }
+    }
+
+    fn cudnn_route_cases() {
+        let composed = super::super::composed_forced();
         let fwd = |x: &[usize], w: &[usize], s, d, lo, hi, groups| {
             let (x, w) = (var(x, 5), var(w, 6));
             let op = forward_op(
@@ -697,20 +753,19 @@ mod tests {
             };
             let b = var(&[cout], 7);
             let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), Some(b.as_tensor()));
-            let direct = with_composed(false, || apply_forward(xt, wt, bt, op)).unwrap();
-            let routed = with_composed(false, || cudnn_forward(xt, wt, bt, op)).unwrap();
+            let name = &format!("{name} (composed: {composed})");
+            let direct = apply_forward(xt, wt, bt, op).unwrap();
+            let routed = cudnn_forward(xt, wt, bt, op).unwrap();
             assert_eq!(direct.dims(), routed.dims(), "{name}: shape");
             close_within(&values(&routed), &values(&direct), 1e-5, name);
             let weights =
                 Tensor::from_vec(rand(direct.elem_count(), 8), direct.shape(), &Device::Cpu)
                     .unwrap();
             let loss = |y: &Tensor| (y * &weights).unwrap().sum_all().unwrap();
-            let (gd, gr) = with_composed(false, || {
-                (
-                    loss(&direct).backward().unwrap(),
-                    loss(&routed).backward().unwrap(),
-                )
-            });
+            let (gd, gr) = (
+                loss(&direct).backward().unwrap(),
+                loss(&routed).backward().unwrap(),
+            );
             for (what, v) in [("x", &x), ("w", &w), ("bias", &b)] {
                 close_within(
                     &values(gr.get(v.as_tensor()).unwrap()),

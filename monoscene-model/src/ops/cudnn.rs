@@ -37,19 +37,22 @@ fn workspace_cap() -> usize {
     })
 }
 
-/// cuDNN's preferred algorithm `best` and its workspace, or `fallback` (an algorithm of every
-/// 3-D geometry that needs little) where `best`'s workspace exceeds [`WORKSPACE_ENV`]'s bound.
+/// cuDNN's preferred algorithm `best` and its workspace, or `fallback` (one that needs little
+/// scratch memory) where `best`'s workspace exceeds [`WORKSPACE_ENV`]'s bound and cuDNN takes
+/// `fallback` for this geometry within it.
 fn choose<A: Copy>(
     best: A,
     fallback: A,
     size: impl Fn(A) -> std::result::Result<usize, cudnn::CudnnError>,
 ) -> Result<(A, usize)> {
-    let e = candle_core::Error::wrap;
-    let bytes = size(best).map_err(e)?;
+    let bytes = size(best).map_err(candle_core::Error::wrap)?;
     if bytes <= workspace_cap() {
         return Ok((best, bytes));
     }
-    Ok((fallback, size(fallback).map_err(e)?))
+    match size(fallback) {
+        Ok(small) if small <= workspace_cap() => Ok((fallback, small)),
+        _ => Ok((best, bytes)),
+    }
 }
 
 /// Which of a convolution's linear maps runs.

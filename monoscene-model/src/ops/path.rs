@@ -60,12 +60,14 @@ pub fn with_composed<R>(on: bool, f: impl FnOnce() -> R) -> R {
 /// cuDNN (in a `cudnn` build): they run as compositions there too (the GPU check compares both).
 pub const CUDNN_ENV: &str = "MONOSCENE_CUDNN";
 
-/// Whether the convolutions on `t` run through cuDNN: a CUDA tensor in a `cudnn` build, unless
-/// [`CUDNN_ENV`] is `0`.
+/// Whether the convolutions on `t` run through cuDNN: a CUDA tensor of f32, bf16 or f16 in a
+/// `cudnn` build, unless [`CUDNN_ENV`] is `0`.
 pub(crate) fn cudnn(t: &Tensor) -> bool {
+    use candle_core::DType;
     static OFF: OnceLock<bool> = OnceLock::new();
     cfg!(feature = "cudnn")
         && t.device().is_cuda()
+        && matches!(t.dtype(), DType::F32 | DType::BF16 | DType::F16)
         && !*OFF.get_or_init(|| std::env::var(CUDNN_ENV).is_ok_and(|v| v == "0"))
 }
 
