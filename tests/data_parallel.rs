@@ -103,16 +103,7 @@ fn run(d: &Data, out: &Path, group: Option<Arc<dyn Collective>>, isa: Isa) -> Ru
 
 /// Runs `f(rank handle)` on two thread ranks; their results in rank order.
 fn on_two_ranks<R: Send>(f: impl Fn(Arc<dyn Collective>) -> R + Sync) -> Vec<R> {
-    std::thread::scope(|s| {
-        let handles: Vec<_> = ThreadGroup::new(2)
-            .into_iter()
-            .map(|g| {
-                let f = &f;
-                s.spawn(move || f(Arc::new(g)))
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap()).collect()
-    })
+    ThreadGroup::run(2, |g| f(Arc::new(g)))
 }
 
 fn records(dir: &Path, key: &str) -> Vec<f64> {

@@ -238,6 +238,23 @@ impl ThreadGroup {
             .collect()
     }
 
+    /// Runs `f` on `size` ranks, each a thread of its own holding its handle; their results in
+    /// rank order. A rank that panics fails the others' next operation, and its panic goes on
+    /// here.
+    pub fn run<R: Send>(size: usize, f: impl Fn(ThreadGroup) -> R + Sync) -> Vec<R> {
+        std::thread::scope(|s| {
+            let f = &f;
+            let handles: Vec<_> = Self::new(size)
+                .into_iter()
+                .map(|g| s.spawn(move || f(g)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        })
+    }
+
     /// Marks this rank failed: the others' operations fail naming it, with `why`.
     pub fn fail(&self, why: &str) {
         let mut s = self.lock();
@@ -396,25 +413,16 @@ mod tests {
 
     #[test]
     fn thread_ranks_reduce_broadcast_and_name_a_failed_rank() {
-        let ranks = ThreadGroup::new(3);
-        let out: Vec<(Vec<f32>, Vec<f64>, Vec<u8>)> = std::thread::scope(|s| {
-            let hs: Vec<_> = ranks
-                .into_iter()
-                .map(|g| {
-                    s.spawn(move || {
-                        let r = g.rank() as f32;
-                        let mut a = vec![r, 1.0, 0.5 * r];
-                        g.all_reduce_f32(&mut a).unwrap();
-                        let mut b = vec![r as f64 + 0.25; 2];
-                        g.all_reduce_f64(&mut b).unwrap();
-                        let mut c = vec![g.rank() as u8; g.rank() + 1];
-                        g.broadcast(2, &mut c).unwrap();
-                        g.barrier().unwrap();
-                        (a, b, c)
-                    })
-                })
-                .collect();
-            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        let out = ThreadGroup::run(3, |g| {
+            let r = g.rank() as f32;
+            let mut a = vec![r, 1.0, 0.5 * r];
+            g.all_reduce_f32(&mut a).unwrap();
+            let mut b = vec![r as f64 + 0.25; 2];
+            g.all_reduce_f64(&mut b).unwrap();
+            let mut c = vec![g.rank() as u8; g.rank() + 1];
+            g.broadcast(2, &mut c).unwrap();
+            g.barrier().unwrap();
+            (a, b, c)
         });
         for (a, b, c) in &out {
             assert_eq!(a, &[3.0, 3.0, 1.5]);
@@ -453,18 +461,9 @@ mod tests {
         );
 
         // Ranks that reduce buffers of different lengths.
-        let ranks = ThreadGroup::new(2);
-        let errs: Vec<DistError> = std::thread::scope(|s| {
-            let hs: Vec<_> = ranks
-                .into_iter()
-                .map(|g| {
-                    s.spawn(move || {
-                        let mut v = vec![0.0f64; 1 + g.rank()];
-                        g.all_reduce_f64(&mut v).unwrap_err()
-                    })
-                })
-                .collect();
-            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        let errs = ThreadGroup::run(2, |g| {
+            let mut v = vec![0.0f64; 1 + g.rank()];
+            g.all_reduce_f64(&mut v).unwrap_err()
         });
         assert!(errs.iter().all(|e| matches!(e, DistError::Mismatch(_))));
     }
@@ -474,27 +473,18 @@ mod tests {
     #[test]
     fn tensors_reduce_and_gradients_sum_over_ranks() {
         use candle_core::{Device, Var};
-        let ranks = ThreadGroup::new(2);
-        let out: Vec<(Vec<f64>, Vec<f32>, Vec<f32>)> = std::thread::scope(|s| {
-            let hs: Vec<_> = ranks
-                .into_iter()
-                .map(|g| {
-                    s.spawn(move || {
-                        let g: Arc<dyn Collective> = Arc::new(g);
-                        let r = g.rank() as f64;
-                        let t = Tensor::new(&[r, 2.0 * r + 1.0], &Device::Cpu).unwrap();
-                        let sum = g.all_reduce_tensor(&t).unwrap().to_vec1().unwrap();
-                        let x = Var::new(&[1f32, 2.0, 3.0], &Device::Cpu).unwrap();
-                        let y = sum_gradients(g.clone(), x.as_tensor()).unwrap();
-                        // Rank r's loss weighs the values by r + 1.
-                        let loss = (&y * (r + 1.0)).unwrap().sum_all().unwrap();
-                        let grads = loss.backward().unwrap();
-                        let gx = grads.get(x.as_tensor()).unwrap().to_vec1().unwrap();
-                        (sum, y.to_vec1().unwrap(), gx)
-                    })
-                })
-                .collect();
-            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        let out = ThreadGroup::run(2, |g| {
+            let g: Arc<dyn Collective> = Arc::new(g);
+            let r = g.rank() as f64;
+            let t = Tensor::new(&[r, 2.0 * r + 1.0], &Device::Cpu).unwrap();
+            let sum: Vec<f64> = g.all_reduce_tensor(&t).unwrap().to_vec1().unwrap();
+            let x = Var::new(&[1f32, 2.0, 3.0], &Device::Cpu).unwrap();
+            let y = sum_gradients(g.clone(), x.as_tensor()).unwrap();
+            // Rank r's loss weighs the values by r + 1.
+            let loss = (&y * (r + 1.0)).unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            let gx: Vec<f32> = grads.get(x.as_tensor()).unwrap().to_vec1().unwrap();
+            (sum, y.to_vec1::<f32>().unwrap(), gx)
         });
         for (sum, y, gx) in &out {
             assert_eq!(sum, &[1.0, 4.0]);

@@ -586,21 +586,12 @@ mod tests {
             ))
         };
         let one = run(&x, &r)?;
-        let ranks: Vec<_> = std::thread::scope(|s| {
-            let hs: Vec<_> = ThreadGroup::new(2)
-                .into_iter()
-                .map(|g| {
-                    let (x, r) = (&x, &r);
-                    s.spawn(move || {
-                        let i = g.rank();
-                        let g: std::sync::Arc<dyn Collective> = std::sync::Arc::new(g);
-                        crate::ops::with_composed(composed, || {
-                            with_group(g, || run(&x.narrow(0, i, 1)?, &r.narrow(0, i, 1)?))
-                        })
-                    })
-                })
-                .collect();
-            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        let ranks = ThreadGroup::run(2, |g| {
+            let i = g.rank();
+            let g: std::sync::Arc<dyn Collective> = std::sync::Arc::new(g);
+            crate::ops::with_composed(composed, || {
+                with_group(g, || run(&x.narrow(0, i, 1)?, &r.narrow(0, i, 1)?))
+            })
         });
         let close = |a: &[f32], b: &[f32], what: &str| {
             for (p, q) in a.iter().zip(b) {

@@ -170,9 +170,7 @@ impl ConvOp {
     /// from `i` to `o` with `p` zeros at both ends of every axis.
     fn symmetric(g: &Geometry) -> bool {
         (0..3).all(|a| {
-            let span = g.d[a] * (g.k[a] - 1) + 1;
-            let padded = g.i[a] + 2 * g.p[a];
-            padded >= span && (padded - span) / g.s[a] + 1 == g.o[a]
+            Geometry::out_size(g.i[a], g.k[a], g.s[a], g.d[a], g.p[a], g.p[a]) == Some(g.o[a])
         })
     }
 
@@ -411,13 +409,12 @@ fn cudnn_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> R
         Kind::Forward => {
             let (mut xp, mut natural) = (x.clone(), op.size);
             for a in 0..3 {
-                let span = op.d[a] * (wd[a + 2] - 1) + 1;
-                let need = (op.size[a] - 1) * op.s[a] + span;
-                let have = xd[a + 2] + 2 * op.p[a];
-                if need > have {
-                    xp = xp.pad_with_zeros(axis(a), 0, need - have)?;
-                } else {
-                    natural[a] = (have - span) / op.s[a] + 1;
+                let (i, k, s, d, p) = (xd[a + 2], wd[a + 2], op.s[a], op.d[a], op.p[a]);
+                // The padded length the outputs read, against what symmetric padding gives.
+                let need = (op.size[a] - 1) * s + d * (k - 1) + 1;
+                match Geometry::out_size(i, k, s, d, p, p) {
+                    Some(o) if i + 2 * p >= need => natural[a] = o,
+                    _ => xp = xp.pad_with_zeros(axis(a), 0, need - i - 2 * p)?,
                 }
             }
             let inner = ConvOp {

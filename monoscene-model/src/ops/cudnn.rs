@@ -37,22 +37,27 @@ fn workspace_cap() -> usize {
     })
 }
 
-/// cuDNN's preferred algorithm `best` and its workspace, or `fallback` (one that needs little
-/// scratch memory) where `best`'s workspace exceeds [`WORKSPACE_ENV`]'s bound and cuDNN takes
-/// `fallback` for this geometry within it.
+/// cuDNN's preferred algorithm `best`, or `fallback` (one that needs little scratch memory)
+/// where `best`'s workspace exceeds [`WORKSPACE_ENV`]'s bound and cuDNN takes `fallback` for
+/// this geometry within it; with the chosen one's workspace (none where it needs none).
 fn choose<A: Copy>(
+    dev: &CudaDevice,
     best: A,
     fallback: A,
     size: impl Fn(A) -> std::result::Result<usize, cudnn::CudnnError>,
-) -> Result<(A, usize)> {
+) -> Result<(A, Option<CudaSlice<u8>>)> {
     let bytes = size(best).map_err(candle_core::Error::wrap)?;
-    if bytes <= workspace_cap() {
-        return Ok((best, bytes));
-    }
-    match size(fallback) {
-        Ok(small) if small <= workspace_cap() => Ok((fallback, small)),
-        _ => Ok((best, bytes)),
-    }
+    let cap = workspace_cap();
+    let (algo, bytes) = match bytes <= cap {
+        true => (best, bytes),
+        false => match size(fallback) {
+            Ok(small) if small <= cap => (fallback, small),
+            _ => (best, bytes),
+        },
+    };
+    // SAFETY: uninitialised device memory: the workspace is cuDNN's scratch.
+    let ws = (bytes > 0).then(|| unsafe { dev.alloc::<u8>(bytes) });
+    Ok((algo, ws.transpose()?))
 }
 
 /// Which of a convolution's linear maps runs.
@@ -173,9 +178,7 @@ where
         Map::Filter => &wd,
     };
     let count = out_dims.iter().map(|&d| d as usize).product();
-    // SAFETY: uninitialised device memory; every launch below writes all of it (beta = 0),
-    // and the workspace is cuDNN's scratch.
-    let alloc = |n: usize| unsafe { dev.alloc::<u8>(n) };
+    // SAFETY: uninitialised device memory; every launch below writes all of it (beta = 0).
     let mut out: CudaSlice<T> = unsafe { dev.alloc(count)? };
     let scale = (T::from_f64(1.0), T::from_f64(0.0));
     use sys::cudnnConvolutionBwdDataAlgo_t as D;
@@ -193,11 +196,12 @@ where
                     y: &y,
                 };
                 let best = op.pick_algorithm().map_err(e)?;
-                let (algo, bytes) =
-                    choose(best, Y::CUDNN_CONVOLUTION_FWD_ALGO_IMPLICIT_GEMM, |a| {
-                        op.get_workspace_size(a)
-                    })?;
-                let mut ws = (bytes > 0).then(|| alloc(bytes)).transpose()?;
+                let (algo, mut ws) = choose(
+                    dev,
+                    best,
+                    Y::CUDNN_CONVOLUTION_FWD_ALGO_IMPLICIT_GEMM,
+                    |a| op.get_workspace_size(a),
+                )?;
                 op.launch(algo, ws.as_mut(), scale, &sa, &sb, &mut out)
                     .map_err(e)?;
             }
@@ -209,10 +213,10 @@ where
                     dy: &y,
                 };
                 let best = op.pick_algorithm().map_err(e)?;
-                let (algo, bytes) = choose(best, D::CUDNN_CONVOLUTION_BWD_DATA_ALGO_1, |a| {
-                    op.get_workspace_size(a)
-                })?;
-                let mut ws = (bytes > 0).then(|| alloc(bytes)).transpose()?;
+                let (algo, mut ws) =
+                    choose(dev, best, D::CUDNN_CONVOLUTION_BWD_DATA_ALGO_1, |a| {
+                        op.get_workspace_size(a)
+                    })?;
                 op.launch(algo, ws.as_mut(), scale, &mut out, &sb, &sa)
                     .map_err(e)?;
             }
@@ -224,10 +228,10 @@ where
                     dy: &y,
                 };
                 let best = op.pick_algorithm().map_err(e)?;
-                let (algo, bytes) = choose(best, F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_1, |a| {
-                    op.get_workspace_size(a)
-                })?;
-                let mut ws = (bytes > 0).then(|| alloc(bytes)).transpose()?;
+                let (algo, mut ws) =
+                    choose(dev, best, F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_1, |a| {
+                        op.get_workspace_size(a)
+                    })?;
                 op.launch(algo, ws.as_mut(), scale, &sa, &mut out, &sb)
                     .map_err(e)?;
             }
