@@ -1,18 +1,16 @@
 //! Data-parallel training with ranks as threads ([`ThreadGroup`]) against one process with the
-//! same global batch, on generated rooms: the losses of every step, the validation metrics,
-//! the final weights and batch-norm running statistics; validation sharded over the ranks;
-//! only rank 0 writes. Drop-connect is on: its masks are keyed by the samples, so the ranks
-//! draw those of one process (unkeyed draws move the first loss by 2e-3).
+//! same global batch, on generated rooms: the losses of every step, the validation metrics and
+//! every tensor of the last checkpoint (weights, batch-norm running statistics, optimizer
+//! moments); validation sharded over the ranks; only rank 0 writes. Drop-connect is on: its
+//! masks are keyed by the samples, so the ranks draw those of one process.
 //!
-//! Two ranks compute each scene's forward alone and sum in another order than one process
-//! does, so their results differ from it by rounding, which this network amplifies (batch
-//! norm over the few values of its deepest 2D features, and AdamW, which moves each weight by
-//! about `lr * sign(g)`, whatever the size of `g`). The first step's losses, from equal
-//! weights, agree to 1e-5; what follows is held to five times the distance between two of the
-//! kernels' own instruction sets in one process (validation IoU, a count of voxels, to 0.1
-//! points).
+//! With one scene per rank the two are equal to the bit, on every kernel path of the CPU: each
+//! kernel computes a sample as in a batch of one, every sum over a batch adds the samples'
+//! f32 parts in sample order, and the ranks add theirs in rank order. Anything less would not
+//! do: AdamW moves each weight by about `lr * sign(g)` however small `g`, so a last-bit
+//! difference in a near-zero gradient moves the weights by 1e-3 (relative L2) in three steps.
 
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use monoscene::data::synthetic;
 use monoscene::dataset::{SampleOptions, SceneDataset};
 use monoscene::demo::{demo_config, sample_options, train_options};
@@ -21,7 +19,6 @@ use monoscene::model::dist::{with_group, Collective, ThreadGroup};
 use monoscene::model::ops::{with_isa, Isa};
 use monoscene::model::{Config, Dataset};
 use monoscene::train::Trainer;
-use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -63,15 +60,22 @@ fn trainer(d: &Data) -> Trainer {
     Trainer::new(&d.cfg, options, None, &Device::Cpu).unwrap()
 }
 
-/// [`STEPS`] steps of batch 2 into `out`, in `group` when given, on the kernels of `isa`.
-fn run(d: &Data, out: &Path, group: Option<Arc<dyn Collective>>, isa: Isa) -> RunState {
+/// [`STEPS`] steps of global batch `batch` into `out`, in `group` when given, on the kernels of
+/// `isa`.
+fn run(
+    d: &Data,
+    out: &Path,
+    batch: usize,
+    group: Option<Arc<dyn Collective>>,
+    isa: Isa,
+) -> RunState {
     let body = || {
         let mut trainer = trainer(d);
         let fit_opts = FitOptions {
-            epochs: 2,
+            epochs: STEPS,
             max_steps: Some(STEPS),
             max_seconds: None,
-            batch_size: 2,
+            batch_size: batch,
             accumulate: 1,
             seed: 9,
             checkpoint_every: 100,
@@ -115,93 +119,76 @@ fn records(dir: &Path, key: &str) -> Vec<f64> {
         .collect()
 }
 
-/// The relative L2 distances of the weights and of the running statistics of two checkpoints.
-fn distances(a: &Path, b: &Path) -> (f64, f64) {
-    let load = |p: &Path| -> HashMap<String, Vec<f32>> {
-        candle_core::safetensors::load(p.join("checkpoint.safetensors"), &Device::Cpu)
+/// Every tensor of the checkpoint in `dir`, by name, as its bytes.
+fn checkpoint(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut all: Vec<(String, Vec<u8>)> =
+        candle_core::safetensors::load(dir.join("checkpoint.safetensors"), &Device::Cpu)
             .unwrap()
             .into_iter()
-            .map(|(k, t): (String, Tensor)| {
-                let v = t.to_dtype(candle_core::DType::F32).unwrap();
-                (k, v.flatten_all().unwrap().to_vec1().unwrap())
+            .map(|(k, t)| {
+                let bytes = t
+                    .flatten_all()
+                    .unwrap()
+                    .to_dtype(candle_core::DType::F32)
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect();
+                (k, bytes)
             })
-            .collect()
-    };
-    let (x, y) = (load(a), load(b));
-    assert_eq!(x.len(), y.len());
-    // [weights, running statistics] of (squared difference, squared norm).
-    let mut acc = [[0f64; 2]; 2];
-    for (k, p) in &x {
-        if k.starts_with("optimizer.") {
-            continue;
-        }
-        let stats = k.ends_with("running_mean") || k.ends_with("running_var");
-        let a = &mut acc[stats as usize];
-        for (u, v) in p.iter().zip(&y[k]) {
-            a[0] += ((u - v) as f64).powi(2);
-            a[1] += (*u as f64).powi(2);
-        }
-    }
-    let rel = |a: [f64; 2]| (a[0] / a[1]).sqrt();
-    (rel(acc[0]), rel(acc[1]))
+            .collect();
+    all.sort();
+    all
 }
 
-#[test]
-fn two_thread_ranks_train_as_one_process() {
-    let tmp = tempfile::tempdir().unwrap();
-    let d = data(&tmp.path().join("rooms"));
-    let best = Isa::detected();
-    let (single, generic) = (tmp.path().join("single"), tmp.path().join("generic"));
-    let one = run(&d, &single, None, best);
-    run(&d, &generic, None, Isa::Generic);
-    let dirs = [tmp.path().join("rank0"), tmp.path().join("rank1")];
-    let states = on_two_ranks(|g| {
+/// `ranks` thread ranks with one scene each against one process with their global batch.
+fn ranks_equal_one_process(d: &Data, tmp: &Path, ranks: usize, isa: Isa) {
+    let single = tmp.join(format!("single-{ranks}-{isa:?}"));
+    let one = run(d, &single, ranks, None, isa);
+    let dirs: Vec<_> = (0..ranks)
+        .map(|r| tmp.join(format!("rank{r}-of-{ranks}-{isa:?}")))
+        .collect();
+    let states = ThreadGroup::run(ranks, |g| {
         let dir = &dirs[g.rank()];
-        run(&d, dir, Some(g), best)
+        run(d, dir, ranks, Some(Arc::new(g)), isa)
     });
     for st in &states {
         assert_eq!((st.step, st.epoch), (one.step, one.epoch));
     }
-    // Rank 1 wrote nothing of the run.
-    assert!(!dirs[1].join("metrics.jsonl").exists());
-    assert!(!dirs[1].join("checkpoint.safetensors").exists());
-
-    for key in ["loss", "iou", "miou"] {
-        let (a, b, o) = (
-            records(&single, key),
-            records(&dirs[0], key),
-            records(&generic, key),
-        );
-        assert_eq!((a.len(), b.len()), (o.len(), o.len()), "{key}");
-        assert!(!a.is_empty(), "{key}");
-        for (i, ((x, y), z)) in a.iter().zip(&b).zip(&o).enumerate() {
-            // Validation scores are counts of voxels, a few of which a rounding flips: to
-            // 0.1 points of IoU.
-            let tol = match (key, i) {
-                ("loss", 0) => 1e-5 * x.abs(),
-                ("loss", _) => (5.0 * (z - x).abs()).max(1e-5 * x.abs()),
-                _ => 1e-3,
-            };
-            assert!(
-                (x - y).abs() <= tol,
-                "{key} {i}: {x} alone, {y} on two ranks ({z} on the generic kernels)"
-            );
-        }
+    assert_eq!(one.step, STEPS);
+    // The other ranks wrote nothing of the run.
+    for dir in &dirs[1..] {
+        assert!(!dir.join("metrics.jsonl").exists());
+        assert!(!dir.join("checkpoint.safetensors").exists());
     }
-    let (w, s) = distances(&single, &dirs[0]);
-    let (wg, sg) = distances(&single, &generic);
+    for key in ["loss", "iou", "miou"] {
+        let (a, b) = (records(&single, key), records(&dirs[0], key));
+        assert!(!a.is_empty(), "{key}");
+        assert_eq!(a, b, "{key} on {ranks} ranks, {isa:?} kernels");
+    }
+    let (a, b) = (checkpoint(&single), checkpoint(&dirs[0]));
+    assert!(a.iter().any(|(k, _)| k.ends_with("running_var")));
+    assert!(a.iter().any(|(k, _)| k.starts_with("optimizer.")));
+    assert_eq!(a.len(), b.len());
+    for ((k, x), (l, y)) in a.iter().zip(&b) {
+        assert_eq!(k, l);
+        assert!(x == y, "{k} differs on {ranks} ranks, {isa:?} kernels");
+    }
     eprintln!(
-        "relative L2 from one process: two ranks weights {w:.2e}, statistics {s:.2e}; \
-         the generic kernels {wg:.2e}, {sg:.2e}"
+        "{ranks} ranks, {isa:?} kernels: {STEPS} steps, {} tensors equal to the bit",
+        a.len()
     );
-    assert!(
-        w <= 5.0 * wg.max(1e-7),
-        "weights {w:.2e}, the kernels' spread {wg:.2e}"
-    );
-    assert!(
-        s <= 5.0 * sg.max(1e-7),
-        "statistics {s:.2e}, the kernels' spread {sg:.2e}"
-    );
+}
+
+#[test]
+fn thread_ranks_train_as_one_process_to_the_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let d = data(&tmp.path().join("rooms"));
+    for ranks in [2, 3] {
+        ranks_equal_one_process(&d, tmp.path(), ranks, Isa::detected());
+    }
 }
 
 /// Validation on two ranks scores each scene once, on one rank, and both hold the counts of

@@ -1,6 +1,7 @@
 //! `mpirun -np 2 monoscene train` (a build with the `mpi` feature) on generated rooms: the
-//! same steps as one process with the same global batch, a killed rank ending the job within
-//! a bounded time, and `--resume` continuing from the last checkpoint as an uninterrupted run.
+//! steps of one process with the same global batch, to the bit; a killed rank ending the job
+//! within a bounded time, and `--resume` continuing from the last checkpoint as an
+//! uninterrupted run.
 //! Skips, loudly, where no `mpirun` is installed (CI installs Open MPI).
 #![cfg(feature = "mpi")]
 
@@ -90,39 +91,41 @@ fn data(dir: &Path) -> PathBuf {
     root
 }
 
+/// Every tensor of the checkpoint in `run` (weights, batch-norm statistics, optimizer
+/// moments), by name, as its bytes.
+fn checkpoint(run: &Path) -> Vec<(String, Vec<u8>)> {
+    let bytes = std::fs::read(run.join("checkpoint.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut all: Vec<(String, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(k, t)| (k, t.data().to_vec()))
+        .collect();
+    all.sort();
+    all
+}
+
+/// Two ranks of one scene each train as one process with their batch of two, to the bit: the
+/// losses of every step and every tensor of the last checkpoint.
 #[test]
 fn two_mpi_ranks_train_as_one_process() {
     let Some(mut mpi) = mpirun() else { return };
     let tmp = tempfile::tempdir().unwrap();
     let root = data(tmp.path());
-    let (one, generic, two) = (
-        tmp.path().join("one"),
-        tmp.path().join("generic"),
-        tmp.path().join("two"),
-    );
+    let (one, two) = (tmp.path().join("one"), tmp.path().join("two"));
     assert_success(&bin().args(train_args(&root, &one, 3)).output().unwrap());
-    // The rounding spread of one process: the portable kernels.
-    let st = bin()
-        .env("MONOSCENE_ISA", "generic")
-        .args(train_args(&root, &generic, 3))
-        .output()
-        .unwrap();
-    assert_success(&st);
     let st = mpi.args(train_args(&root, &two, 3)).output().unwrap();
     assert_success(&st);
-    let (a, g, b) = (losses(&one), losses(&generic), losses(&two));
-    assert_eq!((a.len(), b.len()), (3, 3), "{a:?} {b:?}");
-    assert!(
-        (a[0] - b[0]).abs() <= 1e-5 * a[0],
-        "first step: {a:?} / {b:?}"
-    );
-    for i in 1..3 {
-        let tol = (5.0 * (g[i] - a[i]).abs()).max(1e-5 * a[i]);
-        assert!(
-            (a[i] - b[i]).abs() <= tol,
-            "step {}: {a:?} / {b:?} / {g:?}",
-            i + 1
-        );
+    let (a, b) = (losses(&one), losses(&two));
+    assert_eq!(a.len(), 3, "{a:?}");
+    assert_eq!(a, b, "the losses of one process and of two ranks");
+    let (x, y) = (checkpoint(&one), checkpoint(&two));
+    assert!(x.iter().any(|(k, _)| k.ends_with("running_mean")));
+    assert!(x.iter().any(|(k, _)| k.starts_with("optimizer.")));
+    assert_eq!(x.len(), y.len());
+    for ((k, p), (l, q)) in x.iter().zip(&y) {
+        assert_eq!(k, l);
+        assert!(p == q, "{k} differs between one process and two ranks");
     }
     let state: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(two.join("train.json")).unwrap()).unwrap();

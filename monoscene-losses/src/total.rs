@@ -77,6 +77,23 @@ pub struct LossTerms {
 }
 
 impl LossTerms {
+    /// Every term divided by `n` (a sum over `n` scenes made their mean; `n` of 1 or 0 leaves
+    /// them as they are).
+    pub fn divided(self, n: usize) -> Result<LossTerms> {
+        if n <= 1 {
+            return Ok(self);
+        }
+        let div = |t: Option<Tensor>| t.map(|t| t / n as f64).transpose();
+        Ok(LossTerms {
+            ce: div(self.ce)?,
+            sem_scal: div(self.sem_scal)?,
+            geo_scal: div(self.geo_scal)?,
+            frustum: div(self.frustum)?,
+            relation: div(self.relation)?,
+            total: (self.total / n as f64)?,
+        })
+    }
+
     /// The enabled terms with their names (`ce`, `sem_scal`, `geo_scal`, `frustum`,
     /// `relation`), for logging.
     pub fn named(&self) -> Vec<(&'static str, &Tensor)> {
@@ -117,6 +134,15 @@ impl Losses {
     /// batch of any size trains with, in one process or shared by data-parallel ranks. A batch
     /// of one scene is [`Losses::total`] itself.
     pub fn mean_over_scenes(&self, inputs: &LossInputs<'_>) -> Result<LossTerms> {
+        self.sum_over_scenes(inputs)?.divided(inputs.logits.dim(0)?)
+    }
+
+    /// The sum over the batch's scenes of each scene's [`Losses::total`], term by term, added
+    /// in scene order. A trainer that backpropagates this sum and divides the gradients by the
+    /// number of scenes gets the bits that data-parallel ranks of one scene each get when they
+    /// add their gradients and divide (dividing the loss first would scale every gradient in a
+    /// rounding of its own, unless the count is a power of two).
+    pub fn sum_over_scenes(&self, inputs: &LossInputs<'_>) -> Result<LossTerms> {
         let b = inputs.logits.dim(0)?;
         if b <= 1 {
             return self.total(inputs);
@@ -143,7 +169,7 @@ impl Losses {
                 cp_matrices: cp.as_ref(),
             })?);
         }
-        let mean = |pick: fn(&LossTerms) -> Option<&Tensor>| -> Result<Option<Tensor>> {
+        let sum = |pick: fn(&LossTerms) -> Option<&Tensor>| -> Result<Option<Tensor>> {
             let mut sum: Option<Tensor> = None;
             for p in &parts {
                 if let Some(t) = pick(p) {
@@ -153,15 +179,15 @@ impl Losses {
                     });
                 }
             }
-            Ok(sum.map(|s| s / b as f64).transpose()?)
+            Ok(sum)
         };
-        let total = mean(|p| Some(&p.total))?.ok_or(Error::NoTermEnabled)?;
+        let total = sum(|p| Some(&p.total))?.ok_or(Error::NoTermEnabled)?;
         Ok(LossTerms {
-            ce: mean(|p| p.ce.as_ref())?,
-            sem_scal: mean(|p| p.sem_scal.as_ref())?,
-            geo_scal: mean(|p| p.geo_scal.as_ref())?,
-            frustum: mean(|p| p.frustum.as_ref())?,
-            relation: mean(|p| p.relation.as_ref())?,
+            ce: sum(|p| p.ce.as_ref())?,
+            sem_scal: sum(|p| p.sem_scal.as_ref())?,
+            geo_scal: sum(|p| p.geo_scal.as_ref())?,
+            frustum: sum(|p| p.frustum.as_ref())?,
+            relation: sum(|p| p.relation.as_ref())?,
             total,
         })
     }

@@ -1,7 +1,7 @@
 //! The data-parallel group of an MPI job (`mpirun -np N monoscene train ...`, or Slurm's
 //! `srun`): [`MpiGroup`], a [`Collective`] over the MPI library the build links (Open MPI from
-//! Debian's packages; the `mpi` crate). Every reduction is a reduce to rank 0 and a broadcast,
-//! so that every rank holds the same bits.
+//! Debian's packages; the `mpi` crate). Every reduction gathers to rank 0, sums in rank order
+//! and broadcasts, so that every rank holds the same bits, those of one process.
 //!
 //! Faults: a rank that dies or exits with an error ends the job (the launcher notices it and
 //! stops the others); a collective operation that waits longer than its timeout (a rank that
@@ -100,10 +100,18 @@ impl MpiGroup {
         Ok(r)
     }
 
+    /// The sum over the ranks of `buf`, in rank order: rank 0 gathers every rank's values, a
+    /// bounded chunk at a time, adds them rank by rank and broadcasts the sums. MPI's own
+    /// reductions may associate the terms in any order; this keeps the bits of one process
+    /// whose batch holds the ranks' scenes in rank order (and of [`ThreadGroup`]).
+    ///
+    /// [`ThreadGroup`]: monoscene_model::dist::ThreadGroup
     fn reduce<T>(&self, buf: &mut [T]) -> Result<(), DistError>
     where
-        T: Copy + Default + Equivalence,
+        T: Copy + Default + Equivalence + std::ops::AddAssign,
     {
+        /// Values per gather: rank 0 holds this many from each rank at a time.
+        const CHUNK: usize = 1 << 20;
         // Every rank reduces as many values: checked first, as MPI cannot.
         let mut first = [buf.len() as u64];
         self.call(|w| w.process_at_rank(0).broadcast_into(&mut first[..]))?;
@@ -115,21 +123,26 @@ impl MpiGroup {
                 buf.len()
             )));
         }
-        self.call(|w| {
-            let root = w.process_at_rank(0);
-            if self.rank == 0 {
-                let mut sum = vec![T::default(); buf.len()];
-                root.reduce_into_root(
-                    &buf[..],
-                    &mut sum[..],
-                    mpi::collective::SystemOperation::sum(),
-                );
-                buf.copy_from_slice(&sum);
-            } else {
-                root.reduce_into(&buf[..], mpi::collective::SystemOperation::sum());
-            }
-            root.broadcast_into(buf);
-        })
+        let mut all = Vec::new();
+        for chunk in buf.chunks_mut(CHUNK) {
+            let k = chunk.len();
+            self.call(|w| {
+                let root = w.process_at_rank(0);
+                if self.rank == 0 {
+                    all.resize(k * self.size, T::default());
+                    root.gather_into_root(&chunk[..], &mut all[..k * self.size]);
+                    for (i, v) in chunk.iter_mut().enumerate() {
+                        for r in 1..self.size {
+                            *v += all[r * k + i];
+                        }
+                    }
+                } else {
+                    root.gather_into(&chunk[..]);
+                }
+                root.broadcast_into(chunk);
+            })?;
+        }
+        Ok(())
     }
 }
 

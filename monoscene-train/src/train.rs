@@ -61,20 +61,38 @@ pub enum TrainError {
 /// Result of this module.
 pub type Result<T> = std::result::Result<T, TrainError>;
 
-/// Replaces the gradients of `vars` by their mean over the ranks of `group`, in one
-/// all-reduce. A variable without a gradient keeps none (the optimizer leaves it alone, as in
-/// one process); every rank runs the same network, so the same variables have one. A rank
-/// whose gradients differ in number is found first, over the host group (NCCL would not).
-/// The host reduction pays for the check since it ships rank 0's count anyway.
-fn average_gradients(
-    group: &dyn monoscene_model::dist::Collective,
+/// Replaces the gradients of `vars` by their sum over the ranks of `group` (where there is
+/// one; in one all-reduce) divided by `scenes`, the number of scenes of the step on all ranks:
+/// the mean gradient per scene. Dividing once, after every sum, keeps the bits of one process
+/// whose batch holds the ranks' scenes in rank order ([`Losses::sum_over_scenes`]).
+///
+/// A variable without a gradient keeps none (the optimizer leaves it alone, as in one
+/// process); every rank runs the same network, so the same variables have one. A rank whose
+/// gradients differ in number is found first, over the host group (NCCL would not). The host
+/// reduction pays for the check since it ships rank 0's count anyway.
+///
+/// [`Losses::sum_over_scenes`]: monoscene_losses::Losses::sum_over_scenes
+fn mean_gradients(
+    group: Option<&dyn monoscene_model::dist::Collective>,
     vars: &[Var],
     grads: &mut candle_core::backprop::GradStore,
+    scenes: usize,
 ) -> Result<()> {
     let with: Vec<&Var> = vars
         .iter()
         .filter(|v| grads.get(v.as_tensor()).is_some())
         .collect();
+    let Some(group) = group else {
+        if scenes > 1 {
+            for v in with {
+                if let Some(g) = grads.get(v.as_tensor()) {
+                    let mean = (g / scenes as f64)?;
+                    grads.insert(v.as_tensor(), mean);
+                }
+            }
+        }
+        return Ok(());
+    };
     let count: usize = with.iter().map(|v| v.as_tensor().elem_count()).sum();
     let mut theirs = (count as u64).to_le_bytes().to_vec();
     group.broadcast(0, &mut theirs)?;
@@ -84,10 +102,9 @@ fn average_gradients(
         ))
         .into());
     }
-    let Some(first) = with.first() else {
+    if with.is_empty() {
         return Ok(());
-    };
-    let dev = first.as_tensor().device().clone();
+    }
     let mut parts = Vec::with_capacity(with.len());
     for v in &with {
         if let Some(g) = grads.get(v.as_tensor()) {
@@ -96,7 +113,10 @@ fn average_gradients(
     }
     // One reduction of every gradient, on their device (a transport like NCCL keeps it there).
     let sum = group.all_reduce_tensor(&Tensor::cat(&parts, 0)?)?;
-    let mean = sum.broadcast_div(&Tensor::new(group.size() as f32, &dev)?)?;
+    let mean = match scenes {
+        0 | 1 => sum,
+        n => (sum / n as f64)?,
+    };
     let mut at = 0;
     for v in with {
         let t = v.as_tensor();
@@ -155,6 +175,17 @@ pub struct StepLosses {
     pub terms: BTreeMap<String, f64>,
     /// Their sum.
     pub total: f64,
+}
+
+impl StepLosses {
+    /// Every number divided by `n` (sums over `n` scenes made means).
+    fn divided(mut self, n: f64) -> StepLosses {
+        self.total /= n;
+        for v in self.terms.values_mut() {
+            *v /= n;
+        }
+        self
+    }
 }
 
 /// Initialises every variable as PyTorch initialises a fresh module, deterministically from
@@ -384,8 +415,18 @@ impl Trainer {
         Ok((pix, fov))
     }
 
-    /// The enabled loss terms of the model's training-mode forward on `batch`.
+    /// The enabled loss terms of the model's training-mode forward on `batch`, each the mean
+    /// over its scenes, as tensors and as numbers.
     pub fn losses(&self, batch: &Batch) -> Result<(monoscene_losses::LossTerms, StepLosses)> {
+        let scenes = batch.img.dim(0)?;
+        let (sums, numbers) = self.scene_losses(batch)?;
+        Ok((sums.divided(scenes)?, numbers.divided(scenes as f64)))
+    }
+
+    /// The enabled loss terms of the model's training-mode forward on `batch`, each summed
+    /// over its scenes in scene order ([`monoscene_losses::Losses::sum_over_scenes`]), as
+    /// tensors and as numbers.
+    fn scene_losses(&self, batch: &Batch) -> Result<(monoscene_losses::LossTerms, StepLosses)> {
         let (pix, fov) = self.projection(batch)?;
         let out = recompute::with_saved(self.options.saved, || {
             recompute::with_mode(self.options.checkpointing, || {
@@ -415,7 +456,7 @@ impl Trainer {
                 "the relation loss needs the CRP and the batch's relation matrices".into(),
             ));
         }
-        let terms = l.mean_over_scenes(&LossInputs {
+        let terms = l.sum_over_scenes(&LossInputs {
             logits: &out.ssc_logit,
             target,
             class_weights: Some(&self.class_weights),
@@ -460,10 +501,11 @@ impl Trainer {
         self.step_accumulated(std::slice::from_ref(batch))
     }
 
-    /// One optimisation step on the mean loss of `batches` (gradient accumulation: each
-    /// batch's gradients, of its loss over their number, are summed before the one update;
-    /// batch norm sees each batch alone, as on one GPU of a multi-GPU run). Returns the mean
-    /// losses before the update.
+    /// One optimisation step on the mean loss per scene of `batches` (gradient accumulation:
+    /// the gradients of each batch's summed loss are summed, over the batches and the ranks,
+    /// then divided by the number of scenes, before the one update; batch norm sees each batch
+    /// alone, as on one GPU of a multi-GPU run). Returns the mean losses per scene before the
+    /// update.
     pub fn step_accumulated(&mut self, batches: &[Batch]) -> Result<StepLosses> {
         let k = batches.len();
         if k == 0 {
@@ -476,13 +518,16 @@ impl Trainer {
             .map(|(_, v)| v)
             .collect();
         let mut sums: Vec<Option<Tensor>> = vec![None; vars.len()];
-        let mut mean = StepLosses {
+        // The losses summed over every scene of the step, and how many scenes.
+        let mut total = StepLosses {
             terms: BTreeMap::new(),
             total: 0.0,
         };
+        let mut scenes = 0;
         let mut last = None;
         for batch in batches {
-            let (terms, losses) = with_precision(self.options.precision, || self.losses(batch))?;
+            let (terms, losses) =
+                with_precision(self.options.precision, || self.scene_losses(batch))?;
             // A diverged run stops here, before its weights reach a checkpoint (the last one
             // written stays the last good one).
             if !losses.total.is_finite() {
@@ -492,13 +537,11 @@ impl Trainer {
                     losses.total
                 )));
             }
-            let total = if k == 1 {
-                terms.total
-            } else {
-                (terms.total / k as f64)?
-            };
+            scenes += batch.img.dim(0)?;
+            // The sum's gradients, divided by the number of scenes once all are summed.
             // The recomputed regions' forwards run inside the backward pass, so in its scope.
-            let grads = with_precision(self.options.precision, || recompute::backward(&total))?;
+            let grads =
+                with_precision(self.options.precision, || recompute::backward(&terms.total))?;
             if k > 1 {
                 for (sum, v) in sums.iter_mut().zip(&vars) {
                     if let Some(g) = grads.get(v.as_tensor()) {
@@ -510,9 +553,9 @@ impl Trainer {
                 }
             }
             for (name, v) in losses.terms {
-                *mean.terms.entry(name).or_insert(0.0) += v / k as f64;
+                *total.terms.entry(name).or_insert(0.0) += v;
             }
-            mean.total += losses.total / k as f64;
+            total.total += losses.total;
             last = Some(grads);
         }
         let Some(mut grads) = last else {
@@ -525,17 +568,20 @@ impl Trainer {
                 grads.insert(v.as_tensor(), g);
             }
         }
-        if let Some(group) = monoscene_model::dist::current() {
-            average_gradients(&*group, &vars, &mut grads)?;
-            // What is logged: the mean over the ranks, as one process would report it.
-            let mut l: Vec<f64> = std::iter::once(mean.total)
-                .chain(mean.terms.values().copied())
+        let group = monoscene_model::dist::current();
+        let ranks = group.as_ref().map_or(1, |g| g.size());
+        mean_gradients(group.as_deref(), &vars, &mut grads, scenes * ranks)?;
+        if let Some(group) = &group {
+            // What is logged: the losses of every rank's scenes, summed in f32 in rank order
+            // as one process sums its scenes' (the same bits, for ranks of one scene each).
+            let mut l: Vec<f32> = std::iter::once(total.total)
+                .chain(total.terms.values().copied())
+                .map(|v| v as f32)
                 .collect();
-            group.all_reduce_f64(&mut l)?;
-            let n = group.size() as f64;
-            mean.total = l[0] / n;
-            for (v, s) in mean.terms.values_mut().zip(&l[1..]) {
-                *v = s / n;
+            group.all_reduce_f32(&mut l)?;
+            total.total = l[0] as f64;
+            for (v, s) in total.terms.values_mut().zip(&l[1..]) {
+                *v = *s as f64;
             }
         }
         self.optimizer.step(&grads)?;
@@ -548,7 +594,7 @@ impl Trainer {
                 ));
             }
         }
-        Ok(mean)
+        Ok(total.divided((scenes * ranks) as f64))
     }
 
     /// Makes every rank of this thread's data-parallel group ([`monoscene_model::dist`]) hold

@@ -423,17 +423,19 @@ impl TrainNorm {
         }
     }
 
-    /// Per-channel sums of `g` and `g * xhat` over (n, inner).
-    fn grad_sums(&self, x: &[f32], g: &[f32], n: usize, inner: usize) -> (Vec<f64>, Vec<f64>) {
+    /// Per-channel sums of `g` and `g * xhat` over (n, inner), each sample's in f64 (f32 over
+    /// blocks): their f64 totals in sample order (the input gradient's means) and their f32
+    /// [`super::sample_sum`]s (the bias and weight gradients), both as ranks of one sample
+    /// each reduce theirs.
+    fn grad_sums(&self, x: &[f32], g: &[f32], n: usize, inner: usize) -> GradSums {
         let c = self.mean.len();
-        (0..c)
+        let per_channel: Vec<[(f64, f32); 2]> = (0..c)
             .into_par_iter()
             .map(|ch| {
                 let (mu, is) = (self.mean[ch], self.invstd[ch]);
-                let (mut sg, mut sgx) = (0f64, 0f64);
-                for b in 0..n {
+                let sample = |b: usize| {
                     let o = (b * c + ch) * inner;
-                    // f32 sums over blocks, f64 across them.
+                    let (mut sg, mut sgx) = (0f64, 0f64);
                     for (xs, gs) in x[o..o + inner]
                         .chunks(4096)
                         .zip(g[o..o + inner].chunks(4096))
@@ -446,11 +448,30 @@ impl TrainNorm {
                         sg += a as f64;
                         sgx += bx as f64;
                     }
-                }
-                (sg, sgx)
+                    (sg, sgx)
+                };
+                let parts: Vec<(f64, f64)> = (0..n).map(sample).collect();
+                let total = |pick: fn(&(f64, f64)) -> f64| {
+                    let exact = parts.iter().map(pick).sum::<f64>();
+                    (exact, super::sample_sum(n, |b| pick(&parts[b]) as f32))
+                };
+                [total(|p| p.0), total(|p| p.1)]
             })
-            .unzip()
+            .collect();
+        let col = |k: usize| -> (Vec<f64>, Vec<f32>) { per_channel.iter().map(|p| p[k]).unzip() };
+        let ((g64, g32), (gx64, gx32)) = (col(0), col(1));
+        GradSums {
+            exact: [g64, gx64],
+            grads: [g32, gx32],
+        }
     }
+}
+
+/// [`TrainNorm::grad_sums`]: per channel, the f64 sums of `g` and of `g * xhat`, and their
+/// f32 gradients (bias, weight).
+struct GradSums {
+    exact: [Vec<f64>; 2],
+    grads: [Vec<f32>; 2],
 }
 
 impl CustomOp3 for TrainNorm {
@@ -506,10 +527,10 @@ impl CustomOp3 for TrainNorm {
                         &through
                     }
                 };
-                let (sg, sgx) = self.grad_sums(xs, gs, n, inner);
+                let sums = self.grad_sums(xs, gs, n, inner);
                 // The means over every rank's values; the weight and bias gradients stay this
                 // rank's (the trainer averages parameter gradients over the ranks).
-                let mut all: Vec<f64> = sg.iter().chain(&sgx).copied().collect();
+                let mut all: Vec<f64> = sums.exact.concat();
                 if let Some(g) = &self.group {
                     g.all_reduce_f64(&mut all)
                         .map_err(|e| candle_core::Error::Msg(format!("batch_norm: {e}")))?;
@@ -529,8 +550,8 @@ impl CustomOp3 for TrainNorm {
                         }
                     })
                 };
-                let f32s = |v: Vec<f64>| v.into_iter().map(|s| s as f32).collect::<Vec<f32>>();
-                Ok::<_, candle_core::Error>((gx, f32s(sg), f32s(sgx)))
+                let [sg, sgx] = sums.grads;
+                Ok::<_, candle_core::Error>((gx, sg, sgx))
             })
         })???;
         let (gx, sg, sgx) = gx;
@@ -593,7 +614,12 @@ mod tests {
                 with_group(g, || run(&x.narrow(0, i, 1)?, &r.narrow(0, i, 1)?))
             })
         });
+        // The kernels: to the bit (each sample's sums, added in sample order as the ranks add
+        // theirs). The compositions of candle ops (a GPU's path) sum in candle's order.
         let close = |a: &[f32], b: &[f32], what: &str| {
+            if !composed {
+                assert_eq!(a, b, "{what}");
+            }
             for (p, q) in a.iter().zip(b) {
                 assert!(
                     (p - q).abs() <= 1e-5 * q.abs().max(1.0),

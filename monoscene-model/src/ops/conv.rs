@@ -206,8 +206,22 @@ impl CustomOp2 for ConvOp {
             (Kind::Forward, false) => plan::conv_forward(a, b, &g),
             (Kind::BackwardData, true) => depthwise::backward_data(a, b, &g),
             (Kind::BackwardData, false) => plan::conv_backward_data(a, b, &g),
-            (Kind::BackwardWeight, true) => depthwise::backward_weight(a, b, &g),
-            (Kind::BackwardWeight, false) => plan::conv_backward_weight(a, b, &g),
+            (Kind::BackwardWeight, _) => {
+                let run = |a: &[f32], b: &[f32], g: &Geometry| match dw {
+                    true => depthwise::backward_weight(a, b, g),
+                    false => plan::conv_backward_weight(a, b, g),
+                };
+                if g.n <= 1 {
+                    run(a, b, &g)
+                } else {
+                    // Per sample, then summed in sample order, as data-parallel ranks sum theirs.
+                    let one = Geometry { n: 1, ..g };
+                    let (per_a, per_b) = (a.len() / g.n, b.len() / g.n);
+                    super::sample_sums(g.n, |i| {
+                        run(&a[i * per_a..][..per_a], &b[i * per_b..][..per_b], &one)
+                    })
+                }
+            }
         };
         Ok((CpuStorage::F32(out), self.out_shape(&g, l1.dims().len())))
     }
@@ -776,6 +790,73 @@ mod tests {
 
     /// A tracked convolution with a bias gives the values and gradients of the convolution
     /// followed by a broadcast sum, and its graph holds the output only.
+    /// A batch of two is computed as its samples alone, on every kernel path of this CPU: the
+    /// outputs and input gradients are those of batches of one, and the weight and bias
+    /// gradients the f32 sums of theirs in sample order, to the bit. So data-parallel ranks of
+    /// one sample each, adding their gradients, hold the bits of one process.
+    #[test]
+    fn a_batch_is_computed_as_its_samples() {
+        type Conv = fn(&Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor>;
+        #[rustfmt::skip]
+        let cases: [(&str, Vec<usize>, Vec<usize>, Conv); 7] = [
+            ("3x3x3, stride 1", vec![2, 32, 8, 5, 8], vec![32, 32, 3, 3, 3],
+                |x, w, b| conv3d(x, w, b, Conv3dConfig { padding: [1; 3], ..Default::default() })),
+            // Small grid, stride 2: the kernel is chosen per sample, not by the batch's size.
+            ("3x3x3, stride 2", vec![2, 16, 8, 5, 8], vec![16, 16, 3, 3, 3],
+                |x, w, b| conv3d(x, w, b, Conv3dConfig { stride: [2; 3], padding: [1; 3], ..Default::default() })),
+            ("many channels, small grid", vec![2, 128, 4, 4, 4], vec![128, 128, 3, 3, 3],
+                |x, w, b| conv3d(x, w, b, Conv3dConfig { padding: [1; 3], ..Default::default() })),
+            ("2-D 3x3 same", vec![2, 32, 30, 40], vec![32, 32, 3, 3],
+                |x, w, b| super::super::conv2d_same(x, w, b, 1, 1, 1)),
+            ("2-D depthwise, stride 2", vec![2, 24, 15, 20], vec![24, 1, 3, 3],
+                |x, w, b| super::super::conv2d_same(x, w, b, 2, 1, 24)),
+            ("2-D 1x1", vec![2, 144, 15, 20], vec![24, 144, 1, 1],
+                |x, w, b| super::super::conv2d(x, w, b, Default::default())),
+            ("transposed, stride 2", vec![2, 16, 4, 3, 4], vec![16, 8, 3, 3, 3],
+                |x, w, b| conv_transpose3d(x, w, b, ConvTranspose3dConfig {
+                    stride: [2; 3], padding: [1; 3], output_padding: [1; 3], ..Default::default() })),
+        ];
+        super::super::testutil::for_each_isa(|isa| {
+            for (name, xs, ws, conv) in &cases {
+                let cout = if name.starts_with("transposed") {
+                    ws[1]
+                } else {
+                    ws[0]
+                };
+                let (x, w, b) = (var(xs, 1), var(ws, 2), var(&[cout], 3));
+                let y = conv(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+                let r = Tensor::from_vec(rand(y.elem_count(), 4), y.shape(), &Device::Cpu).unwrap();
+                let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+                let grads = |g: &candle_core::backprop::GradStore, v: &Var| {
+                    values(g.get(v.as_tensor()).unwrap())
+                };
+                let mut per: Vec<[Vec<f32>; 4]> = Vec::new();
+                for i in 0..2 {
+                    let xi =
+                        Var::from_tensor(&x.as_tensor().narrow(0, i, 1).unwrap().copy().unwrap())
+                            .unwrap();
+                    let yi = conv(xi.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+                    let ri = r.narrow(0, i, 1).unwrap();
+                    let gi = (&yi * &ri).unwrap().sum_all().unwrap().backward().unwrap();
+                    per.push([values(&yi), grads(&gi, &xi), grads(&gi, &w), grads(&gi, &b)]);
+                }
+                let what = format!("{name} ({isa:?})");
+                let cat = |k: usize| [per[0][k].clone(), per[1][k].clone()].concat();
+                let add = |k: usize| {
+                    per[0][k]
+                        .iter()
+                        .zip(&per[1][k])
+                        .map(|(p, q)| p + q)
+                        .collect::<Vec<f32>>()
+                };
+                assert!(values(&y) == cat(0), "{what}: outputs");
+                assert!(grads(&g, &x) == cat(1), "{what}: input gradient");
+                assert!(grads(&g, &w) == add(2), "{what}: weight gradient");
+                assert!(grads(&g, &b) == add(3), "{what}: bias gradient");
+            }
+        });
+    }
+
     #[test]
     fn bias_inside_the_op_equals_the_separate_sum() {
         type Conv = fn(&Tensor, &Tensor, Option<&Tensor>) -> Result<Tensor>;

@@ -62,9 +62,11 @@ const KC: usize = 256;
 /// reads its input split into residue classes (see [`Wide`]); but one whose weights outweigh
 /// its activations (the CRP's context convolution: 800 -> 1600 channels onto 7x4x7) re-reads
 /// its weights for every few output positions here, and runs faster through im2col + GEMM.
+/// The choice is made per sample, never by the batch's size: each sample's sums are then those
+/// of a batch of one (a data-parallel rank's).
 pub fn applicable(g: &Geometry) -> bool {
     let weights = g.cout * g.cin * g.ksize();
-    let activations = g.n * (g.cin * g.isize() + g.cout * g.osize());
+    let activations = g.cin * g.isize() + g.cout * g.osize();
     g.groups == 1
         && g.cout >= MIN_COUT
         && g.cin * g.ksize() >= MIN_ROWS

@@ -209,7 +209,8 @@ impl InplaceOp1 for BiasAct<'_> {
 }
 
 /// The gradient of a per-channel bias: the sum of a contiguous `(n, c, ...)` gradient over
-/// everything but dim 1, in f64 per channel, in parallel over the channels.
+/// everything but dim 1 ([`super::channel_grad`]: f64 per sample, then the samples' f32 sums),
+/// in parallel over the channels.
 pub(crate) struct ChannelSum;
 
 impl CustomOp1 for ChannelSum {
@@ -227,7 +228,7 @@ impl CustomOp1 for ChannelSum {
         let plane: usize = dims[2..].iter().product();
         let sums: Vec<f32> = (0..c)
             .into_par_iter()
-            .map(|ch| super::channel_sum(g, (n, c, plane), ch, f64::from) as f32)
+            .map(|ch| super::channel_grad(g, (n, c, plane), ch))
             .collect();
         Ok((CpuStorage::F32(sums), Shape::from(c)))
     }

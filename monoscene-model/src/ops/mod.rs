@@ -134,8 +134,27 @@ fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
     acc.iter().sum::<f64>() + tail
 }
 
+/// The f32 sum of per-sample parts `part(0..n)`, each rounded to f32 on its own and added in
+/// sample order: what data-parallel ranks of one sample each get when they all-reduce their
+/// f32 gradients, so a batch of one process and its ranks agree to the bit ([`crate::dist`]).
+pub(crate) fn sample_sum(n: usize, part: impl Fn(usize) -> f32) -> f32 {
+    (1..n).fold(part(0), |a, b| a + part(b))
+}
+
+/// [`sample_sum`] of whole buffers: `part(b)` is sample `b`'s, all as long.
+pub(crate) fn sample_sums(n: usize, part: impl Fn(usize) -> Vec<f32>) -> Vec<f32> {
+    let mut sum = part(0);
+    for b in 1..n {
+        for (a, v) in sum.iter_mut().zip(part(b)) {
+            *a += v;
+        }
+    }
+    sum
+}
+
 /// The sum of `f(v)` over channel `ch` of contiguous `(n, c, inner)` data, in f64 ([`lane_sum`]
-/// per row): batch-norm statistics and per-channel gradients.
+/// per row, the rows added in sample order, as ranks of one sample each add theirs):
+/// batch-norm statistics.
 pub(crate) fn channel_sum(
     x: &[f32],
     (n, c, inner): (usize, usize, usize),
@@ -145,6 +164,14 @@ pub(crate) fn channel_sum(
     (0..n)
         .map(|b| lane_sum(&x[(b * c + ch) * inner..][..inner], &f))
         .sum()
+}
+
+/// The f32 gradient of a parameter broadcast over channel `ch` of contiguous `(n, c, inner)`
+/// gradients `g`: each sample's sum in f64, rounded, then [`sample_sum`].
+pub(crate) fn channel_grad(g: &[f32], (n, c, inner): (usize, usize, usize), ch: usize) -> f32 {
+    sample_sum(n, |b| {
+        lane_sum(&g[(b * c + ch) * inner..][..inner], f64::from) as f32
+    })
 }
 
 /// Runs `f` on the elements of a contiguous f32 CPU tensor (`what` names it in the error).
