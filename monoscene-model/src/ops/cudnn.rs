@@ -37,23 +37,50 @@ fn workspace_cap() -> usize {
     })
 }
 
-/// cuDNN's preferred algorithm `best`, or `fallback` (one that needs little scratch memory)
-/// where `best`'s workspace exceeds [`WORKSPACE_ENV`]'s bound and cuDNN takes `fallback` for
-/// this geometry within it; with the chosen one's workspace (none where it needs none).
-fn choose<A: Copy>(
+/// What a choice of [`choose`] is for: a device, a geometry, a dtype (the math mode follows
+/// from the dtype and [`TF32_ENV`], fixed for the process).
+type Key = (DeviceId, Geometry, DType);
+
+/// Each key's chosen algorithm and its workspace in bytes.
+type Chosen<A> = RefCell<HashMap<Key, (A, usize)>>;
+
+thread_local! {
+    // cuDNN's heuristics and workspace queries cost more host time than many of this
+    // network's launches take: asked once per geometry, as PyTorch caches its choices.
+    static FORWARD: Chosen<sys::cudnnConvolutionFwdAlgo_t> = RefCell::default();
+    static DATA: Chosen<sys::cudnnConvolutionBwdDataAlgo_t> = RefCell::default();
+    static FILTER: Chosen<sys::cudnnConvolutionBwdFilterAlgo_t> = RefCell::default();
+}
+
+/// cuDNN's preferred algorithm (`pick`), or `fallback` (one that needs little scratch memory)
+/// where the preferred one's workspace exceeds [`WORKSPACE_ENV`]'s bound and cuDNN takes
+/// `fallback` for this geometry within it; chosen once per `key` (in `cache`), with a fresh
+/// workspace of the chosen one's size (none where it needs none).
+fn choose<A: Copy + 'static>(
+    cache: &'static std::thread::LocalKey<Chosen<A>>,
+    key: Key,
     dev: &CudaDevice,
-    best: A,
+    pick: impl FnOnce() -> std::result::Result<A, cudnn::CudnnError>,
     fallback: A,
     size: impl Fn(A) -> std::result::Result<usize, cudnn::CudnnError>,
 ) -> Result<(A, Option<CudaSlice<u8>>)> {
-    let bytes = size(best).map_err(candle_core::Error::wrap)?;
-    let cap = workspace_cap();
-    let (algo, bytes) = match bytes <= cap {
-        true => (best, bytes),
-        false => match size(fallback) {
-            Ok(small) if small <= cap => (fallback, small),
-            _ => (best, bytes),
-        },
+    let e = candle_core::Error::wrap;
+    let (algo, bytes) = match cache.with(|c| c.borrow().get(&key).copied()) {
+        Some(chosen) => chosen,
+        None => {
+            let best = pick().map_err(e)?;
+            let bytes = size(best).map_err(e)?;
+            let cap = workspace_cap();
+            let chosen = match bytes <= cap {
+                true => (best, bytes),
+                false => match size(fallback) {
+                    Ok(small) if small <= cap => (fallback, small),
+                    _ => (best, bytes),
+                },
+            };
+            cache.with(|c| c.borrow_mut().insert(key, chosen));
+            chosen
+        }
     };
     // SAFETY: uninitialised device memory: the workspace is cuDNN's scratch.
     let ws = (bytes > 0).then(|| unsafe { dev.alloc::<u8>(bytes) });
@@ -181,6 +208,7 @@ where
     // SAFETY: uninitialised device memory; every launch below writes all of it (beta = 0).
     let mut out: CudaSlice<T> = unsafe { dev.alloc(count)? };
     let scale = (T::from_f64(1.0), T::from_f64(0.0));
+    let key = (dev.id(), *g, T::DTYPE);
     use sys::cudnnConvolutionBwdDataAlgo_t as D;
     use sys::cudnnConvolutionBwdFilterAlgo_t as F;
     use sys::cudnnConvolutionFwdAlgo_t as Y;
@@ -195,10 +223,11 @@ where
                     w: &w,
                     y: &y,
                 };
-                let best = op.pick_algorithm().map_err(e)?;
                 let (algo, mut ws) = choose(
+                    &FORWARD,
+                    key,
                     dev,
-                    best,
+                    || op.pick_algorithm(),
                     Y::CUDNN_CONVOLUTION_FWD_ALGO_IMPLICIT_GEMM,
                     |a| op.get_workspace_size(a),
                 )?;
@@ -212,11 +241,14 @@ where
                     w: &w,
                     dy: &y,
                 };
-                let best = op.pick_algorithm().map_err(e)?;
-                let (algo, mut ws) =
-                    choose(dev, best, D::CUDNN_CONVOLUTION_BWD_DATA_ALGO_1, |a| {
-                        op.get_workspace_size(a)
-                    })?;
+                let (algo, mut ws) = choose(
+                    &DATA,
+                    key,
+                    dev,
+                    || op.pick_algorithm(),
+                    D::CUDNN_CONVOLUTION_BWD_DATA_ALGO_1,
+                    |a| op.get_workspace_size(a),
+                )?;
                 op.launch(algo, ws.as_mut(), scale, &mut out, &sb, &sa)
                     .map_err(e)?;
             }
@@ -227,11 +259,14 @@ where
                     dw: &w,
                     dy: &y,
                 };
-                let best = op.pick_algorithm().map_err(e)?;
-                let (algo, mut ws) =
-                    choose(dev, best, F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_1, |a| {
-                        op.get_workspace_size(a)
-                    })?;
+                let (algo, mut ws) = choose(
+                    &FILTER,
+                    key,
+                    dev,
+                    || op.pick_algorithm(),
+                    F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_1,
+                    |a| op.get_workspace_size(a),
+                )?;
                 op.launch(algo, ws.as_mut(), scale, &sa, &mut out, &sb)
                     .map_err(e)?;
             }

@@ -1,7 +1,7 @@
 //! The geometry of one convolution, shared by every kernel and by the choice between them.
 
 /// The geometry of one convolution, input side `i` and output side `o` per spatial axis.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct Geometry {
     /// Batch size.
     pub n: usize,
