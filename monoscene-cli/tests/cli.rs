@@ -20,18 +20,15 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
     let img = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
     let scan = nyu_dir().join("NYUtest/NYU0001_0000.bin");
     let out = tmp.path().join("pred");
-    let st = bin()
-        .args(["--quiet", "predict", "--preset", "nyu", "--save-logits"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&img)
-        .arg("--scan")
-        .arg(&scan)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let st = predict_command(
+        &["--quiet", "predict", "--preset", "nyu", "--save-logits"],
+        &ck,
+        &img,
+        &scan,
+        &out,
+    )
+    .output()
+    .unwrap();
     assert_success(&st);
     for f in [
         "NYU0001_0000_color.labels.npy",
@@ -61,18 +58,15 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
 
     // --bf16: the logits move by bf16 rounding only, the labels barely.
     let out16 = tmp.path().join("pred16");
-    let st = bin()
-        .args(["--quiet", "predict", "--bf16", "--save-logits"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&img)
-        .arg("--scan")
-        .arg(&scan)
-        .arg("--out")
-        .arg(&out16)
-        .output()
-        .unwrap();
+    let st = predict_command(
+        &["--quiet", "predict", "--bf16", "--save-logits"],
+        &ck,
+        &img,
+        &scan,
+        &out16,
+    )
+    .output()
+    .unwrap();
     assert_success(&st);
     let f32s = |p: &Path| -> Vec<f32> {
         Tensor::read_npy(p)
@@ -200,74 +194,53 @@ fn predict_eval_and_errors_on_the_nyu_sample() {
 
     // Bad input: one line naming the file, exit 2, nothing written in --out.
     let bad_out = tmp.path().join("bad");
-    let missing = bin()
-        .args(["predict", "--preset", "nyu"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(tmp.path().join("nope.jpg"))
-        .arg("--scan")
-        .arg(&scan)
-        .arg("--out")
-        .arg(&bad_out)
-        .output()
-        .unwrap();
+    let missing = predict_command(
+        &["predict", "--preset", "nyu"],
+        &ck,
+        tmp.path().join("nope.jpg"),
+        &scan,
+        &bad_out,
+    )
+    .output()
+    .unwrap();
     assert_one_line_error(&missing, "nope.jpg");
     let junk = tmp.path().join("junk.safetensors");
     std::fs::write(&junk, b"this is not a checkpoint").unwrap();
-    let corrupt = bin()
-        .args(["predict", "--preset", "nyu"])
-        .arg("--checkpoint")
-        .arg(&junk)
-        .arg("--image")
-        .arg(&img)
-        .arg("--scan")
-        .arg(&scan)
-        .arg("--out")
-        .arg(&bad_out)
-        .output()
-        .unwrap();
+    let corrupt = predict_command(
+        &["predict", "--preset", "nyu"],
+        &junk,
+        &img,
+        &scan,
+        &bad_out,
+    )
+    .output()
+    .unwrap();
     assert_one_line_error(&corrupt, "junk.safetensors");
     let small_img = tmp.path().join("small.png");
     image::RgbImage::new(64, 48).save(&small_img).unwrap();
-    let wrong_size = bin()
-        .args(["predict", "--preset", "nyu"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&small_img)
-        .arg("--scan")
-        .arg(&scan)
-        .arg("--out")
-        .arg(&bad_out)
-        .output()
-        .unwrap();
+    let wrong_size = predict_command(
+        &["predict", "--preset", "nyu"],
+        &ck,
+        &small_img,
+        &scan,
+        &bad_out,
+    )
+    .output()
+    .unwrap();
     assert_one_line_error(&wrong_size, "small.png");
-    let not_scan = bin()
-        .args(["predict", "--preset", "nyu"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&img)
-        .arg("--scan")
-        .arg(&img)
-        .arg("--out")
-        .arg(&bad_out)
+    let not_scan = predict_command(&["predict", "--preset", "nyu"], &ck, &img, &img, &bad_out)
         .output()
         .unwrap();
     assert_one_line_error(&not_scan, "NYU0001_0000_color.jpg");
-    let preset_mismatch = bin()
-        .args(["predict", "--preset", "kitti"])
-        .arg("--checkpoint")
-        .arg(&ck)
-        .arg("--image")
-        .arg(&img)
-        .arg("--scan")
-        .arg(&scan)
-        .arg("--out")
-        .arg(&bad_out)
-        .output()
-        .unwrap();
+    let preset_mismatch = predict_command(
+        &["predict", "--preset", "kitti"],
+        &ck,
+        &img,
+        &scan,
+        &bad_out,
+    )
+    .output()
+    .unwrap();
     assert_one_line_error(&preset_mismatch, "small.safetensors");
     assert!(
         !bad_out.exists() || std::fs::read_dir(&bad_out).unwrap().next().is_none(),
@@ -329,15 +302,7 @@ fn arguments_are_checked_before_the_weights_load() {
     assert_one_line_error(&predict(&[]), &key);
     let file = tmp.path().join("a-file");
     std::fs::write(&file, b"x").unwrap();
-    let st = bin()
-        .args(["--quiet", "predict", "--checkpoint"])
-        .arg(&ck)
-        .arg("--image")
-        .arg(&img)
-        .arg("--scan")
-        .arg(&scan)
-        .arg("--out")
-        .arg(&file)
+    let st = predict_command(&["--quiet", "predict"], &ck, &img, &scan, &file)
         .output()
         .unwrap();
     assert_one_line_error(&st, "is not a folder");
@@ -395,17 +360,15 @@ fn a_failed_write_leaves_no_temporary_file() {
     let ck = small_checkpoint(tmp.path());
     let out = tmp.path().join("out");
     std::fs::create_dir_all(out.join("NYU0001_0000_color.ply")).unwrap();
-    let st = bin()
-        .args(["--quiet", "predict", "--checkpoint"])
-        .arg(&ck)
-        .arg("--image")
-        .arg(nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"))
-        .arg("--scan")
-        .arg(nyu_dir().join("NYUtest/NYU0001_0000.bin"))
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let st = predict_command(
+        &["--quiet", "predict"],
+        &ck,
+        nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"),
+        nyu_dir().join("NYUtest/NYU0001_0000.bin"),
+        &out,
+    )
+    .output()
+    .unwrap();
     assert_one_line_error(&st, "NYU0001_0000_color.ply");
     let left: Vec<String> = std::fs::read_dir(&out)
         .unwrap()

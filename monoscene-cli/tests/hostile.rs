@@ -27,19 +27,17 @@ fn zip_ckpt(path: &Path, pickle: &[u8], blobs: &[(&str, &[u8])]) {
 }
 
 /// `predict` on the NYUv2 sample with `checkpoint` into `out`, plus `extra` arguments.
-fn predict(checkpoint: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
-    bin()
-        .args(["--quiet", "predict", "--preset", "nyu", "--checkpoint"])
-        .arg(checkpoint)
-        .arg("--image")
-        .arg(nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"))
-        .arg("--scan")
-        .arg(nyu_dir().join("NYUtest/NYU0001_0000.bin"))
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .unwrap()
+fn predict_sample(checkpoint: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    predict_command(
+        &["--quiet", "predict", "--preset", "nyu"],
+        checkpoint,
+        nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"),
+        nyu_dir().join("NYUtest/NYU0001_0000.bin"),
+        out,
+    )
+    .args(extra)
+    .output()
+    .unwrap()
 }
 
 fn entries(dir: &Path) -> Vec<PathBuf> {
@@ -74,7 +72,7 @@ fn hostile_checkpoints_give_one_line_and_leave_nothing() {
         let ck = tmp.path().join(name);
         zip_ckpt(&ck, &pickle, &[]);
         let t = Instant::now();
-        let st = predict(&ck, &out, &[]);
+        let st = predict_sample(&ck, &out, &[]);
         assert!(
             t.elapsed() < Duration::from_secs(30),
             "{name}: {:?}",
@@ -97,7 +95,7 @@ fn hostile_checkpoints_give_one_line_and_leave_nothing() {
     let wide = tmp.path().join("wide.safetensors");
     let st_tensors = st.tensors();
     safetensors::serialize_to_file(st_tensors.clone(), Some(meta.clone()), &wide).unwrap();
-    let st = predict(&wide, &out, &[]);
+    let st = predict_sample(&wide, &out, &[]);
     assert_one_line_error(&st, "wide.safetensors");
     assert_one_line_error(&st, "feature 4000000000");
     assert!(entries(&out).is_empty());
@@ -108,7 +106,7 @@ fn hostile_checkpoints_give_one_line_and_leave_nothing() {
     meta.insert(key.to_string(), cfg.to_string());
     let odd = tmp.path().join("odd.safetensors");
     safetensors::serialize_to_file(st_tensors, Some(meta), &odd).unwrap();
-    let st = predict(&odd, &out, &[]);
+    let st = predict_sample(&odd, &out, &[]);
     assert_one_line_error(
         &st,
         "odd.safetensors: its configuration's scene is [64, 36, 60]",
@@ -164,7 +162,7 @@ fn predict_writes_all_of_its_outputs_or_none() {
     let out = tmp.path().join("out");
     // A folder where the point cloud must go: the labels and rendering must not stay.
     std::fs::create_dir_all(out.join("NYU0001_0000_color.ply")).unwrap();
-    let st = predict(&ck, &out, &[]);
+    let st = predict_sample(&ck, &out, &[]);
     assert_one_line_error(&st, "NYU0001_0000_color.ply");
     assert_eq!(entries(&out), vec![out.join("NYU0001_0000_color.ply")]);
 }
@@ -381,17 +379,15 @@ fn what_a_file_says_reaches_the_terminal_short_and_printable() {
     p.extend([0x93, b')', b'R', b'u', b'.']);
     let ck = tmp.path().join("long_key.ckpt");
     zip_ckpt(&ck, &p, &[]);
-    let st = bin()
-        .args(["predict", "--preset", "nyu", "--checkpoint"])
-        .arg(&ck)
-        .arg("--image")
-        .arg(nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"))
-        .arg("--scan")
-        .arg(nyu_dir().join("NYUtest/NYU0001_0000.bin"))
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
+    let st = predict_command(
+        &["predict", "--preset", "nyu"],
+        &ck,
+        nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"),
+        nyu_dir().join("NYUtest/NYU0001_0000.bin"),
+        &out,
+    )
+    .output()
+    .unwrap();
     let err = String::from_utf8_lossy(&st.stderr);
     assert_eq!(st.status.code(), Some(2), "{}", &err[..err.len().min(2000)]);
     assert!(err.len() < 2000, "{} bytes of stderr", err.len());

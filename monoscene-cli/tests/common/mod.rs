@@ -13,6 +13,28 @@ pub fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_monoscene"))
 }
 
+/// `monoscene ARGS --checkpoint CHECKPOINT --image IMAGE --scan SCAN --out OUT`: a prediction
+/// with `args` (the subcommand `predict` among them) and its four paths.
+pub fn predict_command(
+    args: &[&str],
+    checkpoint: impl AsRef<Path>,
+    image: impl AsRef<Path>,
+    scan: impl AsRef<Path>,
+    out: impl AsRef<Path>,
+) -> Command {
+    let mut c = bin();
+    c.args(args)
+        .arg("--checkpoint")
+        .arg(checkpoint.as_ref())
+        .arg("--image")
+        .arg(image.as_ref())
+        .arg("--scan")
+        .arg(scan.as_ref())
+        .arg("--out")
+        .arg(out.as_ref());
+    c
+}
+
 /// The reference fixture folder (`$MONOSCENE_FIXTURES`, default `../shared/reference` beside the
 /// workspace), when present.
 pub fn fixtures() -> Option<PathBuf> {
