@@ -4,9 +4,10 @@
 //! moments); validation sharded over the ranks; only rank 0 writes. Drop-connect is on: its
 //! masks are keyed by the samples, so the ranks draw those of one process.
 //!
-//! With one scene per rank the two are equal to the bit, on every kernel path of the CPU: each
-//! kernel computes a sample as in a batch of one, every sum over a batch adds the samples'
-//! f32 parts in sample order, and the ranks add theirs in rank order. Anything less would not
+//! With one scene per rank the two are equal to the bit (on the CPU's best kernel path here;
+//! `ops::conv`'s unit tests take every path): each kernel computes a sample as in a batch of
+//! one, every sum over a batch adds the samples' parts in sample order, and the ranks add
+//! theirs in rank order. Anything less would not
 //! do: AdamW moves each weight by about `lr * sign(g)` however small `g`, so a last-bit
 //! difference in a near-zero gradient moves the weights by 1e-3 (relative L2) in three steps.
 

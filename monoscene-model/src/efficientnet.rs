@@ -243,20 +243,22 @@ impl SqueezeExcite {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // The 1x1 convolutions of a (N, C, 1, 1) map, as products summed per sample: a matrix
         // product's sums would depend on the batch's size, and data-parallel ranks of one
-        // sample each then differ from one process in the last bits.
+        // sample each then differ from one process in the last bits. In f32 whatever the
+        // dtype, as a matrix product would sum bf16 products.
         let (n, c, _, _) = x.dims4()?;
-        let s = x.mean_keepdim((2, 3))?.reshape((n, 1, c))?;
+        let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+        let s = f32(&x.mean_keepdim((2, 3))?)?.reshape((n, 1, c))?;
         let (r, _, _, _) = self.reduce_w.dims4()?;
         let s = s
-            .broadcast_mul(&self.reduce_w.reshape((1, r, c))?)?
+            .broadcast_mul(&f32(&self.reduce_w)?.reshape((1, r, c))?)?
             .sum(2)?
-            .broadcast_add(&self.reduce_b)?;
+            .broadcast_add(&f32(&self.reduce_b)?)?;
         let s = Act::Silu.tensor(&s)?.reshape((n, 1, r))?;
         let s = s
-            .broadcast_mul(&self.expand_w.reshape((1, c, r))?)?
+            .broadcast_mul(&f32(&self.expand_w)?.reshape((1, c, r))?)?
             .sum(2)?
-            .broadcast_add(&self.expand_b)?;
-        let gate = sigmoid(&s)?.reshape((n, c, 1, 1))?;
+            .broadcast_add(&f32(&self.expand_b)?)?;
+        let gate = sigmoid(&s)?.reshape((n, c, 1, 1))?.to_dtype(x.dtype())?;
         x.broadcast_mul(&gate)
     }
 

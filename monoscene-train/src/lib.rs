@@ -5,7 +5,7 @@
 //! as one unit, its lock, exact resumption),
 //! [`eval`] (the SSC metrics of predictions over labelled samples) and [`config`] (every
 //! setting of a run as one typed struct). Data-parallel training: the step and the loop
-//! average over the ranks of `monoscene_model::dist`'s group; `mpi` (feature `mpi`) is the
+//! reduce over the ranks of `monoscene_model::dist`'s group; `mpi` (feature `mpi`) is the
 //! group of an MPI job, `nccl` (feature `nccl`) that of GPU ranks.
 //!
 //! ```

@@ -529,7 +529,7 @@ impl CustomOp3 for TrainNorm {
                 };
                 let sums = self.grad_sums(xs, gs, n, inner);
                 // The means over every rank's values; the weight and bias gradients stay this
-                // rank's (the trainer averages parameter gradients over the ranks).
+                // rank's (the trainer sums parameter gradients over the ranks).
                 let mut all: Vec<f64> = sums.exact.concat();
                 if let Some(g) = &self.group {
                     g.all_reduce_f64(&mut all)

@@ -217,7 +217,8 @@ impl CustomOp2 for ConvOp {
                     // Per sample, then summed in sample order, as data-parallel ranks sum theirs.
                     let one = Geometry { n: 1, ..g };
                     let (per_a, per_b) = (a.len() / g.n, b.len() / g.n);
-                    super::sample_sums(g.n, |i| {
+                    let len = g.cout * (g.cin / g.groups) * g.ksize();
+                    super::sample_sums(g.n, len, |i| {
                         run(&a[i * per_a..][..per_a], &b[i * per_b..][..per_b], &one)
                     })
                 }
@@ -855,6 +856,28 @@ mod tests {
                 assert!(grads(&g, &b) == add(3), "{what}: bias gradient");
             }
         });
+    }
+
+    /// An empty batch has an empty output and zero weight and bias gradients.
+    #[test]
+    fn an_empty_batch_has_zero_gradients() {
+        let (x, w, b) = (
+            var(&[0, 3, 4, 4, 4], 1),
+            var(&[2, 3, 3, 3, 3], 2),
+            var(&[2], 3),
+        );
+        let cfg = Conv3dConfig {
+            padding: [1; 3],
+            ..Default::default()
+        };
+        let y = conv3d(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), cfg).unwrap();
+        assert_eq!(y.dims(), [0, 2, 4, 4, 4]);
+        let g = y.sum_all().unwrap().backward().unwrap();
+        assert_eq!(
+            values(g.get(w.as_tensor()).unwrap()),
+            vec![0f32; 2 * 3 * 27]
+        );
+        assert_eq!(values(g.get(b.as_tensor()).unwrap()), vec![0f32; 2]);
     }
 
     #[test]

@@ -137,12 +137,19 @@ fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f64) -> f64 {
 /// The f32 sum of per-sample parts `part(0..n)`, each rounded to f32 on its own and added in
 /// sample order: what data-parallel ranks of one sample each get when they all-reduce their
 /// f32 gradients, so a batch of one process and its ranks agree to the bit ([`crate::dist`]).
+/// An empty batch sums to zero.
 pub(crate) fn sample_sum(n: usize, part: impl Fn(usize) -> f32) -> f32 {
-    (1..n).fold(part(0), |a, b| a + part(b))
+    match n {
+        0 => 0.0,
+        _ => (1..n).fold(part(0), |a, b| a + part(b)),
+    }
 }
 
-/// [`sample_sum`] of whole buffers: `part(b)` is sample `b`'s, all as long.
-pub(crate) fn sample_sums(n: usize, part: impl Fn(usize) -> Vec<f32>) -> Vec<f32> {
+/// [`sample_sum`] of whole buffers of `len` values: `part(b)` is sample `b`'s.
+pub(crate) fn sample_sums(n: usize, len: usize, part: impl Fn(usize) -> Vec<f32>) -> Vec<f32> {
+    if n == 0 {
+        return vec![0.0; len];
+    }
     let mut sum = part(0);
     for b in 1..n {
         for (a, v) in sum.iter_mut().zip(part(b)) {
