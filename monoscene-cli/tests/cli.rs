@@ -17,8 +17,7 @@ use common::*;
 fn predict_eval_and_errors_on_the_nyu_sample() {
     let tmp = tempfile::tempdir().unwrap();
     let ck = small_checkpoint(tmp.path());
-    let img = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
-    let scan = nyu_dir().join("NYUtest/NYU0001_0000.bin");
+    let (img, scan) = nyu_sample();
     let out = tmp.path().join("pred");
     let st = predict_command(
         &["--quiet", "predict", "--preset", "nyu", "--save-logits"],
@@ -271,8 +270,7 @@ fn arguments_are_checked_before_the_weights_load() {
     };
     let ck = tmp.path().join("partial.safetensors");
     save_weights(&vm, &cfg, &ck).unwrap();
-    let img = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
-    let scan = nyu_dir().join("NYUtest/NYU0001_0000.bin");
+    let (img, scan) = nyu_sample();
     let predict = |extra: &[&std::ffi::OsStr]| {
         bin()
             .args(["--quiet", "predict", "--checkpoint"])
@@ -360,15 +358,10 @@ fn a_failed_write_leaves_no_temporary_file() {
     let ck = small_checkpoint(tmp.path());
     let out = tmp.path().join("out");
     std::fs::create_dir_all(out.join("NYU0001_0000_color.ply")).unwrap();
-    let st = predict_command(
-        &["--quiet", "predict"],
-        &ck,
-        nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"),
-        nyu_dir().join("NYUtest/NYU0001_0000.bin"),
-        &out,
-    )
-    .output()
-    .unwrap();
+    let (img, scan) = nyu_sample();
+    let st = predict_command(&["--quiet", "predict"], &ck, &img, &scan, &out)
+        .output()
+        .unwrap();
     assert_one_line_error(&st, "NYU0001_0000_color.ply");
     let left: Vec<String> = std::fs::read_dir(&out)
         .unwrap()
@@ -439,8 +432,7 @@ fn kernel_paths_forced_from_the_environment() {
     use monoscene::model::ops::Isa;
     let tmp = tempfile::tempdir().unwrap();
     let ck = small_checkpoint(tmp.path());
-    let img = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
-    let scan = nyu_dir().join("NYUtest/NYU0001_0000.bin");
+    let (img, scan) = nyu_sample();
     let run = |isa: Option<&str>, out: &Path| {
         let mut c = bin();
         if let Some(i) = isa {
@@ -498,8 +490,7 @@ fn kernel_paths_forced_from_the_environment() {
 fn devices_are_chosen_or_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let ck = small_checkpoint(tmp.path());
-    let img = nyu_dir().join("NYUtest/NYU0001_0000_color.jpg");
-    let scan = nyu_dir().join("NYUtest/NYU0001_0000.bin");
+    let (img, scan) = nyu_sample();
     let run = |composed: bool, device: &str, out: &Path| {
         let mut c = bin();
         if composed {

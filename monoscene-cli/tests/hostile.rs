@@ -28,11 +28,12 @@ fn zip_ckpt(path: &Path, pickle: &[u8], blobs: &[(&str, &[u8])]) {
 
 /// `predict` on the NYUv2 sample with `checkpoint` into `out`, plus `extra` arguments.
 fn predict_sample(checkpoint: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let (img, scan) = nyu_sample();
     predict_command(
         &["--quiet", "predict", "--preset", "nyu"],
         checkpoint,
-        nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"),
-        nyu_dir().join("NYUtest/NYU0001_0000.bin"),
+        &img,
+        &scan,
         out,
     )
     .args(extra)
@@ -379,15 +380,10 @@ fn what_a_file_says_reaches_the_terminal_short_and_printable() {
     p.extend([0x93, b')', b'R', b'u', b'.']);
     let ck = tmp.path().join("long_key.ckpt");
     zip_ckpt(&ck, &p, &[]);
-    let st = predict_command(
-        &["predict", "--preset", "nyu"],
-        &ck,
-        nyu_dir().join("NYUtest/NYU0001_0000_color.jpg"),
-        nyu_dir().join("NYUtest/NYU0001_0000.bin"),
-        &out,
-    )
-    .output()
-    .unwrap();
+    let (img, scan) = nyu_sample();
+    let st = predict_command(&["predict", "--preset", "nyu"], &ck, &img, &scan, &out)
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&st.stderr);
     assert_eq!(st.status.code(), Some(2), "{}", &err[..err.len().min(2000)]);
     assert!(err.len() < 2000, "{} bytes of stderr", err.len());

@@ -78,17 +78,19 @@ fn mean_gradients(
     grads: &mut candle_core::backprop::GradStore,
     scenes: usize,
 ) -> Result<()> {
+    let per_scene = |sum: &Tensor| match scenes {
+        0 | 1 => Ok(sum.clone()),
+        n => sum / n as f64,
+    };
     let with: Vec<&Var> = vars
         .iter()
         .filter(|v| grads.get(v.as_tensor()).is_some())
         .collect();
     let Some(group) = group else {
-        if scenes > 1 {
-            for v in with {
-                if let Some(g) = grads.get(v.as_tensor()) {
-                    let mean = (g / scenes as f64)?;
-                    grads.insert(v.as_tensor(), mean);
-                }
+        for v in with {
+            if let Some(g) = grads.get(v.as_tensor()) {
+                let mean = per_scene(g)?;
+                grads.insert(v.as_tensor(), mean);
             }
         }
         return Ok(());
@@ -113,10 +115,7 @@ fn mean_gradients(
     }
     // One reduction of every gradient, on their device (a transport like NCCL keeps it there).
     let sum = group.all_reduce_tensor(&Tensor::cat(&parts, 0)?)?;
-    let mean = match scenes {
-        0 | 1 => sum,
-        n => (sum / n as f64)?,
-    };
+    let mean = per_scene(&sum)?;
     let mut at = 0;
     for v in with {
         let t = v.as_tensor();

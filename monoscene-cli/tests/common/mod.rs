@@ -48,6 +48,15 @@ pub fn nyu_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../monoscene-data/tests/fixtures")
 }
 
+/// The NYUv2 sample's image and scan.
+pub fn nyu_sample() -> (PathBuf, PathBuf) {
+    let dir = nyu_dir().join("NYUtest");
+    (
+        dir.join("NYU0001_0000_color.jpg"),
+        dir.join("NYU0001_0000.bin"),
+    )
+}
+
 /// A small NYUv2-geometry model (B0, feature 8) with seeded random weights, saved with its config.
 pub fn small_checkpoint(dir: &Path) -> PathBuf {
     let cfg = Config {
