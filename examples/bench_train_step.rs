@@ -25,7 +25,9 @@
 //!   candle ops, what other devices run); `--vs-cpu` also steps a CPU trainer (the kernels)
 //!   from the same initial weights on the same batch and prints both losses of each step.
 //!
-//! The peak resident memory (`VmHWM`) is the process's: run one setting per process.
+//! The peak resident memory (`VmHWM`) is the process's: run one setting per process. On a GPU
+//! the lines also give `peak_device_gib`, the most the tensors held at once there
+//! (`monoscene::model::device::peak_memory`, as PyTorch's `max_memory_allocated`).
 
 use candle_core::Device;
 use monoscene::classes::classes;
@@ -289,17 +291,26 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
             );
         }
         println!(
-            "{{\"phase\": \"full step\", \"ms\": {:.0}, \"peak_rss_gib\": {:.2}}}",
+            "{{\"phase\": \"full step\", \"ms\": {:.0}, \"peak_rss_gib\": {:.2}{}}}",
             ts * 1e3,
-            peak_memory().map_or(f64::NAN, gib)
+            peak_memory().map_or(f64::NAN, gib),
+            device_peak(&dev)
         );
     }
     step_ms.sort_by(f64::total_cmp);
     println!(
-        "{{\"summary\": {{\"checkpointing\": \"{checkpointing}\", \"median_step_ms\": {:.0}, \"peak_rss_gib\": {:.2}}}}}",
+        "{{\"summary\": {{\"checkpointing\": \"{checkpointing}\", \"median_step_ms\": {:.0}, \"peak_rss_gib\": {:.2}{}}}}}",
         step_ms.get(step_ms.len() / 2).copied().unwrap_or(f64::NAN),
-        peak_memory().map_or(f64::NAN, gib)
+        peak_memory().map_or(f64::NAN, gib),
+        device_peak(&dev)
     );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// `, "peak_device_gib": G` on a GPU, nothing on the CPU.
+fn device_peak(dev: &Device) -> String {
+    monoscene::model::device::peak_memory(dev)
+        .map(|b| format!(", \"peak_device_gib\": {:.2}", gib(b)))
+        .unwrap_or_default()
 }

@@ -12,7 +12,8 @@
 //! `--device cuda[:N]` runs the networks there (the compositions of candle ops; in bf16 with
 //! `--bf16`), and also once on the CPU kernels with the same weights and image: each line then
 //! has `"device"`, `"labels_equal"` (the fraction of voxels whose argmax class agrees) and
-//! `"logits_rel_err"`. `--device cpu --composed` does the same with the CPU's compositions.
+//! `"logits_rel_err"`, and on a GPU `"peak_device_mb"` (the most its tensors held at once).
+//! `--device cpu --composed` does the same with the CPU's compositions.
 //!
 //! Each model runs in a child process of its own, so its peak RSS is its own. One JSON line per
 //! model: `{"model", "precision", "input", "output", "threads", "runs", "median_s", "min_s", "times_s",
@@ -107,6 +108,8 @@ fn run_model(name: &str, runs: usize, precision: Precision, target: &Target) -> 
     for run in 0..=runs {
         let t0 = Instant::now();
         let x_rgb = with_precision(precision, || model.forward_2d_t(&img, false))?;
+        // A GPU runs asynchronously: the 2D half timed to its end.
+        dev.synchronize()?;
         let t1 = Instant::now();
         let out = with_precision(precision, || model.forward_3d_t(&x_rgb, &pix, &fov, false))?;
         drop(x_rgb);
@@ -161,9 +164,13 @@ fn run_model(name: &str, runs: usize, precision: Precision, target: &Target) -> 
         }
         _ => String::new(),
     };
+    // The most the tensors held on the GPU at once (the CPU's labels above allocate none).
+    let device_peak = monoscene_model::device::peak_memory(&dev)
+        .map(|b| format!(" \"peak_device_mb\": {},", b >> 20))
+        .unwrap_or_default();
     let g = cfg.full_scene_size;
     println!(
-        "{{\"model\": \"{name}\", \"precision\": \"{precision:?}\",{parity} \"isa\": \"{}\", \"input\": [{h}, {w}], \"output\": [{}, {}, {}, {}], \
+        "{{\"model\": \"{name}\", \"precision\": \"{precision:?}\",{parity}{device_peak} \"isa\": \"{}\", \"input\": [{h}, {w}], \"output\": [{}, {}, {}, {}], \
          \"threads\": {}, \"runs\": {runs}, \"median_s\": {:.3}, \"min_s\": {:.3}, \
          \"times_s\": [{}], \"median_2d_s\": {:.3}, \"median_3d_s\": {:.3}, \
          \"build_s\": {build_s:.3}, \"warmup_s\": {warmup_s:.3}, \"peak_rss_mb\": {:.0}}}",

@@ -6,6 +6,7 @@ use crate::eval::score;
 use crate::rundir::check_position;
 pub use crate::rundir::{RunDir, RunState};
 use crate::train::{Result, StepLosses, TrainError, Trainer};
+use candle_core::Device;
 use monoscene_data::loader::{Loader, LoaderConfig};
 use monoscene_data::rng::Rng;
 use monoscene_data::SceneDataset;
@@ -123,9 +124,12 @@ pub fn peak_memory() -> Option<u64> {
     Some(kib * 1024)
 }
 
-fn step_record(state: &RunState, lr: f64, l: &StepLosses) -> Value {
+fn step_record(state: &RunState, lr: f64, l: &StepLosses, device: &Device) -> Value {
     let mut v = json!({"step": state.step, "epoch": state.epoch, "lr": lr, "loss": l.total,
                        "peak_rss_mb": peak_memory().map(|b| b >> 20)});
+    if let Some(b) = monoscene_model::device::peak_memory(device) {
+        v["peak_device_mb"] = json!(b >> 20);
+    }
     for name in ["ce", "sem_scal", "geo_scal", "frustum", "relation"] {
         v[name] = l.terms.get(name).map_or(Value::Null, |x| json!(x));
     }
@@ -217,7 +221,7 @@ pub fn fit(
             state.step += 1;
             state.batch_in_epoch += group.len();
             if writes {
-                run.append(&step_record(&state, lr, &losses))?;
+                run.append(&step_record(&state, lr, &losses, trainer.device()))?;
             }
             observer.step(&state, lr, &losses);
             if writes && state.step.is_multiple_of(opts.checkpoint_every.max(1)) {
