@@ -10,10 +10,13 @@ use crate::{
     onnx::{graph_err, Graph, Value},
     ops::epilogue::Act,
 };
-use candle_core::{CpuStorage, CustomOp1, DType, Layout as MemLayout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, DType, Device, Layout as MemLayout, Result, Shape, Tensor,
+};
 use monoscene_data::Dataset;
 use rayon::prelude::*;
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 
 /// FLoSP for one scene size, projection scale and dataset.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -66,41 +69,14 @@ impl FLoSP {
         fov_mask: &Tensor,
         pixel_scale: usize,
     ) -> Result<Tensor> {
-        let (c, h, w) = x2d.dims3().map_err(|_| {
-            input_err(format!(
-                "flosp: x2d must be (C, H, W), got {:?}",
-                x2d.dims()
-            ))
-        })?;
-        let idx = self.gather_indices(projected_pix, fov_mask, pixel_scale, h, w)?;
-        let [gx, gy, gz] = self.grid();
-        let dtype = x2d.dtype();
-        if !crate::ops::kernels_on(x2d.device()) {
-            // Any device: the features with the zero column appended, gathered by index.
-            let flat = x2d.reshape((c, h * w))?;
-            let zero = Tensor::zeros((c, 1), flat.dtype(), flat.device())?;
-            let src = Tensor::cat(&[&flat, &zero], 1)?;
-            let idx = Tensor::new(idx.as_slice(), x2d.device())?;
-            return src.index_select(&idx, 1)?.reshape((c, gx, gy, gz));
-        }
-        let src = x2d.to_dtype(DType::F32)?.contiguous()?;
-        let gathered = src.apply_op1(Gather {
-            idx: Arc::new(idx),
-            hw: h * w,
-        })?;
-        gathered.reshape((c, gx, gy, gz))?.to_dtype(dtype)
+        let projection = self.projection(projected_pix, fov_mask)?;
+        self.forward_projected(x2d, &projection, pixel_scale)
     }
 
-    /// For each output voxel in (X, Y, Z) order, the flat pixel index into the feature map,
-    /// or H * W (the reference's zero column) for voxels outside the view.
-    fn gather_indices(
-        &self,
-        projected_pix: &Tensor,
-        fov_mask: &Tensor,
-        pixel_scale: usize,
-        h: usize,
-        w: usize,
-    ) -> Result<Vec<u32>> {
+    /// One sample's `projected_pix` (N, 2) and `fov_mask` (N), checked against the grid and
+    /// read to the host once for every scale and the backward pass's recomputation (from a
+    /// GPU, one transfer each instead of one per use).
+    pub fn projection(&self, projected_pix: &Tensor, fov_mask: &Tensor) -> Result<Projection> {
         let [gx, gy, gz] = self.grid();
         let n = gx * gy * gz;
         if projected_pix.dims() != [n, 2] {
@@ -115,14 +91,64 @@ impl FLoSP {
                 fov_mask.dims()
             )));
         }
+        Ok(Projection {
+            pix: projected_pix
+                .to_dtype(DType::I64)?
+                .flatten_all()?
+                .to_vec1()?,
+            mask: fov_mask.to_dtype(DType::F32)?.to_vec1()?,
+            indices: Mutex::default(),
+        })
+    }
+
+    /// [`FLoSP::forward_at_scale`] on a [`FLoSP::projection`].
+    pub fn forward_projected(
+        &self,
+        x2d: &Tensor,
+        projection: &Projection,
+        pixel_scale: usize,
+    ) -> Result<Tensor> {
+        let (c, h, w) = x2d.dims3().map_err(|_| {
+            input_err(format!(
+                "flosp: x2d must be (C, H, W), got {:?}",
+                x2d.dims()
+            ))
+        })?;
+        let [gx, gy, gz] = self.grid();
+        if projection.mask.len() != gx * gy * gz {
+            return Err(input_err(format!(
+                "flosp: a projection of {} voxels for the {gx}x{gy}x{gz} grid",
+                projection.mask.len()
+            )));
+        }
+        let (idx, on_device) = projection.indices(self, pixel_scale, h, w, x2d.device())?;
+        let dtype = x2d.dtype();
+        if let Some(idx) = on_device {
+            // Any device: the features with the zero column appended, gathered by index.
+            let flat = x2d.reshape((c, h * w))?;
+            let zero = Tensor::zeros((c, 1), flat.dtype(), flat.device())?;
+            let src = Tensor::cat(&[&flat, &zero], 1)?;
+            return src.index_select(&idx, 1)?.reshape((c, gx, gy, gz));
+        }
+        let src = x2d.to_dtype(DType::F32)?.contiguous()?;
+        let gathered = src.apply_op1(Gather { idx, hw: h * w })?;
+        gathered.reshape((c, gx, gy, gz))?.to_dtype(dtype)
+    }
+
+    /// For each output voxel in (X, Y, Z) order, the flat pixel index into the feature map,
+    /// or H * W (the reference's zero column) for voxels outside the view.
+    fn gather_indices(
+        &self,
+        pix: &[i64],
+        mask: &[f32],
+        pixel_scale: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<Vec<u32>> {
+        let [gx, gy, gz] = self.grid();
         if pixel_scale == 0 {
             return Err(input_err("flosp: pixel scale must be positive"));
         }
-        let pix: Vec<i64> = projected_pix
-            .to_dtype(DType::I64)?
-            .flatten_all()?
-            .to_vec1()?;
-        let mask: Vec<f32> = fov_mask.to_dtype(DType::F32)?.to_vec1()?;
         let hw = (h * w) as i64;
         let s = pixel_scale as i64;
         // Source position (in the projection's voxel order) of output voxel (x, y, z).
@@ -130,7 +156,7 @@ impl FLoSP {
             Dataset::Kitti | Dataset::Kitti360 => (x * gy + y) * gz + z,
             Dataset::Nyu => (x * gz + z) * gy + y,
         };
-        let mut idx = Vec::with_capacity(n);
+        let mut idx = Vec::with_capacity(gx * gy * gz);
         for x in 0..gx {
             for y in 0..gy {
                 for z in 0..gz {
@@ -152,6 +178,61 @@ impl FLoSP {
             }
         }
         Ok(idx)
+    }
+}
+
+/// One sample's projection on the host ([`FLoSP::projection`]), with the gather indices of
+/// each feature map size it was used at: built once, they serve the recomputation of a
+/// checkpointed backward pass too.
+pub struct Projection {
+    pix: Vec<i64>,
+    mask: Vec<f32>,
+    indices: Mutex<HashMap<(usize, usize, usize), Indices>>,
+}
+
+/// The indices of one scale, and their copy on the device they were last used on.
+#[derive(Clone)]
+struct Indices {
+    host: Arc<Vec<u32>>,
+    device: Option<Tensor>,
+}
+
+impl Projection {
+    /// The gather indices at `pixel_scale` for an `h` x `w` map, and for a `device` whose
+    /// ops are compositions their tensor there.
+    fn indices(
+        &self,
+        flosp: &FLoSP,
+        pixel_scale: usize,
+        h: usize,
+        w: usize,
+        device: &Device,
+    ) -> Result<(Arc<Vec<u32>>, Option<Tensor>)> {
+        let key = (pixel_scale, h, w);
+        let cached = self.lock().get(&key).cloned();
+        let mut entry = match cached {
+            Some(e) => e,
+            None => Indices {
+                host: Arc::new(flosp.gather_indices(&self.pix, &self.mask, pixel_scale, h, w)?),
+                device: None,
+            },
+        };
+        if crate::ops::kernels_on(device) {
+            self.lock().insert(key, entry.clone());
+            return Ok((entry.host, None));
+        }
+        let on = match &entry.device {
+            Some(t) if t.device().same_device(device) => t.clone(),
+            _ => Tensor::new(entry.host.as_slice(), device)?,
+        };
+        entry.device = Some(on.clone());
+        self.lock().insert(key, entry.clone());
+        Ok((entry.host, Some(on)))
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<(usize, usize, usize), Indices>> {
+        // A panic elsewhere leaves the map whole: each insert is one call.
+        self.indices.lock().unwrap_or_else(|e| e.into_inner())
     }
 }
 

@@ -19,6 +19,7 @@ use candle_nn::VarBuilder;
 use monoscene_data::Dataset;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::sync::Arc;
 
 /// MonoScene's configuration; start from [`Config::nyu`] or [`Config::kitti`] and override
 /// any field.
@@ -512,7 +513,8 @@ impl MonoScene {
         }
         let mut x3ds = Vec::with_capacity(bs);
         for i in 0..bs {
-            let (pix_i, mask_i) = (pix.get(i)?, mask.get(i)?);
+            // Read to the host once per sample, for every scale and the recomputation.
+            let projection = Arc::new(self.flosp.projection(&pix.get(i)?, &mask.get(i)?)?);
             let feats = self
                 .config
                 .project_res
@@ -534,8 +536,8 @@ impl MonoScene {
                 let scales = self.config.project_res[done..done + take].to_vec();
                 let mut inputs: Vec<&Tensor> = x3d.iter().collect();
                 inputs.extend(&feats[done..done + take]);
-                inputs.extend([&pix_i, &mask_i]);
                 let (flosp, has_acc) = (self.flosp, x3d.is_some());
+                let projection = projection.clone();
                 // Named by its scales, so that a memory report tells the regions apart.
                 let name = scales
                     .iter()
@@ -547,10 +549,9 @@ impl MonoScene {
                     &inputs,
                     move |xs| {
                         let off = usize::from(has_acc);
-                        let (pix, mask) = (&xs[off + scales.len()], &xs[off + scales.len() + 1]);
                         let mut sum: Option<Tensor> = None;
                         for (j, &s) in scales.iter().enumerate() {
-                            let p = flosp.forward_at_scale(&xs[off + j], pix, mask, s)?;
+                            let p = flosp.forward_projected(&xs[off + j], &projection, s)?;
                             sum = Some(match sum {
                                 None => p,
                                 Some(acc) => add_act(acc, &[&p], Act::Identity)?,

@@ -358,6 +358,32 @@ pub fn all_finite(t: &Tensor) -> candle_core::Result<bool> {
     Ok(v.iter().all(|x| x.is_finite()))
 }
 
+/// Whether every value of all `tensors` is finite, as [`all_finite`] of each, with one read
+/// for all the tensors whose ops are compositions (a GPU's): the sum of `x * 0` over them,
+/// NaN exactly where a value is not finite, instead of each tensor copied to the host.
+pub fn all_finite_together<'a>(
+    tensors: impl IntoIterator<Item = &'a Tensor>,
+) -> candle_core::Result<bool> {
+    let mut sum: Option<Tensor> = None;
+    for t in tensors {
+        if crate::ops::kernels_on(t.device()) || !t.dtype().is_float() {
+            if !all_finite(t)? {
+                return Ok(false);
+            }
+            continue;
+        }
+        let s = t.affine(0.0, 0.0)?.sum_all()?.to_dtype(DType::F32)?;
+        sum = Some(match sum {
+            None => s,
+            Some(acc) => (acc + s)?,
+        });
+    }
+    match sum {
+        None => Ok(true),
+        Some(s) => Ok(s.to_scalar::<f32>()?.is_finite()),
+    }
+}
+
 impl SimpleBackend for SafetensorsFile {
     fn get(
         &self,
@@ -803,4 +829,34 @@ impl WeightFile {
 /// crate's [`monoscene_data::error::write_atomic`], the one implementation in the workspace).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(monoscene_data::error::write_atomic(path, bytes)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_value_not_finite_is_found_on_both_paths() {
+        let dev = Device::Cpu;
+        let ok = Tensor::randn(0f32, 1.0, (3, 5), &dev).unwrap();
+        let ints = Tensor::new(&[1i64, 2], &dev).unwrap();
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut v = vec![0.5f32; 40];
+            v[17] = bad;
+            let t = Tensor::from_vec(v, (4, 10), &dev).unwrap();
+            for dtype in [DType::F32, DType::BF16] {
+                let t = t.to_dtype(dtype).unwrap();
+                for composed in [false, true] {
+                    crate::ops::with_composed(composed, || {
+                        assert!(all_finite_together([&ok, &ints]).unwrap());
+                        assert!(!all_finite_together([&ok, &t, &ints]).unwrap(), "{bad}");
+                        // A sum of finite values that overflows stays finite: only x * 0 is summed.
+                        let big = Tensor::full(f32::MAX, 8, &dev).unwrap();
+                        assert!(all_finite_together([&big]).unwrap());
+                    });
+                }
+            }
+        }
+        assert!(all_finite_together(std::iter::empty()).unwrap());
+    }
 }
