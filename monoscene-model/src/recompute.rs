@@ -595,12 +595,25 @@ impl Recompute {
         Ok((cpu.clone(), Shape::from(n)))
     }
 
-    /// [`Recompute::fwd`] on a GPU: the outputs copied into a storage of their own.
+    /// [`Recompute::fwd`] on a GPU: the outputs copied into a storage of their own (once:
+    /// cloning a storage copies all of it, so only a view of part of one is cut out first).
     #[cfg(feature = "cuda")]
     fn fwd_cuda(&self) -> Result<(candle_core::CudaStorage, Shape)> {
         use candle_core::backend::BackendStorage;
-        let flat = self.flat()?.copy()?;
+        use candle_core::cuda_backend::CudaStorageSlice as S;
+        let flat = self.flat()?;
         let n = flat.elem_count();
+        let len = match &*flat.storage_and_layout().0 {
+            Storage::Cuda(c) => match &c.slice {
+                S::F32(v) => Some(v.len()),
+                S::BF16(v) => Some(v.len()),
+                S::F16(v) => Some(v.len()),
+                _ => None,
+            },
+            _ => None,
+        };
+        let whole = len == Some(n) && flat.layout().start_offset() == 0 && flat.is_contiguous();
+        let flat = if whole { flat } else { flat.copy()? };
         let (storage, layout) = flat.storage_and_layout();
         let Storage::Cuda(cuda) = &*storage else {
             bail!("recompute: the region's outputs left the GPU")

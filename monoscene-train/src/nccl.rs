@@ -9,7 +9,7 @@
 //! [`Collective::spent`] counts NCCL's operations until they are queued on the stream.
 
 use candle_core::backend::BackendStorage;
-use candle_core::cuda_backend::cudarc::driver::{DeviceRepr, ValidAsZeroBits};
+use candle_core::cuda_backend::cudarc::driver::DeviceRepr;
 use candle_core::cuda_backend::cudarc::nccl::{Comm, Id, NcclType, ReduceOp};
 use candle_core::cuda_backend::CudaDType;
 use candle_core::{bail, CpuStorage, CudaStorage, CustomOp1, DType, Device, Layout, Shape, Tensor};
@@ -78,13 +78,21 @@ impl NcclGroup {
             Id::uninit(internal),
         )
         .map_err(|e| nccl_error("communicator", e.0))?;
-        Ok(Self {
+        let group = Self {
             comm: Mutex::new(comm),
             device: device.clone(),
             host,
             calls: AtomicU64::new(0),
             micros: AtomicU64::new(0),
-        })
+        };
+        // NCCL connects the ranks and allocates its buffers at the first collective of each
+        // size class, outside the memory pool the tensors use: before the pool has grown to
+        // a training step's peak, which it keeps.
+        Tensor::zeros(1 << 22, DType::F32, device)
+            .and_then(|t| group.all_reduce_tensor(&t))
+            .and_then(|_| device.synchronize())
+            .map_err(|e| nccl_error("first all-reduce", e))?;
+        Ok(group)
     }
 
     /// A group of this one rank on `device` (a one-GPU machine, no launcher).
@@ -102,13 +110,14 @@ struct NcclSum<'a>(&'a NcclGroup);
 impl NcclSum<'_> {
     fn sum<T>(&self, s: &CudaStorage, l: &Layout) -> candle_core::Result<CudaStorage>
     where
-        T: NcclType + CudaDType + DeviceRepr + ValidAsZeroBits,
+        T: NcclType + CudaDType + DeviceRepr,
     {
         let Some((start, end)) = l.contiguous_offsets() else {
             bail!("all-reduce: the tensor must be contiguous")
         };
         let src = s.as_cuda_slice::<T>()?.slice(start..end);
-        let mut out = s.device.alloc_zeros::<T>(end - start)?;
+        // SAFETY: uninitialised device memory, all of which the all-reduce writes.
+        let mut out = unsafe { s.device.alloc::<T>(end - start)? };
         let comm = self.0.comm.lock().unwrap_or_else(|e| e.into_inner());
         comm.all_reduce(&src, &mut out, &ReduceOp::Sum)
             .map_err(|e| candle_core::Error::wrap(nccl_error("all-reduce", e.0)))?;

@@ -1,9 +1,9 @@
-//! The convolutions' CUDA method: cuDNN's N-d convolution on 5-D descriptors (2-D
-//! convolutions as depth-1 3-D ones), its three maps (forward, data gradient, filter gradient)
-//! behind the three kinds of `conv::ConvOp`.
+//! The convolutions' CUDA method: cuDNN's N-d convolution on 5-D descriptors (4-D for 2-D
+//! convolutions), its three maps (forward, data gradient, filter gradient) behind the three
+//! kinds of `conv::ConvOp`.
 //!
-//! f32 runs with FMA math only (no TF32), so that GPU results equal the CPU kernels' to
-//! rounding; [`TF32_ENV`] allows TF32 tensor cores, as PyTorch's default
+//! f32 runs with FMA math only (no TF32: f32 products, though cuDNN may still pick an FFT or
+//! Winograd algorithm, whose rounding differs from a direct sum's); [`TF32_ENV`] allows TF32 tensor cores, as PyTorch's default
 //! `torch.backends.cudnn.allow_tf32 = True` does. bf16 and f16 use tensor cores with f32
 //! accumulation.
 
@@ -12,7 +12,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::cuda_backend::cudarc::cudnn::{
     self as cudnn, sys, ConvBackwardData, ConvBackwardFilter, ConvForward, Cudnn, CudnnDataType,
 };
-use candle_core::cuda_backend::cudarc::driver::{CudaSlice, DeviceRepr, ValidAsZeroBits};
+use candle_core::cuda_backend::cudarc::driver::{CudaSlice, CudaView, DeviceRepr, ValidAsZeroBits};
 use candle_core::cuda_backend::{CudaDType, CudaDevice, DeviceId};
 use candle_core::{bail, CudaStorage, DType, Layout, Result, WithDType};
 use std::cell::RefCell;
@@ -52,39 +52,78 @@ thread_local! {
     static FILTER: Chosen<sys::cudnnConvolutionBwdFilterAlgo_t> = RefCell::default();
 }
 
-/// cuDNN's preferred algorithm (`pick`), or `fallback` (one that needs little scratch memory)
-/// where the preferred one's workspace exceeds [`WORKSPACE_ENV`]'s bound and cuDNN takes
-/// `fallback` for this geometry within it; chosen once per `key` (in `cache`), with a fresh
-/// workspace of the chosen one's size (none where it needs none).
-fn choose<A: Copy + 'static>(
+/// Runs a map with the algorithm chosen for `key` (in `cache`), or on first use chooses it:
+/// cuDNN's preferred one (`pick`), then `fallbacks` (ones most geometries take), those whose
+/// workspace is within [`WORKSPACE_ENV`]'s bound first; the first that runs is kept. cuDNN's
+/// legacy heuristics may prefer one that refuses the geometry when launched.
+fn launch<A: Copy + PartialEq + std::fmt::Debug + 'static>(
     cache: &'static std::thread::LocalKey<Chosen<A>>,
     key: Key,
     dev: &CudaDevice,
     pick: impl FnOnce() -> std::result::Result<A, cudnn::CudnnError>,
-    fallback: A,
+    fallbacks: &[A],
     size: impl Fn(A) -> std::result::Result<usize, cudnn::CudnnError>,
-) -> Result<(A, Option<CudaSlice<u8>>)> {
-    let e = candle_core::Error::wrap;
-    let (algo, bytes) = match cache.with(|c| c.borrow().get(&key).copied()) {
-        Some(chosen) => chosen,
-        None => {
-            let best = pick().map_err(e)?;
-            let bytes = size(best).map_err(e)?;
-            let cap = workspace_cap();
-            let chosen = match bytes <= cap {
-                true => (best, bytes),
-                false => match size(fallback) {
-                    Ok(small) if small <= cap => (fallback, small),
-                    _ => (best, bytes),
-                },
-            };
-            cache.with(|c| c.borrow_mut().insert(key, chosen));
-            chosen
-        }
-    };
+    mut run: impl FnMut(A, Option<&mut CudaSlice<u8>>) -> std::result::Result<(), cudnn::CudnnError>,
+) -> Result<()> {
     // SAFETY: uninitialised device memory: the workspace is cuDNN's scratch.
-    let ws = (bytes > 0).then(|| unsafe { dev.alloc::<u8>(bytes) });
-    Ok((algo, ws.transpose()?))
+    let workspace = |bytes: usize| (bytes > 0).then(|| unsafe { dev.alloc::<u8>(bytes) });
+    if let Some((algo, bytes)) = cache.with(|c| c.borrow().get(&key).copied()) {
+        let mut ws = workspace(bytes).transpose()?;
+        return run(algo, ws.as_mut()).map_err(candle_core::Error::wrap);
+    }
+    let mut order: Vec<A> = pick().into_iter().collect();
+    for &f in fallbacks {
+        if !order.contains(&f) {
+            order.push(f);
+        }
+    }
+    let sized = order
+        .into_iter()
+        .filter_map(|a| size(a).ok().map(|b| (a, b)));
+    let (within, over): (Vec<_>, Vec<_>) = sized.partition(|&(_, b)| b <= workspace_cap());
+    let mut refused = Vec::new();
+    for (algo, bytes) in within.into_iter().chain(over) {
+        // A workspace that does not fit in memory: the next algorithm may need less.
+        let Ok(mut ws) = workspace(bytes).transpose() else {
+            refused.push(format!(
+                "{algo:?}: no memory for {bytes} bytes of workspace"
+            ));
+            continue;
+        };
+        match run(algo, ws.as_mut()) {
+            Ok(()) => {
+                cache.with(|c| c.borrow_mut().insert(key, (algo, bytes)));
+                return Ok(());
+            }
+            Err(e) => refused.push(format!("{algo:?}: {e:?}")),
+        }
+    }
+    bail!(
+        "conv: cuDNN ran no algorithm for {key:?}: {}",
+        refused.join("; ")
+    )
+}
+
+/// The view of `s` from element `offset` on, `len` long; copied into a buffer of its own
+/// (kept in `copy`) where that address is not 16-byte aligned, as some of cuDNN's kernels
+/// need: the parts of a checkpointed region's flattened outputs start anywhere.
+fn aligned<'a, T: DeviceRepr>(
+    s: &'a CudaSlice<T>,
+    offset: usize,
+    len: usize,
+    copy: &'a mut Option<CudaSlice<T>>,
+    dev: &CudaDevice,
+) -> Result<CudaView<'a, T>> {
+    let part = s.slice(offset..offset + len);
+    if (offset * std::mem::size_of::<T>()).is_multiple_of(16) {
+        return Ok(part);
+    }
+    // SAFETY: uninitialised device memory, all of which the copy writes.
+    let mut fresh = unsafe { dev.alloc::<T>(len)? };
+    dev.cuda_stream()
+        .memcpy_dtod(&part, &mut fresh)
+        .map_err(candle_core::Error::wrap)?;
+    Ok(copy.insert(fresh).slice(..))
 }
 
 /// Which of a convolution's linear maps runs.
@@ -169,11 +208,27 @@ where
     T: CudnnDataType + CudaDType + DeviceRepr + ValidAsZeroBits + WithDType,
 {
     let dev = a.device();
+    let out_count = match map {
+        Map::Forward => g.n * g.cout * g.osize(),
+        Map::Data => g.n * g.cin * g.isize(),
+        Map::Filter => g.cout * (g.cin / g.groups) * g.ksize(),
+    };
+    // An empty batch or map, which cuDNN refuses: an empty output, or a zero weight gradient.
+    if [g.n, g.cin, g.cout, g.isize(), g.osize()].contains(&0) {
+        let out = dev.alloc_zeros::<T>(out_count)?;
+        return Ok(CudaStorage::wrap_cuda_slice(out, dev.clone()));
+    }
     let cudnn = handle(dev)?;
     let e = candle_core::Error::wrap;
-    let five = |c: usize, sp: [usize; 3]| [g.n, c, sp[0], sp[1], sp[2]];
-    let (xd, yd) = (ints(&five(g.cin, g.i))?, ints(&five(g.cout, g.o))?);
-    let wd = ints(&[g.cout, g.cin / g.groups, g.k[0], g.k[1], g.k[2]])?;
+    // A 2-D convolution (depth 1, nothing along it) on 4-D descriptors: cuDNN reaches its
+    // tuned 2-D kernels (depthwise among them) only through those.
+    let planar = g.i[0] == 1 && g.o[0] == 1 && g.k[0] == 1 && g.p[0] == 0 && g.s[0] == 1;
+    let axes = if planar { 1..3 } else { 0..3 };
+    let nd = |lead: [usize; 2], sp: [usize; 3]| -> Result<Vec<i32>> {
+        ints(&[&lead[..], &sp[axes.clone()]].concat())
+    };
+    let (xd, yd) = (nd([g.n, g.cin], g.i)?, nd([g.n, g.cout], g.o)?);
+    let wd = nd([g.cout, g.cin / g.groups], g.k)?;
     let x = cudnn.create_nd_tensor::<T>(&xd, &packed(&xd)).map_err(e)?;
     let y = cudnn.create_nd_tensor::<T>(&yd, &packed(&yd)).map_err(e)?;
     let w = cudnn
@@ -181,9 +236,9 @@ where
         .map_err(e)?;
     let mut conv = cudnn
         .create_convnd::<f32>(
-            &ints(&g.p)?,
-            &ints(&g.s)?,
-            &ints(&g.d)?,
+            &ints(&g.p[axes.clone()])?,
+            &ints(&g.s[axes.clone()])?,
+            &ints(&g.d[axes.clone()])?,
             sys::cudnnConvolutionMode_t::CUDNN_CROSS_CORRELATION,
         )
         .map_err(e)?;
@@ -195,18 +250,25 @@ where
     };
     conv.set_math_type(math).map_err(e)?;
 
+    let (mut copy_a, mut copy_b) = (None, None);
     let (sa, sb) = (
-        a.as_cuda_slice::<T>()?.slice(la.start_offset()..),
-        b.as_cuda_slice::<T>()?.slice(lb.start_offset()..),
+        aligned(
+            a.as_cuda_slice::<T>()?,
+            la.start_offset(),
+            la.shape().elem_count(),
+            &mut copy_a,
+            dev,
+        )?,
+        aligned(
+            b.as_cuda_slice::<T>()?,
+            lb.start_offset(),
+            lb.shape().elem_count(),
+            &mut copy_b,
+            dev,
+        )?,
     );
-    let out_dims = match map {
-        Map::Forward => &yd,
-        Map::Data => &xd,
-        Map::Filter => &wd,
-    };
-    let count = out_dims.iter().map(|&d| d as usize).product();
     // SAFETY: uninitialised device memory; every launch below writes all of it (beta = 0).
-    let mut out: CudaSlice<T> = unsafe { dev.alloc(count)? };
+    let mut out: CudaSlice<T> = unsafe { dev.alloc(out_count)? };
     let scale = (T::from_f64(1.0), T::from_f64(0.0));
     let key = (dev.id(), *g, T::DTYPE);
     use sys::cudnnConvolutionBwdDataAlgo_t as D;
@@ -223,16 +285,19 @@ where
                     w: &w,
                     y: &y,
                 };
-                let (algo, mut ws) = choose(
+                launch(
                     &FORWARD,
                     key,
                     dev,
                     || op.pick_algorithm(),
-                    Y::CUDNN_CONVOLUTION_FWD_ALGO_IMPLICIT_GEMM,
+                    &[
+                        Y::CUDNN_CONVOLUTION_FWD_ALGO_IMPLICIT_PRECOMP_GEMM,
+                        Y::CUDNN_CONVOLUTION_FWD_ALGO_IMPLICIT_GEMM,
+                        Y::CUDNN_CONVOLUTION_FWD_ALGO_GEMM,
+                    ],
                     |a| op.get_workspace_size(a),
+                    |algo, ws| op.launch(algo, ws, scale, &sa, &sb, &mut out),
                 )?;
-                op.launch(algo, ws.as_mut(), scale, &sa, &sb, &mut out)
-                    .map_err(e)?;
             }
             Map::Data => {
                 let op = ConvBackwardData {
@@ -241,16 +306,18 @@ where
                     w: &w,
                     dy: &y,
                 };
-                let (algo, mut ws) = choose(
+                launch(
                     &DATA,
                     key,
                     dev,
                     || op.pick_algorithm(),
-                    D::CUDNN_CONVOLUTION_BWD_DATA_ALGO_1,
+                    &[
+                        D::CUDNN_CONVOLUTION_BWD_DATA_ALGO_1,
+                        D::CUDNN_CONVOLUTION_BWD_DATA_ALGO_0,
+                    ],
                     |a| op.get_workspace_size(a),
+                    |algo, ws| op.launch(algo, ws, scale, &mut out, &sb, &sa),
                 )?;
-                op.launch(algo, ws.as_mut(), scale, &mut out, &sb, &sa)
-                    .map_err(e)?;
             }
             Map::Filter => {
                 let op = ConvBackwardFilter {
@@ -259,16 +326,19 @@ where
                     dw: &w,
                     dy: &y,
                 };
-                let (algo, mut ws) = choose(
+                launch(
                     &FILTER,
                     key,
                     dev,
                     || op.pick_algorithm(),
-                    F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_1,
+                    &[
+                        F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_1,
+                        F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_0,
+                        F::CUDNN_CONVOLUTION_BWD_FILTER_ALGO_3,
+                    ],
                     |a| op.get_workspace_size(a),
+                    |algo, ws| op.launch(algo, ws, scale, &sa, &mut out, &sb),
                 )?;
-                op.launch(algo, ws.as_mut(), scale, &sa, &mut out, &sb)
-                    .map_err(e)?;
             }
         }
     }
