@@ -116,7 +116,7 @@ def main():
     ap.add_argument("--stage", choices=["export", "run"], default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     path = a.onnx or "/tmp/monoscene_%s_reference.onnx" % a.model
-    sys.path.insert(0, a.reference)
+    tm.use_reference(a.reference)
     if a.stage == "export":
         return export(a.model, path)
     if a.stage == "run":

@@ -39,8 +39,8 @@ def write_checkpoint(reference, path):
     import torch
 
     sys.path.insert(0, here)
-    sys.path.insert(0, reference)
     import torch_model as tm
+    tm.use_reference(reference)
 
     dataset, _, n_classes, feature, project_scale, scene = tm.MODELS["nyu"]
     torch.manual_seed(0)
@@ -58,8 +58,8 @@ def reference_predict(reference, path, threads):
     from PIL import Image
 
     sys.path.insert(0, here)
-    sys.path.insert(0, reference)
     import torch_model as tm
+    tm.use_reference(reference)
 
     torch.set_num_threads(threads)
     ckpt = torch.load(path, map_location="cpu", weights_only=False)

@@ -90,9 +90,30 @@ def projection(n, h, w):
     return pix, torch.from_numpy(fov)
 
 
+def use_reference(tree):
+    """Imports `monoscene` from the reference `tree`: its folders hold no `__init__.py`, and
+    Python prefers any installed package of that name (such as ours) to such a folder."""
+    import os
+    import types
+
+    sys.path.insert(0, tree)
+    pkg = types.ModuleType("monoscene")
+    pkg.__path__ = [os.path.join(tree, "monoscene")]
+    sys.modules["monoscene"] = pkg
+
+
+def import_geffnet():
+    """geffnet, which decorates its activations with `torch.jit.script`: PyTorch 2.16 has none,
+    and the plain functions compute the same."""
+    if not hasattr(torch.jit, "script"):
+        torch.jit.script = lambda fn: fn
+    import geffnet
+    return geffnet
+
+
 def build_model(dataset, n_classes, feature, project_scale, full_scene_size):
     """MonoScene.__init__'s networks: net_rgb, projects, net_3d_decoder."""
-    import geffnet
+    geffnet = import_geffnet()
     from monoscene.models.unet2d import UNet2D
     from monoscene.models.flosp import FLoSP
     from monoscene.models.unet3d_nyu import UNet3D as UNet3DNYU
@@ -247,7 +268,7 @@ def main():
     runs = max(args.runs, 1)
 
     if args.model != "both":
-        sys.path.insert(0, args.reference)
+        use_reference(args.reference)
         run_model(args.model, runs, args.threads, args.bf16, args.device)
         return
     for name in ["nyu", "kitti"]:

@@ -44,7 +44,23 @@ import time
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from safetensors.numpy import load_file
+try:
+    from safetensors.numpy import load_file
+except ImportError:
+    # The GPU machine's Python may lack safetensors (and has no registry); its format is simple:
+    # a little-endian u64 header length, a JSON header of dtype, shape and byte offsets, data.
+    def load_file(path):
+        import numpy as np
+        types = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64,
+                 "I32": np.int32, "I16": np.int16, "I8": np.int8, "U64": np.uint64,
+                 "U32": np.uint32, "U16": np.uint16, "U8": np.uint8, "BOOL": np.bool_}
+        raw = open(path, "rb").read()
+        n = int.from_bytes(raw[:8], "little")
+        header = json.loads(raw[8:8 + n])
+        header.pop("__metadata__", None)
+        data = raw[8 + n:]
+        return {k: np.frombuffer(data[a:b], dtype=types[h["dtype"]]).reshape(h["shape"]).copy()
+                for k, h in header.items() for a, b in [h["data_offsets"]]}
 
 # The demo model: Config { backbone: B0, feature: 16, ..Config::nyu() }.
 N_CLASSES, FEATURE, PROJECT_SCALE = 12, 16, 1
@@ -56,7 +72,8 @@ N_RELATIONS = 4
 def build_model(full):
     """net_rgb (UNet2D on B0, or the reference's B7 one when `full`), projects (FLoSP per 2D
     scale) and net_3d_decoder (UNet3D NYU)."""
-    import geffnet
+    from torch_model import import_geffnet
+    geffnet = import_geffnet()
     from monoscene.models.unet2d import UNet2D, UpSampleBN
     from monoscene.models.flosp import FLoSP
     from monoscene.models.unet3d_nyu import UNet3D
@@ -215,7 +232,8 @@ def main():
     if args.limit_gib:
         cap = int(args.limit_gib * 2**30)
         resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
-    sys.path.insert(0, args.reference)
+    from torch_model import use_reference
+    use_reference(args.reference)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
