@@ -342,7 +342,7 @@ pub fn backward(loss: &Tensor) -> Result<GradStore> {
     Ok(store)
 }
 
-/// The bytes of the distinct CPU storages that the graph of `t` holds for its backward pass
+/// The bytes of the distinct storages that the graph of `t` holds for its backward pass
 /// (variables aside): with checkpointing, the regions' boundaries and what runs between them.
 pub fn kept_bytes(t: &Tensor) -> u64 {
     kept_by(std::slice::from_ref(t))
@@ -512,27 +512,53 @@ fn measure(level: Level, name: &str, inputs: &[Tensor], f: &RegionFn) -> Result<
     Ok(outs.iter().map(|o| o.detach()).collect())
 }
 
-/// The address and byte length of a CPU tensor's storage (views share it).
+/// A tensor's storage (views share it): an address that tells it apart while it lives, and its
+/// length in bytes.
 fn storage_extent(t: &Tensor) -> Option<(usize, u64)> {
     let (storage, _) = t.storage_and_layout();
-    let Storage::Cpu(cpu) = &*storage else {
-        return None;
-    };
-    fn ext<T>(v: &[T]) -> (usize, u64) {
-        (v.as_ptr() as usize, std::mem::size_of_val(v) as u64)
-    }
-    Some(match cpu {
-        CpuStorage::F32(v) => ext(v),
-        CpuStorage::BF16(v) => ext(v),
-        CpuStorage::F16(v) => ext(v),
-        CpuStorage::F64(v) => ext(v),
-        CpuStorage::U8(v) => ext(v),
-        CpuStorage::U32(v) => ext(v),
-        CpuStorage::I64(v) => ext(v),
-        CpuStorage::I32(v) => ext(v),
-        CpuStorage::I16(v) => ext(v),
+    let addr = &*storage as *const Storage as usize;
+    let bytes = match &*storage {
+        Storage::Cpu(cpu) => match cpu {
+            CpuStorage::F32(v) => std::mem::size_of_val(v.as_slice()),
+            CpuStorage::BF16(v) => std::mem::size_of_val(v.as_slice()),
+            CpuStorage::F16(v) => std::mem::size_of_val(v.as_slice()),
+            CpuStorage::F64(v) => std::mem::size_of_val(v.as_slice()),
+            CpuStorage::U8(v) => v.len(),
+            CpuStorage::U32(v) => std::mem::size_of_val(v.as_slice()),
+            CpuStorage::I64(v) => std::mem::size_of_val(v.as_slice()),
+            CpuStorage::I32(v) => std::mem::size_of_val(v.as_slice()),
+            CpuStorage::I16(v) => std::mem::size_of_val(v.as_slice()),
+            _ => return None,
+        },
+        #[cfg(feature = "cuda")]
+        Storage::Cuda(c) => {
+            use candle_core::cuda_backend::CudaStorageSlice as S;
+            match &c.slice {
+                S::F32(v) => v.num_bytes(),
+                S::BF16(v) => v.num_bytes(),
+                S::F16(v) => v.num_bytes(),
+                S::F64(v) => v.num_bytes(),
+                S::U8(v) => v.num_bytes(),
+                S::U32(v) => v.num_bytes(),
+                S::I64(v) => v.num_bytes(),
+                S::I32(v) => v.num_bytes(),
+                S::I16(v) => v.num_bytes(),
+                _ => return None,
+            }
+        }
+        #[allow(unreachable_patterns)]
         _ => return None,
-    })
+    };
+    Some((addr, bytes as u64))
+}
+
+/// Whether `flat` is all of its storage, from its start: what a region's op can hand on as its
+/// output (a view of part of a larger storage is copied out first).
+fn whole(flat: &Tensor) -> bool {
+    let bytes = (flat.elem_count() * flat.dtype().size_in_bytes()) as u64;
+    storage_extent(flat).is_some_and(|(_, len)| len == bytes)
+        && flat.layout().start_offset() == 0
+        && flat.is_contiguous()
 }
 
 /// The graph node of a checkpointed region: its outputs, flattened into one tensor, with a
@@ -583,11 +609,7 @@ impl Recompute {
         let flat = self.flat()?;
         let n = flat.elem_count();
         // A view of part of a larger storage is copied out first (cat already gives one block).
-        let whole = storage_extent(&flat)
-            .is_some_and(|(_, len)| len == (n * flat.dtype().size_in_bytes()) as u64)
-            && flat.layout().start_offset() == 0
-            && flat.is_contiguous();
-        let flat = if whole { flat } else { flat.copy()? };
+        let flat = if whole(&flat) { flat } else { flat.copy()? };
         let (storage, _) = flat.storage_and_layout();
         let Storage::Cpu(cpu) = &*storage else {
             bail!("recompute: checkpointing runs on the CPU")
@@ -600,20 +622,9 @@ impl Recompute {
     #[cfg(feature = "cuda")]
     fn fwd_cuda(&self) -> Result<(candle_core::CudaStorage, Shape)> {
         use candle_core::backend::BackendStorage;
-        use candle_core::cuda_backend::CudaStorageSlice as S;
         let flat = self.flat()?;
         let n = flat.elem_count();
-        let len = match &*flat.storage_and_layout().0 {
-            Storage::Cuda(c) => match &c.slice {
-                S::F32(v) => Some(v.len()),
-                S::BF16(v) => Some(v.len()),
-                S::F16(v) => Some(v.len()),
-                _ => None,
-            },
-            _ => None,
-        };
-        let whole = len == Some(n) && flat.layout().start_offset() == 0 && flat.is_contiguous();
-        let flat = if whole { flat } else { flat.copy()? };
+        let flat = if whole(&flat) { flat } else { flat.copy()? };
         let (storage, layout) = flat.storage_and_layout();
         let Storage::Cuda(cuda) = &*storage else {
             bail!("recompute: the region's outputs left the GPU")
