@@ -23,7 +23,9 @@
 //!
 //! * `--device cuda[:N]` trains there (`--device cpu --composed`: the CPU's compositions of
 //!   candle ops, what other devices run); `--vs-cpu` also steps a CPU trainer (the kernels)
-//!   from the same initial weights on the same batch and prints both losses of each step.
+//!   from the same initial weights on the same batch and prints both losses of each step,
+//!   then both trainers' gradient norms after the steps (`"grad_norms"`: in all, and the
+//!   variable whose norm differs most).
 //!
 //! The peak resident memory (`VmHWM`) is the process's: run one setting per process. On a GPU
 //! the lines also give `peak_device_gib`, the most the tensors held at once there
@@ -297,6 +299,13 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
             device_peak(&dev)
         );
     }
+    if let (Some(r), Some(b)) = (reference.as_ref(), cpu_batch.as_ref()) {
+        // The gradients after the steps, on both: their norms, in all and per variable.
+        let on_dev =
+            monoscene::model::ops::with_composed(composed, || trainer.gradient_norms(&batch))?;
+        let on_cpu = monoscene::model::ops::with_composed(false, || r.gradient_norms(b))?;
+        println!("{}", grad_parity(&dev, &on_dev, &on_cpu));
+    }
     step_ms.sort_by(f64::total_cmp);
     println!(
         "{{\"summary\": {{\"checkpointing\": \"{checkpointing}\", \"median_step_ms\": {:.0}, \"peak_rss_gib\": {:.2}{}}}}}",
@@ -313,4 +322,29 @@ fn device_peak(dev: &Device) -> String {
     monoscene::model::device::peak_memory(dev)
         .map(|b| format!(", \"peak_device_gib\": {:.2}", gib(b)))
         .unwrap_or_default()
+}
+
+/// The JSON line comparing the gradient norms of two trainers: the total norms, their relative
+/// difference, and the variable whose norm differs most (relative to itself, among those above
+/// a millionth of the largest).
+fn grad_parity(dev: &Device, on_dev: &[(String, f64)], on_cpu: &[(String, f64)]) -> String {
+    let total = |v: &[(String, f64)]| v.iter().map(|(_, n)| n * n).sum::<f64>().sqrt();
+    let (td, tc) = (total(on_dev), total(on_cpu));
+    let largest = on_cpu.iter().map(|(_, n)| *n).fold(0.0, f64::max);
+    let worst = on_dev
+        .iter()
+        .zip(on_cpu)
+        .filter(|(_, (_, c))| *c > 1e-6 * largest)
+        .map(|((k, d), (_, c))| (k.as_str(), (d - c).abs() / c))
+        .max_by(|a, b| a.1.total_cmp(&b.1));
+    serde_json::json!({"grad_norms": {
+        "device": monoscene::model::device::name(dev),
+        "vars": on_cpu.len(),
+        "total": td,
+        "cpu_total": tc,
+        "rel": (td - tc).abs() / tc.max(1e-30),
+        "worst_var": worst.map(|w| w.0),
+        "worst_rel": worst.map(|w| w.1),
+    }})
+    .to_string()
 }

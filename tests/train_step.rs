@@ -485,3 +485,50 @@ fn composed_paths_equal_the_kernels_on_a_network() {
     }
     assert!(c[2] < c[0], "the composed step lowers the loss: {c:?}");
 }
+
+/// `Trainer::gradient_norms`: one per variable by name, the same for the same weights and
+/// batch, and unchanged by checkpointing (the composed paths' gradients against the kernels'
+/// are `composed_paths_equal_the_kernels_on_a_network`'s).
+#[test]
+fn gradient_norms_name_every_variable_and_ignore_checkpointing() {
+    let dev = Device::Cpu;
+    let cfg = small_config();
+    let b = batch(&cfg, &dev);
+    let norms = |checkpointing| {
+        let t = Trainer::new(
+            &cfg,
+            TrainOptions {
+                checkpointing,
+                ..options()
+            },
+            None,
+            &dev,
+        )
+        .unwrap();
+        t.gradient_norms(&b).unwrap()
+    };
+    let plain = norms(Checkpointing::Off);
+    assert!(plain.windows(2).all(|w| w[0].0 < w[1].0), "sorted by name");
+    assert!(plain.iter().all(|(_, n)| n.is_finite()));
+    // Most variables get a gradient (not those without a path to the enabled losses, nor a
+    // convolution's bias that batch norm cancels).
+    let nonzero = plain.iter().filter(|(_, n)| *n > 0.0).count();
+    assert!(
+        nonzero * 5 > plain.len() * 4,
+        "{nonzero} of {}",
+        plain.len()
+    );
+    assert_eq!(
+        norms(Checkpointing::Off),
+        plain,
+        "the same weights and batch"
+    );
+    let total = |v: &[(String, f64)]| v.iter().map(|(_, n)| n * n).sum::<f64>().sqrt();
+    let blocks = norms(Checkpointing::Blocks);
+    assert_eq!(blocks.len(), plain.len());
+    let (a, c) = (total(&plain), total(&blocks));
+    assert!(
+        (a - c).abs() <= 1e-5 * a,
+        "{a} against {c} with checkpointing"
+    );
+}

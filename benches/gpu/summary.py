@@ -76,6 +76,12 @@ def main():
     rels = [o["parity"]["rel"] for o in train if "parity" in o]
     s["train nyu loss vs cpu (relative, each step)"] = dict(
         goal(max(rels) if rels else None, 1e-4), steps=rels)
+    grads = next((o["grad_norms"] for o in train if "grad_norms" in o), {})
+    # Reported beside the loss (no bound of its own: batch norm on small grids amplifies any
+    # summation order's rounding in the gradients, a few per cent between two CPU paths).
+    s["train nyu gradient norm vs cpu (relative)"] = {
+        "value": grads.get("rel"), "total": grads.get("total"), "cpu_total": grads.get("cpu_total"),
+        "worst_var": grads.get("worst_var"), "worst_rel": grads.get("worst_rel")}
     steps = [o for o in train if o.get("phase") == "full step"]
     # The first step also pays for cuDNN's choices and AdamW's moments: the last one compares
     # with PyTorch's median after its warm-up step.

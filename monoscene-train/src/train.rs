@@ -495,6 +495,33 @@ impl Trainer {
         Ok(saved)
     }
 
+    /// The L2 norm of each trainable variable's gradient of `batch`'s mean loss per scene, by
+    /// name in order: what a step hands to AdamW. Nothing is updated but batch norm's running
+    /// statistics, as by any training forward.
+    pub fn gradient_norms(&self, batch: &Batch) -> Result<Vec<(String, f64)>> {
+        let (terms, _) = self.losses(batch)?;
+        let grads = recompute::backward(&terms.total)?;
+        let mut named = trainable_vars(&self.varmap);
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        if named.is_empty() {
+            return Ok(Vec::new());
+        }
+        let squares = named
+            .iter()
+            .map(|(_, v)| match grads.get(v.as_tensor()) {
+                Some(g) => g.to_dtype(DType::F32)?.sqr()?.sum_all(),
+                None => Tensor::zeros((), DType::F32, &self.device),
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        // One read for all of them.
+        let squares: Vec<f32> = Tensor::stack(&squares, 0)?.to_vec1()?;
+        Ok(named
+            .into_iter()
+            .zip(squares)
+            .map(|((k, _), s)| (k, f64::from(s).sqrt()))
+            .collect())
+    }
+
     /// One optimisation step on `batch`; returns the losses before the update.
     pub fn step(&mut self, batch: &Batch) -> Result<StepLosses> {
         self.step_accumulated(std::slice::from_ref(batch))
