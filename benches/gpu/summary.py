@@ -55,7 +55,8 @@ def main():
             s[key] = (goal(o.get("labels_equal"), 0.999, at_most=False) if label != "bf16"
                       else {"value": o.get("labels_equal")})
     for o in lines(out, "predict"):
-        s["labels_equal %s (predict)" % o["model"]] = goal(o["labels_equal"], 0.999, at_most=False)
+        s["labels_equal %s (predict)" % o.get("model")] = dict(
+            goal(o.get("labels_equal"), 0.999, at_most=False), failed=o.get("failed"))
     # Forward times against PyTorch: f32 against f32 with TF32 off and on, bf16 against autocast.
     ours, ours_tf32, ours_bf16 = (by_model(out, "networks_cuda" + x) for x in ("", "_tf32", "_bf16"))
     torch32, torch16 = by_model(out, "torch_cuda"), by_model(out, "torch_cuda_bf16")
