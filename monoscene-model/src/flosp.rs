@@ -92,6 +92,7 @@ impl FLoSP {
             )));
         }
         Ok(Projection {
+            flosp: *self,
             pix: projected_pix
                 .to_dtype(DType::I64)?
                 .flatten_all()?
@@ -115,13 +116,13 @@ impl FLoSP {
             ))
         })?;
         let [gx, gy, gz] = self.grid();
-        if projection.mask.len() != gx * gy * gz {
+        if projection.flosp != *self {
             return Err(input_err(format!(
-                "flosp: a projection of {} voxels for the {gx}x{gy}x{gz} grid",
-                projection.mask.len()
+                "flosp: a projection made for {:?}, used by {self:?}",
+                projection.flosp
             )));
         }
-        let (idx, on_device) = projection.indices(self, pixel_scale, h, w, x2d.device())?;
+        let (idx, on_device) = projection.indices(pixel_scale, h, w, x2d.device())?;
         let dtype = x2d.dtype();
         if let Some(idx) = on_device {
             // Any device: the features with the zero column appended, gathered by index.
@@ -185,6 +186,8 @@ impl FLoSP {
 /// each feature map size it was used at: built once, they serve the recomputation of a
 /// checkpointed backward pass too.
 pub struct Projection {
+    /// The FLoSP it was read for: the grid and voxel order its indices follow.
+    flosp: FLoSP,
     pix: Vec<i64>,
     mask: Vec<f32>,
     indices: Mutex<HashMap<(usize, usize, usize), Indices>>,
@@ -202,7 +205,6 @@ impl Projection {
     /// ops are compositions their tensor there.
     fn indices(
         &self,
-        flosp: &FLoSP,
         pixel_scale: usize,
         h: usize,
         w: usize,
@@ -213,7 +215,13 @@ impl Projection {
         let mut entry = match cached {
             Some(e) => e,
             None => Indices {
-                host: Arc::new(flosp.gather_indices(&self.pix, &self.mask, pixel_scale, h, w)?),
+                host: Arc::new(self.flosp.gather_indices(
+                    &self.pix,
+                    &self.mask,
+                    pixel_scale,
+                    h,
+                    w,
+                )?),
                 device: None,
             },
         };
@@ -364,5 +372,49 @@ impl CustomOp1 for Gather {
             });
         }
         Ok(Some(Tensor::from_vec(out, arg.dims(), arg.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// A projection read once serves every scale as `forward_at_scale` does, on the kernels
+    /// and the compositions, and only the FLoSP it was read for.
+    #[test]
+    fn a_projection_serves_every_scale_of_its_flosp_only() -> Result<()> {
+        let dev = Device::Cpu;
+        let nyu = FLoSP::new([4, 2, 4], 1, Dataset::Nyu);
+        let n = 4 * 2 * 4;
+        let (h, w) = (8usize, 8usize);
+        let pix: Vec<i64> = (0..n as i64)
+            .flat_map(|i| [(i * 3) % 8, (i * 5) % 8])
+            .collect();
+        let pix = Tensor::from_vec(pix, (n, 2), &dev)?;
+        let fov = Tensor::from_vec((0..n).map(|i| u8::from(i % 4 != 0)).collect(), n, &dev)?;
+        let projection = nyu.projection(&pix, &fov)?;
+        for composed in [false, true] {
+            crate::ops::with_composed(composed, || -> Result<()> {
+                for s in [1, 2, 4] {
+                    let x = Tensor::randn(0f32, 1.0, (3, h / s, w / s), &dev)?;
+                    let once = nyu.forward_projected(&x, &projection, s)?;
+                    // Twice: the second from the kept indices.
+                    let again = nyu.forward_projected(&x, &projection, s)?;
+                    let fresh = nyu.forward_at_scale(&x, &pix, &fov, s)?;
+                    for y in [&again, &fresh] {
+                        let d = (&once - y)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                        assert_eq!(d, 0.0, "scale {s}, composed {composed}");
+                    }
+                }
+                Ok(())
+            })?;
+        }
+        // The same voxel count in another voxel order: refused, not gathered wrongly.
+        let kitti = FLoSP::new([4, 2, 4], 1, Dataset::Kitti);
+        let x = Tensor::zeros((3, h, w), DType::F32, &dev)?;
+        let e = kitti.forward_projected(&x, &projection, 1).unwrap_err();
+        assert!(e.to_string().contains("projection made for"), "{e}");
+        Ok(())
     }
 }

@@ -92,6 +92,9 @@ impl NcclGroup {
             .and_then(|t| group.all_reduce_tensor(&t))
             .and_then(|_| device.synchronize())
             .map_err(|e| nccl_error("first all-reduce", e))?;
+        // The time spent communicating is the run's: the warm-up is not counted.
+        group.calls.store(0, Ordering::Relaxed);
+        group.micros.store(0, Ordering::Relaxed);
         Ok(group)
     }
 

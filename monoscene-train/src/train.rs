@@ -499,8 +499,9 @@ impl Trainer {
     /// name in order: what a step hands to AdamW. Nothing is updated but batch norm's running
     /// statistics, as by any training forward.
     pub fn gradient_norms(&self, batch: &Batch) -> Result<Vec<(String, f64)>> {
-        let (terms, _) = self.losses(batch)?;
-        let grads = recompute::backward(&terms.total)?;
+        let precision = self.options.precision;
+        let (terms, _) = with_precision(precision, || self.losses(batch))?;
+        let grads = with_precision(precision, || recompute::backward(&terms.total))?;
         let mut named = trainable_vars(&self.varmap);
         named.sort_by(|a, b| a.0.cmp(&b.0));
         if named.is_empty() {

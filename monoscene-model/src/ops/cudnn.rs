@@ -37,7 +37,7 @@ fn workspace_cap() -> usize {
     })
 }
 
-/// What a choice of [`choose`] is for: a device, a geometry, a dtype (the math mode follows
+/// What a choice of [`launch`] is for: a device, a geometry, a dtype (the math mode follows
 /// from the dtype and [`TF32_ENV`], fixed for the process).
 type Key = (DeviceId, Geometry, DType);
 
@@ -67,11 +67,27 @@ fn launch<A: Copy + PartialEq + std::fmt::Debug + 'static>(
 ) -> Result<()> {
     // SAFETY: uninitialised device memory: the workspace is cuDNN's scratch.
     let workspace = |bytes: usize| (bytes > 0).then(|| unsafe { dev.alloc::<u8>(bytes) });
+    let mut refused = Vec::new();
     if let Some((algo, bytes)) = cache.with(|c| c.borrow().get(&key).copied()) {
-        let mut ws = workspace(bytes).transpose()?;
-        return run(algo, ws.as_mut()).map_err(candle_core::Error::wrap);
+        match workspace(bytes).transpose() {
+            Ok(mut ws) => match run(algo, ws.as_mut()) {
+                Ok(()) => return Ok(()),
+                Err(e) => refused.push(format!("{algo:?} (chosen before): {e:?}")),
+            },
+            Err(_) => refused.push(format!(
+                "{algo:?} (chosen before): no memory for {bytes} bytes"
+            )),
+        }
+        // What ran once may not now (memory taken since): the choice is made again.
+        cache.with(|c| c.borrow_mut().remove(&key));
     }
-    let mut order: Vec<A> = pick().into_iter().collect();
+    let mut order: Vec<A> = match pick() {
+        Ok(best) => vec![best],
+        Err(e) => {
+            refused.push(format!("cuDNN's heuristics: {e:?}"));
+            Vec::new()
+        }
+    };
     for &f in fallbacks {
         if !order.contains(&f) {
             order.push(f);
@@ -81,7 +97,6 @@ fn launch<A: Copy + PartialEq + std::fmt::Debug + 'static>(
         .into_iter()
         .filter_map(|a| size(a).ok().map(|b| (a, b)));
     let (within, over): (Vec<_>, Vec<_>) = sized.partition(|&(_, b)| b <= workspace_cap());
-    let mut refused = Vec::new();
     for (algo, bytes) in within.into_iter().chain(over) {
         // A workspace that does not fit in memory: the next algorithm may need less.
         let Ok(mut ws) = workspace(bytes).transpose() else {
@@ -114,7 +129,15 @@ fn aligned<'a, T: DeviceRepr>(
     copy: &'a mut Option<CudaSlice<T>>,
     dev: &CudaDevice,
 ) -> Result<CudaView<'a, T>> {
-    let part = s.slice(offset..offset + len);
+    let part = offset
+        .checked_add(len)
+        .and_then(|end| s.try_slice(offset..end))
+        .ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "conv: an operand of {len} values from {offset} in a buffer of {}",
+                s.len()
+            ))
+        })?;
     if (offset * std::mem::size_of::<T>()).is_multiple_of(16) {
         return Ok(part);
     }
