@@ -13,8 +13,13 @@
 # $MONOSCENE_FIXTURES (default ../shared/reference). Everything under carry/ travels to the
 # GPU machine: at most 64 MiB.
 set -euo pipefail
-cd "$(dirname "$0")/../.."
 REF="${1:?usage: build.sh REFERENCE_TREE|- [GEFFNET_WHEEL]}"
+WHEEL="${2:-}"
+# The caller's relative paths, before moving to the repository root.
+[ "$REF" = "-" ] || REF="$(realpath "$REF")"
+[ -z "$WHEEL" ] || WHEEL="$(realpath "$WHEEL")"
+[ -z "${MONOSCENE_FIXTURES:-}" ] || MONOSCENE_FIXTURES="$(realpath "$MONOSCENE_FIXTURES")"
+cd "$(dirname "$0")/../.."
 PY="${MONOSCENE_PYTHON:-python3}"
 FIXTURES="${MONOSCENE_FIXTURES:-../shared/reference}"
 [ -d "$FIXTURES/samples/semantic_kitti" ] || { echo "no SemanticKITTI sample under $FIXTURES" >&2; exit 1; }
@@ -35,8 +40,8 @@ tar -C "$FIXTURES" -cJf "$OUT/semantic_kitti.tar.xz" samples/semantic_kitti
 if [ "$REF" != "-" ]; then
   mkdir -p "$OUT/MonoScene" && cp -r "$REF/monoscene" "$OUT/MonoScene/"
   find "$OUT/MonoScene" -name '__pycache__' -prune -exec rm -rf {} +
-  if [ -n "${2:-}" ]; then
-    cp "$2" "$OUT/"
+  if [ -n "$WHEEL" ]; then
+    cp "$WHEEL" "$OUT/"
   else
     "$PY" -m pip download -q --no-deps -d "$OUT" geffnet==1.0.2
   fi

@@ -27,7 +27,8 @@
 # CHECK_STEPS="predict ops_cuda" runs only the steps named (torch_train_nyu_full needs the
 # batch train_nyu_full dumps into CHECK_WORK). CHECK_DEVICE=cpu runs the same script on a machine without a GPU (the binaries' CUDA
 # libraries then being build-time stand-ins on LD_LIBRARY_PATH): a dry run of its plumbing,
-# with CHECK_LIMIT_SCALE (default 1) multiplying every step's time limit for a slower machine.
+# with CHECK_LIMIT_SCALE (an integer, default 1) multiplying every step's time limit for a
+# slower machine.
 # Needs the machine's Python with PyTorch and its nvidia-* CUDA wheels (cuBLAS, cuDNN, NVRTC).
 set -uo pipefail
 OUT="${1:?usage: check.sh OUT}"
@@ -36,6 +37,8 @@ ROOT="$(cd "$HERE/../.." && pwd)"
 PY="${PYTHON:-python3}"
 DEV="${CHECK_DEVICE:-cuda}"
 BUDGET="${CHECK_BUDGET_S:-480}"
+SCALE="${CHECK_LIMIT_SCALE:-1}"
+case "$SCALE" in '' | *[!0-9]*) echo "CHECK_LIMIT_SCALE=$SCALE: a whole number" >&2; exit 2 ;; esac
 RUNS="${CHECK_RUNS:-3}"  # timed runs of each forward and op case, after a warm-up
 START=$SECONDS
 mkdir -p "$OUT"
@@ -55,8 +58,14 @@ done
   "$HERE/carry/semantic_kitti.tar.xz" "$WORK/fixtures" 2> "$OUT/fixtures.err"
 KITTI_SEQ="$WORK/fixtures/samples/semantic_kitti/dataset/sequences/08"
 # Our binaries load the CUDA libraries of PyTorch's wheels.
-SITE="$("$PY" -c 'import site; print(site.getsitepackages()[0])')"
-LIBS="$(ls -d "$SITE"/nvidia/*/lib "$SITE"/nvidia/*/*/lib 2>/dev/null | tr '\n' ':')"
+# Every site folder (torch's own first): the nvidia-* wheels may sit in any of them.
+SITES="$("$PY" -c 'import importlib.util as u, os, site
+s = u.find_spec("torch")
+print("\n".join(([os.path.dirname(os.path.dirname(s.origin))] if s and s.origin else []) + site.getsitepackages()))' 2>/dev/null)"
+LIBS=""
+while IFS= read -r site; do
+  [ -n "$site" ] && LIBS+="$(ls -d "$site"/nvidia/*/lib "$site"/nvidia/*/*/lib 2>/dev/null | tr '\n' ':')"
+done <<< "$SITES"
 export LD_LIBRARY_PATH="${LIBS}${LD_LIBRARY_PATH:-}"
 nvidia-smi > "$OUT/nvidia-smi.txt" 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
@@ -67,7 +76,7 @@ step() { # name, limit in seconds, command...
   local name="$1" limit="$2"
   shift 2
   if [ -n "${CHECK_STEPS:-}" ] && [[ " $CHECK_STEPS " != *" $name "* ]]; then return; fi
-  limit=$((limit * ${CHECK_LIMIT_SCALE:-1}))
+  limit=$((limit * SCALE))
   local left=$((BUDGET - (SECONDS - START)))
   if [ "$left" -lt 20 ]; then
     echo "$name skipped: the budget of $BUDGET s is spent" | tee -a "$OUT/steps.txt"
@@ -82,11 +91,14 @@ step() { # name, limit in seconds, command...
   kill "$smi" 2>/dev/null
   wait "$smi" 2>/dev/null
   local why=""
-  [ "$rc" -eq 124 ] || [ "$rc" -eq 137 ] && why=" (out of its $limit s)"
+  [ "$rc" -eq 124 ] && why=" (out of its $limit s)"
+  [ "$rc" -eq 137 ] && why=" (killed: out of its $limit s, or of memory)"
+  [ "$rc" -eq 0 ] || FAILED=$((FAILED + 1))
   echo "$name rc=$rc$why seconds=$((SECONDS - t0)) peak_used_mb=$(sort -n "$OUT/$name.mem" | tail -1)" \
     | tee -a "$OUT/steps.txt"
 }
 
+FAILED=0
 TORCH=""
 if [ -d "$HERE/carry/MonoScene" ]; then
   # geffnet is pure Python: installed from the carried wheel into a folder of its own.
@@ -121,4 +133,6 @@ step ops_cuda_bf16 90 "$BIN/bench_ops" --device "$DEV" --runs "$RUNS" --bf16
 # f32 with TF32 tensor cores allowed, as PyTorch's default does for its convolutions.
 step networks_cuda_tf32 60 env MONOSCENE_TF32=1 "$BIN/bench_model" --device "$DEV" --runs "$RUNS"
 "$PY" "$HERE/summary.py" "$OUT" | tee "$OUT/summary.json"
-echo "done in $((SECONDS - START)) s: $OUT"
+echo "done in $((SECONDS - START)) s, $FAILED step(s) failed: $OUT"
+# Failing steps are in steps.txt and their .err; the exit status says whether there were any.
+[ "$FAILED" -eq 0 ]

@@ -7,6 +7,8 @@ Prints one JSON object: for each goal the measured values, the bound and whether
 only (the GPU machine has no registry).
 """
 import json
+import math
+import re
 import sys
 from pathlib import Path
 
@@ -19,6 +21,8 @@ def lines(out, name):
         for line in path.read_text().splitlines():
             # bench_train_step may print two objects on one line.
             for part in line.replace("} {", "}\n{").splitlines():
+                # Rust writes an infinite error as `inf`, which JSON spells Infinity.
+                part = re.sub(r"(?<=[:\[, ])(-?)inf\b", r"\1Infinity", part)
                 try:
                     objs.append(json.loads(part))
                 except ValueError:
@@ -28,6 +32,13 @@ def lines(out, name):
 
 def by_model(out, name):
     return {o["model"]: o for o in lines(out, name) if "model" in o and "median_s" in o}
+
+
+def worst(values):
+    """The largest of `values`, NaN counted as infinite (Python's max would skip a NaN that
+    is not first); None for none."""
+    values = [math.inf if v != v else v for v in values]
+    return max(values) if values else None
 
 
 def goal(value, bound, at_most=True):
@@ -75,8 +86,7 @@ def main():
     # The training steps: the loss against the CPU's, time and memory against PyTorch's.
     train = lines(out, "train_nyu_full")
     rels = [o["parity"]["rel"] for o in train if "parity" in o]
-    s["train nyu loss vs cpu (relative, each step)"] = dict(
-        goal(max(rels) if rels else None, 1e-4), steps=rels)
+    s["train nyu loss vs cpu (relative, each step)"] = dict(goal(worst(rels), 1e-4), steps=rels)
     grads = next((o["grad_norms"] for o in train if "grad_norms" in o), {})
     # Reported beside the loss (no bound of its own: batch norm on small grids amplifies any
     # summation order's rounding in the gradients, a few per cent between two CPU paths).
@@ -97,13 +107,13 @@ def main():
     s["train kitti peak GPU GiB"] = goal(peak_device(kitti), 14)
     # Op parity: the worst relative error of each case, forward and gradients.
     for suffix, bound in [("", 1e-4), ("_bf16", 3e-2)]:
-        worst = {}
+        per_op = {}
         for o in lines(out, "ops_cuda" + suffix):
             if "parity" in o:
-                worst[o["op"]] = max(o["parity"].values())
+                per_op[o["op"]] = worst(o["parity"].values())
         s["ops parity%s worst relative error" % suffix] = dict(
-            goal(max(worst.values()) if worst else None, bound), cases=len(worst),
-            over=sorted(k for k, v in worst.items() if v > bound))
+            goal(worst(per_op.values()), bound), cases=len(per_op),
+            over=sorted(k for k, v in per_op.items() if not v <= bound))
     nccl = next(iter(lines(out, "nccl")), {})
     s["nccl one rank"] = dict(goal(len(nccl["failures"]) if "failures" in nccl else None, 0),
                               all_reduce_150M_f32_s=nccl.get("all_reduce_150M_f32_s"))
