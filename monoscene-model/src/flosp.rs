@@ -15,7 +15,7 @@ use candle_core::{
 };
 use monoscene_data::Dataset;
 use rayon::prelude::*;
-use std::collections::HashMap;
+use std::collections::hash_map::{Entry, HashMap};
 use std::sync::{Arc, Mutex};
 
 /// FLoSP for one scene size, projection scale and dataset.
@@ -194,7 +194,6 @@ pub struct Projection {
 }
 
 /// The indices of one scale, and their copy on the device they were last used on.
-#[derive(Clone)]
 struct Indices {
     host: Arc<Vec<u32>>,
     device: Option<Tensor>,
@@ -210,11 +209,11 @@ impl Projection {
         w: usize,
         device: &Device,
     ) -> Result<(Arc<Vec<u32>>, Option<Tensor>)> {
-        let key = (pixel_scale, h, w);
-        let cached = self.lock().get(&key).cloned();
-        let mut entry = match cached {
-            Some(e) => e,
-            None => Indices {
+        // A panic elsewhere leaves the map whole: each change is one call.
+        let mut map = self.indices.lock().unwrap_or_else(|e| e.into_inner());
+        let entry = match map.entry((pixel_scale, h, w)) {
+            Entry::Occupied(e) => e.into_mut(),
+            Entry::Vacant(v) => v.insert(Indices {
                 host: Arc::new(self.flosp.gather_indices(
                     &self.pix,
                     &self.mask,
@@ -223,24 +222,19 @@ impl Projection {
                     w,
                 )?),
                 device: None,
-            },
+            }),
         };
         if crate::ops::kernels_on(device) {
-            self.lock().insert(key, entry.clone());
-            return Ok((entry.host, None));
+            return Ok((entry.host.clone(), None));
         }
-        let on = match &entry.device {
-            Some(t) if t.device().same_device(device) => t.clone(),
-            _ => Tensor::new(entry.host.as_slice(), device)?,
-        };
-        entry.device = Some(on.clone());
-        self.lock().insert(key, entry.clone());
-        Ok((entry.host, Some(on)))
-    }
-
-    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<(usize, usize, usize), Indices>> {
-        // A panic elsewhere leaves the map whole: each insert is one call.
-        self.indices.lock().unwrap_or_else(|e| e.into_inner())
+        if !entry
+            .device
+            .as_ref()
+            .is_some_and(|t| t.device().same_device(device))
+        {
+            entry.device = Some(Tensor::new(entry.host.as_slice(), device)?);
+        }
+        Ok((entry.host.clone(), entry.device.clone()))
     }
 }
 

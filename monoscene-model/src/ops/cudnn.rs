@@ -3,9 +3,9 @@
 //! kinds of `conv::ConvOp`.
 //!
 //! f32 runs with FMA math only (no TF32: f32 products, though cuDNN may still pick an FFT or
-//! Winograd algorithm, whose rounding differs from a direct sum's); [`TF32_ENV`] allows TF32 tensor cores, as PyTorch's default
-//! `torch.backends.cudnn.allow_tf32 = True` does. bf16 and f16 use tensor cores with f32
-//! accumulation.
+//! Winograd algorithm, whose rounding differs from a direct sum's); [`TF32_ENV`] allows TF32
+//! tensor cores, as PyTorch's default `torch.backends.cudnn.allow_tf32 = True` does. bf16 and
+//! f16 use tensor cores with f32 accumulation.
 
 use super::geometry::Geometry;
 use candle_core::backend::BackendStorage;
@@ -119,28 +119,28 @@ fn launch<A: Copy + PartialEq + std::fmt::Debug + 'static>(
     )
 }
 
-/// The view of `s` from element `offset` on, `len` long; copied into a buffer of its own
-/// (kept in `copy`) where that address is not 16-byte aligned, as some of cuDNN's kernels
+/// The contiguous operand `(s, l)` as a view of its values; copied into a buffer of its own
+/// (kept in `copy`) where it does not start on a 16-byte boundary, as some of cuDNN's kernels
 /// need: the parts of a checkpointed region's flattened outputs start anywhere.
-fn aligned<'a, T: DeviceRepr>(
-    s: &'a CudaSlice<T>,
-    offset: usize,
-    len: usize,
+fn aligned<'a, T: CudaDType + DeviceRepr>(
+    (s, l): (&'a CudaStorage, &Layout),
     copy: &'a mut Option<CudaSlice<T>>,
-    dev: &CudaDevice,
 ) -> Result<CudaView<'a, T>> {
+    let (offset, len) = (l.start_offset(), l.shape().elem_count());
+    let buffer = s.as_cuda_slice::<T>()?;
     let part = offset
         .checked_add(len)
-        .and_then(|end| s.try_slice(offset..end))
+        .and_then(|end| buffer.try_slice(offset..end))
         .ok_or_else(|| {
             candle_core::Error::Msg(format!(
                 "conv: an operand of {len} values from {offset} in a buffer of {}",
-                s.len()
+                buffer.len()
             ))
         })?;
     if (offset * std::mem::size_of::<T>()).is_multiple_of(16) {
         return Ok(part);
     }
+    let dev = s.device();
     // SAFETY: uninitialised device memory, all of which the copy writes.
     let mut fresh = unsafe { dev.alloc::<T>(len)? };
     dev.cuda_stream()
@@ -275,20 +275,8 @@ where
 
     let (mut copy_a, mut copy_b) = (None, None);
     let (sa, sb) = (
-        aligned(
-            a.as_cuda_slice::<T>()?,
-            la.start_offset(),
-            la.shape().elem_count(),
-            &mut copy_a,
-            dev,
-        )?,
-        aligned(
-            b.as_cuda_slice::<T>()?,
-            lb.start_offset(),
-            lb.shape().elem_count(),
-            &mut copy_b,
-            dev,
-        )?,
+        aligned::<T>((a, la), &mut copy_a)?,
+        aligned::<T>((b, lb), &mut copy_b)?,
     );
     // SAFETY: uninitialised device memory; every launch below writes all of it (beta = 0).
     let mut out: CudaSlice<T> = unsafe { dev.alloc(out_count)? };
