@@ -22,7 +22,8 @@
 //!   PyTorch reference on the very same inputs.
 //!
 //! * `--device cuda[:N]` trains there (`--device cpu --composed`: the CPU's compositions of
-//!   candle ops, what other devices run); `--vs-cpu` also steps a CPU trainer (the kernels)
+//!   candle ops, what other devices run; `--cudnn-like`: those but the convolutions, which
+//!   stay on the kernels, as a `cudnn` build runs them on a GPU); `--vs-cpu` also steps a CPU trainer (the kernels)
 //!   from the same initial weights on the same batch and prints both losses of each step,
 //!   then both trainers' gradient norms after the steps (`"grad_norms"`: in all, and the
 //!   variable whose norm differs most).
@@ -49,6 +50,22 @@ use std::time::Instant;
 /// The global allocator: mimalloc, with `monoscene`'s purge policy (see `set_purge_delay`).
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Which implementations the trainer under test runs on the CPU (`--composed`, `--cudnn-like`).
+#[derive(Clone, Copy)]
+struct Paths {
+    composed: bool,
+    kernel_convs: bool,
+}
+
+impl Paths {
+    fn run<R>(self, f: impl FnOnce() -> R) -> R {
+        use monoscene::model::ops::{with_composed, with_kernel_convolutions};
+        with_composed(self.composed, || {
+            with_kernel_convolutions(self.kernel_convs, f)
+        })
+    }
+}
 
 /// Sets how long (ms, -1: never) mimalloc keeps freed memory before returning it to the
 /// kernel (`mi_option_purge_delay`, 15 in mimalloc.h v2), as the CLI does: one second for
@@ -180,7 +197,13 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
         saved,
     };
     let dev = monoscene::model::device::parse(flag(&args, "--device").as_deref().unwrap_or("cpu"))?;
-    let composed = args.iter().any(|a| a == "--composed");
+    // `--cudnn-like`: composed, but the convolutions on the kernels (as a cudnn build on a GPU).
+    let kernel_convs = args.iter().any(|a| a == "--cudnn-like");
+    let composed = kernel_convs || args.iter().any(|a| a == "--composed");
+    let paths = Paths {
+        composed,
+        kernel_convs,
+    };
     let mut reference = match args.iter().any(|a| a == "--vs-cpu") {
         true => Some(Trainer::new(&cfg, to.clone(), None, &Device::Cpu)?),
         false => None,
@@ -242,7 +265,7 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
         sample.img_h
     );
     if args.iter().any(|a| a == "--memory-report") {
-        let saved = trainer.memory_report(&batch)?;
+        let saved = paths.run(|| trainer.memory_report(&batch))?;
         let total: u64 = saved.iter().map(|s| s.bytes).sum();
         println!("{{\"memory_report_gib\": {:.3}}}", gib(total));
         for s in saved.iter().take(20) {
@@ -254,7 +277,7 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
         }
         // What a training forward's graph keeps for the backward pass in this setting (one
         // more forward, its graph dropped unused).
-        let (terms, _) = trainer.losses(&batch)?;
+        let (terms, _) = paths.run(|| trainer.losses(&batch))?;
         let kept = monoscene::model::recompute::kept_bytes(&terms.total);
         println!("{{\"graph_kept_gib\": {:.3}}}", gib(kept));
     }
@@ -262,6 +285,7 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
     for _ in 0..steps {
         if !full {
             // The phases one by one (the full step below is timed apart).
+            paths.run(|| -> anyhow::Result<()> {
             let t = Instant::now();
             let pix = batch.projected_pix(cfg.project_scale).expect("projection");
             let fov = batch.fov_mask(cfg.project_scale).expect("FOV mask");
@@ -276,9 +300,11 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
             let tb = t.elapsed().as_secs_f64();
             drop(grads);
             println!("{{\"phase\": \"model forward (train mode)\", \"ms\": {:.0}}} {{\"phase\": \"forward+losses\", \"ms\": {:.0}}} {{\"phase\": \"backward\", \"ms\": {:.0}}}", tm * 1e3, tf * 1e3, tb * 1e3);
+            Ok(())
+            })?;
         }
         let t = Instant::now();
-        let losses = monoscene::model::ops::with_composed(composed, || trainer.step(&batch))?;
+        let losses = paths.run(|| trainer.step(&batch))?;
         dev.synchronize()?;
         let ts = t.elapsed().as_secs_f64();
         step_ms.push(ts * 1e3);
@@ -301,8 +327,7 @@ fn run(args: Vec<String>) -> anyhow::Result<()> {
     }
     if let (Some(r), Some(b)) = (reference.as_ref(), cpu_batch.as_ref()) {
         // The gradients after the steps, on both: their norms, in all and per variable.
-        let on_dev =
-            monoscene::model::ops::with_composed(composed, || trainer.gradient_norms(&batch))?;
+        let on_dev = paths.run(|| trainer.gradient_norms(&batch))?;
         let on_cpu = monoscene::model::ops::with_composed(false, || r.gradient_norms(b))?;
         println!("{}", grad_parity(&dev, &on_dev, &on_cpu));
     }

@@ -4,7 +4,10 @@
 
 use super::channel_sum;
 use super::epilogue::{bias_act, Act, ChannelSum};
-use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, Var};
+use candle_core::backend::BackendStorage;
+use candle_core::{
+    bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor, Var,
+};
 use candle_nn::{ModuleT, VarBuilder};
 use rayon::prelude::*;
 
@@ -95,18 +98,17 @@ impl BatchNorm {
 }
 
 impl BatchNorm {
-    /// The running statistics after a train step with batch `mean` and biased `var` (C, f32)
-    /// over `count` values per channel: momentum, and the unbiased variance, as PyTorch.
+    /// The running statistics after a train step with batch `mean` and unbiased variance
+    /// `unbiased` (C, f32): momentum, as PyTorch.
     /// Not while a checkpointed region runs again in the backward pass (or a memory report
     /// runs): its first forward has updated them already.
-    fn update_running(&self, mean: &Tensor, var: &Tensor, count: usize) -> Result<()> {
+    fn update_running(&self, mean: &Tensor, unbiased: &Tensor) -> Result<()> {
         if !crate::recompute::side_effects_allowed() {
             return Ok(());
         }
         let m = self.momentum;
         let rm =
             ((self.running_mean.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (mean * m)?)?;
-        let unbiased = (var * (count as f64 / (count as f64 - 1.0)))?;
         let rv =
             ((self.running_var.as_tensor().to_dtype(DType::F32)? * (1.0 - m))? + (unbiased * m)?)?;
         self.running_mean
@@ -115,13 +117,19 @@ impl BatchNorm {
             .set(&rv.to_dtype(self.running_var.dtype())?)
     }
 
-    /// `act(self(x))`. Training an f32 CPU tensor, the activation is part of the normalising
-    /// op, forward and backward: no normalised tensor is kept for the activation's backward, and
-    /// its gradient passes no separate op (the values and gradients of the two ops, bit for bit).
+    /// `act(self(x))`. In training the activation is part of the normalising op, forward and
+    /// backward: no normalised tensor is kept for the activation's backward, and its gradient
+    /// passes no separate op (on the kernels, the values and gradients of the two ops, bit for
+    /// bit; on other devices, as close as their sums' order allows).
     pub fn forward_act_t(&self, x: &Tensor, train: bool, act: Act) -> Result<Tensor> {
         if train && act != Act::Identity && super::path::kernels(x) && x.dtype() == DType::F32 {
             let count = self.train_count(x)?;
             return self.train_fused(&x.contiguous()?, count, act);
+        }
+        if train && !super::path::kernels(x) {
+            let count = self.train_count(x)?;
+            let xf = x.to_dtype(DType::F32)?.contiguous()?;
+            return self.train_device(&xf, count, act)?.to_dtype(x.dtype());
         }
         bias_act(self.forward_t(x, train)?, None, act)
     }
@@ -151,43 +159,109 @@ impl BatchNorm {
             batch_stats(s, (n, c, inner), group.as_deref())
         })??;
         let dev = x.device();
-        self.update_running(
-            &Tensor::new(mean.as_slice(), dev)?,
-            &Tensor::new(var.as_slice(), dev)?,
-            count,
-        )?;
+        let unbiased = (Tensor::new(var.as_slice(), dev)? * (count as f64 / (count as f64 - 1.0)))?;
+        self.update_running(&Tensor::new(mean.as_slice(), dev)?, &unbiased)?;
         let eps = self.eps as f32;
         let invstd = var.iter().map(|v| (v + eps).sqrt().recip()).collect();
         let w = self.weight.to_dtype(DType::F32)?.contiguous()?;
         let b = self.bias.to_dtype(DType::F32)?.contiguous()?;
         let op = TrainNorm {
-            mean,
-            invstd,
+            stats: Stats::Host(HostStats {
+                mean,
+                invstd,
+                count: count as f64,
+            }),
             act,
-            count: count as f64,
+            group,
+        };
+        x.apply_op3(&w, &b, op)
+    }
+
+    /// Train mode on a contiguous f32 tensor of any device (CUDA's path, and the CPU's forced
+    /// compositions): the batch statistics from candle's reductions, two passes (the
+    /// variance of the deviations from the mean), the running statistics updated, then
+    /// [`TrainNorm`]'s device method with `act`, one op in the graph that keeps only its
+    /// input, with the kernels' analytic backward. In a data-parallel group the sums and
+    /// counts are all the ranks', reduced on the device (no host round trip).
+    fn train_device(&self, x: &Tensor, count: usize, act: Act) -> Result<Tensor> {
+        let c = x.dim(1)?;
+        let shape = self.channel_shape(x)?;
+        let group = crate::dist::current();
+        let xd = x.detach();
+        // Summed in f64, as the kernels (and PyTorch's CPU kernel): a training forward that
+        // normalises small grids amplifies the last bit of a statistic. The f64 copies are
+        // transient (nothing keeps them for the backward pass).
+        let sum = channel_sums(&xd.to_dtype(DType::F64)?)?;
+        let (sum, count) = match &group {
+            None => (sum, Count::Host(count as f64)),
+            Some(g) => {
+                let both = Tensor::cat(&[sum, Tensor::new(&[count as f64], x.device())?], 0)?;
+                let both = g.all_reduce_tensor(&both)?;
+                (both.narrow(0, 0, c)?, Count::Device(both.narrow(0, c, 1)?))
+            }
+        };
+        let mean = count.mean_of(&sum)?.to_dtype(DType::F32)?;
+        let deviations = xd.broadcast_sub(&mean.reshape(shape.as_slice())?)?.sqr()?;
+        let sq = channel_sums(&deviations.to_dtype(DType::F64)?)?;
+        drop(deviations);
+        let sq = match &group {
+            Some(g) => g.all_reduce_tensor(&sq)?,
+            None => sq,
+        };
+        let var = count.mean_of(&sq)?.to_dtype(DType::F32)?;
+        self.update_running(&mean, &count.unbiased(&var)?)?;
+        let invstd = (var + self.eps)?.sqrt()?.recip()?;
+        let w = self.weight.to_dtype(DType::F32)?.contiguous()?;
+        let b = self.bias.to_dtype(DType::F32)?.contiguous()?;
+        let scale = (&invstd * w.detach())?;
+        let op = TrainNorm {
+            stats: Stats::Device(DeviceStats {
+                mean,
+                invstd,
+                scale,
+                count,
+            }),
+            act,
             group,
         };
         x.apply_op3(&w, &b, op)
     }
 }
 
-/// The per-channel mean of `t` (C, count) as PyTorch's CPU kernel takes it (accumulated in
-/// f64): f32 sums for the gradient plus a detached f64 correction. In a `group`, over every
-/// rank's values (`total` of them), the gradient of the sum summed over the ranks, as
-/// `torch.nn.SyncBatchNorm`'s backward reduces its sums.
-fn channel_mean(
-    t: &Tensor,
-    group: Option<&std::sync::Arc<dyn crate::dist::Collective>>,
-    total: f64,
-) -> Result<Tensor> {
-    let mut approx = t.sum_keepdim(1)?;
-    let mut exact = t.detach().to_dtype(DType::F64)?.sum_keepdim(1)?;
-    if let Some(g) = group {
-        exact = g.all_reduce_tensor(&exact)?;
-        approx = crate::dist::sum_gradients(g.clone(), &approx)?;
+/// The per-channel sums (C) of a contiguous `t` (n, c, ..): over each row of its values
+/// (contiguous, which candle reduces fastest on every device), then over the batch.
+fn channel_sums(t: &Tensor) -> Result<Tensor> {
+    let (n, c) = (t.dim(0)?, t.dim(1)?);
+    let rows = t.reshape((n, c, t.elem_count() / (n * c).max(1)))?.sum(2)?;
+    match n {
+        1 => rows.squeeze(0),
+        _ => rows.sum(0),
     }
-    let (approx, exact) = ((approx / total)?, (exact / total)?);
-    approx.clone() + (exact - approx.detach().to_dtype(DType::F64)?)?.to_dtype(DType::F32)?
+}
+
+/// How many values per channel batch statistics are over: this process's (known on the host),
+/// or a data-parallel group's (summed on the device, a (1,) f64 tensor).
+enum Count {
+    Host(f64),
+    Device(Tensor),
+}
+
+impl Count {
+    /// `sums` (C, f32 or f64) over the count: the means, in the sums' dtype.
+    fn mean_of(&self, sums: &Tensor) -> Result<Tensor> {
+        match self {
+            Count::Host(n) => sums.affine(1.0 / n, 0.0),
+            Count::Device(n) => sums.broadcast_div(&n.to_dtype(sums.dtype())?),
+        }
+    }
+
+    /// The biased variance `var` (C, f32) made unbiased: times `n / (n - 1)`.
+    fn unbiased(&self, var: &Tensor) -> Result<Tensor> {
+        match self {
+            Count::Host(n) => var * (n / (n - 1.0)),
+            Count::Device(n) => var.broadcast_mul(&(n / (n - 1.0)?)?.to_dtype(var.dtype())?),
+        }
+    }
 }
 
 impl ModuleT for BatchNorm {
@@ -212,51 +286,14 @@ impl ModuleT for BatchNorm {
                 .broadcast_add(&shift.reshape(shape.as_slice())?)?;
             return y.to_dtype(dtype);
         }
-        let c = shape[1];
         let count = self.train_count(x)?;
         if super::path::kernels(x) {
             return self
                 .train_fused(&xf.contiguous()?, count, Act::Identity)
                 .and_then(|y| y.to_dtype(dtype));
         }
-        // Channels first, everything else flattened: (C, count). Free for a batch of one;
-        // the reductions then run over contiguous rows.
-        let dims = x.dims().to_vec();
-        let xc = xf.transpose(0, 1)?.contiguous()?.reshape((c, count))?;
-        // In a data-parallel group, the statistics of every rank's batch.
-        let group = crate::dist::current();
-        let total = match &group {
-            Some(g) => {
-                let mut n = [count as f64];
-                g.all_reduce_f64(&mut n).map_err(candle_core::Error::wrap)?;
-                n[0]
-            }
-            None => count as f64,
-        };
-        let mean = channel_mean(&xc, group.as_ref(), total)?;
-        let centered = xc.broadcast_sub(&mean)?;
-        let var = channel_mean(&centered.sqr()?, group.as_ref(), total)?;
-        self.update_running(
-            &mean.detach().flatten_all()?,
-            &var.detach().flatten_all()?,
-            total as usize,
-        )?;
-        // One per-channel scale and shift: y = centered * (w / sqrt(var + eps)) + b.
-        let scale = (var + self.eps)?
-            .sqrt()?
-            .recip()?
-            .broadcast_mul(&self.weight.to_dtype(DType::F32)?.reshape((c, 1))?)?;
-        let b = self.bias.to_dtype(DType::F32)?.reshape((c, 1))?;
-        let y = centered.broadcast_mul(&scale)?.broadcast_add(&b)?;
-        let mut tdims = dims.clone();
-        tdims.swap(0, 1);
-        let y = y.reshape(tdims)?.transpose(0, 1)?;
-        let y = if dims[0] == 1 {
-            y.reshape(dims)?
-        } else {
-            y.contiguous()?
-        };
-        y.to_dtype(dtype)
+        self.train_device(&xf.contiguous()?, count, Act::Identity)?
+            .to_dtype(dtype)
     }
 }
 
@@ -392,16 +429,37 @@ fn batch_stats(
 /// backward differentiates through them (the usual `w invstd (g' - mean(g') - xhat mean(g'
 /// xhat))`, where `g' = g act'(z)` at the normalised value `z`, computed again from `x`).
 struct TrainNorm {
-    mean: Vec<f32>,
-    invstd: Vec<f32>,
+    stats: Stats,
     act: Act,
-    /// The values per channel the statistics are over (all ranks').
-    count: f64,
     /// The data-parallel group whose sums the backward reduces too.
     group: Option<std::sync::Arc<dyn crate::dist::Collective>>,
 }
 
-impl TrainNorm {
+/// The statistics of a [`TrainNorm`], which also choose its method.
+enum Stats {
+    /// The CPU kernels'.
+    Host(HostStats),
+    /// The device method's: CUDA's, and the CPU's forced compositions.
+    Device(DeviceStats),
+}
+
+/// Per-channel batch statistics on the host, over `count` values per channel (all ranks').
+struct HostStats {
+    mean: Vec<f32>,
+    invstd: Vec<f32>,
+    count: f64,
+}
+
+/// Per-channel batch statistics (C, f32) on the input's device, with the forward's scale
+/// (`y = (x - mean) * scale + b`, `scale = invstd w`).
+struct DeviceStats {
+    mean: Tensor,
+    invstd: Tensor,
+    scale: Tensor,
+    count: Count,
+}
+
+impl HostStats {
     /// Channel `ch`'s `(mean, scale, shift)` of the normalisation `z = (x - mean) * scale +
     /// shift`, with weights `w` and biases `b`: the forward's and the backward's `z` alike.
     fn coef(&self, w: &[f32], b: &[f32], ch: usize) -> (f32, f32, f32) {
@@ -409,8 +467,14 @@ impl TrainNorm {
     }
 
     /// `g act'(z)` per element, `z` the forward's normalised value.
-    fn act_grad(&self, x: &[f32], g: &[f32], w: &[f32], b: &[f32], inner: usize) -> Vec<f32> {
-        let (c, act) = (self.mean.len(), self.act);
+    fn act_grad(
+        &self,
+        act: Act,
+        (x, g): (&[f32], &[f32]),
+        (w, b): (&[f32], &[f32]),
+        inner: usize,
+    ) -> Vec<f32> {
+        let c = self.mean.len();
         // SAFETY: chunk i is written from the chunks i of `x` and `g`, as long.
         unsafe {
             super::par_uninit(x.len(), inner, |i, o| {
@@ -467,50 +531,113 @@ impl TrainNorm {
     }
 }
 
-/// [`TrainNorm::grad_sums`]: per channel, the f64 sums of `g` and of `g * xhat`, and their
+/// [`HostStats::grad_sums`]: per channel, the f64 sums of `g` and of `g * xhat`, and their
 /// f32 gradients (bias, weight).
 struct GradSums {
     exact: [Vec<f64>; 2],
     grads: [Vec<f32>; 2],
 }
 
-impl CustomOp3 for TrainNorm {
-    fn name(&self) -> &'static str {
-        "batch-norm-train"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (w, b) = (
-            super::cpu_f32(s2, l2, "batch_norm: weight")?,
-            super::cpu_f32(s3, l3, "batch_norm: bias")?,
-        );
-        let c = self.mean.len();
-        if w.len() != c || b.len() != c {
-            bail!(
-                "batch_norm: {} weights, {} biases for {c} channels",
-                w.len(),
-                b.len()
-            )
+/// `y = (x - mean[c]) * scale[c] + shift[c]` over dimension 1 of `x`, on a storage of any
+/// backend: three of candle's broadcast launches in the kernels' order of operations (folding
+/// the mean into the shift would cancel digits where the mean is large against the spread).
+fn normalise_on<S: BackendStorage>(
+    (x, lx): (&S, &Layout),
+    (mean, lm): (&S, &Layout),
+    (scale, ls): (&S, &Layout),
+    (shift, lh): (&S, &Layout),
+) -> Result<(S, Shape)> {
+    use candle_core::op::{Add, Mul, Sub};
+    let dims = lx.dims();
+    let c = dims.get(1).copied().unwrap_or(0);
+    let per_channel = |l: &Layout| -> Result<Layout> {
+        if l.dims() != [c] {
+            bail!("batch_norm: {:?} coefficients for input {dims:?}", l.dims())
         }
-        per_channel_affine(s1, l1, c, |ch| self.coef(w, b, ch), self.act)
+        // Stride 0 on every axis but the channels'.
+        let mut stride = vec![0; dims.len()];
+        stride[1] = l.stride()[0];
+        Ok(Layout::new(Shape::from(dims), stride, l.start_offset()))
+    };
+    let out = Layout::contiguous(dims);
+    let y = x.binary_impl::<Sub>(mean, lx, &per_channel(lm)?)?;
+    let y = y.binary_impl::<Mul>(scale, &out, &per_channel(ls)?)?;
+    let y = y.binary_impl::<Add>(shift, &out, &per_channel(lh)?)?;
+    Ok((y, Shape::from(dims)))
+}
+
+impl DeviceStats {
+    /// The forward with bias `b`, then `act`, on `x`'s storage, of the backend `pick` takes
+    /// out of a tensor's storage.
+    fn forward<S: BackendStorage>(
+        &self,
+        x: (&S, &Layout),
+        b: (&S, &Layout),
+        act: Act,
+        pick: impl Fn(&Storage) -> Option<&S>,
+    ) -> Result<(S, Shape)> {
+        let (mean, lm) = self.mean.storage_and_layout();
+        let (scale, ls) = self.scale.storage_and_layout();
+        let (Some(mean), Some(scale)) = (pick(&mean), pick(&scale)) else {
+            bail!("batch_norm: the statistics are on another device than the input")
+        };
+        let (y, shape) = normalise_on(x, (mean, lm), (scale, ls), b)?;
+        Ok((act.on_storage(y, &Layout::contiguous(&shape))?, shape))
     }
 
-    fn bwd(
+    /// The input, weight and bias gradients from the output gradient `grad` (`b` the bias),
+    /// in candle ops on the input's device: through `act` at the normalised values (computed again as the
+    /// forward did), then the kernels' formula, with the input gradient's means over every
+    /// rank of `group` (one all-reduce), the weight and bias gradients this rank's.
+    fn backward(
         &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        _res: &Tensor,
+        (x, b): (&Tensor, &Tensor),
         grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        act: Act,
+        group: Option<&std::sync::Arc<dyn crate::dist::Collective>>,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let c = x.dim(1)?;
+        let mut shape = vec![1; x.rank()];
+        shape[1] = c;
+        let per_channel = |t: &Tensor| t.reshape(shape.as_slice());
+        let centered = x.broadcast_sub(&per_channel(&self.mean)?)?;
+        let grad = match act {
+            Act::Identity => grad.contiguous()?,
+            _ => {
+                // The forward's values before the activation, by the same operations.
+                let z = centered
+                    .broadcast_mul(&per_channel(&self.scale)?)?
+                    .broadcast_add(&per_channel(b)?)?;
+                act.backward_tensor(&z, grad)?
+            }
+        };
+        let xhat = centered.broadcast_mul(&per_channel(&self.invstd)?)?;
+        let sg = channel_sums(&grad)?;
+        let sgx = channel_sums(&(&grad * &xhat)?)?;
+        let both = Tensor::cat(&[&sg, &sgx], 0)?;
+        let both = match group {
+            Some(g) => g.all_reduce_tensor(&both)?,
+            None => both,
+        };
+        let means = self.count.mean_of(&both)?;
+        let k = &self.scale;
+        let (mg, mgx) = ((k * means.narrow(0, 0, c)?)?, (k * means.narrow(0, c, c)?)?);
+        let gx = (grad.broadcast_mul(&per_channel(k)?)?
+            - xhat.broadcast_mul(&per_channel(&mgx)?)?)?
+        .broadcast_sub(&per_channel(&mg)?)?;
+        Ok((gx, sgx, sg))
+    }
+}
+
+impl TrainNorm {
+    /// The kernels' gradients of `x`, `w` and `b` from the output gradient `grad`.
+    fn host_backward(
+        &self,
+        h: &HostStats,
+        x: &Tensor,
+        (w, b): (&Tensor, &Tensor),
+        grad: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
         let (n, c) = (x.dim(0)?, x.dim(1)?);
         let inner = x.elem_count() / (n * c).max(1);
         let grad = grad.contiguous()?;
@@ -523,11 +650,11 @@ impl CustomOp3 for TrainNorm {
                 let gs = match self.act {
                     Act::Identity => gs,
                     _ => {
-                        through = self.act_grad(xs, gs, &w, &b, inner);
+                        through = h.act_grad(self.act, (xs, gs), (&w, &b), inner);
                         &through
                     }
                 };
-                let sums = self.grad_sums(xs, gs, n, inner);
+                let sums = h.grad_sums(xs, gs, n, inner);
                 // The means over every rank's values; the weight and bias gradients stay this
                 // rank's (the trainer sums parameter gradients over the ranks).
                 let mut all: Vec<f64> = sums.exact.concat();
@@ -535,12 +662,12 @@ impl CustomOp3 for TrainNorm {
                     g.all_reduce_f64(&mut all)
                         .map_err(|e| candle_core::Error::Msg(format!("batch_norm: {e}")))?;
                 }
-                let mean_of = |s: f64| (s / self.count) as f32;
+                let mean_of = |s: f64| (s / h.count) as f32;
                 // SAFETY: chunk i is written from the chunks i of `xs` and `gs`, as long.
                 let gx = unsafe {
                     super::par_uninit(xs.len(), inner, |i, out| {
                         let ch = i % c;
-                        let (mu, is) = (self.mean[ch], self.invstd[ch]);
+                        let (mu, is) = (h.mean[ch], h.invstd[ch]);
                         let (mg, mgx) = (mean_of(all[ch]), mean_of(all[c + ch]));
                         let k = w[ch] * is;
                         let (xi, gi) =
@@ -557,10 +684,83 @@ impl CustomOp3 for TrainNorm {
         let (gx, sg, sgx) = gx;
         let dev = x.device();
         Ok((
-            Some(Tensor::from_vec(gx, x.shape(), dev)?),
-            Some(Tensor::new(sgx.as_slice(), dev)?),
-            Some(Tensor::new(sg.as_slice(), dev)?),
+            Tensor::from_vec(gx, x.shape(), dev)?,
+            Tensor::new(sgx.as_slice(), dev)?,
+            Tensor::new(sg.as_slice(), dev)?,
         ))
+    }
+}
+
+impl CustomOp3 for TrainNorm {
+    fn name(&self) -> &'static str {
+        "batch-norm-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let h = match &self.stats {
+            Stats::Host(h) => h,
+            Stats::Device(d) => {
+                return d.forward((s1, l1), (s3, l3), self.act, |s| match s {
+                    Storage::Cpu(s) => Some(s),
+                    _ => None,
+                })
+            }
+        };
+        let (w, b) = (
+            super::cpu_f32(s2, l2, "batch_norm: weight")?,
+            super::cpu_f32(s3, l3, "batch_norm: bias")?,
+        );
+        let c = h.mean.len();
+        if w.len() != c || b.len() != c {
+            bail!(
+                "batch_norm: {} weights, {} biases for {c} channels",
+                w.len(),
+                b.len()
+            )
+        }
+        per_channel_affine(s1, l1, c, |ch| h.coef(w, b, ch), self.act)
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        _: &candle_core::CudaStorage,
+        _: &Layout,
+        s3: &candle_core::CudaStorage,
+        l3: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        match &self.stats {
+            Stats::Device(d) => d.forward((s1, l1), (s3, l3), self.act, |s| match s {
+                Storage::Cuda(s) => Some(s),
+                _ => None,
+            }),
+            Stats::Host(_) => bail!("batch_norm: the kernels' statistics for a CUDA input"),
+        }
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (gx, gw, gb) = match &self.stats {
+            Stats::Host(h) => self.host_backward(h, x, (w, b), grad)?,
+            Stats::Device(d) => d.backward((x, b), grad, self.act, self.group.as_ref())?,
+        };
+        Ok((Some(gx), Some(gw), Some(gb)))
     }
 }
 
@@ -670,6 +870,62 @@ mod tests {
                     gp.get(v).expect("a gradient"),
                 );
                 assert!(diff(a, b)? < 1e-4, "{dims:?} grad {what}");
+            }
+        }
+        Ok(())
+    }
+
+    /// The device method (CUDA's path, here on the CPU's forced compositions) equals the
+    /// kernels in train mode with each activation: the values, the input, weight and bias
+    /// gradients, the running statistics (ranks 5 and 2, batches of 2 and 7), to 1e-5 of the
+    /// largest magnitude.
+    #[test]
+    fn the_device_method_equals_the_kernels() -> Result<()> {
+        let dev = Device::Cpu;
+        for dims in [vec![2, 3, 4, 5, 6], vec![7, 3]] {
+            let x = Tensor::randn(0f32, 1.0, dims.as_slice(), &dev)?.affine(2.0, 0.5)?;
+            let r = Tensor::randn(0f32, 1.0, dims.as_slice(), &dev)?;
+            let w = Tensor::new(&[0.5f32, 1.5, -1.0], &dev)?;
+            let b = Tensor::new(&[0.1f32, -0.2, 0.3], &dev)?;
+            for act in [Act::Identity, Act::Relu, Act::Silu, Act::LeakyRelu] {
+                let run = |composed: bool| -> Result<Vec<Vec<f32>>> {
+                    crate::ops::with_composed(composed, || {
+                        let vm = candle_nn::VarMap::new();
+                        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+                        let bn = BatchNorm::new(3, 1e-3, 0.1, vb)?;
+                        for (name, var) in vm.data().lock().expect("the variables").iter() {
+                            match name.as_str() {
+                                "weight" => var.set(&w)?,
+                                "bias" => var.set(&b)?,
+                                _ => {}
+                            }
+                        }
+                        let xv = Var::from_tensor(&x)?;
+                        let y = bn.forward_act_t(xv.as_tensor(), true, act)?;
+                        let g = (&y * &r)?.sum_all()?.backward()?;
+                        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+                        let grad = |t: &Tensor| flat(g.get(t).expect("a gradient"));
+                        Ok(vec![
+                            flat(&y)?,
+                            grad(xv.as_tensor())?,
+                            grad(&bn.weight)?,
+                            grad(&bn.bias)?,
+                            flat(bn.running_mean())?,
+                            flat(bn.running_var())?,
+                        ])
+                    })
+                };
+                let (kernels, device) = (run(false)?, run(true)?);
+                let names = ["output", "dx", "dw", "db", "running mean", "running var"];
+                for ((k, d), what) in kernels.iter().zip(&device).zip(names) {
+                    let scale = k.iter().fold(1f32, |m, v| m.max(v.abs()));
+                    for (p, q) in d.iter().zip(k) {
+                        assert!(
+                            (p - q).abs() <= 1e-5 * scale,
+                            "{dims:?} {act:?} {what}: {p} vs {q}"
+                        );
+                    }
+                }
             }
         }
         Ok(())

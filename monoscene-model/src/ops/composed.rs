@@ -460,7 +460,9 @@ mod tests {
 
     #[test]
     fn batch_norm_compositions_equal_the_kernels() {
-        for (train, act) in [(true, Act::Identity), (true, Act::Silu), (false, Act::Relu)] {
+        let acts = [Act::Identity, Act::Relu, Act::Silu, Act::LeakyRelu];
+        let train = acts.map(|a| (true, a));
+        for (train, act) in train.into_iter().chain([(false, Act::Relu)]) {
             let stats = std::cell::RefCell::new(Vec::new());
             let f = |t: &[Tensor]| {
                 let vm = candle_nn::VarMap::new();

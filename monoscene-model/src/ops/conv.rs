@@ -368,7 +368,7 @@ impl CustomOp3 for BiasedConv {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (gx, gw) = self.0.bwd(x, w, res, grad)?;
         let grad = grad.contiguous()?;
-        let gb = if super::path::kernels(&grad) {
+        let gb = if super::path::conv_kernels(&grad) {
             grad.apply_op1_no_bwd(&ChannelSum)?
         } else {
             let axes: Vec<usize> = (0..grad.rank()).filter(|&a| a != 1).collect();
@@ -387,7 +387,7 @@ fn apply_forward(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, op: ConvOp) -> R
     if super::path::cudnn(x) {
         return cudnn_forward(x, w, bias, op);
     }
-    if !super::path::kernels(x) {
+    if !super::path::conv_kernels(x) {
         return composed_forward(x, w, bias, op);
     }
     let (xc, wc) = (f32c(x)?, f32c(w)?);

@@ -10,6 +10,7 @@
 //! tensor; otherwise these are the ordinary differentiable ops. The caller hands over a tensor
 //! it alone holds (a fresh layer output), which is then reused.
 
+use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, DType, InplaceOp1, InplaceOp2, Layout, Result, Shape,
     Tensor,
@@ -101,6 +102,37 @@ impl Act {
             Act::Relu => x.relu(),
             Act::Silu => x.silu(),
             Act::LeakyRelu => x.maximum(&(x * LEAKY_SLOPE as f64)?),
+        }
+    }
+
+    /// `act(x)` on a storage of any backend, in candle's ops of [`Act::tensor`]'s composition
+    /// (one launch; two for the leaky ReLU).
+    pub(crate) fn on_storage<S: BackendStorage>(self, x: S, l: &Layout) -> Result<S> {
+        use candle_core::op::{Maximum, Relu, Silu};
+        match self {
+            Act::Identity => Ok(x),
+            Act::Relu => x.unary_impl::<Relu>(l),
+            Act::Silu => x.unary_impl::<Silu>(l),
+            Act::LeakyRelu => {
+                let scaled = x.affine(l, LEAKY_SLOPE as f64, 0.0)?;
+                x.binary_impl::<Maximum>(&scaled, l, &Layout::contiguous(l.shape()))
+            }
+        }
+    }
+
+    /// [`Act::backward`] on tensors of any device, composed of candle's ops: `g act'(x)`,
+    /// nothing tracked.
+    pub(crate) fn backward_tensor(self, x: &Tensor, g: &Tensor) -> Result<Tensor> {
+        let (x, g) = (x.detach(), g.detach());
+        match self {
+            Act::Identity => Ok(g),
+            Act::Relu => x.gt(0f64)?.where_cond(&g, &g.zeros_like()?),
+            Act::Silu => {
+                let s = candle_nn::ops::sigmoid(&x)?;
+                let d = ((&x * s.affine(-1.0, 1.0)?)?.affine(1.0, 1.0)? * &s)?;
+                g * d
+            }
+            Act::LeakyRelu => x.gt(0f64)?.where_cond(&g, &(&g * LEAKY_SLOPE as f64)?),
         }
     }
 }

@@ -249,7 +249,9 @@ pub use conv2d::{conv2d, conv2d_same, same_padding, Conv2dConfig};
 #[cfg(feature = "cudnn")]
 pub use cudnn::{TF32_ENV, WORKSPACE_ENV};
 pub use isa::{bf16_available, isa, with_isa, Isa, IsaError, ISA_ENV};
-pub use path::{composed_forced, kernels_on, with_composed, COMPOSED_ENV, CUDNN_ENV};
+pub use path::{
+    composed_forced, kernels_on, with_composed, with_kernel_convolutions, COMPOSED_ENV, CUDNN_ENV,
+};
 pub use pool::avg_pool3d;
 pub use precision::{precision, with_precision, Precision};
 pub use resize::resize_bilinear;

@@ -16,6 +16,7 @@ pub const COMPOSED_ENV: &str = "MONOSCENE_COMPOSED";
 
 thread_local! {
     static FORCED: Cell<Option<bool>> = const { Cell::new(None) };
+    static KERNEL_CONVS: Cell<bool> = const { Cell::new(false) };
 }
 
 /// Whether [`COMPOSED_ENV`] asks for the compositions (read once).
@@ -81,6 +82,28 @@ pub(crate) fn kernels(t: &Tensor) -> bool {
     kernels_on(t.device())
 }
 
+/// Runs `f` with the convolutions on CPU tensors kept on the kernels (`true`) even where the
+/// other ops are composed ([`with_composed`]): each convolution one op with its own backward,
+/// as a `cudnn` build runs them on a GPU, so that what the other ops' compositions cost there
+/// (the memory their graphs keep) is measured on the CPU. Restored afterwards, as
+/// [`with_composed`].
+pub fn with_kernel_convolutions<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            KERNEL_CONVS.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(KERNEL_CONVS.with(|c| c.replace(on)));
+    f()
+}
+
+/// Whether a convolution of `t` runs the CPU kernels: [`kernels`], or a CPU tensor inside
+/// [`with_kernel_convolutions`].
+pub(crate) fn conv_kernels(t: &Tensor) -> bool {
+    kernels(t) || (t.device().is_cpu() && KERNEL_CONVS.with(Cell::get))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -99,5 +122,17 @@ mod tests {
         let r = std::panic::catch_unwind(|| with_composed(true, || panic!("boom")));
         assert!(r.is_err());
         assert_eq!(composed_forced(), outside);
+    }
+
+    #[test]
+    fn kernel_convolutions_inside_compositions() {
+        let t = Tensor::zeros(2, candle_core::DType::F32, &Device::Cpu).unwrap();
+        with_composed(true, || {
+            assert!(!conv_kernels(&t));
+            with_kernel_convolutions(true, || {
+                assert!(conv_kernels(&t) && !kernels(&t));
+            });
+            assert!(!conv_kernels(&t));
+        });
     }
 }
