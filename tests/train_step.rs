@@ -380,6 +380,46 @@ fn network_run(b: &Batch, composed: bool, isa: monoscene::model::ops::Isa) -> Ru
     with_isa(isa, || with_composed(composed, run)).unwrap()
 }
 
+/// On the path of a `cudnn` build on a GPU (each convolution one op, everything else composed
+/// of candle ops), no parameter's gradient keeps a graph: one that did would keep what it was
+/// computed from (whole activation gradients) alive to the end of the backward pass.
+#[test]
+fn device_path_gradients_keep_no_graph() {
+    use candle_nn::{VarBuilder, VarMap};
+    use monoscene::model::ops::{with_composed, with_kernel_convolutions};
+    let dev = Device::Cpu;
+    let cfg = small_config();
+    let b = batch(&cfg, &dev);
+    let (pix, fov) = (&b.projected_pix[0].1, &b.fov_mask[0].1);
+    let target = b.target.as_ref().unwrap();
+    let weights = Tensor::new(options().class_weights.as_slice(), &dev).unwrap();
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let model = monoscene::model::MonoScene::new(&cfg, vb).unwrap();
+    monoscene::train::init_weights(&vm, 5).unwrap();
+    let grads = with_composed(true, || {
+        with_kernel_convolutions(true, || {
+            let l = model.forward_t(&b.img, pix, fov, true).unwrap().ssc_logit;
+            let terms = [
+                monoscene::losses::ce_ssc(&l, target, &weights).unwrap(),
+                monoscene::losses::sem_scal(&l, target).unwrap(),
+                monoscene::losses::geo_scal(&l, target).unwrap(),
+            ];
+            let total = (&terms[0] + (&terms[1] + &terms[2]).unwrap()).unwrap();
+            total.backward().unwrap()
+        })
+    });
+    let vars = vm.data().lock().unwrap();
+    let mut seen = 0;
+    for (k, v) in vars.iter() {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            assert!(!g.track_op(), "the gradient of {k} keeps a graph");
+            seen += 1;
+        }
+    }
+    assert!(seen > 100, "gradients of {seen} parameters");
+}
+
 /// The relative L2 distance of two sets of gradients, all tensors together.
 fn l2(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]) -> f64 {
     let (mut d, mut n) = (0f64, 0f64);

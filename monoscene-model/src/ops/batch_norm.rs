@@ -596,6 +596,9 @@ impl DeviceStats {
         act: Act,
         group: Option<&std::sync::Arc<dyn crate::dist::Collective>>,
     ) -> Result<(Tensor, Tensor, Tensor)> {
+        // Nothing here is differentiated again: detached, the gradients keep no graph (which
+        // would hold every intermediate below until the gradients are consumed).
+        let (x, b, grad) = (&x.detach(), &b.detach(), &grad.detach());
         let c = x.dim(1)?;
         let mut shape = vec![1; x.rank()];
         shape[1] = c;

@@ -368,7 +368,7 @@ impl CustomOp3 for BiasedConv {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (gx, gw) = self.0.bwd(x, w, res, grad)?;
         let grad = grad.contiguous()?;
-        let gb = if super::path::conv_kernels(&grad) {
+        let gb = if super::path::kernels(&grad) {
             grad.apply_op1_no_bwd(&ChannelSum)?
         } else {
             let axes: Vec<usize> = (0..grad.rank()).filter(|&a| a != 1).collect();
