@@ -82,6 +82,8 @@ CASES = {
                      k=3, stride=2, dil=1),
     "conv2d_decoder": dict(kind="conv2d", full=(1, 2784, 30, 40), smoke=(1, 32, 6, 8),
                            cout=1280, smoke_cout=16, k=3, stride=1, pad=1, dil=1),
+    "bn_train_relu": dict(kind="bn_train", full=(1, 64, 64, 64, 16), smoke=(1, 8, 8, 8, 4),
+                          k=1, stride=1, dil=1),
 }
 
 
@@ -138,11 +140,24 @@ def build(name, smoke):
         macs = n * cout * math.prod(osp) * k * k
         desc = (f"in={_fmt(ishape)} w={_fmt(wshape)} depthwise k{k} s{s} "
                 f"tf-same pad(t{pt},b{pb},l{pl},r{pr})")
+    elif kind == "bn_train":
+        # Train-mode batch norm (weight w, bias 0.1) then ReLU, as bench_ops' case.
+        cout = cin
+        wshape = (cin,)
+        osp = list(spatial)
+        bias = torch.full((cin,), 0.1)
+
+        def fn(x, w):
+            rm, rv = torch.zeros(cin), torch.ones(cin)
+            return F.relu(F.batch_norm(x, rm, rv, w, bias, training=True, momentum=0.1, eps=1e-5))
+
+        macs = n * cin * math.prod(spatial)
+        desc = f"in={_fmt(ishape)} train, ReLU"
     else:
         raise ValueError(kind)
 
     x = torch.randn(ishape, generator=g, dtype=torch.float32)
-    w = torch.randn(wshape, generator=g, dtype=torch.float32) * (1.0 / math.sqrt(math.prod(wshape[1:])))
+    w = torch.randn(wshape, generator=g, dtype=torch.float32) * (1.0 / math.sqrt(max(math.prod(wshape[1:]), 1)))
     oshape = (n, cout) + tuple(osp)
     with torch.no_grad():
         y = fn(x, w)

@@ -155,7 +155,30 @@ fn cases() -> Vec<Case> {
             macs: m(&[1280, 2784, 9, 30, 40]),
             run: conv2d_dec,
         },
+        Case {
+            op: "bn_train_relu",
+            shape: "1x64x64x64x16 train, ReLU",
+            x: vec![1, 64, 64, 64, 16],
+            w: vec![64],
+            macs: m(&[64, 64, 64, 16]),
+            run: bn_train,
+        },
     ]
+}
+
+/// Train-mode batch norm then ReLU, `w` its weight (the statistics, the running update and
+/// the analytic backward of the device method on other devices).
+fn bn_train(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let c = w.dim(0)?;
+    let zeros = Tensor::zeros(c, w.dtype(), w.device())?;
+    let tensors = std::collections::HashMap::from([
+        ("weight".to_string(), w.clone()),
+        ("bias".to_string(), (&zeros + 0.1)?),
+        ("running_mean".to_string(), zeros.clone()),
+        ("running_var".to_string(), zeros.ones_like()?),
+    ]);
+    let vb = candle_nn::VarBuilder::from_tensors(tensors, w.dtype(), w.device());
+    BatchNorm::new(c, 1e-5, 0.1, vb)?.forward_act_t(x, true, epilogue::Act::Relu)
 }
 
 fn peak_rss_mb() -> f64 {
