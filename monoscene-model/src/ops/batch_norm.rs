@@ -615,14 +615,20 @@ impl DeviceStats {
             }
         };
         let xhat = centered.broadcast_mul(&per_channel(&self.invstd)?)?;
-        let sg = channel_sums(&grad)?;
-        let sgx = channel_sums(&(&grad * &xhat)?)?;
-        let both = Tensor::cat(&[&sg, &sgx], 0)?;
-        let both = match group {
-            Some(g) => g.all_reduce_tensor(&both)?,
-            None => both,
+        drop(centered);
+        // Summed in f64 as the kernels: the input gradient subtracts their means from `grad`.
+        let sum64 = |t: &Tensor| channel_sums(&t.to_dtype(DType::F64)?);
+        let sums = Tensor::cat(&[sum64(&grad)?, sum64(&(&grad * &xhat)?)?], 0)?;
+        // This rank's sums are the weight and bias gradients; the means are over every rank's.
+        let (sg, sgx) = {
+            let local = sums.to_dtype(DType::F32)?;
+            (local.narrow(0, 0, c)?, local.narrow(0, c, c)?)
         };
-        let means = self.count.mean_of(&both)?;
+        let sums = match group {
+            Some(g) => g.all_reduce_tensor(&sums)?,
+            None => sums,
+        };
+        let means = self.count.mean_of(&sums)?.to_dtype(DType::F32)?;
         let k = &self.scale;
         let (mg, mgx) = ((k * means.narrow(0, 0, c)?)?, (k * means.narrow(0, c, c)?)?);
         let gx = (grad.broadcast_mul(&per_channel(k)?)?

@@ -126,7 +126,10 @@ impl Act {
         let (x, g) = (x.detach(), g.detach());
         match self {
             Act::Identity => Ok(g),
-            Act::Relu => x.gt(0f64)?.where_cond(&g, &g.zeros_like()?),
+            Act::Relu => {
+                let zero = Tensor::zeros((), g.dtype(), g.device())?.broadcast_as(g.shape())?;
+                x.gt(0f64)?.where_cond(&g, &zero)
+            }
             Act::Silu => {
                 let s = candle_nn::ops::sigmoid(&x)?;
                 let d = ((&x * s.affine(-1.0, 1.0)?)?.affine(1.0, 1.0)? * &s)?;

@@ -5,7 +5,8 @@
 //! Tensors on the CPU take the kernels, unless [`COMPOSED_ENV`] is set (to anything but `0`) or
 //! a [`with_composed`] scope on this thread asks for the compositions: the tests run both on
 //! the CPU and compare them. Tensors on any other device take the compositions, so no op
-//! copies its operands to the host; the convolutions of a `cudnn` build take cuDNN there.
+//! copies its operands to the host; the convolutions of a `cudnn` build take cuDNN there, and
+//! train-mode batch norm its op's CUDA method (a device without one is refused by the op).
 
 use candle_core::{Device, Tensor};
 use std::cell::Cell;
