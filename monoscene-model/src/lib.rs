@@ -60,6 +60,7 @@ pub mod onnx;
 pub mod ops;
 pub mod predict;
 pub mod recompute;
+mod scope;
 pub mod unet2d;
 pub mod unet3d;
 pub mod weights;

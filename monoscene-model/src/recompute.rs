@@ -45,6 +45,7 @@
 //! # Ok::<(), candle_core::Error>(())
 //! ```
 
+use crate::scope::Scoped;
 use candle_core::backprop::GradStore;
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage,
@@ -194,57 +195,14 @@ thread_local! {
     static SOURCES: RefCell<HashMap<TensorId, Tensor>> = RefCell::new(HashMap::new());
 }
 
-/// Sets a thread-local flag for the life of the guard, restoring the old value after.
-struct Flag {
-    cell: &'static std::thread::LocalKey<Cell<bool>>,
-    old: bool,
-}
-
-impl Flag {
-    fn set(cell: &'static std::thread::LocalKey<Cell<bool>>, value: bool) -> Self {
-        let old = cell.with(|c| c.replace(value));
-        Self { cell, old }
-    }
-}
-
-impl Drop for Flag {
-    fn drop(&mut self) {
-        let old = self.old;
-        self.cell.with(|c| c.set(old));
-    }
-}
-
 /// Runs `f` (a training forward) with `mode` on this thread, restoring the previous mode after.
 pub fn with_mode<R>(mode: Checkpointing, f: impl FnOnce() -> R) -> R {
-    struct Restore(Checkpointing);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            let old = self.0;
-            MODE.with(|m| m.set(old));
-        }
-    }
-    let _restore = Restore(MODE.with(|m| m.replace(mode)));
-    f()
+    crate::scope::with(&MODE, mode, f)
 }
 
 /// The mode of this thread (set by [`with_mode`]).
 pub fn mode() -> Checkpointing {
     MODE.with(|m| m.get())
-}
-
-/// Sets this thread's [`SavedActivations`] for the life of the guard.
-struct SavedGuard(SavedActivations);
-
-impl SavedGuard {
-    fn set(saved: SavedActivations) -> Self {
-        Self(SAVED.with(|s| s.replace(saved)))
-    }
-}
-
-impl Drop for SavedGuard {
-    fn drop(&mut self) {
-        SAVED.with(|s| s.set(self.0));
-    }
 }
 
 /// Runs `f` (a training forward) with the outputs of its checkpointed regions kept in
@@ -259,14 +217,14 @@ pub fn with_saved<R>(saved: SavedActivations, f: impl FnOnce() -> R) -> R {
         }
     }
     let _sources = Sources(SOURCES.with(|m| std::mem::take(&mut *m.borrow_mut())));
-    let _saved = SavedGuard::set(saved);
+    let _saved = Scoped::set(&SAVED, saved);
     f()
 }
 
 /// Runs `f` with the regions it creates keeping their outputs in f32 whatever [`with_saved`]
 /// says: for outputs that the losses read (their inputs may still be bf16 boundaries).
 pub(crate) fn outputs_in_f32<R>(f: impl FnOnce() -> R) -> R {
-    let _saved = SavedGuard::set(SavedActivations::F32);
+    let _saved = Scoped::set(&SAVED, SavedActivations::F32);
     f()
 }
 
@@ -364,7 +322,7 @@ fn kept_by(ts: &[Tensor]) -> u64 {
 /// largest first, as the `Blocks` mode divides the network. Nothing changes state (batch norm's
 /// running statistics stay), and the outputs carry no graph.
 pub fn report<R>(f: impl FnOnce() -> Result<R>) -> Result<(R, Vec<Saved>)> {
-    let _quiet = Flag::set(&QUIET, true);
+    let _quiet = Scoped::set(&QUIET, true);
     let outer = REPORT.with(|r| r.replace(Some(Vec::new())));
     let result = f();
     let mut found = REPORT.with(|r| r.replace(outer)).unwrap_or_default();
@@ -396,7 +354,7 @@ where
         return f(&owned);
     }
     let (outs, tape) = {
-        let _inside = Flag::set(&INSIDE, true);
+        let _inside = Scoped::set(&INSIDE, true);
         let old = TAPE.with(|t| t.replace(Tape::Record(Vec::new())));
         let outs = f(&owned);
         let tape = match TAPE.with(|t| t.replace(old)) {
@@ -492,7 +450,7 @@ fn measure(level: Level, name: &str, inputs: &[Tensor], f: &RegionFn) -> Result<
         // A fine region inside a coarse one being measured (`INSIDE` returned already).
         return f(inputs);
     }
-    let _inside = Flag::set(&INSIDE, true);
+    let _inside = Scoped::set(&INSIDE, true);
     // Every input a variable, as in training where they are tracked (a report forward's are
     // not): the graph then stops at them and holds what the region itself keeps.
     let local: Vec<Tensor> = inputs
@@ -641,8 +599,8 @@ impl Recompute {
                  monoscene_model::recompute::backward"
             )
         }
-        let _inside = Flag::set(&INSIDE, true);
-        let _quiet = Flag::set(&QUIET, true);
+        let _inside = Scoped::set(&INSIDE, true);
+        let _quiet = Scoped::set(&QUIET, true);
         let old = TAPE.with(|t| t.replace(Tape::Replay(self.tape.iter().cloned().collect())));
         struct RestoreTape(Option<Tape>);
         impl Drop for RestoreTape {

@@ -159,7 +159,7 @@ impl BatchNorm {
             batch_stats(s, (n, c, inner), group.as_deref())
         })??;
         let dev = x.device();
-        let unbiased = (Tensor::new(var.as_slice(), dev)? * (count as f64 / (count as f64 - 1.0)))?;
+        let unbiased = Count::Host(count as f64).unbiased(&Tensor::new(var.as_slice(), dev)?)?;
         self.update_running(&Tensor::new(mean.as_slice(), dev)?, &unbiased)?;
         let eps = self.eps as f32;
         let invstd = var.iter().map(|v| (v + eps).sqrt().recip()).collect();

@@ -163,14 +163,7 @@ pub fn with_isa<R>(isa: Isa, f: impl FnOnce() -> R) -> Result<R, IsaError> {
     if !isa.supported() {
         return Err(IsaError::Unsupported(isa.name(), Isa::detected().name()));
     }
-    struct Restore(Option<Isa>);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            SCOPED.with(|c| c.set(self.0));
-        }
-    }
-    let _restore = Restore(SCOPED.with(|c| c.replace(Some(isa))));
-    Ok(f())
+    Ok(crate::scope::with(&SCOPED, Some(isa), f))
 }
 
 /// Whether `--bf16` products run on this thread's path (AVX-512 with AVX512-BF16); elsewhere

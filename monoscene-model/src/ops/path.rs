@@ -48,14 +48,7 @@ pub fn composed_forced() -> bool {
 /// # Ok::<(), candle_core::Error>(())
 /// ```
 pub fn with_composed<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    struct Restore(Option<bool>);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            FORCED.with(|c| c.set(self.0));
-        }
-    }
-    let _restore = Restore(FORCED.with(|c| c.replace(Some(on))));
-    f()
+    crate::scope::with(&FORCED, Some(on), f)
 }
 
 /// The environment variable that, set to `0`, keeps the convolutions on CUDA devices off
@@ -89,14 +82,7 @@ pub(crate) fn kernels(t: &Tensor) -> bool {
 /// (the memory their graphs keep) is measured on the CPU. Restored afterwards, as
 /// [`with_composed`].
 pub fn with_kernel_convolutions<R>(on: bool, f: impl FnOnce() -> R) -> R {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            KERNEL_CONVS.with(|c| c.set(self.0));
-        }
-    }
-    let _restore = Restore(KERNEL_CONVS.with(|c| c.replace(on)));
-    f()
+    crate::scope::with(&KERNEL_CONVS, on, f)
 }
 
 /// Whether a convolution of `t` runs the CPU kernels: [`kernels`], or a CPU tensor inside

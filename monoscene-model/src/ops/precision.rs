@@ -48,14 +48,7 @@ pub fn precision() -> Precision {
 /// # Ok::<(), candle_core::Error>(())
 /// ```
 pub fn with_precision<R>(p: Precision, f: impl FnOnce() -> R) -> R {
-    struct Restore(Precision);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            CURRENT.with(|c| c.set(self.0));
-        }
-    }
-    let _restore = Restore(CURRENT.with(|c| c.replace(p)));
-    f()
+    crate::scope::with(&CURRENT, p, f)
 }
 
 /// Whether this thread's convolutions use bf16 products.
