@@ -54,8 +54,15 @@ pub(crate) fn save(path: &Path, tensors: HashMap<String, Tensor>) -> Result<()> 
 pub(crate) fn load(path: &Path) -> Result<HashMap<String, Tensor>> {
     // A cache holds a scene's downsampled labels and frustum ids: a few MiB.
     let bytes = crate::error::read_bounded(path, 1 << 28)?;
-    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-        .map_err(|e| DataError::format(path, format!("cannot read cache file: {e}")))
+    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| {
+        DataError::format(
+            path,
+            format!(
+                "cannot read cache file: {}",
+                crate::error::prefix(&e.to_string())
+            ),
+        )
+    })
 }
 
 fn take<'a>(m: &'a HashMap<String, Tensor>, key: &str, path: &Path) -> Result<&'a Tensor> {
@@ -86,7 +93,7 @@ pub(crate) fn grid_from(
     let v = t
         .flatten_all()
         .and_then(|t| t.to_vec1::<u8>())
-        .map_err(|e| DataError::format(path, e.to_string()))?;
+        .map_err(|e| DataError::format(path, crate::error::prefix(&e.to_string())))?;
     if let Some(l) = v.iter().find(|&&l| l != 255 && l as usize >= n_classes) {
         return Err(DataError::format(
             path,
@@ -115,7 +122,7 @@ pub(crate) fn f32s(
     }
     t.flatten_all()
         .and_then(|t| t.to_vec1::<f32>())
-        .map_err(|e| DataError::format(path, e.to_string()))
+        .map_err(|e| DataError::format(path, crate::error::prefix(&e.to_string())))
 }
 
 /// The element type of a label grid written by [`write_npy_labels`].

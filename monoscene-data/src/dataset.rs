@@ -93,8 +93,7 @@ pub struct SampleOptions {
     pub downscale: usize,
 }
 
-/// The largest `frustum_size` (the reference uses 8 per side).
-pub const MAX_FRUSTUM_SIZE: usize = 64;
+pub use crate::supervision::MAX_FRUSTUM_SIZE;
 /// The smallest image side the network takes (its 2D UNet downsamples 32 times).
 pub const MIN_IMAGE_SIDE: usize = 32;
 

@@ -11,6 +11,14 @@ use rayon::prelude::*;
 /// camera, or of unknown label).
 pub const NO_FRUSTUM: u8 = 255;
 
+/// The largest frustum size, per image side (the reference uses 8): each voxel's frustum id
+/// is a byte and [`NO_FRUSTUM`] means none, so at most 15 x 15 frustums.
+pub const MAX_FRUSTUM_SIZE: usize = 15;
+const _: () = assert!(
+    MAX_FRUSTUM_SIZE * MAX_FRUSTUM_SIZE <= NO_FRUSTUM as usize
+        && (MAX_FRUSTUM_SIZE + 1) * (MAX_FRUSTUM_SIZE + 1) > NO_FRUSTUM as usize
+);
+
 /// Local frustums: the image is cut into `size x size` equal tiles and each tile's viewing
 /// frustum collects the voxels whose centroid projects into it (row-major tile order: tile
 /// `fy * size + fx`, `fx` along the image width). Only voxels of known label count.
@@ -61,9 +69,9 @@ pub fn local_frustums(
     n_classes: usize,
     size: usize,
 ) -> Result<Frustums> {
-    if size == 0 || size * size > NO_FRUSTUM as usize {
+    if !(1..=MAX_FRUSTUM_SIZE).contains(&size) {
         return Err(DataError::Invalid(format!(
-            "frustum size {size} out of range 1..=15"
+            "frustum size {size} out of range 1..={MAX_FRUSTUM_SIZE}"
         )));
     }
     let pd = projection.dims;

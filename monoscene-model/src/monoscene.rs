@@ -315,15 +315,18 @@ impl Config {
             Dataset::Nyu => ("ssc_head_1_4", "process_1_4"),
             Dataset::Kitti | Dataset::Kitti360 => ("ssc_head", "process_l1"),
         };
-        if let Some(s) = shapes.get(&format!("{p}{head}.conv_classes.weight")) {
-            cfg.n_classes = s[0];
+        // A key of another rank than the architecture's keeps the preset's value here, and
+        // the shape check of loading names it.
+        let dim = |key: String, axis: usize| shapes.get(&key).and_then(|s| s.get(axis)).copied();
+        if let Some(n) = dim(format!("{p}{head}.conv_classes.weight"), 0) {
+            cfg.n_classes = n;
             // Weights alone do not name the street dataset: 19 classes are KITTI-360's.
             if dataset == Dataset::Kitti && cfg.n_classes == Config::kitti360().n_classes {
                 cfg.dataset = Dataset::Kitti360;
             }
         }
-        if let Some(s) = shapes.get(&format!("{p}{first}.0.main.0.conv1.weight")) {
-            cfg.feature = s[1];
+        if let Some(f) = dim(format!("{p}{first}.0.main.0.conv1.weight"), 1) {
+            cfg.feature = f;
         }
         let rel = |r: usize| format!("{p}CP_mega_voxels.context_prior_logits.{r}.0.weight");
         cfg.context_prior = shapes.contains_key(&rel(0));
@@ -343,7 +346,7 @@ pub fn infer_backbone(shapes: &ShapeMap, prefix: &str) -> Option<Backbone> {
     Backbone::ALL.into_iter().find(|&b| {
         let cfg = EfficientNetConfig::from_backbone(b);
         let dw = |s: usize, i: usize| format!("{prefix}blocks.{s}.{i}.conv_dw.weight");
-        stem[0] == cfg.stem_chs()
+        stem.first() == Some(&cfg.stem_chs())
             && cfg.stages().iter().enumerate().all(|(s, st)| {
                 shapes.contains_key(&dw(s, st.repeats - 1))
                     && !shapes.contains_key(&dw(s, st.repeats))
@@ -412,9 +415,16 @@ impl MonoScene {
             Some(cfg) => cfg,
             None => {
                 let shapes = file.shapes();
+                // What the file's keys and hyper-parameters cannot describe is the file's fault.
+                let in_file = |e: Error| match e {
+                    Error::Config(m) => Error::format(file.path(), m),
+                    e => e,
+                };
                 match file.hyper_parameters()? {
-                    Some(hp) => Config::from_hyper_parameters(&hp, Some(&shapes))?,
-                    None => Config::infer_from_shapes(&shapes)?,
+                    Some(hp) => {
+                        Config::from_hyper_parameters(&hp, Some(&shapes)).map_err(in_file)?
+                    }
+                    None => Config::infer_from_shapes(&shapes).map_err(in_file)?,
                 }
             }
         };

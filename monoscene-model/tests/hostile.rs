@@ -615,3 +615,60 @@ fn files_that_are_no_weight_file_are_named_for_what_they_are() {
         std::fs::remove_file(&p).unwrap();
     }
 }
+
+/// Keys the configuration is inferred from, of a rank the architecture does not give them (a
+/// scalar class map, a one-axis convolution, a scalar stem): refused with the file's name,
+/// never a panic.
+#[test]
+fn keys_of_the_wrong_rank_are_refused_not_indexed() {
+    use candle_core::{DType, Device, Tensor};
+    let dir = scratch();
+    for (name, key, shape) in [
+        (
+            "scalar_classes.safetensors",
+            "net_3d_decoder.ssc_head_1_4.conv_classes.weight",
+            &[][..],
+        ),
+        (
+            "short_feature.safetensors",
+            "net_3d_decoder.process_1_4.0.main.0.conv1.weight",
+            &[8][..],
+        ),
+        (
+            "scalar_stem.safetensors",
+            "net_rgb.encoder.original_model.conv_stem.weight",
+            &[][..],
+        ),
+    ] {
+        let p = dir.path().join(name);
+        let t = Tensor::zeros(shape, DType::F32, &Device::Cpu).unwrap();
+        candle_core::safetensors::save(&std::collections::HashMap::from([(key, t)]), &p).unwrap();
+        let file = WeightFile::open(&p).unwrap();
+        let _ = MonoScene::config_of(&file);
+        let e = MonoScene::load(&p, &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains(name), "{e}");
+    }
+}
+
+/// A tensor of more axes than numpy allows is refused as the pickle is read: a gather over
+/// 50,000 axes costed each element's offset 50,000 products.
+#[test]
+fn tensors_of_too_many_axes_are_refused() {
+    let dir = scratch();
+    let (p, blobs) = one_tensor(&[1; 65], &[0; 65], 0);
+    let path = ckpt(dir.path(), "rank.ckpt", &p, &blobs);
+    refused(&path, "65 axes");
+    // 64 axes, strided (a gather, not a view): read, in the right order.
+    let mut shape = vec![1i64; 62];
+    shape.extend([2, 3]);
+    let mut stride = vec![0i64; 62];
+    stride.extend([1, 2]);
+    let (p, _) = one_tensor(&shape, &stride, 0);
+    let values: Vec<u8> = (0..16).flat_map(|i| (i as f32).to_le_bytes()).collect();
+    let path = ckpt(dir.path(), "rank64.ckpt", &p, &[("0".into(), values)]);
+    let file = WeightFile::open(&path).unwrap();
+    let t = file.tensor("w", &candle_core::Device::Cpu).unwrap();
+    assert_eq!(t.dims().len(), 64);
+    let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(v, [0.0, 2.0, 4.0, 1.0, 3.0, 5.0]);
+}

@@ -11,6 +11,7 @@ use monoscene::model::weights::{
 use pyo3::exceptions::{PyUserWarning, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
+use std::cell::Cell;
 use std::path::PathBuf;
 
 /// Deeper than any hyper-parameter of a MonoScene checkpoint; the unpickler bounds nesting
@@ -25,6 +26,7 @@ fn pickle_to_py<'py>(
     v: &Value,
     ckpt: &Checkpoint,
     depth: usize,
+    budget: &Cell<usize>,
 ) -> PyResult<Bound<'py, PyAny>> {
     if depth > MAX_DEPTH {
         return Err(PyValueError::new_err(format!(
@@ -35,15 +37,15 @@ fn pickle_to_py<'py>(
     let seq = |items: &[Value]| -> PyResult<Vec<Bound<'py, PyAny>>> {
         items
             .iter()
-            .map(|x| pickle_to_py(py, x, ckpt, depth + 1))
+            .map(|x| pickle_to_py(py, x, ckpt, depth + 1, budget))
             .collect()
     };
     let dict = |items: &[(Value, Value)]| -> PyResult<Bound<'py, PyAny>> {
         let d = PyDict::new(py);
         for (k, x) in items {
             d.set_item(
-                pickle_to_py(py, k, ckpt, depth + 1)?,
-                pickle_to_py(py, x, ckpt, depth + 1)?,
+                pickle_to_py(py, k, ckpt, depth + 1, budget)?,
+                pickle_to_py(py, x, ckpt, depth + 1, budget)?,
             )?;
         }
         Ok(d.into_any())
@@ -59,11 +61,30 @@ fn pickle_to_py<'py>(
         Value::Tuple(items) => PyTuple::new(py, seq(items)?)?.into_any(),
         Value::Dict(items) => dict(items)?,
         Value::Global { module, name } => format!("{module}.{name}").into_pyobject(py)?.into_any(),
-        Value::Tensor(t) => tensor_to_numpy(py, &ckpt.load_ref(t, &Device::Cpu).or_py()?)?,
+        Value::Tensor(t) => {
+            charge(ckpt, budget, t.copy_bytes())?;
+            tensor_to_numpy(py, &ckpt.load_ref(t, &Device::Cpu).or_py()?)?
+        }
         Value::Object { items, .. } if !items.is_empty() => dict(items)?,
         Value::Object { list, .. } if !list.is_empty() => PyList::new(py, seq(list)?)?.into_any(),
         Value::PersId(_) | Value::Object { .. } => v.brief().into_pyobject(py)?.into_any(),
     })
+}
+
+/// Takes `bytes` of copies out of what is left of the checkpoint's [`Checkpoint::copy_budget`]
+/// (a small file can describe tensors far larger than it is), or says the file asks for more.
+fn charge(ckpt: &Checkpoint, budget: &Cell<usize>, bytes: Option<usize>) -> PyResult<()> {
+    match bytes.and_then(|b| budget.get().checked_sub(b)) {
+        Some(left) => {
+            budget.set(left);
+            Ok(())
+        }
+        None => Err(PyValueError::new_err(format!(
+            "{}: its tensors would take more than {} MiB as arrays, far more than the file holds",
+            ckpt.path().display(),
+            ckpt.copy_budget() >> 20
+        ))),
+    }
 }
 
 /// A JSON text of a safetensors file's metadata as Python data.
@@ -104,6 +125,12 @@ pub fn load_checkpoint<'py>(
             1,
         )?;
     }
+    // A safetensors file's tensors are disjoint extents of it: no bound beyond its size.
+    let budget = Cell::new(usize::MAX);
+    if let WeightFile::Checkpoint(c) = &file {
+        budget.set(c.copy_budget());
+        charge(c, &budget, c.saved_bytes())?;
+    }
     let weights = PyDict::new(py);
     for (key, _) in file.shapes() {
         let t = file.tensor(&key, &Device::Cpu).or_py()?;
@@ -111,7 +138,7 @@ pub fn load_checkpoint<'py>(
     }
     let hparams = match &file {
         WeightFile::Checkpoint(c) => match c.hyper_parameters() {
-            Some(v) => pickle_to_py(py, v, c, 0)?,
+            Some(v) => pickle_to_py(py, v, c, 0, &budget)?,
             None => PyDict::new(py).into_any(),
         },
         WeightFile::Safetensors(s) => {

@@ -8,6 +8,7 @@ import pathlib
 import re
 import subprocess
 import threading
+import time
 import warnings
 import zipfile
 
@@ -192,6 +193,8 @@ def test_export_onnx_writes_a_model_onnxruntime_runs(small_ckpt, tmp_path):
     assert sess.get_inputs()
     with pytest.raises(ValueError, match="opset"):
         monoscene.export_onnx(small_ckpt, tmp_path / "x.onnx", opset=3)
+    with pytest.raises(ValueError, match="at least 32"):
+        monoscene.export_onnx(small_ckpt, tmp_path / "x.onnx", image_size=(16, 16))
     assert not (tmp_path / "x.onnx").exists()
 
 
@@ -325,6 +328,24 @@ def test_a_pickle_asking_for_code_is_read_as_data_with_a_warning(tmp_path, monke
     assert list(weights) == ["w"] and np.array_equal(weights["w"], values)
     assert "x" in hparams
     assert not (tmp_path / "PWNED").exists()
+
+
+def test_tensors_repeating_one_storage_are_refused_before_they_are_copied(tmp_path):
+    # 64 tensors of 2^26 floats, each a stride-0 view of one 4-byte storage: 16 GiB of arrays
+    # from a file of a few kilobytes.
+    def pk_int(n):
+        return b"J" + n.to_bytes(4, "little", signed=True)
+
+    pid = b"(" + pk_str("storage") + b"ctorch\nFloatStorage\n" + pk_str("0") + pk_str("cpu") \
+        + pk_int(1) + b"tQ"
+    tensor = b"ctorch._utils\n_rebuild_tensor_v2\n(" + pid + pk_int(0) + b"(" + pk_int(1 << 26) \
+        + b"t(" + pk_int(0) + b"t\x89ccollections\nOrderedDict\n)Rt" + b"R"
+    data = b"\x80\x02}(" + b"".join(pk_str(f"w{i}") + tensor for i in range(64)) + b"u."
+    p = torch_zip(tmp_path / "shared64.ckpt", data, [("archive/data/0", b"\0" * 4)])
+    started = time.monotonic()
+    with pytest.raises(ValueError, match="shared64.ckpt.*MiB"):
+        monoscene.load_checkpoint(p)
+    assert time.monotonic() - started < 10
 
 
 def test_a_converted_file_asking_for_a_network_beyond_reason_raises(small_ckpt, tmp_path):

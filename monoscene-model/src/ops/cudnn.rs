@@ -114,7 +114,9 @@ fn launch<A: Copy + PartialEq + std::fmt::Debug + 'static>(
         }
     }
     bail!(
-        "conv: cuDNN ran no algorithm for {key:?}: {}",
+        "conv: cuDNN ran no algorithm for {key:?} ({}=0 composes the convolutions from \
+         candle ops instead): {}",
+        super::path::CUDNN_ENV,
         refused.join("; ")
     )
 }

@@ -166,12 +166,18 @@ impl Checkpoint {
         self.mmap.len()
     }
 
-    /// The bytes of every tensor's row-major copy, `None` past `usize`.
-    pub(super) fn saved_bytes(&self) -> Option<usize> {
-        self.tensors.iter().try_fold(0usize, |total, (_, t)| {
-            let numel = t.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d))?;
-            total.checked_add(numel.checked_mul(t.dtype.size_in_bytes())?)
-        })
+    /// The bytes of every state-dict tensor's row-major copy, `None` past `usize`.
+    pub fn saved_bytes(&self) -> Option<usize> {
+        self.tensors
+            .iter()
+            .try_fold(0usize, |total, (_, t)| total.checked_add(t.copy_bytes()?))
+    }
+
+    /// How many bytes of row-major copies a reader of every tensor may make: what the file
+    /// holds plus one expanded tensor's copy. Tensors may share a storage and strided ones
+    /// repeat it, so a small file can describe far more than it holds.
+    pub fn copy_budget(&self) -> usize {
+        self.file_len().saturating_add(MAX_GATHER_BYTES)
     }
 
     /// The file.
@@ -311,14 +317,18 @@ impl Checkpoint {
         // Gather a strided tensor element by element.
         let mut out = Vec::with_capacity(numel * es);
         let mut idx = vec![0usize; t.shape.len()];
+        // The element's offset follows the index: a stride added per step, an axis's span
+        // taken back where it wraps (byte_range checked that the spans' sum fits).
+        let mut off = 0usize;
         for _ in 0..numel {
-            let off: usize = idx.iter().zip(&t.stride).map(|(i, s)| i * s).sum();
             out.extend_from_slice(&bytes[off * es..(off + 1) * es]);
             for d in (0..idx.len()).rev() {
                 idx[d] += 1;
                 if idx[d] < t.shape[d] {
+                    off += t.stride[d];
                     break;
                 }
+                off -= (t.shape[d] - 1) * t.stride[d];
                 idx[d] = 0;
             }
         }

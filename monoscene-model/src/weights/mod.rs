@@ -776,7 +776,7 @@ impl WeightFile {
         // bounded, before anything is read, by what the file holds plus one expanded tensor's
         // copy (a safetensors file's tensors are disjoint extents of the file).
         if let WeightFile::Checkpoint(c) = self {
-            let budget = c.file_len().saturating_add(ckpt::MAX_GATHER_BYTES);
+            let budget = c.copy_budget();
             if c.saved_bytes().is_none_or(|n| n > budget) {
                 return Err(Error::format(
                     self.path(),

@@ -34,6 +34,17 @@ pub struct TensorRef {
     pub stride: Vec<usize>,
 }
 
+impl TensorRef {
+    /// The bytes of the tensor's row-major copy, `None` past `usize`.
+    pub fn copy_bytes(&self) -> Option<usize> {
+        let numel = self
+            .shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))?;
+        numel.checked_mul(self.dtype.size_in_bytes())
+    }
+}
+
 /// An unpickled value.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Value {
@@ -337,6 +348,9 @@ fn usize_seq(v: &Value, what: &str) -> PResult<Vec<usize>> {
 
 /// `_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, hooks, ...)`.
 /// The layout is checked against the storage when the tensor is read.
+/// The most axes a tensor may have (numpy's limit; torch's is lower).
+const MAX_RANK: usize = 64;
+
 fn rebuild_tensor(args: &Value) -> PResult<Value> {
     let a = args
         .as_seq()
@@ -372,12 +386,19 @@ fn rebuild_tensor(args: &Value) -> PResult<Value> {
         Some(Ok(o)) => o,
         _ => return err(format!("bad storage offset {}", brief(&a[1]))),
     };
+    let (shape, stride) = (usize_seq(&a[2], "size")?, usize_seq(&a[3], "stride")?);
+    if shape.len() > MAX_RANK {
+        return err(format!(
+            "a tensor of {} axes, more than numpy's {MAX_RANK}",
+            shape.len()
+        ));
+    }
     Ok(Value::Tensor(TensorRef {
         storage,
         dtype,
         offset,
-        shape: usize_seq(&a[2], "size")?,
-        stride: usize_seq(&a[3], "stride")?,
+        shape,
+        stride,
     }))
 }
 
