@@ -53,7 +53,7 @@ class Predictor:
         ValueError); ``threads`` sets the size of its own CPU thread pool (default: one
         thread per core, shared)."""
     @property
-    def dataset(self) -> Literal["NYU", "kitti"]:
+    def dataset(self) -> Literal["NYU", "kitti", "kitti_360"]:
         """The dataset geometry the network was trained for."""
     @property
     def grid_shape(self) -> Tuple[int, int, int]:

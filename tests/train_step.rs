@@ -577,3 +577,116 @@ fn gradient_norms_name_every_variable_and_ignore_checkpointing() {
         "{a} against {c} with checkpointing"
     );
 }
+
+/// ImageNet weights of the backbone (geffnet's / timm's own keys, with the classifier and the
+/// batch-norm counters they carry) replace the backbone's initial values and nothing else; a
+/// file of another shape, with a key missing, or of a whole network is refused.
+#[test]
+fn backbone_weights_set_the_backbone_only() {
+    use monoscene::model::weights::WeightFile;
+    use monoscene::train::BACKBONE_PREFIX;
+    use std::collections::HashMap;
+    let dev = Device::Cpu;
+    let cfg = small_config();
+    let dir = tempfile::tempdir().unwrap();
+    let file = |name: &str| dir.path().join(name);
+    let flat = |t: &Tensor| -> Vec<f32> {
+        let t = t.to_dtype(DType::F32).unwrap().flatten_all().unwrap();
+        t.to_vec1().unwrap()
+    };
+    let weights = |t: &Trainer, name: &str| {
+        monoscene::train::save_weights_of(t, &file(name)).unwrap();
+        candle_core::safetensors::load(file(name), &dev).unwrap()
+    };
+    // The "ImageNet" weights: another initialisation's backbone, under the backbone's own keys.
+    let source = weights(
+        &Trainer::new(
+            &cfg,
+            TrainOptions {
+                seed: 11,
+                ..options()
+            },
+            None,
+            &dev,
+        )
+        .unwrap(),
+        "source.safetensors",
+    );
+    let mut own: HashMap<String, Tensor> = source
+        .iter()
+        .filter_map(|(k, v)| Some((k.strip_prefix(BACKBONE_PREFIX)?.to_string(), v.clone())))
+        .collect();
+    assert!(own.contains_key("conv_stem.weight") && own.contains_key("blocks.0.0.conv_dw.weight"));
+    own.insert(
+        "classifier.weight".into(),
+        Tensor::zeros((1000, 1280), DType::F32, &dev).unwrap(),
+    );
+    own.insert(
+        "bn1.num_batches_tracked".into(),
+        Tensor::new(7i64, &dev).unwrap(),
+    );
+    let write = |name: &str, tensors: &HashMap<String, Tensor>| {
+        candle_core::safetensors::save(tensors, file(name)).unwrap();
+        WeightFile::open(file(name)).unwrap()
+    };
+    let backbone = write("backbone.safetensors", &own);
+
+    let mut t = Trainer::new(&cfg, options(), None, &dev).unwrap();
+    let before = weights(&t, "before.safetensors");
+    t.load_backbone(&backbone).unwrap();
+    let after = weights(&t, "after.safetensors");
+    let mut loaded = 0;
+    for (k, v) in &after {
+        let want = match k.starts_with(BACKBONE_PREFIX) {
+            true => &source[k],
+            false => &before[k],
+        };
+        assert!(flat(v) == flat(want), "{k}");
+        loaded += k.starts_with(BACKBONE_PREFIX) as usize;
+    }
+    assert!(loaded > 100, "{loaded} backbone tensors");
+    assert!(
+        before
+            .iter()
+            .any(|(k, v)| k.starts_with(BACKBONE_PREFIX) && flat(v) != flat(&source[k])),
+        "the two initialisations differ"
+    );
+
+    // Refused, naming what is wrong, and nothing of the backbone is changed.
+    let refused = |name: &str, tensors: &HashMap<String, Tensor>| {
+        let mut t = Trainer::new(&cfg, options(), None, &dev).unwrap();
+        let e = t
+            .load_backbone(&write(name, tensors))
+            .unwrap_err()
+            .to_string();
+        let now = weights(&t, "now.safetensors");
+        assert!(
+            now.iter().all(|(k, v)| flat(v) == flat(&before[k])),
+            "{name}"
+        );
+        e
+    };
+    let mut missing = own.clone();
+    missing.remove("blocks.1.0.conv_pw.weight");
+    let e = refused("missing.safetensors", &missing);
+    assert!(e.contains("blocks.1.0.conv_pw.weight"), "{e}");
+    let mut reshaped = own.clone();
+    reshaped.insert(
+        "conv_stem.weight".into(),
+        Tensor::zeros((64, 3, 3, 3), DType::F32, &dev).unwrap(),
+    );
+    let e = refused("reshaped.safetensors", &reshaped);
+    assert!(e.contains("conv_stem.weight"), "{e}");
+    let mut foreign = own.clone();
+    foreign.insert(
+        "head.fc.weight".into(),
+        Tensor::zeros(3, DType::F32, &dev).unwrap(),
+    );
+    let e = refused("foreign.safetensors", &foreign);
+    assert!(e.contains("head.fc.weight"), "{e}");
+    let e = refused("network.safetensors", &source);
+    assert!(
+        e.contains("whole MonoScene network") && e.contains("--init"),
+        "{e}"
+    );
+}

@@ -131,6 +131,17 @@ impl ExportOptions {
         }
     }
 
+    /// The defaults for the network `cfg` describes: its dataset's ([`Self::for_dataset`]),
+    /// at the image scale it was trained at (a network trained on scaled-down images is
+    /// exported at that scale).
+    pub fn for_config(cfg: &Config) -> Self {
+        let mut opts = Self::for_dataset(cfg.dataset);
+        if cfg.image_downscale > 1 {
+            opts.image_size = opts.image_size.map(|s| s / cfg.image_downscale);
+        }
+        opts
+    }
+
     fn validate(&self, cfg: &Config) -> Result<()> {
         let bad = |m: String| Err(ExportError::Options(m));
         if !SUPPORTED_OPSETS.contains(&self.opset) {
@@ -143,6 +154,17 @@ impl ExportOptions {
         }
         if self.image_size.contains(&0) {
             return bad(format!("image size {:?} has a zero side", self.image_size));
+        }
+        // As predict takes them: the network's deepest features are 1:32.
+        let (min, max) = (
+            monoscene_data::dataset::MIN_IMAGE_SIDE,
+            monoscene_data::image::MAX_IMAGE_SIDE as usize,
+        );
+        if self.image_size.iter().any(|&s| s < min || s > max) {
+            let [h, w] = self.image_size;
+            return bad(format!(
+                "image size {h},{w}: at least {min} and at most {max} pixels a side"
+            ));
         }
         if self.with_relations && !cfg.context_prior {
             return bad("with_relations needs a model with the context prior (CRP)".into());
@@ -488,6 +510,8 @@ pub fn export_weight_file(
             }
         }
     }
+    // The options first, before the weights are read.
+    opts.validate(&cfg)?;
     // Every key and shape is checked as the model loads (all differences in one error).
     let model = MonoScene::load_with_config(file, &cfg, &candle_core::Device::Cpu)?;
     export_onnx(&model, &opts, out)

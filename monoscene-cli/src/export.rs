@@ -24,8 +24,8 @@ pub struct Args {
     /// Also output the CRP relation logits `p_logits`.
     #[arg(long)]
     with_relations: bool,
-    /// Image size `H,W` the model takes (default: the preset's, 480,640 or 370,1220, divided
-    /// by the checkpoint's training downscale).
+    /// Image size `H,W` the model takes (default: the preset's, 480,640, 370,1220 or
+    /// 376,1408, divided by the checkpoint's training downscale), 32 to 16384 pixels a side.
     #[arg(long, value_delimiter = ',')]
     image_size: Option<Vec<usize>>,
 }
@@ -41,26 +41,13 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     crate::output::check_destination(&sidecar)?;
     // The exporter opens the file again itself; this reads and checks its configuration.
     let (_, cfg) = a.model.open(ui)?;
-    let mut opts = ExportOptions::for_dataset(cfg.dataset);
+    let mut opts = ExportOptions::for_config(&cfg);
     opts.opset = a.opset;
     opts.fp16 = a.fp16;
     opts.with_relations = a.with_relations;
-    // A network trained on scaled-down images is exported at that scale unless told otherwise.
-    if cfg.image_downscale > 1 {
-        opts.image_size = opts.image_size.map(|s| s / cfg.image_downscale);
-    }
     if let Some(s) = &a.image_size {
         if s.len() != 2 {
             bail!("--image-size takes H,W, got {s:?}");
-        }
-        // As predict: the network's deepest features are 1:32.
-        let max = monoscene::data::image::MAX_IMAGE_SIDE as usize;
-        if s[0] < 32 || s[1] < 32 || s[0] > max || s[1] > max {
-            bail!(
-                "--image-size {},{}: at least 32 and at most {max} pixels a side",
-                s[0],
-                s[1]
-            );
         }
         opts.image_size = [s[0], s[1]];
     }

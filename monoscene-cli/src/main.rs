@@ -1,4 +1,5 @@
-//! The `monoscene` command line: train, eval, predict, convert, preprocess, demo.
+//! The `monoscene` command line: train, eval, predict, submit, convert, preprocess, export,
+//! demo.
 //! Thin: it parses, reports progress and calls the libraries.
 
 #![warn(missing_docs)]

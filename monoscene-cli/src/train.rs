@@ -11,6 +11,7 @@ use monoscene::data::loader::LoaderConfig;
 use monoscene::dataset::{SampleOptions, SceneDataset};
 use monoscene::fit::{fit, FitData, FitOptions, RunDir, RunState, Silent};
 use monoscene::model::dist::Collective;
+use monoscene::model::weights::WeightFile;
 use monoscene::model::Config;
 use monoscene::train::Trainer;
 use std::path::PathBuf;
@@ -41,11 +42,11 @@ pub struct Args {
     /// Epochs.
     #[arg(long)]
     epochs: Option<usize>,
-    /// Batch size.
+    /// Batch size (the paper's is 4, batch norm's statistics taken over all 4 scenes).
     #[arg(long)]
     batch_size: Option<usize>,
     /// Batches per optimisation step (gradient accumulation: the mean loss of N batches;
-    /// the reference's effective batch is 4, over GPUs).
+    /// batch norm sees each batch alone).
     #[arg(long)]
     accumulate: Option<usize>,
     /// Activation checkpointing: `off` keeps every activation for the backward pass,
@@ -81,6 +82,10 @@ pub struct Args {
     /// Initial weights (`.ckpt` / `.safetensors` with the same architecture).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// ImageNet weights of the EfficientNet backbone to start from, as the reference does
+    /// (geffnet's or timm's `tf_efficientnet_bN_ns` state dict: `.pth` or `.safetensors`).
+    #[arg(long)]
+    backbone_weights: Option<PathBuf>,
     /// Backbone: b0 .. b7.
     #[arg(long)]
     backbone: Option<String>,
@@ -130,6 +135,7 @@ fn given_flags(a: &Args) -> Vec<&'static str> {
         ("--data-root", a.data_root.is_some()),
         ("--preprocess-root", a.preprocess_root.is_some()),
         ("--init", a.init.is_some()),
+        ("--backbone-weights", a.backbone_weights.is_some()),
         ("--epochs", a.epochs.is_some()),
         ("--batch-size", a.batch_size.is_some()),
         ("--accumulate", a.accumulate.is_some()),
@@ -225,6 +231,7 @@ fn resolve(a: &Args) -> Result<TrainConfig> {
     set_some(&mut c.data_root, &a.data_root);
     set_some(&mut c.preprocess_root, &a.preprocess_root);
     set_some(&mut c.init, &a.init);
+    set_some(&mut c.backbone_weights, &a.backbone_weights);
     set_some(&mut c.out, &a.out);
     set(&mut c.epochs, &a.epochs);
     set(&mut c.batch_size, &a.batch_size);
@@ -251,10 +258,13 @@ fn resolve(a: &Args) -> Result<TrainConfig> {
     c.no_relation_loss |= a.no_relation_loss;
     c.no_context_prior |= a.no_context_prior;
     // Paths relative to the working directory are stored absolute.
-    for p in [&mut c.data_root, &mut c.preprocess_root, &mut c.init]
-        .into_iter()
-        .flatten()
-    {
+    let paths = [
+        &mut c.data_root,
+        &mut c.preprocess_root,
+        &mut c.init,
+        &mut c.backbone_weights,
+    ];
+    for p in paths.into_iter().flatten() {
         *p = absolute(p)?;
     }
     Ok(c)
@@ -483,7 +493,13 @@ fn run_ranked(
             // checkpoint leaves nothing.
             let mut outputs: Vec<PathBuf> = run.files().to_vec();
             outputs.extend(FRONT_END_FILES.iter().map(|f| out.join(f)));
-            let inputs = Inputs::new(c.init.iter().chain(&a.config).map(PathBuf::as_path));
+            let inputs = Inputs::new(
+                c.init
+                    .iter()
+                    .chain(&c.backbone_weights)
+                    .chain(&a.config)
+                    .map(PathBuf::as_path),
+            );
             for f in &outputs {
                 check_not_input(f, &inputs)?;
             }
@@ -585,6 +601,12 @@ fn train_in(job: Job, data: FitData, ui: &Ui) -> Result<RunState> {
     } = job;
     let out = &run.dir;
     let mut trainer = Trainer::new(cfg, options, c.init.as_deref(), &device)?;
+    if let (Some(path), false) = (&c.backbone_weights, resuming) {
+        let file = WeightFile::open(path)?;
+        trainer
+            .load_backbone(&file)
+            .context("loading the backbone's ImageNet weights (--backbone-weights)")?;
+    }
     let batches =
         LoaderConfig::train(fit_opts.batch_size, fit_opts.seed).batches_in(data.train.len());
     if !writes {

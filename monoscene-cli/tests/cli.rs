@@ -424,6 +424,81 @@ fn train_refuses_bad_settings() {
     assert_one_line_error(&resume, "--feature");
 }
 
+/// `--backbone-weights` starts a run from a backbone's own state dict (its keys without the
+/// network's prefix, as geffnet and timm write them), stored in the run's settings; one that
+/// lacks a weight is refused naming it and leaves no run, and so is one beside `--init`.
+#[test]
+fn train_starts_from_backbone_weights() {
+    use monoscene::train::BACKBONE_PREFIX;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    monoscene::data::synthetic::write_split(&data, "train", 1, 5).unwrap();
+    monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
+    let cfg = Config {
+        backbone: Backbone::B0,
+        feature: 8,
+        ..Config::nyu()
+    };
+    let vm = VarMap::new();
+    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    init_weights(&vm, 7).unwrap();
+    let mut backbone: std::collections::HashMap<String, Tensor> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .filter_map(|(k, v)| {
+            Some((
+                k.strip_prefix(BACKBONE_PREFIX)?.into(),
+                v.as_tensor().clone(),
+            ))
+        })
+        .collect();
+    let good = tmp.path().join("b0.safetensors");
+    candle_core::safetensors::save(&backbone, &good).unwrap();
+    backbone.remove("conv_head.weight");
+    let short = tmp.path().join("short.safetensors");
+    candle_core::safetensors::save(&backbone, &short).unwrap();
+    let train = |out: &Path, extra: &[&std::ffi::OsStr]| {
+        bin()
+            .args(["--quiet", "train", "--preset", "nyu", "--backbone", "b0"])
+            .args([
+                "--feature",
+                "8",
+                "--max-steps",
+                "1",
+                "--downscale",
+                "4",
+                "--data-root",
+            ])
+            .arg(&data)
+            .arg("--out")
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let flag = std::ffi::OsStr::new("--backbone-weights");
+    let run = tmp.path().join("run");
+    let st = train(&run, &[flag, short.as_os_str()]);
+    assert_one_line_error(&st, "short.safetensors");
+    assert_one_line_error(&st, "conv_head.weight");
+    assert!(!run.exists(), "a refused start leaves no run");
+    let st = train(
+        &run,
+        &[flag, good.as_os_str(), "--init".as_ref(), short.as_os_str()],
+    );
+    assert_one_line_error(&st, "backbone_weights");
+    let st = train(&run, &[flag, good.as_os_str()]);
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let settings = std::fs::read_to_string(run.join("train.json")).unwrap();
+    assert!(settings.contains("b0.safetensors"), "{settings}");
+}
+
 /// `MONOSCENE_ISA` forces each kernel path the CPU runs (the labels stay those of the default
 /// path); a path it cannot run, or a name that is none, is refused in one line; `--verbose`
 /// prints the stages' seconds.

@@ -15,7 +15,8 @@ use std::path::PathBuf;
 
 /// Exports a checkpoint (`.ckpt` or `.safetensors`) to the ONNX file `output` (and its
 /// `.json` sidecar), every key and shape checked first, every file written atomically.
-/// `image_size` is `(H, W)` (default: the dataset's, 480x640 or 370x1220). Returns what was
+/// `image_size` is `(H, W)` (default: the dataset's, 480x640, 370x1220 or 376x1408, divided
+/// by the checkpoint's training downscale), 32 to 16384 pixels a side. Returns what was
 /// written as a dict.
 #[pyfunction]
 #[pyo3(signature = (checkpoint, output, opset=17, fp16=false, image_size=None, with_relations=false))]
@@ -32,7 +33,7 @@ pub fn export_onnx<'py>(
         .detach(|| {
             let file = monoscene::model::weights::WeightFile::open(&checkpoint)?;
             let cfg = monoscene::model::MonoScene::config_of(&file)?;
-            let mut opts = ExportOptions::for_dataset(cfg.dataset);
+            let mut opts = ExportOptions::for_config(&cfg);
             opts.opset = opset;
             opts.fp16 = fp16;
             opts.with_relations = with_relations;

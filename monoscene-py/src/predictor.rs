@@ -147,7 +147,7 @@ impl PyPredictor {
         })
     }
 
-    /// `"NYU"` or `"kitti"`: the dataset geometry the network was trained for.
+    /// `"NYU"`, `"kitti"` or `"kitti_360"`: the dataset geometry the network was trained for.
     #[getter]
     fn dataset(&self) -> &'static str {
         self.inner.dataset().name()

@@ -112,6 +112,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Initial weights (`.ckpt` / `.safetensors` of the same architecture).
     pub init: Option<PathBuf>,
+    /// ImageNet weights of the EfficientNet backbone (geffnet's or timm's state dict, a
+    /// `.pth` or `.safetensors`), as the reference starts from; not with `init`.
+    pub backbone_weights: Option<PathBuf>,
     /// The EfficientNet backbone.
     #[serde(with = "backbone")]
     pub backbone: Backbone,
@@ -158,6 +161,7 @@ impl Default for TrainConfig {
             max_steps: None,
             seed: 0,
             init: None,
+            backbone_weights: None,
             backbone: Backbone::B7,
             feature: None,
             frustum_size: 8,
@@ -362,6 +366,12 @@ impl TrainConfig {
                 self.milestones.len()
             )));
         }
+        if self.init.is_some() && self.backbone_weights.is_some() {
+            return Err(ConfigError::Invalid(
+                "init and backbone_weights together: the weights of init hold the backbone too"
+                    .into(),
+            ));
+        }
         let model = self.model()?;
         self.train_options(Vec::new())?;
         self.fit_options()?;
@@ -454,6 +464,22 @@ mod tests {
                     ..base.clone()
                 },
                 "batch",
+            ),
+            (
+                // 16 x 16 frustum ids do not fit the byte that holds them.
+                TrainConfig {
+                    frustum_size: 16,
+                    ..base.clone()
+                },
+                "frustum size 16",
+            ),
+            (
+                TrainConfig {
+                    init: Some("a.ckpt".into()),
+                    backbone_weights: Some("b.pth".into()),
+                    ..base.clone()
+                },
+                "backbone_weights",
             ),
             (
                 // A 1.4 MB train.json: a run that could not be resumed.

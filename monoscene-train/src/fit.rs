@@ -28,8 +28,8 @@ pub struct FitOptions {
     pub max_seconds: Option<f64>,
     /// Samples per batch.
     pub batch_size: usize,
-    /// Batches per optimisation step (gradient accumulation; 1: none). The reference's
-    /// effective batch is 4, over GPUs.
+    /// Batches per optimisation step (gradient accumulation; 1: none). Batch norm sees each
+    /// batch alone: the paper's batch of 4 is `batch_size` 4.
     pub accumulate: usize,
     /// Seed of the data order and augmentation.
     pub seed: u64,

@@ -237,31 +237,69 @@ pub fn init_weights(varmap: &VarMap, seed: u64) -> Result<()> {
 /// Copies the weights of `file` (same state-dict keys) into `varmap`; every variable must be
 /// present with its shape (extra keys such as `num_batches_tracked` are ignored).
 pub fn load_into(varmap: &VarMap, file: &WeightFile) -> Result<()> {
-    load_vars(varmap, file.path(), &file.shapes(), |name, dev| {
-        file.tensor(name, dev)
+    load_vars(
+        varmap,
+        file.path(),
+        &file.shapes(),
+        |n| Some(n.to_string()),
+        |key, dev| file.tensor(key, dev),
+    )
+}
+
+/// Where the network keeps its EfficientNet: the reference's key prefix of the backbone's
+/// own state dict.
+pub const BACKBONE_PREFIX: &str = "net_rgb.encoder.original_model.";
+
+/// Copies ImageNet weights of the network's EfficientNet into `varmap`: `file` holds the
+/// backbone's own state dict, as geffnet and timm write it (`conv_stem.weight`,
+/// `blocks.0.0.conv_dw.weight`, ...), whose `classifier.*` is left out. Every variable of the
+/// backbone must be there with its shape, and nothing else; the rest of the network keeps its
+/// values. The reference starts training from such weights (geffnet's `pretrained=True`).
+pub fn load_backbone(varmap: &VarMap, file: &WeightFile) -> Result<()> {
+    let shapes: ShapeMap = file
+        .shapes()
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with("classifier."))
+        .collect();
+    let network = |k: &String| k.starts_with("net_rgb.") || k.starts_with("net_3d_decoder.");
+    if shapes.keys().any(network) {
+        return Err(TrainError::Invalid(format!(
+            "{}: a whole MonoScene network, not a backbone's weights: --init takes it",
+            file.path().display()
+        )));
+    }
+    let key = |name: &str| name.strip_prefix(BACKBONE_PREFIX).map(str::to_string);
+    load_vars(varmap, file.path(), &shapes, key, |key, dev| {
+        file.tensor(key, dev)
     })
 }
 
-/// Sets every variable of `varmap` to the tensor `get` reads from `path`, whose keys and shapes
-/// are `shapes`: all of them checked first, then each value for finiteness.
+/// Sets the variables of `varmap` that `key` names a file key for (its name in the file) to
+/// the tensor `get` reads from `path`, whose keys and shapes are `shapes`: all of them
+/// checked first, then each value for finiteness.
 fn load_vars(
     varmap: &VarMap,
     path: &Path,
     shapes: &ShapeMap,
+    key: impl Fn(&str) -> Option<String>,
     get: impl Fn(&str, &Device) -> monoscene_model::Result<Tensor>,
 ) -> Result<()> {
     let data = varmap
         .data()
         .lock()
         .map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?;
+    let vars: Vec<(String, &Var)> = data
+        .iter()
+        .filter_map(|(name, var)| key(name).map(|k| (k, var)))
+        .collect();
     // The same check as loading for inference: every missing, unexpected and mis-shaped key.
-    let expected: ShapeMap = data
+    let expected: ShapeMap = vars
         .iter()
         .map(|(k, v)| (k.clone(), v.dims().to_vec()))
         .collect();
     monoscene_model::weights::check_shapes(path, &expected, shapes)?;
-    for (name, var) in data.iter() {
-        let t = get(name, var.device())?.to_dtype(var.dtype())?;
+    for (name, var) in vars {
+        let t = get(&name, var.device())?.to_dtype(var.dtype())?;
         if !all_finite(&t)? {
             return Err(TrainError::NonFinite(format!(
                 "{}: tensor {name} has non-finite values (NaN or infinity)",
@@ -538,7 +576,8 @@ impl Trainer {
     /// One optimisation step on the mean loss per scene of `batches` (gradient accumulation:
     /// the gradients of each batch's summed loss are summed, over the batches and the ranks,
     /// then divided by the number of scenes, before the one update; batch norm sees each batch
-    /// alone, as on one GPU of a multi-GPU run). Returns the mean losses per scene before the
+    /// alone, unlike the reference's batch norm synchronised over its GPUs: a batch of 4
+    /// matches that). Returns the mean losses per scene before the
     /// update.
     pub fn step_accumulated(&mut self, batches: &[Batch]) -> Result<StepLosses> {
         let k = batches.len();
@@ -707,11 +746,21 @@ impl Trainer {
             .into_iter()
             .filter(|(k, _)| !k.starts_with(TRAINING_STATE_PREFIX))
             .collect();
-        load_vars(&self.varmap, path, &weights, |name, dev| {
-            file.tensor(name, dev)
-        })?;
+        load_vars(
+            &self.varmap,
+            path,
+            &weights,
+            |n| Some(n.to_string()),
+            |name, dev| file.tensor(name, dev),
+        )?;
         self.optimizer.restore_from(file, TRAINING_STATE_PREFIX)?;
         Ok(())
+    }
+
+    /// Sets the backbone to the ImageNet weights of `file` ([`load_backbone`]), before the
+    /// first step.
+    pub fn load_backbone(&mut self, file: &WeightFile) -> Result<()> {
+        load_backbone(&self.varmap, file)
     }
 
     /// The device the trainer runs on.
