@@ -645,6 +645,30 @@ fn backbone_weights_set_the_backbone_only() {
         loaded += k.starts_with(BACKBONE_PREFIX) as usize;
     }
     assert!(loaded > 100, "{loaded} backbone tensors");
+    // The same weights in torch's format before 1.6 (as geffnet's release holds them), written
+    // by the fixture script of the model crate: the same backbone.
+    let python = std::env::var("MONOSCENE_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/monoscene-model/tests/make_legacy_fixture.py"
+    );
+    let pth = file("backbone.pth");
+    let made = std::process::Command::new(&python)
+        .args([script, "--from-safetensors"])
+        .arg(file("backbone.safetensors"))
+        .arg(&pth)
+        .status();
+    match made {
+        Ok(s) if s.success() => {
+            let mut legacy = Trainer::new(&cfg, options(), None, &dev).unwrap();
+            legacy
+                .load_backbone(&WeightFile::open(&pth).unwrap())
+                .unwrap();
+            let got = weights(&legacy, "legacy.safetensors");
+            assert!(got.iter().all(|(k, v)| flat(v) == flat(&after[k])));
+        }
+        other => eprintln!("SKIPPED LOUDLY: no {python} to write a torch < 1.6 file: {other:?}"),
+    }
     assert!(
         before
             .iter()

@@ -522,17 +522,20 @@ fn fuzz(cases: usize, seed: u64) {
         .unwrap();
     candle_core::safetensors::save(&std::collections::HashMap::from([("a", t)]), &st).unwrap();
     let st_bytes = std::fs::read(&st).unwrap();
+    let legacy = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/legacy_state_dict.pth");
+    let legacy_bytes = std::fs::read(legacy).unwrap();
     let mut rng = XorShift(seed);
     let path = dir.path().join("case.bin");
     for i in 0..cases {
-        let bytes = match i % 4 {
+        let bytes = match i % 5 {
             0 => mutate(&zip_bytes, &mut rng),
             1 => mutate(&p.0, &mut rng),
             2 => mutate(&st_bytes, &mut rng),
+            3 => mutate(&legacy_bytes, &mut rng),
             _ => (0..rng.below(512)).map(|_| rng.next() as u8).collect(),
         };
         let run = || {
-            if i % 4 == 1 {
+            if i % 5 == 1 {
                 let _ = monoscene_model::weights::pickle::unpickle(&bytes);
             } else {
                 std::fs::write(&path, &bytes).unwrap();
@@ -576,7 +579,7 @@ fn resizing_a_tall_image_stays_small() {
 }
 
 /// What is not a weight file is told apart from one before it is mapped: a FIFO (whose open
-/// would block), an empty file, torch's format before 1.6 (a bare pickle) and an empty zip.
+/// would block), an empty file, a bare pickle without torch's magic number and an empty zip.
 #[cfg(unix)]
 #[test]
 fn files_that_are_no_weight_file_are_named_for_what_they_are() {
@@ -590,7 +593,7 @@ fn files_that_are_no_weight_file_are_named_for_what_they_are() {
     refused(dir.path(), "a folder");
     for (name, bytes, needle) in [
         ("empty.ckpt", &b""[..], "an empty file"),
-        ("legacy.pth", &b"\x80\x02}q\x00.\x80\x02"[..], "torch < 1.6"),
+        ("bare.pth", &b"\x80\x02}q\x00.\x80\x02"[..], "a bare pickle"),
         (
             "stub.ckpt",
             &b"PK\x05\x06\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0\0"[..],
@@ -671,4 +674,50 @@ fn tensors_of_too_many_axes_are_refused() {
     assert_eq!(t.dims().len(), 64);
     let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
     assert_eq!(v, [0.0, 2.0, 4.0, 1.0, 3.0, 5.0]);
+}
+
+/// A state dict as `torch.save` wrote it before torch 1.6 (the pickles, then the storages;
+/// `tests/make_legacy_fixture.py` writes it as torch's `_legacy_save` does): its
+/// tensors read as torch reads them, a tensor at an offset in a shared storage and strided
+/// included; cut short or of another protocol version, it is refused naming the file.
+#[test]
+fn checkpoints_of_torch_before_1_6_are_read() {
+    use candle_core::Device;
+    let fixture =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/legacy_state_dict.pth");
+    let file = WeightFile::open(&fixture).unwrap();
+    let shapes = file.shapes();
+    assert_eq!(shapes["conv_stem.weight"], [2, 3]);
+    assert_eq!(shapes["bn1.weight"], [2, 2]);
+    assert_eq!(shapes["bn1.num_batches_tracked"], Vec::<usize>::new());
+    let f32s = |k: &str| -> Vec<f32> {
+        let t = file.tensor(k, &Device::Cpu).unwrap();
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    };
+    assert_eq!(f32s("conv_stem.weight"), [0.5, 1.5, 2.5, 3.5, 4.5, 5.5]);
+    // Offset 2 in [10, 11, .., 15], strides (1, 2).
+    assert_eq!(f32s("bn1.weight"), [12.0, 14.0, 13.0, 15.0]);
+    let counter = file
+        .tensor("bn1.num_batches_tracked", &Device::Cpu)
+        .unwrap();
+    assert_eq!(counter.to_scalar::<i64>().unwrap(), 7);
+
+    let dir = scratch();
+    let bytes = std::fs::read(&fixture).unwrap();
+    let cut = dir.path().join("cut.pth");
+    std::fs::write(&cut, &bytes[..bytes.len() - 3]).unwrap();
+    refused(&cut, "beyond the file");
+    let cut_pickle = dir.path().join("cut_pickle.pth");
+    std::fs::write(&cut_pickle, &bytes[..200]).unwrap();
+    refused(&cut_pickle, "its pickle");
+    // The protocol version's pickle, 1001 (BININT2 0x03e9), made 1002.
+    let mut other = bytes.clone();
+    let at = other
+        .windows(3)
+        .position(|w| w == [0x4d, 0xe9, 0x03])
+        .unwrap();
+    other[at + 1] = 0xea;
+    let version = dir.path().join("version.pth");
+    std::fs::write(&version, other).unwrap();
+    refused(&version, "protocol version 1002");
 }

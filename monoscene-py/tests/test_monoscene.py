@@ -153,6 +153,19 @@ def test_load_checkpoint_equals_torch_load():
     assert as_fixture(hparams) == expected["hyper_parameters"]
 
 
+def test_load_checkpoint_reads_the_format_of_torch_before_1_6():
+    # geffnet's ImageNet weights are in this format (written by the model crate's
+    # tests/make_legacy_fixture.py as torch's _legacy_save writes it).
+    weights, hparams = monoscene.load_checkpoint(
+        ROOT / "monoscene-model" / "tests" / "fixtures" / "legacy_state_dict.pth")
+    assert sorted(weights) == ["bn1.num_batches_tracked", "bn1.weight", "conv_stem.weight"]
+    assert np.array_equal(weights["conv_stem.weight"],
+                          np.array([[0.5, 1.5, 2.5], [3.5, 4.5, 5.5]], dtype=np.float32))
+    assert np.array_equal(weights["bn1.weight"], np.array([[12, 14], [13, 15]], dtype=np.float32))
+    assert int(weights["bn1.num_batches_tracked"]) == 7
+    assert dict(hparams) == {}
+
+
 def test_load_checkpoint_of_ours_holds_what_the_predictor_loads(small_ckpt):
     weights, config = monoscene.load_checkpoint(small_ckpt)
     assert config["backbone"] == "B0" and config["feature"] == 8

@@ -1,10 +1,11 @@
-//! PyTorch (Lightning) checkpoints: torch's zip format (`<name>/data.pkl` plus one stored
-//! entry per storage, `<name>/data/<key>`), memory-mapped. The pickle is read with
+//! PyTorch (Lightning) checkpoints, memory-mapped: torch's zip format (`<name>/data.pkl` plus
+//! one stored entry per storage, `<name>/data/<key>`), and the format `torch.save` wrote
+//! before torch 1.6 (pickles, then the storages one after another). The pickle is read with
 //! [`super::pickle`]; the `state_dict` (either the top-level object or its `state_dict`
 //! entry) gives the tensors, `hyper_parameters` (Lightning's `AttributeDict`) the model
 //! settings.
 
-use super::pickle::{unpickle, TensorRef, Value};
+use super::pickle::{unpickle, unpickle_prefix, TensorRef, Value};
 use super::ShapeMap;
 use crate::error::{brief, prefix, Error, Result};
 use candle_core::{DType, Device, Shape, Tensor};
@@ -20,12 +21,11 @@ pub(super) const MAX_GATHER_BYTES: usize = 1 << 28;
 /// How many foreign callables [`Checkpoint::foreign_calls`] names.
 const FOREIGN_SHOWN: usize = 8;
 
-/// A memory-mapped torch zip checkpoint.
+/// A memory-mapped torch checkpoint (zip, or the format before torch 1.6).
 pub struct Checkpoint {
     path: PathBuf,
     mmap: Mmap,
-    /// Storage key -> (byte offset in the file, byte length).
-    storages: HashMap<String, (usize, usize)>,
+    storages: Storages,
     tensors: Vec<(String, TensorRef)>,
     index: HashMap<String, usize>,
     root: Value,
@@ -41,14 +41,168 @@ impl std::fmt::Debug for Checkpoint {
     }
 }
 
-/// The first (up to) nine bytes of the regular file `path`, which tell the formats apart.
+/// The first (up to) sixteen bytes of the regular file `path`, which tell the formats apart.
 pub(super) fn magic(path: &Path) -> Result<Vec<u8>> {
     let f = monoscene_data::error::open_regular(path)?;
-    let mut magic = Vec::with_capacity(9);
-    f.take(9)
+    let mut magic = Vec::with_capacity(16);
+    f.take(16)
         .read_to_end(&mut magic)
         .map_err(|e| Error::io(path, e))?;
     Ok(magic)
+}
+
+/// A checkpoint's storages: key -> (byte offset in the file, byte length).
+type Storages = HashMap<String, (usize, usize)>;
+
+/// The pickle and the storages of a torch zip checkpoint: `<archive>/data.pkl`, and one stored
+/// entry per storage, `<archive>/data/<key>`.
+fn zip_parts(path: &Path, mmap: &[u8]) -> Result<(Value, Storages)> {
+    let fmt = |m: String| Error::format(path, m);
+    let mut archive = zip::ZipArchive::new(std::io::Cursor::new(mmap))
+        .map_err(|e| fmt(format!("bad zip archive: {e}")))?;
+    let mut pkl_name: Option<String> = None;
+    let mut entries: HashMap<String, (usize, usize)> = HashMap::new();
+    for i in 0..archive.len() {
+        let entry = archive
+            .by_index(i)
+            .map_err(|e| fmt(format!("bad zip entry {i}: {e}")))?;
+        let name = entry
+            .name()
+            .map_err(|e| fmt(format!("bad zip entry name: {e}")))?;
+        let name = name.into_owned();
+        // The archive's names are the file's words: quoted short and printable.
+        let shown = prefix(&name);
+        if name.ends_with("data.pkl") && !name.contains("/data/") {
+            pkl_name = Some(name.clone());
+        }
+        if entry.compression() != zip::CompressionMethod::Stored {
+            // torch stores every entry uncompressed; compressed ones cannot be mapped.
+            if name.contains("/data/") {
+                return Err(fmt(format!(
+                    "entry {shown} is compressed (torch writes them stored)"
+                )));
+            }
+            continue;
+        }
+        let start = entry
+            .data_start()
+            .ok_or_else(|| fmt(format!("entry {shown} has no data offset")))?;
+        // The central directory is the file's word only: its entries must lie inside it.
+        let (size, stored) = (entry.size(), entry.compressed_size());
+        let end = start.checked_add(size);
+        if size != stored || end.is_none_or(|e| e > mmap.len() as u64) {
+            return Err(fmt(format!(
+                "entry {shown} declares {size} bytes at offset {start}, beyond the file's {} bytes",
+                mmap.len()
+            )));
+        }
+        entries.insert(name, (start as usize, size as usize));
+    }
+    drop(archive);
+    let pkl_name = pkl_name.ok_or_else(|| fmt("no data.pkl in the archive".into()))?;
+    let pkl_shown = prefix(&pkl_name);
+    let archive_dir = pkl_name.trim_end_matches("data.pkl").to_string();
+    let &(pkl_start, pkl_len) = entries
+        .get(&pkl_name)
+        .ok_or_else(|| fmt(format!("{pkl_shown} is compressed")))?;
+    let pkl = &mmap[pkl_start..pkl_start + pkl_len];
+    let root = unpickle(pkl).map_err(|e| fmt(format!("{pkl_shown}: {e}")))?;
+    let storages: HashMap<String, (usize, usize)> = entries
+        .iter()
+        .filter_map(|(name, &loc)| {
+            name.strip_prefix(&archive_dir)
+                .and_then(|n| n.strip_prefix("data/"))
+                .map(|k| (k.to_string(), loc))
+        })
+        .collect();
+    Ok((root, storages))
+}
+
+/// torch's magic number (0x1950a86a20f9469cfc6c) as `torch.save` pickled it first in the
+/// format before torch 1.6, after the protocol opcode: LONG1 of 10 bytes, then STOP.
+const LEGACY_MAGIC: [u8; 13] = [
+    0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19, b'.',
+];
+
+/// Whether `data` starts as a checkpoint of torch < 1.6 (any pickle protocol from 2).
+pub(super) fn is_legacy(data: &[u8]) -> bool {
+    matches!(data, [0x80, 2..=5, rest @ ..] if rest.starts_with(&LEGACY_MAGIC))
+}
+
+/// The pickle and the storages (key -> byte offset and length in `data`) of a checkpoint in
+/// torch's format before 1.6: after the magic number, pickles of the protocol version
+/// (1001), the system's information, the object (storages as persistent ids), and the
+/// storage keys; then each storage in that order, its element count (int64, little-endian)
+/// and its bytes.
+fn legacy_parts(path: &Path, data: &[u8]) -> Result<(Value, Storages)> {
+    let fmt = |m: String| Error::format(path, m);
+    let mut at = 2 + LEGACY_MAGIC.len();
+    let mut next = |what: &str| -> Result<Value> {
+        let (v, n) = unpickle_prefix(&data[at..]).map_err(|e| fmt(format!("{what}: {e}")))?;
+        at += n;
+        Ok(v)
+    };
+    match next("its protocol version")? {
+        Value::Int(1001) => {}
+        v => {
+            let v = match v {
+                Value::Int(i) => i.to_string(),
+                v => v.brief(),
+            };
+            return Err(fmt(format!(
+                "protocol version {v} of torch's format before 1.6 (1001 is read)"
+            )));
+        }
+    }
+    let info = next("its system information")?;
+    if info.get("little_endian") != Some(&Value::Bool(true)) {
+        return Err(fmt("written on a big-endian machine".into()));
+    }
+    let root = next("its pickle")?;
+    let keys = next("its list of storages")?;
+    let keys = keys
+        .as_seq()
+        .ok_or_else(|| fmt(format!("a list of storages that is {}", keys.brief())))?;
+    // A storage's element size is its type's, which the tensors on it name.
+    let dtypes: HashMap<&str, DType> = root
+        .tensor_refs()
+        .into_iter()
+        .map(|t| (t.storage.as_str(), t.dtype))
+        .collect();
+    let mut storages = Storages::new();
+    for key in keys {
+        let key = match key {
+            Value::Str(s) => s.clone(),
+            Value::Int(i) => i.to_string(),
+            other => return Err(fmt(format!("a storage key that is {}", other.brief()))),
+        };
+        let shown = prefix(&key);
+        let es = dtypes
+            .get(key.as_str())
+            .ok_or_else(|| fmt(format!("storage {shown}: no tensor names its type")))?
+            .size_in_bytes();
+        let count = data
+            .get(at..at + 8)
+            .map(|b| u64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]));
+        let start = at + 8;
+        let end = count
+            .and_then(|c| usize::try_from(c).ok())
+            .and_then(|c| c.checked_mul(es))
+            .and_then(|bytes| start.checked_add(bytes))
+            .filter(|&end| end <= data.len())
+            .ok_or_else(|| {
+                fmt(format!(
+                    "storage {shown} at byte {at}: {} elements, beyond the file's {} bytes",
+                    count.map_or("no count of".to_string(), |c| c.to_string()),
+                    data.len()
+                ))
+            })?;
+        if storages.insert(key, (start, end - start)).is_some() {
+            return Err(fmt(format!("storage {shown} is listed twice")));
+        }
+        at = end;
+    }
+    Ok((root, storages))
 }
 
 impl Checkpoint {
@@ -59,70 +213,18 @@ impl Checkpoint {
         // SAFETY: the map is read-only; like every memory-mapped reader we rely on the file
         // not being truncated while it is open.
         let mmap = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(&path, e))?;
-        if !mmap.starts_with(b"PK\x03\x04") && !mmap.starts_with(b"PK\x05\x06") {
+        let (root, storages) = if mmap.starts_with(b"PK\x03\x04") || mmap.starts_with(b"PK\x05\x06")
+        {
+            zip_parts(&path, &mmap)?
+        } else if is_legacy(&mmap) {
+            legacy_parts(&path, &mmap)?
+        } else {
             return Err(Error::format(
                 &path,
-                "not a torch zip checkpoint (no zip header)",
+                "not a torch checkpoint (no zip header, nor the magic number of torch < 1.6)",
             ));
-        }
+        };
         let fmt = |m: String| Error::format(&path, m);
-        let mut archive = zip::ZipArchive::new(std::io::Cursor::new(&mmap[..]))
-            .map_err(|e| fmt(format!("bad zip archive: {e}")))?;
-        let mut pkl_name: Option<String> = None;
-        let mut entries: HashMap<String, (usize, usize)> = HashMap::new();
-        for i in 0..archive.len() {
-            let entry = archive
-                .by_index(i)
-                .map_err(|e| fmt(format!("bad zip entry {i}: {e}")))?;
-            let name = entry
-                .name()
-                .map_err(|e| fmt(format!("bad zip entry name: {e}")))?;
-            let name = name.into_owned();
-            // The archive's names are the file's words: quoted short and printable.
-            let shown = prefix(&name);
-            if name.ends_with("data.pkl") && !name.contains("/data/") {
-                pkl_name = Some(name.clone());
-            }
-            if entry.compression() != zip::CompressionMethod::Stored {
-                // torch stores every entry uncompressed; compressed ones cannot be mapped.
-                if name.contains("/data/") {
-                    return Err(fmt(format!(
-                        "entry {shown} is compressed (torch writes them stored)"
-                    )));
-                }
-                continue;
-            }
-            let start = entry
-                .data_start()
-                .ok_or_else(|| fmt(format!("entry {shown} has no data offset")))?;
-            // The central directory is the file's word only: its entries must lie inside it.
-            let (size, stored) = (entry.size(), entry.compressed_size());
-            let end = start.checked_add(size);
-            if size != stored || end.is_none_or(|e| e > mmap.len() as u64) {
-                return Err(fmt(format!(
-                    "entry {shown} declares {size} bytes at offset {start}, beyond the file's {} bytes",
-                    mmap.len()
-                )));
-            }
-            entries.insert(name, (start as usize, size as usize));
-        }
-        drop(archive);
-        let pkl_name = pkl_name.ok_or_else(|| fmt("no data.pkl in the archive".into()))?;
-        let pkl_shown = prefix(&pkl_name);
-        let archive_dir = pkl_name.trim_end_matches("data.pkl").to_string();
-        let &(pkl_start, pkl_len) = entries
-            .get(&pkl_name)
-            .ok_or_else(|| fmt(format!("{pkl_shown} is compressed")))?;
-        let pkl = &mmap[pkl_start..pkl_start + pkl_len];
-        let root = unpickle(pkl).map_err(|e| fmt(format!("{pkl_shown}: {e}")))?;
-        let storages: HashMap<String, (usize, usize)> = entries
-            .iter()
-            .filter_map(|(name, &loc)| {
-                name.strip_prefix(&archive_dir)
-                    .and_then(|n| n.strip_prefix("data/"))
-                    .map(|k| (k.to_string(), loc))
-            })
-            .collect();
         let state_dict = match root.get("state_dict") {
             Some(sd) => sd,
             None => &root,

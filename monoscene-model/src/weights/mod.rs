@@ -605,13 +605,13 @@ pub const TRAINING_STATE_PREFIX: &str = "optimizer.";
 pub enum WeightFile {
     /// A `.safetensors` file.
     Safetensors(SafetensorsFile),
-    /// A torch zip checkpoint (`.ckpt`, `.pth`, `.pt`).
+    /// A torch checkpoint (`.ckpt`, `.pth`, `.pt`): zip, or the format before torch 1.6.
     Checkpoint(Checkpoint),
 }
 
 impl WeightFile {
     /// Opens `path`, telling the formats apart by content (a zip archive, torch's format
-    /// since 1.6; else a safetensors header).
+    /// since 1.6; torch's magic number, its format before; else a safetensors header).
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         match ckpt::magic(path)?.as_slice() {
@@ -621,11 +621,13 @@ impl WeightFile {
             [b'P', b'K', 3 | 5, 4 | 6, rest @ ..] if rest.get(4) != Some(&b'{') => {
                 Ok(WeightFile::Checkpoint(Checkpoint::open(path)?))
             }
-            // A bare pickle, what torch.save wrote before torch 1.6 (a safetensors file of
-            // that start has its JSON header's brace after the 8-byte length).
+            // What torch.save wrote before torch 1.6: torch's magic number, pickled.
+            bytes if ckpt::is_legacy(bytes) => Ok(WeightFile::Checkpoint(Checkpoint::open(path)?)),
+            // Another bare pickle (a safetensors file of that start has its JSON header's
+            // brace after the 8-byte length).
             [0x80, 2..=5, rest @ ..] if rest.get(6) != Some(&b'{') => Err(Error::format(
                 path,
-                "a checkpoint of torch < 1.6 (a bare pickle): re-save it with a newer torch",
+                "a bare pickle, not a torch checkpoint (none of torch < 1.6's magic number)",
             )),
             _ => Ok(WeightFile::Safetensors(SafetensorsFile::open(path)?)),
         }

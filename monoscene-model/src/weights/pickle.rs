@@ -180,6 +180,19 @@ impl Value {
         found
     }
 
+    /// Every tensor inside this value, in file order.
+    pub fn tensor_refs(&self) -> Vec<&TensorRef> {
+        let mut found = Vec::new();
+        let mut todo = vec![self];
+        while let Some(v) = todo.pop() {
+            if let Value::Tensor(t) = v {
+                found.push(t);
+            }
+            todo.extend(v.children().into_iter().rev());
+        }
+        found
+    }
+
     /// The values directly inside this one, in file order.
     fn children(&self) -> Vec<&Value> {
         match self {
@@ -382,6 +395,14 @@ fn rebuild_tensor(args: &Value) -> PResult<Value> {
         Value::Int(i) => i.to_string(),
         other => return err(format!("storage key is not a string: {}", brief(other))),
     };
+    // torch < 1.6 adds the storage's view: a tensor on a slice of a storage, which its own
+    // format (and ours) does not describe.
+    if p.get(5).is_some_and(|v| *v != Value::None) {
+        return err(format!(
+            "a tensor on a view of a storage (torch < 1.6): {}",
+            brief(pid)
+        ));
+    }
     let offset = match a[1].as_i64().map(usize::try_from) {
         Some(Ok(o)) => o,
         _ => return err(format!("bad storage offset {}", brief(&a[1]))),
@@ -645,6 +666,12 @@ impl Machine {
 /// Unpickles `data` (protocols 0 to 5, the opcodes data pickles use), within the bounds the
 /// module documentation names.
 pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
+    unpickle_prefix(data).map(|(v, _)| v)
+}
+
+/// Unpickles the pickle at the start of `data`, as [`unpickle`]; also returns its length (the
+/// bytes up to its STOP), where what follows it starts.
+pub fn unpickle_prefix(data: &[u8]) -> std::result::Result<(Value, usize), PickleError> {
     let limit = data
         .len()
         .saturating_mul(BUDGET_PER_BYTE)
@@ -914,7 +941,7 @@ pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
             }
         }
     }
-    Ok(m.pop()?.value)
+    Ok((m.pop()?.value, r.pos))
 }
 
 #[cfg(test)]
