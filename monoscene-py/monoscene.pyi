@@ -78,8 +78,9 @@ class Predictor:
 def load_checkpoint(
     path: PathLike,
 ) -> Tuple[Dict[str, npt.NDArray[Any]], Dict[str, Any]]:
-    """Reads a MonoScene checkpoint (official ``.ckpt`` or our ``.safetensors``) without
-    executing any of its pickle: a safe replacement for ``torch.load`` of such a file.
+    """Reads a MonoScene checkpoint (official ``.ckpt`` or our ``.safetensors``), or any torch
+    state dict (a ``.pth``, zip or of torch < 1.6), without executing any of its pickle: a safe
+    replacement for ``torch.load`` of such a file.
 
     Returns ``(weights, hyper_parameters)``: the state dict as numpy arrays in the stored
     dtype (bfloat16 as float32), sorted by key, and the ``.ckpt``'s ``hyper_parameters``

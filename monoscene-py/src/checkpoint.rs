@@ -93,8 +93,9 @@ fn json_to_py<'py>(py: Python<'py>, text: &str) -> PyResult<Bound<'py, PyAny>> {
 }
 
 /// Reads a MonoScene checkpoint, an official Lightning `.ckpt` or a `.safetensors` of
-/// ours, with the CLI's checks and without executing any of its pickle: a safe
-/// replacement for `torch.load` of such a file.
+/// ours, or any torch state dict (a `.pth`, zip or of torch < 1.6), with the CLI's checks
+/// and without executing any of its pickle: a safe replacement for `torch.load` of such a
+/// file.
 ///
 /// Returns `(weights, hyper_parameters)`: the state dict as a dict of numpy arrays in the
 /// stored dtype (bfloat16 as float32), sorted by key; the `.ckpt`'s
