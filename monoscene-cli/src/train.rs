@@ -601,7 +601,8 @@ fn train_in(job: Job, data: FitData, ui: &Ui) -> Result<RunState> {
     } = job;
     let out = &run.dir;
     let mut trainer = Trainer::new(cfg, options, c.init.as_deref(), &device)?;
-    if let (Some(path), false) = (&c.backbone_weights, resuming) {
+    // Also for a resumed run that stopped before its first checkpoint: it starts from step 0.
+    if let (Some(path), false) = (&c.backbone_weights, run.has_checkpoint()) {
         let file = WeightFile::open(path)?;
         trainer
             .load_backbone(&file)

@@ -497,6 +497,23 @@ fn train_starts_from_backbone_weights() {
     );
     let settings = std::fs::read_to_string(run.join("train.json")).unwrap();
     assert!(settings.contains("b0.safetensors"), "{settings}");
+    // A run stopped before its first checkpoint starts again from step 0 on --resume, from the
+    // backbone's weights again: here those of the short file, refused.
+    for f in [
+        "checkpoint.safetensors",
+        "last.safetensors",
+        "best.safetensors",
+    ] {
+        let _ = std::fs::remove_file(run.join(f));
+    }
+    std::fs::copy(&short, &good).unwrap();
+    let resumed = bin()
+        .args(["--quiet", "train", "--resume"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert_one_line_error(&resumed, "b0.safetensors");
+    assert_one_line_error(&resumed, "conv_head.weight");
 }
 
 /// `MONOSCENE_ISA` forces each kernel path the CPU runs (the labels stay those of the default

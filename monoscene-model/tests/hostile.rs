@@ -702,6 +702,24 @@ fn checkpoints_of_torch_before_1_6_are_read() {
         .unwrap();
     assert_eq!(counter.to_scalar::<i64>().unwrap(), 7);
 
+    // Pickle protocol 4 frames each pickle: the same tensors.
+    let framed = WeightFile::open(fixture.with_file_name("legacy_state_dict_p4.pth")).unwrap();
+    for k in shapes.keys() {
+        let (a, b) = (
+            file.tensor(k, &Device::Cpu).unwrap(),
+            framed.tensor(k, &Device::Cpu).unwrap(),
+        );
+        let bytes = |t: &candle_core::Tensor| {
+            t.flatten_all()
+                .unwrap()
+                .to_dtype(candle_core::DType::F64)
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap()
+        };
+        assert_eq!(bytes(&a), bytes(&b), "{k}");
+    }
+
     let dir = scratch();
     let bytes = std::fs::read(&fixture).unwrap();
     let cut = dir.path().join("cut.pth");

@@ -4,7 +4,7 @@ pickles, the object pickled with storages as persistent ids ('storage', type, ke
 numel, None), the sorted storage keys, then each storage as its element count (int64,
 little-endian) and its bytes. Stand-in `torch` classes give the pickle torch's global names.
 
-    python3 make_legacy_fixture.py OUT.pth                      # the test fixture
+    python3 make_legacy_fixture.py OUT.pth [PROTOCOL]           # the test fixture (pickle protocol 2)
     python3 make_legacy_fixture.py --from-safetensors IN OUT.pth  # IN's tensors (f32, i64)
 """
 import collections
@@ -56,7 +56,7 @@ class Tensor:
                 (self.storage, self.offset, self.size, self.stride, False, collections.OrderedDict()))
 
 
-def save(obj, path):
+def save(obj, path, protocol=2):
     storages = {}
 
     def persistent_id(o):
@@ -67,15 +67,15 @@ def save(obj, path):
         return None
 
     with open(path, "wb") as f:
-        pickle.dump(0x1950A86A20F9469CFC6C, f, protocol=2)
-        pickle.dump(1001, f, protocol=2)
+        pickle.dump(0x1950A86A20F9469CFC6C, f, protocol=protocol)
+        pickle.dump(1001, f, protocol=protocol)
         pickle.dump({"protocol_version": 1001, "little_endian": True,
-                     "type_sizes": {"short": 2, "int": 4, "long": 4}}, f, protocol=2)
-        p = pickle.Pickler(f, protocol=2)
+                     "type_sizes": {"short": 2, "int": 4, "long": 4}}, f, protocol=protocol)
+        p = pickle.Pickler(f, protocol=protocol)
         p.persistent_id = persistent_id
         p.dump(obj)
         keys = sorted(storages)
-        pickle.dump(keys, f, protocol=2)
+        pickle.dump(keys, f, protocol=protocol)
         for k in keys:
             s = storages[k]
             f.write(struct.pack("<q", s.numel))
@@ -113,4 +113,5 @@ sd["conv_stem.weight"] = Tensor(Storage(FloatStorage, [0.5, 1.5, 2.5, 3.5, 4.5, 
 sd["bn1.weight"] = Tensor(shared, 2, (2, 2), (1, 2))
 sd["bn1.num_batches_tracked"] = Tensor(Storage(LongStorage, [7]), 0, (), ())
 sd._metadata = collections.OrderedDict([("", {"version": 1})])
-save(sd, sys.argv[1] if len(sys.argv) > 1 else "legacy_state_dict.pth")
+save(sd, sys.argv[1] if len(sys.argv) > 1 else "legacy_state_dict.pth",
+     int(sys.argv[2]) if len(sys.argv) > 2 else 2)

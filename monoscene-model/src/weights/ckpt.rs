@@ -5,7 +5,7 @@
 //! entry) gives the tensors, `hyper_parameters` (Lightning's `AttributeDict`) the model
 //! settings.
 
-use super::pickle::{unpickle, unpickle_prefix, TensorRef, Value};
+use super::pickle::{budget_for, unpickle, unpickle_prefix, TensorRef, Value};
 use super::ShapeMap;
 use crate::error::{brief, prefix, Error, Result};
 use candle_core::{DType, Device, Shape, Tensor};
@@ -41,11 +41,11 @@ impl std::fmt::Debug for Checkpoint {
     }
 }
 
-/// The first (up to) sixteen bytes of the regular file `path`, which tell the formats apart.
+/// The first (up to) 24 bytes of the regular file `path`, which tell the formats apart.
 pub(super) fn magic(path: &Path) -> Result<Vec<u8>> {
     let f = monoscene_data::error::open_regular(path)?;
-    let mut magic = Vec::with_capacity(16);
-    f.take(16)
+    let mut magic = Vec::with_capacity(24);
+    f.take(24)
         .read_to_end(&mut magic)
         .map_err(|e| Error::io(path, e))?;
     Ok(magic)
@@ -124,9 +124,23 @@ const LEGACY_MAGIC: [u8; 13] = [
     0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19, b'.',
 ];
 
-/// Whether `data` starts as a checkpoint of torch < 1.6 (any pickle protocol from 2).
+/// Where the magic number of a checkpoint of torch < 1.6 ends in `data`, if `data` starts with
+/// one (any pickle protocol from 2; protocols 4 and 5 frame it first).
+fn legacy_magic_end(data: &[u8]) -> Option<usize> {
+    let [0x80, 2..=5, rest @ ..] = data else {
+        return None;
+    };
+    let start = match rest.first() {
+        Some(0x95) => 2 + 9, // FRAME and its 8-byte length
+        _ => 2,
+    };
+    let end = start + LEGACY_MAGIC.len();
+    (data.get(start..end)? == LEGACY_MAGIC).then_some(end)
+}
+
+/// Whether `data` starts as a checkpoint of torch < 1.6.
 pub(super) fn is_legacy(data: &[u8]) -> bool {
-    matches!(data, [0x80, 2..=5, rest @ ..] if rest.starts_with(&LEGACY_MAGIC))
+    legacy_magic_end(data).is_some()
 }
 
 /// The pickle and the storages (key -> byte offset and length in `data`) of a checkpoint in
@@ -136,9 +150,13 @@ pub(super) fn is_legacy(data: &[u8]) -> bool {
 /// and its bytes.
 fn legacy_parts(path: &Path, data: &[u8]) -> Result<(Value, Storages)> {
     let fmt = |m: String| Error::format(path, m);
-    let mut at = 2 + LEGACY_MAGIC.len();
+    let mut at =
+        legacy_magic_end(data).ok_or_else(|| fmt("no magic number of torch < 1.6".into()))?;
+    // The four pickles share one budget, that of one pickle the file's size.
+    let mut budget = budget_for(data.len());
     let mut next = |what: &str| -> Result<Value> {
-        let (v, n) = unpickle_prefix(&data[at..]).map_err(|e| fmt(format!("{what}: {e}")))?;
+        let (v, n) =
+            unpickle_prefix(&data[at..], &mut budget).map_err(|e| fmt(format!("{what}: {e}")))?;
         at += n;
         Ok(v)
     };
@@ -154,10 +172,13 @@ fn legacy_parts(path: &Path, data: &[u8]) -> Result<(Value, Storages)> {
             )));
         }
     }
+    // torch wrote the counts and data little-endian on any machine; a file that says it came
+    // from a big-endian one is of a layout torch's reader did not take either.
     let info = next("its system information")?;
-    if info.get("little_endian") != Some(&Value::Bool(true)) {
+    if info.get("little_endian") == Some(&Value::Bool(false)) {
         return Err(fmt("written on a big-endian machine".into()));
     }
+    drop(info);
     let root = next("its pickle")?;
     let keys = next("its list of storages")?;
     let keys = keys

@@ -359,11 +359,11 @@ fn usize_seq(v: &Value, what: &str) -> PResult<Vec<usize>> {
         .collect()
 }
 
-/// `_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, hooks, ...)`.
-/// The layout is checked against the storage when the tensor is read.
 /// The most axes a tensor may have (numpy's limit; torch's is lower).
 const MAX_RANK: usize = 64;
 
+/// `_rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad, hooks, ...)`.
+/// The layout is checked against the storage when the tensor is read.
 fn rebuild_tensor(args: &Value) -> PResult<Value> {
     let a = args
         .as_seq()
@@ -666,17 +666,25 @@ impl Machine {
 /// Unpickles `data` (protocols 0 to 5, the opcodes data pickles use), within the bounds the
 /// module documentation names.
 pub fn unpickle(data: &[u8]) -> std::result::Result<Value, PickleError> {
-    unpickle_prefix(data).map(|(v, _)| v)
+    unpickle_prefix(data, &mut budget_for(data.len())).map(|(v, _)| v)
 }
 
-/// Unpickles the pickle at the start of `data`, as [`unpickle`]; also returns its length (the
-/// bytes up to its STOP), where what follows it starts.
-pub fn unpickle_prefix(data: &[u8]) -> std::result::Result<(Value, usize), PickleError> {
-    let limit = data
-        .len()
-        .saturating_mul(BUDGET_PER_BYTE)
+/// The memory the values of a pickle of `len` bytes may take (the module's bounds).
+pub fn budget_for(len: usize) -> usize {
+    len.saturating_mul(BUDGET_PER_BYTE)
         .saturating_add(BUDGET_BASE)
-        .min(BUDGET_MAX);
+        .min(BUDGET_MAX)
+}
+
+/// Unpickles the pickle at the start of `data`, as [`unpickle`], its values taking at most
+/// `budget` bytes (what they take is taken from it: pickles read one after another share
+/// one budget); also returns its length (the bytes up to its STOP), where what follows it
+/// starts.
+pub fn unpickle_prefix(
+    data: &[u8],
+    budget: &mut usize,
+) -> std::result::Result<(Value, usize), PickleError> {
+    let limit = *budget;
     let mut r = Reader { data, pos: 0 };
     let mut m = Machine {
         stack: Vec::with_capacity(256),
@@ -941,6 +949,7 @@ pub fn unpickle_prefix(data: &[u8]) -> std::result::Result<(Value, usize), Pickl
             }
         }
     }
+    *budget = m.budget;
     Ok((m.pop()?.value, r.pos))
 }
 
