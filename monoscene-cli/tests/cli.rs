@@ -434,25 +434,12 @@ fn train_starts_from_backbone_weights() {
     let data = tmp.path().join("data");
     monoscene::data::synthetic::write_split(&data, "train", 1, 5).unwrap();
     monoscene::data::synthetic::write_split(&data, "test", 1, 6).unwrap();
-    let cfg = Config {
-        backbone: Backbone::B0,
-        feature: 8,
-        ..Config::nyu()
-    };
-    let vm = VarMap::new();
-    MonoScene::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-    init_weights(&vm, 7).unwrap();
-    let mut backbone: std::collections::HashMap<String, Tensor> = vm
-        .data()
-        .lock()
+    // The backbone of the small NYUv2 network (B0, feature 8), under its own keys.
+    let network = candle_core::safetensors::load(small_checkpoint(tmp.path()), &Device::Cpu);
+    let mut backbone: std::collections::HashMap<String, Tensor> = network
         .unwrap()
-        .iter()
-        .filter_map(|(k, v)| {
-            Some((
-                k.strip_prefix(BACKBONE_PREFIX)?.into(),
-                v.as_tensor().clone(),
-            ))
-        })
+        .into_iter()
+        .filter_map(|(k, v)| Some((k.strip_prefix(BACKBONE_PREFIX)?.to_string(), v)))
         .collect();
     let good = tmp.path().join("b0.safetensors");
     candle_core::safetensors::save(&backbone, &good).unwrap();
