@@ -67,6 +67,6 @@ pub mod weights;
 
 pub use efficientnet::Backbone;
 pub use error::{Error, Result};
-pub use monoscene::{Config, MonoScene, Output};
+pub use monoscene::{Config, MonoScene, Output, BACKBONE_PREFIX};
 /// The dataset a network is built for (defined beside the data it names).
 pub use monoscene_data::Dataset;

@@ -273,7 +273,7 @@ impl Config {
         if let Some(v) = hp.context_prior {
             cfg.context_prior = v;
         }
-        if let Some(b) = shapes.and_then(|s| infer_backbone(s, "net_rgb.encoder.original_model.")) {
+        if let Some(b) = shapes.and_then(|s| infer_backbone(s, BACKBONE_PREFIX)) {
             cfg.backbone = b;
         }
         Ok(cfg)
@@ -333,12 +333,16 @@ impl Config {
         if cfg.context_prior {
             cfg.n_relations = (0..).take_while(|&r| shapes.contains_key(&rel(r))).count();
         }
-        if let Some(b) = infer_backbone(shapes, "net_rgb.encoder.original_model.") {
+        if let Some(b) = infer_backbone(shapes, BACKBONE_PREFIX) {
             cfg.backbone = b;
         }
         Ok(cfg)
     }
 }
+
+/// Where the network keeps its EfficientNet: the reference's key prefix of the backbone's own
+/// state dict (`net_rgb.encoder.original_model.conv_stem.weight`, ...).
+pub const BACKBONE_PREFIX: &str = "net_rgb.encoder.original_model.";
 
 /// The EfficientNet variant whose stem width and stage depths match the keys under `prefix`.
 pub fn infer_backbone(shapes: &ShapeMap, prefix: &str) -> Option<Backbone> {

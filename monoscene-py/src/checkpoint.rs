@@ -129,8 +129,7 @@ pub fn load_checkpoint<'py>(
     // A safetensors file's tensors are disjoint extents of it: no bound beyond its size.
     let budget = Cell::new(usize::MAX);
     if let WeightFile::Checkpoint(c) = &file {
-        budget.set(c.copy_budget());
-        charge(c, &budget, c.saved_bytes())?;
+        budget.set(c.copies_fit("as arrays").or_py()?);
     }
     let weights = PyDict::new(py);
     for (key, _) in file.shapes() {

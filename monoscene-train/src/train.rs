@@ -246,9 +246,7 @@ pub fn load_into(varmap: &VarMap, file: &WeightFile) -> Result<()> {
     )
 }
 
-/// Where the network keeps its EfficientNet: the reference's key prefix of the backbone's
-/// own state dict.
-pub const BACKBONE_PREFIX: &str = "net_rgb.encoder.original_model.";
+pub use monoscene_model::BACKBONE_PREFIX;
 
 /// Copies ImageNet weights of the network's EfficientNet into `varmap`: `file` holds the
 /// backbone's own state dict, as geffnet and timm write it (`conv_stem.weight`,

@@ -61,7 +61,7 @@ fn zip_parts(path: &Path, mmap: &[u8]) -> Result<(Value, Storages)> {
     let mut archive = zip::ZipArchive::new(std::io::Cursor::new(mmap))
         .map_err(|e| fmt(format!("bad zip archive: {e}")))?;
     let mut pkl_name: Option<String> = None;
-    let mut entries: HashMap<String, (usize, usize)> = HashMap::new();
+    let mut entries = Storages::new();
     for i in 0..archive.len() {
         let entry = archive
             .by_index(i)
@@ -107,7 +107,7 @@ fn zip_parts(path: &Path, mmap: &[u8]) -> Result<(Value, Storages)> {
         .ok_or_else(|| fmt(format!("{pkl_shown} is compressed")))?;
     let pkl = &mmap[pkl_start..pkl_start + pkl_len];
     let root = unpickle(pkl).map_err(|e| fmt(format!("{pkl_shown}: {e}")))?;
-    let storages: HashMap<String, (usize, usize)> = entries
+    let storages: Storages = entries
         .iter()
         .filter_map(|(name, &loc)| {
             name.strip_prefix(&archive_dir)
@@ -285,12 +285,12 @@ impl Checkpoint {
     }
 
     /// The file's length in bytes.
-    pub(super) fn file_len(&self) -> usize {
+    fn file_len(&self) -> usize {
         self.mmap.len()
     }
 
     /// The bytes of every state-dict tensor's row-major copy, `None` past `usize`.
-    pub fn saved_bytes(&self) -> Option<usize> {
+    fn saved_bytes(&self) -> Option<usize> {
         self.tensors
             .iter()
             .try_fold(0usize, |total, (_, t)| total.checked_add(t.copy_bytes()?))
@@ -301,6 +301,23 @@ impl Checkpoint {
     /// repeat it, so a small file can describe far more than it holds.
     pub fn copy_budget(&self) -> usize {
         self.file_len().saturating_add(MAX_GATHER_BYTES)
+    }
+
+    /// Checks that copies of every state-dict tensor fit [`Self::copy_budget`], before any is
+    /// made (`what` they are for names them in the error); returns what is left of it.
+    pub fn copies_fit(&self, what: &str) -> Result<usize> {
+        let budget = self.copy_budget();
+        match self.saved_bytes().and_then(|n| budget.checked_sub(n)) {
+            Some(left) => Ok(left),
+            None => Err(Error::format(
+                &self.path,
+                format!(
+                    "its tensors would take more than {} MiB {what}, the file holds {} MiB",
+                    budget >> 20,
+                    self.file_len() >> 20
+                ),
+            )),
+        }
     }
 
     /// The file.
@@ -381,8 +398,8 @@ impl Checkpoint {
             .and_then(|n| n.checked_mul(es));
         // Overlapping strides (an expanded tensor) are gathered into a copy of numel
         // elements, more than the file holds: that copy is bounded.
-        let copy = numel
-            .checked_mul(es)
+        let copy = t
+            .copy_bytes()
             .filter(|&c| c <= MAX_GATHER_BYTES || span.is_some_and(|s| numel <= s));
         match (span, bytes, copy) {
             (Some(span), Some(bytes), Some(_)) if bytes <= len => {

@@ -778,17 +778,7 @@ impl WeightFile {
         // bounded, before anything is read, by what the file holds plus one expanded tensor's
         // copy (a safetensors file's tensors are disjoint extents of the file).
         if let WeightFile::Checkpoint(c) = self {
-            let budget = c.copy_budget();
-            if c.saved_bytes().is_none_or(|n| n > budget) {
-                return Err(Error::format(
-                    self.path(),
-                    format!(
-                        "its tensors would take more than {} MiB to save, the file holds {} MiB",
-                        budget >> 20,
-                        c.file_len() >> 20
-                    ),
-                ));
-            }
+            c.copies_fit("to save")?;
         }
         let mut views: Vec<(String, Raw)> = Vec::new();
         for key in self.shapes().keys() {
