@@ -83,8 +83,9 @@ def load_checkpoint(
     replacement for ``torch.load`` of such a file.
 
     Returns ``(weights, hyper_parameters)``: the state dict as numpy arrays in the stored
-    dtype (bfloat16 as float32), sorted by key, and the ``.ckpt``'s ``hyper_parameters``
-    (tensors as arrays) or what a safetensors file of ours stores. A pickle that asks to
+    dtype (bfloat16 as float32, bool as uint8; int8 is refused), sorted by key, and the
+    ``.ckpt``'s ``hyper_parameters`` (tensors as arrays) or what a safetensors file of ours
+    stores. A pickle that asks to
     call anything beyond plain data is read as inert data, with a ``UserWarning``."""
 
 def export_onnx(

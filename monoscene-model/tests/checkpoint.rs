@@ -260,6 +260,42 @@ fn bad_files_give_clear_errors() {
     std::fs::remove_file(&z).unwrap();
 }
 
+/// Files written by torch's own `torch.save` (2.16, `tests/make_torch_layouts.py`), zip and
+/// the layout before 1.6: every dtype candle holds, views into a shared storage (transposed,
+/// at an offset, stride 0, channels-last), 0-d and empty tensors read as torch reads them;
+/// an int8 tensor, which candle cannot hold, is refused naming its storage type.
+#[test]
+fn every_layout_torch_writes_is_read() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let expected = WeightFile::open(dir.join("torch_expected.safetensors")).unwrap();
+    let values = |t: &Tensor| -> Vec<f64> {
+        t.flatten_all()
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    for name in ["torch_zip.pth", "torch_legacy_p5.pth"] {
+        let file = WeightFile::open(dir.join(name)).unwrap();
+        assert_eq!(file.shapes(), expected.shapes(), "{name}");
+        for key in expected.shapes().keys() {
+            let want = expected.tensor(key, &Device::Cpu).unwrap();
+            let got = file.tensor(key, &Device::Cpu).unwrap();
+            assert_eq!(got.dtype(), want.dtype(), "{name} {key}");
+            assert_eq!(got.dims(), want.dims(), "{name} {key}");
+            assert_eq!(values(&got), values(&want), "{name} {key}");
+        }
+    }
+    let msg = WeightFile::open(dir.join("torch_int8.pth"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("torch_int8.pth") && msg.contains("CharStorage"),
+        "{msg}"
+    );
+}
+
 /// Writes a checkpoint of `cfg`'s MonoScene with synthetic weights under the official keys
 /// and `hyper_parameters` as an `AttributeDict` built by REDUCE + SETITEMS.
 fn write_official_layout(path: &Path, cfg: &Config) {

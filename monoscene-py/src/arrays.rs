@@ -163,7 +163,8 @@ pub fn new_array<'py, T: Element>(
     Ok(flat.reshape(shape.to_vec())?.into_any())
 }
 
-/// A tensor as a numpy array of its dtype (bfloat16, which numpy lacks, as float32).
+/// A tensor as a numpy array of its dtype (bfloat16, which numpy lacks, as float32; a dtype
+/// numpy has no counterpart for, too).
 pub fn tensor_to_numpy<'py>(py: Python<'py>, t: &Tensor) -> PyResult<Bound<'py, PyAny>> {
     let shape = t.dims().to_vec();
     let flat = t
@@ -173,6 +174,8 @@ pub fn tensor_to_numpy<'py>(py: Python<'py>, t: &Tensor) -> PyResult<Bound<'py, 
     match t.dtype() {
         DType::U8 => new_array(py, flat.to_vec1::<u8>().map_err(err)?, &shape),
         DType::U32 => new_array(py, flat.to_vec1::<u32>().map_err(err)?, &shape),
+        DType::I16 => new_array(py, flat.to_vec1::<i16>().map_err(err)?, &shape),
+        DType::I32 => new_array(py, flat.to_vec1::<i32>().map_err(err)?, &shape),
         DType::I64 => new_array(py, flat.to_vec1::<i64>().map_err(err)?, &shape),
         DType::F16 => new_array(py, flat.to_vec1::<half::f16>().map_err(err)?, &shape),
         DType::F64 => new_array(py, flat.to_vec1::<f64>().map_err(err)?, &shape),

@@ -98,9 +98,9 @@ fn json_to_py<'py>(py: Python<'py>, text: &str) -> PyResult<Bound<'py, PyAny>> {
 /// file.
 ///
 /// Returns `(weights, hyper_parameters)`: the state dict as a dict of numpy arrays in the
-/// stored dtype (bfloat16 as float32), sorted by key; the `.ckpt`'s
-/// `hyper_parameters` (tensors as arrays), or the hyper-parameters (else the network's
-/// configuration) a safetensors file of ours stores, as a dict. A training checkpoint's
+/// stored dtype (bfloat16 as float32, bool as uint8; int8 is refused), sorted by key; the
+/// `.ckpt`'s `hyper_parameters` (tensors as arrays), or the hyper-parameters (else the
+/// network's configuration) a safetensors file of ours stores, as a dict. A training checkpoint's
 /// optimizer state is left out. A pickle that asks to call anything beyond plain data is
 /// read as inert data, with a `UserWarning` naming the calls.
 #[pyfunction]

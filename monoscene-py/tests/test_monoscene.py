@@ -421,3 +421,24 @@ def test_a_fifo_given_as_a_checkpoint_is_refused_not_waited_on(tmp_path):
                        timeout=60)
     assert r.returncode == 3 and "pipe.ckpt" in r.stdout, (r.returncode, r.stdout, r.stderr)
 
+
+
+def test_load_checkpoint_of_files_torch_saved():
+    # Written by torch 2.16's torch.save (monoscene-model/tests/make_torch_layouts.py), zip and
+    # the format before 1.6: each array in its dtype, views read as torch reads them.
+    from safetensors import safe_open
+    fixtures = ROOT / "monoscene-model" / "tests" / "fixtures"
+    dtypes = {"f32": np.float32, "f16": np.float16, "bf16": np.float32, "f64": np.float64,
+              "i64": np.int64, "i32": np.int32, "i16": np.int16, "u8": np.uint8,
+              "bool": np.uint8, "view_t": np.float32, "expand": np.float32}
+    with safe_open(fixtures / "torch_expected.safetensors", framework="np") as e:
+        for name in ["torch_zip.pth", "torch_legacy_p5.pth"]:
+            weights, hparams = monoscene.load_checkpoint(fixtures / name)
+            assert sorted(weights) == sorted(e.keys()) and dict(hparams) == {}
+            for k, dtype in dtypes.items():
+                assert weights[k].dtype == dtype, (name, k, weights[k].dtype)
+            for k in e.keys():
+                if k != "bf16":  # numpy holds no bfloat16
+                    assert np.array_equal(weights[k], e.get_tensor(k)), (name, k)
+    with pytest.raises(ValueError, match="CharStorage"):
+        monoscene.load_checkpoint(fixtures / "torch_int8.pth")
