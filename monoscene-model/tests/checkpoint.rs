@@ -263,7 +263,8 @@ fn bad_files_give_clear_errors() {
 /// Files written by torch's own `torch.save` (2.16, `tests/make_torch_layouts.py`), zip and
 /// the layout before 1.6: every dtype candle holds, views into a shared storage (transposed,
 /// at an offset, stride 0, channels-last), 0-d and empty tensors read as torch reads them;
-/// an int8 tensor, which candle cannot hold, is refused naming its storage type.
+/// a file name that misled the zip crate's search for the archive's start; an int8 tensor,
+/// which candle cannot hold, is refused naming its storage type.
 #[test]
 fn every_layout_torch_writes_is_read() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
@@ -287,6 +288,12 @@ fn every_layout_torch_writes_is_read() {
             assert_eq!(values(&got), values(&want), "{name} {key}");
         }
     }
+    // Its first central record is as long as the zip64 end records after the directory.
+    let odd = WeightFile::open(dir.join("torch_name_of_21chars.pth")).unwrap();
+    assert_eq!(
+        values(&odd.tensor("x", &Device::Cpu).unwrap()),
+        [0.0, 1.0, 2.0]
+    );
     let msg = WeightFile::open(dir.join("torch_int8.pth"))
         .unwrap_err()
         .to_string();

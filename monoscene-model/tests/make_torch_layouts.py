@@ -7,7 +7,10 @@ own writer (run once with torch; written with torch 2.16.0):
 - `torch_legacy_p5.pth`: the same in the layout before torch 1.6
   (`_use_new_zipfile_serialization=False`), pickle protocol 5;
 - `torch_expected.safetensors`: each tensor's values, contiguous (bool as uint8);
-- `torch_int8.pth`: an int8 tensor, which candle cannot hold (refused).
+- `torch_int8.pth`: an int8 tensor, which candle cannot hold (refused);
+- `torch_name_of_21chars.pth`: a zip whose first central record (its name is the file's
+  stem + `/data.pkl`, 30 bytes) is as long as the zip64 end records torch writes, which
+  misled the zip crate's search for the archive's start.
 
 The tensors cover every dtype candle holds, views into a shared storage (transposed, sliced
 at an offset, expanded with stride 0, channels-last), 0-d and empty tensors.
@@ -48,3 +51,4 @@ expected = {k: (v.to(torch.uint8) if v.dtype == torch.bool else v).contiguous().
 save_file(expected, f"{out}/torch_expected.safetensors",
           metadata={"torch": torch.__version__})
 torch.save({"i8": torch.tensor([1, -2], dtype=torch.int8)}, f"{out}/torch_int8.pth")
+torch.save({"x": torch.arange(3.0)}, f"{out}/torch_name_of_21chars.pth")

@@ -58,7 +58,13 @@ type Storages = HashMap<String, (usize, usize)>;
 /// entry per storage, `<archive>/data/<key>`.
 fn zip_parts(path: &Path, mmap: &[u8]) -> Result<(Value, Storages)> {
     let fmt = |m: String| Error::format(path, m);
-    let mut archive = zip::ZipArchive::new(std::io::Cursor::new(mmap))
+    // torch's archives start at byte 0. Left to detect the start, zip misplaces the central
+    // directory of a file whose first record is as long as the zip64 end records torch adds
+    // (a first name of 30 bytes: `torch.save` to a 21-character file name).
+    let config = zip::read::Config {
+        archive_offset: zip::read::ArchiveOffset::Known(0),
+    };
+    let mut archive = zip::ZipArchive::with_config(config, std::io::Cursor::new(mmap))
         .map_err(|e| fmt(format!("bad zip archive: {e}")))?;
     let mut pkl_name: Option<String> = None;
     let mut entries = Storages::new();
