@@ -263,8 +263,9 @@ fn bad_files_give_clear_errors() {
 /// Files written by torch's own `torch.save` (2.16, `tests/make_torch_layouts.py`), zip and
 /// the layout before 1.6: every dtype candle holds, views into a shared storage (transposed,
 /// at an offset, stride 0, channels-last), 0-d and empty tensors read as torch reads them;
-/// a file name that misled the zip crate's search for the archive's start; an int8 tensor,
-/// which candle cannot hold, is refused naming its storage type.
+/// a file name that misled the zip crate's search for the archive's start; a state dict
+/// under `model`. An int8 or uint16 tensor, which candle cannot hold, is refused naming what
+/// the file asks for.
 #[test]
 fn every_layout_torch_writes_is_read() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
@@ -294,13 +295,19 @@ fn every_layout_torch_writes_is_read() {
         values(&odd.tensor("x", &Device::Cpu).unwrap()),
         [0.0, 1.0, 2.0]
     );
-    let msg = WeightFile::open(dir.join("torch_int8.pth"))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        msg.contains("torch_int8.pth") && msg.contains("CharStorage"),
-        "{msg}"
+    let script = WeightFile::open(dir.join("torch_model_key.pth")).unwrap();
+    assert_eq!(
+        values(&script.tensor("w", &Device::Cpu).unwrap()),
+        [0.0, 1.0, 2.0, 3.0]
     );
+    for (name, says) in [
+        ("torch_int8.pth", "CharStorage"),
+        ("torch_uint16.pth", "_rebuild_tensor_v3"),
+        ("torch_uint16_legacy.pth", "_rebuild_tensor_v3"),
+    ] {
+        let msg = WeightFile::open(dir.join(name)).unwrap_err().to_string();
+        assert!(msg.contains(name) && msg.contains(says), "{msg}");
+    }
 }
 
 /// Writes a checkpoint of `cfg`'s MonoScene with synthetic weights under the official keys

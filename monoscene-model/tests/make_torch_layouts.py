@@ -8,6 +8,9 @@ own writer (run once with torch; written with torch 2.16.0):
   (`_use_new_zipfile_serialization=False`), pickle protocol 5;
 - `torch_expected.safetensors`: each tensor's values, contiguous (bool as uint8);
 - `torch_int8.pth`: an int8 tensor, which candle cannot hold (refused);
+- `torch_model_key.pth`: a training script's checkpoint, the state dict under `model`;
+- `torch_uint16.pth`, `torch_uint16_legacy.pth`: a uint16 tensor (`_rebuild_tensor_v3` on an
+  untyped storage), refused;
 - `torch_name_of_21chars.pth`: a zip whose first central record (its name is the file's
   stem + `/data.pkl`, 30 bytes) is as long as the zip64 end records torch writes, which
   misled the zip crate's search for the archive's start.
@@ -52,3 +55,8 @@ save_file(expected, f"{out}/torch_expected.safetensors",
           metadata={"torch": torch.__version__})
 torch.save({"i8": torch.tensor([1, -2], dtype=torch.int8)}, f"{out}/torch_int8.pth")
 torch.save({"x": torch.arange(3.0)}, f"{out}/torch_name_of_21chars.pth")
+torch.save({"model": {"w": torch.arange(4.0)}, "optimizer": {"state": {}}, "epoch": 3},
+           f"{out}/torch_model_key.pth")
+u16 = {"u16": torch.tensor([1, 2], dtype=torch.uint16)}
+torch.save(u16, f"{out}/torch_uint16.pth")
+torch.save(u16, f"{out}/torch_uint16_legacy.pth", _use_new_zipfile_serialization=False)

@@ -204,9 +204,21 @@ fn legacy_parts(path: &Path, data: &[u8]) -> Result<(Value, Storages)> {
             other => return Err(fmt(format!("a storage key that is {}", other.brief()))),
         };
         let shown = prefix(&key);
+        // Without its element size the storages after it cannot be found either.
         let es = dtypes
             .get(key.as_str())
-            .ok_or_else(|| fmt(format!("storage {shown}: no tensor names its type")))?
+            .ok_or_else(|| {
+                let calls = root.foreign_calls(FOREIGN_SHOWN);
+                let calls = match calls.is_empty() {
+                    true => String::new(),
+                    false => format!(" (the pickle asks for {})", calls.join(", ")),
+                };
+                fmt(format!(
+                    "storage {shown}: no tensor of a type read here is on it{calls}; \
+                     the types read are float, double, half, bfloat16, long, int, short, \
+                     byte and bool"
+                ))
+            })?
             .size_in_bytes();
         let count = data
             .get(at..at + 8)
@@ -252,21 +264,35 @@ impl Checkpoint {
             ));
         };
         let fmt = |m: String| Error::format(&path, m);
-        let state_dict = match root.get("state_dict") {
-            Some(sd) => sd,
-            None => &root,
+        let named = |v: &Value| -> Vec<(String, TensorRef)> {
+            let items = v.items().unwrap_or_default();
+            let pairs = items.iter().filter_map(|(k, v)| match (k, v) {
+                (Value::Str(k), Value::Tensor(t)) => Some((k.clone(), t.clone())),
+                _ => None,
+            });
+            pairs.collect()
         };
-        let items = state_dict
-            .items()
-            .ok_or_else(|| fmt("the checkpoint holds no state dict".into()))?;
-        let mut tensors = Vec::new();
-        for (k, v) in items {
-            if let (Value::Str(k), Value::Tensor(t)) = (k, v) {
-                tensors.push((k.clone(), t.clone()));
-            }
+        // Lightning's checkpoints hold it under state_dict; torchvision's, DeiT's and many
+        // training scripts' under model.
+        let state_dict = match (root.get("state_dict"), root.get("model")) {
+            (Some(sd), _) => sd,
+            (None, Some(m)) if named(&root).is_empty() => m,
+            _ => &root,
+        };
+        if state_dict.items().is_none() {
+            return Err(fmt("the checkpoint holds no state dict".into()));
         }
+        let tensors = named(state_dict);
         if tensors.is_empty() {
-            return Err(fmt("the state dict holds no tensors".into()));
+            let calls = root.foreign_calls(FOREIGN_SHOWN);
+            let why = match calls.is_empty() {
+                true => String::new(),
+                false => format!(" of a type read here (it asks for {})", calls.join(", ")),
+            };
+            return Err(fmt(format!(
+                "the state dict holds no tensors{why}; one is read at the top level, under \
+                 state_dict or under model"
+            )));
         }
         let index = tensors
             .iter()
