@@ -54,13 +54,62 @@ pub struct RgbImage {
     pub data: Vec<u8>,
 }
 
-/// Whether the JPEG `bytes` have an end-of-image marker (FF D9) after the start of their last
-/// scan (FF DA). Neither byte pair occurs inside entropy-coded data (an FF there is followed by
-/// 00 or a restart marker), and an embedded thumbnail ends before the main image's scans.
+/// Whether the JPEG `bytes` reach their end-of-image marker (FF D9), walked from the start
+/// marker segment by segment (an embedded thumbnail lies inside its segment), each scan's
+/// entropy-coded data to the next marker (an FF there is followed by 00, fill or a restart
+/// marker). What follows the marker is not the image's: phones append a motion photo's video.
+/// A layout that is not a JPEG's is left to the decoder to refuse.
 fn jpeg_complete(bytes: &[u8]) -> bool {
-    match bytes.windows(2).rposition(|w| w == [0xFF, 0xDA]) {
-        Some(i) => bytes[i..].windows(2).any(|w| w == [0xFF, 0xD9]),
-        None => true,
+    let mut i = 2; // past the start marker
+    loop {
+        if bytes.get(i) != Some(&0xFF) {
+            // Past the end: cut short. Else not a JPEG's layout, for the decoder to refuse.
+            return i < bytes.len();
+        }
+        while bytes.get(i) == Some(&0xFF) {
+            i += 1; // fill bytes before a marker
+        }
+        let Some(&marker) = bytes.get(i) else {
+            return false;
+        };
+        i += 1;
+        match marker {
+            0xD9 => return true,
+            0x01 | 0xD0..=0xD7 => continue, // markers without a segment
+            0x00 | 0xD8 => return true,      // not a JPEG's layout: the decoder's to refuse
+            _ => {}
+        }
+        let Some(len) = bytes.get(i..i + 2).map(|b| usize::from(b[0]) << 8 | usize::from(b[1]))
+        else {
+            return false;
+        };
+        if len < 2 {
+            return true; // a length shorter than its own two bytes: the decoder's to refuse
+        }
+        i += len;
+        if i > bytes.len() {
+            return false;
+        }
+        if marker == 0xDA {
+            // The scan's data runs to the next FF that a 00 or restart marker does not follow.
+            loop {
+                let Some(at) = bytes[i..].iter().position(|&b| b == 0xFF) else {
+                    return false;
+                };
+                let mut j = i + at;
+                while bytes.get(j + 1) == Some(&0xFF) {
+                    j += 1;
+                }
+                match bytes.get(j + 1) {
+                    None => return false,
+                    Some(0x00 | 0xD0..=0xD7) => i = j + 2,
+                    Some(_) => {
+                        i = j;
+                        break;
+                    }
+                }
+            }
+        }
     }
 }
 

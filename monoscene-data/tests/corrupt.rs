@@ -220,9 +220,19 @@ fn truncated_jpeg() {
     let whole = write(dir.path(), "whole.jpg", &bytes);
     let rgb = RgbImage::open(&whole).unwrap();
     assert_eq!((rgb.width, rgb.height), (64, 48));
-    for cut in [bytes.len() / 2, bytes.len() - 2] {
+    for cut in [bytes.len() / 2, bytes.len() - 2, 3, 7] {
         let p = write(dir.path(), "cut.jpg", &bytes[..cut]);
         check(RgbImage::open(&p).unwrap_err(), &p, "truncated JPEG");
+    }
+    // What follows the end marker is not the image's, a scan marker included: a phone's
+    // motion photo appends its video, and some files another JPEG cut short.
+    for tail in [
+        b"\xff\xda\x00\x08junkjunk".to_vec(),
+        bytes[..bytes.len() / 2].to_vec(),
+        vec![0; 100],
+    ] {
+        let p = write(dir.path(), "tail.jpg", &[&bytes[..], &tail[..]].concat());
+        assert_eq!(RgbImage::open(&p).unwrap(), rgb);
     }
 }
 
