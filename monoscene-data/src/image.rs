@@ -76,10 +76,12 @@ fn jpeg_complete(bytes: &[u8]) -> bool {
         match marker {
             0xD9 => return true,
             0x01 | 0xD0..=0xD7 => continue, // markers without a segment
-            0x00 | 0xD8 => return true,      // not a JPEG's layout: the decoder's to refuse
+            0x00 | 0xD8 => return true,     // not a JPEG's layout: the decoder's to refuse
             _ => {}
         }
-        let Some(len) = bytes.get(i..i + 2).map(|b| usize::from(b[0]) << 8 | usize::from(b[1]))
+        let Some(len) = bytes
+            .get(i..i + 2)
+            .map(|b| usize::from(b[0]) << 8 | usize::from(b[1]))
         else {
             return false;
         };
