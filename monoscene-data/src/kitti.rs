@@ -81,81 +81,102 @@ impl KittiCalib {
         Self::parse(&bytes, path)
     }
 
-    /// Parses the text of a `calib.txt` (`KEY: v1 v2 ...` lines, up to the first empty line,
-    /// as the reference reads it); `P2` and `Tr` (12 numbers each) are required.
+    /// The `P2` or `Tr` entry on the calibration line `line` (number `lineno`), `None` for an
+    /// empty line or another key.
+    fn entry(
+        line: &str,
+        lineno: usize,
+        path: &Path,
+    ) -> Result<Option<(&'static str, [[f64; 4]; 3])>> {
+        if line.trim().is_empty() {
+            return Ok(None);
+        }
+        let (key, values) = line.split_once(':').ok_or_else(|| {
+            DataError::format(
+                path,
+                format!(
+                    "line {lineno}: expected `KEY: values`, got {:?}",
+                    line.chars().take(60).collect::<String>()
+                ),
+            )
+        })?;
+        let key = match key.trim() {
+            "P2" => "P2",
+            "Tr" => "Tr",
+            _ => return Ok(None),
+        };
+        let nums: Vec<f64> = values
+            .split_whitespace()
+            .map(|v| {
+                v.parse::<f64>().map_err(|_| {
+                    DataError::format(
+                        path,
+                        format!(
+                            "line {lineno} ({key}): {:?} is not a number",
+                            v.chars().take(40).collect::<String>()
+                        ),
+                    )
+                })
+            })
+            .collect::<Result<_>>()?;
+        if nums.len() != 12 {
+            return Err(DataError::format(
+                path,
+                format!(
+                    "line {lineno} ({key}): expected 12 numbers (a 3x4 matrix), got {}",
+                    nums.len()
+                ),
+            ));
+        }
+        // The projection runs in f32: a value finite only in f64 is not finite.
+        if nums.iter().any(|v| !(*v as f32).is_finite()) {
+            return Err(DataError::format(
+                path,
+                format!("line {lineno} ({key}): a value is not finite in single precision"),
+            ));
+        }
+        let mut m = [[0f64; 4]; 3];
+        for (i, v) in nums.iter().enumerate() {
+            m[i / 4][i % 4] = *v;
+        }
+        Ok(Some((key, m)))
+    }
+
+    /// Parses the text of a `calib.txt` (`KEY: v1 v2 ...` lines, as the reference reads them up
+    /// to the first empty line; after it, only an entry missing before); `P2` and `Tr` (12
+    /// numbers each) are required.
     pub fn parse(bytes: &[u8], path: &Path) -> Result<Self> {
         let text = std::str::from_utf8(bytes)
             .map_err(|_| DataError::format(path, "calibration file is not UTF-8 text"))?;
         let mut p2 = None;
         let mut tr = None;
+        // The reference stops at the first empty line. What follows one is read only for an
+        // entry it lacks, and what is not an entry there is passed over: the file reads as the
+        // reference reads it wherever the reference reads it.
+        let mut past_empty = false;
         for (lineno, raw) in text.split_inclusive('\n').enumerate() {
             if raw == "\n" || raw == "\r\n" {
-                break;
+                past_empty = true;
+                continue;
             }
             let line = raw.trim_end_matches(['\n', '\r']);
-            if line.trim().is_empty() {
-                continue;
-            }
-            let (key, values) = line.split_once(':').ok_or_else(|| {
-                DataError::format(
-                    path,
-                    format!(
-                        "line {}: expected `KEY: values`, got {:?}",
-                        lineno + 1,
-                        line.chars().take(60).collect::<String>()
-                    ),
-                )
-            })?;
-            let key = key.trim();
-            if key != "P2" && key != "Tr" {
-                continue;
-            }
-            let nums: Vec<f64> = values
-                .split_whitespace()
-                .map(|v| {
-                    v.parse::<f64>().map_err(|_| {
-                        DataError::format(
-                            path,
-                            format!(
-                                "line {} ({key}): {:?} is not a number",
-                                lineno + 1,
-                                v.chars().take(40).collect::<String>()
-                            ),
-                        )
-                    })
-                })
-                .collect::<Result<_>>()?;
-            if nums.len() != 12 {
-                return Err(DataError::format(
-                    path,
-                    format!(
-                        "line {} ({key}): expected 12 numbers (a 3x4 matrix), got {}",
-                        lineno + 1,
-                        nums.len()
-                    ),
-                ));
-            }
-            // The projection runs in f32: a value finite only in f64 is not finite.
-            if nums.iter().any(|v| !(*v as f32).is_finite()) {
-                return Err(DataError::format(
-                    path,
-                    format!(
-                        "line {} ({key}): a value is not finite in single precision",
-                        lineno + 1
-                    ),
-                ));
-            }
-            let mut m = [[0f64; 4]; 3];
-            for (i, v) in nums.iter().enumerate() {
-                m[i / 4][i % 4] = *v;
-            }
+            let found = match Self::entry(line, lineno + 1, path) {
+                Ok(found) => found,
+                Err(_) if past_empty => continue,
+                Err(e) => return Err(e),
+            };
+            let Some((key, m)) = found else { continue };
             let slot = if key == "P2" { &mut p2 } else { &mut tr };
-            if slot.replace(m).is_some() {
+            if slot.is_some() {
+                if past_empty {
+                    continue;
+                }
                 return Err(DataError::format(
                     path,
                     format!("line {}: a second {key} entry", lineno + 1),
                 ));
             }
+            *slot = Some(m);
         }
         let p2 = p2.ok_or_else(|| {
             DataError::format(

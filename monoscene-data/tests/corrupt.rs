@@ -165,13 +165,18 @@ fn calib_without_p2() {
         format!("P2: 1 x {twelve}\n").as_bytes(),
     );
     check(KittiCalib::read(&p).unwrap_err(), &p, "not a number");
-    // Lines after the first empty line are ignored, as in the reference.
+    // Lines after the first empty line are ignored, as in the reference, but for an entry
+    // missing before it.
     let p = write(
         dir.path(),
         "c6.txt",
-        format!("P2: {twelve}\nTr: {twelve}\n\ngarbage\n").as_bytes(),
+        format!("P2: {twelve}\nTr: {twelve}\n\ngarbage\nP2: 1 2\nTr: {twelve}\n").as_bytes(),
     );
     assert!(KittiCalib::read(&p).is_ok());
+    let p2 = "7 0 6 0 0 7 1 0 0 0 1 0";
+    let late = format!("P0: {twelve}\r\n\r\nnotes\nP2: {p2}\nTr: {twelve}\n");
+    let p = write(dir.path(), "c6b.txt", late.as_bytes());
+    assert_eq!(KittiCalib::read(&p).unwrap().p2[0][0], 7.0);
     // A projection without positive focal lengths; lidar-to-camera transforms that are not
     // rigid (singular, scaled, mirrored); an entry given twice.
     for (name, p2, tr, what) in [
