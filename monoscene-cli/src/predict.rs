@@ -41,10 +41,11 @@ pub struct Args {
     /// A custom pinhole camera `fx,fy,cx,cy`, shared by the images; the scene volume is
     /// placed in front of it. Images of more than 4x the dataset's pixels are scaled down with
     /// their intrinsics.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, value_parser = number)]
     intrinsics: Option<Vec<f64>>,
     /// Camera-to-scene pose for `--intrinsics`: a text file of 16 numbers (row-major 4x4, a
-    /// rigid transform; scene z is up, the camera looks along its own z, image y down). The
+    /// rigid transform; scene z is up, the camera looks along its own z, image y down),
+    /// separated by spaces, commas or brackets; `#` lines are comments. The
     /// volume is placed along the camera's horizontal viewing direction.
     #[arg(long, requires = "intrinsics")]
     pose: Option<PathBuf>,
@@ -70,17 +71,33 @@ pub struct Args {
     verbose: bool,
 }
 
+/// A number of a comma-separated list, spaces around it allowed ("518.86, 518.86, ...").
+fn number(s: &str) -> std::result::Result<f64, String> {
+    s.trim()
+        .parse()
+        .map_err(|_| format!("{:?} is not a number", s.trim()))
+}
+
 fn read_pose(path: &Path) -> Result<[[f64; 4]; 4]> {
     // Sixteen numbers: a file of more than 64 KiB is no pose.
     let bytes = monoscene::data::error::read_bounded(path, 64 << 10)?;
     let text = String::from_utf8(bytes)
         .map_err(|_| anyhow::anyhow!("{}: not text, so no 4x4 pose", path.display()))?;
-    let v: Vec<f64> = text
-        .split(|c: char| c.is_whitespace() || c == ',')
-        .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<f64>())
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("{}: not a list of numbers", path.display()))?;
+    // As numpy writes a matrix: np.savetxt's `#` lines, or print's brackets; Notepad's BOM.
+    let numbers = text
+        .trim_start_matches('\u{feff}')
+        .lines()
+        .filter(|l| !l.trim_start().starts_with('#'))
+        .flat_map(|l| l.split(|c: char| c.is_whitespace() || matches!(c, ',' | '[' | ']')))
+        .filter(|s| !s.is_empty());
+    let v: Vec<f64> = numbers
+        .map(|s| {
+            s.parse::<f64>().map_err(|_| {
+                let shown: String = s.chars().take(40).collect();
+                anyhow::anyhow!("{}: {shown:?} is not a number", path.display())
+            })
+        })
+        .collect::<Result<_>>()?;
     if v.len() != 16 {
         bail!(
             "{}: expected 16 numbers (a 4x4 pose), found {}",

@@ -707,6 +707,33 @@ fn predict_with_a_custom_camera() {
     );
     assert_one_line_error(&st, "scaled_pose.txt");
     assert_one_line_error(&st, "orthonormal");
+    // A pose as numpy writes it (np.savetxt's header, print's brackets, a BOM) reads as the
+    // plain one; spaces around the intrinsics are allowed; a bad number is quoted.
+    let plain = tmp.path().join("plain_pose.txt");
+    std::fs::write(&plain, "1 0 0 0\n0 0 1 0\n0 -1 0 1.5\n0 0 0 1\n").unwrap();
+    let numpy = tmp.path().join("numpy_pose.txt");
+    let text = "\u{feff}# camera to scene\n[[1. 0. 0. 0.]\n [0., 0., 1., 0.]\n [0 -1 0 1.5]\n [0 0 0 1]]\n";
+    std::fs::write(&numpy, text).unwrap();
+    let (o1, o2) = (tmp.path().join("o1"), tmp.path().join("o2"));
+    for (k, pose, o) in [(k, &plain, &o1), (" 260, 260,160 , 120", &numpy, &o2)] {
+        let pose = pose.to_str().unwrap();
+        assert_success(&predict(
+            k,
+            &img,
+            o,
+            &["--quiet", "--no-html", "--pose", pose],
+        ));
+    }
+    let labels = |o: &Path| read_npy_u8(&o.join("room.labels.npy"));
+    assert_eq!(labels(&o1), labels(&o2));
+    std::fs::write(&numpy, "1 0 0 0\n0 0 1 0\n0 -1 0 1,5x\n0 0 0 1\n").unwrap();
+    let st = predict(
+        k,
+        &img,
+        &out,
+        &["--quiet", "--pose", numpy.to_str().unwrap()],
+    );
+    assert_one_line_error(&st, "\"5x\" is not a number");
     // A camera whose image sees none of the volume.
     let st = predict("260,260,90000,120", &img, &out, &["--quiet"]);
     assert_one_line_error(&st, "in view");
