@@ -73,6 +73,9 @@ pub struct KittiCalib {
     pub tr: [[f64; 4]; 4],
 }
 
+/// A 3x4 matrix, by rows.
+type Rows3x4 = [[f64; 4]; 3];
+
 impl KittiCalib {
     /// Reads a `calib.txt`.
     pub fn read(path: &Path) -> Result<Self> {
@@ -83,11 +86,7 @@ impl KittiCalib {
 
     /// The `P2` or `Tr` entry on the calibration line `line` (number `lineno`), `None` for an
     /// empty line or another key.
-    fn entry(
-        line: &str,
-        lineno: usize,
-        path: &Path,
-    ) -> Result<Option<(&'static str, [[f64; 4]; 3])>> {
+    fn entry(line: &str, lineno: usize, path: &Path) -> Result<Option<(&'static str, Rows3x4)>> {
         if line.trim().is_empty() {
             return Ok(None);
         }
