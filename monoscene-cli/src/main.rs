@@ -13,6 +13,7 @@ mod eval;
 #[cfg(feature = "onnx")]
 mod export;
 mod inputs;
+mod interrupt;
 mod output;
 mod predict;
 mod preprocess;
@@ -114,6 +115,7 @@ fn main() -> ExitCode {
     if trains(&cli.command) {
         monoscene::train::park_candle_workers();
     }
+    interrupt::install();
     let ui = common::Ui { quiet: cli.quiet };
     // A forced kernel path the CPU cannot run is refused before any work.
     if let Err(e) = monoscene::model::ops::Isa::from_env() {

@@ -145,6 +145,8 @@ impl Inputs {
 /// be writable before the work that fills it: a temporary sibling of each is made and removed.
 pub struct OutDir {
     created: Option<PathBuf>,
+    /// Removes `created` too should the command be stopped.
+    unfinished: Option<crate::interrupt::Unfinished>,
 }
 
 impl OutDir {
@@ -155,7 +157,11 @@ impl OutDir {
         let dir = resolved.as_deref().unwrap_or(dir);
         let created = missing_folders(dir).pop();
         // The guard first: a creation that fails half-way is undone too.
-        let guard = Self { created };
+        let unfinished = created.clone().map(crate::interrupt::Unfinished::new);
+        let guard = Self {
+            created,
+            unfinished,
+        };
         if !dir.as_os_str().is_empty() {
             crate::common::out_dir(dir)?;
         }
@@ -169,6 +175,7 @@ impl OutDir {
     /// The command succeeded: its folders stay.
     pub fn keep(mut self) {
         self.created = None;
+        self.unfinished = None;
     }
 }
 
@@ -222,6 +229,7 @@ impl OutputSet {
         {
             return Err(e);
         }
+        let _moving = crate::interrupt::moving();
         let mut done: Vec<PathBuf> = Vec::with_capacity(self.staged.len());
         for (f, dst) in std::mem::take(&mut self.staged) {
             if let Err(e) = f.commit() {
@@ -243,6 +251,8 @@ impl OutputSet {
 pub struct Staging {
     dir: tempfile::TempDir,
     root: PathBuf,
+    /// Removes `dir` too should the command be stopped.
+    _unfinished: crate::interrupt::Unfinished,
 }
 
 /// Folders deeper than this inside a staging folder are none of ours.
@@ -260,9 +270,11 @@ impl Staging {
             .prefix(".monoscene-staging-")
             .tempdir_in(at)
             .with_context(|| format!("writing in {}", root.display()))?;
+        let unfinished = crate::interrupt::Unfinished::new(dir.path().to_path_buf());
         Ok(Self {
             dir,
             root: root.to_path_buf(),
+            _unfinished: unfinished,
         })
     }
 
@@ -296,6 +308,7 @@ impl Staging {
                 }
             }
         }
+        let _moving = crate::interrupt::moving();
         // Files replaced are kept here until every move is done, to be put back otherwise.
         let replaced = self.dir.path().join(".replaced");
         let mut moves = Moves::default();

@@ -1498,3 +1498,78 @@ fn train_at_full_size_fits_in_12_gib() {
         .clone();
     assert_eq!((cfg.backbone, cfg.feature), (Backbone::B7, 200));
 }
+
+/// Ctrl-C (SIGINT) or SIGTERM during a batch: `--strict` leaves nothing, not even its
+/// staging folder or the output folder it made; without it each image's files are all there
+/// or none of them; the exit code is 130.
+#[cfg(unix)]
+#[test]
+fn a_stopped_predict_leaves_whole_outputs_or_none() {
+    use std::time::{Duration, Instant};
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = small_checkpoint(tmp.path());
+    monoscene::data::synthetic::write_split(tmp.path(), "test", 16, 3).unwrap();
+    let images = tmp.path().join("NYUtest");
+    // Every entry under `dir`, hidden ones and those of subfolders included.
+    fn entries(dir: &Path) -> Vec<PathBuf> {
+        let Ok(read) = std::fs::read_dir(dir) else {
+            return Vec::new();
+        };
+        let mut all = Vec::new();
+        for e in read.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                all.extend(entries(&p));
+            }
+            all.push(p);
+        }
+        all
+    }
+    for (signal, strict) in [("-INT", true), ("-TERM", false)] {
+        let out = tmp.path().join(format!("out{signal}"));
+        let mut cmd = bin();
+        cmd.args(["--quiet", "predict", "--checkpoint"])
+            .arg(&ck)
+            .arg("--image")
+            .arg(&images)
+            .arg("--out")
+            .arg(&out)
+            .stdout(std::process::Stdio::null());
+        if strict {
+            cmd.arg("--strict");
+        }
+        let mut child = cmd.spawn().unwrap();
+        // Stopped once the first image's files are written (staged, with --strict).
+        let start = Instant::now();
+        while entries(&out).iter().filter(|p| p.is_file()).count() < 4 {
+            assert!(start.elapsed() < Duration::from_secs(120), "no output came");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let killed = std::process::Command::new("kill")
+            .args([signal, &child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(killed.success());
+        let status = child.wait().unwrap();
+        assert_eq!(status.code(), Some(130), "{signal}: {status:?}");
+        let left = entries(&out);
+        if strict {
+            assert!(!out.exists(), "--strict left {left:?}");
+            continue;
+        }
+        let stems: std::collections::BTreeSet<String> = left
+            .iter()
+            .map(|p| {
+                let name = p.file_name().unwrap().to_string_lossy().to_string();
+                assert!(!name.starts_with('.') && p.is_file(), "left {p:?}");
+                name.split('.').next().unwrap().to_string()
+            })
+            .collect();
+        assert!(!stems.is_empty() && stems.len() < 16, "{stems:?}");
+        for stem in &stems {
+            for ext in ["labels.npy", "png", "ply", "html"] {
+                assert!(out.join(format!("{stem}.{ext}")).is_file(), "{stem}.{ext}");
+            }
+        }
+    }
+}
