@@ -242,7 +242,8 @@ impl Config {
 
     /// The configuration a checkpoint's hyper-parameters describe: the dataset's preset with
     /// every field the hyper-parameters set. The backbone is not among them (the reference
-    /// always uses B7); pass the state dict's `shapes` to detect it.
+    /// always uses B7); pass the state dict's `shapes` to detect it, and the fields the
+    /// hyper-parameters leave out that the shapes tell (classes, feature, the CRP).
     pub fn from_hyper_parameters(hp: &HyperParameters, shapes: Option<&ShapeMap>) -> Result<Self> {
         let dataset: Dataset = match &hp.dataset {
             Some(d) => d.parse().map_err(|e| Error::Config(format!("{e}")))?,
@@ -252,6 +253,17 @@ impl Config {
             },
         };
         let mut cfg = Self::preset(dataset);
+        // What the hyper-parameters leave out the weights' shapes say, as for a bare state
+        // dict.
+        let inferred = shapes.and_then(|s| Self::infer_from_shapes(s).ok());
+        if let Some(s) =
+            inferred.filter(|s| (s.dataset == Dataset::Nyu) == (dataset == Dataset::Nyu))
+        {
+            cfg.n_classes = s.n_classes;
+            cfg.feature = s.feature;
+            cfg.context_prior = s.context_prior;
+            cfg.n_relations = s.n_relations;
+        }
         if let Some(v) = hp.n_classes {
             cfg.n_classes = v;
         }
@@ -303,10 +315,21 @@ impl Config {
                 .keys()
                 .filter(|k| k.starts_with("net_rgb.") || k.starts_with(p))
                 .count();
+            // DataParallel's `module.`, torch.compile's `_orig_mod.`, a wrapper's `model.`.
+            let wrapped = shapes
+                .keys()
+                .filter_map(|k| k.find(".net_3d_decoder.").map(|i| &k[..=i]))
+                .next()
+                .map_or(String::new(), |w| {
+                    format!(
+                        "; its keys are under {}: save the network's own state dict",
+                        crate::error::prefix(w)
+                    )
+                });
             Error::Config(format!(
                 "the weights hold no MonoScene 3D decoder (no \
                  net_3d_decoder.ssc_head*.conv_classes.weight): {} tensors, {mine} of them \
-                 MonoScene's{first}",
+                 MonoScene's{first}{wrapped}",
                 shapes.len()
             ))
         })?;
@@ -810,5 +833,33 @@ mod tests {
             }
         );
         assert!(Config::from_hyper_parameters(&HyperParameters::default(), None).is_err());
+        // What they leave out, the weights' shapes tell: here the feature and the CRP.
+        let mut shapes = ShapeMap::new();
+        shapes.insert(
+            "net_3d_decoder.ssc_head.conv_classes.weight".into(),
+            vec![20, 16, 1, 1, 1],
+        );
+        shapes.insert(
+            "net_3d_decoder.process_l1.0.main.0.conv1.weight".into(),
+            vec![16, 16, 1, 1, 1],
+        );
+        let hp = HyperParameters {
+            dataset: Some("kitti".into()),
+            n_classes: Some(20),
+            ..Default::default()
+        };
+        let cfg = Config::from_hyper_parameters(&hp, Some(&shapes)).unwrap();
+        assert_eq!((cfg.feature, cfg.context_prior), (16, false));
+    }
+
+    #[test]
+    fn wrapped_keys_are_named_with_their_prefix() {
+        let mut shapes = ShapeMap::new();
+        shapes.insert(
+            "module.net_3d_decoder.ssc_head.conv_classes.weight".into(),
+            vec![20, 16, 1, 1, 1],
+        );
+        let e = Config::infer_from_shapes(&shapes).unwrap_err().to_string();
+        assert!(e.contains("under module.: save the network's own"), "{e}");
     }
 }

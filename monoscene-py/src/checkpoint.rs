@@ -19,8 +19,9 @@ use std::path::PathBuf;
 const MAX_DEPTH: usize = 32;
 
 /// An unpickled value as plain Python data: dicts, lists, tuples, scalars, strings and
-/// bytes as themselves, tensors as numpy arrays, a class reference as its dotted name, and
-/// an object of a dict subclass (Lightning's `AttributeDict`) as a dict.
+/// bytes as themselves, tensors as numpy arrays, a class reference as its dotted name, an
+/// object of a dict subclass (Lightning's `AttributeDict`) or an attribute holder (argparse's
+/// `Namespace`) as a dict, numpy scalars and arrays and `torch.Size` as the numbers they hold.
 fn pickle_to_py<'py>(
     py: Python<'py>,
     v: &Value,
@@ -65,7 +66,14 @@ fn pickle_to_py<'py>(
             charge(ckpt, budget, t.copy_bytes())?;
             tensor_to_numpy(py, &ckpt.load_ref(t, &Device::Cpu).or_py()?)?
         }
-        Value::Object { items, .. } if !items.is_empty() => dict(items)?,
+        // A numpy scalar or array, a torch.Size: the numbers it holds.
+        Value::Object { .. } if v.plain_data().is_some() => {
+            let plain = v.plain_data().unwrap_or(Value::None);
+            pickle_to_py(py, &plain, ckpt, depth + 1, budget)?
+        }
+        Value::Object { .. } if v.items().is_some_and(|i| !i.is_empty()) => {
+            dict(v.items().unwrap_or_default())?
+        }
         Value::Object { list, .. } if !list.is_empty() => PyList::new(py, seq(list)?)?.into_any(),
         Value::PersId(_) | Value::Object { .. } => v.brief().into_pyobject(py)?.into_any(),
     })

@@ -442,3 +442,24 @@ def test_load_checkpoint_of_files_torch_saved():
                     assert np.array_equal(weights[k], e.get_tensor(k)), (name, k)
     with pytest.raises(ValueError, match="CharStorage"):
         monoscene.load_checkpoint(fixtures / "torch_int8.pth")
+
+
+def test_hyper_parameters_of_numpy_values_read_as_their_numbers(tmp_path):
+    import argparse
+    import pickle
+    hp = {"lr": np.float64(1e-4), "n_classes": np.int64(12), "on": np.bool_(True),
+          "class_weights": np.array([1.0, 2.5], np.float32),
+          "args": argparse.Namespace(feature=64)}
+    fragment = pickle.dumps(hp, protocol=2)[2:-1]  # its memo is its own: no PROTO, no STOP
+    data = (b"\x80\x02}(" + pk_str("state_dict") + b"}(" + pk_str("w") + pk_tensor("0", 4) + b"u"
+            + pk_str("hyper_parameters") + fragment + b"u.")
+    values = np.arange(4, dtype="<f4")
+    p = torch_zip(tmp_path / "numpy_hp.ckpt", data, [("archive/data/0", values.tobytes())])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's and argparse's values are data
+        weights, hparams = monoscene.load_checkpoint(p)
+    assert np.array_equal(weights["w"], values)
+    assert hparams["lr"] == 1e-4 and isinstance(hparams["lr"], float)
+    assert hparams["n_classes"] == 12 and hparams["on"] is True
+    assert hparams["class_weights"] == [1.0, 2.5]
+    assert hparams["args"] == {"feature": 64}

@@ -455,10 +455,38 @@ impl HyperParameters {
     /// values (the class weights).
     pub fn from_value(v: &Value, ckpt: Option<&Checkpoint>) -> Result<Self> {
         let path = ckpt.map(|c| c.path().to_path_buf()).unwrap_or_default();
+        // An object of its own kind (OmegaConf's DictConfig) would read as holding nothing,
+        // and every field would come from the preset unseen.
+        if let Value::Object { class, items, .. } = v {
+            if let (Value::Global { module, name }, true) = (&**class, items.is_empty()) {
+                let known = pickle::DATA_CALLABLES
+                    .iter()
+                    .any(|(m, n)| m == module && (*n == "*" || n == name));
+                if !known {
+                    return Err(Error::format(
+                        &path,
+                        format!(
+                            "hyper_parameters is {}, which is not read (a dict, Lightning's \
+                             AttributeDict or an argparse Namespace is)",
+                            crate::error::brief(&format_args!("a {module}.{name} object"))
+                        ),
+                    ));
+                }
+            }
+        }
         let bad = |k: &str, v: &Value| {
+            let what = match v {
+                Value::Object { class, .. } => match &**class {
+                    Value::Global { module, name } => {
+                        crate::error::brief(&format_args!("a {module}.{name} object"))
+                    }
+                    _ => v.brief(),
+                },
+                _ => v.brief(),
+            };
             Error::format(
                 &path,
-                format!("hyper_parameters.{k} has an unexpected value {}", v.brief()),
+                format!("hyper_parameters.{k} has an unexpected value: {what}"),
             )
         };
         let uint = |k: &str| -> Result<Option<usize>> {
@@ -486,6 +514,9 @@ impl HyperParameters {
             match v.get(k) {
                 None | Some(Value::None) => Ok(None),
                 Some(x) => {
+                    // A numpy array or a torch.Size, as the list it holds.
+                    let plain = x.plain_data();
+                    let x = plain.as_ref().unwrap_or(x);
                     let seq = x.as_seq().ok_or_else(|| bad(k, x))?;
                     seq.iter()
                         .map(|e| match e {
@@ -552,7 +583,10 @@ impl HyperParameters {
                 None => None,
             },
             Some(x) => Some(
-                x.as_seq()
+                x.plain_data()
+                    .as_ref()
+                    .unwrap_or(x)
+                    .as_seq()
                     .ok_or_else(|| bad("class_weights", x))?
                     .iter()
                     .map(|e| {
@@ -826,6 +860,38 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Hyper-parameters in an object of a kind not read (OmegaConf's DictConfig) are refused,
+    /// not read as holding nothing.
+    #[test]
+    fn hyper_parameters_of_an_unknown_kind_are_refused() {
+        let global = |module: &str, name: &str| {
+            Box::new(Value::Global {
+                module: module.into(),
+                name: name.into(),
+            })
+        };
+        let object = |class| Value::Object {
+            class,
+            args: Box::new(Value::Tuple(Vec::new())),
+            items: Vec::new(),
+            list: Vec::new(),
+            state: Some(Box::new(Value::Dict(vec![(
+                Value::Str("feature".into()),
+                Value::Int(64),
+            )]))),
+        };
+        let dict_config = object(global("omegaconf.dictconfig", "DictConfig"));
+        let e = HyperParameters::from_value(&dict_config, None).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("DictConfig object, which is not read"),
+            "{e}"
+        );
+        let namespace = object(global("argparse", "Namespace"));
+        let hp = HyperParameters::from_value(&namespace, None).unwrap();
+        assert_eq!(hp.feature, Some(64));
+    }
 
     #[test]
     fn one_value_not_finite_is_found_on_both_paths() {

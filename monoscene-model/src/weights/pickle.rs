@@ -99,6 +99,12 @@ impl Value {
     pub fn items(&self) -> Option<&[(Value, Value)]> {
         match self {
             Value::Dict(d) => Some(d),
+            // An attribute holder (argparse's Namespace): its attributes are its BUILD state.
+            Value::Object {
+                items,
+                state: Some(state),
+                ..
+            } if items.is_empty() && matches!(**state, Value::Dict(_)) => state.items(),
             Value::Object { items, .. } => Some(items),
             _ => None,
         }
@@ -125,8 +131,14 @@ impl Value {
         match self {
             Value::Int(i) => Some(*i),
             Value::Bool(b) => Some(*b as i64),
+            Value::Object { .. } => self.plain_data().filter(|p| !p.is_compound())?.as_i64(),
             _ => None,
         }
+    }
+
+    /// A list or an object: what [`Value::plain_data`] gives for an array, not a number.
+    fn is_compound(&self) -> bool {
+        matches!(self, Value::Object { .. } | Value::List(_))
     }
 
     /// The number, if this is an int or a float.
@@ -134,6 +146,7 @@ impl Value {
         match self {
             Value::Int(i) => Some(*i as f64),
             Value::Float(f) => Some(*f),
+            Value::Object { .. } => self.plain_data().filter(|p| !p.is_compound())?.as_f64(),
             _ => None,
         }
     }
@@ -143,6 +156,7 @@ impl Value {
         match self {
             Value::Bool(b) => Some(*b),
             Value::Int(i) => Some(*i != 0),
+            Value::Object { .. } => self.plain_data().filter(|p| !p.is_compound())?.as_bool(),
             _ => None,
         }
     }
@@ -223,6 +237,120 @@ impl Value {
             _ => None,
         }
     }
+
+    /// The plain value a numpy scalar (`np.float64(1e-4)`: an int, float or bool), a numpy
+    /// array (`np.array([..])`: a flat list of them) or a `torch.Size` (a list of ints) holds,
+    /// as pickle wrote it: data, not a call. `None` for anything else, or data of another
+    /// byte order or element type.
+    pub fn plain_data(&self) -> Option<Value> {
+        let Value::Object {
+            class, args, state, ..
+        } = self
+        else {
+            return None;
+        };
+        let Value::Global { module, name } = &**class else {
+            return None;
+        };
+        let numpy = matches!(
+            module.as_str(),
+            "numpy.core.multiarray" | "numpy._core.multiarray"
+        );
+        let args = args.as_seq()?;
+        match (module.as_str(), name.as_str()) {
+            ("torch", "Size") => {
+                let dims = args.first()?.as_seq()?;
+                dims.iter()
+                    .map(|d| d.as_i64().map(Value::Int))
+                    .collect::<Option<Vec<_>>>()
+                    .map(Value::List)
+            }
+            (_, "scalar") if numpy => {
+                let [dtype, data] = args else { return None };
+                let values = numpy_values(dtype, &raw_bytes(data)?)?;
+                let [one] = <[Value; 1]>::try_from(values).ok()?;
+                Some(one)
+            }
+            // _reconstruct(ndarray, (0,), b'b') with the state (version, shape, dtype,
+            // fortran order, data).
+            (_, "_reconstruct") if numpy => {
+                let st = state.as_deref()?.as_seq()?;
+                let [_, shape, dtype, Value::Bool(false), data] = st else {
+                    return None;
+                };
+                let count = shape.as_seq()?.iter().try_fold(1usize, |n, d| {
+                    n.checked_mul(usize::try_from(d.as_i64()?).ok()?)
+                })?;
+                let values = numpy_values(dtype, &raw_bytes(data)?)?;
+                (values.len() == count).then_some(Value::List(values))
+            }
+            _ => None,
+        }
+    }
+}
+
+/// The bytes of a pickled `bytes`, or of `_codecs.encode(text, 'latin1')`, which pickle
+/// protocol 2 writes for them.
+fn raw_bytes(v: &Value) -> Option<Vec<u8>> {
+    match v {
+        Value::Bytes(b) => Some(b.clone()),
+        Value::Object { class, args, .. } => {
+            let Value::Global { module, name } = &**class else {
+                return None;
+            };
+            let [Value::Str(text), Value::Str(codec)] = args.as_seq()? else {
+                return None;
+            };
+            if (module.as_str(), name.as_str()) != ("_codecs", "encode") || codec != "latin1" {
+                return None;
+            }
+            text.chars()
+                .map(|c| u8::try_from(u32::from(c)).ok())
+                .collect()
+        }
+        _ => None,
+    }
+}
+
+/// The little-endian elements of a numpy `dtype` (`dtype('f8', False, True)` with its state
+/// naming the byte order) in `bytes`, as ints, floats or bools.
+fn numpy_values(dtype: &Value, bytes: &[u8]) -> Option<Vec<Value>> {
+    let Value::Object {
+        class, args, state, ..
+    } = dtype
+    else {
+        return None;
+    };
+    if !matches!(&**class, Value::Global { module, name } if module == "numpy" && name == "dtype") {
+        return None;
+    }
+    let order = state.as_deref().and_then(|s| s.as_seq()?.get(1)?.as_str());
+    if order.is_some_and(|o| o == ">") {
+        return None;
+    }
+    let code = args.as_seq()?.first()?.as_str()?;
+    let size: usize = code.get(1..)?.parse().ok()?;
+    if size == 0 || size > 8 || !bytes.len().is_multiple_of(size) {
+        return None;
+    }
+    bytes
+        .chunks_exact(size)
+        .map(|c| {
+            let mut b = [0u8; 8];
+            b[..size].copy_from_slice(c);
+            let bits = u64::from_le_bytes(b);
+            // Sign-extended from `size` bytes.
+            let signed = (bits << (64 - 8 * size)) as i64 >> (64 - 8 * size);
+            Some(match (code.as_bytes()[0], size) {
+                (b'f', 8) => Value::Float(f64::from_bits(bits)),
+                (b'f', 4) => Value::Float(f64::from(f32::from_bits(bits as u32))),
+                (b'i', _) => Value::Int(signed),
+                (b'u', _) => Value::Int(i64::try_from(bits).ok()?),
+                (b'b', 1) => Value::Bool(bits != 0),
+                _ => return None,
+            })
+        })
+        .collect()
 }
 
 /// Callables whose calls build plain data in the checkpoints MonoScene meets (module, name or
@@ -247,6 +375,7 @@ pub const DATA_CALLABLES: &[(&str, &str)] = &[
     ("pathlib", "PosixPath"),
     ("pathlib", "WindowsPath"),
     ("collections", "defaultdict"),
+    ("collections", "Counter"),
     ("builtins", "list"),
     ("builtins", "tuple"),
 ];
@@ -956,6 +1085,27 @@ pub fn unpickle_prefix(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What numpy (2.4) pickles for its scalars and arrays, and argparse for a Namespace,
+    /// reads as the plain values: hyper-parameters hold them.
+    #[test]
+    fn numpy_values_and_namespaces_read_as_plain_data() {
+        let scalars = unpickle(b"\x80\x02\x7d\x71\x00\x28\x58\x01\x00\x00\x00\x6e\x71\x01\x63\x6e\x75\x6d\x70\x79\x2e\x5f\x63\x6f\x72\x65\x2e\x6d\x75\x6c\x74\x69\x61\x72\x72\x61\x79\x0a\x73\x63\x61\x6c\x61\x72\x0a\x71\x02\x63\x6e\x75\x6d\x70\x79\x0a\x64\x74\x79\x70\x65\x0a\x71\x03\x58\x02\x00\x00\x00\x69\x38\x71\x04\x89\x88\x87\x71\x05\x52\x71\x06\x28\x4b\x03\x58\x01\x00\x00\x00\x3c\x71\x07\x4e\x4e\x4e\x4a\xff\xff\xff\xff\x4a\xff\xff\xff\xff\x4b\x00\x74\x71\x08\x62\x63\x5f\x63\x6f\x64\x65\x63\x73\x0a\x65\x6e\x63\x6f\x64\x65\x0a\x71\x09\x58\x08\x00\x00\x00\x0c\x00\x00\x00\x00\x00\x00\x00\x71\x0a\x58\x06\x00\x00\x00\x6c\x61\x74\x69\x6e\x31\x71\x0b\x86\x71\x0c\x52\x71\x0d\x86\x71\x0e\x52\x71\x0f\x58\x02\x00\x00\x00\x6c\x72\x71\x10\x68\x02\x68\x03\x58\x02\x00\x00\x00\x66\x38\x71\x11\x89\x88\x87\x71\x12\x52\x71\x13\x28\x4b\x03\x68\x07\x4e\x4e\x4e\x4a\xff\xff\xff\xff\x4a\xff\xff\xff\xff\x4b\x00\x74\x71\x14\x62\x68\x09\x58\x0a\x00\x00\x00\x2d\x43\x1c\xc3\xab\xc3\xa2\x36\x1a\x3f\x71\x15\x68\x0b\x86\x71\x16\x52\x71\x17\x86\x71\x18\x52\x71\x19\x58\x02\x00\x00\x00\x6f\x6e\x71\x1a\x68\x02\x68\x03\x58\x02\x00\x00\x00\x62\x31\x71\x1b\x89\x88\x87\x71\x1c\x52\x71\x1d\x28\x4b\x03\x58\x01\x00\x00\x00\x7c\x71\x1e\x4e\x4e\x4e\x4a\xff\xff\xff\xff\x4a\xff\xff\xff\xff\x4b\x00\x74\x71\x1f\x62\x68\x09\x58\x01\x00\x00\x00\x01\x71\x20\x68\x0b\x86\x71\x21\x52\x71\x22\x86\x71\x23\x52\x71\x24\x58\x01\x00\x00\x00\x66\x71\x25\x68\x02\x68\x03\x58\x02\x00\x00\x00\x66\x34\x71\x26\x89\x88\x87\x71\x27\x52\x71\x28\x28\x4b\x03\x68\x07\x4e\x4e\x4e\x4a\xff\xff\xff\xff\x4a\xff\xff\xff\xff\x4b\x00\x74\x71\x29\x62\x68\x09\x58\x04\x00\x00\x00\x00\x00\x00\x3f\x71\x2a\x68\x0b\x86\x71\x2b\x52\x71\x2c\x86\x71\x2d\x52\x71\x2e\x75\x2e").unwrap();
+        assert_eq!(scalars.get("n").unwrap().as_i64(), Some(12));
+        assert_eq!(scalars.get("lr").unwrap().as_f64(), Some(1e-4));
+        assert_eq!(scalars.get("on").unwrap().as_bool(), Some(true));
+        assert_eq!(scalars.get("f").unwrap().as_f64(), Some(0.5));
+        assert_eq!(scalars.get("lr").unwrap().as_i64(), None);
+        let array = unpickle(b"\x80\x02\x63\x6e\x75\x6d\x70\x79\x2e\x5f\x63\x6f\x72\x65\x2e\x6d\x75\x6c\x74\x69\x61\x72\x72\x61\x79\x0a\x5f\x72\x65\x63\x6f\x6e\x73\x74\x72\x75\x63\x74\x0a\x71\x00\x63\x6e\x75\x6d\x70\x79\x0a\x6e\x64\x61\x72\x72\x61\x79\x0a\x71\x01\x4b\x00\x85\x71\x02\x63\x5f\x63\x6f\x64\x65\x63\x73\x0a\x65\x6e\x63\x6f\x64\x65\x0a\x71\x03\x58\x01\x00\x00\x00\x62\x71\x04\x58\x06\x00\x00\x00\x6c\x61\x74\x69\x6e\x31\x71\x05\x86\x71\x06\x52\x71\x07\x87\x71\x08\x52\x71\x09\x28\x4b\x01\x4b\x02\x85\x71\x0a\x63\x6e\x75\x6d\x70\x79\x0a\x64\x74\x79\x70\x65\x0a\x71\x0b\x58\x02\x00\x00\x00\x66\x34\x71\x0c\x89\x88\x87\x71\x0d\x52\x71\x0e\x28\x4b\x03\x58\x01\x00\x00\x00\x3c\x71\x0f\x4e\x4e\x4e\x4a\xff\xff\xff\xff\x4a\xff\xff\xff\xff\x4b\x00\x74\x71\x10\x62\x89\x68\x03\x58\x09\x00\x00\x00\x00\x00\xc2\x80\x3f\x00\x00\x20\x40\x71\x11\x68\x05\x86\x71\x12\x52\x71\x13\x74\x71\x14\x62\x2e").unwrap();
+        assert_eq!(
+            array.plain_data(),
+            Some(Value::List(vec![Value::Float(1.0), Value::Float(2.5)]))
+        );
+        let ns = unpickle(b"\x80\x02\x63\x61\x72\x67\x70\x61\x72\x73\x65\x0a\x4e\x61\x6d\x65\x73\x70\x61\x63\x65\x0a\x71\x00\x29\x81\x71\x01\x7d\x71\x02\x28\x58\x07\x00\x00\x00\x66\x65\x61\x74\x75\x72\x65\x71\x03\x4b\x40\x58\x07\x00\x00\x00\x64\x61\x74\x61\x73\x65\x74\x71\x04\x58\x03\x00\x00\x00\x4e\x59\x55\x71\x05\x75\x62\x2e").unwrap();
+        assert_eq!(ns.get("feature").and_then(Value::as_i64), Some(64));
+        assert_eq!(ns.get("dataset").and_then(Value::as_str), Some("NYU"));
+        assert!(ns.foreign_calls(8).is_empty());
+    }
 
     #[test]
     fn dict_subclass_via_newobj_reads_as_dict() {
