@@ -24,7 +24,7 @@ class Camera:
     @staticmethod
     def nyu_scan(path: PathLike) -> "Camera":
         """The camera of a NYUv2 ``.bin`` scan (pose and volume origin); the image must be
-        the dataset's 640x480."""
+        the dataset's 640x480. A missing file raises ``FileNotFoundError``."""
     @staticmethod
     def kitti(calib: PathLike) -> "Camera":
         """The camera of a SemanticKITTI sequence's ``calib.txt`` (``P2`` and ``Tr``)."""
@@ -36,7 +36,8 @@ class Camera:
         intrinsics: npt.ArrayLike, pose: Optional[npt.ArrayLike] = None
     ) -> "Camera":
         """Any pinhole camera: ``intrinsics`` a 3x3 matrix K in pixels of the image as
-        given, ``pose`` an optional 4x4 camera-to-scene matrix (scene z up, the camera
+        given (``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``: a skew or another last row is
+        refused), ``pose`` an optional 4x4 camera-to-scene matrix (scene z up, the camera
         looking along its z, image y down; ``None`` places the dataset's volume in front of
         the camera)."""
 

@@ -110,8 +110,8 @@ pub fn prepare_rgb(
             }
             if !scan.exists() {
                 return Err(InferError::Invalid(format!(
-                    "{}: no such NYUv2 scan, the camera of {} (--scan names another; \
-                     --intrinsics gives a camera of your own)",
+                    "{}: no such NYUv2 scan, the camera of {} (a pinhole camera of your own \
+                     needs no scan)",
                     scan.display(),
                     image.display()
                 )));

@@ -35,6 +35,29 @@ impl Intrinsics {
         }
     }
 
+    /// From a pinhole camera's `K` (row-major, `[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`), what
+    /// is wrong with it otherwise: a skew or a last row that the projection, which reads only
+    /// fx, fy, cx and cy, would leave out unseen.
+    pub fn from_pinhole_matrix(k: &[[f64; 3]; 3]) -> std::result::Result<Self, String> {
+        let tol = 1e-9 * k[0][0].abs().max(k[1][1].abs()).max(1.0);
+        for (i, j, want) in [
+            (0, 1, 0.0),
+            (1, 0, 0.0),
+            (2, 0, 0.0),
+            (2, 1, 0.0),
+            (2, 2, 1.0),
+        ] {
+            let v = k[i][j];
+            if v.is_nan() || (v - want).abs() > tol {
+                return Err(format!(
+                    "K[{i}][{j}] is {v}, not {want}: K must be [[fx, 0, cx], [0, fy, cy], [0, 0, \
+                     1]] (a skew or another last row is not modelled)"
+                ));
+            }
+        }
+        Ok(Self::from_matrix(k))
+    }
+
     /// The intrinsics of the image resampled by `sx` across and `sy` down (a resize, or a
     /// block average with `1 / factor`). Pixel centres sit at integer coordinates, as the
     /// projection rounds to them, so a centre maps as `u' + 0.5 = (u + 0.5) s`. The one

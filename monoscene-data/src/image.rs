@@ -199,6 +199,22 @@ impl RgbImage {
         let mut reader = reader()?;
         reader.limits(limits);
         let img = reader.decode().map_err(|e| fail(e.to_string()))?;
+        // 16 bits a channel to 8 by the high byte, as PIL reads a 16-bit PNG for the reference
+        // (`image` would round v / 257).
+        let img = match img {
+            image::DynamicImage::ImageRgb16(_)
+            | image::DynamicImage::ImageRgba16(_)
+            | image::DynamicImage::ImageLuma16(_)
+            | image::DynamicImage::ImageLumaA16(_) => {
+                let wide = img.to_rgb16();
+                let (w, h) = wide.dimensions();
+                let high: Vec<u8> = wide.into_raw().iter().map(|v| (v >> 8) as u8).collect();
+                image::RgbImage::from_raw(w, h, high)
+                    .map(image::DynamicImage::ImageRgb8)
+                    .ok_or_else(|| fail("a 16-bit image of inconsistent size".into()))?
+            }
+            img => img,
+        };
         let rgb = img.to_rgb8();
         let (w, h) = rgb.dimensions();
         Ok(RgbImage {

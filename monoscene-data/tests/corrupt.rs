@@ -626,3 +626,19 @@ fn kitti360_preprocessed_labels_are_checked() {
         .to_string();
     assert!(e.contains("000000_1_1.npy"), "{e}");
 }
+
+/// A 16-bit PNG reads as PIL reads it for the reference: each channel's high byte.
+#[test]
+fn sixteen_bit_png_keeps_the_high_byte() {
+    let dir = tempfile::tempdir().unwrap();
+    // 0x80FF rounds to 0x81 as v / 257, and its high byte is 0x80.
+    let img = image::ImageBuffer::<image::Rgb<u16>, _>::from_pixel(
+        8,
+        6,
+        image::Rgb([0x80FF, 0x00FF, 0xFFFF]),
+    );
+    let p = dir.path().join("deep.png");
+    img.save(&p).unwrap();
+    let rgb = RgbImage::open(&p).unwrap();
+    assert_eq!(&rgb.data[..3], &[0x80, 0x00, 0xFF]);
+}

@@ -20,10 +20,17 @@ pub struct PyCamera(pub infer::Camera);
 #[pymethods]
 impl PyCamera {
     /// The camera of a NYUv2 `.bin` scan (pose and volume origin); the image must be the
-    /// dataset's 640x480.
+    /// dataset's 640x480. A missing file raises `FileNotFoundError`.
     #[staticmethod]
-    fn nyu_scan(path: PathBuf) -> Self {
-        PyCamera(infer::Camera::NyuScan(path))
+    fn nyu_scan(path: PathBuf) -> PyResult<Self> {
+        // Refused here, not at the first predict: a wrong path is the caller's now.
+        if !path.is_file() {
+            return Err(pyo3::exceptions::PyFileNotFoundError::new_err(format!(
+                "{}: no such NYUv2 scan",
+                path.display()
+            )));
+        }
+        Ok(PyCamera(infer::Camera::NyuScan(path)))
     }
 
     /// The camera of a SemanticKITTI sequence's `calib.txt` (`P2` and `Tr`).
@@ -40,15 +47,17 @@ impl PyCamera {
         PyCamera(infer::Camera::Kitti360)
     }
 
-    /// Any pinhole camera: `intrinsics` a 3x3 matrix K in pixels of the image as given,
+    /// Any pinhole camera: `intrinsics` a 3x3 matrix K in pixels of the image as given
+    /// (`[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`: a skew or another last row is refused),
     /// `pose` an optional 4x4 camera-to-scene matrix (scene z up, the camera looking along
     /// its z, image y down; `None` places the dataset's volume in front of the camera).
     #[staticmethod]
     #[pyo3(signature = (intrinsics, pose=None))]
     fn pinhole(intrinsics: &Bound<'_, PyAny>, pose: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
         let k = f64_matrix(intrinsics, "intrinsics", &[3, 3])?;
-        let k =
-            Intrinsics::from_matrix(&[[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]]);
+        let k = [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]];
+        let k = Intrinsics::from_pinhole_matrix(&k)
+            .map_err(|e| PyValueError::new_err(format!("intrinsics: {e}")))?;
         monoscene::scene::check_intrinsics(&k)
             .map_err(|e| PyValueError::new_err(format!("intrinsics: {e}")))?;
         let pose = match pose {

@@ -100,6 +100,12 @@ def test_a_pinhole_camera_of_numpy_arrays(small_ckpt):
         monoscene.Camera.pinhole(np.eye(4))
     with pytest.raises(ValueError, match="pose"):
         monoscene.Camera.pinhole(k, np.zeros((4, 4)))
+    # What the projection would leave out unseen: a skew, another last row.
+    for i, j, v in [(0, 1, 5.0), (2, 2, 2.0), (2, 0, 1.0)]:
+        bad = k.copy()
+        bad[i, j] = v
+        with pytest.raises(ValueError, match=rf"K\[{i}\]\[{j}\] is {v}"):
+            monoscene.Camera.pinhole(bad)
     with pytest.raises(ValueError, match="a SemanticKITTI or KITTI-360 model"):
         p.predict(IMAGE, monoscene.Camera.kitti360())
 
@@ -463,3 +469,8 @@ def test_hyper_parameters_of_numpy_values_read_as_their_numbers(tmp_path):
     assert hparams["n_classes"] == 12 and hparams["on"] is True
     assert hparams["class_weights"] == [1.0, 2.5]
     assert hparams["args"] == {"feature": 64}
+
+
+def test_a_missing_scan_is_refused_when_the_camera_is_made(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.bin: no such NYUv2 scan"):
+        monoscene.Camera.nyu_scan(tmp_path / "nope.bin")
