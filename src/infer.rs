@@ -197,9 +197,13 @@ fn downscaled(mut p: Prepared, image: &Path, factor: usize) -> Result<Prepared, 
         let (w, h) = (p.sample.img_w, p.sample.img_h);
         let min = monoscene_data::dataset::MIN_IMAGE_SIDE;
         if w / factor < min || h / factor < min {
+            let read = match p.scaled_from {
+                Some((rw, rh)) => format!(" (the {rw}x{rh} image scaled to fit the network)"),
+                None => String::new(),
+            };
             return Err(InferError::Invalid(format!(
-                "{}: {w}x{h} pixels, which a downscaling by {factor} would leave under {min} a \
-                 side",
+                "{}: {w}x{h} pixels{read}, which a downscaling by {factor} would leave under \
+                 {min} a side",
                 image.display()
             )));
         }

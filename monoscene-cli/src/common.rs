@@ -305,6 +305,13 @@ pub fn out_dir(dir: &Path) -> Result<()> {
     if dir.exists() && !dir.is_dir() {
         bail!("{}: exists and is not a folder", dir.display());
     }
+    if let (Ok(to), false) = (std::fs::read_link(dir), dir.exists()) {
+        bail!(
+            "{}: a link to {}, which does not exist",
+            dir.display(),
+            to.display()
+        );
+    }
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))
 }
 

@@ -737,6 +737,15 @@ fn predict_with_a_custom_camera() {
     // A camera whose image sees none of the volume.
     let st = predict("260,260,90000,120", &img, &out, &["--quiet"]);
     assert_one_line_error(&st, "in view");
+    // An output folder that is a link to nothing.
+    #[cfg(unix)]
+    {
+        let dangling = tmp.path().join("dangling");
+        std::os::unix::fs::symlink(tmp.path().join("gone"), &dangling).unwrap();
+        let st = predict(k, &img, &dangling, &["--quiet"]);
+        assert_one_line_error(&st, "dangling: a link to");
+        assert_one_line_error(&st, "which does not exist");
+    }
 }
 
 #[test]
