@@ -1,8 +1,9 @@
 //! What a command stopped by Ctrl-C, SIGTERM or SIGHUP leaves: the outputs it had finished,
-//! never part of a set of them, a staging folder, or a folder it made for outputs it had not
-//! written yet. The handler (on `ctrlc`'s own thread) waits for outputs moving into place,
-//! removes the folders registered as unfinished and exits with 130, as a shell reports SIGINT.
-//! Files being written vanish with the process (`atomic-write-file`'s unnamed temporaries).
+//! never part of a set of them nor a staging folder. A thread of its own waits for the signal,
+//! waits for outputs moving into place, removes the staging folders and ends the process by
+//! the signal's default action, as the shell expects of a stopped command. A signal ignored at
+//! the start (`nohup`'s SIGHUP, a background job's SIGINT) stays ignored. Files being written
+//! are `atomic-write-file`'s unnamed temporaries on Linux, which vanish with the process.
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -18,24 +19,54 @@ fn lock<T>(m: &'static Mutex<T>) -> MutexGuard<'static, T> {
     m.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// Stops the command on the signals a user or a scheduler sends as [`stop`] does. Where the
-/// handler cannot be set, the signals keep their default action.
+/// Stops the command on SIGINT, SIGTERM and SIGHUP as the module says. Where the signals
+/// cannot be watched, they keep their default action.
+#[cfg(unix)]
 pub fn install() {
-    let _ = ctrlc::set_handler(stop);
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let watched: Vec<i32> = [SIGINT, SIGTERM, SIGHUP]
+        .into_iter()
+        .filter(|&s| !ignored(s))
+        .collect();
+    let Ok(mut signals) = signal_hook::iterator::Signals::new(&watched) else {
+        return;
+    };
+    std::thread::spawn(move || {
+        if let Some(signal) = signals.forever().next() {
+            stop(signal);
+        }
+    });
 }
 
-fn stop() {
+/// Elsewhere the signals keep their default action.
+#[cfg(not(unix))]
+pub fn install() {}
+
+/// Whether `signal` is ignored (SIG_IGN) in this process.
+#[cfg(unix)]
+fn ignored(signal: i32) -> bool {
+    // SAFETY: reads the disposition only (a null new action); `old` is plain data.
+    unsafe {
+        let mut old: libc::sigaction = std::mem::zeroed();
+        libc::sigaction(signal, std::ptr::null(), &mut old) == 0
+            && old.sa_sigaction == libc::SIG_IGN
+    }
+}
+
+#[cfg(unix)]
+fn stop(signal: i32) {
     let _moving = lock(&MOVING);
     let unfinished = lock(&UNFINISHED);
-    // The latest first: a staging folder inside a folder made for the outputs.
+    // The latest first: one folder may be inside another.
     for (_, dir) in unfinished.iter().rev() {
         let _ = std::fs::remove_dir_all(dir);
     }
-    match unfinished.is_empty() {
-        true => eprintln!("interrupted"),
-        false => eprintln!("interrupted: the outputs not finished were removed"),
+    if !unfinished.is_empty() {
+        eprintln!("interrupted: the outputs not finished were removed");
     }
-    std::process::exit(130);
+    // Ends the process as the signal would have (exit status 128 + signal to a shell).
+    let _ = signal_hook::low_level::emulate_default_handler(signal);
+    std::process::exit(128 + signal);
 }
 
 /// A folder removed should the command be stopped while the guard lives.

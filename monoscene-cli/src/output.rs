@@ -145,8 +145,6 @@ impl Inputs {
 /// be writable before the work that fills it: a temporary sibling of each is made and removed.
 pub struct OutDir {
     created: Option<PathBuf>,
-    /// Removes `created` too should the command be stopped.
-    unfinished: Option<crate::interrupt::Unfinished>,
 }
 
 impl OutDir {
@@ -157,11 +155,7 @@ impl OutDir {
         let dir = resolved.as_deref().unwrap_or(dir);
         let created = missing_folders(dir).pop();
         // The guard first: a creation that fails half-way is undone too.
-        let unfinished = created.clone().map(crate::interrupt::Unfinished::new);
-        let guard = Self {
-            created,
-            unfinished,
-        };
+        let guard = Self { created };
         if !dir.as_os_str().is_empty() {
             crate::common::out_dir(dir)?;
         }
@@ -175,7 +169,6 @@ impl OutDir {
     /// The command succeeded: its folders stay.
     pub fn keep(mut self) {
         self.created = None;
-        self.unfinished = None;
     }
 }
 

@@ -1508,9 +1508,9 @@ fn train_at_full_size_fits_in_12_gib() {
     assert_eq!((cfg.backbone, cfg.feature), (Backbone::B7, 200));
 }
 
-/// Ctrl-C (SIGINT) or SIGTERM during a batch: `--strict` leaves nothing, not even its
-/// staging folder or the output folder it made; without it each image's files are all there
-/// or none of them; the exit code is 130.
+/// Ctrl-C (SIGINT) or SIGTERM during a batch: `--strict` leaves no output, not even its
+/// staging folder; without it each image's files are all there or none of them; the process
+/// ends by the signal, as the shell expects; an ignored signal (`nohup`'s) stays ignored.
 #[cfg(unix)]
 #[test]
 fn a_stopped_predict_leaves_whole_outputs_or_none() {
@@ -1560,10 +1560,12 @@ fn a_stopped_predict_leaves_whole_outputs_or_none() {
             .unwrap();
         assert!(killed.success());
         let status = child.wait().unwrap();
-        assert_eq!(status.code(), Some(130), "{signal}: {status:?}");
+        use std::os::unix::process::ExitStatusExt;
+        let number = if signal == "-INT" { 2 } else { 15 };
+        assert_eq!(status.signal(), Some(number), "{signal}: {status:?}");
         let left = entries(&out);
         if strict {
-            assert!(!out.exists(), "--strict left {left:?}");
+            assert!(left.is_empty(), "--strict left {left:?}");
             continue;
         }
         let stems: std::collections::BTreeSet<String> = left
@@ -1581,4 +1583,33 @@ fn a_stopped_predict_leaves_whole_outputs_or_none() {
             }
         }
     }
+    // SIGHUP ignored at the start, as nohup leaves it, stays ignored.
+    let out = tmp.path().join("out-nohup");
+    let mut child = std::process::Command::new("sh")
+        .arg("-c")
+        .arg("trap '' HUP; exec \"$0\" \"$@\"")
+        .arg(env!("CARGO_BIN_EXE_monoscene"))
+        .args(["--quiet", "predict", "--no-html", "--checkpoint"])
+        .arg(&ck)
+        .arg("--image")
+        .arg(&images)
+        .arg("--out")
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while entries(&out).iter().filter(|p| p.is_file()).count() < 3 {
+        assert!(start.elapsed() < Duration::from_secs(120), "no output came");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let hup = std::process::Command::new("kill")
+        .args(["-HUP", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(hup.success());
+    assert!(
+        child.wait().unwrap().success(),
+        "an ignored SIGHUP stopped it"
+    );
 }

@@ -199,8 +199,9 @@ impl RgbImage {
         let mut reader = reader()?;
         reader.limits(limits);
         let img = reader.decode().map_err(|e| fail(e.to_string()))?;
-        // 16 bits a channel to 8 by the high byte, as PIL reads a 16-bit PNG for the reference
-        // (`image` would round v / 257).
+        // 16 bits a channel to 8 as PIL reads a 16-bit PNG for the reference (`image` would
+        // round v / 257): colour by the high byte, grey (PIL's "I;16") clipped to 255.
+        let grey = matches!(img, image::DynamicImage::ImageLuma16(_));
         let img = match img {
             image::DynamicImage::ImageRgb16(_)
             | image::DynamicImage::ImageRgba16(_)
@@ -208,10 +209,18 @@ impl RgbImage {
             | image::DynamicImage::ImageLumaA16(_) => {
                 let wide = img.to_rgb16();
                 let (w, h) = wide.dimensions();
-                let high: Vec<u8> = wide.into_raw().iter().map(|v| (v >> 8) as u8).collect();
-                image::RgbImage::from_raw(w, h, high)
-                    .map(image::DynamicImage::ImageRgb8)
-                    .ok_or_else(|| fail("a 16-bit image of inconsistent size".into()))?
+                let narrow = |v: &u16| {
+                    if grey {
+                        (*v).min(255) as u8
+                    } else {
+                        (v >> 8) as u8
+                    }
+                };
+                let data: Vec<u8> = wide.as_raw().iter().map(narrow).collect();
+                image::DynamicImage::ImageRgb8(image::ImageBuffer::from_fn(w, h, |x, y| {
+                    let i = 3 * (y as usize * w as usize + x as usize);
+                    image::Rgb([data[i], data[i + 1], data[i + 2]])
+                }))
             }
             img => img,
         };

@@ -153,6 +153,8 @@ impl KittiCalib {
         // entry it lacks, and what is not an entry there is passed over: the file reads as the
         // reference reads it wherever the reference reads it.
         let mut past_empty = false;
+        // The first line passed over there: its error, should an entry then be missing.
+        let mut passed = None;
         for (lineno, raw) in text.split_inclusive('\n').enumerate() {
             if raw == "\n" || raw == "\r\n" {
                 past_empty = true;
@@ -161,7 +163,10 @@ impl KittiCalib {
             let line = raw.trim_end_matches(['\n', '\r']);
             let found = match Self::entry(line, lineno + 1, path) {
                 Ok(found) => found,
-                Err(_) if past_empty => continue,
+                Err(e) if past_empty => {
+                    passed.get_or_insert(e);
+                    continue;
+                }
                 Err(e) => return Err(e),
             };
             let Some((key, m)) = found else { continue };
@@ -176,6 +181,9 @@ impl KittiCalib {
                 ));
             }
             *slot = Some(m);
+        }
+        if let (true, Some(e)) = (p2.is_none() || tr.is_none(), passed) {
+            return Err(e);
         }
         let p2 = p2.ok_or_else(|| {
             DataError::format(

@@ -177,6 +177,13 @@ fn calib_without_p2() {
     let late = format!("P0: {twelve}\r\n\r\nnotes\nP2: {p2}\nTr: {twelve}\n");
     let p = write(dir.path(), "c6b.txt", late.as_bytes());
     assert_eq!(KittiCalib::read(&p).unwrap().p2[0][0], 7.0);
+    // A P2 after it that cannot be read is named, not reported missing.
+    let p = write(
+        dir.path(),
+        "c6c.txt",
+        format!("Tr: {twelve}\n\nP2: 1 2 3\n").as_bytes(),
+    );
+    check(KittiCalib::read(&p).unwrap_err(), &p, "expected 12 numbers");
     // A projection without positive focal lengths; lidar-to-camera transforms that are not
     // rigid (singular, scaled, mirrored); an entry given twice.
     for (name, p2, tr, what) in [
@@ -627,7 +634,8 @@ fn kitti360_preprocessed_labels_are_checked() {
     assert!(e.contains("000000_1_1.npy"), "{e}");
 }
 
-/// A 16-bit PNG reads as PIL reads it for the reference: each channel's high byte.
+/// A 16-bit PNG reads as PIL reads it for the reference: each colour channel's high byte, a
+/// grey value clipped to 255.
 #[test]
 fn sixteen_bit_png_keeps_the_high_byte() {
     let dir = tempfile::tempdir().unwrap();
@@ -641,4 +649,9 @@ fn sixteen_bit_png_keeps_the_high_byte() {
     img.save(&p).unwrap();
     let rgb = RgbImage::open(&p).unwrap();
     assert_eq!(&rgb.data[..3], &[0x80, 0x00, 0xFF]);
+    for (v, want) in [(0x0050u16, 0x50u8), (0x80FF, 0xFF)] {
+        let grey = image::ImageBuffer::<image::Luma<u16>, _>::from_pixel(8, 6, image::Luma([v]));
+        grey.save(&p).unwrap();
+        assert_eq!(&RgbImage::open(&p).unwrap().data[..3], &[want; 3]);
+    }
 }

@@ -21,7 +21,7 @@ const MAX_DEPTH: usize = 32;
 /// An unpickled value as plain Python data: dicts, lists, tuples, scalars, strings and
 /// bytes as themselves, tensors as numpy arrays, a class reference as its dotted name, an
 /// object of a dict subclass (Lightning's `AttributeDict`) or an attribute holder (argparse's
-/// `Namespace`) as a dict, numpy scalars and arrays and `torch.Size` as the numbers they hold.
+/// `Namespace`) as a dict, numpy scalars as numbers, numpy arrays (flattened) and `torch.Size` as lists.
 fn pickle_to_py<'py>(
     py: Python<'py>,
     v: &Value,
@@ -71,10 +71,10 @@ fn pickle_to_py<'py>(
             let plain = v.plain_data().unwrap_or(Value::None);
             pickle_to_py(py, &plain, ckpt, depth + 1, budget)?
         }
+        Value::Object { list, .. } if !list.is_empty() => PyList::new(py, seq(list)?)?.into_any(),
         Value::Object { .. } if v.items().is_some_and(|i| !i.is_empty()) => {
             dict(v.items().unwrap_or_default())?
         }
-        Value::Object { list, .. } if !list.is_empty() => PyList::new(py, seq(list)?)?.into_any(),
         Value::PersId(_) | Value::Object { .. } => v.brief().into_pyobject(py)?.into_any(),
     })
 }

@@ -104,7 +104,7 @@ def test_a_pinhole_camera_of_numpy_arrays(small_ckpt):
     for i, j, v in [(0, 1, 5.0), (2, 2, 2.0), (2, 0, 1.0)]:
         bad = k.copy()
         bad[i, j] = v
-        with pytest.raises(ValueError, match=rf"K\[{i}\]\[{j}\] is {v}"):
+        with pytest.raises(ValueError, match=rf"K\[{i}\]\[{j}\] is {v:g}"):
             monoscene.Camera.pinhole(bad)
     with pytest.raises(ValueError, match="a SemanticKITTI or KITTI-360 model"):
         p.predict(IMAGE, monoscene.Camera.kitti360())

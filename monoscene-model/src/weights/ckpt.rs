@@ -209,9 +209,10 @@ fn legacy_parts(path: &Path, data: &[u8]) -> Result<(Value, Storages)> {
             .get(key.as_str())
             .ok_or_else(|| {
                 let calls = root.foreign_calls(FOREIGN_SHOWN);
-                let calls = match calls.is_empty() {
-                    true => String::new(),
-                    false => format!(" (the pickle asks for {})", calls.join(", ")),
+                let calls = if calls.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (the pickle asks for {})", calls.join(", "))
                 };
                 fmt(format!(
                     "storage {shown}: no tensor of a type read here is on it{calls}; \
@@ -285,9 +286,10 @@ impl Checkpoint {
         let tensors = named(state_dict);
         if tensors.is_empty() {
             let calls = root.foreign_calls(FOREIGN_SHOWN);
-            let why = match calls.is_empty() {
-                true => String::new(),
-                false => format!(" of a type read here (it asks for {})", calls.join(", ")),
+            let why = if calls.is_empty() {
+                String::new()
+            } else {
+                format!(" of a type read here (it asks for {})", calls.join(", "))
             };
             return Err(fmt(format!(
                 "the state dict holds no tensors{why}; one is read at the top level, under \

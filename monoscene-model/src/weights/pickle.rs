@@ -131,14 +131,18 @@ impl Value {
         match self {
             Value::Int(i) => Some(*i),
             Value::Bool(b) => Some(*b as i64),
-            Value::Object { .. } => self.plain_data().filter(|p| !p.is_compound())?.as_i64(),
+            Value::Object { .. } => self.numpy_scalar()?.as_i64(),
             _ => None,
         }
     }
 
-    /// A list or an object: what [`Value::plain_data`] gives for an array, not a number.
-    fn is_compound(&self) -> bool {
-        matches!(self, Value::Object { .. } | Value::List(_))
+    /// The number a numpy scalar holds (see [`Value::plain_data`]).
+    fn numpy_scalar(&self) -> Option<Value> {
+        let Value::Object { class, .. } = self else {
+            return None;
+        };
+        let scalar = matches!(&**class, Value::Global { name, .. } if name == "scalar");
+        self.plain_data().filter(|_| scalar)
     }
 
     /// The number, if this is an int or a float.
@@ -146,7 +150,7 @@ impl Value {
         match self {
             Value::Int(i) => Some(*i as f64),
             Value::Float(f) => Some(*f),
-            Value::Object { .. } => self.plain_data().filter(|p| !p.is_compound())?.as_f64(),
+            Value::Object { .. } => self.numpy_scalar()?.as_f64(),
             _ => None,
         }
     }
@@ -156,7 +160,7 @@ impl Value {
         match self {
             Value::Bool(b) => Some(*b),
             Value::Int(i) => Some(*i != 0),
-            Value::Object { .. } => self.plain_data().filter(|p| !p.is_compound())?.as_bool(),
+            Value::Object { .. } => self.numpy_scalar()?.as_bool(),
             _ => None,
         }
     }
@@ -281,6 +285,10 @@ impl Value {
                 let count = shape.as_seq()?.iter().try_fold(1usize, |n, d| {
                     n.checked_mul(usize::try_from(d.as_i64()?).ok()?)
                 })?;
+                // A hyper-parameter's array is short; each value read takes tens of bytes.
+                if count > MAX_PLAIN_VALUES {
+                    return None;
+                }
                 let values = numpy_values(dtype, &raw_bytes(data)?)?;
                 (values.len() == count).then_some(Value::List(values))
             }
@@ -288,6 +296,9 @@ impl Value {
         }
     }
 }
+
+/// The most values a numpy array read as plain data holds (class weights: one a class).
+const MAX_PLAIN_VALUES: usize = 1 << 16;
 
 /// The bytes of a pickled `bytes`, or of `_codecs.encode(text, 'latin1')`, which pickle
 /// protocol 2 writes for them.
@@ -331,6 +342,9 @@ fn numpy_values(dtype: &Value, bytes: &[u8]) -> Option<Vec<Value>> {
     let code = args.as_seq()?.first()?.as_str()?;
     let size: usize = code.get(1..)?.parse().ok()?;
     if size == 0 || size > 8 || !bytes.len().is_multiple_of(size) {
+        return None;
+    }
+    if bytes.len() / size > MAX_PLAIN_VALUES {
         return None;
     }
     bytes
