@@ -110,8 +110,7 @@ pub fn prepare_rgb(
             }
             if !scan.exists() {
                 return Err(InferError::Invalid(format!(
-                    "{}: no such NYUv2 scan, the camera of {} (a pinhole camera of your own \
-                     needs no scan)",
+                    "{}: no such NYUv2 scan, the camera of {}",
                     scan.display(),
                     image.display()
                 )));

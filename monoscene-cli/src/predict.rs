@@ -144,6 +144,11 @@ fn prepare(input: &Input, dataset: Dataset, factor: usize, ui: &Ui) -> Result<(S
     let p =
         infer::prepare_at(dataset, path, &input.camera, factor).with_context(|| {
             match &input.camera {
+                Camera::NyuScan(scan) if !scan.exists() => format!(
+                    "preparing {} (--scan names another scan; --intrinsics gives a camera of \
+                     your own)",
+                    path.display()
+                ),
                 Camera::NyuScan(scan) => format!(
                     "preparing {} with the camera of {}",
                     path.display(),
