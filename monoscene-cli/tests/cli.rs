@@ -696,15 +696,19 @@ fn predict_with_a_custom_camera() {
     assert_one_line_error(&predict(k, &tiny, &out, &["--quiet"]), "too small");
     // The rendering would replace the PNG input in its own folder.
     assert_one_line_error(&predict(k, &img, tmp.path(), &["--quiet"]), "would replace");
+    // predict with the pose file `name` holding `text`.
+    let with_pose = |name: &str, text: &str| {
+        let pose = tmp.path().join(name);
+        std::fs::write(&pose, text).unwrap();
+        predict(
+            k,
+            &img,
+            &out,
+            &["--quiet", "--pose", pose.to_str().unwrap()],
+        )
+    };
     // Poses that are not rigid are refused, naming the file.
-    let pose = tmp.path().join("scaled_pose.txt");
-    std::fs::write(&pose, "2 0 0 0\n0 0 2 0\n0 -2 0 0\n0 0 0 1\n").unwrap();
-    let st = predict(
-        k,
-        &img,
-        &out,
-        &["--quiet", "--pose", pose.to_str().unwrap()],
-    );
+    let st = with_pose("scaled_pose.txt", "2 0 0 0\n0 0 2 0\n0 -2 0 0\n0 0 0 1\n");
     assert_one_line_error(&st, "scaled_pose.txt");
     assert_one_line_error(&st, "orthonormal");
     // A pose as numpy writes it (np.savetxt's header, print's brackets, a BOM) reads as the
@@ -726,13 +730,7 @@ fn predict_with_a_custom_camera() {
     }
     let labels = |o: &Path| read_npy_u8(&o.join("room.labels.npy"));
     assert_eq!(labels(&o1), labels(&o2));
-    std::fs::write(&numpy, "1 0 0 0\n0 0 1 0\n0 -1 0 1,5x\n0 0 0 1\n").unwrap();
-    let st = predict(
-        k,
-        &img,
-        &out,
-        &["--quiet", "--pose", numpy.to_str().unwrap()],
-    );
+    let st = with_pose("bad_pose.txt", "1 0 0 0\n0 0 1 0\n0 -1 0 1,5x\n0 0 0 1\n");
     assert_one_line_error(&st, "\"5x\" is not a number");
     // A camera whose image sees none of the volume.
     let st = predict("260,260,90000,120", &img, &out, &["--quiet"]);

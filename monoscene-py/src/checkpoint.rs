@@ -51,6 +51,10 @@ fn pickle_to_py<'py>(
         }
         Ok(d.into_any())
     };
+    // A numpy scalar or array, a torch.Size: the numbers it holds.
+    if let Some(plain) = v.plain_data() {
+        return pickle_to_py(py, &plain, ckpt, depth + 1, budget);
+    }
     Ok(match v {
         Value::None => py.None().into_bound(py),
         Value::Bool(b) => b.into_pyobject(py)?.to_owned().into_any(),
@@ -65,11 +69,6 @@ fn pickle_to_py<'py>(
         Value::Tensor(t) => {
             charge(ckpt, budget, t.copy_bytes())?;
             tensor_to_numpy(py, &ckpt.load_ref(t, &Device::Cpu).or_py()?)?
-        }
-        // A numpy scalar or array, a torch.Size: the numbers it holds.
-        Value::Object { .. } if v.plain_data().is_some() => {
-            let plain = v.plain_data().unwrap_or(Value::None);
-            pickle_to_py(py, &plain, ckpt, depth + 1, budget)?
         }
         Value::Object { list, .. } if !list.is_empty() => PyList::new(py, seq(list)?)?.into_any(),
         Value::Object { .. } if v.items().is_some_and(|i| !i.is_empty()) => {

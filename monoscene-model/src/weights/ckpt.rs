@@ -51,6 +51,17 @@ pub(super) fn magic(path: &Path) -> Result<Vec<u8>> {
     Ok(magic)
 }
 
+/// What `root` asks to call beyond plain data, for an error: ` (the pickle asks for a.b, ..)`,
+/// or nothing.
+fn asks_for(root: &Value) -> String {
+    let calls = root.foreign_calls(FOREIGN_SHOWN);
+    if calls.is_empty() {
+        String::new()
+    } else {
+        format!(" (the pickle asks for {})", calls.join(", "))
+    }
+}
+
 /// A checkpoint's storages: key -> (byte offset in the file, byte length).
 type Storages = HashMap<String, (usize, usize)>;
 
@@ -208,16 +219,10 @@ fn legacy_parts(path: &Path, data: &[u8]) -> Result<(Value, Storages)> {
         let es = dtypes
             .get(key.as_str())
             .ok_or_else(|| {
-                let calls = root.foreign_calls(FOREIGN_SHOWN);
-                let calls = if calls.is_empty() {
-                    String::new()
-                } else {
-                    format!(" (the pickle asks for {})", calls.join(", "))
-                };
                 fmt(format!(
-                    "storage {shown}: no tensor of a type read here is on it{calls}; \
-                     the types read are float, double, half, bfloat16, long, int, short, \
-                     byte and bool"
+                    "storage {shown}: no tensor of a type read here is on it{}; the types \
+                     read are float, double, half, bfloat16, long, int, short, byte and bool",
+                    asks_for(&root)
                 ))
             })?
             .size_in_bytes();
@@ -285,15 +290,10 @@ impl Checkpoint {
         }
         let tensors = named(state_dict);
         if tensors.is_empty() {
-            let calls = root.foreign_calls(FOREIGN_SHOWN);
-            let why = if calls.is_empty() {
-                String::new()
-            } else {
-                format!(" of a type read here (it asks for {})", calls.join(", "))
-            };
             return Err(fmt(format!(
-                "the state dict holds no tensors{why}; one is read at the top level, under \
-                 state_dict or under model"
+                "the state dict holds no tensors of a type read here{}; one is read at the \
+                 top level, under state_dict or under model",
+                asks_for(&root)
             )));
         }
         let index = tensors

@@ -459,30 +459,22 @@ impl HyperParameters {
         // and every field would come from the preset unseen.
         if let Value::Object { class, items, .. } = v {
             if let (Value::Global { module, name }, true) = (&**class, items.is_empty()) {
-                let known = pickle::DATA_CALLABLES
-                    .iter()
-                    .any(|(m, n)| m == module && (*n == "*" || n == name));
-                if !known {
+                if !pickle::builds_data(module, name) {
                     return Err(Error::format(
                         &path,
                         format!(
-                            "hyper_parameters is {}, which is not read (a dict, Lightning's \
-                             AttributeDict or an argparse Namespace is)",
-                            crate::error::brief(&format_args!("a {module}.{name} object"))
+                            "hyper_parameters is a {} object, which is not read (a dict, \
+                             Lightning's AttributeDict or an argparse Namespace is)",
+                            v.class_name().unwrap_or_default()
                         ),
                     ));
                 }
             }
         }
         let bad = |k: &str, v: &Value| {
-            let what = match v {
-                Value::Object { class, .. } => match &**class {
-                    Value::Global { module, name } => {
-                        crate::error::brief(&format_args!("a {module}.{name} object"))
-                    }
-                    _ => v.brief(),
-                },
-                _ => v.brief(),
+            let what = match v.class_name() {
+                Some(class) => format!("a {class} object"),
+                None => v.brief(),
             };
             Error::format(
                 &path,
@@ -515,9 +507,8 @@ impl HyperParameters {
                 None | Some(Value::None) => Ok(None),
                 Some(x) => {
                     // A numpy array or a torch.Size, as the list it holds.
-                    let plain = x.plain_data();
-                    let x = plain.as_ref().unwrap_or(x);
-                    let seq = x.as_seq().ok_or_else(|| bad(k, x))?;
+                    let plain = x.as_plain();
+                    let seq = plain.as_seq().ok_or_else(|| bad(k, x))?;
                     seq.iter()
                         .map(|e| match e {
                             Value::Str(s) => s.trim().parse::<usize>().map_err(|_| bad(k, x)),
@@ -583,9 +574,7 @@ impl HyperParameters {
                 None => None,
             },
             Some(x) => Some(
-                x.plain_data()
-                    .as_ref()
-                    .unwrap_or(x)
+                x.as_plain()
                     .as_seq()
                     .ok_or_else(|| bad("class_weights", x))?
                     .iter()

@@ -136,6 +136,26 @@ impl Value {
         }
     }
 
+    /// The class (`module.name`, quoted briefly) of an object built by calling it.
+    pub fn class_name(&self) -> Option<String> {
+        match self {
+            Value::Object { class, .. } => match &**class {
+                Value::Global { module, name } => Some(brief(&format_args!("{module}.{name}"))),
+                _ => None,
+            },
+            _ => None,
+        }
+    }
+
+    /// This value, or the plain value a numpy value or `torch.Size` holds
+    /// ([`Value::plain_data`]).
+    pub fn as_plain(&self) -> std::borrow::Cow<'_, Value> {
+        match self.plain_data() {
+            Some(plain) => std::borrow::Cow::Owned(plain),
+            None => std::borrow::Cow::Borrowed(self),
+        }
+    }
+
     /// The number a numpy scalar holds (see [`Value::plain_data`]).
     fn numpy_scalar(&self) -> Option<Value> {
         let Value::Object { class, .. } = self else {
@@ -184,11 +204,8 @@ impl Value {
             }
             if let Value::Object { class, .. } = v {
                 if let Value::Global { module, name } = &**class {
-                    let known = DATA_CALLABLES
-                        .iter()
-                        .any(|(m, n)| m == module && (*n == "*" || n == name));
                     let full = brief(&format_args!("{module}.{name}"));
-                    if !known && !found.contains(&full) {
+                    if !builds_data(module, name) && !found.contains(&full) {
                         found.push(full);
                     }
                 }
@@ -393,6 +410,13 @@ pub const DATA_CALLABLES: &[(&str, &str)] = &[
     ("builtins", "list"),
     ("builtins", "tuple"),
 ];
+
+/// Whether a call of `module.name` builds plain data ([`DATA_CALLABLES`]).
+pub fn builds_data(module: &str, name: &str) -> bool {
+    DATA_CALLABLES
+        .iter()
+        .any(|(m, n)| *m == module && (*n == "*" || *n == name))
+}
 
 /// The deepest nesting of values a pickle may build (torch and Lightning checkpoints nest
 /// fewer than 20 levels).
