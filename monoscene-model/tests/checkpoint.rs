@@ -310,6 +310,41 @@ fn every_layout_torch_writes_is_read() {
     }
 }
 
+/// Hyper-parameters in OmegaConf's containers (a Hydra config), as torch and omegaconf 2.4
+/// pickle them, read as the values they hold.
+#[test]
+fn omegaconf_hyper_parameters_are_read() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let file = WeightFile::open(dir.join("torch_omegaconf.ckpt")).unwrap();
+    assert!(
+        file.foreign_calls().is_empty(),
+        "{:?}",
+        file.foreign_calls()
+    );
+    let hp = file.hyper_parameters().unwrap().unwrap();
+    assert_eq!(hp.dataset.as_deref(), Some("NYU"));
+    assert_eq!((hp.n_classes, hp.feature), (Some(12), Some(64)));
+    assert_eq!(hp.full_scene_size, Some([60, 36, 60]));
+    assert_eq!(hp.project_res, Some(vec![1, 2, 4, 8]));
+    assert_eq!(hp.class_names, Some(vec!["empty".into(), "ceiling".into()]));
+    assert_eq!(hp.class_weights, Some(vec![0.05, 1.0]));
+    assert_eq!((hp.context_prior, hp.lr), (Some(true), Some(1e-4)));
+    // `???` is OmegaConf's missing value; `${n_relations}` names another field.
+    assert_eq!(hp.weight_decay, None);
+    assert_eq!((hp.n_relations, hp.frustum_size), (Some(4), Some(4)));
+
+    let file = WeightFile::open(dir.join("torch_listconfig.ckpt")).unwrap();
+    assert!(
+        file.foreign_calls().is_empty(),
+        "{:?}",
+        file.foreign_calls()
+    );
+    let hp = file.hyper_parameters().unwrap().unwrap();
+    assert_eq!(hp.project_res, Some(vec![1, 4]));
+    assert_eq!(hp.full_scene_size, Some([256, 256, 32]));
+    assert_eq!(hp.class_names, Some(vec!["a".into(), "b".into()]));
+}
+
 /// Writes a checkpoint of `cfg`'s MonoScene with synthetic weights under the official keys
 /// and `hyper_parameters` as an `AttributeDict` built by REDUCE + SETITEMS.
 fn write_official_layout(path: &Path, cfg: &Config) {

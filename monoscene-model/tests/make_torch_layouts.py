@@ -13,7 +13,12 @@ own writer (run once with torch; written with torch 2.16.0):
   untyped storage), refused;
 - `torch_name_of_21chars.pth`: a zip whose first central record (its name is the file's
   stem + `/data.pkl`, 30 bytes) is as long as the zip64 end records torch writes, which
-  misled the zip crate's search for the archive's start.
+  misled the zip crate's search for the archive's start;
+- `torch_omegaconf.ckpt`: a Lightning-style checkpoint whose hyper-parameters are an OmegaConf
+  `DictConfig` (what `save_hyperparameters(cfg)` keeps for a Hydra config; omegaconf 2.4.0),
+  holding lists, a nested config, a missing value (`???`) and an interpolation;
+- `torch_listconfig.ckpt`: plain-dict hyper-parameters whose list fields are OmegaConf
+  `ListConfig`s (a Hydra config's lists passed to the constructor).
 
 The tensors cover every dtype candle holds, views into a shared storage (transposed, sliced
 at an offset, expanded with stride 0, channels-last), 0-d and empty tensors.
@@ -22,6 +27,7 @@ import collections
 import sys
 
 import torch
+from omegaconf import OmegaConf
 from safetensors.torch import save_file
 
 out = sys.argv[1]
@@ -60,3 +66,18 @@ torch.save({"model": {"w": torch.arange(4.0)}, "optimizer": {"state": {}}, "epoc
 u16 = {"u16": torch.tensor([1, 2], dtype=torch.uint16)}
 torch.save(u16, f"{out}/torch_uint16.pth")
 torch.save(u16, f"{out}/torch_uint16_legacy.pth", _use_new_zipfile_serialization=False)
+
+hp = OmegaConf.create({
+    "dataset": "NYU", "n_classes": 12, "feature": 64, "project_scale": 1,
+    "full_scene_size": [60, 36, 60], "project_res": ["1", "2", "4", "8"],
+    "class_names": ["empty", "ceiling"], "class_weights": [0.05, 1.0], "context_prior": True,
+    "lr": 1e-4, "weight_decay": "???", "n_relations": 4, "frustum_size": "${n_relations}",
+    "optim": {"betas": [0.9, 0.999]},
+})
+torch.save({"state_dict": {"w": torch.arange(4.0)}, "hyper_parameters": hp,
+            "hparams_type": type(hp)}, f"{out}/torch_omegaconf.ckpt")
+lists = OmegaConf.create({"res": ["1", "4"], "size": [256, 256, 32], "names": ["a", "b"]})
+torch.save({"state_dict": {"w": torch.arange(4.0)},
+            "hyper_parameters": {"dataset": "kitti", "project_res": lists.res,
+                                 "full_scene_size": lists.size, "class_names": lists.names}},
+           f"{out}/torch_listconfig.ckpt")

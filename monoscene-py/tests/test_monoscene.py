@@ -474,3 +474,17 @@ def test_hyper_parameters_of_numpy_values_read_as_their_numbers(tmp_path):
 def test_a_missing_scan_is_refused_when_the_camera_is_made(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.bin: no such NYUv2 scan"):
         monoscene.Camera.nyu_scan(tmp_path / "nope.bin")
+
+
+def test_omegaconf_hyper_parameters_read_as_plain_data():
+    fixtures = ROOT / "monoscene-model" / "tests" / "fixtures"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # OmegaConf's containers are data
+        weights, hparams = monoscene.load_checkpoint(fixtures / "torch_omegaconf.ckpt")
+    assert np.array_equal(weights["w"], np.arange(4, dtype=np.float32))
+    assert hparams["project_res"] == ["1", "2", "4", "8"]
+    assert hparams["full_scene_size"] == [60, 36, 60] and hparams["feature"] == 64
+    assert hparams["optim"] == {"betas": [0.9, 0.999]}
+    assert hparams["weight_decay"] is None and hparams["frustum_size"] == "${n_relations}"
+    _, hparams = monoscene.load_checkpoint(fixtures / "torch_listconfig.ckpt")
+    assert hparams["project_res"] == ["1", "4"] and hparams["class_names"] == ["a", "b"]

@@ -455,22 +455,28 @@ impl HyperParameters {
     /// values (the class weights).
     pub fn from_value(v: &Value, ckpt: Option<&Checkpoint>) -> Result<Self> {
         let path = ckpt.map(|c| c.path().to_path_buf()).unwrap_or_default();
-        // An object of its own kind (OmegaConf's DictConfig) would read as holding nothing,
-        // and every field would come from the preset unseen.
+        // An OmegaConf config (Hydra's) as the dict it holds.
+        let plain = v.as_plain();
+        let v = &*plain;
+        // An object of another kind would read as holding nothing, and every field would
+        // come from the preset unseen; so would an OmegaConf config not read as plain data.
         if let Value::Object { class, items, .. } = v {
             if let (Value::Global { module, name }, true) = (&**class, items.is_empty()) {
-                if !pickle::builds_data(module, name) {
+                if !pickle::builds_data(module, name) || module.starts_with("omegaconf") {
                     return Err(Error::format(
                         &path,
                         format!(
                             "hyper_parameters is a {} object, which is not read (a dict, \
-                             Lightning's AttributeDict or an argparse Namespace is)",
+                             Lightning's AttributeDict, an argparse Namespace or an OmegaConf \
+                             DictConfig is)",
                             v.class_name().unwrap_or_default()
                         ),
                     ));
                 }
             }
         }
+        // Each field as plain data: an OmegaConf ListConfig or a numpy value as what it holds.
+        let get = |k: &str| v.get(k).map(|x| interpolated(v, x.as_plain()));
         let bad = |k: &str, v: &Value| {
             let what = match v.class_name() {
                 Some(class) => format!("a {class} object"),
@@ -482,7 +488,7 @@ impl HyperParameters {
             )
         };
         let uint = |k: &str| -> Result<Option<usize>> {
-            match v.get(k) {
+            match get(k).as_deref() {
                 None | Some(Value::None) => Ok(None),
                 Some(x) => match x.as_i64() {
                     Some(i) if i >= 0 => Ok(Some(i as usize)),
@@ -491,24 +497,22 @@ impl HyperParameters {
             }
         };
         let boolean = |k: &str| -> Result<Option<bool>> {
-            match v.get(k) {
+            match get(k).as_deref() {
                 None | Some(Value::None) => Ok(None),
                 Some(x) => x.as_bool().map(Some).ok_or_else(|| bad(k, x)),
             }
         };
         let float = |k: &str| -> Result<Option<f64>> {
-            match v.get(k) {
+            match get(k).as_deref() {
                 None | Some(Value::None) => Ok(None),
                 Some(x) => x.as_f64().map(Some).ok_or_else(|| bad(k, x)),
             }
         };
         let uints = |k: &str| -> Result<Option<Vec<usize>>> {
-            match v.get(k) {
+            match get(k).as_deref() {
                 None | Some(Value::None) => Ok(None),
                 Some(x) => {
-                    // A numpy array or a torch.Size, as the list it holds.
-                    let plain = x.as_plain();
-                    let seq = plain.as_seq().ok_or_else(|| bad(k, x))?;
+                    let seq = x.as_seq().ok_or_else(|| bad(k, x))?;
                     seq.iter()
                         .map(|e| match e {
                             Value::Str(s) => s.trim().parse::<usize>().map_err(|_| bad(k, x)),
@@ -528,11 +532,11 @@ impl HyperParameters {
             Some(_) => {
                 return Err(bad(
                     "full_scene_size",
-                    v.get("full_scene_size").unwrap_or(&Value::None),
+                    get("full_scene_size").as_deref().unwrap_or(&Value::None),
                 ))
             }
         };
-        let class_names = match v.get("class_names") {
+        let class_names = match get("class_names").as_deref() {
             None | Some(Value::None) => None,
             Some(x) => Some(
                 x.as_seq()
@@ -546,7 +550,7 @@ impl HyperParameters {
                     .collect::<Result<Vec<_>>>()?,
             ),
         };
-        let class_weights = match v.get("class_weights") {
+        let class_weights = match get("class_weights").as_deref() {
             None | Some(Value::None) => None,
             // One weight per class: a longer tensor is no class weighting (and its layout
             // could ask for gigabytes).
@@ -574,8 +578,7 @@ impl HyperParameters {
                 None => None,
             },
             Some(x) => Some(
-                x.as_plain()
-                    .as_seq()
+                x.as_seq()
                     .ok_or_else(|| bad("class_weights", x))?
                     .iter()
                     .map(|e| {
@@ -586,7 +589,7 @@ impl HyperParameters {
                     .collect::<Result<Vec<_>>>()?,
             ),
         };
-        let dataset = match v.get("dataset") {
+        let dataset = match get("dataset").as_deref() {
             None | Some(Value::None) => None,
             Some(x) => Some(x.as_str().ok_or_else(|| bad("dataset", x))?.to_string()),
         };
@@ -611,6 +614,33 @@ impl HyperParameters {
             weight_decay: float("weight_decay")?,
         })
     }
+}
+
+/// How many interpolations in a row [`interpolated`] follows (a cycle ends there).
+const MAX_INTERPOLATIONS: usize = 8;
+
+/// An OmegaConf interpolation of another field (`${n_relations}`, `${model.feature}`: a path
+/// from the root, as OmegaConf reads it) as the value it names, through at most
+/// [`MAX_INTERPOLATIONS`] of them; anything else (a resolver's `${oc.env:..}`, a relative
+/// `${.x}`, a cycle) stays the string it is, which the field's reader then refuses.
+fn interpolated<'a>(root: &'a Value, mut x: Cow<'a, Value>) -> Cow<'a, Value> {
+    for _ in 0..MAX_INTERPOLATIONS {
+        let Some(path) = x
+            .as_str()
+            .and_then(|s| s.strip_prefix("${")?.strip_suffix('}'))
+        else {
+            break;
+        };
+        let key = |k: &str| !k.is_empty() && k.chars().all(|c| c.is_alphanumeric() || c == '_');
+        if !path.split('.').all(key) {
+            break;
+        }
+        let Some(found) = path.split('.').try_fold(root, |v, k| v.get(k)) else {
+            break;
+        };
+        x = found.as_plain();
+    }
+    x
 }
 
 /// The `__metadata__` key under which converted files store the model [`crate::Config`].
@@ -850,8 +880,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 mod tests {
     use super::*;
 
-    /// Hyper-parameters in an object of a kind not read (OmegaConf's DictConfig) are refused,
-    /// not read as holding nothing.
+    /// Hyper-parameters in an object of a kind not read (one of its own, or an OmegaConf
+    /// DictConfig without its content) are refused, not read as holding nothing.
     #[test]
     fn hyper_parameters_of_an_unknown_kind_are_refused() {
         let global = |module: &str, name: &str| {
@@ -877,6 +907,9 @@ mod tests {
                 .contains("DictConfig object, which is not read"),
             "{e}"
         );
+        let own = object(global("mylib.config", "Config"));
+        let e = HyperParameters::from_value(&own, None).unwrap_err();
+        assert!(e.to_string().contains("mylib.config.Config object"), "{e}");
         let namespace = object(global("argparse", "Namespace"));
         let hp = HyperParameters::from_value(&namespace, None).unwrap();
         assert_eq!(hp.feature, Some(64));

@@ -279,6 +279,9 @@ impl Value {
         );
         let args = args.as_seq()?;
         match (module.as_str(), name.as_str()) {
+            ("omegaconf.dictconfig" | "omegaconf.listconfig" | "omegaconf.nodes", _) => {
+                omegaconf_data(state.as_deref()?)
+            }
             ("torch", "Size") => {
                 let dims = args.first()?.as_seq()?;
                 dims.iter()
@@ -312,6 +315,24 @@ impl Value {
             _ => None,
         }
     }
+}
+
+/// The value an OmegaConf container or node (a Hydra config saved as hyper-parameters) holds,
+/// from its `BUILD` state: a `DictConfig`'s `_content` as a dict, a `ListConfig`'s as a list, a
+/// node's `_val`, each element as plain data. OmegaConf's missing value `???` reads as `None`;
+/// an interpolation (`${..}`) stays the string it is. The recursion follows the values' nesting,
+/// which the unpickler bounds by [`MAX_DEPTH`].
+fn omegaconf_data(state: &Value) -> Option<Value> {
+    let plain = |v: &Value| match v {
+        Value::Str(s) if s == "???" => Value::None,
+        v => v.plain_data().unwrap_or_else(|| v.clone()),
+    };
+    let content = state.get("_content").or_else(|| state.get("_val"))?;
+    Some(match content {
+        Value::Dict(d) => Value::Dict(d.iter().map(|(k, v)| (plain(k), plain(v))).collect()),
+        Value::List(l) => Value::List(l.iter().map(plain).collect()),
+        v => plain(v),
+    })
 }
 
 /// The most values a numpy array read as plain data holds (class weights: one a class).
@@ -409,6 +430,11 @@ pub const DATA_CALLABLES: &[(&str, &str)] = &[
     ("collections", "Counter"),
     ("builtins", "list"),
     ("builtins", "tuple"),
+    ("omegaconf.dictconfig", "DictConfig"),
+    ("omegaconf.listconfig", "ListConfig"),
+    ("omegaconf.nodes", "*"),
+    ("omegaconf.base", "ContainerMetadata"),
+    ("omegaconf.base", "Metadata"),
 ];
 
 /// Whether a call of `module.name` builds plain data ([`DATA_CALLABLES`]).
@@ -663,6 +689,23 @@ fn call(callable: Value, args: Value) -> PResult<Value> {
 struct Slot {
     value: Value,
     depth: usize,
+    /// The memo ids this stack value was put under, and whether it has grown since: the
+    /// memo holds copies, so a reference to a container put while empty and filled after is
+    /// copied from the stack while it is there, and from a copy made as it leaves it
+    /// (complete then) after.
+    memo_ids: Vec<u64>,
+    grown: bool,
+}
+
+impl Slot {
+    fn new(value: Value, depth: usize) -> Self {
+        Slot {
+            value,
+            depth,
+            memo_ids: Vec::new(),
+            grown: false,
+        }
+    }
 }
 
 /// The memory `v` itself takes (its own allocation and text), without its children: its slot
@@ -691,10 +734,7 @@ fn charge(budget: &mut usize, v: &Value) -> Option<()> {
 /// A copy of `slot`, its memory taken from `budget` before the copy is made.
 fn charged_copy(budget: &mut usize, slot: &Slot) -> Option<Slot> {
     charge(budget, &slot.value)?;
-    Some(Slot {
-        value: slot.value.clone(),
-        depth: slot.depth,
-    })
+    Some(Slot::new(slot.value.clone(), slot.depth))
 }
 
 struct Machine {
@@ -702,6 +742,8 @@ struct Machine {
     /// The stack's length at each open MARK (Python's metastack).
     marks: Vec<usize>,
     memo: HashMap<u64, Slot>,
+    /// The stack index of each memo entry's value while it is on the stack.
+    live: HashMap<u64, usize>,
     /// Bytes the values may still take.
     budget: usize,
     limit: usize,
@@ -732,7 +774,7 @@ impl Machine {
             ));
         }
         self.spend(own_bytes(&value))?;
-        self.stack.push(Slot { value, depth });
+        self.stack.push(Slot::new(value, depth));
         Ok(())
     }
     fn leaf(&mut self, value: Value) -> PResult<()> {
@@ -750,7 +792,24 @@ impl Machine {
     }
     fn pop(&mut self) -> PResult<Slot> {
         let i = self.top_index()?;
-        Ok(self.stack.remove(i))
+        let slot = self.stack.remove(i);
+        self.refresh_memo(&slot)?;
+        Ok(slot)
+    }
+    /// Copies a value that grew after it was put into the memo again, as it leaves the stack.
+    fn refresh_memo(&mut self, slot: &Slot) -> PResult<()> {
+        for id in &slot.memo_ids {
+            self.live.remove(id);
+        }
+        if slot.grown {
+            for &id in &slot.memo_ids {
+                let Some(copy) = charged_copy(&mut self.budget, slot) else {
+                    return self.over_budget();
+                };
+                self.memo.insert(id, copy);
+            }
+        }
+        Ok(())
     }
     /// The values above the last MARK, and the depth of the deepest.
     fn pop_mark(&mut self) -> PResult<(Vec<Value>, usize)> {
@@ -759,6 +818,9 @@ impl Machine {
             .pop()
             .ok_or_else(|| PickleError("pickle mark not found".into()))?;
         let slots = self.stack.split_off(m.min(self.stack.len()));
+        for slot in &slots {
+            self.refresh_memo(slot)?;
+        }
         let depth = slots.iter().map(|s| s.depth).max().unwrap_or(0);
         Ok((slots.into_iter().map(|s| s.value).collect(), depth))
     }
@@ -770,6 +832,7 @@ impl Machine {
     fn grow_top(&mut self, child_depth: usize) -> PResult<&mut Value> {
         let top = self.top()?;
         top.depth = top.depth.max(child_depth + 1);
+        top.grown |= !top.memo_ids.is_empty();
         if top.depth > MAX_DEPTH {
             return err(format!(
                 "the pickle nests values deeper than {MAX_DEPTH} levels"
@@ -790,10 +853,17 @@ impl Machine {
         self.spend(2 * std::mem::size_of::<(u64, Slot)>())?;
         let slot = self.copy_top()?;
         self.memo.insert(id, slot);
+        let i = self.top_index()?;
+        // An id put again names the new value only.
+        if let Some(j) = self.live.insert(id, i) {
+            self.stack[j].memo_ids.retain(|&k| k != id);
+        }
+        self.stack[i].memo_ids.push(id);
         Ok(())
     }
     fn memo_get(&mut self, id: u64) -> PResult<()> {
-        let Some(slot) = self.memo.get(&id) else {
+        let on_stack = self.live.get(&id).and_then(|&i| self.stack.get(i));
+        let Some(slot) = on_stack.filter(|s| s.grown).or_else(|| self.memo.get(&id)) else {
             return err(format!("pickle memo entry {id} missing"));
         };
         match charged_copy(&mut self.budget, slot) {
@@ -857,6 +927,7 @@ pub fn unpickle_prefix(
         stack: Vec::with_capacity(256),
         marks: Vec::new(),
         memo: HashMap::new(),
+        live: HashMap::new(),
         budget: limit,
         limit,
     };
@@ -1117,7 +1188,9 @@ pub fn unpickle_prefix(
         }
     }
     *budget = m.budget;
-    Ok((m.pop()?.value, r.pos))
+    // The result, not copied again for a memo that no opcode reads any more.
+    let i = m.top_index()?;
+    Ok((m.stack.swap_remove(i).value, r.pos))
 }
 
 #[cfg(test)]
@@ -1143,6 +1216,17 @@ mod tests {
         assert_eq!(ns.get("feature").and_then(Value::as_i64), Some(64));
         assert_eq!(ns.get("dataset").and_then(Value::as_str), Some("NYU"));
         assert!(ns.foreign_calls(8).is_empty());
+    }
+
+    /// A container referenced again through the memo reads as what it holds in the end, not
+    /// as it was when it was put there (empty): `a = [1, 2]; {'x': a, 'y': a, 'z': {'k': a}}`.
+    #[test]
+    fn shared_references_read_whole() {
+        let v = unpickle(b"\x80\x02}q\x00(X\x01\x00\x00\x00xq\x01]q\x02(K\x01K\x02eX\x01\x00\x00\x00yq\x03h\x02X\x01\x00\x00\x00zq\x04}q\x05X\x01\x00\x00\x00kq\x06h\x02su.").unwrap();
+        let a = Value::List(vec![Value::Int(1), Value::Int(2)]);
+        assert_eq!(v.get("x"), Some(&a));
+        assert_eq!(v.get("y"), Some(&a));
+        assert_eq!(v.get("z").and_then(|z| z.get("k")), Some(&a));
     }
 
     #[test]
