@@ -30,6 +30,9 @@ impl Input {
     }
 }
 
+/// The extension of the labels `predict` writes after an image's stem.
+pub const LABELS_EXTENSION: &str = "labels.npy";
+
 /// Image file extensions `predict` reads from folders.
 const IMAGE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
 
@@ -40,14 +43,21 @@ fn is_image(p: &Path) -> bool {
             .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
 }
 
-/// The images in `dir`, sorted by name; with `nyu_colour`, only NYUv2's `NAME_color.*`.
+/// The images in `dir`, sorted by name; with `nyu_colour`, only NYUv2's `NAME_color.*`. A
+/// `NAME.png` beside `NAME.labels.npy` is the rendering an earlier `predict` wrote there, not
+/// an input.
 fn images_in(dir: &Path, nyu_colour: bool) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
         let p = e
             .with_context(|| format!("reading {}", dir.display()))?
             .path();
-        if is_image(&p) && (!nyu_colour || crate::common::stem(&p).ends_with("_color")) {
+        let rendering = p.extension().is_some_and(|e| e == "png")
+            && p.with_extension(LABELS_EXTENSION).is_file();
+        if is_image(&p)
+            && !rendering
+            && (!nyu_colour || crate::common::stem(&p).ends_with("_color"))
+        {
             out.push(p);
         }
     }

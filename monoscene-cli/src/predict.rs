@@ -24,7 +24,9 @@ pub struct Args {
     model: ModelArgs,
     /// RGB images (PNG or JPEG), or folders of them. A NYUv2 image `NAME_color.jpg` takes its
     /// camera from `NAME.bin` beside it unless `--scan` names one; from a folder of a NYUv2
-    /// model only the `*_color` images are read. The model is loaded once for all of them.
+    /// model only the `*_color` images are read, and from any folder no `NAME.png` beside a
+    /// `NAME.labels.npy` (an earlier prediction's rendering). The model is loaded once for all
+    /// of them.
     #[arg(long, num_args = 1.., required_unless_present = "sequence")]
     image: Vec<PathBuf>,
     /// A SemanticKITTI sequence folder (`image_2/*.png` and `calib.txt`) or a KITTI-360 one
@@ -208,7 +210,7 @@ pub fn write_outputs(
     // All of the outputs or none: each is staged, then all are renamed into place.
     let mut set = OutputSet::new();
     set.stage_bytes(
-        &out.join(format!("{stem}.labels.npy")),
+        &out.join(format!("{stem}.{}", inputs::LABELS_EXTENSION)),
         &npy_u8(&pred.dims, &pred.labels),
     )?;
     stages.mark("labels.npy");
@@ -242,7 +244,7 @@ pub fn write_outputs(
 }
 
 /// The extensions of the files predict writes, after the image's stem.
-const OUTPUTS: [&str; 5] = ["labels.npy", "png", "ply", "html", "logits.npy"];
+const OUTPUTS: [&str; 5] = [inputs::LABELS_EXTENSION, "png", "ply", "html", "logits.npy"];
 
 /// The inputs of the command line, checked, with no output replacing an input file.
 fn inputs(a: &Args, dataset: Dataset) -> Result<Vec<Input>> {

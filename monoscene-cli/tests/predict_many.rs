@@ -244,6 +244,16 @@ fn a_folder_of_nyu_images_is_predicted_with_one_model_load() {
     assert_eq!(files_in(&strict), want, "both sets, nothing else");
     assert_eq!(String::from_utf8_lossy(&st.stdout).lines().count(), 8);
 
+    // Predicted into its own folder twice: the second run reads the images, not the first
+    // run's renderings beside their labels.
+    for _ in 0..2 {
+        let st = run_strict(&good, &good);
+        assert_success(&st);
+        assert_eq!(String::from_utf8_lossy(&st.stdout).lines().count(), 8);
+    }
+    assert_eq!(files_in(&good).len(), 4 + want.len());
+    assert_eq!(read_npy_u8(&good.join("a_color.labels.npy")), a);
+
     // With a camera of its own (--intrinsics), a folder's every PNG and JPEG is an input.
     let custom = tmp.path().join("custom");
     let st = run_predict(
