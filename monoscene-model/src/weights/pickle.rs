@@ -302,19 +302,35 @@ impl Value {
                 let [_, shape, dtype, Value::Bool(false), data] = st else {
                     return None;
                 };
-                let count = shape.as_seq()?.iter().try_fold(1usize, |n, d| {
-                    n.checked_mul(usize::try_from(d.as_i64()?).ok()?)
-                })?;
-                // A hyper-parameter's array is short; each value read takes tens of bytes.
-                if count > MAX_PLAIN_VALUES {
+                numpy_array(shape, dtype, data)
+            }
+            // Protocol 5: _frombuffer(data, dtype, shape, order); one dimension reads the same
+            // in either order.
+            ("numpy.core.numeric" | "numpy._core.numeric", "_frombuffer") => {
+                let [data, dtype, shape, Value::Str(order)] = args else {
                     return None;
-                }
-                let values = numpy_values(dtype, &raw_bytes(data)?)?;
-                (values.len() == count).then_some(Value::List(values))
+                };
+                let dims = shape.as_seq()?;
+                (order == "C" || dims.len() <= 1).then_some(())?;
+                numpy_array(shape, dtype, data)
             }
             _ => None,
         }
     }
+}
+
+/// A numpy array of `shape` and `dtype` in C order, from its `data`, as the flat list of its
+/// values.
+fn numpy_array(shape: &Value, dtype: &Value, data: &Value) -> Option<Value> {
+    let count = shape.as_seq()?.iter().try_fold(1usize, |n, d| {
+        n.checked_mul(usize::try_from(d.as_i64()?).ok()?)
+    })?;
+    // A hyper-parameter's array is short; each value read takes tens of bytes.
+    if count > MAX_PLAIN_VALUES {
+        return None;
+    }
+    let values = numpy_values(dtype, &raw_bytes(data)?)?;
+    (values.len() == count).then_some(Value::List(values))
 }
 
 /// The value an OmegaConf container or node (a Hydra config saved as hyper-parameters) holds,
@@ -338,8 +354,8 @@ fn omegaconf_data(state: &Value) -> Option<Value> {
 /// The most values a numpy array read as plain data holds (class weights: one a class).
 const MAX_PLAIN_VALUES: usize = 1 << 16;
 
-/// The bytes of a pickled `bytes`, or of `_codecs.encode(text, 'latin1')`, which pickle
-/// protocol 2 writes for them.
+/// The bytes of a pickled `bytes`, or of `_codecs.encode(text, 'latin1')` or `bytes()`, which
+/// pickle protocol 2 writes for them.
 fn raw_bytes(v: &Value) -> Option<Vec<u8>> {
     match v {
         Value::Bytes(b) => Some(b.clone()),
@@ -347,6 +363,10 @@ fn raw_bytes(v: &Value) -> Option<Vec<u8>> {
             let Value::Global { module, name } = &**class else {
                 return None;
             };
+            let empty = matches!(module.as_str(), "builtins" | "__builtin__") && name == "bytes";
+            if empty && args.as_seq()?.is_empty() {
+                return Some(Vec::new());
+            }
             let [Value::Str(text), Value::Str(codec)] = args.as_seq()? else {
                 return None;
             };
@@ -418,8 +438,12 @@ pub const DATA_CALLABLES: &[(&str, &str)] = &[
     ("numpy._core.multiarray", "scalar"),
     ("numpy.core.multiarray", "_reconstruct"),
     ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.numeric", "_frombuffer"),
+    ("numpy._core.numeric", "_frombuffer"),
     ("numpy", "dtype"),
     ("numpy", "ndarray"),
+    ("builtins", "bytes"),
+    ("__builtin__", "bytes"),
     ("_codecs", "encode"),
     ("torch.torch_version", "TorchVersion"),
     ("torch", "device"),
@@ -1227,6 +1251,26 @@ mod tests {
         assert_eq!(v.get("x"), Some(&a));
         assert_eq!(v.get("y"), Some(&a));
         assert_eq!(v.get("z").and_then(|z| z.get("k")), Some(&a));
+    }
+
+    /// numpy arrays of protocols 2 (`_reconstruct`) and 5 (`_frombuffer`), empty ones too,
+    /// read as their values; a Fortran-ordered one of two dimensions is not read.
+    #[test]
+    fn numpy_arrays_of_both_protocols_and_empty_ones_are_read() {
+        for data in [
+            &b"\x80\x02\x7d\x71\x00\x28\x58\x01\x00\x00\x00\x61\x71\x01\x63\x6e\x75\x6d\x70\x79\x2e\x5f\x63\x6f\x72\x65\x2e\x6d\x75\x6c\x74\x69\x61\x72\x72\x61\x79\x0a\x5f\x72\x65\x63\x6f\x6e\x73\x74\x72\x75\x63\x74\x0a\x71\x02\x63\x6e\x75\x6d\x70\x79\x0a\x6e\x64\x61\x72\x72\x61\x79\x0a\x71\x03\x4b\x00\x85\x71\x04\x63\x5f\x63\x6f\x64\x65\x63\x73\x0a\x65\x6e\x63\x6f\x64\x65\x0a\x71\x05\x58\x01\x00\x00\x00\x62\x71\x06\x58\x06\x00\x00\x00\x6c\x61\x74\x69\x6e\x31\x71\x07\x86\x71\x08\x52\x71\x09\x87\x71\x0a\x52\x71\x0b\x28\x4b\x01\x4b\x01\x4b\x02\x86\x71\x0c\x63\x6e\x75\x6d\x70\x79\x0a\x64\x74\x79\x70\x65\x0a\x71\x0d\x58\x02\x00\x00\x00\x66\x34\x71\x0e\x89\x88\x87\x71\x0f\x52\x71\x10\x28\x4b\x03\x58\x01\x00\x00\x00\x3c\x71\x11\x4e\x4e\x4e\x4a\xff\xff\xff\xff\x4a\xff\xff\xff\xff\x4b\x00\x74\x71\x12\x62\x89\x68\x05\x58\x09\x00\x00\x00\x00\x00\xc2\x80\x3f\x00\x00\x00\x40\x71\x13\x68\x07\x86\x71\x14\x52\x71\x15\x74\x71\x16\x62\x58\x01\x00\x00\x00\x65\x71\x17\x68\x02\x68\x03\x4b\x00\x85\x71\x18\x68\x09\x87\x71\x19\x52\x71\x1a\x28\x4b\x01\x4b\x00\x85\x71\x1b\x68\x10\x89\x63\x5f\x5f\x62\x75\x69\x6c\x74\x69\x6e\x5f\x5f\x0a\x62\x79\x74\x65\x73\x0a\x71\x1c\x29\x52\x71\x1d\x74\x71\x1e\x62\x58\x01\x00\x00\x00\x66\x71\x1f\x68\x02\x68\x03\x4b\x00\x85\x71\x20\x68\x09\x87\x71\x21\x52\x71\x22\x28\x4b\x01\x4b\x02\x4b\x02\x86\x71\x23\x68\x10\x88\x68\x05\x58\x14\x00\x00\x00\x00\x00\xc2\x80\x3f\x00\x00\xc2\x80\x3f\x00\x00\xc2\x80\x3f\x00\x00\xc2\x80\x3f\x71\x24\x68\x07\x86\x71\x25\x52\x71\x26\x74\x71\x27\x62\x75\x2e"[..],
+            &b"\x80\x05\x95\xd4\x00\x00\x00\x00\x00\x00\x00\x7d\x94\x28\x8c\x01\x61\x94\x8c\x13\x6e\x75\x6d\x70\x79\x2e\x5f\x63\x6f\x72\x65\x2e\x6e\x75\x6d\x65\x72\x69\x63\x94\x8c\x0b\x5f\x66\x72\x6f\x6d\x62\x75\x66\x66\x65\x72\x94\x93\x94\x28\x96\x08\x00\x00\x00\x00\x00\x00\x00\x00\x00\x80\x3f\x00\x00\x00\x40\x94\x8c\x05\x6e\x75\x6d\x70\x79\x94\x8c\x05\x64\x74\x79\x70\x65\x94\x93\x94\x8c\x02\x66\x34\x94\x89\x88\x87\x94\x52\x94\x28\x4b\x03\x8c\x01\x3c\x94\x4e\x4e\x4e\x4a\xff\xff\xff\xff\x4a\xff\xff\xff\xff\x4b\x00\x74\x94\x62\x4b\x01\x4b\x02\x86\x94\x8c\x01\x43\x94\x74\x94\x52\x94\x8c\x01\x65\x94\x68\x04\x28\x96\x00\x00\x00\x00\x00\x00\x00\x00\x94\x68\x0b\x4b\x00\x85\x94\x68\x0f\x74\x94\x52\x94\x8c\x01\x66\x94\x68\x04\x28\x96\x10\x00\x00\x00\x00\x00\x00\x00\x00\x00\x80\x3f\x00\x00\x80\x3f\x00\x00\x80\x3f\x00\x00\x80\x3f\x94\x68\x0b\x4b\x02\x4b\x02\x86\x94\x8c\x01\x46\x94\x74\x94\x52\x94\x75\x2e"[..],
+        ] {
+            let v = unpickle(data).unwrap();
+            let array = |k: &str| v.get(k).and_then(Value::plain_data);
+            assert_eq!(
+                array("a"),
+                Some(Value::List(vec![Value::Float(1.0), Value::Float(2.0)]))
+            );
+            assert_eq!(array("e"), Some(Value::List(Vec::new())));
+            assert_eq!(array("f"), None);
+            assert!(v.foreign_calls(8).is_empty(), "{:?}", v.foreign_calls(8));
+        }
     }
 
     /// A numpy dtype referenced again through the memo keeps its byte order (set by `BUILD`
