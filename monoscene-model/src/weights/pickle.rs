@@ -697,6 +697,17 @@ fn call(callable: Value, args: Value) -> PResult<Value> {
                     .unwrap_or_default();
                 return Ok(Value::Set(items));
             }
+            // Protocols 0 and 1 build an instance as _reconstructor(cls, object, None): an
+            // instance of cls, its state set by BUILD after.
+            ("copy_reg", "_reconstructor") | ("copyreg", "_reconstructor") => {
+                if let Some([cls @ Value::Global { .. }, Value::Global { name, .. }, Value::None]) =
+                    args.as_seq()
+                {
+                    if name == "object" {
+                        return call(cls.clone(), Value::Tuple(Vec::new()));
+                    }
+                }
+            }
             _ => {}
         }
     }
@@ -1269,6 +1280,20 @@ mod tests {
             );
             assert_eq!(array("e"), Some(Value::List(Vec::new())));
             assert_eq!(array("f"), None);
+            assert!(v.foreign_calls(8).is_empty(), "{:?}", v.foreign_calls(8));
+        }
+    }
+
+    /// Protocols 0 and 1 build an instance through `copy_reg._reconstructor`: an argparse
+    /// Namespace of theirs reads as one of protocol 2.
+    #[test]
+    fn instances_of_protocols_0_and_1_read_as_their_class() {
+        for data in [&b"\x28\x64\x70\x30\x0a\x56\x68\x70\x0a\x70\x31\x0a\x63\x63\x6f\x70\x79\x5f\x72\x65\x67\x0a\x5f\x72\x65\x63\x6f\x6e\x73\x74\x72\x75\x63\x74\x6f\x72\x0a\x70\x32\x0a\x28\x63\x61\x72\x67\x70\x61\x72\x73\x65\x0a\x4e\x61\x6d\x65\x73\x70\x61\x63\x65\x0a\x70\x33\x0a\x63\x5f\x5f\x62\x75\x69\x6c\x74\x69\x6e\x5f\x5f\x0a\x6f\x62\x6a\x65\x63\x74\x0a\x70\x34\x0a\x4e\x74\x70\x35\x0a\x52\x70\x36\x0a\x28\x64\x70\x37\x0a\x56\x66\x65\x61\x74\x75\x72\x65\x0a\x70\x38\x0a\x49\x36\x34\x0a\x73\x56\x64\x61\x74\x61\x73\x65\x74\x0a\x70\x39\x0a\x56\x4e\x59\x55\x0a\x70\x31\x30\x0a\x73\x62\x73\x2e"[..], &b"\x7d\x71\x00\x58\x02\x00\x00\x00\x68\x70\x71\x01\x63\x63\x6f\x70\x79\x5f\x72\x65\x67\x0a\x5f\x72\x65\x63\x6f\x6e\x73\x74\x72\x75\x63\x74\x6f\x72\x0a\x71\x02\x28\x63\x61\x72\x67\x70\x61\x72\x73\x65\x0a\x4e\x61\x6d\x65\x73\x70\x61\x63\x65\x0a\x71\x03\x63\x5f\x5f\x62\x75\x69\x6c\x74\x69\x6e\x5f\x5f\x0a\x6f\x62\x6a\x65\x63\x74\x0a\x71\x04\x4e\x74\x71\x05\x52\x71\x06\x7d\x71\x07\x28\x58\x07\x00\x00\x00\x66\x65\x61\x74\x75\x72\x65\x71\x08\x4b\x40\x58\x07\x00\x00\x00\x64\x61\x74\x61\x73\x65\x74\x71\x09\x58\x03\x00\x00\x00\x4e\x59\x55\x71\x0a\x75\x62\x73\x2e"[..]] {
+            let v = unpickle(data).unwrap();
+            let hp = v.get("hp").unwrap();
+            assert_eq!(hp.class_name().as_deref(), Some("argparse.Namespace"));
+            assert_eq!(hp.get("feature").and_then(Value::as_i64), Some(64));
+            assert_eq!(hp.get("dataset").and_then(Value::as_str), Some("NYU"));
             assert!(v.foreign_calls(8).is_empty(), "{:?}", v.foreign_calls(8));
         }
     }
