@@ -11,9 +11,10 @@
 //! proportional to the pickle's size (so a few hundred bytes cannot ask for exponential
 //! memory or quadratic time). Every length is checked against the bytes that remain.
 //!
-//! Limitation: the memo holds copies, so a container fetched from the memo (`BINGET`) after
-//! being filled is seen as it was when it was memoised (torch's writer fetches only classes,
-//! strings and finished tensors). Copies also mean a pickle cannot build a cycle.
+//! The memo holds copies, not shared objects: a container fetched from the memo (`BINGET`)
+//! reads as it is when fetched, copied from the stack while it is built there, or from a copy
+//! made when it left the stack (filled then). A reference of a container to itself reads as
+//! the container was when the reference was made, so a pickle cannot build a cycle.
 
 use crate::error::brief;
 use candle_core::DType;
