@@ -8,25 +8,36 @@ for a failure of the computation itself.
 """
 
 import os
-from typing import Any, Dict, List, Literal, Optional, Tuple, Union, overload
+from typing import Any, Dict, List, Literal, Optional, Tuple, Union, final, overload
 
 import numpy as np
 import numpy.typing as npt
 
+__all__ = [
+    "__version__",
+    "Camera",
+    "Predictor",
+    "export_onnx",
+    "load_checkpoint",
+    "ssc_metrics",
+    "write_html",
+]
+
 __version__: str
 
-PathLike = Union[str, os.PathLike]
-Image = Union[PathLike, npt.NDArray[np.uint8]]
+_PathLike = Union[str, os.PathLike[str]]
+_Image = Union[_PathLike, npt.NDArray[np.uint8]]
 
+@final
 class Camera:
     """Where an image's camera comes from."""
 
     @staticmethod
-    def nyu_scan(path: PathLike) -> "Camera":
+    def nyu_scan(path: _PathLike) -> "Camera":
         """The camera of a NYUv2 ``.bin`` scan (pose and volume origin); the image must be
         the dataset's 640x480. A missing file raises ``FileNotFoundError``."""
     @staticmethod
-    def kitti(calib: PathLike) -> "Camera":
+    def kitti(calib: _PathLike) -> "Camera":
         """The camera of a SemanticKITTI sequence's ``calib.txt`` (``P2`` and ``Tr``)."""
     @staticmethod
     def kitti360() -> "Camera":
@@ -41,18 +52,20 @@ class Camera:
         looking along its z, image y down; ``None`` places the dataset's volume in front of
         the camera)."""
 
+@final
 class Predictor:
     """A loaded MonoScene network: labels from an image and its camera."""
 
     @staticmethod
     def load(
-        path: PathLike, threads: Optional[int] = None, device: str = "cpu"
+        path: _PathLike, threads: Optional[int] = None, device: str = "cpu"
     ) -> "Predictor":
         """Loads an official Lightning ``.ckpt`` (no pickle is executed) or a
         ``.safetensors`` of ours onto ``device`` (``"cpu"``, ``"cuda"`` or ``"cuda:N"``; CUDA
         needs a build with the ``cuda`` feature, else RuntimeError; an unknown name is
-        ValueError); ``threads`` sets the size of its own CPU thread pool (default: one
-        thread per core, shared)."""
+        ValueError); ``threads`` sets the size of its own CPU thread pool, 1 to 1024
+        (default: one thread per core, shared). A process forked after monoscene started its
+        threads raises RuntimeError: give multiprocessing the ``"spawn"`` start method."""
     @property
     def dataset(self) -> Literal["NYU", "kitti", "kitti_360"]:
         """The dataset geometry the network was trained for."""
@@ -64,20 +77,21 @@ class Predictor:
         """The class names, index = class id (0 = empty)."""
     @overload
     def predict(
-        self, image: Image, camera: Camera, logits: Literal[False] = False
+        self, image: _Image, camera: Camera, logits: Literal[False] = False
     ) -> npt.NDArray[np.uint8]: ...
     @overload
     def predict(
-        self, image: Image, camera: Camera, logits: Literal[True]
+        self, image: _Image, camera: Camera, logits: Literal[True]
     ) -> Tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32]]: ...
-    def predict(self, image: Image, camera: Camera, logits: bool = False) -> Any:
+    @overload
+    def predict(self, image: _Image, camera: Camera, logits: bool = False) -> Any:
         """Predicts one image: ``image`` a path or an ``(H, W, 3)`` C-contiguous uint8 RGB
         array, ``camera`` a :class:`Camera`. Returns the labels, a uint8 array of
         ``grid_shape``; with ``logits=True`` the pair ``(labels, logits)``, the logits a
         float32 array ``(C, X, Y, Z)``. The GIL is released while the network runs."""
 
 def load_checkpoint(
-    path: PathLike,
+    path: _PathLike,
 ) -> Tuple[Dict[str, npt.NDArray[Any]], Dict[str, Any]]:
     """Reads a MonoScene checkpoint (official ``.ckpt`` or our ``.safetensors``), or any torch
     state dict (a ``.pth``, zip or of torch < 1.6), without executing any of its pickle: a safe
@@ -90,8 +104,8 @@ def load_checkpoint(
     call anything beyond plain data is read as inert data, with a ``UserWarning``."""
 
 def export_onnx(
-    checkpoint: PathLike,
-    output: PathLike,
+    checkpoint: _PathLike,
+    output: _PathLike,
     opset: int = 17,
     fp16: bool = False,
     image_size: Optional[Tuple[int, int]] = None,
@@ -104,9 +118,9 @@ def export_onnx(
     ``parameter_count``)."""
 
 def write_html(
-    path: PathLike,
+    path: _PathLike,
     labels: npt.NDArray[np.uint8],
-    image: Image,
+    image: _Image,
     camera: Camera,
     dataset: str = "NYU",
     truth: Optional[npt.NDArray[np.uint8]] = None,
@@ -126,7 +140,8 @@ def ssc_metrics(
     """The semantic scene completion scores of ``pred`` against ``target``, as the
     reference's ``SSCMetrics``: ``pred`` class ids of the target's shape ``(B, X, Y, Z)``
     (or float32 scores ``(B, C, X, Y, Z)``, argmax'ed), ``target`` class ids with 255
-    unknown. Give ``dataset`` (``"NYU"``, ``"kitti"``) or ``n_classes``. Returns
+    unknown. Give ``dataset`` (``"NYU"``, ``"kitti"``, ``"kitti_360"``) or ``n_classes``
+    (at most 255). Returns
     ``precision``, ``recall``, ``iou`` (scene completion), ``miou``, ``iou_per_class``,
     ``class_names``; with ``fov_mask``, also ``in_fov`` and ``out_fov`` dicts of the same
     scores."""

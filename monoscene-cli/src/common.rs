@@ -39,6 +39,11 @@ impl Ui {
             eprintln!("{}", printable(msg.as_ref(), 2000));
         }
     }
+
+    /// Prints a warning line on stderr, quiet or not.
+    pub fn warn(&self, msg: impl AsRef<str>) {
+        eprintln!("warning: {}", printable(msg.as_ref(), 2000));
+    }
 }
 
 /// `text` as one printable line of at most `max` bytes (and three dots): control characters
@@ -160,9 +165,12 @@ impl DeviceArg {
 /// against `--preset` if given, without loading the weights (so that the other arguments can
 /// be checked before the seconds that loading takes).
 /// Says (unless quiet) which calls the file's pickle asked for that were read as inert data.
+/// `project_res` given replaces the file's 2D scales; else a file that does not say them is
+/// warned about.
 pub fn open_checkpoint(
     path: &Path,
     preset: Option<Preset>,
+    project_res: Option<&[usize]>,
     ui: &Ui,
 ) -> Result<(WeightFile, Config)> {
     if !path.exists() {
@@ -177,8 +185,23 @@ pub fn open_checkpoint(
             printable(&file.foreign_calls().join(", "), 400)
         ));
     }
-    let cfg = MonoScene::config_of(&file)
+    let mut cfg = MonoScene::config_of(&file)
         .with_context(|| format!("reading the configuration of {}", path.display()))?;
+    if let Some(res) = project_res {
+        cfg.project_res = res.to_vec();
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("--project-res: {e}"))?;
+    } else if MonoScene::project_res_from_preset(&file)? {
+        ui.warn(format!(
+            "{}: it does not say FLoSP's 2D scales (a state dict without hyper-parameters), so \
+             the {} preset's project_res {:?} is used: a network trained with other scales \
+             predicts wrong labels. `monoscene convert --project-res` writes a file that says \
+             them",
+            path.display(),
+            cfg.dataset.name(),
+            cfg.project_res
+        ));
+    }
     if let Some(p) = preset {
         let want: Dataset = p.into();
         if cfg.dataset != want {
@@ -223,7 +246,7 @@ pub struct ModelArgs {
 impl ModelArgs {
     /// [`open_checkpoint`] of these arguments.
     pub fn open(&self, ui: &Ui) -> Result<(WeightFile, Config)> {
-        open_checkpoint(&self.checkpoint, self.preset, ui)
+        open_checkpoint(&self.checkpoint, self.preset, None, ui)
     }
 
     /// [`ModelArgs::open`], for a command that builds the dataset's cameras and grids

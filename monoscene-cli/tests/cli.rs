@@ -1611,3 +1611,69 @@ fn a_stopped_predict_leaves_whole_outputs_or_none() {
         "an ignored SIGHUP stopped it"
     );
 }
+
+/// A file that does not say FLoSP's 2D scales (weights without hyper-parameters) runs with
+/// the preset's and says so, quiet or not; `convert --project-res` writes a file that says
+/// them, and predictions follow it.
+#[test]
+fn weights_without_their_scales_are_warned_about_and_convert_gives_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (image, scan) = nyu_sample();
+    let ck = small_checkpoint(tmp.path());
+    let bare = tmp.path().join("bare.safetensors");
+    let tensors = candle_core::safetensors::load(&ck, &Device::Cpu).unwrap();
+    candle_core::safetensors::save(&tensors, &bare).unwrap();
+    let predict = |ck: &Path, out: &str| {
+        let out = tmp.path().join(out);
+        let st = predict_command(
+            &["--quiet", "predict", "--no-html"],
+            ck,
+            &image,
+            &scan,
+            &out,
+        )
+        .output()
+        .unwrap();
+        assert_success(&st);
+        (
+            String::from_utf8_lossy(&st.stderr).into_owned(),
+            read_npy_u8(&out.join("NYU0001_0000_color.labels.npy")),
+        )
+    };
+    let (said, with_config) = predict(&ck, "with-config");
+    assert!(said.is_empty(), "{said}");
+    let (said, bare_labels) = predict(&bare, "bare");
+    assert!(
+        said.starts_with("warning: ")
+            && said.contains("project_res [1, 2, 4, 8]")
+            && said.contains("convert --project-res"),
+        "{said}"
+    );
+    assert_eq!(bare_labels, with_config);
+
+    let convert = |res: &str, out: &Path| {
+        bin()
+            .args(["convert", "--project-res", res, "--checkpoint"])
+            .arg(&bare)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let one = tmp.path().join("one.safetensors");
+    let st = convert("1", &one);
+    assert_success(&st);
+    assert!(
+        String::from_utf8_lossy(&st.stderr).contains("project_res [1]"),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let model = MonoScene::load(&one, &Device::Cpu).unwrap();
+    assert_eq!(model.config().project_res, [1]);
+    let (said, one_labels) = predict(&one, "one");
+    assert!(said.is_empty(), "{said}");
+    assert_ne!(one_labels, bare_labels, "one scale, not four");
+    let st = convert("1,3", &tmp.path().join("bad.safetensors"));
+    assert_one_line_error(&st, "--project-res");
+    assert!(!tmp.path().join("bad.safetensors").exists());
+}

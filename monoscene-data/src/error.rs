@@ -52,7 +52,7 @@ pub enum DataError {
     #[error("invalid argument: {0}")]
     Invalid(String),
     /// A dataset name that is none of ours (at most 40 characters of it).
-    #[error("unknown dataset {0:?} (NYU or kitti)")]
+    #[error("unknown dataset {0:?} (NYU, kitti or kitti_360)")]
     UnknownDataset(String),
     /// A candle tensor operation failed while converting to tensors.
     #[error("tensor conversion: {0}")]

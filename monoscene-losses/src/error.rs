@@ -27,10 +27,10 @@ pub enum Error {
         /// The accepted dtypes, in words.
         expected: &'static str,
     },
-    /// A label is neither a class id in `0..n_classes` nor 255 (unknown).
+    /// A label is not a class id in `0..n_classes` (nor, in a target, 255: unknown).
     #[error(
-        "`{arg}`: value {value} at flat index {index} is not a class id in 0..{n_classes} \
-         nor 255 (unknown)"
+        "`{arg}`: value {value} at flat index {index} is not a class id in 0..{n_classes}{}",
+        if *.arg == "prediction" { "" } else { " nor 255 (unknown)" }
     )]
     Label {
         /// The argument (`target` or `prediction`).

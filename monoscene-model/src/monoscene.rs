@@ -462,6 +462,17 @@ impl MonoScene {
         Ok(cfg)
     }
 
+    /// Whether [`MonoScene::config_of`] takes FLoSP's 2D scales (`project_res`) from the
+    /// dataset's preset because `file` does not say them (a bare state dict, hyper-parameters
+    /// that leave them out): no weight's shape tells them, and a network trained with others
+    /// predicts wrong labels with the preset's.
+    pub fn project_res_from_preset(file: &WeightFile) -> Result<bool> {
+        Ok(file.stored_config()?.is_none()
+            && file
+                .hyper_parameters()?
+                .is_none_or(|hp| hp.project_res.is_none()))
+    }
+
     /// Loads `file` with an explicit configuration.
     pub fn load_with_config(file: WeightFile, cfg: &Config, device: &Device) -> Result<Self> {
         cfg.validate()?;

@@ -85,21 +85,26 @@ impl ImageArg {
 
 /// A float array of exactly `shape`, for cameras (`arg` names it in errors).
 pub fn f64_matrix(obj: &Bound<'_, PyAny>, arg: &str, shape: &[usize]) -> PyResult<Vec<f64>> {
-    let expected = format!("a numpy array of shape {shape:?} (any float or integer dtype)");
-    let a = untyped(obj, arg, &expected)?;
-    if a.shape() != shape {
+    let expected = format!(
+        "a matrix of shape {shape:?} of real numbers (a numpy array of a float or integer \
+         dtype, or nested lists)"
+    );
+    let np = obj.py().import("numpy")?;
+    // Lists, tuples and tensors as numpy reads them.
+    let array = np.call_method1("asarray", (obj,)).map_err(|e| {
+        PyValueError::new_err(format!(
+            "{arg}: expected {expected}: numpy cannot read it ({e})"
+        ))
+    })?;
+    let a = untyped(&array, arg, &expected)?;
+    if a.shape() != shape || !matches!(a.dtype().kind(), b'i' | b'u' | b'f') {
         return Err(PyValueError::new_err(format!(
             "{arg}: expected {expected}, got {}",
             describe(&a)
         )));
     }
-    // numpy converts (and makes contiguous) a copy; non-numeric dtypes fail here.
-    let np = obj.py().import("numpy")?;
-    let converted = np
-        .call_method1("ascontiguousarray", (obj, "float64"))
-        .map_err(|_| {
-            PyValueError::new_err(format!("{arg}: expected {expected}, got {}", describe(&a)))
-        })?;
+    // numpy converts (and makes contiguous) a copy.
+    let converted = np.call_method1("ascontiguousarray", (&array, "float64"))?;
     elements::<f64>(&converted.cast::<PyUntypedArray>()?.clone(), arg, &expected)
 }
 

@@ -29,9 +29,13 @@ pub fn export_onnx<'py>(
     image_size: Option<(usize, usize)>,
     with_relations: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
+    crate::threads_usable()?;
+    let file = py
+        .detach(|| monoscene::model::weights::WeightFile::open(&checkpoint))
+        .or_py()?;
+    crate::warn_if_project_res_from_preset(py, &checkpoint, &file)?;
     let report = py
         .detach(|| {
-            let file = monoscene::model::weights::WeightFile::open(&checkpoint)?;
             let cfg = monoscene::model::MonoScene::config_of(&file)?;
             let mut opts = ExportOptions::for_config(&cfg);
             opts.opset = opset;
@@ -63,20 +67,51 @@ fn dataset_of(name: &str) -> PyResult<Dataset> {
     name.parse::<Dataset>().or_py()
 }
 
-/// The labels of a grid of `dims` as bytes, or a `ValueError` naming `arg`.
-fn grid_labels(obj: &Bound<'_, PyAny>, arg: &str, dims: [usize; 3]) -> PyResult<Vec<u8>> {
+/// The labels of a grid of `dims` as bytes, each a class id below `n_classes` (or, with
+/// `unknown`, 255), or a `ValueError` naming `arg`.
+fn grid_labels(
+    obj: &Bound<'_, PyAny>,
+    arg: &str,
+    dims: [usize; 3],
+    n_classes: usize,
+    unknown: bool,
+) -> PyResult<Vec<u8>> {
     let expected = format!("a C-contiguous uint8 numpy array of shape {dims:?}");
     let bad = |got: String| PyValueError::new_err(format!("{arg}: expected {expected}, got {got}"));
-    let a = obj
-        .cast::<numpy::PyArrayDyn<u8>>()
-        .map_err(|_| bad("another array or object".into()))?;
-    if a.shape() != dims || !a.is_c_contiguous() {
+    let a = obj.cast::<numpy::PyArrayDyn<u8>>().map_err(|_| {
+        bad(match obj.cast::<numpy::PyUntypedArray>() {
+            Ok(u) => format!("dtype {} and shape {:?}", u.dtype(), u.shape()),
+            Err(_) => format!(
+                "a {}",
+                obj.get_type()
+                    .name()
+                    .map(|n| n.to_string())
+                    .unwrap_or_default()
+            ),
+        })
+    })?;
+    if a.shape() != dims {
         return Err(bad(format!("shape {:?}", a.shape())));
     }
-    Ok(a.try_readonly()?
+    if !a.is_c_contiguous() {
+        return Err(bad(
+            "an array that is not C-contiguous (numpy.ascontiguousarray makes one)".into(),
+        ));
+    }
+    let labels = a
+        .try_readonly()?
         .as_slice()
         .map_err(|e| bad(e.to_string()))?
-        .to_vec())
+        .to_vec();
+    // A class id beyond the dataset's would be drawn as empty space.
+    let known = |v: u8| (v as usize) < n_classes || (unknown && v == 255);
+    if let Some((i, v)) = labels.iter().enumerate().find(|(_, &v)| !known(v)) {
+        let also = if unknown { " nor 255 (unknown)" } else { "" };
+        return Err(PyValueError::new_err(format!(
+            "{arg}: value {v} at flat index {i} is not a class id in 0..{n_classes}{also}"
+        )));
+    }
+    Ok(labels)
 }
 
 /// Writes the interactive 3D view (one self-contained HTML file) of `labels`, a uint8 grid
@@ -95,10 +130,14 @@ pub fn write_html(
     truth: Option<&Bound<'_, PyAny>>,
     title: Option<String>,
 ) -> PyResult<()> {
+    crate::threads_usable()?;
     let dataset = dataset_of(dataset)?;
     let dims = Config::preset(dataset).full_scene_size;
-    let labels = grid_labels(labels, "labels", dims)?;
-    let truth = truth.map(|t| grid_labels(t, "truth", dims)).transpose()?;
+    let n = Config::preset(dataset).n_classes;
+    let labels = grid_labels(labels, "labels", dims, n, false)?;
+    let truth = truth
+        .map(|t| grid_labels(t, "truth", dims, n, true))
+        .transpose()?;
     let image = ImageArg::extract(image)?;
     let title = title.unwrap_or_else(|| {
         path.file_stem()
@@ -148,6 +187,12 @@ pub fn ssc_metrics<'py>(
             }
         },
         (None, Some(0)) => return Err(PyValueError::new_err("n_classes: at least 1")),
+        // Class ids are uint8, 255 the unknown label.
+        (None, Some(n)) if n > 255 => {
+            return Err(PyValueError::new_err(format!(
+                "n_classes: {n} is more than 255 (class ids are 0..255, 255 the unknown label)"
+            )))
+        }
         (None, Some(n)) => SscMetrics::new(n),
         (None, None) => {
             return Err(PyValueError::new_err(

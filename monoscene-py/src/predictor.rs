@@ -106,6 +106,9 @@ pub fn prepare(
     }
 }
 
+/// The most threads a predictor's own pool may have (each is an OS thread with its stack).
+const MAX_THREADS: usize = 1024;
+
 /// A loaded MonoScene network: labels from an image and its camera.
 ///
 /// `Predictor.load(path, threads=None)` reads an official Lightning `.ckpt` (no pickle is
@@ -139,9 +142,15 @@ impl PyPredictor {
             DeviceError::Unknown(_) => PyValueError::new_err(e.to_string()),
             _ => PyRuntimeError::new_err(e.to_string()),
         })?;
+        crate::threads_usable()?;
         let pool = match threads {
             None => None,
             Some(0) => return Err(PyValueError::new_err("threads: at least 1")),
+            Some(n) if n > MAX_THREADS => {
+                return Err(PyValueError::new_err(format!(
+                    "threads: {n} is more than {MAX_THREADS}"
+                )))
+            }
             Some(n) => Some(
                 monoscene::model::ops::compute_pool(n)
                     .map_err(|e| PyRuntimeError::new_err(format!("threads: {e}")))?,
@@ -150,6 +159,10 @@ impl PyPredictor {
         let inner = py
             .detach(|| infer::Predictor::load(&path, &device))
             .or_py()?;
+        let file = py
+            .detach(|| monoscene::model::weights::WeightFile::open(&path))
+            .or_py()?;
+        crate::warn_if_project_res_from_preset(py, &path, &file)?;
         Ok(Self {
             inner: Arc::new(inner),
             pool,
@@ -193,6 +206,7 @@ impl PyPredictor {
         camera: &PyCamera,
         logits: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
+        crate::threads_usable()?;
         let image = ImageArg::extract(image)?;
         let inner = Arc::clone(&self.inner);
         let camera = &camera.0;

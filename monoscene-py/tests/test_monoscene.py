@@ -7,6 +7,7 @@ import json
 import pathlib
 import re
 import subprocess
+import sys
 import threading
 import time
 import warnings
@@ -96,7 +97,7 @@ def test_a_pinhole_camera_of_numpy_arrays(small_ckpt):
     k = np.array([[518.86, 0, 320], [0, 518.86, 240], [0, 0, 1]])
     labels = p.predict(IMAGE, monoscene.Camera.pinhole(k))
     assert labels.shape == (60, 36, 60)
-    with pytest.raises(ValueError, match=r"intrinsics: expected a numpy array of shape \[3, 3\]"):
+    with pytest.raises(ValueError, match=r"intrinsics: expected a matrix of shape \[3, 3\]"):
         monoscene.Camera.pinhole(np.eye(4))
     with pytest.raises(ValueError, match="pose"):
         monoscene.Camera.pinhole(k, np.zeros((4, 4)))
@@ -488,3 +489,120 @@ def test_omegaconf_hyper_parameters_read_as_plain_data():
     assert hparams["weight_decay"] is None and hparams["frustum_size"] == "${n_relations}"
     _, hparams = monoscene.load_checkpoint(fixtures / "torch_listconfig.ckpt")
     assert hparams["project_res"] == ["1", "4"] and hparams["class_names"] == ["a", "b"]
+
+
+def test_stub_matches_the_module(tmp_path):
+    pytest.importorskip("mypy", reason="mypy is not installed (.ci/run installs it)")
+    here = pathlib.Path(__file__).parent
+    for args in (["mypy.stubtest", "monoscene", "--allowlist", str(here / "stubtest_allowlist.txt")],
+                 ["mypy", "--strict", "--cache-dir", str(tmp_path / "cache"),
+                  str(here / "typed_usage.py")]):
+        run = subprocess.run([sys.executable, "-m", *args], cwd=tmp_path, capture_output=True,
+                             text=True)
+        assert run.returncode == 0, run.stdout + run.stderr
+
+
+def run_python(code, timeout=120):
+    """Runs `code` in a fresh interpreter; its output."""
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=timeout)
+    return run.returncode, run.stdout + run.stderr
+
+
+def test_ctrl_c_in_the_first_predict_is_a_keyboard_interrupt(small_ckpt):
+    # The first array a process makes used to import numpy's C API there, where the pending
+    # signal made the import fail, and that panicked.
+    code, out = run_python(f"""
+import os, signal, threading, time, monoscene
+p = monoscene.Predictor.load({str(small_ckpt)!r})
+cam = monoscene.Camera.nyu_scan({str(SCAN)!r})
+threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+start = time.time()
+try:
+    p.predict({str(IMAGE)!r}, cam)
+    time.sleep(5)
+    print("not interrupted")
+except KeyboardInterrupt:
+    print("interrupted after", time.time() - start)
+print(p.predict({str(IMAGE)!r}, cam).shape)
+""")
+    assert code == 0 and "PanicException" not in out, out
+    assert "interrupted" in out and "(60, 36, 60)" in out, out
+
+
+def test_a_process_forked_after_the_threads_started_is_told_not_hung(small_ckpt):
+    code, out = run_python(f"""
+import multiprocessing as mp, monoscene
+p = monoscene.Predictor.load({str(small_ckpt)!r})
+cam = monoscene.Camera.nyu_scan({str(SCAN)!r})
+p.predict({str(IMAGE)!r}, cam)
+def child(_):
+    try:
+        monoscene.Predictor.load({str(small_ckpt)!r})
+        return "loaded"
+    except RuntimeError as e:
+        return str(e)
+with mp.get_context("fork").Pool(1) as pool:
+    print(pool.map(child, [0], chunksize=1)[0])
+with mp.get_context("spawn").Pool(1) as pool:
+    pass
+""")
+    assert code == 0, out
+    assert "forked after monoscene started its threads" in out and "spawn" in out, out
+
+
+def test_bounds_on_threads_and_classes():
+    with pytest.raises(ValueError, match="more than 1024"):
+        monoscene.Predictor.load("no-such.safetensors", threads=1 << 40)
+    labels = np.zeros((1, 4, 4, 4), np.uint8)
+    with pytest.raises(ValueError, match="more than 255"):
+        monoscene.ssc_metrics(labels, labels, n_classes=1 << 40)
+    assert len(monoscene.ssc_metrics(labels, labels, n_classes=255)["iou_per_class"]) == 255
+    with pytest.raises(ValueError, match=r"not a class id in 0..12$"):
+        monoscene.ssc_metrics(labels + 255, labels, dataset="NYU")
+    with pytest.raises(ValueError, match="kitti_360"):
+        monoscene.ssc_metrics(labels, labels, dataset="mars")
+
+
+def test_a_pinhole_camera_from_lists_and_refused_kinds():
+    k = [[518.9, 0, 320], [0, 519.5, 240], [0, 0, 1]]
+    assert repr(monoscene.Camera.pinhole(k)) == "Camera.pinhole(...)"
+    monoscene.Camera.pinhole(tuple(map(tuple, k)),
+                             [[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]])
+    with pytest.raises(ValueError, match="complex"):
+        monoscene.Camera.pinhole(np.array(k, np.complex128))
+    with pytest.raises(ValueError, match="numpy cannot read it"):
+        monoscene.Camera.pinhole([[1, 2], [3]])
+    with pytest.raises(ValueError, match=r"shape \[2, 2\]"):
+        monoscene.Camera.pinhole([[1, 2], [3, 4]])
+
+
+def test_write_html_says_what_is_wrong_with_the_labels(tmp_path):
+    cam = monoscene.Camera.nyu_scan(SCAN)
+    grid = np.zeros((60, 36, 60), np.uint8)
+    out = tmp_path / "v.html"
+    with pytest.raises(ValueError, match="not C-contiguous"):
+        monoscene.write_html(out, np.asfortranarray(grid), IMAGE, cam)
+    with pytest.raises(ValueError, match="dtype int64"):
+        monoscene.write_html(out, grid.astype(np.int64), IMAGE, cam)
+    bad = grid.copy()
+    bad[1, 2, 3] = 200
+    with pytest.raises(ValueError, match="value 200 at flat index 2283 is not a class id"):
+        monoscene.write_html(out, bad, IMAGE, cam)
+    truth = grid.copy()
+    truth[0, 0, 0] = 255
+    monoscene.write_html(out, grid, IMAGE, cam, truth=truth)
+    assert out.stat().st_size > 0
+
+
+def test_sets_and_bytes_in_hyper_parameters_are_data(tmp_path):
+    import pickle
+    fragment = pickle.dumps({"tags": {"a"}, "blob": b"\x00\xff"}, protocol=2)[2:-1]
+    data = (b"\x80\x02}(" + pk_str("state_dict") + b"}(" + pk_str("w") + pk_tensor("0", 4) + b"u"
+            + pk_str("hyper_parameters") + fragment + b"u.")
+    p = torch_zip(tmp_path / "set.ckpt", data,
+                  [("archive/data/0", np.arange(4, dtype="<f4").tobytes())])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, hparams = monoscene.load_checkpoint(p)
+    assert hparams["tags"] == ["a"] and hparams["blob"] == b"\x00\xff"

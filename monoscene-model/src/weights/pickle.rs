@@ -283,6 +283,8 @@ impl Value {
             ("omegaconf.dictconfig" | "omegaconf.listconfig" | "omegaconf.nodes", _) => {
                 omegaconf_data(state.as_deref()?)
             }
+            // Protocol 2's bytes (see `raw_bytes`).
+            ("_codecs", "encode") => raw_bytes(self).map(Value::Bytes),
             ("torch", "Size") => {
                 let dims = args.first()?.as_seq()?;
                 dims.iter()
@@ -691,7 +693,7 @@ fn call(callable: Value, args: Value) -> PResult<Value> {
                 }
                 return err("_rebuild_from_type_v2 with bad arguments");
             }
-            ("builtins", "set") | ("builtins", "frozenset") => {
+            ("builtins" | "__builtin__", "set" | "frozenset") => {
                 let items = into_seq(args)
                     .and_then(|a| a.into_iter().next())
                     .and_then(into_seq)
