@@ -5,9 +5,10 @@
 //! forward takes, so the camera can change without re-exporting:
 //!
 //! * `img` float32 `[1, 3, H, W]`: the image, normalised as in training (see the sidecar);
-//! * `projected_pix` int64 `[N, 2]`: pixel (x, y) at full image resolution of every voxel
-//!   centroid of the projection grid, in the dataset's voxel order;
-//! * `fov_mask` bool `[N]`: whether each voxel projects inside the image;
+//! * `projected_pix` int64 `[N, 2]`: pixel (x, y) in `img` (its `H x W`: for a network trained
+//!   on downscaled images, the camera's pixel divided by the factor) of every voxel centroid of
+//!   the projection grid, in the dataset's voxel order;
+//! * `fov_mask` bool `[N]`: whether each voxel projects inside `img`;
 //!
 //! and whose outputs are `ssc_logit` float32 `[1, classes, X, Y, Z]` and, with
 //! [`ExportOptions::with_relations`], the CRP's `p_logits` `[1, relations, supervoxels, N]`.
@@ -319,13 +320,19 @@ pub fn build_model(model: &MonoScene, opts: &ExportOptions) -> Result<BuiltModel
             "projected_pix",
             "int64",
             &pix.shape,
-            format!("pixel (x, y) at full image resolution of every voxel centroid of the projection grid, {order}"),
+            format!(
+                "pixel (x, y) in img ({h}x{w}; for a network trained on downscaled images the \
+                 camera's pixel divided by the factor, rounded down) of every voxel centroid of \
+                 the projection grid, {order}",
+                h = opts.image_size[0],
+                w = opts.image_size[1]
+            ),
         ),
         spec(
             "fov_mask",
             "bool",
             &fov.shape,
-            format!("true where the voxel projects inside the image, {order}"),
+            format!("true where the voxel projects inside img, {order}"),
         ),
     ];
     let classes = opts
@@ -459,13 +466,11 @@ pub fn export_onnx(
         .as_ref()
         .map(|g| (g.node.len(), g.initializer.len()))
         .unwrap_or_default();
-    let written = write::write_model(model, path, external)?;
-    let sidecar_written = if opts.sidecar {
-        write::write_atomic(&sidecar_path, text.as_bytes())?;
-        Some(sidecar_path)
-    } else {
-        None
-    };
+    let sidecar = opts
+        .sidecar
+        .then_some((sidecar_path.as_path(), text.as_bytes()));
+    let written = write::write_model(model, path, external, sidecar)?;
+    let sidecar_written = opts.sidecar.then_some(sidecar_path);
     Ok(ExportReport {
         model_path: path.to_path_buf(),
         model_bytes: written.model_bytes,

@@ -1,6 +1,7 @@
 //! Writing an ONNX model: one protobuf file, or the protobuf plus an external-data file
 //! holding the large initializers (ONNX's convention for models past protobuf's 2 GB
-//! limit); every file is written to a temporary sibling and renamed into place.
+//! limit); every file is written to a temporary sibling, and the files of one model (with
+//! its sidecar) are moved into place together ([`monoscene_data::error::commit_all`]).
 
 use crate::error::{ExportError, Result};
 use crate::onnx::{tensor_proto::DataLocation, ModelProto, StringStringEntryProto};
@@ -18,8 +19,8 @@ const INLINE_THRESHOLD: usize = 1024;
 /// Offsets of external tensors are multiples of this (a page, so runtimes can map them).
 const ALIGN: u64 = 4096;
 
-/// A file being written atomically (the `atomic-write-file` crate: a temporary sibling
-/// renamed onto the target by [`AtomicFile::commit`], removed if dropped uncommitted).
+/// A file being written atomically (`monoscene-data`'s `open_atomic`: a temporary sibling
+/// renamed onto the target when committed, removed if dropped uncommitted).
 pub(crate) struct AtomicFile {
     target: PathBuf,
     file: std::io::BufWriter<atomic_write_file::AtomicWriteFile>,
@@ -28,8 +29,8 @@ pub(crate) struct AtomicFile {
 impl AtomicFile {
     /// Creates the temporary file for `target`.
     pub fn create(target: &Path) -> Result<Self> {
-        let file = atomic_write_file::AtomicWriteFile::open(target)
-            .map_err(|e| ExportError::io(target, e))?;
+        let file =
+            monoscene_data::error::open_atomic(target).map_err(|e| ExportError::io(target, e))?;
         Ok(Self {
             target: target.to_path_buf(),
             file: std::io::BufWriter::with_capacity(1 << 20, file),
@@ -43,22 +44,23 @@ impl AtomicFile {
             .map_err(|e| ExportError::io(&self.target, e))
     }
 
-    /// Flushes, syncs and renames the file into place (and syncs its folder).
-    pub fn commit(self) -> Result<()> {
-        let target = self.target;
+    /// The written file, its buffer flushed, and its target, for [`commit_all`].
+    fn staged(self) -> Result<(atomic_write_file::AtomicWriteFile, PathBuf)> {
         let f = self
             .file
             .into_inner()
-            .map_err(|e| ExportError::io(&target, e.into_error()))?;
-        f.commit().map_err(|e| ExportError::io(&target, e))
+            .map_err(|e| ExportError::io(&self.target, e.into_error()))?;
+        Ok((f, self.target))
     }
 }
 
-/// Writes `bytes` to `path` atomically.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = AtomicFile::create(path)?;
-    f.write_all(bytes)?;
-    f.commit()
+/// Moves `files` into place together: all of them, or none.
+fn commit_all(files: Vec<AtomicFile>) -> Result<()> {
+    let staged = files
+        .into_iter()
+        .map(AtomicFile::staged)
+        .collect::<Result<Vec<_>>>()?;
+    monoscene_data::error::commit_all(staged).map_err(|(p, e)| ExportError::io(&p, e))
 }
 
 /// The external-data file of the model at `path`: `<file name>.data` beside it.
@@ -78,9 +80,16 @@ pub(crate) struct Written {
     pub external: Option<(PathBuf, u64)>,
 }
 
-/// Writes `model` to `path`; with `external`, the initializers of 1 KiB and more go to
-/// [`external_data_path`] (page-aligned), referenced by relative location.
-pub(crate) fn write_model(mut model: ModelProto, path: &Path, external: bool) -> Result<Written> {
+/// Writes `model` to `path`, and `sidecar` (a path and its text) with it; with `external`, the
+/// initializers of 1 KiB and more go to [`external_data_path`] (page-aligned), referenced by
+/// relative location. The files take their places together, or none does. Without
+/// `external`, an external-data file an earlier export left beside `path` is removed.
+pub(crate) fn write_model(
+    mut model: ModelProto,
+    path: &Path,
+    external: bool,
+    sidecar: Option<(&Path, &[u8])>,
+) -> Result<Written> {
     let mut ext = None;
     // Keeps the data file's temporary until the model is written too.
     let mut data_file = None;
@@ -134,10 +143,20 @@ pub(crate) fn write_model(mut model: ModelProto, path: &Path, external: bool) ->
     drop(model);
     let mut f = AtomicFile::create(path)?;
     f.write_all(&bytes)?;
-    if let Some(d) = data_file {
-        d.commit()?;
+    let mut files: Vec<AtomicFile> = data_file.into_iter().chain([f]).collect();
+    if let Some((p, text)) = sidecar {
+        let mut s = AtomicFile::create(p)?;
+        s.write_all(text)?;
+        files.push(s);
     }
-    f.commit()?;
+    commit_all(files)?;
+    if !external {
+        // The old model's weights, which the new one does not read.
+        let stale = external_data_path(path);
+        if stale.is_file() {
+            std::fs::remove_file(&stale).map_err(|e| ExportError::io(&stale, e))?;
+        }
+    }
     Ok(Written {
         model_bytes: bytes.len() as u64,
         external: ext,
@@ -164,7 +183,9 @@ mod tests {
             0,
             "no temporary file stays"
         );
-        write_atomic(&target, b"hello").unwrap();
+        let mut f = AtomicFile::create(&target).unwrap();
+        f.write_all(b"hello").unwrap();
+        commit_all(vec![f]).unwrap();
         assert_eq!(std::fs::read(&target).unwrap(), b"hello");
         assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
         std::fs::remove_dir_all(&dir).unwrap();

@@ -705,3 +705,88 @@ fn fp16_overflow_names_the_key() {
     assert!(e.to_string().contains(conv), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A model, its external data and its sidecar take their places together: an export whose
+/// sidecar cannot be written changes none of the earlier export's files; an export over a
+/// symbolic link writes a file of the default permissions; an inline export removes the
+/// external data an earlier one left beside it.
+#[test]
+fn the_files_of_an_export_are_replaced_together() {
+    let dir = scratch("together");
+    let cfg = Config {
+        feature: 8,
+        full_scene_size: [8, 8, 8],
+        ..nyu_small()
+    };
+    let model = synthetic_model(&cfg).unwrap();
+    let opts = ExportOptions {
+        image_size: [32, 48],
+        external_data: ExternalData::Always,
+        ..ExportOptions::for_dataset(cfg.dataset)
+    };
+    let out = dir.join("m.onnx");
+    export_onnx(&model, &opts, &out).unwrap();
+    let names = ["m.onnx", "m.onnx.data", "m.json"];
+    let before: Vec<Vec<u8>> = names
+        .iter()
+        .map(|n| std::fs::read(dir.join(n)).unwrap())
+        .collect();
+    let listing = || {
+        let mut v: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+
+    // Another export whose sidecar cannot replace what is at its path (here a folder).
+    let other = dir.join("other.onnx");
+    export_onnx(&model, &opts, &other).unwrap();
+    std::fs::remove_file(dir.join("other.json")).unwrap();
+    std::fs::create_dir(dir.join("other.json")).unwrap();
+    let other_before = std::fs::read(&other).unwrap();
+    let bigger = ExportOptions {
+        image_size: [64, 96],
+        ..opts.clone()
+    };
+    let e = export_onnx(&model, &bigger, &other).unwrap_err();
+    assert!(e.to_string().contains("other.json"), "{e}");
+    assert_eq!(std::fs::read(&other).unwrap(), other_before);
+    std::fs::remove_dir(dir.join("other.json")).unwrap();
+    assert_eq!(
+        listing(),
+        [
+            "m.json",
+            "m.onnx",
+            "m.onnx.data",
+            "other.onnx",
+            "other.onnx.data"
+        ],
+        "no temporary or backup stays"
+    );
+    for (n, b) in names.iter().zip(&before) {
+        assert_eq!(&std::fs::read(dir.join(n)).unwrap(), b, "{n}");
+    }
+
+    // Inline over the external-data export: its data file goes.
+    let inline = ExportOptions {
+        external_data: ExternalData::Never,
+        ..opts.clone()
+    };
+    let r = export_onnx(&model, &inline, &out).unwrap();
+    assert!(r.external_data.is_none());
+    assert!(!dir.join("m.onnx.data").exists());
+
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let link = dir.join("link.onnx");
+        std::os::unix::fs::symlink(dir.join("nowhere.onnx"), &link).unwrap();
+        export_onnx(&model, &inline, &link).unwrap();
+        let meta = std::fs::symlink_metadata(&link).unwrap();
+        assert!(meta.is_file());
+        assert_ne!(meta.permissions().mode() & 0o777, 0o777);
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -213,7 +213,8 @@ impl OutputSet {
 
     /// Moves every staged file into place (each synced, renamed, its folder synced) and
     /// returns the destinations. Every destination is checked before the first one moves;
-    /// should a move still fail, the files already moved are removed again.
+    /// should a move still fail, what the files already moved replaced is put back
+    /// ([`monoscene::data::error::commit_all`]).
     pub fn commit(mut self) -> Result<Vec<PathBuf>> {
         if let Some(e) = self
             .staged
@@ -223,16 +224,10 @@ impl OutputSet {
             return Err(e);
         }
         let _moving = crate::interrupt::moving();
-        let mut done: Vec<PathBuf> = Vec::with_capacity(self.staged.len());
-        for (f, dst) in std::mem::take(&mut self.staged) {
-            if let Err(e) = f.commit() {
-                for d in &done {
-                    let _ = std::fs::remove_file(d);
-                }
-                return Err(e).with_context(|| format!("writing {}", dst.display()));
-            }
-            done.push(dst);
-        }
+        let staged = std::mem::take(&mut self.staged);
+        let done: Vec<PathBuf> = staged.iter().map(|(_, d)| d.clone()).collect();
+        monoscene::data::error::commit_all(staged)
+            .map_err(|(p, e)| anyhow::Error::new(e).context(format!("writing {}", p.display())))?;
         Ok(done)
     }
 }

@@ -57,6 +57,9 @@ fn sequences(a: &Args) -> Result<Vec<Sequence>> {
                 common::printable(&name, 32)
             );
         }
+        if out.iter().any(|s: &Sequence| s.name == name) {
+            bail!("--sequences: {name} is given twice");
+        }
         let dir = a.data_root.join("dataset").join("sequences").join(&name);
         if !dir.is_dir() {
             bail!("{}: no such sequence folder", dir.display());
@@ -96,10 +99,9 @@ fn write_zip(zip: &Path, staged: &Path, seqs: &[Sequence]) -> Result<()> {
             z.write_all(&bytes).with_context(context)?;
         }
     }
-    z.finish()
-        .with_context(context)?
-        .commit()
-        .with_context(context)
+    let file = z.finish().with_context(context)?;
+    monoscene::data::error::commit_all(vec![(file, zip.to_path_buf())])
+        .map_err(|(_, e)| anyhow::Error::new(e).context(context()))
 }
 
 /// Runs the command.

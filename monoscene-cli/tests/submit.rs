@@ -216,5 +216,7 @@ fn a_frame_that_fails_leaves_nothing() {
     }
     let st = submit(&ck, &root, &out, &["--sequences", "23"]);
     assert_one_line_error(&st, "23: no such sequence folder");
+    let st = submit(&ck, &root, &out, &["--sequences", "08,08", "--zip"]);
+    assert_one_line_error(&st, "--sequences: 08 is given twice");
     assert!(!out.exists());
 }

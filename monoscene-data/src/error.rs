@@ -202,7 +202,7 @@ pub fn open_atomic(path: &Path) -> std::io::Result<atomic_write_file::AtomicWrit
 }
 
 /// Writes `bytes` to `path` atomically (all of it or nothing: the `atomic-write-file`
-/// crate's temporary sibling, fsync and rename), creating its folder.
+/// crate's temporary sibling, fsync and rename, through [`commit_all`]), creating its folder.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -210,5 +210,111 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     }
     let mut f = open_atomic(path).map_err(|e| DataError::io(path, e))?;
     f.write_all(bytes).map_err(|e| DataError::io(path, e))?;
-    f.commit().map_err(|e| DataError::io(path, e))
+    commit_all(vec![(f, path.to_path_buf())]).map_err(|(p, e)| DataError::io(&p, e))
+}
+
+/// Moves files written together (each opened by [`open_atomic`] for its path) into place: all
+/// of them, or none. What each replaces is first hard-linked to a hidden sibling, put back
+/// should a later move fail (and a file that was not there is removed again). A path that
+/// cannot be linked (an immutable file, a mounted one) fails the set before anything moves,
+/// since its rename would fail too, and after `atomic-write-file` has given up its temporary.
+/// The error names the path it is about.
+pub fn commit_all(
+    files: Vec<(atomic_write_file::AtomicWriteFile, PathBuf)>,
+) -> std::result::Result<(), (PathBuf, std::io::Error)> {
+    let mut backups: Vec<Option<PathBuf>> = Vec::with_capacity(files.len());
+    let drop_backups = |backups: &[Option<PathBuf>]| {
+        for b in backups.iter().flatten() {
+            let _ = std::fs::remove_file(b);
+        }
+    };
+    for (_, path) in &files {
+        // A link is kept as a link (linkat does not follow it).
+        if std::fs::symlink_metadata(path).is_err() {
+            backups.push(None);
+            continue;
+        }
+        let name = path.file_name().unwrap_or_default().to_string_lossy();
+        let backup = path.with_file_name(format!(".{name}.replaced-{}", std::process::id()));
+        let _ = std::fs::remove_file(&backup);
+        if let Err(e) = std::fs::hard_link(path, &backup) {
+            drop_backups(&backups);
+            let why = std::io::Error::new(e.kind(), format!("it cannot be replaced ({e})"));
+            return Err((path.clone(), why));
+        }
+        backups.push(Some(backup));
+    }
+    let mut moved: Vec<PathBuf> = Vec::with_capacity(files.len());
+    for (f, path) in files {
+        if let Err(e) = f.commit() {
+            for (done, backup) in moved.iter().zip(&backups) {
+                let _ = match backup {
+                    Some(b) => std::fs::rename(b, done),
+                    None => std::fs::remove_file(done),
+                };
+            }
+            drop_backups(&backups);
+            return Err((path, e));
+        }
+        moved.push(path);
+    }
+    drop_backups(&backups);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    fn staged(path: &Path, text: &[u8]) -> (atomic_write_file::AtomicWriteFile, PathBuf) {
+        let mut f = open_atomic(path).unwrap();
+        f.write_all(text).unwrap();
+        (f, path.to_path_buf())
+    }
+
+    /// Files committed together replace what was there, or, when one of them cannot be
+    /// replaced, change nothing and leave no temporary or backup behind.
+    #[test]
+    fn files_committed_together_move_all_or_none() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b, c) = (
+            dir.path().join("a"),
+            dir.path().join("b"),
+            dir.path().join("c"),
+        );
+        std::fs::write(&a, b"old a").unwrap();
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&a, std::fs::Permissions::from_mode(0o600)).unwrap();
+        }
+        commit_all(vec![staged(&a, b"new a"), staged(&b, b"new b")]).unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), b"new a");
+        assert_eq!(std::fs::read(&b).unwrap(), b"new b");
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(&a).unwrap().permissions().mode();
+            assert_eq!(mode & 0o777, 0o600, "the replaced file's permissions");
+        }
+        // c is a folder: nothing moves.
+        std::fs::create_dir(&c).unwrap();
+        let (path, e) = commit_all(vec![
+            staged(&a, b"a 3"),
+            staged(&b, b"b 3"),
+            staged(&c, b"c"),
+        ])
+        .unwrap_err();
+        assert_eq!(path, c);
+        assert!(e.to_string().contains("cannot be replaced"), "{e}");
+        assert_eq!(std::fs::read(&a).unwrap(), b"new a");
+        assert_eq!(std::fs::read(&b).unwrap(), b"new b");
+        let mut names: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(names, ["a", "b", "c"]);
+    }
 }

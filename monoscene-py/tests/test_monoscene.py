@@ -606,3 +606,16 @@ def test_sets_and_bytes_in_hyper_parameters_are_data(tmp_path):
         warnings.simplefilter("error")
         _, hparams = monoscene.load_checkpoint(p)
     assert hparams["tags"] == ["a"] and hparams["blob"] == b"\x00\xff"
+
+
+def test_weights_without_their_2d_scales_are_warned_about(small_ckpt, tmp_path):
+    from safetensors.numpy import load_file, save_file
+    bare = tmp_path / "bare.safetensors"
+    save_file(load_file(str(small_ckpt)), str(bare))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        monoscene.Predictor.load(small_ckpt)
+    with pytest.warns(UserWarning, match="project_res"):
+        monoscene.Predictor.load(bare)
+    with pytest.warns(UserWarning, match="convert --project-res"):
+        monoscene.export_onnx(bare, tmp_path / "bare.onnx", image_size=(32, 40))
