@@ -85,10 +85,11 @@ class Predictor:
     ) -> Tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32]]: ...
     @overload
     def predict(self, image: _Image, camera: Camera, logits: bool = False) -> Any:
-        """Predicts one image: ``image`` a path or an ``(H, W, 3)`` C-contiguous uint8 RGB
-        array, ``camera`` a :class:`Camera`. Returns the labels, a uint8 array of
-        ``grid_shape``; with ``logits=True`` the pair ``(labels, logits)``, the logits a
-        float32 array ``(C, X, Y, Z)``. The GIL is released while the network runs."""
+        """Predicts one image: ``image`` a path or a C-contiguous uint8 array, ``(H, W, 3)``
+        RGB, ``(H, W, 4)`` RGBA or ``(H, W)`` grey; ``camera`` a :class:`Camera`. Returns the
+        labels, a uint8 array of ``grid_shape``; with ``logits=True`` the pair ``(labels,
+        logits)``, the logits a float32 array ``(C, X, Y, Z)``. The GIL is released while the
+        network runs."""
 
 def load_checkpoint(
     path: _PathLike,

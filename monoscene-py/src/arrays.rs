@@ -62,21 +62,39 @@ fn elements<T: Element + Copy>(
 }
 
 impl ImageArg {
-    /// A path, or an `(H, W, 3)` C-contiguous uint8 array.
+    /// A path, or a C-contiguous uint8 array: `(H, W, 3)` RGB, `(H, W, 4)` RGBA or `(H, W)`
+    /// grey, read as RGB as an image file of that kind is (grey repeated, alpha dropped).
     pub fn extract(obj: &Bound<'_, PyAny>) -> PyResult<Self> {
         if let Ok(path) = obj.extract::<PathBuf>() {
             return Ok(ImageArg::Path(path));
         }
-        let expected = "a path, or a C-contiguous numpy array of dtype uint8 and shape (H, W, 3)";
+        let expected = "a path, or a C-contiguous numpy array of dtype uint8 and shape (H, W, 3) \
+                        (RGB), (H, W, 4) (RGBA) or (H, W) (grey)";
         let a = untyped(obj, "image", expected)?;
         let shape = a.shape().to_vec();
-        if shape.len() != 3 || shape[2] != 3 {
-            return Err(PyValueError::new_err(format!(
-                "image: expected {expected}, got {}",
-                describe(&a)
-            )));
+        let channels = match shape.as_slice() {
+            [_, _] => 1,
+            [_, _, c @ (3 | 4)] => *c,
+            _ => {
+                return Err(PyValueError::new_err(format!(
+                    "image: expected {expected}, got {}",
+                    describe(&a)
+                )))
+            }
+        };
+        let mut data = elements::<u8>(&a, "image", expected)?;
+        if channels != 3 {
+            data = data
+                .chunks_exact(channels)
+                .flat_map(|p| {
+                    if channels == 1 {
+                        [p[0]; 3]
+                    } else {
+                        [p[0], p[1], p[2]]
+                    }
+                })
+                .collect();
         }
-        let data = elements::<u8>(&a, "image", expected)?;
         let rgb = RgbImage::from_raw(shape[1], shape[0], data)
             .map_err(|e| PyValueError::new_err(format!("image: {e}")))?;
         Ok(ImageArg::Pixels(rgb))

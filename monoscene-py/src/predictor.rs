@@ -194,7 +194,8 @@ impl PyPredictor {
         }
     }
 
-    /// Predicts one image: `image` a path or an `(H, W, 3)` uint8 array (RGB), `camera` a
+    /// Predicts one image: `image` a path or a uint8 array (`(H, W, 3)` RGB, `(H, W, 4)` RGBA
+    /// or `(H, W)` grey), `camera` a
     /// `Camera`. Returns the labels, a uint8 array of `grid_shape`; with `logits=True`, the
     /// pair `(labels, logits)`, the logits a float32 array `(C, X, Y, Z)`. The GIL is
     /// released while the network runs.

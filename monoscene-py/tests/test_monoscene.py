@@ -113,15 +113,17 @@ def test_a_pinhole_camera_of_numpy_arrays(small_ckpt):
 
 @pytest.mark.parametrize("bad, expected", [
     (np.zeros((480, 640, 3), np.float32), "dtype float32"),
-    (np.zeros((480, 640, 4), np.uint8), r"shape \[480, 640, 4\]"),
+    (np.zeros((480, 640, 2), np.uint8), r"shape \[480, 640, 2\]"),
     (np.zeros((480, 1280, 3), np.uint8)[:, ::2], "not C-contiguous"),
-    (np.zeros((480, 640), np.uint8), r"shape \[480, 640\]"),
+    (np.zeros((4, 480, 640), np.uint8), r"shape \[4, 480, 640\]"),
     ([[1, 2, 3]], "a list"),
 ])
 def test_a_bad_image_array_is_refused_naming_what_was_expected(small_ckpt, bad, expected):
     p = monoscene.Predictor.load(small_ckpt)
     with pytest.raises(ValueError, match=r"image: expected a path, or a C-contiguous numpy array "
-                                         r"of dtype uint8 and shape \(H, W, 3\), got .*" + expected):
+                                         r"of dtype uint8 and shape \(H, W, 3\) \(RGB\), "
+                                         r"\(H, W, 4\) \(RGBA\) or \(H, W\) \(grey\), got .*"
+                                         + expected):
         p.predict(bad, monoscene.Camera.nyu_scan(SCAN))
 
 
@@ -619,3 +621,14 @@ def test_weights_without_their_2d_scales_are_warned_about(small_ckpt, tmp_path):
         monoscene.Predictor.load(bare)
     with pytest.warns(UserWarning, match="convert --project-res"):
         monoscene.export_onnx(bare, tmp_path / "bare.onnx", image_size=(32, 40))
+
+
+def test_grey_and_rgba_arrays_read_as_their_rgb(small_ckpt):
+    from PIL import Image
+    p = monoscene.Predictor.load(small_ckpt)
+    cam = monoscene.Camera.nyu_scan(SCAN)
+    rgb = np.asarray(Image.open(IMAGE).convert("RGB"))
+    grey = np.ascontiguousarray(rgb[:, :, 1])
+    assert np.array_equal(p.predict(grey, cam), p.predict(np.repeat(grey[:, :, None], 3, 2), cam))
+    rgba = np.ascontiguousarray(np.dstack([rgb, np.full(rgb.shape[:2], 7, np.uint8)]))
+    assert np.array_equal(p.predict(rgba, cam), p.predict(rgb, cam))
