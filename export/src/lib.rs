@@ -502,6 +502,29 @@ pub fn export_weight_file(
     if let Some(cfg) = config {
         cfg.validate()?;
     }
+    // None of the files written (or the stale external data removed) may be the weights.
+    let out = out.as_ref();
+    let same = |p: &Path| {
+        matches!(
+            (std::fs::canonicalize(weights.as_ref()), std::fs::canonicalize(p)),
+            (Ok(a), Ok(b)) if a == b
+        )
+    };
+    for p in [
+        out.to_path_buf(),
+        out.with_extension("json"),
+        external_data_path(out),
+    ] {
+        if same(&p) {
+            return Err(ExportError::io(
+                &p,
+                std::io::Error::new(
+                    std::io::ErrorKind::InvalidInput,
+                    "the export would replace the weights it reads",
+                ),
+            ));
+        }
+    }
     let file = WeightFile::open(weights.as_ref())?;
     let cfg = match config {
         Some(c) => c.clone(),

@@ -193,7 +193,7 @@ pub fn open_checkpoint(
             .map_err(|e| anyhow::anyhow!("--project-res: {e}"))?;
     } else if MonoScene::project_res_from_preset(&file)? {
         ui.warn(format!(
-            "{}: it does not say FLoSP's 2D scales (a state dict without hyper-parameters), so \
+            "{}: it does not say FLoSP's 2D scales (no hyper-parameters give project_res), so \
              the {} preset's project_res {:?} is used: a network trained with other scales \
              predicts wrong labels. `monoscene convert --project-res` writes a file that says \
              them",

@@ -37,6 +37,8 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     let read = Inputs::new([a.model.checkpoint.as_path()]);
     check_not_input(&a.out, &read)?;
     check_not_input(&sidecar, &read)?;
+    // An export without external data removes a stale one at this path.
+    check_not_input(&monoscene::export::external_data_path(&a.out), &read)?;
     crate::output::check_destination(&a.out)?;
     crate::output::check_destination(&sidecar)?;
     // The exporter opens the file again itself; this reads and checks its configuration.

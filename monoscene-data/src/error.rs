@@ -214,52 +214,108 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Moves files written together (each opened by [`open_atomic`] for its path) into place: all
-/// of them, or none. What each replaces is first hard-linked to a hidden sibling, put back
-/// should a later move fail (and a file that was not there is removed again). A path that
-/// cannot be linked (an immutable file, a mounted one) fails the set before anything moves,
-/// since its rename would fail too, and after `atomic-write-file` has given up its temporary.
-/// The error names the path it is about.
+/// of them, or none. With more than one, what each replaces is first kept aside under a hidden
+/// sibling (a hard link, or, where the file system has none, the file itself renamed), put
+/// back should a later move fail (and a file that was not there is removed again); a path
+/// that cannot be kept aside fails the set before anything moves. The error names the path
+/// it is about.
 pub fn commit_all(
     files: Vec<(atomic_write_file::AtomicWriteFile, PathBuf)>,
 ) -> std::result::Result<(), (PathBuf, std::io::Error)> {
-    let mut backups: Vec<Option<PathBuf>> = Vec::with_capacity(files.len());
-    let drop_backups = |backups: &[Option<PathBuf>]| {
-        for b in backups.iter().flatten() {
-            let _ = std::fs::remove_file(b);
-        }
-    };
-    for (_, path) in &files {
-        // A link is kept as a link (linkat does not follow it).
-        if std::fs::symlink_metadata(path).is_err() {
-            backups.push(None);
-            continue;
-        }
-        let name = path.file_name().unwrap_or_default().to_string_lossy();
-        let backup = path.with_file_name(format!(".{name}.replaced-{}", std::process::id()));
-        let _ = std::fs::remove_file(&backup);
-        if let Err(e) = std::fs::hard_link(path, &backup) {
-            drop_backups(&backups);
-            let why = std::io::Error::new(e.kind(), format!("it cannot be replaced ({e})"));
-            return Err((path.clone(), why));
-        }
-        backups.push(Some(backup));
+    if files.len() == 1 {
+        let (f, path) = files.into_iter().next().expect("one file");
+        return f.commit().map_err(|e| (path, e));
     }
-    let mut moved: Vec<PathBuf> = Vec::with_capacity(files.len());
-    for (f, path) in files {
-        if let Err(e) = f.commit() {
-            for (done, backup) in moved.iter().zip(&backups) {
-                let _ = match backup {
-                    Some(b) => std::fs::rename(b, done),
-                    None => std::fs::remove_file(done),
-                };
+    let mut aside: Vec<Aside> = Vec::with_capacity(files.len());
+    for (_, path) in &files {
+        match Aside::keep(path) {
+            Ok(a) => aside.push(a),
+            Err(e) => {
+                for (a, (_, p)) in aside.iter().zip(&files) {
+                    a.restore(p, false);
+                }
+                return Err((path.clone(), e));
             }
-            drop_backups(&backups);
+        }
+    }
+    let paths: Vec<PathBuf> = files.iter().map(|(_, p)| p.clone()).collect();
+    for (i, (f, path)) in files.into_iter().enumerate() {
+        if let Err(e) = f.commit() {
+            // The failed one too: its rename may have happened before the error (a folder
+            // that could not be synced).
+            for (a, p) in aside.iter().zip(&paths).take(i + 1) {
+                a.restore(p, true);
+            }
+            for (a, p) in aside.iter().zip(&paths).skip(i + 1) {
+                a.restore(p, false);
+            }
             return Err((path, e));
         }
-        moved.push(path);
     }
-    drop_backups(&backups);
+    for a in &aside {
+        a.drop_backup();
+    }
     Ok(())
+}
+
+/// What [`commit_all`] kept aside of a path it replaces.
+enum Aside {
+    /// Nothing was there.
+    Nothing,
+    /// A hard link to what is there.
+    Linked(PathBuf),
+    /// What was there, renamed.
+    Moved(PathBuf),
+}
+
+impl Aside {
+    fn keep(path: &Path) -> std::io::Result<Self> {
+        // A link is kept as a link (linkat and rename do not follow it).
+        match std::fs::symlink_metadata(path) {
+            Err(_) => return Ok(Aside::Nothing),
+            Ok(m) if m.is_dir() => {
+                return Err(std::io::Error::other(
+                    "it is a folder, which cannot be replaced by a file",
+                ))
+            }
+            Ok(_) => {}
+        }
+        static SERIAL: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let serial = SERIAL.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let name = path.file_name().unwrap_or_default().to_string_lossy();
+        let backup =
+            path.with_file_name(format!(".{name}.replaced-{}-{serial}", std::process::id()));
+        if std::fs::hard_link(path, &backup).is_ok() {
+            return Ok(Aside::Linked(backup));
+        }
+        std::fs::rename(path, &backup)
+            .map_err(|e| std::io::Error::new(e.kind(), format!("it cannot be replaced ({e})")))?;
+        Ok(Aside::Moved(backup))
+    }
+
+    /// Puts back what `path` held; with `moved`, `path` may hold the new file, which goes.
+    fn restore(&self, path: &Path, moved: bool) {
+        let _ = match self {
+            Aside::Nothing if moved => std::fs::remove_file(path),
+            Aside::Nothing => Ok(()),
+            // Over the new file, or over the same file (a rename between two links of one
+            // file does nothing): the backup name then goes.
+            Aside::Linked(b) => std::fs::rename(b, path).and_then(|_| {
+                if b.exists() {
+                    std::fs::remove_file(b)
+                } else {
+                    Ok(())
+                }
+            }),
+            Aside::Moved(b) => std::fs::rename(b, path),
+        };
+    }
+
+    fn drop_backup(&self) {
+        if let Aside::Linked(b) | Aside::Moved(b) = self {
+            let _ = std::fs::remove_file(b);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -316,5 +372,26 @@ mod tests {
             .collect();
         names.sort();
         assert_eq!(names, ["a", "b", "c"]);
+
+        // A move that fails after another has happened (here the second file's folder is gone
+        // when it moves): the first file's old content is put back.
+        let gone = dir.path().join("gone");
+        std::fs::create_dir(&gone).unwrap();
+        let d = gone.join("d");
+        let set = vec![staged(&a, b"a 4"), staged(&d, b"d")];
+        // Only where the temporary has no name (O_TMPFILE) is the folder empty to remove.
+        if std::fs::remove_dir(&gone).is_ok() {
+            let (path, _) = commit_all(set).unwrap_err();
+            assert_eq!(path, d);
+            assert_eq!(std::fs::read(&a).unwrap(), b"new a");
+            let mut names: Vec<String> = std::fs::read_dir(dir.path())
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            names.sort();
+            assert_eq!(names, ["a", "b", "c"], "no backup stays");
+        } else {
+            eprintln!("SKIPPED the failed-move case: temporaries here have names");
+        }
     }
 }

@@ -99,7 +99,7 @@ pub(crate) fn warn_if_project_res_from_preset(
         return Ok(());
     }
     let msg = format!(
-        "{}: it does not say FLoSP's 2D scales (a state dict without hyper-parameters), so the \
+        "{}: it does not say FLoSP's 2D scales (no hyper-parameters give project_res), so the \
          preset's project_res is used: a network trained with other scales predicts wrong \
          labels (`monoscene convert --project-res` writes a file that says them)",
         path.display()

@@ -156,13 +156,22 @@ impl PyPredictor {
                     .map_err(|e| PyRuntimeError::new_err(format!("threads: {e}")))?,
             ),
         };
-        let inner = py
-            .detach(|| infer::Predictor::load(&path, &device))
-            .or_py()?;
-        let file = py
-            .detach(|| monoscene::model::weights::WeightFile::open(&path))
+        use monoscene::model::{weights::WeightFile, MonoScene};
+        // One reading of the file: its configuration, the warning, the weights.
+        let (file, cfg) = py
+            .detach(|| {
+                let file = WeightFile::open(&path)?;
+                let cfg = MonoScene::config_of(&file)?;
+                Ok::<_, infer::InferError>((file, cfg))
+            })
             .or_py()?;
         crate::warn_if_project_res_from_preset(py, &path, &file)?;
+        let model = py
+            .detach(|| {
+                Ok::<_, infer::InferError>(MonoScene::load_with_config(file, &cfg, &device)?)
+            })
+            .or_py()?;
+        let inner = infer::Predictor::new(model, device);
         Ok(Self {
             inner: Arc::new(inner),
             pool,

@@ -12,13 +12,15 @@
 //! memory or quadratic time). Every length is checked against the bytes that remain.
 //!
 //! The memo holds copies, not shared objects: a container fetched from the memo (`BINGET`)
-//! reads as it is when fetched, copied from the stack while it is built there, or from a copy
-//! made when it left the stack (filled then). A reference of a container to itself reads as
+//! reads as it is when fetched, copied from the stack while it is built there, or, once it has
+//! left the stack (filled then), from a copy made as it left, in a second pass over the pickle
+//! that a first pass which fetched such a container asks for (torch's writer fetches none: one
+//! pass, and no copies beyond the memo's own). A reference of a container to itself reads as
 //! the container was when the reference was made, so a pickle cannot build a cycle.
 
 use crate::error::brief;
 use candle_core::DType;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 /// A reference to a tensor stored in the checkpoint's `data/<storage>` entry.
 #[derive(Clone, Debug, PartialEq)]
@@ -702,12 +704,26 @@ fn call(callable: Value, args: Value) -> PResult<Value> {
             }
             // Protocols 0 and 1 build an instance as _reconstructor(cls, object, None): an
             // instance of cls, its state set by BUILD after.
+            // A dict subclass's (Lightning's AttributeDict) is _reconstructor(cls, dict, items).
             ("copy_reg", "_reconstructor") | ("copyreg", "_reconstructor") => {
-                if let Some([cls @ Value::Global { .. }, Value::Global { name, .. }, Value::None]) =
+                if let Some([cls @ Value::Global { .. }, Value::Global { module, name }, state]) =
                     args.as_seq()
                 {
-                    if name == "object" {
-                        return call(cls.clone(), Value::Tuple(Vec::new()));
+                    let builtin = matches!(module.as_str(), "builtins" | "__builtin__");
+                    match (builtin, name.as_str(), state) {
+                        (true, "object", Value::None) => {
+                            return call(cls.clone(), Value::Tuple(Vec::new()))
+                        }
+                        (true, "dict", Value::Dict(items)) => {
+                            return Ok(Value::Object {
+                                class: Box::new(cls.clone()),
+                                args: Box::new(Value::Tuple(Vec::new())),
+                                items: items.clone(),
+                                list: Vec::new(),
+                                state: None,
+                            });
+                        }
+                        _ => {}
                     }
                 }
             }
@@ -727,13 +743,19 @@ fn call(callable: Value, args: Value) -> PResult<Value> {
 struct Slot {
     value: Value,
     depth: usize,
-    /// The memo ids this stack value was put under, and whether it has grown since: the
-    /// memo holds copies, so a reference to a container put while empty and filled after is
-    /// copied from the stack while it is there, and from a copy made as it leaves it
-    /// (complete then) after.
+    /// The memo ids this stack value was put under (an id put again on another value since
+    /// is left here, and skipped: [`Machine::live`] says where it is), and whether it has
+    /// grown since: the memo holds copies, so a reference to a container put while empty and
+    /// filled after is copied from the stack while it is there, and after that from a copy
+    /// made as it leaves the stack (complete then) when a second pass asks for it.
     memo_ids: Vec<u64>,
     grown: bool,
 }
+
+/// What a value's place on the stack or in the memo is charged: its value and depth (the
+/// memo bookkeeping of a [`Slot`], empty for nearly every value, is charged by the PUTs
+/// that fill it).
+const SLOT_BYTES: usize = std::mem::size_of::<(Value, usize)>();
 
 impl Slot {
     fn new(value: Value, depth: usize) -> Self {
@@ -749,7 +771,7 @@ impl Slot {
 /// The memory `v` itself takes (its own allocation and text), without its children: its slot
 /// counted twice, for the slack of the vectors that hold it.
 fn own_bytes(v: &Value) -> usize {
-    2 * std::mem::size_of::<Slot>()
+    2 * SLOT_BYTES
         + match v {
             Value::Str(s) => s.len(),
             Value::Bytes(b) => b.len(),
@@ -782,6 +804,14 @@ struct Machine {
     memo: HashMap<u64, Slot>,
     /// The stack index of each memo entry's value while it is on the stack.
     live: HashMap<u64, usize>,
+    /// The memo ids whose container was read through the memo (a first pass collects them);
+    /// in a second pass, `Some` of those, copied again as they leave the stack.
+    refresh: Option<HashSet<u64>>,
+    gotten: HashSet<u64>,
+    /// The memo entries that are copies of a container taken before it was filled, whose
+    /// container has left the stack; a first pass that reads one asks for a second pass.
+    stale: HashSet<u64>,
+    reread: bool,
     /// Bytes the values may still take.
     budget: usize,
     limit: usize,
@@ -831,20 +861,32 @@ impl Machine {
     fn pop(&mut self) -> PResult<Slot> {
         let i = self.top_index()?;
         let slot = self.stack.remove(i);
-        self.refresh_memo(&slot)?;
+        self.leaves_stack(&slot, i)?;
         Ok(slot)
     }
-    /// Copies a value that grew after it was put into the memo again, as it leaves the stack.
-    fn refresh_memo(&mut self, slot: &Slot) -> PResult<()> {
-        for id in &slot.memo_ids {
-            self.live.remove(id);
-        }
-        if slot.grown {
-            for &id in &slot.memo_ids {
-                let Some(copy) = charged_copy(&mut self.budget, slot) else {
-                    return self.over_budget();
-                };
-                self.memo.insert(id, copy);
+    /// The memo entries of `slot`, at stack index `index`, as it leaves the stack: a value
+    /// that grew after it was put is marked stale, or, in a second pass that reads it, copied
+    /// into the memo again.
+    fn leaves_stack(&mut self, slot: &Slot, index: usize) -> PResult<()> {
+        for &id in &slot.memo_ids {
+            if self.live.get(&id) != Some(&index) {
+                continue;
+            }
+            self.live.remove(&id);
+            if !slot.grown {
+                continue;
+            }
+            match &self.refresh {
+                None => {
+                    self.stale.insert(id);
+                }
+                Some(ids) if ids.contains(&id) => {
+                    let Some(copy) = charged_copy(&mut self.budget, slot) else {
+                        return self.over_budget();
+                    };
+                    self.memo.insert(id, copy);
+                }
+                Some(_) => {}
             }
         }
         Ok(())
@@ -855,9 +897,10 @@ impl Machine {
             .marks
             .pop()
             .ok_or_else(|| PickleError("pickle mark not found".into()))?;
-        let slots = self.stack.split_off(m.min(self.stack.len()));
-        for slot in &slots {
-            self.refresh_memo(slot)?;
+        let first = m.min(self.stack.len());
+        let slots = self.stack.split_off(first);
+        for (k, slot) in slots.iter().enumerate() {
+            self.leaves_stack(slot, first + k)?;
         }
         let depth = slots.iter().map(|s| s.depth).max().unwrap_or(0);
         Ok((slots.into_iter().map(|s| s.value).collect(), depth))
@@ -887,19 +930,23 @@ impl Machine {
         }
     }
     fn memo_put(&mut self, id: u64) -> PResult<()> {
-        // The table's own entry, with its slack.
-        self.spend(2 * std::mem::size_of::<(u64, Slot)>())?;
+        // The table's own entry and the slot's note of it, with their slack.
+        self.spend(2 * std::mem::size_of::<(u64, u64, Value, usize)>())?;
         let slot = self.copy_top()?;
         self.memo.insert(id, slot);
+        self.stale.remove(&id);
         let i = self.top_index()?;
-        // An id put again names the new value only.
-        if let Some(j) = self.live.insert(id, i) {
-            self.stack[j].memo_ids.retain(|&k| k != id);
+        // An id put again names the new value only (the old one's note of it is skipped).
+        if self.live.insert(id, i) != Some(i) {
+            self.stack[i].memo_ids.push(id);
         }
-        self.stack[i].memo_ids.push(id);
         Ok(())
     }
     fn memo_get(&mut self, id: u64) -> PResult<()> {
+        if self.refresh.is_none() {
+            self.gotten.insert(id);
+            self.reread |= self.stale.contains(&id);
+        }
         let on_stack = self.live.get(&id).and_then(|&i| self.stack.get(i));
         let Some(slot) = on_stack.filter(|s| s.grown).or_else(|| self.memo.get(&id)) else {
             return err(format!("pickle memo entry {id} missing"));
@@ -959,6 +1006,35 @@ pub fn unpickle_prefix(
     data: &[u8],
     budget: &mut usize,
 ) -> std::result::Result<(Value, usize), PickleError> {
+    let start = *budget;
+    // A reference to a container that was filled after it was put, read once it has left
+    // the stack, needs a copy made as it left: a second pass makes those, for the entries
+    // the first one read (torch's writer makes none such, so one pass is the rule).
+    match run(data, budget, None)? {
+        Pass::Done(value, len) => Ok((value, len)),
+        Pass::Again(gotten) => {
+            *budget = start;
+            match run(data, budget, Some(gotten))? {
+                Pass::Done(value, len) => Ok((value, len)),
+                Pass::Again(_) => err("the pickle's memo cannot be read in two passes"),
+            }
+        }
+    }
+}
+
+/// How a pass of [`run`] ended: the value and its length, or the memo entries the second
+/// pass must copy again.
+enum Pass {
+    Done(Value, usize),
+    Again(HashSet<u64>),
+}
+
+/// One pass of the unpickler over `data`; `refresh` is `None` in the first pass.
+fn run(
+    data: &[u8],
+    budget: &mut usize,
+    refresh: Option<HashSet<u64>>,
+) -> std::result::Result<Pass, PickleError> {
     let limit = *budget;
     let mut r = Reader { data, pos: 0 };
     let mut m = Machine {
@@ -966,6 +1042,10 @@ pub fn unpickle_prefix(
         marks: Vec::new(),
         memo: HashMap::new(),
         live: HashMap::new(),
+        refresh,
+        gotten: HashSet::new(),
+        stale: HashSet::new(),
+        reread: false,
         budget: limit,
         limit,
     };
@@ -1225,10 +1305,13 @@ pub fn unpickle_prefix(
             }
         }
     }
+    if m.reread {
+        return Ok(Pass::Again(m.gotten));
+    }
     *budget = m.budget;
     // The result, not copied again for a memo that no opcode reads any more.
     let i = m.top_index()?;
-    Ok((m.stack.swap_remove(i).value, r.pos))
+    Ok(Pass::Done(m.stack.swap_remove(i).value, r.pos))
 }
 
 #[cfg(test)]
@@ -1288,9 +1371,20 @@ mod tests {
     }
 
     /// Protocols 0 and 1 build an instance through `copy_reg._reconstructor`: an argparse
-    /// Namespace of theirs reads as one of protocol 2.
+    /// Namespace and a Lightning AttributeDict (a dict subclass) of theirs read as those of
+    /// protocol 2.
     #[test]
     fn instances_of_protocols_0_and_1_read_as_their_class() {
+        for data in [&b"\x28\x64\x70\x30\x0a\x56\x68\x70\x0a\x70\x31\x0a\x63\x63\x6f\x70\x79\x5f\x72\x65\x67\x0a\x5f\x72\x65\x63\x6f\x6e\x73\x74\x72\x75\x63\x74\x6f\x72\x0a\x70\x32\x0a\x28\x63\x70\x79\x74\x6f\x72\x63\x68\x5f\x6c\x69\x67\x68\x74\x6e\x69\x6e\x67\x2e\x75\x74\x69\x6c\x69\x74\x69\x65\x73\x2e\x70\x61\x72\x73\x69\x6e\x67\x0a\x41\x74\x74\x72\x69\x62\x75\x74\x65\x44\x69\x63\x74\x0a\x70\x33\x0a\x63\x5f\x5f\x62\x75\x69\x6c\x74\x69\x6e\x5f\x5f\x0a\x64\x69\x63\x74\x0a\x70\x34\x0a\x28\x64\x70\x35\x0a\x56\x66\x65\x61\x74\x75\x72\x65\x0a\x70\x36\x0a\x49\x36\x34\x0a\x73\x56\x64\x61\x74\x61\x73\x65\x74\x0a\x70\x37\x0a\x56\x4e\x59\x55\x0a\x70\x38\x0a\x73\x74\x70\x39\x0a\x52\x70\x31\x30\x0a\x73\x2e"[..], &b"\x7d\x71\x00\x58\x02\x00\x00\x00\x68\x70\x71\x01\x63\x63\x6f\x70\x79\x5f\x72\x65\x67\x0a\x5f\x72\x65\x63\x6f\x6e\x73\x74\x72\x75\x63\x74\x6f\x72\x0a\x71\x02\x28\x63\x70\x79\x74\x6f\x72\x63\x68\x5f\x6c\x69\x67\x68\x74\x6e\x69\x6e\x67\x2e\x75\x74\x69\x6c\x69\x74\x69\x65\x73\x2e\x70\x61\x72\x73\x69\x6e\x67\x0a\x41\x74\x74\x72\x69\x62\x75\x74\x65\x44\x69\x63\x74\x0a\x71\x03\x63\x5f\x5f\x62\x75\x69\x6c\x74\x69\x6e\x5f\x5f\x0a\x64\x69\x63\x74\x0a\x71\x04\x7d\x71\x05\x28\x58\x07\x00\x00\x00\x66\x65\x61\x74\x75\x72\x65\x71\x06\x4b\x40\x58\x07\x00\x00\x00\x64\x61\x74\x61\x73\x65\x74\x71\x07\x58\x03\x00\x00\x00\x4e\x59\x55\x71\x08\x75\x74\x71\x09\x52\x71\x0a\x73\x2e"[..]] {
+            let v = unpickle(data).unwrap();
+            let hp = v.get("hp").unwrap();
+            assert_eq!(
+                hp.class_name().as_deref(),
+                Some("pytorch_lightning.utilities.parsing.AttributeDict")
+            );
+            assert_eq!(hp.get("feature").and_then(Value::as_i64), Some(64));
+            assert!(v.foreign_calls(8).is_empty(), "{:?}", v.foreign_calls(8));
+        }
         for data in [&b"\x28\x64\x70\x30\x0a\x56\x68\x70\x0a\x70\x31\x0a\x63\x63\x6f\x70\x79\x5f\x72\x65\x67\x0a\x5f\x72\x65\x63\x6f\x6e\x73\x74\x72\x75\x63\x74\x6f\x72\x0a\x70\x32\x0a\x28\x63\x61\x72\x67\x70\x61\x72\x73\x65\x0a\x4e\x61\x6d\x65\x73\x70\x61\x63\x65\x0a\x70\x33\x0a\x63\x5f\x5f\x62\x75\x69\x6c\x74\x69\x6e\x5f\x5f\x0a\x6f\x62\x6a\x65\x63\x74\x0a\x70\x34\x0a\x4e\x74\x70\x35\x0a\x52\x70\x36\x0a\x28\x64\x70\x37\x0a\x56\x66\x65\x61\x74\x75\x72\x65\x0a\x70\x38\x0a\x49\x36\x34\x0a\x73\x56\x64\x61\x74\x61\x73\x65\x74\x0a\x70\x39\x0a\x56\x4e\x59\x55\x0a\x70\x31\x30\x0a\x73\x62\x73\x2e"[..], &b"\x7d\x71\x00\x58\x02\x00\x00\x00\x68\x70\x71\x01\x63\x63\x6f\x70\x79\x5f\x72\x65\x67\x0a\x5f\x72\x65\x63\x6f\x6e\x73\x74\x72\x75\x63\x74\x6f\x72\x0a\x71\x02\x28\x63\x61\x72\x67\x70\x61\x72\x73\x65\x0a\x4e\x61\x6d\x65\x73\x70\x61\x63\x65\x0a\x71\x03\x63\x5f\x5f\x62\x75\x69\x6c\x74\x69\x6e\x5f\x5f\x0a\x6f\x62\x6a\x65\x63\x74\x0a\x71\x04\x4e\x74\x71\x05\x52\x71\x06\x7d\x71\x07\x28\x58\x07\x00\x00\x00\x66\x65\x61\x74\x75\x72\x65\x71\x08\x4b\x40\x58\x07\x00\x00\x00\x64\x61\x74\x61\x73\x65\x74\x71\x09\x58\x03\x00\x00\x00\x4e\x59\x55\x71\x0a\x75\x62\x73\x2e"[..]] {
             let v = unpickle(data).unwrap();
             let hp = v.get("hp").unwrap();
@@ -1299,6 +1393,27 @@ mod tests {
             assert_eq!(hp.get("dataset").and_then(Value::as_str), Some("NYU"));
             assert!(v.foreign_calls(8).is_empty(), "{:?}", v.foreign_calls(8));
         }
+    }
+
+    /// Memo ids put again and again, on one value or on two in turn, take linear time (a
+    /// quadratic bookkeeping of them would take billions of steps here).
+    #[test]
+    fn memo_ids_put_again_take_linear_time() {
+        let n = 60_000;
+        let mut p = vec![0x80, 4, b']'];
+        p.extend(std::iter::repeat_n(0x94, n)); // MEMOIZE: ids 0..n on one list
+        for _ in 0..n {
+            p.extend([b'q', 0]); // BINPUT 0 on the same list
+        }
+        p.extend([b'.']);
+        assert_eq!(unpickle(&p).unwrap(), Value::List(Vec::new()));
+        let mut p = vec![0x80, 4, b']'];
+        for _ in 0..n {
+            // BINPUT 0 on a None pushed and popped, then on the list again.
+            p.extend([b'N', b'q', 0, b'0', b'q', 0]);
+        }
+        p.extend([b'.']);
+        assert_eq!(unpickle(&p).unwrap(), Value::List(Vec::new()));
     }
 
     /// A numpy dtype referenced again through the memo keeps its byte order (set by `BUILD`
