@@ -499,6 +499,20 @@ pub fn export_weight_file(
     opts: &ExportOptions,
     out: impl AsRef<Path>,
 ) -> Result<ExportReport> {
+    // A bad configuration is the caller's, found before the file is read.
+    if let Some(cfg) = config {
+        cfg.validate()?;
+    }
+    export_opened(WeightFile::open(weights.as_ref())?, config, opts, out)
+}
+
+/// [`export_weight_file`] of a file already open (whose configuration the caller has read).
+pub fn export_opened(
+    file: WeightFile,
+    config: Option<&Config>,
+    opts: &ExportOptions,
+    out: impl AsRef<Path>,
+) -> Result<ExportReport> {
     if let Some(cfg) = config {
         cfg.validate()?;
     }
@@ -506,7 +520,7 @@ pub fn export_weight_file(
     let out = out.as_ref();
     let same = |p: &Path| {
         matches!(
-            (std::fs::canonicalize(weights.as_ref()), std::fs::canonicalize(p)),
+            (std::fs::canonicalize(file.path()), std::fs::canonicalize(p)),
             (Ok(a), Ok(b)) if a == b
         )
     };
@@ -525,7 +539,6 @@ pub fn export_weight_file(
             ));
         }
     }
-    let file = WeightFile::open(weights.as_ref())?;
     let cfg = match config {
         Some(c) => c.clone(),
         None => MonoScene::config_of(&file)?,

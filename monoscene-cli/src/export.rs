@@ -4,7 +4,7 @@
 use crate::common::{self, ModelArgs, Ui};
 use crate::output::{check_not_input, Inputs, OutDir};
 use anyhow::{bail, Context, Result};
-use monoscene::export::{export_weight_file, ExportOptions};
+use monoscene::export::{export_opened, ExportOptions};
 use std::path::PathBuf;
 
 /// Arguments of `monoscene export`.
@@ -41,8 +41,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     check_not_input(&monoscene::export::external_data_path(&a.out), &read)?;
     crate::output::check_destination(&a.out)?;
     crate::output::check_destination(&sidecar)?;
-    // The exporter opens the file again itself; this reads and checks its configuration.
-    let (_, cfg) = a.model.open(ui)?;
+    let (file, cfg) = a.model.open(ui)?;
     let mut opts = ExportOptions::for_config(&cfg);
     opts.opset = a.opset;
     opts.fp16 = a.fp16;
@@ -55,7 +54,7 @@ pub fn run(a: Args, ui: &Ui) -> Result<()> {
     }
     // The folders created for the output go again if the export fails.
     let out_dir = OutDir::create(crate::output::parent(&a.out), &[&a.out, &sidecar])?;
-    let report = export_weight_file(&a.model.checkpoint, Some(&cfg), &opts, &a.out)
+    let report = export_opened(file, Some(&cfg), &opts, &a.out)
         .with_context(|| format!("exporting {}", a.model.checkpoint.display()))?;
     out_dir.keep();
     ui.info(format!(

@@ -222,8 +222,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 pub fn commit_all(
     files: Vec<(atomic_write_file::AtomicWriteFile, PathBuf)>,
 ) -> std::result::Result<(), (PathBuf, std::io::Error)> {
-    if files.len() == 1 {
-        let (f, path) = files.into_iter().next().expect("one file");
+    if let [_] = files.as_slice() {
+        let mut files = files;
+        let (f, path) = files.remove(0);
         return f.commit().map_err(|e| (path, e));
     }
     let mut aside: Vec<Aside> = Vec::with_capacity(files.len());
@@ -329,6 +330,16 @@ mod tests {
         (f, path.to_path_buf())
     }
 
+    /// The names in `dir`, sorted.
+    fn names(dir: &Path) -> Vec<String> {
+        let mut names: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        names
+    }
+
     /// Files committed together replace what was there, or, when one of them cannot be
     /// replaced, change nothing and leave no temporary or backup behind.
     #[test]
@@ -366,12 +377,7 @@ mod tests {
         assert!(e.to_string().contains("cannot be replaced"), "{e}");
         assert_eq!(std::fs::read(&a).unwrap(), b"new a");
         assert_eq!(std::fs::read(&b).unwrap(), b"new b");
-        let mut names: Vec<String> = std::fs::read_dir(dir.path())
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
-        names.sort();
-        assert_eq!(names, ["a", "b", "c"]);
+        assert_eq!(names(dir.path()), ["a", "b", "c"]);
 
         // A move that fails after another has happened (here the second file's folder is gone
         // when it moves): the first file's old content is put back.
@@ -384,12 +390,7 @@ mod tests {
             let (path, _) = commit_all(set).unwrap_err();
             assert_eq!(path, d);
             assert_eq!(std::fs::read(&a).unwrap(), b"new a");
-            let mut names: Vec<String> = std::fs::read_dir(dir.path())
-                .unwrap()
-                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-                .collect();
-            names.sort();
-            assert_eq!(names, ["a", "b", "c"], "no backup stays");
+            assert_eq!(names(dir.path()), ["a", "b", "c"], "no backup stays");
         } else {
             eprintln!("SKIPPED the failed-move case: temporaries here have names");
         }

@@ -27,10 +27,10 @@ pub enum Error {
         /// The accepted dtypes, in words.
         expected: &'static str,
     },
-    /// A label is not a class id in `0..n_classes` (nor, in a target, 255: unknown).
+    /// A label is not a class id in `0..n_classes` (nor, where it may be, 255: unknown).
     #[error(
         "`{arg}`: value {value} at flat index {index} is not a class id in 0..{n_classes}{}",
-        if *.arg == "prediction" { "" } else { " nor 255 (unknown)" }
+        if *.unknown_allowed { " nor 255 (unknown)" } else { "" }
     )]
     Label {
         /// The argument (`target` or `prediction`).
@@ -41,6 +41,8 @@ pub enum Error {
         index: usize,
         /// The number of classes.
         n_classes: usize,
+        /// Whether 255 (unknown) is a label there (in a target, not in a prediction).
+        unknown_allowed: bool,
     },
     /// An input has a value that is not allowed (negative count, NaN weight, ...).
     #[error("`{arg}`: {msg}")]

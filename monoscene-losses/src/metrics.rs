@@ -312,6 +312,7 @@ impl SscMetrics {
                     value,
                     index: i,
                     n_classes,
+                    unknown_allowed: false,
                 });
             }
             pred_ids.push(value as u32);
@@ -329,6 +330,7 @@ impl SscMetrics {
                     value,
                     index: i,
                     n_classes,
+                    unknown_allowed: true,
                 });
             }
             Ok(())

@@ -158,6 +158,7 @@ impl Labels {
                     value,
                     index: i,
                     n_classes: c,
+                    unknown_allowed: true,
                 });
             }
             Ok(())

@@ -44,6 +44,7 @@ fn target_shape_and_labels() {
             value,
             index,
             n_classes,
+            ..
         } => assert_eq!((*arg, *value, *index, *n_classes), ("target", 7, 5, 3)),
         other => panic!("{other}"),
     }

@@ -315,13 +315,17 @@ fn every_layout_torch_writes_is_read() {
 #[test]
 fn omegaconf_hyper_parameters_are_read() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
-    let file = WeightFile::open(dir.join("torch_omegaconf.ckpt")).unwrap();
-    assert!(
-        file.foreign_calls().is_empty(),
-        "{:?}",
-        file.foreign_calls()
-    );
-    let hp = file.hyper_parameters().unwrap().unwrap();
+    // A fixture's hyper-parameters, its pickle calling nothing beyond plain data.
+    let read = |name: &str| {
+        let file = WeightFile::open(dir.join(name)).unwrap();
+        assert!(
+            file.foreign_calls().is_empty(),
+            "{:?}",
+            file.foreign_calls()
+        );
+        file.hyper_parameters().unwrap().unwrap()
+    };
+    let hp = read("torch_omegaconf.ckpt");
     assert_eq!(hp.dataset.as_deref(), Some("NYU"));
     assert_eq!((hp.n_classes, hp.feature), (Some(12), Some(64)));
     assert_eq!(hp.full_scene_size, Some([60, 36, 60]));
@@ -333,13 +337,7 @@ fn omegaconf_hyper_parameters_are_read() {
     assert_eq!(hp.weight_decay, None);
     assert_eq!((hp.n_relations, hp.frustum_size), (Some(4), Some(4)));
 
-    let file = WeightFile::open(dir.join("torch_listconfig.ckpt")).unwrap();
-    assert!(
-        file.foreign_calls().is_empty(),
-        "{:?}",
-        file.foreign_calls()
-    );
-    let hp = file.hyper_parameters().unwrap().unwrap();
+    let hp = read("torch_listconfig.ckpt");
     assert_eq!(hp.project_res, Some(vec![1, 4]));
     assert_eq!(hp.full_scene_size, Some([256, 256, 32]));
     assert_eq!(hp.class_names, Some(vec!["a".into(), "b".into()]));

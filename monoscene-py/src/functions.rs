@@ -3,7 +3,7 @@
 use crate::arrays::{label_or_score_tensor, ImageArg};
 use crate::predictor::{prepare, PyCamera};
 use crate::OrPyErr;
-use monoscene::export::{export_weight_file, ExportOptions};
+use monoscene::export::{export_opened, ExportOptions};
 use monoscene::losses::{Scope, SscMetrics};
 use monoscene::model::{Config, Dataset};
 use monoscene::view::GridView;
@@ -44,7 +44,7 @@ pub fn export_onnx<'py>(
             if let Some((h, w)) = image_size {
                 opts.image_size = [h, w];
             }
-            export_weight_file(&checkpoint, Some(&cfg), &opts, &output)
+            export_opened(file, Some(&cfg), &opts, &output)
         })
         .or_py()?;
     let d = PyDict::new(py);
@@ -71,7 +71,7 @@ fn dataset_of(name: &str) -> PyResult<Dataset> {
 /// `unknown`, 255), or a `ValueError` naming `arg`.
 fn grid_labels(
     obj: &Bound<'_, PyAny>,
-    arg: &str,
+    arg: &'static str,
     dims: [usize; 3],
     n_classes: usize,
     unknown: bool,
@@ -105,11 +105,15 @@ fn grid_labels(
         .to_vec();
     // A class id beyond the dataset's would be drawn as empty space.
     let known = |v: u8| (v as usize) < n_classes || (unknown && v == 255);
-    if let Some((i, v)) = labels.iter().enumerate().find(|(_, &v)| !known(v)) {
-        let also = if unknown { " nor 255 (unknown)" } else { "" };
-        return Err(PyValueError::new_err(format!(
-            "{arg}: value {v} at flat index {i} is not a class id in 0..{n_classes}{also}"
-        )));
+    if let Some((index, &v)) = labels.iter().enumerate().find(|(_, &v)| !known(v)) {
+        let e = monoscene::losses::Error::Label {
+            arg,
+            value: v.into(),
+            index,
+            n_classes,
+            unknown_allowed: unknown,
+        };
+        return Err(PyValueError::new_err(e.to_string()));
     }
     Ok(labels)
 }
